@@ -1,0 +1,1 @@
+"""Agents: value networks, action values, beliefs and empathetic / non-empathetic policies."""

@@ -1,0 +1,102 @@
+"""Double-integrator dynamics of the two cars, batched over any leading shape.
+
+Joint state ``x = (d1, v1, d2, v2)`` (positions [m] along each car's own road,
+speeds [m/s]); joint action ``u = (u1, u2)`` (accelerations [m/s²]).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .params import DEFAULT_PARAMS, GameParams
+
+__all__ = [
+    "D1",
+    "D2",
+    "V1",
+    "V2",
+    "StateView",
+    "clip_action",
+    "make_state",
+    "state_derivative",
+    "state_view",
+    "step",
+]
+
+D1, V1, D2, V2 = 0, 1, 2, 3
+"""Indices of the joint state vector."""
+
+
+class StateView(NamedTuple):
+    """Named views of a joint state array of shape (..., 4)."""
+
+    d1: NDArray[np.float64]
+    v1: NDArray[np.float64]
+    d2: NDArray[np.float64]
+    v2: NDArray[np.float64]
+
+
+def _as_state(x: ArrayLike) -> NDArray[np.float64]:
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim == 0 or x.shape[-1] != 4:
+        raise ValueError(f"joint state must have shape (..., 4) as (d1, v1, d2, v2); got shape {x.shape}")
+    return x
+
+
+def _as_action(u: ArrayLike) -> NDArray[np.float64]:
+    u = np.asarray(u, dtype=np.float64)
+    if u.ndim == 0 or u.shape[-1] != 2:
+        raise ValueError(f"joint action must have shape (..., 2) as (u1, u2); got shape {u.shape}")
+    return u
+
+
+def state_view(x: ArrayLike) -> StateView:
+    """Split ``x`` of shape (..., 4) into named views ``(d1, v1, d2, v2)`` of shape (...)."""
+    x = _as_state(x)
+    return StateView(x[..., D1], x[..., V1], x[..., D2], x[..., V2])
+
+
+def make_state(d1: ArrayLike, v1: ArrayLike, d2: ArrayLike, v2: ArrayLike) -> NDArray[np.float64]:
+    """Stack broadcastable components into a joint state of shape (..., 4)."""
+    return np.stack(np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (d1, v1, d2, v2))), axis=-1)
+
+
+def clip_action(u: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
+    """Project accelerations onto the admissible set [u_min, u_max] (any shape) [m/s²]."""
+    return np.clip(np.asarray(u, dtype=np.float64), params.u_min, params.u_max)
+
+
+def step(x: ArrayLike, u: ArrayLike, dt: float) -> NDArray[np.float64]:
+    """Exact zero-order-hold step of both cars.
+
+    Parameters
+    ----------
+    x : array (..., 4)
+        Joint state (d1, v1, d2, v2) [m, m/s].
+    u : array (..., 2)
+        Accelerations (u1, u2) held constant over the step [m/s²]; broadcast against ``x``.
+    dt : float
+        Step length [s].
+
+    Returns
+    -------
+    array (..., 4)
+        ``d' = d + v·dt + u·dt²/2``, ``v' = v + u·dt``.
+    """
+    x = _as_state(x)
+    u = _as_action(u)
+    d1, v1, d2, v2 = state_view(x)
+    u1, u2 = u[..., 0], u[..., 1]
+    half = 0.5 * dt * dt
+    return make_state(d1 + v1 * dt + u1 * half, v1 + u1 * dt, d2 + v2 * dt + u2 * half, v2 + u2 * dt)
+
+
+def state_derivative(x: ArrayLike, u: ArrayLike) -> NDArray[np.float64]:
+    """Continuous-time dynamics h(x, u) = (v1, u1, v2, u2), shape (..., 4)."""
+    x = _as_state(x)
+    u = _as_action(u)
+    _, v1, _, v2 = state_view(x)
+    return make_state(v1, u[..., 0], v2, u[..., 1])

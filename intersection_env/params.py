@@ -1,0 +1,163 @@
+"""Constants of the uncontrolled-intersection game (SPEC §2), with units.
+
+Everything that the environment, the Nash solver and the agents share about the
+game lives in :class:`GameParams`. It is frozen: a value network or a data set
+records the ``GameParams`` it was made under (:meth:`GameParams.to_dict`) and is
+refused when loaded under different constants.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+__all__ = [
+    "DEFAULT_PARAMS",
+    "LAMBDA_VALUES",
+    "THETA_PAIRS",
+    "THETA_VALUES",
+    "GameParams",
+    "theta_pair",
+    "theta_pair_name",
+]
+
+
+@dataclass(frozen=True)
+class GameParams:
+    """Constants of the two-car intersection game.
+
+    Defaults are exactly SPEC §2 (the paper's values). Derived quantities are
+    properties so that they can never disagree with the fields.
+    """
+
+    road_length: float = 70.0
+    """R: length of both roads [m]; they cross at R/2."""
+    car_length: float = 3.0
+    """L: car length [m]."""
+    car_width: float = 1.5
+    """W: car width [m]."""
+    horizon: float = 3.0
+    """T: episode horizon [s]."""
+    dt: float = 0.05
+    """Decision step of the environment and the agents [s]."""
+    sigmoid_sharpness: float = 10.0
+    """γ: sharpness of the collision sigmoids [1/m]."""
+    collision_weight: float = 1e4
+    """b: weight of the collision penalty [reward/s]."""
+    progress_weight: float = 1e-6
+    """α: terminal reward per metre travelled [1/m]."""
+    u_min: float = -5.0
+    """Lower bound of the admissible acceleration [m/s²]."""
+    u_max: float = 10.0
+    """Upper bound of the admissible acceleration [m/s²]."""
+    v_ref: float = 18.0
+    """Speed each car wants back at T [m/s] (terminal reward)."""
+    d0_low: float = 15.0
+    """Lower bound of the initial positions [m]."""
+    d0_high: float = 20.0
+    """Upper bound of the initial positions [m]."""
+    v0: float = 18.0
+    """Initial speed of both cars [m/s]."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"GameParams.{f.name} must be a finite number (got {value!r})")
+        positive = ("road_length", "car_length", "car_width", "horizon", "dt", "sigmoid_sharpness")
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ValueError(f"GameParams.{name} must be > 0 (got {getattr(self, name)!r})")
+        if self.collision_weight < 0 or self.progress_weight < 0:
+            raise ValueError("GameParams.collision_weight and progress_weight must be >= 0")
+        if not self.u_min < self.u_max:
+            raise ValueError(f"GameParams needs u_min < u_max (got [{self.u_min}, {self.u_max}])")
+        if not self.d0_low <= self.d0_high:
+            raise ValueError(f"GameParams needs d0_low <= d0_high (got [{self.d0_low}, {self.d0_high}])")
+        steps = self.horizon / self.dt
+        if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+            raise ValueError(
+                f"GameParams.horizon must be a whole multiple of dt (got T={self.horizon}, dt={self.dt}, "
+                f"T/dt={steps:.6g}); pass e.g. dt=0.05 with T=3.0"
+            )
+
+    # ----------------------------------------------------------------- derived
+    @property
+    def n_steps(self) -> int:
+        """Number of decision steps in an episode, T/dt (60 by default)."""
+        return round(self.horizon / self.dt)
+
+    @property
+    def crossing(self) -> float:
+        """R/2: position of the crossing point on each road [m]."""
+        return self.road_length / 2.0
+
+    @property
+    def zone_exit(self) -> float:
+        """R/2 + W/2 + L: a car's rear has left the crossing once its front is past this [m]."""
+        return self.crossing + self.car_width / 2.0 + self.car_length
+
+    def zone_entry(self, theta: float) -> float:
+        """R/2 − θ·W/2: front position where a car of aggressiveness θ starts to worry [m]."""
+        return self.crossing - theta * self.car_width / 2.0
+
+    @property
+    def physical_zone(self) -> tuple[float, float]:
+        """[R/2 − W/2, R/2 + W/2 + L]: front positions at which a car occupies the crossing [m]."""
+        return (self.crossing - self.car_width / 2.0, self.zone_exit)
+
+    # ----------------------------------------------------------- persistence
+    def to_dict(self) -> dict[str, float]:
+        """All fields as a plain dict (JSON-serialisable)."""
+        return {k: float(v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> GameParams:
+        """Inverse of :meth:`to_dict`; unknown keys are an error, not ignored."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown GameParams field(s) {unknown}; accepted: {sorted(names)}")
+        return cls(**{k: float(v) for k, v in data.items()})
+
+    def mismatch(self, other: dict[str, Any] | GameParams) -> dict[str, tuple[float, float]]:
+        """Fields whose values differ from ``other`` as {name: (ours, theirs)}; empty when equal."""
+        theirs = other.to_dict() if isinstance(other, GameParams) else dict(other)
+        ours = self.to_dict()
+        out = {}
+        for k in sorted(set(ours) | set(theirs)):
+            a, b = ours.get(k, math.nan), theirs.get(k, math.nan)
+            if not (isinstance(b, (int, float)) and math.isclose(a, float(b), rel_tol=1e-12, abs_tol=0.0)):
+                out[k] = (a, b)
+        return out
+
+
+DEFAULT_PARAMS = GameParams()
+"""The paper's game."""
+
+THETA_VALUES: dict[str, float] = {"a": 1.0, "na": 5.0}
+"""Aggressiveness θ by name: aggressive (a) = 1, non-aggressive (na) = 5."""
+
+LAMBDA_VALUES: dict[str, float] = {"n": 0.1, "ln": 0.5}
+"""Rationality λ by name: noisy (n) = 0.1, less noisy (ln) = 0.5."""
+
+THETA_PAIRS: tuple[str, ...] = ("a_a", "a_na", "na_a", "na_na")
+"""Names of the θ pairs, car 1 first."""
+
+
+def theta_pair(name: str) -> tuple[float, float]:
+    """(θ1, θ2) of a θ-pair name such as ``"a_na"`` (car 1 aggressive, car 2 not)."""
+    if name not in THETA_PAIRS:
+        raise ValueError(f"unknown theta pair {name!r}; accepted: {', '.join(THETA_PAIRS)}")
+    first, second = name.split("_")
+    return (THETA_VALUES[first], THETA_VALUES[second])
+
+
+def theta_pair_name(theta1: float, theta2: float) -> str:
+    """Inverse of :func:`theta_pair` for the paper's θ values (1 and 5)."""
+    names = {v: k for k, v in THETA_VALUES.items()}
+    try:
+        return f"{names[float(theta1)]}_{names[float(theta2)]}"
+    except KeyError:
+        raise ValueError(f"theta pair ({theta1}, {theta2}) has no name; named values are {THETA_VALUES}") from None
