@@ -1,0 +1,252 @@
+"""The common belief over both cars' β and the estimates drawn from it (SPEC §6, paper Sec. III-A).
+
+Pure, batched functions (any leading shape ``...``) used by both the policy objects
+(:mod:`agents.policies`) and the batched rollout engine (:mod:`training.rollout`), so
+there is one implementation. A belief is kept in log space as a table ``log_p`` of shape
+(..., 4, 4): rows car 1's β, columns car 2's β, order :data:`agents.hypotheses.BETAS`.
+
+One step of the update (Alg. 1, line 5), after both cars took actions u at state x:
+
+1. ε-mixing with the prior, in probability space but computed in log space:
+   ``p ← (1 − ε)·p + ε·p0`` via ``logaddexp`` (so no hypothesis with p0 > 0 dies);
+2. Bayes: ``p(β) ∝ p(β) · Π_i softmax_a(λ_i·Q_i(x, t, (a, u†_j); θ(β)))[u_i]``,
+   with λ_i, θ(β) read from the cell's hypotheses and u†_j the other's previous action.
+
+Q tables passed here have θ pairs along an axis in :data:`intersection_env.THETA_PAIRS`
+order (see :func:`agents.q_values.reorder_pairs`). Observed actions are passed as grid
+indices; an action that is not on the grid (e.g. from a continuous learner) is mapped to
+the *nearest* grid action by :func:`nearest_grid_index` before it enters the likelihood.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .hypotheses import LAMBDA_GRID, pair_index, prior
+
+__all__ = [
+    "Belief",
+    "action_log_likelihood",
+    "empathetic_estimate",
+    "log_prior",
+    "marginals",
+    "mix_with_prior",
+    "nearest_grid_index",
+    "nonempathetic_estimate",
+    "normalize_log",
+    "planning_pair",
+    "probabilities",
+    "update_log_belief",
+]
+
+DEFAULT_EPSILON = 0.05
+"""ε of the mixing step (SPEC §6)."""
+
+
+def log_prior(spec: str | ArrayLike) -> NDArray[np.float64]:
+    """log p0 of a prior spec (``"na"``, ``"a"`` or a valid 4x4 table), shape (4, 4); log 0 = −inf."""
+    with np.errstate(divide="ignore"):
+        return np.log(prior(spec))
+
+
+def _check_epsilon(epsilon: float) -> float:
+    epsilon = float(epsilon)
+    if not 0.0 <= epsilon <= 1.0:
+        raise ValueError(f"epsilon must be in [0, 1] (got {epsilon})")
+    return epsilon
+
+
+def normalize_log(log_p: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Shift a log table (..., 4, 4) so that its probabilities sum to 1."""
+    flat = log_p.reshape(*log_p.shape[:-2], 16)
+    m = flat.max(axis=-1, keepdims=True)
+    lse = m + np.log(np.exp(flat - m).sum(axis=-1, keepdims=True))
+    return (flat - lse).reshape(log_p.shape)
+
+
+def probabilities(log_p: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Probabilities p = exp(log_p), shape (..., 4, 4)."""
+    return np.exp(log_p)
+
+
+def mix_with_prior(log_p: NDArray[np.float64], log_p0: NDArray[np.float64], epsilon: float) -> NDArray[np.float64]:
+    """log of ``(1 − ε)·p + ε·p0``, shape (..., 4, 4); ``log_p0`` broadcasts against ``log_p``."""
+    epsilon = _check_epsilon(epsilon)
+    with np.errstate(divide="ignore"):
+        return np.logaddexp(np.log1p(-epsilon) + log_p, np.log(epsilon) + log_p0)
+
+
+def action_log_likelihood(q: NDArray[np.float64], action_index: ArrayLike) -> NDArray[np.float64]:
+    """log p(u1, u2 | x; β1, β2) of observed actions for every joint hypothesis.
+
+    Parameters
+    ----------
+    q : array (..., 4, 2, A)
+        Q_i(x, t, (a, u†_j); θ) at the state where the actions were taken; axis -3 is the
+        θ pair in ``THETA_PAIRS`` order, axis -2 the car, axis -1 the candidate action.
+    action_index : int array (..., 2)
+        Grid indices of the actions the two cars took.
+
+    Returns
+    -------
+    array (..., 4, 4)
+        Sum of both cars' Boltzmann log-likelihoods log softmax_a(λ_i·Q_i)[u_i], indexed
+        (β1, β2).
+    """
+    q = np.asarray(q, dtype=np.float64)
+    idx = np.asarray(action_index, dtype=np.intp)
+    lead = q.shape[:-3]
+    n_act = q.shape[-1]
+    # (..., θ1, θ2, car, A) -> scaled by λ of the acting car: (..., θ1, θ2, car, λ, A)
+    z = q.reshape(*lead, 2, 2, 2, 1, n_act) * LAMBDA_GRID[:, None]
+    m = z.max(axis=-1, keepdims=True)
+    log_soft = z - (m + np.log(np.exp(z - m).sum(axis=-1, keepdims=True)))
+    pick = np.broadcast_to(idx.reshape(*lead, 1, 1, 2, 1, 1), (*lead, 2, 2, 2, 2, 1))
+    ll = np.take_along_axis(log_soft, pick, axis=-1)[..., 0]  # (..., θ1, θ2, car, λ)
+    car1 = ll[..., 0, :]  # (..., θ1, θ2, λ1)
+    car2 = ll[..., 1, :]  # (..., θ1, θ2, λ2)
+    # cell (b1, b2) = ((θ1, λ1), (θ2, λ2)); car 1's term is free of λ2, car 2's of λ1
+    joint = car1.transpose(*range(len(lead)), -3, -1, -2)[..., :, :, :, None] + car2[..., :, None, :, :]
+    return joint.reshape(*lead, 4, 4)
+
+
+def update_log_belief(
+    log_p: NDArray[np.float64],
+    log_p0: NDArray[np.float64],
+    q: NDArray[np.float64],
+    action_index: ArrayLike,
+    epsilon: float = DEFAULT_EPSILON,
+) -> NDArray[np.float64]:
+    """One step of the common-belief update: ε-mixing with p0, then Bayes with both likelihoods.
+
+    Parameters
+    ----------
+    log_p : array (..., 4, 4)
+        Current log belief.
+    log_p0 : array (4, 4) or (..., 4, 4)
+        log prior (mixing target).
+    q : array (..., 4, 2, A)
+        Q tables at the state where the observed actions were taken (see
+        :func:`action_log_likelihood`).
+    action_index : int array (..., 2)
+        Grid indices of the observed actions of car 1 and car 2.
+    epsilon : float
+        Mixing weight ε in [0, 1].
+
+    Returns
+    -------
+    array (..., 4, 4)
+        The normalised log posterior.
+    """
+    mixed = mix_with_prior(np.asarray(log_p, dtype=np.float64), np.asarray(log_p0, dtype=np.float64), epsilon)
+    ll = action_log_likelihood(q, action_index)
+    # shift so the best cell's likelihood is exactly 0: huge |λQ| then costs no digits of the belief
+    ll = ll - ll.reshape(*ll.shape[:-2], 16).max(axis=-1)[..., None, None]
+    return normalize_log(mixed + ll)
+
+
+def marginals(log_p: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Marginal beliefs over car 1's β and car 2's β, each of shape (..., 4)."""
+    p = np.exp(log_p)
+    return p.sum(axis=-1), p.sum(axis=-2)
+
+
+def empathetic_estimate(log_p: NDArray[np.float64]) -> NDArray[np.intp]:
+    """β̂ = argmax of the joint table, shape (..., 2) as (b1, b2).
+
+    Ties break by the fixed order: the first maximum of the row-major flattened table.
+    """
+    flat = np.asarray(log_p).reshape(*np.shape(log_p)[:-2], 16)
+    k = np.argmax(flat, axis=-1)
+    return np.stack([k // 4, k % 4], axis=-1)
+
+
+def nonempathetic_estimate(log_p: NDArray[np.float64], agent: int, own_beta: ArrayLike) -> NDArray[np.intp]:
+    """β̃_j = argmax over β_j of p(β_i*, β_j): car ``agent``'s estimate of the other car.
+
+    Parameters
+    ----------
+    log_p : array (..., 4, 4)
+        Log belief.
+    agent : {0, 1}
+        The estimating car (0 = car 1 conditions on its row, 1 = car 2 on its column).
+    own_beta : int array (...)
+        The estimating car's true β index.
+
+    Returns
+    -------
+    int array (...)
+        Index of the other car's estimated β; ties break by the fixed order (first maximum).
+    """
+    log_p = np.asarray(log_p)
+    own = np.asarray(own_beta, dtype=np.intp)
+    lead = log_p.shape[:-2]
+    own = np.broadcast_to(own, lead)
+    if agent == 0:
+        cond = np.take_along_axis(log_p, own[..., None, None], axis=-2)[..., 0, :]
+    elif agent == 1:
+        cond = np.take_along_axis(log_p, own[..., None, None], axis=-1)[..., 0]
+    else:
+        raise ValueError(f"agent must be 0 (car 1) or 1 (car 2) (got {agent!r})")
+    return np.argmax(cond, axis=-1)
+
+
+def nearest_grid_index(u: ArrayLike, grid: ArrayLike) -> NDArray[np.intp]:
+    """Index of the grid action nearest to each action in ``u`` (any shape); ties go to the first."""
+    u = np.asarray(u, dtype=np.float64)
+    grid = np.asarray(grid, dtype=np.float64)
+    return np.argmin(np.abs(u[..., None] - grid), axis=-1)
+
+
+def planning_pair(agent: int, own_theta: ArrayLike, other_theta: ArrayLike) -> NDArray[np.intp]:
+    """θ-pair index (into ``THETA_PAIRS``) car ``agent`` plans with, from θ indices of itself and the other."""
+    if agent == 0:
+        return pair_index(own_theta, other_theta)
+    return pair_index(other_theta, own_theta)
+
+
+class Belief:
+    """A common belief p(β1, β2) held in log space: a thin stateful wrapper over the functions above.
+
+    Parameters
+    ----------
+    prior_spec : {"na", "a"} or array (4, 4)
+        The prior p0 (validated).
+    epsilon : float
+        Mixing weight ε in [0, 1] applied before each Bayes update.
+    """
+
+    def __init__(self, prior_spec: str | ArrayLike = "na", epsilon: float = DEFAULT_EPSILON) -> None:
+        self.epsilon = _check_epsilon(epsilon)
+        self.log_p0 = log_prior(prior_spec)
+        self.log_p = self.log_p0.copy()
+
+    def reset(self) -> None:
+        """Back to the prior."""
+        self.log_p = self.log_p0.copy()
+
+    def update(self, q: NDArray[np.float64], action_index: ArrayLike) -> None:
+        """Mix with p0, then Bayes-update with the actions (grid indices (2,)) taken where ``q`` (4, 2, A) holds."""
+        # batch of one, so that the arithmetic is exactly that of the batched engine
+        self.log_p = update_log_belief(
+            self.log_p[None], self.log_p0, np.asarray(q)[None], np.asarray(action_index)[None], self.epsilon
+        )[0]
+
+    @property
+    def p(self) -> NDArray[np.float64]:
+        """Probabilities, shape (4, 4)."""
+        return np.exp(self.log_p)
+
+    def marginals(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Marginals over car 1's and car 2's β, each (4,)."""
+        return marginals(self.log_p)
+
+    def empathetic_estimate(self) -> tuple[int, int]:
+        """(b1, b2) of the joint argmax."""
+        b = empathetic_estimate(self.log_p)
+        return int(b[0]), int(b[1])
+
+    def nonempathetic_estimate(self, agent: int, own_beta: int) -> int:
+        """Index of the other car's β given car ``agent``'s own true β index."""
+        return int(nonempathetic_estimate(self.log_p, agent, own_beta))

@@ -1,0 +1,193 @@
+"""Action values Q_i of both cars for every θ pair and candidate action (SPEC §5).
+
+    Q_i(x, t, (u_i, u_j); θ) = dt·f_i(x, u; θ) + V̂_i(step(x, u), t + dt; θ)
+
+with u_j the other car's action at the previous step (0 at the first step) and
+V̂_i(·, T) = c_i, the terminal reward itself (used whenever t + dt ≥ T − 1e-9, never the
+network). Rewards and dynamics are :mod:`intersection_env`'s; the values come from any
+:class:`agents.protocols.ValueSet`, called once for all θ pairs × candidates × both cars.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from intersection_env.dynamics import step
+from intersection_env.params import THETA_PAIRS, GameParams, theta_pair
+from intersection_env.rewards import running_reward, terminal_reward
+
+from .protocols import ValueSet
+
+__all__ = [
+    "DEFAULT_GRID",
+    "action_values",
+    "check_grid",
+    "greedy_action_index",
+    "pair_order",
+    "resolve_params",
+]
+
+DEFAULT_GRID: tuple[float, ...] = (-5.0, 0.0, 3.0, 7.0, 10.0)
+"""The paper's acceleration grid U_d [m/s²]."""
+
+_TIME_TOL = 1e-9  # t + dt within this of T counts as the last step
+
+
+def resolve_params(value_set: ValueSet, params: GameParams | None) -> GameParams:
+    """The game constants to use with ``value_set``: its own, and ``params`` only if identical."""
+    own = getattr(value_set, "params", None)
+    if params is None:
+        if own is None:
+            raise ValueError("value_set has no .params; pass params= explicitly")
+        return own
+    if own is not None:
+        diff = params.mismatch(own)
+        if diff:
+            raise ValueError(
+                f"value_set was made under other game constants {diff} (ours, value set's); "
+                "use value models trained for these constants"
+            )
+    return params
+
+
+def check_grid(grid: ArrayLike, params: GameParams) -> NDArray[np.float64]:
+    """Validate an acceleration grid: 1-D, non-empty, finite, distinct, inside [u_min, u_max]; float64 copy."""
+    arr = np.array(grid, dtype=np.float64)
+    if arr.ndim != 1 or arr.size == 0:
+        raise ValueError(f"action grid must be a non-empty 1-D sequence of accelerations (got shape {arr.shape})")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"action grid must be finite (got {arr.tolist()})")
+    if np.any(arr < params.u_min) or np.any(arr > params.u_max):
+        raise ValueError(f"action grid must lie in [{params.u_min}, {params.u_max}] m/s² (got {arr.tolist()})")
+    if np.unique(arr).size != arr.size:
+        raise ValueError(f"action grid values must be distinct (got {arr.tolist()})")
+    return arr
+
+
+def pair_order(value_set: ValueSet) -> NDArray[np.intp]:
+    """Indices ``o`` such that ``Q[:, o]`` has its θ-pair axis in ``THETA_PAIRS`` order.
+
+    Raises ValueError if the value set lacks one of the four θ pairs (beliefs need all four).
+    """
+    names = tuple(value_set.theta_pairs)
+    missing = [p for p in THETA_PAIRS if p not in names]
+    if missing:
+        raise ValueError(f"value set lacks theta pair(s) {missing}; beliefs need all of {THETA_PAIRS}")
+    return np.array([names.index(p) for p in THETA_PAIRS], dtype=np.intp)
+
+
+def action_values(
+    value_set: ValueSet,
+    x: ArrayLike,
+    t: ArrayLike,
+    prev_u: ArrayLike,
+    grid: ArrayLike = DEFAULT_GRID,
+    params: GameParams | None = None,
+) -> NDArray[np.float64]:
+    """Q of both cars for every θ pair of ``value_set`` and every grid action.
+
+    Parameters
+    ----------
+    value_set : ValueSet
+        Values V̂(x, t; θ) for the θ pairs ``value_set.theta_pairs`` (one call is made).
+    x : array (N, 4)
+        Joint states (d1, v1, d2, v2) [m, m/s].
+    t : array (N,)
+        Times [s], in [0, T).
+    prev_u : array (N, 2)
+        Both cars' actions at the previous step [m/s²] (zeros at the first step); car i's
+        candidates are paired with the *other* car's entry.
+    grid : array (A,)
+        Candidate accelerations [m/s²].
+    params : GameParams, optional
+        Game constants; default (and required to match) ``value_set.params``.
+
+    Returns
+    -------
+    array (N, P, 2, A)
+        ``Q[n, p, i, a]`` = dt·f_i(x_n, u; θ_p) + V̂_i(step(x_n, u), t_n + dt; θ_p) with
+        u_i = grid[a], u_j = prev_u[n, j]; the terminal reward c_i replaces V̂_i when
+        t_n + dt ≥ T.
+    """
+    params = resolve_params(value_set, params)
+    x = np.asarray(x, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    prev_u = np.asarray(prev_u, dtype=np.float64)
+    grid = np.asarray(grid, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 4:
+        raise ValueError(f"x must have shape (N, 4) as (d1, v1, d2, v2) (got {x.shape})")
+    n = x.shape[0]
+    if t.shape != (n,):
+        raise ValueError(f"t must have shape ({n},) (got {t.shape})")
+    if prev_u.shape != (n, 2):
+        raise ValueError(f"prev_u must have shape ({n}, 2) (got {prev_u.shape})")
+    if grid.ndim != 1 or grid.size == 0:
+        raise ValueError(f"grid must be a non-empty 1-D array of accelerations (got shape {grid.shape})")
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(t)) and np.all(np.isfinite(prev_u))):
+        raise ValueError("x, t and prev_u must be finite")
+    dt, horizon = params.dt, params.horizon
+    if np.any(t < -_TIME_TOL) or np.any(t > horizon - dt + _TIME_TOL):
+        raise ValueError(f"t must lie in [0, T - dt] = [0, {horizon - dt:g}] s (got range [{t.min()}, {t.max()}])")
+    n_act = grid.size
+    names = tuple(value_set.theta_pairs)
+    theta = np.array([theta_pair(p) for p in names])  # (P, 2)
+    n_pairs = theta.shape[0]
+
+    # joint candidate actions u[n, i, a] = (u1, u2): car i varies, the other keeps its previous action
+    u = np.empty((n, 2, n_act, 2))
+    u[:, 0, :, 0] = grid
+    u[:, 0, :, 1] = prev_u[:, 1, None]
+    u[:, 1, :, 0] = prev_u[:, 0, None]
+    u[:, 1, :, 1] = grid
+    x_next = step(x[:, None, None, :], u, dt)  # (N, 2, A, 4)
+
+    f = running_reward(x[:, None, None, None, :], u[:, None], theta[None, :, None, None, :], params)
+    run = np.stack([f[:, :, 0, :, 0], f[:, :, 1, :, 1]], axis=2)  # (N, P, 2, A): car i's own reward
+
+    cont = np.empty((n, n_pairs, 2, n_act))
+    last = t + dt >= horizon - _TIME_TOL
+    if np.any(last):
+        c = terminal_reward(x_next[last], params)  # (M, 2, A, 2)
+        cont[last] = np.stack([c[:, 0, :, 0], c[:, 1, :, 1]], axis=1)[:, None]
+    inner = ~last
+    m = int(inner.sum())
+    if m:
+        xs = x_next[inner].reshape(m * 2 * n_act, 4)
+        ts = np.repeat(t[inner] + dt, 2 * n_act)
+        v = np.asarray(
+            value_set.values(np.broadcast_to(xs, (n_pairs, *xs.shape)), np.broadcast_to(ts, (n_pairs, ts.size))),
+            dtype=np.float64,
+        )
+        if v.shape != (n_pairs, m * 2 * n_act, 2):
+            raise ValueError(
+                f"value_set.values returned shape {v.shape}; expected {(n_pairs, m * 2 * n_act, 2)} (P, N, 2)"
+            )
+        v = v.reshape(n_pairs, m, 2, n_act, 2)
+        own = np.stack([v[:, :, 0, :, 0], v[:, :, 1, :, 1]], axis=2)  # (P, M, 2, A)
+        cont[inner] = own.transpose(1, 0, 2, 3)
+    return dt * run + cont
+
+
+def greedy_action_index(q: NDArray[np.float64], planning: ArrayLike) -> NDArray[np.intp]:
+    """Each car's argmax action under the θ pair it plans with (ties: first in grid order).
+
+    Parameters
+    ----------
+    q : array (..., P, 2, A)
+        Action values; axis -3 indexed by ``planning``.
+    planning : int array (..., 2)
+        θ-pair index of car 1 and car 2.
+
+    Returns
+    -------
+    int array (..., 2)
+        Grid index of each car's action.
+    """
+    q = np.asarray(q)
+    plan = np.asarray(planning, dtype=np.intp)
+    lead = q.shape[:-3]
+    n_act = q.shape[-1]
+    pick = np.broadcast_to(plan.reshape(*lead, 1, 2, 1), (*lead, 1, 2, n_act))
+    chosen = np.take_along_axis(q, pick, axis=-3)[..., 0, :, :]  # (..., 2, A)
+    return np.argmax(chosen, axis=-1)
