@@ -1,6 +1,13 @@
-"""The uncontrolled-intersection game: constants, dynamics, rewards (and the env built on them)."""
+"""The uncontrolled-intersection game: constants, dynamics, rewards (and the env built on them).
+
+Importing the package registers the environment in PettingZoo's registries (1.27+) as
+``intersection_env/UncontrolledIntersection-v0`` (both "parallel" and "aec").
+"""
+
+import pettingzoo as _pettingzoo
 
 from .dynamics import make_state, state_derivative, state_view, step
+from .env import ENV_ID, IntersectionParallelEnv, env, parallel_env, raw_env
 from .params import DEFAULT_PARAMS, LAMBDA_VALUES, THETA_PAIRS, THETA_VALUES, GameParams, theta_pair, theta_pair_name
 from .rewards import (
     car_distance,
@@ -15,16 +22,21 @@ from .rewards import (
 
 __all__ = [
     "DEFAULT_PARAMS",
+    "ENV_ID",
     "LAMBDA_VALUES",
     "THETA_PAIRS",
     "THETA_VALUES",
     "GameParams",
+    "IntersectionParallelEnv",
     "car_distance",
     "collision_gradient",
     "collision_hessian",
     "collision_term",
+    "env",
     "make_state",
+    "parallel_env",
     "physical_collision",
+    "raw_env",
     "running_reward",
     "state_derivative",
     "state_view",
@@ -34,3 +46,7 @@ __all__ = [
     "theta_pair",
     "theta_pair_name",
 ]
+
+if hasattr(_pettingzoo, "register"):  # the registry exists from PettingZoo 1.27 on
+    _pettingzoo.register("parallel", ENV_ID, entry_point="intersection_env.env:parallel_env")
+    _pettingzoo.register("aec", ENV_ID, entry_point="intersection_env.env:env")

@@ -19,7 +19,9 @@ __all__ = [
     "V1",
     "V2",
     "StateView",
+    "car_step",
     "clip_action",
+    "clip_scalar",
     "make_state",
     "state_derivative",
     "state_view",
@@ -65,8 +67,16 @@ def make_state(d1: ArrayLike, v1: ArrayLike, d2: ArrayLike, v2: ArrayLike) -> ND
 
 
 def clip_action(u: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
-    """Project accelerations onto the admissible set [u_min, u_max] (any shape) [m/s²]."""
-    return np.clip(np.asarray(u, dtype=np.float64), params.u_min, params.u_max)
+    """Project accelerations onto the admissible set [u_min, u_max] (any shape) [m/s²]; NaN stays NaN."""
+    u = np.asarray(u, dtype=np.float64)
+    if u.ndim == 1 and u.shape[0] <= 4:  # one joint action: Python floats are a few times faster than np.clip
+        return np.array([clip_scalar(a, params) for a in u.tolist()])
+    return np.clip(u, params.u_min, params.u_max)
+
+
+def clip_scalar(u: float, params: GameParams = DEFAULT_PARAMS) -> float:
+    """:func:`clip_action` of one acceleration given as a Python float [m/s²]; NaN stays NaN."""
+    return min(max(u, params.u_min), params.u_max)
 
 
 def step(x: ArrayLike, u: ArrayLike, dt: float) -> NDArray[np.float64]:
@@ -88,10 +98,23 @@ def step(x: ArrayLike, u: ArrayLike, dt: float) -> NDArray[np.float64]:
     """
     x = _as_state(x)
     u = _as_action(u)
+    if x.ndim == 1 and u.ndim == 1:  # one joint state: Python floats avoid ~10 numpy calls on 2-vectors
+        d1, v1, d2, v2 = x.tolist()
+        u1, u2 = u.tolist()
+        return np.array([*car_step(d1, v1, u1, dt), *car_step(d2, v2, u2, dt)])
     d1, v1, d2, v2 = state_view(x)
-    u1, u2 = u[..., 0], u[..., 1]
-    half = 0.5 * dt * dt
-    return make_state(d1 + v1 * dt + u1 * half, v1 + u1 * dt, d2 + v2 * dt + u2 * half, v2 + u2 * dt)
+    nd1, nv1 = car_step(d1, v1, u[..., 0], dt)
+    nd2, nv2 = car_step(d2, v2, u[..., 1], dt)
+    return make_state(nd1, nv1, nd2, nv2)
+
+
+def car_step(d, v, u, dt: float):
+    """Exact zero-order-hold step of one car: ``(d + v·dt + u·dt²/2, v + u·dt)``.
+
+    The one formula behind :func:`step`; takes Python floats (the environment's fast path,
+    no numpy overhead) or broadcastable arrays [m, m/s, m/s², s].
+    """
+    return d + v * dt + u * (0.5 * dt * dt), v + u * dt
 
 
 def state_derivative(x: ArrayLike, u: ArrayLike) -> NDArray[np.float64]:

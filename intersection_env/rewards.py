@@ -11,29 +11,40 @@ Collision term (product over both cars, as the paper's data were made with)::
 
 with σ computed stably (``expit``: no overflow, accurate in both tails). Analytic first and second
 derivatives are provided for the Pontryagin solver and its Jacobians.
+
+The ``*_scalar`` functions take one state as Python floats (the environment's per-step fast
+path); they run the same formula code as the batched functions, so there is no second copy.
 """
 
 from __future__ import annotations
+
+import math
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import expit
 
-from .dynamics import _as_action, state_view
+from .dynamics import _as_action, _as_state, state_view
 from .params import DEFAULT_PARAMS, GameParams
 
 __all__ = [
     "car_distance",
+    "car_distance_scalar",
     "collision_gradient",
     "collision_hessian",
     "collision_term",
+    "collision_term_scalar",
     "effort_reward",
     "physical_collision",
+    "physical_collision_scalar",
     "running_reward",
     "running_reward_terms",
+    "running_reward_terms_scalar",
     "sigmoid",
     "terminal_reward",
     "terminal_reward_gradient",
+    "terminal_reward_scalar",
     "zone_factor",
 ]
 
@@ -43,6 +54,14 @@ def sigmoid(z: ArrayLike) -> NDArray[np.float64]:
     return expit(np.asarray(z, dtype=np.float64))
 
 
+def _sigmoid_float(z: float) -> float:
+    """:func:`sigmoid` of a Python float: the same formula 1/(1 + e^−z) as ``expit``, without numpy overhead."""
+    try:
+        return 1.0 / (1.0 + math.exp(-z))
+    except OverflowError:  # e^−z > 1.8e308: the true value is below 1e-308, as expit returns
+        return 0.0
+
+
 def _as_theta(theta: ArrayLike) -> NDArray[np.float64]:
     theta = np.asarray(theta, dtype=np.float64)
     if theta.ndim == 0 or theta.shape[-1] != 2:
@@ -50,11 +69,83 @@ def _as_theta(theta: ArrayLike) -> NDArray[np.float64]:
     return theta
 
 
-def _zone_parts(d: NDArray, theta: NDArray, params: GameParams) -> tuple[NDArray, NDArray]:
-    g = params.sigmoid_sharpness
-    s_in = sigmoid(g * (d - params.crossing + theta * params.car_width / 2.0))
-    s_out = sigmoid(-g * (d - params.zone_exit))
-    return s_in, s_out
+# The formulas below are written once and run on Python floats (the *_scalar functions, the
+# environment's fast path: a step costs a few µs instead of tens) or on arrays (the batched API).
+
+
+def _zone_constants(params: GameParams) -> tuple[float, float, float, float]:
+    """(γ, R/2, W/2, R/2 + W/2 + L) read once: GameParams' derived values are properties."""
+    return params.sigmoid_sharpness, params.crossing, params.car_width / 2.0, params.zone_exit
+
+
+def _zone_parts(d, theta, consts: tuple[float, float, float, float], sig: Callable = sigmoid):
+    """The two sigmoids of g(d; θ) = σ(γ(d − R/2 + θW/2))·σ(−γ(d − R/2 − W/2 − L))."""
+    gam, crossing, half_w, zone_exit = consts
+    return sig(gam * (d - crossing + theta * half_w)), sig(-gam * (d - zone_exit))
+
+
+def _collision_core(d1, d2, theta1, theta2, params: GameParams, sig: Callable = sigmoid):
+    """C = g(d1; θ1)·g(d2; θ2)."""
+    consts = _zone_constants(params)
+    s1_in, s1_out = _zone_parts(d1, theta1, consts, sig)
+    s2_in, s2_out = _zone_parts(d2, theta2, consts, sig)
+    return (s1_in * s1_out) * (s2_in * s2_out)
+
+
+def _effort(u):
+    """Effort term −u² of one car."""
+    return -(u * u)
+
+
+def _terminal(d, v, params: GameParams):
+    """c = α·d − (v − v_ref)² of one car."""
+    dv = v - params.v_ref
+    return params.progress_weight * d - dv * dv  # dv·dv, not dv**2: for floats ** is libm pow, a different rounding
+
+
+def _gap(d, params: GameParams, maximum: Callable):
+    """Distance [m] from a car's body to the crossing square along its road; 0 while it overlaps the square."""
+    half_w = params.car_width / 2.0
+    front = d - params.crossing
+    rear = front - params.car_length
+    return maximum(0.0, maximum(rear - half_w, -half_w - front))
+
+
+def _both_inside(d1, d2, params: GameParams):
+    lo, hi = params.physical_zone
+    return (d1 >= lo) & (d1 <= hi) & (d2 >= lo) & (d2 <= hi)
+
+
+def collision_term_scalar(
+    d1: float, d2: float, theta1: float, theta2: float, params: GameParams = DEFAULT_PARAMS
+) -> float:
+    """:func:`collision_term` of one state given as Python floats (positions [m], θ > 0)."""
+    return _collision_core(d1, d2, theta1, theta2, params, _sigmoid_float)
+
+
+def running_reward_terms_scalar(
+    d1: float, d2: float, u1: float, u2: float, theta1: float, theta2: float, params: GameParams = DEFAULT_PARAMS
+) -> tuple[float, float, float]:
+    """:func:`running_reward_terms` of one state as Python floats: (effort1, effort2, collision) per second."""
+    collision = -params.collision_weight * _collision_core(d1, d2, theta1, theta2, params, _sigmoid_float)
+    return _effort(u1), _effort(u2), collision
+
+
+def terminal_reward_scalar(
+    d1: float, v1: float, d2: float, v2: float, params: GameParams = DEFAULT_PARAMS
+) -> tuple[float, float]:
+    """:func:`terminal_reward` of one state as Python floats: (c1, c2)."""
+    return _terminal(d1, v1, params), _terminal(d2, v2, params)
+
+
+def car_distance_scalar(d1: float, d2: float, params: GameParams = DEFAULT_PARAMS) -> float:
+    """:func:`car_distance` of one state given as Python floats [m]."""
+    return math.hypot(_gap(d1, params, max), _gap(d2, params, max))
+
+
+def physical_collision_scalar(d1: float, d2: float, params: GameParams = DEFAULT_PARAMS) -> bool:
+    """:func:`physical_collision` of one state given as Python floats."""
+    return bool(_both_inside(d1, d2, params))
 
 
 def zone_factor(
@@ -75,7 +166,7 @@ def zone_factor(
     """
     d = np.asarray(d, dtype=np.float64)
     theta = np.asarray(theta, dtype=np.float64)
-    s_in, s_out = _zone_parts(d, theta, params)
+    s_in, s_out = _zone_parts(d, theta, _zone_constants(params))
     gam = params.sigmoid_sharpness
     g = s_in * s_out
     diff = s_out - s_in
@@ -85,12 +176,14 @@ def zone_factor(
 
 
 def collision_term(x: ArrayLike, theta: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
-    """C(x; θ) ∈ (0, 1), shape (...): both cars inside their own danger zones."""
-    d1, _, d2, _ = state_view(x)
+    """C(x; θ) ∈ [0, 1], shape (...): both cars inside their own danger zones."""
+    x = _as_state(x)
     theta = _as_theta(theta)
-    g1 = zone_factor(d1, theta[..., 0], params)[0]
-    g2 = zone_factor(d2, theta[..., 1], params)[0]
-    return g1 * g2
+    if x.ndim == 1 and theta.ndim == 1:  # one state: the float kernel is several times faster
+        d1, _, d2, _ = x.tolist()
+        return np.float64(collision_term_scalar(d1, d2, *theta.tolist(), params))
+    d1, _, d2, _ = state_view(x)
+    return _collision_core(d1, d2, theta[..., 0], theta[..., 1], params)
 
 
 def collision_gradient(x: ArrayLike, theta: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
@@ -119,8 +212,7 @@ def collision_hessian(x: ArrayLike, theta: ArrayLike, params: GameParams = DEFAU
 
 def effort_reward(u: ArrayLike) -> NDArray[np.float64]:
     """Effort term −uᵢ² of each car, shape (..., 2) [reward/s]."""
-    u = _as_action(u)
-    return -(u * u)
+    return _effort(_as_action(u))
 
 
 def running_reward_terms(
@@ -141,8 +233,7 @@ def running_reward(
 def terminal_reward(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
     """cᵢ(x) = α·dᵢ − (vᵢ − v_ref)² of both cars, shape (..., 2)."""
     d1, v1, d2, v2 = state_view(x)
-    a, vr = params.progress_weight, params.v_ref
-    return np.stack([a * d1 - (v1 - vr) ** 2, a * d2 - (v2 - vr) ** 2], axis=-1)
+    return np.stack([_terminal(d1, v1, params), _terminal(d2, v2, params)], axis=-1)
 
 
 def terminal_reward_gradient(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
@@ -164,19 +255,19 @@ def car_distance(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[n
     [−W/2, W/2]² at the origin; a car with front at d occupies [d − R/2 − L, d − R/2]
     along its road and [−W/2, W/2] across it.
     """
+    x = _as_state(x)
+    if x.ndim == 1:
+        d1, _, d2, _ = x.tolist()
+        return np.float64(car_distance_scalar(d1, d2, params))
     d1, _, d2, _ = state_view(x)
-    half_w = params.car_width / 2.0
-
-    def gap(d: NDArray) -> NDArray:
-        front = d - params.crossing
-        rear = front - params.car_length
-        return np.maximum(0.0, np.maximum(rear - half_w, -half_w - front))
-
-    return np.hypot(gap(d1), gap(d2))
+    return np.hypot(_gap(d1, params, np.maximum), _gap(d2, params, np.maximum))
 
 
 def physical_collision(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.bool_]:
     """True where both fronts are inside [R/2 − W/2, R/2 + W/2 + L] at once, shape (...)."""
+    x = _as_state(x)
+    if x.ndim == 1:
+        d1, _, d2, _ = x.tolist()
+        return np.bool_(physical_collision_scalar(d1, d2, params))
     d1, _, d2, _ = state_view(x)
-    lo, hi = params.physical_zone
-    return (d1 >= lo) & (d1 <= hi) & (d2 >= lo) & (d2 <= hi)
+    return _both_inside(d1, d2, params)
