@@ -29,6 +29,7 @@ __all__ = [
     "Belief",
     "action_log_likelihood",
     "empathetic_estimate",
+    "joint_argmax",
     "log_prior",
     "marginals",
     "mix_with_prior",
@@ -70,11 +71,17 @@ def probabilities(log_p: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.exp(log_p)
 
 
-def mix_with_prior(log_p: NDArray[np.float64], log_p0: NDArray[np.float64], epsilon: float) -> NDArray[np.float64]:
-    """log of ``(1 − ε)·p + ε·p0``, shape (..., 4, 4); ``log_p0`` broadcasts against ``log_p``."""
+def _mix_weights(epsilon: float) -> tuple[float, float]:
+    """(log(1 − ε), log ε), −inf allowed at the ends."""
     epsilon = _check_epsilon(epsilon)
     with np.errstate(divide="ignore"):
-        return np.logaddexp(np.log1p(-epsilon) + log_p, np.log(epsilon) + log_p0)
+        return float(np.log1p(-epsilon)), float(np.log(epsilon))
+
+
+def mix_with_prior(log_p: NDArray[np.float64], log_p0: NDArray[np.float64], epsilon: float) -> NDArray[np.float64]:
+    """log of ``(1 − ε)·p + ε·p0``, shape (..., 4, 4); ``log_p0`` broadcasts against ``log_p``."""
+    keep, fresh = _mix_weights(epsilon)
+    return np.logaddexp(keep + np.asarray(log_p, dtype=np.float64), fresh + np.asarray(log_p0, dtype=np.float64))
 
 
 def action_log_likelihood(q: NDArray[np.float64], action_index: ArrayLike) -> NDArray[np.float64]:
@@ -91,24 +98,28 @@ def action_log_likelihood(q: NDArray[np.float64], action_index: ArrayLike) -> ND
     Returns
     -------
     array (..., 4, 4)
-        Sum of both cars' Boltzmann log-likelihoods log softmax_a(λ_i·Q_i)[u_i], indexed
-        (β1, β2).
+        Sum of both cars' Boltzmann log-likelihoods λ_i·Q_i[u_i] − log Σ_a exp(λ_i·Q_i[a]),
+        indexed (β1, β2).
     """
     q = np.asarray(q, dtype=np.float64)
-    idx = np.asarray(action_index, dtype=np.intp)
     lead = q.shape[:-3]
     n_act = q.shape[-1]
-    # (..., θ1, θ2, car, A) -> scaled by λ of the acting car: (..., θ1, θ2, car, λ, A)
-    z = q.reshape(*lead, 2, 2, 2, 1, n_act) * LAMBDA_GRID[:, None]
-    m = z.max(axis=-1, keepdims=True)
-    log_soft = z - (m + np.log(np.exp(z - m).sum(axis=-1, keepdims=True)))
-    pick = np.broadcast_to(idx.reshape(*lead, 1, 1, 2, 1, 1), (*lead, 2, 2, 2, 2, 1))
-    ll = np.take_along_axis(log_soft, pick, axis=-1)[..., 0]  # (..., θ1, θ2, car, λ)
-    car1 = ll[..., 0, :]  # (..., θ1, θ2, λ1)
-    car2 = ll[..., 1, :]  # (..., θ1, θ2, λ2)
+    qf = q.reshape(-1, 4, 2, n_act)
+    n = qf.shape[0]
+    idx = np.asarray(action_index, dtype=np.intp).reshape(n, 2)
+    # log Σ_a exp(λ·Q) per (θ1, θ2, car, λ), shifted by the max for stability
+    z = qf.reshape(n, 2, 2, 2, 1, n_act) * _LAM_COLUMN
+    m = z.max(axis=-1)
+    lse = m + np.log(np.exp(z - m[..., None]).sum(axis=-1))  # (N, θ1, θ2, car, λ)
+    taken = qf[np.arange(n)[:, None], :, _CARS, idx]  # (N, car, pair): Q of the action each car took
+    ll = taken.reshape(n, 2, 2, 2, 1) * LAMBDA_GRID - lse.transpose(0, 3, 1, 2, 4)  # (N, car, θ1, θ2, λ)
     # cell (b1, b2) = ((θ1, λ1), (θ2, λ2)); car 1's term is free of λ2, car 2's of λ1
-    joint = car1.transpose(*range(len(lead)), -3, -1, -2)[..., :, :, :, None] + car2[..., :, None, :, :]
+    joint = ll[:, 0].transpose(0, 1, 3, 2)[..., None] + ll[:, 1][:, :, None]
     return joint.reshape(*lead, 4, 4)
+
+
+_LAM_COLUMN = LAMBDA_GRID[:, None]
+_CARS = np.array([[0, 1]])
 
 
 def update_log_belief(
@@ -139,10 +150,11 @@ def update_log_belief(
     array (..., 4, 4)
         The normalised log posterior.
     """
-    mixed = mix_with_prior(np.asarray(log_p, dtype=np.float64), np.asarray(log_p0, dtype=np.float64), epsilon)
+    mixed = mix_with_prior(log_p, log_p0, epsilon)
     ll = action_log_likelihood(q, action_index)
     # shift so the best cell's likelihood is exactly 0: huge |λQ| then costs no digits of the belief
-    ll = ll - ll.reshape(*ll.shape[:-2], 16).max(axis=-1)[..., None, None]
+    flat = ll.reshape(-1, 16)
+    ll = (flat - flat.max(axis=-1, keepdims=True)).reshape(ll.shape)
     return normalize_log(mixed + ll)
 
 
@@ -152,13 +164,18 @@ def marginals(log_p: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[
     return p.sum(axis=-1), p.sum(axis=-2)
 
 
+def joint_argmax(log_p: NDArray[np.float64]) -> NDArray[np.intp]:
+    """Flat index b1·4 + b2 of the first maximum of the joint table, shape (...)."""
+    log_p = np.asarray(log_p)
+    return np.argmax(log_p.reshape(*log_p.shape[:-2], 16), axis=-1)
+
+
 def empathetic_estimate(log_p: NDArray[np.float64]) -> NDArray[np.intp]:
     """β̂ = argmax of the joint table, shape (..., 2) as (b1, b2).
 
     Ties break by the fixed order: the first maximum of the row-major flattened table.
     """
-    flat = np.asarray(log_p).reshape(*np.shape(log_p)[:-2], 16)
-    k = np.argmax(flat, axis=-1)
+    k = joint_argmax(log_p)
     return np.stack([k // 4, k % 4], axis=-1)
 
 
@@ -180,16 +197,18 @@ def nonempathetic_estimate(log_p: NDArray[np.float64], agent: int, own_beta: Arr
         Index of the other car's estimated β; ties break by the fixed order (first maximum).
     """
     log_p = np.asarray(log_p)
-    own = np.asarray(own_beta, dtype=np.intp)
     lead = log_p.shape[:-2]
-    own = np.broadcast_to(own, lead)
+    flat = log_p.reshape(-1, 4, 4)
+    n = flat.shape[0]
+    own = np.broadcast_to(np.asarray(own_beta, dtype=np.intp), lead).reshape(n)
+    rows = np.arange(n)
     if agent == 0:
-        cond = np.take_along_axis(log_p, own[..., None, None], axis=-2)[..., 0, :]
+        cond = flat[rows, own, :]
     elif agent == 1:
-        cond = np.take_along_axis(log_p, own[..., None, None], axis=-1)[..., 0]
+        cond = flat[rows, :, own]
     else:
         raise ValueError(f"agent must be 0 (car 1) or 1 (car 2) (got {agent!r})")
-    return np.argmax(cond, axis=-1)
+    return np.argmax(cond, axis=-1).reshape(lead)
 
 
 def nearest_grid_index(u: ArrayLike, grid: ArrayLike) -> NDArray[np.intp]:

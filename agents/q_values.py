@@ -41,7 +41,7 @@ def resolve_params(value_set: ValueSet, params: GameParams | None) -> GameParams
         if own is None:
             raise ValueError("value_set has no .params; pass params= explicitly")
         return own
-    if own is not None:
+    if own is not None and params != own:  # dataclass equality first: mismatch() is slow, and this runs per call
         diff = params.mismatch(own)
         if diff:
             raise ValueError(
@@ -124,14 +124,14 @@ def action_values(
         raise ValueError(f"prev_u must have shape ({n}, 2) (got {prev_u.shape})")
     if grid.ndim != 1 or grid.size == 0:
         raise ValueError(f"grid must be a non-empty 1-D array of accelerations (got shape {grid.shape})")
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(t)) and np.all(np.isfinite(prev_u))):
+    if not (np.isfinite(x).all() and np.isfinite(t).all() and np.isfinite(prev_u).all()):
         raise ValueError("x, t and prev_u must be finite")
     dt, horizon = params.dt, params.horizon
-    if np.any(t < -_TIME_TOL) or np.any(t > horizon - dt + _TIME_TOL):
+    if n and (t.min() < -_TIME_TOL or t.max() > horizon - dt + _TIME_TOL):
         raise ValueError(f"t must lie in [0, T - dt] = [0, {horizon - dt:g}] s (got range [{t.min()}, {t.max()}])")
     n_act = grid.size
     names = tuple(value_set.theta_pairs)
-    theta = np.array([theta_pair(p) for p in names])  # (P, 2)
+    theta = _theta_array(names)  # (P, 2)
     n_pairs = theta.shape[0]
 
     # joint candidate actions u[n, i, a] = (u1, u2): car i varies, the other keeps its previous action
@@ -142,18 +142,18 @@ def action_values(
     u[:, 1, :, 1] = grid
     x_next = step(x[:, None, None, :], u, dt)  # (N, 2, A, 4)
 
-    f = running_reward(x[:, None, None, None, :], u[:, None], theta[None, :, None, None, :], params)
-    run = np.stack([f[:, :, 0, :, 0], f[:, :, 1, :, 1]], axis=2)  # (N, P, 2, A): car i's own reward
+    f = running_reward(x[:, None, None, None, :], u[:, None], theta[:, None, None, :], params)  # (N, P, 2, A, 2)
+    run = f.diagonal(axis1=2, axis2=4).transpose(0, 1, 3, 2)  # (N, P, 2, A): car i's own reward
 
-    cont = np.empty((n, n_pairs, 2, n_act))
     last = t + dt >= horizon - _TIME_TOL
-    if np.any(last):
-        c = terminal_reward(x_next[last], params)  # (M, 2, A, 2)
-        cont[last] = np.stack([c[:, 0, :, 0], c[:, 1, :, 1]], axis=1)[:, None]
-    inner = ~last
-    m = int(inner.sum())
-    if m:
-        xs = x_next[inner].reshape(m * 2 * n_act, 4)
+    n_last = int(last.sum())
+    if n_last == n:
+        cont = _own_terminal(x_next, params)[:, None]  # (N, 1, 2, A)
+    else:
+        inner = slice(None) if n_last == 0 else ~last
+        xs = x_next[inner]
+        m = xs.shape[0]
+        xs = xs.reshape(m * 2 * n_act, 4)
         ts = np.repeat(t[inner] + dt, 2 * n_act)
         v = np.asarray(
             value_set.values(np.broadcast_to(xs, (n_pairs, *xs.shape)), np.broadcast_to(ts, (n_pairs, ts.size))),
@@ -163,10 +163,32 @@ def action_values(
             raise ValueError(
                 f"value_set.values returned shape {v.shape}; expected {(n_pairs, m * 2 * n_act, 2)} (P, N, 2)"
             )
-        v = v.reshape(n_pairs, m, 2, n_act, 2)
-        own = np.stack([v[:, :, 0, :, 0], v[:, :, 1, :, 1]], axis=2)  # (P, M, 2, A)
-        cont[inner] = own.transpose(1, 0, 2, 3)
+        own = v.reshape(n_pairs, m, 2, n_act, 2).diagonal(axis1=2, axis2=4)  # (P, M, A, 2)
+        own = own.transpose(1, 0, 3, 2)  # (M, P, 2, A)
+        if n_last == 0:
+            cont = own
+        else:
+            cont = np.empty((n, n_pairs, 2, n_act))
+            cont[inner] = own
+            cont[last] = _own_terminal(x_next[last], params)[:, None]
     return dt * run + cont
+
+
+_THETA_CACHE: dict[tuple[str, ...], NDArray[np.float64]] = {}
+
+
+def _theta_array(names: tuple[str, ...]) -> NDArray[np.float64]:
+    """(θ1, θ2) of each named pair, shape (P, 2) (cached: it runs on every decision)."""
+    arr = _THETA_CACHE.get(names)
+    if arr is None:
+        arr = _THETA_CACHE[names] = np.array([theta_pair(p) for p in names], dtype=np.float64)
+        arr.setflags(write=False)
+    return arr
+
+
+def _own_terminal(x_next: NDArray[np.float64], params: GameParams) -> NDArray[np.float64]:
+    """Each car's own terminal reward c_i at its candidate next states: (M, 2, A, 4) -> (M, 2, A)."""
+    return terminal_reward(x_next, params).diagonal(axis1=1, axis2=3).transpose(0, 2, 1)
 
 
 def greedy_action_index(q: NDArray[np.float64], planning: ArrayLike) -> NDArray[np.intp]:

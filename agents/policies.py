@@ -1,0 +1,327 @@
+"""Empathetic, non-empathetic and complete-information driving policies (SPEC §6, paper Alg. 1).
+
+Each policy object drives one car from the environment's 7-float observation alone:
+
+=====  ===========================================================
+index  entry
+=====  ===========================================================
+0, 1   own position d [m], own speed v [m/s]
+2, 3   other car's position d [m], speed v [m/s]
+4      time t [s]
+5      own previous applied acceleration [m/s²] (0 at t = 0)
+6      other car's previous applied acceleration [m/s²] (0 at t = 0)
+=====  ===========================================================
+
+Per call of :meth:`GamePolicy.act` at step k (t = k·dt):
+
+1. if k > 0, update the common belief with the actions just taken, u_{k-1}, read from the
+   observation, using the Q table the policy computed at x_{k-1} (ε-mixing, then Bayes
+   with both cars' Boltzmann likelihoods; :func:`agents.belief.update_log_belief`);
+2. estimate the other car's θ (empathetic: joint argmax; non-empathetic: argmax of the
+   row/column of the car's own true β; complete information: the other's true θ);
+3. compute Q at x_k with u† = u_{k-1} for all θ pairs and both cars (one value call) and
+   play the argmax of the own car's Q under (own true θ, estimated θ of the other); ties go
+   to the first grid action.
+
+Every policy keeps its own copy of the common belief; two policies that see the same
+observations hold the same table. Observed actions that are not on the grid are mapped to
+the nearest grid action for the likelihood. The time in the observation is snapped to the
+decision grid k·dt (observations may be float32). A new episode is detected when t returns
+to 0 (calling :meth:`GamePolicy.reset` does the same explicitly); a call at any step other
+than the one after the previous call raises, because the kept Q table would not match.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from intersection_env.params import THETA_PAIRS, GameParams
+
+from .belief import DEFAULT_EPSILON, Belief, joint_argmax, nearest_grid_index, nonempathetic_estimate
+from .hypotheses import BETAS, THETA_NAMES, beta_index, pair_index
+from .protocols import ValueSet
+from .q_values import DEFAULT_GRID, action_values, check_grid, pair_order, resolve_params
+
+__all__ = [
+    "AGENTS",
+    "EMPATHY_MODES",
+    "CompleteInformationPolicy",
+    "EmpatheticPolicy",
+    "GamePolicy",
+    "NonEmpatheticPolicy",
+    "StepRecord",
+    "default_value_set",
+    "planning_estimate",
+]
+
+AGENTS: tuple[str, str] = ("car_1", "car_2")
+"""Agent names; index 0 is car 1 (position d1)."""
+EMPATHY_MODES: tuple[str, str, str] = ("e", "ne", "complete")
+"""Estimation modes: empathetic, non-empathetic, complete information; codes 0, 1, 2."""
+ACTION_TYPES = ("continuous", "discrete")
+
+_default_value_set: ValueSet | None = None
+
+
+def default_value_set() -> ValueSet:
+    """The shipped value networks (``agents.value_net.load_value_models()``), loaded once on first use."""
+    global _default_value_set
+    if _default_value_set is None:
+        try:
+            from .value_net import load_value_models  # lazy: torch and the weights only when needed
+        except ImportError as err:
+            raise ValueError(
+                f"no value_set given and the shipped value models are not available ({err}); pass value_set="
+            ) from err
+        _default_value_set = load_value_models()
+    return _default_value_set
+
+
+def planning_estimate(
+    log_p: NDArray[np.float64],
+    agent: int,
+    mode: ArrayLike,
+    own_beta: ArrayLike,
+    other_theta: ArrayLike,
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """Car ``agent``'s estimate of the other's θ and the θ pair it plans with (batched).
+
+    Parameters
+    ----------
+    log_p : array (..., 4, 4)
+        Current log common belief.
+    agent : {0, 1}
+        The planning car.
+    mode : int array (...)
+        Index into :data:`EMPATHY_MODES` (0 empathetic, 1 non-empathetic, 2 complete).
+    own_beta : int array (...)
+        The car's true β index (its θ is planned with; its λ conditions the non-empathetic estimate).
+    other_theta : int array (...)
+        The other car's true θ index (used by the complete-information mode only).
+
+    Returns
+    -------
+    other_estimate : int array (...)
+        θ index (0 = a, 1 = na) the car attributes to the other car.
+    pair : int array (...)
+        Index into ``THETA_PAIRS`` of (own true θ, estimated θ of the other) in car order.
+    """
+    mode = np.asarray(mode, dtype=np.intp)
+    own_beta = np.asarray(own_beta, dtype=np.intp)
+    lead = np.shape(log_p)[:-2]
+    if mode.ndim == 0:  # one mode for the whole batch (a policy object): compute only that estimate
+        if mode == 0:
+            k = joint_argmax(log_p)
+            est = (k % 4 if agent == 0 else k // 4) // 2
+        elif mode == 1:
+            est = nonempathetic_estimate(log_p, agent, own_beta) // 2
+        else:
+            est = np.broadcast_to(np.asarray(other_theta, dtype=np.intp), lead)
+    else:
+        k = joint_argmax(log_p)
+        emp = (k % 4 if agent == 0 else k // 4) // 2
+        non = nonempathetic_estimate(log_p, agent, own_beta) // 2
+        est = np.where(mode == 0, emp, np.where(mode == 1, non, np.asarray(other_theta, dtype=np.intp)))
+    own_theta = own_beta // 2
+    pair = pair_index(own_theta, est) if agent == 0 else pair_index(est, own_theta)
+    return est, pair
+
+
+@dataclass(frozen=True)
+class StepRecord:
+    """What a policy decided at one step."""
+
+    k: int
+    """Step index (t = k·dt)."""
+    other_theta: str
+    """θ name the car attributed to the other car."""
+    planning: str
+    """θ pair (car 1 first) the car planned with."""
+    action: float
+    """Chosen acceleration [m/s²]."""
+
+
+class GamePolicy:
+    """Common base of the three policies: belief tracking, Q evaluation and greedy choice.
+
+    Parameters
+    ----------
+    agent : {"car_1", "car_2"}
+        Which car this policy drives.
+    theta : {"a", "na"}
+        The car's own true aggressiveness.
+    lam : {"n", "ln"}
+        The car's own true rationality (default ``"ln"``); it selects the row/column the
+        non-empathetic estimate conditions on.
+    prior : {"na", "a"} or array (4, 4)
+        Common prior p0(β1, β2) (validated).
+    value_set : ValueSet, optional
+        Value approximator for all four θ pairs; default the shipped networks, loaded on first use.
+    action_grid : sequence of float
+        Candidate accelerations [m/s²] inside [u_min, u_max], distinct; the env's discrete grid
+        must be the same when ``action_type="discrete"``.
+    action_type : {"continuous", "discrete"}
+        Return ``np.array([u], float32)`` or the int index of u in ``action_grid``.
+    epsilon : float
+        Mixing weight ε of the belief update.
+    params : GameParams, optional
+        Game constants; default (and required to match) ``value_set.params``.
+    """
+
+    mode: str = "e"
+
+    def __init__(
+        self,
+        agent: str,
+        theta: str,
+        lam: str = "ln",
+        prior: str | ArrayLike = "na",
+        value_set: ValueSet | None = None,
+        action_grid: ArrayLike = DEFAULT_GRID,
+        action_type: str = "continuous",
+        epsilon: float = DEFAULT_EPSILON,
+        params: GameParams | None = None,
+    ) -> None:
+        if agent not in AGENTS:
+            raise ValueError(f"unknown agent {agent!r}; accepted: {', '.join(AGENTS)}")
+        if action_type not in ACTION_TYPES:
+            raise ValueError(f"unknown action_type {action_type!r}; accepted: {', '.join(ACTION_TYPES)}")
+        self.agent = agent
+        self.index = AGENTS.index(agent)
+        self.own_beta = beta_index(theta, lam)
+        self.theta, self.lam = theta, lam
+        self.value_set = default_value_set() if value_set is None else value_set
+        self.params = resolve_params(self.value_set, params)
+        self.grid = check_grid(action_grid, self.params)
+        self.action_type = action_type
+        self._order = pair_order(self.value_set)
+        self._belief = Belief(prior, epsilon)
+        self._mode_code = EMPATHY_MODES.index(self.mode)
+        self._other_theta = 0  # overridden by the complete-information policy
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Start a new episode: belief back to the prior, log and kept Q table cleared."""
+        self._belief.reset()
+        self._q: NDArray[np.float64] | None = None
+        self._k: int | None = None
+        self.log: list[StepRecord] = []
+        """Per-step decisions of the current episode."""
+
+    @property
+    def belief(self) -> NDArray[np.float64]:
+        """Current common belief p(β1, β2), shape (4, 4) (rows car 1, columns car 2)."""
+        return self._belief.p
+
+    @property
+    def log_belief(self) -> NDArray[np.float64]:
+        """Current log common belief, shape (4, 4)."""
+        return self._belief.log_p.copy()
+
+    @property
+    def estimate(self) -> str | None:
+        """θ pair the car planned with at its latest step (``None`` before the first step)."""
+        return self.log[-1].planning if self.log else None
+
+    @property
+    def last_q(self) -> NDArray[np.float64] | None:
+        """Q table of the latest step, shape (4, 2, A), θ pairs in ``THETA_PAIRS`` order."""
+        return None if self._q is None else self._q.copy()
+
+    # ------------------------------------------------------------------- act
+    def _parse(self, observation: ArrayLike) -> tuple[NDArray[np.float64], int, NDArray[np.float64]]:
+        obs = np.asarray(observation, dtype=np.float64).reshape(-1)
+        if obs.shape != (7,) or not np.all(np.isfinite(obs)):
+            raise ValueError(
+                f"{self.agent}: observation must be 7 finite floats (own d, v, other d, v, t, own and other "
+                f"previous acceleration); got {np.asarray(observation).tolist()!r}"
+            )
+        p = self.params
+        k = round(obs[4] / p.dt)
+        if abs(obs[4] / p.dt - k) > 1e-3 or not 0 <= k < p.n_steps:
+            raise ValueError(f"{self.agent}: observation time {obs[4]} s is not a decision time k·dt < T")
+        own, other = obs[0:2], obs[2:4]
+        if self.index == 0:
+            x = np.concatenate([own, other])
+            prev_u = np.array([obs[5], obs[6]])
+        else:
+            x = np.concatenate([other, own])
+            prev_u = np.array([obs[6], obs[5]])
+        return x, k, prev_u
+
+    def act(self, observation: ArrayLike) -> NDArray[np.float32] | int:
+        """Update the belief with the last actions, estimate, and choose this step's action.
+
+        Parameters
+        ----------
+        observation : array (7,)
+            The env's observation for this car (see the module docstring).
+
+        Returns
+        -------
+        ``np.array([u], dtype=float32)`` (continuous) or the grid index of u (discrete).
+        """
+        x, k, prev_u = self._parse(observation)
+        if k == 0:
+            if self._k is not None:
+                self.reset()  # t back to 0: a new episode
+        else:
+            if self._k != k - 1 or self._q is None:
+                last = "no step yet" if self._k is None else f"step {self._k}"
+                raise RuntimeError(
+                    f"{self.agent}: observation at step {k} but the policy's last step was {last}; "
+                    "a policy must see every step of an episode from t = 0 (call reset() between episodes)"
+                )
+            self._belief.update(self._q, nearest_grid_index(prev_u, self.grid))
+        est, pair = planning_estimate(
+            self._belief.log_p[None], self.index, self._mode_code, self.own_beta, self._other_theta
+        )
+        pair_i = int(pair[0])
+        q = action_values(
+            self.value_set, x[None], np.array([k * self.params.dt]), prev_u[None], self.grid, self.params
+        )[0][self._order]
+        a = int(np.argmax(q[pair_i, self.index]))
+        self._q, self._k = q, k
+        self.log.append(StepRecord(k, THETA_NAMES[int(est[0])], THETA_PAIRS[pair_i], float(self.grid[a])))
+        if self.action_type == "discrete":
+            return a
+        return np.array([self.grid[a]], dtype=np.float32)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(agent={self.agent!r}, beta={BETAS[self.own_beta]})"
+
+
+class EmpatheticPolicy(GamePolicy):
+    """Plans with (own true θ, other's θ from the joint argmax β̂ of the common belief)."""
+
+    mode = "e"
+
+
+class NonEmpatheticPolicy(GamePolicy):
+    """Plans with (own true θ, argmax over the other's β of p(own true β, ·)): assumes its own β is known."""
+
+    mode = "ne"
+
+
+class CompleteInformationPolicy(GamePolicy):
+    """Baseline that plans with the true θ of both cars (still tracks the common belief for inspection).
+
+    Parameters
+    ----------
+    other_theta : {"a", "na"}
+        The other car's true aggressiveness (keyword-only).
+    **kwargs
+        As :class:`GamePolicy`.
+    """
+
+    mode = "complete"
+
+    def __init__(self, agent: str, theta: str, *, other_theta: str, **kwargs) -> None:
+        if other_theta not in THETA_NAMES:
+            raise ValueError(f"unknown other_theta {other_theta!r}; accepted: {', '.join(THETA_NAMES)}")
+        super().__init__(agent, theta, **kwargs)
+        self._other_theta = THETA_NAMES.index(other_theta)

@@ -1,0 +1,222 @@
+"""Policy objects: the plain env loop, Alg. 1's order of belief update / estimate / action, bad input."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+from analytic_values import AnalyticValueSet
+
+from agents.belief import log_prior, update_log_belief
+from agents.hypotheses import prior
+from agents.policies import AGENTS, CompleteInformationPolicy, EmpatheticPolicy, NonEmpatheticPolicy
+from agents.q_values import DEFAULT_GRID, action_values, pair_order
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams
+
+P = DEFAULT_PARAMS
+GRID = np.array(DEFAULT_GRID)
+VS = AnalyticValueSet()
+
+
+def _obs(agent, x, k, prev_u):
+    """The env's observation layout (ego first), float32 as the env emits it."""
+    d1, v1, d2, v2 = x
+    if agent == "car_1":
+        row = [d1, v1, d2, v2, k * P.dt, prev_u[0], prev_u[1]]
+    else:
+        row = [d2, v2, d1, v1, k * P.dt, prev_u[1], prev_u[0]]
+    return np.array(row, dtype=np.float32)
+
+
+@pytest.mark.parametrize("action_type", ["continuous", "discrete"])
+def test_plain_env_loop(action_type):
+    env_module = pytest.importorskip("intersection_env.env", reason="the environment is not in the tree yet")
+    kwargs = {"action_type": action_type}
+    if action_type == "discrete":
+        kwargs["action_grid"] = DEFAULT_GRID
+    env = env_module.parallel_env(**kwargs)
+    policies = {
+        "car_1": EmpatheticPolicy("car_1", "a", prior="na", value_set=VS, action_type=action_type),
+        "car_2": NonEmpatheticPolicy("car_2", "a", prior="na", value_set=VS, action_type=action_type),
+    }
+    for episode in range(2):  # the second episode starts at t = 0: detected as a new episode
+        obs, _ = env.reset(seed=episode, options={"theta": (1.0, 1.0)})
+        steps = 0
+        while env.agents:
+            actions = {a: policies[a].act(obs[a]) for a in env.agents}
+            for a in AGENTS:
+                if action_type == "discrete":
+                    assert isinstance(actions[a], int) and 0 <= actions[a] < len(GRID)
+                else:
+                    assert actions[a].dtype == np.float32 and actions[a].shape == (1,)
+                    assert env.action_space(a).contains(actions[a])
+            # both cars see the same observations, so they hold the same common belief
+            np.testing.assert_array_equal(policies["car_1"].belief, policies["car_2"].belief)
+            obs, _, _, _, infos = env.step(actions)
+            for a in AGENTS:
+                assert infos[a]["applied_action"] == policies[a].log[-1].action
+            steps += 1
+        assert steps == P.n_steps
+        for a in AGENTS:
+            assert len(policies[a].log) == P.n_steps
+            assert policies[a].estimate in THETA_PAIRS
+            assert policies[a].belief.sum() == pytest.approx(1.0, abs=1e-12)
+
+
+def _drive(policy_pairs, x0, n_steps):
+    """Step both policies with observations built here (exact ZOH), returning states and actions."""
+    from intersection_env.dynamics import step
+
+    x, prev = np.array(x0, dtype=np.float64), np.zeros(2)
+    xs, us = [x], []
+    for k in range(n_steps):
+        for agent, pol in policy_pairs:
+            pol.act(_obs(agent, x, k, prev))
+        u = np.array([pol.log[-1].action for _, pol in policy_pairs])
+        x = step(x, u, P.dt)
+        prev = u
+        xs.append(x)
+        us.append(u)
+    return np.array(xs), np.array(us)
+
+
+def test_alg1_order_by_hand():
+    """At step k: Bayes-update with u_{k-1} at x_{k-1} (the kept Q), then estimate, then argmax of Q at x_k."""
+    pol = EmpatheticPolicy("car_2", "na", prior="a", value_set=VS)
+    other = NonEmpatheticPolicy("car_1", "a", prior="a", value_set=VS)
+    xs, us = _drive([("car_1", other), ("car_2", pol)], (16.0, 18.0, 18.0, 18.0), 12)
+    order = pair_order(VS)
+    lp0 = log_prior("a")
+    lp = lp0.copy()
+    for k in range(12):
+        x_seen = xs[k].astype(np.float32).astype(np.float64)
+        prev = us[k - 1] if k else np.zeros(2)
+        q = action_values(VS, x_seen[None], np.array([k * P.dt]), prev[None], GRID)[0][order]
+        b1 = np.argmax(lp) // 4  # empathetic: row of the joint argmax = β̂1
+        pair = THETA_PAIRS.index(("a" if b1 < 2 else "na") + "_na")  # car 2 plans with (θ̂1, own na)
+        assert pol.log[k].planning == THETA_PAIRS[pair]
+        assert pol.log[k].action == GRID[np.argmax(q[pair, 1])]
+        lp = update_log_belief(lp, lp0, q, np.searchsorted(GRID, us[k]))
+    # the policy has not yet seen the last actions: its belief is the one before the final update
+    lp_before = lp0.copy()
+    for k in range(11):
+        x_seen = xs[k].astype(np.float32).astype(np.float64)
+        prev = us[k - 1] if k else np.zeros(2)
+        q = action_values(VS, x_seen[None], np.array([k * P.dt]), prev[None], GRID)[0][order]
+        lp_before = update_log_belief(lp_before, lp0, q, np.searchsorted(GRID, us[k]))
+    np.testing.assert_allclose(pol.belief, np.exp(lp_before), rtol=1e-12)
+
+
+def test_nonempathetic_and_complete_planning_pairs():
+    ne = NonEmpatheticPolicy("car_1", "na", lam="n", prior="a", value_set=VS)
+    ci = CompleteInformationPolicy("car_1", "na", other_theta="a", prior="a", value_set=VS)
+    _drive([("car_1", ne), ("car_2", ci)], (17.0, 18.0, 17.0, 18.0), 1)
+    # NE car 1 conditions on its own row (na, n) = 2 of the prior "a": argmax column (a, ln) -> plans na_a
+    p0 = prior("a")
+    assert np.argmax(p0[2]) == 1
+    assert ne.log[0].planning == "na_a" and ne.log[0].other_theta == "a"
+    assert ci.log[0].planning == "na_a" and ci.log[0].other_theta == "a"
+    ci2 = CompleteInformationPolicy("car_2", "a", other_theta="na", value_set=VS)
+    ci2.act(_obs("car_2", (17.0, 18.0, 17.0, 18.0), 0, (0.0, 0.0)))
+    assert ci2.estimate == "na_a"
+
+
+def test_off_grid_observed_actions_use_the_nearest_grid_action():
+    x0 = np.array([20.0, 18.0, 21.0, 18.0])
+    a = EmpatheticPolicy("car_1", "na", value_set=VS)
+    b = EmpatheticPolicy("car_1", "na", value_set=VS)
+    for pol in (a, b):
+        pol.act(_obs("car_1", x0, 0, (0.0, 0.0)))
+    x1 = x0 + np.array([0.9, 0.0, 0.9, 0.0])
+    a.act(_obs("car_1", x1, 1, (3.0, 7.0)))
+    b.act(_obs("car_1", x1, 1, (2.6, 7.4)))  # e.g. a continuous learner's actions
+    np.testing.assert_array_equal(a.belief, b.belief)
+    assert not np.array_equal(a.belief, prior("na"))
+
+
+def test_new_episode_on_t0_and_reset():
+    pol = EmpatheticPolicy("car_1", "na", prior="a", value_set=VS)
+    _drive([("car_1", pol), ("car_2", EmpatheticPolicy("car_2", "na", prior="a", value_set=VS))], (17, 18, 17, 18), 5)
+    assert len(pol.log) == 5 and not np.allclose(pol.belief, prior("a"))
+    pol.act(_obs("car_1", (17, 18, 17, 18), 0, (0.0, 0.0)))
+    assert len(pol.log) == 1
+    np.testing.assert_allclose(pol.belief, prior("a"), rtol=1e-14)
+    pol.reset()
+    assert pol.log == [] and pol.estimate is None and pol.last_q is None
+
+
+def test_skipped_or_repeated_steps_raise():
+    pol = EmpatheticPolicy("car_1", "na", value_set=VS)
+    x = (17.0, 18.0, 17.0, 18.0)
+    with pytest.raises(RuntimeError, match="step 3"):
+        pol.act(_obs("car_1", x, 3, (0.0, 0.0)))
+    pol.act(_obs("car_1", x, 0, (0.0, 0.0)))
+    with pytest.raises(RuntimeError, match="last step was step 0"):
+        pol.act(_obs("car_1", x, 2, (0.0, 0.0)))
+    assert len(pol.log) == 1  # the refused call changed nothing
+
+
+@pytest.mark.parametrize(
+    "obs, match",
+    [
+        (np.zeros(6), "7 finite floats"),
+        (np.array([17, 18, 17, 18, 0, 0, np.nan]), "7 finite floats"),
+        (np.array([17, 18, 17, 18, 0.02, 0, 0]), "decision time"),
+        (np.array([17, 18, 17, 18, 3.0, 0, 0]), "decision time"),
+    ],
+)
+def test_bad_observations_are_refused(obs, match):
+    pol = EmpatheticPolicy("car_1", "na", value_set=VS)
+    with pytest.raises(ValueError, match=match):
+        pol.act(obs)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"agent": "car_3"}, "agent"),
+        ({"theta": "aggressive"}, "theta"),
+        ({"lam": "x"}, "lambda"),
+        ({"prior": np.ones((4, 4))}, "sum to 1"),
+        ({"prior": "b"}, "prior"),
+        ({"action_type": "box"}, "action_type"),
+        ({"action_grid": (0.0, 20.0)}, "grid"),
+        ({"value_set": AnalyticValueSet(theta_pairs=("a_a", "na_na"))}, "lacks theta pair"),
+        ({"params": GameParams(dt=0.1)}, "other game constants"),
+        ({"epsilon": -0.1}, "epsilon"),
+    ],
+)
+def test_bad_constructor_arguments_are_refused(kwargs, match):
+    args = {"agent": "car_1", "theta": "na", "value_set": VS, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        EmpatheticPolicy(**args)
+
+
+def test_complete_information_needs_the_other_theta():
+    with pytest.raises(TypeError):
+        CompleteInformationPolicy("car_1", "na", value_set=VS)
+    with pytest.raises(ValueError, match="other_theta"):
+        CompleteInformationPolicy("car_1", "na", other_theta="x", value_set=VS)
+
+
+def test_custom_grid_discrete_index():
+    grid = (-3.0, 0.5, 6.0)
+    pol = EmpatheticPolicy("car_2", "a", value_set=VS, action_grid=grid, action_type="discrete")
+    a = pol.act(_obs("car_2", (30.0, 18.0, 30.5, 18.0), 0, (0.0, 0.0)))
+    assert isinstance(a, int) and grid[a] == pol.log[-1].action
+    q = pol.last_q
+    assert q.shape == (4, 2, 3) and a == int(np.argmax(q[THETA_PAIRS.index(pol.estimate), 1]))
+
+
+MODELS = Path(__file__).resolve().parents[1] / "agents" / "models"
+SHIPPED = importlib.util.find_spec("agents.value_net") is not None and all(
+    (MODELS / f"{p}.pt").is_file() for p in THETA_PAIRS
+)
+
+
+@pytest.mark.skipif(not SHIPPED, reason="shipped value models not in agents/models yet")
+def test_default_value_set_is_the_shipped_models():
+    pol = EmpatheticPolicy("car_1", "na")
+    assert tuple(sorted(pol.value_set.theta_pairs)) == tuple(sorted(THETA_PAIRS))
+    a = pol.act(_obs("car_1", (17.0, 18.0, 17.0, 18.0), 0, (0.0, 0.0)))
+    assert a.shape == (1,) and float(a[0]) in DEFAULT_GRID

@@ -1,0 +1,164 @@
+"""The batched engine equals the env stepped with the policy objects, episode by episode."""
+
+import numpy as np
+import pytest
+from analytic_values import AnalyticValueSet
+
+from agents.hypotheses import prior
+from agents.policies import AGENTS, CompleteInformationPolicy, EmpatheticPolicy, NonEmpatheticPolicy
+from agents.q_values import DEFAULT_GRID
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, THETA_VALUES
+from intersection_env.rewards import car_distance, physical_collision
+from training.rollout import Scenario, run_scenarios
+
+env_module = pytest.importorskip("intersection_env.env", reason="the environment is not in the tree yet")
+
+P = DEFAULT_PARAMS
+POLICY = {"e": EmpatheticPolicy, "ne": NonEmpatheticPolicy, "complete": CompleteInformationPolicy}
+
+SCENARIOS = [
+    Scenario((17.0, 18.0, 17.0, 18.0), "na", ("a", "a"), empathy=("e", "e")),
+    Scenario((17.0, 18.0, 17.0, 18.0), "na", ("a", "a"), empathy=("ne", "ne")),
+    Scenario((16.0, 18.0, 18.0, 18.0), "a", ("na", "na"), empathy=("e", "e")),
+    Scenario((16.0, 18.0, 18.0, 18.0), "a", ("na", "na"), empathy=("ne", "ne")),
+    Scenario((15.0, 18.0, 16.0, 18.0), "a", ("a", "a"), empathy=("e", "ne")),
+    Scenario((20.0, 18.0, 19.0, 18.0), "na", ("na", "na"), empathy=("ne", "e")),
+    Scenario((18.0, 18.0, 17.0, 18.0), "a", ("na", "na"), empathy=("complete", "complete")),
+    Scenario((19.0, 18.0, 19.0, 18.0), "na", ("a", "na"), empathy=("e", "complete")),
+    Scenario((15.0, 18.0, 20.0, 18.0), "a", ("na", "a"), lam=("n", "ln"), empathy=("ne", "ne")),
+    Scenario((18.0, 18.0, 18.0, 18.0), prior(np.full((4, 4), 1 / 16)), ("a", "na"), lam=("ln", "n")),
+]
+
+
+def _policies(s, vs, action_type, grid):
+    out = {}
+    for i, agent in enumerate(AGENTS):
+        kwargs = dict(lam=s.lam[i], prior=s.prior, value_set=vs, action_grid=grid, action_type=action_type)
+        if s.empathy[i] == "complete":
+            kwargs["other_theta"] = s.theta[1 - i]
+        out[agent] = POLICY[s.empathy[i]](agent, s.theta[i], **kwargs)
+    return out
+
+
+def _env_episode(s, vs, action_type, grid=DEFAULT_GRID):
+    """One episode of the real env driven by policy objects in the plain PettingZoo loop."""
+    kwargs = {"action_type": action_type}
+    if action_type == "discrete":
+        kwargs["action_grid"] = grid
+    env = env_module.parallel_env(**kwargs)
+    policies = _policies(s, vs, action_type, grid)
+    obs, _ = env.reset(seed=0, options={"initial_state": s.x0, "theta": tuple(THETA_VALUES[t] for t in s.theta)})
+    states, actions, rewards, beliefs = [env.state()[:4]], [], [], []
+    while env.agents:
+        act = {a: policies[a].act(obs[a]) for a in env.agents}
+        beliefs.append([policies[a].belief for a in AGENTS])
+        obs, rew, _, _, info = env.step(act)
+        states.append(env.state()[:4])
+        actions.append([info[a]["applied_action"] for a in AGENTS])
+        rewards.append([rew[a] for a in AGENTS])
+    env.close()
+    return {
+        "states": np.array(states),
+        "actions": np.array(actions),
+        "rewards": np.array(rewards),
+        "beliefs": np.array(beliefs),
+        "planning": np.array([[THETA_PAIRS.index(r.planning) for r in policies[a].log] for a in AGENTS]).T,
+        "other_theta": np.array([[r.other_theta for r in policies[a].log] for a in AGENTS]).T,
+    }
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return run_scenarios(SCENARIOS, AnalyticValueSet())
+
+
+@pytest.mark.parametrize("action_type", ["continuous", "discrete"])
+def test_engine_equals_env_with_policy_objects(batch, action_type):
+    vs = AnalyticValueSet()
+    for s_i, s in enumerate(SCENARIOS):
+        ep = _env_episode(s, vs, action_type)
+        np.testing.assert_array_equal(ep["states"], batch.states[s_i], err_msg=f"scenario {s_i}")
+        np.testing.assert_array_equal(ep["actions"], batch.actions[s_i], err_msg=f"scenario {s_i}")
+        np.testing.assert_allclose(ep["rewards"], batch.rewards[s_i], rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(ep["rewards"].sum(axis=0), batch.values[s_i], rtol=1e-12, atol=1e-9)
+        # the belief each policy held when deciding at step k is the engine's p_k (bit for bit)
+        for i in (0, 1):
+            np.testing.assert_array_equal(ep["beliefs"][:, i], batch.beliefs[s_i, :-1])
+        np.testing.assert_array_equal(ep["planning"], batch.planning[s_i])
+        other_true = np.array([s.theta[1], s.theta[0]])
+        np.testing.assert_allclose((ep["other_theta"] == other_true).mean(axis=0), batch.correct[s_i], rtol=1e-15)
+
+
+def test_the_equivalence_scenarios_exercise_the_estimates(batch):
+    """Guard on the test above: estimates change within episodes, E and NE differ, outcomes vary."""
+    changes = (np.diff(batch.planning, axis=1) != 0).any(axis=(1, 2))
+    assert changes.sum() >= 3
+    e_vs_ne = [(0, 1), (2, 3)]
+    assert any((batch.planning[a] != batch.planning[b]).any() for a, b in e_vs_ne)
+    assert len(np.unique(batch.actions)) == len(DEFAULT_GRID)
+    assert 0 < batch.correct.mean() < 1
+
+
+def test_outcomes_are_recomputed_from_the_trajectories(batch):
+    for s_i, s in enumerate(SCENARIOS):
+        states = batch.states[s_i]
+        assert batch.collision[s_i] == any(bool(physical_collision(x)) for x in states)
+        assert batch.min_distance[s_i] == min(float(car_distance(x)) for x in states)
+        np.testing.assert_allclose(batch.values[s_i], batch.rewards[s_i].sum(axis=0), rtol=1e-14)
+        np.testing.assert_allclose(batch.beliefs[s_i, 0], prior(s.prior), rtol=1e-14)
+        np.testing.assert_allclose(batch.beliefs[s_i].sum(axis=(1, 2)), 1.0, rtol=1e-12)
+    complete = [i for i, s in enumerate(SCENARIOS) if s.empathy == ("complete", "complete")]
+    np.testing.assert_array_equal(batch.correct[complete], 1.0)
+    assert batch.social_value.shape == (len(SCENARIOS),)
+
+
+def test_one_value_call_per_step():
+    vs = AnalyticValueSet()
+    run_scenarios(SCENARIOS[:3], vs)
+    assert vs.calls == P.n_steps - 1  # the last step uses the terminal reward, no value call
+
+
+def test_exact_observations_option_and_progress_bar():
+    vs = AnalyticValueSet()
+    exact = run_scenarios(SCENARIOS[:2], vs, observation_dtype=np.float64, progress=True)
+    assert exact.states.shape == (2, P.n_steps + 1, 4)
+    with pytest.raises(ValueError, match="observation_dtype"):
+        run_scenarios(SCENARIOS[:1], vs, observation_dtype=np.int32)
+
+
+def test_a_custom_grid_runs_in_engine_and_env_alike():
+    grid = (-5.0, -2.0, 1.0, 4.0, 8.5)
+    vs = AnalyticValueSet()
+    s = SCENARIOS[0]
+    b = run_scenarios([s], vs, grid=grid)
+    ep = _env_episode(s, vs, "discrete", grid)
+    np.testing.assert_array_equal(ep["actions"], b.actions[0])
+    assert set(np.unique(b.actions)) <= set(grid)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"x0": (1.0, 2.0, 3.0)}, "x0"),
+        ({"x0": (np.nan, 18, 17, 18)}, "x0"),
+        ({"theta": ("a", "x")}, "theta"),
+        ({"theta": "a"}, "theta"),
+        ({"lam": ("ln",)}, "lam"),
+        ({"empathy": ("e", "empathetic")}, "empathy"),
+        ({"prior": "b"}, "prior"),
+        ({"prior": np.full((4, 4), 0.06)}, "sum to 1"),
+    ],
+)
+def test_bad_scenarios_are_refused(kwargs, match):
+    args = {"x0": (17.0, 18.0, 17.0, 18.0), **kwargs}
+    with pytest.raises(ValueError, match=match):
+        Scenario(**args)
+
+
+def test_bad_engine_arguments_are_refused():
+    with pytest.raises(ValueError, match="non-empty list"):
+        run_scenarios([], AnalyticValueSet())
+    with pytest.raises(ValueError, match="grid"):
+        run_scenarios(SCENARIOS[:1], AnalyticValueSet(), grid=(0.0, 12.0))
+    with pytest.raises(ValueError, match="lacks theta pair"):
+        run_scenarios(SCENARIOS[:1], AnalyticValueSet(theta_pairs=("a_a",)))

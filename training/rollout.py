@@ -1,0 +1,220 @@
+"""Batched rollout engine: many interaction scenarios (paper Alg. 1) stepped together.
+
+Every scenario of a sweep advances in lock step. Per step there is one
+:func:`agents.q_values.action_values` call for all scenarios (all θ pairs × candidate
+actions × both cars), and the belief update, the estimates and the greedy choices are the
+same batched functions the policy objects of :mod:`agents.policies` call, so an episode
+here equals the env stepped with those policies (tests/test_rollout.py checks this).
+
+Rewards use the true θ* and :mod:`intersection_env`'s reward functions exactly as the
+env: ``r_k = dt·f(x_k, u_k; θ*)`` for k = 0..K−1, plus ``c(x_K)`` on the last step.
+
+What the agents *see* is what the env's observations carry: by default the states and
+previous actions that enter Q and the likelihoods are rounded to float32, as the env's
+float32 observation rounds them, so a sweep here is the env stepped with the policy objects,
+decision for decision (the physics and rewards use the exact float64 states, as the env
+does). Pass ``observation_dtype=np.float64`` to let the agents see exact states.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from agents.belief import DEFAULT_EPSILON, log_prior, update_log_belief
+from agents.hypotheses import LAMBDA_NAMES, THETA_NAMES, beta_index
+from agents.policies import EMPATHY_MODES, default_value_set, planning_estimate
+from agents.protocols import ValueSet
+from agents.q_values import DEFAULT_GRID, action_values, check_grid, greedy_action_index, pair_order, resolve_params
+from intersection_env.dynamics import step
+from intersection_env.params import THETA_VALUES, GameParams
+from intersection_env.rewards import car_distance, physical_collision, running_reward, terminal_reward
+
+__all__ = ["RolloutBatch", "Scenario", "run_scenarios"]
+
+
+def _pair(value: Any, accepted: tuple[str, ...], what: str) -> tuple[str, str]:
+    if isinstance(value, str) or len(value) != 2 or any(v not in accepted for v in value):
+        raise ValueError(f"Scenario.{what} must be a pair (car 1, car 2) from {accepted} (got {value!r})")
+    return (str(value[0]), str(value[1]))
+
+
+@dataclass
+class Scenario:
+    """One interaction: initial state, common prior, true β of both cars, empathy of both cars."""
+
+    x0: tuple[float, float, float, float]
+    """Initial joint state (d1, v1, d2, v2) [m, m/s]."""
+    prior: str | NDArray[np.float64] = "na"
+    """Common prior p0: ``"na"``, ``"a"`` or a valid 4x4 table."""
+    theta: tuple[str, str] = ("na", "na")
+    """True θ names (car 1, car 2), each ``"a"`` or ``"na"``."""
+    lam: tuple[str, str] = ("ln", "ln")
+    """True λ names (car 1, car 2), each ``"n"`` or ``"ln"``."""
+    empathy: tuple[str, str] = ("e", "e")
+    """Estimation mode per car: ``"e"``, ``"ne"`` or ``"complete"``."""
+    log_p0: NDArray[np.float64] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        x0 = np.asarray(self.x0, dtype=np.float64)
+        if x0.shape != (4,) or not np.all(np.isfinite(x0)):
+            raise ValueError(f"Scenario.x0 must be 4 finite numbers (d1, v1, d2, v2) (got {self.x0!r})")
+        self.x0 = tuple(float(v) for v in x0)
+        self.theta = _pair(self.theta, THETA_NAMES, "theta")
+        self.lam = _pair(self.lam, LAMBDA_NAMES, "lam")
+        self.empathy = _pair(self.empathy, EMPATHY_MODES, "empathy")
+        self.log_p0 = log_prior(self.prior)  # validates the prior
+
+    @property
+    def prior_name(self) -> str:
+        """The prior's name, or ``"custom"`` for a table."""
+        return self.prior if isinstance(self.prior, str) else "custom"
+
+
+@dataclass
+class RolloutBatch:
+    """Trajectories and outcomes of S scenarios of K steps each (axis 0 follows ``scenarios``)."""
+
+    scenarios: list[Scenario]
+    grid: NDArray[np.float64]
+    """Action grid (A,) [m/s²]."""
+    params: GameParams
+    states: NDArray[np.float64]
+    """(S, K+1, 4) joint states x_0..x_K."""
+    actions: NDArray[np.float64]
+    """(S, K, 2) accelerations u_0..u_{K-1} [m/s²]."""
+    action_index: NDArray[np.intp]
+    """(S, K, 2) grid indices of the actions."""
+    beliefs: NDArray[np.float64]
+    """(S, K+1, 4, 4) common belief p_0..p_K (p_k is the one used at step k)."""
+    other_theta: NDArray[np.intp]
+    """(S, K, 2) θ index (0 = a, 1 = na) car i attributed to the other car at step k."""
+    planning: NDArray[np.intp]
+    """(S, K, 2) index into ``THETA_PAIRS`` of the θ pair car i planned with."""
+    rewards: NDArray[np.float64]
+    """(S, K, 2) rewards under the true θ* (terminal reward included in the last step)."""
+    values: NDArray[np.float64]
+    """(S, 2) sum of each car's rewards."""
+    collision: NDArray[np.bool_]
+    """(S,) physical collision at any of x_0..x_K."""
+    min_distance: NDArray[np.float64]
+    """(S,) closest approach of the car bodies over x_0..x_K [m]."""
+    correct: NDArray[np.float64]
+    """(S, 2) fraction of steps at which car i's estimate of the other's θ is the other's true θ."""
+
+    @property
+    def social_value(self) -> NDArray[np.float64]:
+        """(S,) v1 + v2."""
+        return self.values.sum(axis=-1)
+
+
+def run_scenarios(
+    scenarios: list[Scenario],
+    value_set: ValueSet | None = None,
+    grid: ArrayLike = DEFAULT_GRID,
+    epsilon: float = DEFAULT_EPSILON,
+    params: GameParams | None = None,
+    progress: bool = False,
+    observation_dtype: type = np.float32,
+) -> RolloutBatch:
+    """Run every scenario to T, all in lock step.
+
+    Parameters
+    ----------
+    scenarios : list of Scenario
+        The S interactions.
+    value_set : ValueSet, optional
+        Values for all four θ pairs; default the shipped networks.
+    grid : array (A,)
+        Action grid [m/s²] (both cars).
+    epsilon : float
+        Mixing weight ε of the belief update.
+    params : GameParams, optional
+        Game constants; default (and required to match) ``value_set.params``.
+    progress : bool
+        Show a tqdm bar over the K steps.
+    observation_dtype : numpy float type
+        Precision of the states and previous actions the agents decide on: float32 (default)
+        matches the env's observations; float64 uses the exact states.
+
+    Returns
+    -------
+    RolloutBatch
+    """
+    scenarios = list(scenarios)
+    if not scenarios or not all(isinstance(s, Scenario) for s in scenarios):
+        raise ValueError("scenarios must be a non-empty list of Scenario")
+    vs = default_value_set() if value_set is None else value_set
+    params = resolve_params(vs, params)
+    grid = check_grid(grid, params)
+    order = pair_order(vs)
+    seen = np.dtype(observation_dtype)
+    if seen.kind != "f":
+        raise ValueError(f"observation_dtype must be a float type such as np.float32 (got {observation_dtype!r})")
+
+    def observed(a: NDArray[np.float64]) -> NDArray[np.float64]:
+        return a.astype(seen).astype(np.float64)
+
+    n, n_steps, dt = len(scenarios), params.n_steps, params.dt
+
+    x = np.array([s.x0 for s in scenarios])
+    log_p0 = np.stack([s.log_p0 for s in scenarios])
+    own_beta = np.array([[beta_index(s.theta[i], s.lam[i]) for i in (0, 1)] for s in scenarios])
+    true_theta = own_beta // 2
+    mode = np.array([[EMPATHY_MODES.index(e) for e in s.empathy] for s in scenarios])
+    theta_star = np.array([[THETA_VALUES[th] for th in s.theta] for s in scenarios])
+
+    states = np.empty((n, n_steps + 1, 4))
+    actions = np.empty((n, n_steps, 2))
+    action_index = np.empty((n, n_steps, 2), dtype=np.intp)
+    beliefs = np.empty((n, n_steps + 1, 4, 4))
+    other_theta = np.empty((n, n_steps, 2), dtype=np.intp)
+    planning = np.empty((n, n_steps, 2), dtype=np.intp)
+    rewards = np.empty((n, n_steps, 2))
+
+    log_p = log_p0.copy()
+    prev_u = np.zeros((n, 2))
+    steps = range(n_steps)
+    if progress:
+        from tqdm import tqdm
+
+        steps = tqdm(steps, desc=f"rollout ({n} scenarios)", unit="step")
+    for k in steps:
+        states[:, k] = x
+        beliefs[:, k] = np.exp(log_p)
+        for i in (0, 1):
+            other_theta[:, k, i], planning[:, k, i] = planning_estimate(
+                log_p, i, mode[:, i], own_beta[:, i], true_theta[:, 1 - i]
+            )
+        q = action_values(vs, observed(x), np.full(n, k * dt), observed(prev_u), grid, params)[:, order]
+        idx = greedy_action_index(q, planning[:, k])
+        u = grid[idx]
+        action_index[:, k], actions[:, k] = idx, u
+        rewards[:, k] = dt * running_reward(x, u, theta_star, params)
+        x = step(x, u, dt)
+        log_p = update_log_belief(log_p, log_p0, q, idx, epsilon)
+        prev_u = u
+    states[:, n_steps] = x
+    beliefs[:, n_steps] = np.exp(log_p)
+    rewards[:, n_steps - 1] += terminal_reward(x, params)
+
+    correct = (other_theta == true_theta[:, None, ::-1]).mean(axis=1)
+    return RolloutBatch(
+        scenarios=scenarios,
+        grid=grid,
+        params=params,
+        states=states,
+        actions=actions,
+        action_index=action_index,
+        beliefs=beliefs,
+        other_theta=other_theta,
+        planning=planning,
+        rewards=rewards,
+        values=rewards.sum(axis=1),
+        collision=physical_collision(states, params).any(axis=1),
+        min_distance=car_distance(states, params).min(axis=1),
+        correct=correct,
+    )
