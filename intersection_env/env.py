@@ -18,8 +18,8 @@ import numpy as np
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
 from pettingzoo import AECEnv, ParallelEnv
-from pettingzoo.utils.conversions import parallel_to_aec
-from pettingzoo.utils.wrappers import BaseWrapper
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from .dynamics import car_step, clip_scalar
 from .params import DEFAULT_PARAMS, GameParams
@@ -275,6 +275,12 @@ class IntersectionParallelEnv(ParallelEnv):
             self._np_random, self._np_random_seed = seeding.np_random()
         return self._np_random
 
+    @np_random.setter
+    def np_random(self, value: np.random.Generator) -> None:
+        if not isinstance(value, np.random.Generator):
+            raise ValueError(f"np_random must be a numpy.random.Generator; got {type(value).__name__}")
+        self._np_random, self._np_random_seed = value, -1
+
     @property
     def np_random_seed(self) -> int | None:
         """The seed of :attr:`np_random` (-1 when it was set from outside)."""
@@ -436,6 +442,8 @@ class IntersectionParallelEnv(ParallelEnv):
         if self.action_grid is None:
             if type(action) is np.ndarray and action.shape == (1,) and action.dtype.kind == "f":
                 value = action.item()  # the common case, e.g. action_space.sample()
+            elif type(action) is float:
+                value = action
             else:
                 value = self._number(agent, action)
             if not math.isfinite(value):
@@ -444,20 +452,19 @@ class IntersectionParallelEnv(ParallelEnv):
                     f"{self.params.u_max:g}] m/s² (others are clipped); got {value}"
                 )
             return value
-        n = len(self.action_grid)
-        accepted = f"an integer index in [0, {n - 1}] into action_grid {_fmt(self.action_grid)}"
-        if isinstance(action, (bool, np.bool_)):
-            raise ValueError(f"action for {agent} must be {accepted}; got {action!r}")
-        if isinstance(action, (int, np.integer)):
+        grid = self.action_grid
+        if type(action) is int or (isinstance(action, (int, np.integer)) and not isinstance(action, (bool, np.bool_))):
             index = int(action)
+        elif isinstance(action, np.ndarray) and action.shape in ((), (1,)) and action.dtype.kind in "iu":
+            index = int(action.reshape(-1)[0])
         else:
-            arr = np.asarray(action) if isinstance(action, np.ndarray) else None
-            if arr is None or arr.shape not in ((), (1,)) or arr.dtype.kind not in "iu":
-                raise ValueError(f"action for {agent} must be {accepted}; got {action!r}")
-            index = int(arr.reshape(-1)[0])
-        if not 0 <= index < n:
-            raise ValueError(f"action for {agent} must be {accepted}; got {index}")
-        return self.action_grid[index]
+            index = None
+        if index is None or not 0 <= index < len(grid):
+            raise ValueError(
+                f"action for {agent} must be an integer index in [0, {len(grid) - 1}] into action_grid "
+                f"{_fmt(grid)}; got {action!r}"
+            )
+        return grid[index]
 
     def _number(self, agent: str, action: Any) -> float:
         accepted = "a number or an array of shape (1,) (acceleration in m/s²)"
@@ -534,18 +541,23 @@ def _copy_space(space: gymnasium.spaces.Space) -> gymnasium.spaces.Space:
     return gymnasium.spaces.Discrete(space.n)
 
 
-class _ValidatingAECWrapper(BaseWrapper):
-    """Checks each AEC action when it is given, so a bad one is refused before the AEC layer stores it."""
+class _CheckedOrderEnforcingWrapper(OrderEnforcingWrapper):
+    """PettingZoo's OrderEnforcingWrapper that also checks each action when it is given.
+
+    Without it, a bad action of car_1 would be stored by the AEC layer and only refused at
+    car_2's turn. Subclassing (rather than adding a wrapper) keeps attribute access one layer deep.
+    """
 
     def step(self, action: Any) -> None:
-        if not self.agents:
-            raise RuntimeError("the episode is over (or reset() was never called): call reset() before step()")
-        agent = self.agent_selection
-        if self.terminations[agent] or self.truncations[agent]:
-            if action is not None:
-                raise ValueError(f"{agent} is done; its action must be None (got {action!r})")
-        else:
-            self.env.unwrapped.parse_action(agent, action)
+        if self._has_reset:
+            if not self.agents:
+                raise RuntimeError("the episode is over: call reset() before step()")
+            agent = self.agent_selection
+            if self.terminations[agent] or self.truncations[agent]:
+                if action is not None:
+                    raise ValueError(f"{agent} is done; its action must be None (got {action!r})")
+            else:
+                self.unwrapped.parse_action(agent, action)
         super().step(action)
 
 
@@ -561,6 +573,7 @@ raw_env = IntersectionParallelEnv
 def env(**kwargs: Any) -> AECEnv:
     """The AEC version (agents act in turn car_1, car_2; the game step happens after car_2).
 
-    ``parallel_to_aec`` of :func:`parallel_env`, with each action validated when it is given.
+    What ``pettingzoo.utils.conversions.parallel_to_aec`` builds (``parallel_to_aec_wrapper`` inside
+    an ``OrderEnforcingWrapper``), with each action validated at the turn it is given.
     """
-    return _ValidatingAECWrapper(parallel_to_aec(parallel_env(**kwargs)))
+    return _CheckedOrderEnforcingWrapper(parallel_to_aec_wrapper(parallel_env(**kwargs)))

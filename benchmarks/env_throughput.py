@@ -1,0 +1,167 @@
+"""Throughput of the intersection environment (and of MPE2's simple_spread_v3 when installed), as a table.
+
+    python benchmarks/env_throughput.py            # ~30 s
+    python benchmarks/env_throughput.py --seconds 1 --no-mpe
+
+Rows:
+- ``parallel loop``: ``ParallelEnv.step`` with actions drawn beforehand from a seeded generator
+  (the policy's cost is not counted), resetting at the end of each episode; one step = both cars.
+- ``performance_benchmark (AEC)``: PettingZoo's own ``pettingzoo.test.performance_benchmark`` on
+  the AEC version (samples actions from the action spaces, 5 s, wall clock); a *cycle* is one
+  step of every agent, i.e. one parallel step.
+
+"steps/s (CPU)" divides by this process's CPU time, which is what one core delivers even when
+other jobs share the machine; "steps/s (wall)" by elapsed time. The process is pinned to one
+core when the OS allows it. Target (issue 2): >= 40,000 parallel steps/s on one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import os
+import platform
+import re
+import sys
+import time
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+from pettingzoo.test import performance_benchmark
+
+import intersection_env
+
+Row = tuple[str, str, float, float]  # env, loop, steps/s wall, steps/s CPU
+
+
+def time_parallel_loop(make_env: Callable, actions: list[dict], seconds: float) -> tuple[float, float]:
+    """(steps/s wall, steps/s CPU) of ``env.step`` over pre-drawn ``actions``, resetting when the episode ends."""
+    env = make_env()
+    env.reset(seed=0)
+    steps, i, n = 0, 0, len(actions)
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    deadline = wall0 + seconds
+    while True:
+        for _ in range(256):  # check the clock rarely
+            env.step(actions[i])
+            steps += 1
+            i = (i + 1) % n
+            if not env.agents:
+                env.reset()
+        if time.perf_counter() >= deadline:
+            break
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    env.close()
+    return steps / wall, steps / cpu
+
+
+def time_performance_benchmark(aec_env) -> tuple[float, float]:
+    """PettingZoo's performance_benchmark: (cycles/s wall as it prints, the same per CPU second)."""
+    out = io.StringIO()
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    with contextlib.redirect_stdout(out):
+        performance_benchmark(aec_env)
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    match = re.search(r"([0-9.eE+-]+) cycles per second", out.getvalue())
+    if match is None:
+        raise RuntimeError(f"could not read performance_benchmark's output:\n{out.getvalue()}")
+    cycles_per_s = float(match.group(1))
+    return cycles_per_s, cycles_per_s * wall / cpu
+
+
+def intersection_actions(action_type: str, n: int, seed: int = 0) -> list[dict]:
+    rng = np.random.default_rng(seed)
+    if action_type == "continuous":
+        u = rng.uniform(-5.0, 10.0, size=(n, 2, 1)).astype(np.float32)
+        return [{"car_1": u[k, 0], "car_2": u[k, 1]} for k in range(n)]
+    idx = rng.integers(0, 5, size=(n, 2))
+    return [{"car_1": int(idx[k, 0]), "car_2": int(idx[k, 1])} for k in range(n)]
+
+
+def measure(seconds: float, with_mpe: bool) -> list[Row]:
+    rows: list[Row] = []
+    for action_type in ("continuous", "discrete"):
+        rate = time_parallel_loop(
+            lambda a=action_type: intersection_env.parallel_env(action_type=a),
+            intersection_actions(action_type, 600),
+            seconds,
+        )
+        rows.append(("intersection", f"parallel loop, {action_type}", *rate))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rows.append(
+            (
+                "intersection",
+                "performance_benchmark (AEC), continuous",
+                *time_performance_benchmark(intersection_env.env()),
+            )
+        )
+    if not with_mpe:
+        return rows
+    try:
+        from mpe2 import simple_spread_v3
+    except ImportError:
+        print("mpe2 is not installed (pip install mpe2): simple_spread_v3 not measured", file=sys.stderr)
+        return rows
+    env = simple_spread_v3.parallel_env()
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    n_actions = env.action_space(env.agents[0]).n
+    actions = [{a: int(rng.integers(n_actions)) for a in env.possible_agents} for _ in range(600)]
+    env.close()
+    rate = time_parallel_loop(lambda: simple_spread_v3.parallel_env(), actions, seconds)
+    rows.append(("mpe2 simple_spread_v3", "parallel loop, discrete (3 agents)", *rate))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rows.append(
+            (
+                "mpe2 simple_spread_v3",
+                "performance_benchmark (AEC)",
+                *time_performance_benchmark(simple_spread_v3.env()),
+            )
+        )
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=4.0, help="duration of each parallel-loop measurement [s]")
+    parser.add_argument("--no-mpe", action="store_true", help="skip mpe2's simple_spread_v3")
+    parser.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU core")
+    args = parser.parse_args(argv)
+    if args.seconds <= 0:
+        parser.error("--seconds must be > 0")
+    pinned = "no"
+    if not args.no_pin and hasattr(os, "sched_setaffinity"):
+        core = min(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {core})
+        pinned = f"core {core}"
+    rows = measure(args.seconds, with_mpe=not args.no_mpe)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(
+        f"python {platform.python_version()}, numpy {np.__version__}, {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores, pinned: {pinned}, load average (1 min): {load:.2f}"
+    )
+    header = ("env", "loop", "steps/s (wall)", "steps/s (CPU)", "µs/step (CPU)")
+    widths = (22, 42, 15, 14, 13)
+    print(" | ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)))
+    print("-|-".join("-" * w for w in widths))
+    for env_name, loop, wall, cpu in rows:
+        cells = (env_name, loop, f"{wall:,.0f}", f"{cpu:,.0f}", f"{1e6 / cpu:.1f}")
+        print(" | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)))
+    worst = min(cpu for name, loop, _, cpu in rows if name == "intersection" and "parallel" in loop)
+    print(
+        f"target >= 40,000 parallel steps/s on one core: {'met' if worst >= 40_000 else 'MISSED'} "
+        f"(slowest intersection loop: {worst:,.0f} steps/s CPU)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
