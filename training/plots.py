@@ -1,0 +1,347 @@
+"""Pictures of the evaluation (SPEC §7; paper figure numbers in brackets).
+
+Every function writes one PNG and returns its path. They read only arrays (a
+:class:`training.rollout.RolloutBatch`, the Nash data set) so they can be re-run from
+saved outputs. Figures are built with ``matplotlib.figure.Figure`` (no pyplot state,
+no backend change for the caller).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.collections import LineCollection
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
+from numpy.typing import NDArray
+
+from intersection_env.params import DEFAULT_PARAMS, GameParams, theta_pair
+from intersection_env.rewards import collision_term
+
+if TYPE_CHECKING:
+    from training.evaluate import EvalResult
+
+__all__ = [
+    "evaluation_figures",
+    "plot_belief_over_time",
+    "plot_collision_term",
+    "plot_correct_policy",
+    "plot_equilibria",
+    "plot_interactions",
+    "plot_social_value_heatmap",
+    "plot_value_over_time",
+]
+
+DEFAULT_DATA = Path("data/nash")
+_LIMITS = (14.0, 70.0)
+
+
+def _zones(ax: Axes, params: GameParams, theta: tuple[float, float]) -> None:
+    """Danger zone of each car (hollow) and the physical collision box (solid)."""
+    lo, hi = params.physical_zone
+    ax.add_patch(Rectangle((lo, lo), hi - lo, hi - lo, color="k", alpha=0.25, lw=0))
+    e1, e2 = params.zone_entry(theta[0]), params.zone_entry(theta[1])
+    ax.add_patch(Rectangle((e1, e2), hi - e1, hi - e2, fill=False, ec="k", lw=0.8, ls="--"))
+
+
+def _lines(ax: Axes, xy: NDArray, colour: NDArray, cmap: str, norm: Any, lw: float = 1.0) -> LineCollection:
+    """Trajectories xy (S, K, 2) as line segments coloured per trajectory (S,)."""
+    segs = [np.column_stack([p[:, 0], p[:, 1]]) for p in xy]
+    lc = LineCollection(segs, cmap=cmap, norm=norm, linewidths=lw)
+    lc.set_array(np.asarray(colour))
+    ax.add_collection(lc)
+    return lc
+
+
+def _figure(nrows: int, ncols: int, figsize: tuple[float, float], **kwargs: Any) -> tuple[Figure, Any]:
+    kwargs.pop("constrained_layout", None)
+    fig = Figure(figsize=figsize, layout="constrained")
+    return fig, fig.subplots(nrows, ncols, **kwargs)
+
+
+def _square(ax: Axes, title: str) -> None:
+    ax.set_xlim(*_LIMITS)
+    ax.set_ylim(*_LIMITS)
+    ax.set_aspect("equal")
+    ax.set_xlabel("$d_1$ [m]")
+    ax.set_ylabel("$d_2$ [m]")
+    ax.set_title(title, fontsize=9)
+
+
+def plot_collision_term(path: Path, params: GameParams = DEFAULT_PARAMS) -> Path:
+    """[3a] the collision term C(d1, d2) for (a, a) and (na, na)."""
+    d = np.linspace(25, 45, 401)
+    g1, g2 = np.meshgrid(d, d, indexing="xy")
+    fig, axes = _figure(1, 2, figsize=(9, 4), constrained_layout=True)
+    for ax, name in zip(axes, ("a_a", "na_na"), strict=True):
+        x = np.stack([g1, np.full_like(g1, 18.0), g2, np.full_like(g1, 18.0)], axis=-1)
+        c = collision_term(x, theta_pair(name), params)
+        im = ax.pcolormesh(d, d, c, shading="auto", cmap="magma")
+        ax.set_aspect("equal")
+        ax.set_title(f"collision term C, θ = ({name.replace('_', ', ')})", fontsize=9)
+        ax.set_xlabel("$d_1$ [m]")
+        ax.set_ylabel("$d_2$ [m]")
+    fig.colorbar(im, ax=axes, shrink=0.8)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def _dataset(data_dir: Path | None, theta: str, params: GameParams) -> Any:
+    if data_dir is None or not (Path(data_dir) / "manifest.json").is_file():
+        return None
+    from training.dataset import load_split
+
+    try:
+        return load_split(data_dir, theta, "test", params)
+    except ValueError:
+        return None
+
+
+def plot_value_over_time(path: Path, value_set: Any, data_dir: Path | None, params: GameParams) -> Path | None:
+    """[3b] equilibrium value of each car along time, BVP (data set) vs value network, (na, na)."""
+    data = _dataset(data_dir, "na_na", params)
+    if data is None:
+        return None
+    fig, axes = _figure(1, 2, figsize=(10, 3.6), constrained_layout=True)
+    picks = [0, len(data.case_ids) // 2 + 1]
+    for ax, case in zip(axes, picks, strict=True):
+        sel = data.case == case
+        t, x, v = data.t[sel].astype(np.float64), data.x[sel].astype(np.float64), data.value[sel]
+        inside = t < params.horizon - 1e-9
+        pairs = list(value_set.theta_pairs)
+        p = pairs.index("na_na")
+        xx = np.zeros((len(pairs), inside.sum(), 4))
+        tt = np.zeros((len(pairs), inside.sum()))
+        xx[p], tt[p] = x[inside], t[inside]
+        vhat = value_set.values(xx, tt)[p]
+        for i, colour in ((0, "tab:blue"), (1, "tab:orange")):
+            ax.plot(t, v[:, i], color=colour, label=f"car {i + 1} BVP")
+            ax.plot(t[inside], vhat[:, i], color=colour, ls="--", label=f"car {i + 1} network")
+        x0 = data.x0[case]
+        ax.set_title(f"(na, na), x0 = ({x0[0]:.0f}, {x0[2]:.0f}) m", fontsize=9)
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("value-to-go V")
+        ax.legend(fontsize=7)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_equilibria(path: Path, result: EvalResult, data_dir: Path | None) -> Path | None:
+    """[4] equilibrium trajectories in (d1, d2) coloured by car 1's value: BVP vs value networks.
+
+    The network panels are the complete-information episodes of the sweep (both cars argmax
+    Q with the true θ*), so they exist only when ``complete`` is among the empathy settings.
+    """
+    batch, params = result.batch, result.batch.params
+    thetas = [t for t in result.config.thetas if t in ("a_a", "na_na")] or list(result.config.thetas)
+    have_complete = "complete" in result.config.empathy
+    rows = [r for r in ("bvp", "network") if r == "bvp" or have_complete]
+    fig, axes = _figure(
+        len(rows), len(thetas), figsize=(4.2 * len(thetas), 4.0 * len(rows)), squeeze=False, constrained_layout=True
+    )
+    drew = False
+    norm = Normalize(-2500.0, 0.0)
+    for j, theta in enumerate(thetas):
+        th = theta_pair(theta)
+        for r, kind in enumerate(rows):
+            ax = axes[r, j]
+            _zones(ax, params, th)
+            if kind == "bvp":
+                data = _dataset(data_dir, theta, params)
+                if data is None:
+                    ax.text(0.5, 0.5, "no data set", transform=ax.transAxes, ha="center")
+                    _square(ax, f"BVP equilibria ({theta})")
+                    continue
+                xy = np.stack(
+                    [
+                        np.column_stack([data.x[data.case == c, 0], data.x[data.case == c, 2]])
+                        for c in range(len(data.case_ids))
+                    ]
+                )
+                v1 = np.array([data.value[data.case == c][0, 0] for c in range(len(data.case_ids))])
+                lc = _lines(ax, xy, v1, "viridis", norm)
+                _square(ax, f"BVP equilibria, θ* = ({theta.replace('_', ', ')})")
+            else:
+                sel = [
+                    s
+                    for s, row in enumerate(result.rows)
+                    if row["theta"] == theta
+                    and row["empathy"] == "complete"
+                    and row["prior"] == result.config.priors[0]
+                ]
+                xy = batch.states[sel][:, :, [0, 2]]
+                lc = _lines(ax, xy, batch.values[sel, 0], "viridis", norm)
+                _square(ax, f"value networks (argmax Q), θ* = ({theta.replace('_', ', ')})")
+            drew = True
+    if not drew:
+        return None
+    fig.colorbar(lc, ax=axes, shrink=0.7, label="$V_1$ at t = 0")
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def _groups(result: EvalResult) -> list[tuple[str, str]]:
+    return [(t, p) for t in result.config.thetas for p in result.config.priors]
+
+
+def _select(result: EvalResult, theta: str, prior: str, empathy: str) -> list[int]:
+    return [
+        s for s, r in enumerate(result.rows) if r["theta"] == theta and r["prior"] == prior and r["empathy"] == empathy
+    ]
+
+
+def plot_interactions(path: Path, result: EvalResult, empathies: tuple[str, ...] = ("e_e", "ne_ne")) -> Path | None:
+    """[5, 6] interaction trajectories in (d1, d2) per (θ*, prior), one row per empathy setting.
+
+    Colour = social value; a red end marker = physical collision.
+    """
+    empathies = tuple(e for e in empathies if e in result.config.empathy)
+    if not empathies:
+        return None
+    groups = _groups(result)
+    batch = result.batch
+    fig, axes = _figure(
+        len(empathies),
+        len(groups),
+        figsize=(3.6 * len(groups), 3.6 * len(empathies)),
+        squeeze=False,
+        constrained_layout=True,
+    )
+    norm = Normalize(-4000.0, 0.0)
+    for j, (theta, prior) in enumerate(groups):
+        for r, emp in enumerate(empathies):
+            ax = axes[r, j]
+            sel = _select(result, theta, prior, emp)
+            _zones(ax, batch.params, theta_pair(theta))
+            lc = _lines(ax, batch.states[sel][:, :, [0, 2]], batch.social_value[sel], "viridis", norm)
+            hit = [s for s in sel if batch.collision[s]]
+            if hit:
+                ax.plot(batch.states[hit, -1, 0], batch.states[hit, -1, 2], "rx", ms=4)
+            n_col = len(hit)
+            _square(ax, f"{emp}: θ*=({theta.replace('_', ',')}), prior {prior}\n{n_col}/{len(sel)} collisions")
+    fig.colorbar(lc, ax=axes, shrink=0.7, label="social value $v_1+v_2$")
+    fig.savefig(path, dpi=100)
+    return path
+
+
+def plot_correct_policy(path: Path, result: EvalResult, empathy: str) -> Path | None:
+    """[7, 8] which steps chose the correct policy: trajectory points coloured by whether each car's
+    estimate of the other's θ was right (1, purple) or wrong (0, yellow); one row per car."""
+    if empathy not in result.config.empathy:
+        return None
+    groups = _groups(result)
+    batch = result.batch
+    fig, axes = _figure(2, len(groups), figsize=(3.6 * len(groups), 7.2), squeeze=False, constrained_layout=True)
+    for j, (theta, prior) in enumerate(groups):
+        sel = _select(result, theta, prior, empathy)
+        true_other = np.array([[1 if theta.split("_")[1] == "na" else 0, 1 if theta.split("_")[0] == "na" else 0]])
+        for i in (0, 1):
+            ax = axes[i, j]
+            pts = batch.states[sel, :-1][:, :, [0, 2]].reshape(-1, 2)
+            ok = (batch.other_theta[sel, :, i] == true_other[0, i]).reshape(-1)
+            _zones(ax, batch.params, theta_pair(theta))
+            ax.scatter(pts[:, 0], pts[:, 1], c=np.where(ok, 1.0, 0.0), cmap="viridis_r", vmin=0, vmax=1, s=2)
+            _square(
+                ax,
+                f"{empathy}, car {i + 1}: θ*=({theta.replace('_', ',')}), prior {prior}\n"
+                f"correct {ok.mean():.0%} of steps",
+            )
+    fig.savefig(path, dpi=100)
+    return path
+
+
+def plot_social_value_heatmap(path: Path, result: EvalResult, a: str = "e_e", b: str = "ne_ne") -> Path | None:
+    """Heat map over x0 of the social-value difference (a − b) per (θ*, prior)."""
+    if a not in result.config.empathy or b not in result.config.empathy:
+        return None
+    groups = _groups(result)
+    d = np.array(result.config.d_values)
+    fig, axes = _figure(1, len(groups), figsize=(3.8 * len(groups), 3.6), squeeze=False, constrained_layout=True)
+    diffs = []
+    for theta, prior in groups:
+        grid = np.full((d.size, d.size), np.nan)
+        va = {
+            (r["d1"], r["d2"]): r["social_value"]
+            for r in result.rows
+            if r["theta"] == theta and r["prior"] == prior and r["empathy"] == a
+        }
+        vb = {
+            (r["d1"], r["d2"]): r["social_value"]
+            for r in result.rows
+            if r["theta"] == theta and r["prior"] == prior and r["empathy"] == b
+        }
+        for (d1, d2), v in va.items():
+            if (d1, d2) in vb:
+                grid[np.searchsorted(d, d2), np.searchsorted(d, d1)] = v - vb[(d1, d2)]
+        diffs.append(grid)
+    lim = max(1.0, float(np.nanmax(np.abs(np.stack(diffs)))))
+    for ax, (theta, prior), grid in zip(axes[0], groups, diffs, strict=True):
+        im = ax.imshow(
+            grid,
+            origin="lower",
+            cmap="RdBu",
+            vmin=-lim,
+            vmax=lim,
+            extent=(d[0] - 0.5, d[-1] + 0.5, d[0] - 0.5, d[-1] + 0.5) if d.size > 1 else None,
+        )
+        belief = "wrong" if theta.split("_") != [prior, prior] else "right"
+        ax.set_title(f"θ*=({theta.replace('_', ',')}), prior {prior} ({belief})", fontsize=9)
+        ax.set_xlabel("$d_1(0)$ [m]")
+        ax.set_ylabel("$d_2(0)$ [m]")
+    fig.colorbar(im, ax=axes, shrink=0.8, label=f"social value {a} − {b}")
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def plot_belief_over_time(path: Path, result: EvalResult) -> Path | None:
+    """Belief over time: probability the common belief gives each car's true θ, per (θ*, prior),
+    averaged over x0, for (e, e) and (ne, ne) (the belief is common, the actions differ)."""
+    groups = _groups(result)
+    batch = result.batch
+    t = np.arange(batch.beliefs.shape[1]) * batch.params.dt
+    fig, axes = _figure(1, len(groups), figsize=(3.8 * len(groups), 3.2), squeeze=False, constrained_layout=True)
+    for ax, (theta, prior) in zip(axes[0], groups, strict=True):
+        th1, th2 = theta.split("_")
+        rows1 = [0, 1] if th1 == "a" else [2, 3]
+        cols2 = [0, 1] if th2 == "a" else [2, 3]
+        for emp, style in (("e_e", "-"), ("ne_ne", "--")):
+            sel = _select(result, theta, prior, emp)
+            if not sel:
+                continue
+            p = batch.beliefs[sel]
+            p1 = p[:, :, rows1, :].sum(axis=(2, 3)).mean(axis=0)
+            p2 = p[:, :, :, cols2].sum(axis=(2, 3)).mean(axis=0)
+            ax.plot(t, p1, "tab:blue", ls=style, label=f"{emp}: Pr(θ1 true)")
+            ax.plot(t, p2, "tab:orange", ls=style, label=f"{emp}: Pr(θ2 true)")
+        ax.set_ylim(0, 1)
+        ax.set_xlabel("t [s]")
+        ax.set_title(f"θ*=({theta.replace('_', ',')}), prior {prior}", fontsize=9)
+    axes[0, 0].set_ylabel("mean belief in the truth")
+    axes[0, -1].legend(fontsize=6)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+def evaluation_figures(
+    result: EvalResult, out: Path, value_set: Any = None, data_dir: Path | None = DEFAULT_DATA
+) -> dict[str, Path]:
+    """Write every picture into ``out``; returns {name: path} of those that were drawn."""
+    out = Path(out)
+    params = result.batch.params
+    figs: dict[str, Path | None] = {
+        "collision_term": plot_collision_term(out / "collision_term.png", params),
+        "value_over_time": plot_value_over_time(out / "value_over_time.png", value_set, data_dir, params)
+        if value_set is not None
+        else None,
+        "equilibria": plot_equilibria(out / "equilibria.png", result, data_dir),
+        "interactions": plot_interactions(out / "interactions.png", result),
+        "correct_policy_e": plot_correct_policy(out / "correct_policy_e.png", result, "e_e"),
+        "correct_policy_ne": plot_correct_policy(out / "correct_policy_ne.png", result, "ne_ne"),
+        "social_value_difference": plot_social_value_heatmap(out / "social_value_difference.png", result),
+        "belief_over_time": plot_belief_over_time(out / "belief_over_time.png", result),
+    }
+    return {k: v for k, v in figs.items() if v is not None}
