@@ -19,6 +19,7 @@ from .rewards import (
     terminal_reward,
     terminal_reward_gradient,
 )
+from .single_agent import SingleCarEnv
 
 __all__ = [
     "DEFAULT_PARAMS",
@@ -28,6 +29,7 @@ __all__ = [
     "THETA_VALUES",
     "GameParams",
     "IntersectionParallelEnv",
+    "SingleCarEnv",
     "car_distance",
     "collision_gradient",
     "collision_hessian",

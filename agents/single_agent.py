@@ -1,0 +1,147 @@
+"""Single-agent training against game-theoretic opponents: ready-made :class:`SingleCarEnv` instances.
+
+:class:`intersection_env.single_agent.SingleCarEnv` accepts any opponent; this module builds the
+opponents of :mod:`agents.policies` consistently with the env, so that the opponent's own θ is the
+true θ the env rewards it with, its action grid is the env's, and a complete-information opponent
+knows the learner's true θ::
+
+    from agents.single_agent import make_single_car_env
+    env = make_single_car_env("empathetic", learner="car_1", learner_theta="a", opponent_theta="na")
+    obs, info = env.reset(seed=0)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from numpy.typing import ArrayLike
+
+from intersection_env.params import THETA_VALUES, GameParams
+from intersection_env.single_agent import SingleCarEnv
+
+from .hypotheses import THETA_NAMES
+from .policies import AGENTS, CompleteInformationPolicy, EmpatheticPolicy, GamePolicy, NonEmpatheticPolicy
+from .protocols import ValueSet
+from .q_values import DEFAULT_GRID
+
+__all__ = ["OPPONENT_KINDS", "make_opponent", "make_single_car_env"]
+
+OPPONENT_KINDS: dict[str, type[GamePolicy]] = {
+    "empathetic": EmpatheticPolicy,
+    "non_empathetic": NonEmpatheticPolicy,
+    "complete_information": CompleteInformationPolicy,
+}
+"""Names accepted by :func:`make_opponent` and the policy class each builds."""
+
+
+def make_opponent(
+    kind: str,
+    agent: str,
+    theta: str,
+    other_theta: str,
+    *,
+    lam: str = "ln",
+    prior: str | ArrayLike = "na",
+    value_set: ValueSet | None = None,
+    action_type: str = "continuous",
+    action_grid: ArrayLike = DEFAULT_GRID,
+    params: GameParams | None = None,
+) -> GamePolicy:
+    """A game-theoretic policy for car ``agent``.
+
+    Parameters
+    ----------
+    kind : {"empathetic", "non_empathetic", "complete_information"}
+        Which policy of :mod:`agents.policies`.
+    agent : {"car_1", "car_2"}
+        The car it drives.
+    theta, other_theta : {"a", "na"}
+        Its own true aggressiveness and the other car's; only the complete-information policy
+        is told ``other_theta``, the others estimate it.
+    lam, prior, value_set, action_type, action_grid, params
+        As :class:`agents.policies.GamePolicy`.
+    """
+    if kind not in OPPONENT_KINDS:
+        raise ValueError(f"unknown opponent kind {kind!r}; accepted: {', '.join(OPPONENT_KINDS)}")
+    if other_theta not in THETA_NAMES:
+        raise ValueError(f"unknown other_theta {other_theta!r}; accepted: {', '.join(THETA_NAMES)}")
+    kwargs: dict[str, Any] = dict(
+        lam=lam, prior=prior, value_set=value_set, action_type=action_type, action_grid=action_grid, params=params
+    )
+    if kind == "complete_information":
+        return CompleteInformationPolicy(agent, theta, other_theta=other_theta, **kwargs)
+    return OPPONENT_KINDS[kind](agent, theta, **kwargs)
+
+
+def make_single_car_env(
+    opponent: str | Any = "empathetic",
+    *,
+    learner: str = "car_1",
+    learner_theta: str = "na",
+    opponent_theta: str = "na",
+    opponent_lam: str = "ln",
+    prior: str | ArrayLike = "na",
+    value_set: ValueSet | None = None,
+    action_type: str = "continuous",
+    action_grid: ArrayLike | None = None,
+    params: GameParams | None = None,
+    render_mode: str | None = None,
+) -> SingleCarEnv:
+    """A :class:`SingleCarEnv` in which ``learner`` is trained against a game-theoretic opponent.
+
+    Parameters
+    ----------
+    opponent : {"empathetic", "non_empathetic", "complete_information"} or policy or callable
+        A kind name builds the policy with :func:`make_opponent`; anything else is passed to
+        :class:`SingleCarEnv` unchanged (an object with ``act(obs)`` or a callable).
+    learner : {"car_1", "car_2"}
+        The learned car.
+    learner_theta, opponent_theta : {"a", "na"}
+        True aggressiveness of the two cars: the env rewards both with these
+        (θ = 1 for "a", 5 for "na"), and a built opponent plans with its own.
+    opponent_lam, prior, value_set
+        The built opponent's true rationality, common prior p0 and value networks
+        (default the shipped ones).
+    action_type : {"continuous", "discrete"}
+        Action type of both the env and the built opponent.
+    action_grid : sequence of float, optional
+        The opponent's candidate accelerations [m/s²] (default (−5, 0, 3, 7, 10)); with
+        ``action_type="discrete"`` also the env's grid, so the two agree.
+    params : GameParams, optional
+        Game constants of the env (default the paper's); a built opponent's value set must match.
+    render_mode : {None, "rgb_array", "human"}
+        Passed to the env.
+    """
+    for name, value in (("learner_theta", learner_theta), ("opponent_theta", opponent_theta)):
+        if value not in THETA_NAMES:
+            raise ValueError(f"unknown {name} {value!r}; accepted: {', '.join(THETA_NAMES)}")
+    if learner not in AGENTS:
+        raise ValueError(f"unknown learner {learner!r}; accepted: {', '.join(AGENTS)}")
+    other = AGENTS[1 - AGENTS.index(learner)]
+    by_car = {learner: learner_theta, other: opponent_theta}
+    grid = DEFAULT_GRID if action_grid is None else action_grid
+    if isinstance(opponent, str):
+        opponent = make_opponent(
+            opponent,
+            other,
+            opponent_theta,
+            learner_theta,
+            lam=opponent_lam,
+            prior=prior,
+            value_set=value_set,
+            action_type=action_type,
+            action_grid=grid,
+            params=params,
+        )
+    env_kwargs: dict[str, Any] = dict(
+        theta=(THETA_VALUES[by_car[AGENTS[0]]], THETA_VALUES[by_car[AGENTS[1]]]),
+        action_type=action_type,
+        render_mode=render_mode,
+    )
+    if action_type == "discrete":
+        env_kwargs["action_grid"] = tuple(float(u) for u in grid)
+    if isinstance(opponent, GamePolicy):
+        params = opponent.params  # the game the opponent's values were computed for
+    if params is not None:
+        env_kwargs["params"] = params
+    return SingleCarEnv(opponent, learner=learner, **env_kwargs)
