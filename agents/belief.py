@@ -20,6 +20,8 @@ the *nearest* grid action by :func:`nearest_grid_index` before it enters the lik
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -71,8 +73,9 @@ def probabilities(log_p: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.exp(log_p)
 
 
+@lru_cache(maxsize=64)
 def _mix_weights(epsilon: float) -> tuple[float, float]:
-    """(log(1 − ε), log ε), −inf allowed at the ends."""
+    """(log(1 − ε), log ε), −inf allowed at the ends (cached: it runs on every update)."""
     epsilon = _check_epsilon(epsilon)
     with np.errstate(divide="ignore"):
         return float(np.log1p(-epsilon)), float(np.log(epsilon))

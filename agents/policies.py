@@ -235,22 +235,22 @@ class GamePolicy:
     # ------------------------------------------------------------------- act
     def _parse(self, observation: ArrayLike) -> tuple[NDArray[np.float64], int, NDArray[np.float64]]:
         obs = np.asarray(observation, dtype=np.float64).reshape(-1)
-        if obs.shape != (7,) or not np.all(np.isfinite(obs)):
+        if obs.shape != (7,) or not np.isfinite(obs).all():
             raise ValueError(
                 f"{self.agent}: observation must be 7 finite floats (own d, v, other d, v, t, own and other "
                 f"previous acceleration); got {np.asarray(observation).tolist()!r}"
             )
+        own_d, own_v, other_d, other_v, t, own_u, other_u = obs.tolist()
         p = self.params
-        k = round(obs[4] / p.dt)
-        if abs(obs[4] / p.dt - k) > 1e-3 or not 0 <= k < p.n_steps:
-            raise ValueError(f"{self.agent}: observation time {obs[4]} s is not a decision time k·dt < T")
-        own, other = obs[0:2], obs[2:4]
+        k = round(t / p.dt)
+        if abs(t / p.dt - k) > 1e-3 or not 0 <= k < p.n_steps:
+            raise ValueError(f"{self.agent}: observation time {t} s is not a decision time k·dt < T")
         if self.index == 0:
-            x = np.concatenate([own, other])
-            prev_u = np.array([obs[5], obs[6]])
+            x = np.array([own_d, own_v, other_d, other_v])
+            prev_u = np.array([own_u, other_u])
         else:
-            x = np.concatenate([other, own])
-            prev_u = np.array([obs[6], obs[5]])
+            x = np.array([other_d, other_v, own_d, own_v])
+            prev_u = np.array([other_u, own_u])
         return x, k, prev_u
 
     def act(self, observation: ArrayLike) -> NDArray[np.float32] | int:

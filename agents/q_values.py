@@ -155,10 +155,10 @@ def action_values(
         m = xs.shape[0]
         xs = xs.reshape(m * 2 * n_act, 4)
         ts = np.repeat(t[inner] + dt, 2 * n_act)
-        v = np.asarray(
-            value_set.values(np.broadcast_to(xs, (n_pairs, *xs.shape)), np.broadcast_to(ts, (n_pairs, ts.size))),
-            dtype=np.float64,
-        )
+        # the same candidate states for every θ pair, as fresh writable arrays (torch refuses read-only views)
+        x_all = np.ascontiguousarray(np.broadcast_to(xs, (n_pairs, *xs.shape)))
+        t_all = np.ascontiguousarray(np.broadcast_to(ts, (n_pairs, ts.size)))
+        v = np.asarray(value_set.values(x_all, t_all), dtype=np.float64)
         if v.shape != (n_pairs, m * 2 * n_act, 2):
             raise ValueError(
                 f"value_set.values returned shape {v.shape}; expected {(n_pairs, m * 2 * n_act, 2)} (P, N, 2)"

@@ -2,10 +2,12 @@
 
 Usage::
 
-    python benchmarks/policy_step.py [--values auto|shipped|analytic] [--episodes 20] [--sweep]
+    python benchmarks/policy_step.py [--values auto|shipped|analytic|untrained] [--episodes 20] [--sweep]
 
 ``--values auto`` (default) uses the shipped value networks when they are in ``agents/models``
-and the closed-form test double of ``tests/analytic_values.py`` otherwise. The decision time
+and the closed-form test double of ``tests/analytic_values.py`` otherwise; ``untrained``
+builds networks of the shipped architecture with seeded random weights (same cost as the
+trained ones, to time the agents before the models exist; ``--arch`` picks the preset). The decision time
 is measured around :meth:`GamePolicy.act` alone (belief update + estimate + Q + argmax), in
 the plain PettingZoo loop of the real environment. ``--sweep`` also times the batched engine
 on the default interaction space of SPEC §7 (36 x0 × 2 priors × 2 θ* × 5 empathy pairs = 720
@@ -15,6 +17,7 @@ episodes of 60 steps).
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -28,8 +31,18 @@ sys.path.insert(0, str(ROOT))
 from agents.policies import AGENTS, EmpatheticPolicy, NonEmpatheticPolicy  # noqa: E402
 
 
-def value_set(kind: str):
-    """(value set, label) for ``kind`` in auto | shipped | analytic."""
+def value_set(kind: str, arch: str = "default"):
+    """(value set, label) for ``kind`` in auto | shipped | analytic | untrained."""
+    if kind == "untrained":
+        import torch
+
+        from agents.value_net import ARCH_PRESETS, ValueModel, ValueModelSet, ValueNetwork
+        from intersection_env.params import THETA_PAIRS, theta_pair
+
+        g = torch.Generator().manual_seed(0)
+        nets = [ValueNetwork(theta_pair(p), arch=ARCH_PRESETS[arch], generator=g) for p in THETA_PAIRS]
+        models = [ValueModel(p, n) for p, n in zip(THETA_PAIRS, nets, strict=True)]
+        return ValueModelSet(models), f"untrained '{arch}' networks"
     if kind in ("auto", "shipped"):
         try:
             from agents.value_net import load_value_models
@@ -44,8 +57,12 @@ def value_set(kind: str):
     return AnalyticValueSet(), "analytic test double (tests/analytic_values.py)"
 
 
-def time_policy(vs, episodes: int) -> list[float]:
-    """Seconds per act() call over ``episodes`` env episodes with an E and an NE car."""
+def time_policy(vs, episodes: int) -> tuple[list[float], float]:
+    """(wall seconds of each act() call, CPU seconds per call) over ``episodes`` env episodes, E and NE car.
+
+    CPU time (``time.process_time``) is reported beside wall time because these machines are shared: it
+    is what the decision costs, whatever else runs.
+    """
     from intersection_env.env import parallel_env
 
     env = parallel_env()
@@ -54,16 +71,18 @@ def time_policy(vs, episodes: int) -> list[float]:
         AGENTS[1]: NonEmpatheticPolicy(AGENTS[1], "a", prior="na", value_set=vs),
     }
     times = []
+    cpu = 0.0
     for ep in range(episodes):
         obs, _ = env.reset(seed=ep, options={"theta": (1.0, 1.0)})
         while env.agents:
             actions = {}
             for a in env.agents:
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 actions[a] = policies[a].act(obs[a])
                 times.append(time.perf_counter() - t0)
+                cpu += time.process_time() - c0
             obs, *_ = env.step(actions)
-    return times
+    return times, cpu / len(times)
 
 
 def time_sweep(vs) -> tuple[int, float]:
@@ -85,24 +104,30 @@ def time_sweep(vs) -> tuple[int, float]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--values", choices=("auto", "shipped", "analytic"), default="auto")
+    parser.add_argument("--values", choices=("auto", "shipped", "analytic", "untrained"), default="auto")
+    parser.add_argument("--arch", default="default", help="architecture preset for --values untrained")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--sweep", action="store_true", help="also time the batched engine on 720 episodes")
     args = parser.parse_args()
-    vs, label = value_set(args.values)
+    vs, label = value_set(args.values, args.arch)
     time_policy(vs, 1)  # warm-up (imports, allocations)
-    times = np.array(time_policy(vs, args.episodes)) * 1e3
-    print(f"values: {label}")
+    wall, cpu = time_policy(vs, args.episodes)
+    times = np.array(wall) * 1e3
+    print(f"values: {label}; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"{'measure':<38} {'value':>10}")
     print(f"{'act() calls':<38} {times.size:>10d}")
     print(f"{'decision time, median [ms]':<38} {statistics.median(times):>10.3f}")
     print(f"{'decision time, mean [ms]':<38} {times.mean():>10.3f}")
     print(f"{'decision time, 99th percentile [ms]':<38} {np.percentile(times, 99):>10.3f}")
+    print(f"{'decision CPU time, mean [ms]':<38} {cpu * 1e3:>10.3f}")
     print(f"{'target [ms]':<38} {1.0:>10.3f}")
     if args.sweep:
+        c0 = time.process_time()
         n, sec = time_sweep(vs)
+        cpu_sweep = time.process_time() - c0
         print(f"{'engine: episodes x 60 steps':<38} {n:>10d}")
         print(f"{'engine: wall time [s]':<38} {sec:>10.2f}")
+        print(f"{'engine: CPU time, all threads [s]':<38} {cpu_sweep:>10.2f}")
     return 0
 
 

@@ -118,6 +118,12 @@ def test_one_value_call_per_step():
     assert vs.calls == P.n_steps - 1  # the last step uses the terminal reward, no value call
 
 
+def test_sharing_q_between_scenarios_in_the_same_state_changes_nothing(batch):
+    plain = run_scenarios(SCENARIOS, AnalyticValueSet(), dedupe=False)
+    for name in ("states", "actions", "beliefs", "rewards", "planning", "other_theta", "values", "correct"):
+        np.testing.assert_array_equal(getattr(plain, name), getattr(batch, name), err_msg=name)
+
+
 def test_exact_observations_option_and_progress_bar():
     vs = AnalyticValueSet()
     exact = run_scenarios(SCENARIOS[:2], vs, observation_dtype=np.float64, progress=True)

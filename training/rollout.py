@@ -119,6 +119,7 @@ def run_scenarios(
     params: GameParams | None = None,
     progress: bool = False,
     observation_dtype: type = np.float32,
+    dedupe: bool = True,
 ) -> RolloutBatch:
     """Run every scenario to T, all in lock step.
 
@@ -139,6 +140,9 @@ def run_scenarios(
     observation_dtype : numpy float type
         Precision of the states and previous actions the agents decide on: float32 (default)
         matches the env's observations; float64 uses the exact states.
+    dedupe : bool
+        Evaluate Q once per distinct (state, previous actions) of a step and share it between the
+        scenarios in that state (same result: Q is a function of (x, t, u†) alone).
 
     Returns
     -------
@@ -189,7 +193,15 @@ def run_scenarios(
             other_theta[:, k, i], planning[:, k, i] = planning_estimate(
                 log_p, i, mode[:, i], own_beta[:, i], true_theta[:, 1 - i]
             )
-        q = action_values(vs, observed(x), np.full(n, k * dt), observed(prev_u), grid, params)[:, order]
+        seen_x, seen_u = observed(x), observed(prev_u)
+        if dedupe:
+            # Q depends on (x, t, u†) only, and sweeps hold many scenarios in the same state (same x0 with
+            # other priors / empathy, or trajectories that have not yet diverged): evaluate each once
+            rows, inverse = np.unique(np.concatenate([seen_x, seen_u], axis=1), axis=0, return_inverse=True)
+            q_rows = action_values(vs, rows[:, :4], np.full(len(rows), k * dt), rows[:, 4:], grid, params)
+            q = q_rows[inverse.reshape(-1)][:, order]
+        else:
+            q = action_values(vs, seen_x, np.full(n, k * dt), seen_u, grid, params)[:, order]
         idx = greedy_action_index(q, planning[:, k])
         u = grid[idx]
         action_index[:, k], actions[:, k] = idx, u
