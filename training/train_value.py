@@ -1,7 +1,468 @@
-"""Placeholder: subcommands are added by the issue that builds this module."""
+"""Training, accuracy report and closed-loop check of the value networks (SPEC §5).
+
+Subcommands (``python -m training <cmd> --help``):
+
+- ``train``: fit one network per θ pair on the certified training split of a Nash data
+  set; the run's :class:`TrainConfig` and metrics are saved beside the model
+  (``<out>/<theta>.json``).
+- ``value-report``: value relative MAE and co-state relative error on the test split
+  (SPEC §5 definitions, pooled over both players and all trajectory points), with the
+  paper's numbers beside them.
+- ``closed-loop``: both cars act by argmax Q with the true θ pair from every test x0;
+  the closed-loop social value and the first car through the crossing are compared with the
+  BVP equilibrium of the data set.
+
+Loss (the paper's Σ‖V̂ − V‖² + C·‖∇ₓV̂ − λ‖², made dimensionless)::
+
+    L = mean_points Σᵢ (V̂ᵢ − Vᵢ)² / s_V²  +  C · mean_points Σᵢ ‖∇ₓV̂ᵢ − λᵢ‖² / s_λ²
+
+with s_V² = mean Σᵢ Vᵢ² and s_λ² = mean Σᵢ ‖λᵢ‖² over the training points: values reach
+~10³ and co-states ~10³ near a close call, so without the scales C = 1 would mean
+something different for every θ pair and unit choice. Optimiser: Adam (lr 0.01 by
+default) on full batches with cosine decay, early stopping on the validation loss
+(held-out training *cases*, never points of a case seen in training), the best
+validation state kept.
+"""
+
+from __future__ import annotations
 
 import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from agents.value_net import (
+    ARCH_PRESETS,
+    MODEL_DIR,
+    ArchConfig,
+    Normalisation,
+    ValueModel,
+    ValueNetwork,
+    load_value_model,
+)
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
+from training.dataset import TrajectoryData, load_split
+
+__all__ = [
+    "PAPER_NUMBERS",
+    "TrainConfig",
+    "TrainResult",
+    "accuracy",
+    "register",
+    "split_cases",
+    "train_value_model",
+    "value_report",
+]
+
+PAPER_NUMBERS = {
+    "value_rel_mae_na": 0.1564,
+    "value_rel_mae_a": 0.1217,
+    "costate_rel_err_hardest": 0.8373,
+}
+"""The paper's reported test errors (non-aggressive / aggressive values, hardest co-states)."""
+
+TARGETS = {"value_rel_mae": 0.03, "costate_rel_err": 0.25}
+"""Issue targets per θ pair."""
+
+
+@dataclass
+class TrainConfig:
+    """Hyper-parameters of one value-network training run (saved beside the model)."""
+
+    theta: str = "a_a"
+    """θ pair to train (one of THETA_PAIRS)."""
+    data: str = "data/nash"
+    """Directory of the Nash data set."""
+    out: str = "agents/models"
+    """Directory to write ``<theta>.pt`` and ``<theta>.json`` to."""
+    arch: str = "default"
+    """Architecture preset: ``paper`` or ``default`` (see agents.value_net.ARCH_PRESETS)."""
+    hidden: int | None = None
+    """Override the preset's hidden width (None: keep the preset)."""
+    costate_weight: float = 1.0
+    """C: weight of the normalised co-state error against the normalised value error."""
+    lr: float = 0.01
+    """Adam learning rate at the start."""
+    lr_final_fraction: float = 0.01
+    """The cosine schedule ends at lr · this."""
+    epochs: int = 4000
+    """Maximum number of Adam steps (full-batch epochs unless batch_size is set)."""
+    lbfgs_steps: int = 0
+    """L-BFGS iterations (strong-Wolfe line search, full batch) after Adam, to polish the fit; 0 = none."""
+    batch_size: int = 0
+    """Points per minibatch; 0 = full batch (deterministic, fastest on 2 cores)."""
+    val_fraction: float = 0.15
+    """Fraction of the training *cases* held out for validation and early stopping."""
+    val_every: int = 20
+    """Evaluate the validation loss every this many steps."""
+    patience: int = 1000
+    """Stop after this many steps without a better validation loss."""
+    max_minutes: float = 4.5
+    """Wall-clock budget of the optimisation [min]."""
+    seed: int = 0
+    """Seed of the weight initialisation, validation split and minibatch order."""
+    threads: int = 1
+    """torch CPU threads (1 is fastest for these small networks, and robust on a shared machine)."""
+    certified_only: bool = True
+    """Train only on cases certified as equilibria."""
+
+    def __post_init__(self) -> None:
+        if self.theta not in THETA_PAIRS:
+            raise ValueError(f"unknown theta pair {self.theta!r}; accepted: {', '.join(THETA_PAIRS)}")
+        if self.arch not in ARCH_PRESETS:
+            raise ValueError(f"unknown arch {self.arch!r}; accepted: {', '.join(ARCH_PRESETS)}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1) (got {self.val_fraction})")
+        for name in ("epochs", "val_every", "patience", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1 (got {getattr(self, name)})")
+        if self.batch_size < 0 or self.lr <= 0 or self.costate_weight < 0 or self.max_minutes <= 0:
+            raise ValueError("batch_size >= 0, lr > 0, costate_weight >= 0 and max_minutes > 0 are required")
+
+    def arch_config(self) -> ArchConfig:
+        """The architecture this run trains."""
+        preset = ARCH_PRESETS[self.arch]
+        if self.hidden is None:
+            return preset
+        return ArchConfig(**{**preset.to_dict(), "hidden": int(self.hidden)})
+
+
+@dataclass
+class TrainResult:
+    """Outcome of :func:`train_value_model`."""
+
+    model: ValueModel
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+
+def split_cases(n_cases: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Random partition of case indices 0..n_cases−1 into (train, validation), by case.
+
+    At least one case stays in training; validation is empty when ``val_fraction`` is 0.
+    """
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(n_cases)
+    n_val = min(round(val_fraction * n_cases), n_cases - 1)
+    return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+
+def _subset(data: TrajectoryData, cases: np.ndarray) -> dict[str, torch.Tensor]:
+    mask = np.isin(data.case, cases)
+    return {
+        "x": torch.as_tensor(data.x[mask], dtype=torch.float32),
+        "t": torch.as_tensor(data.t[mask], dtype=torch.float32),
+        "value": torch.as_tensor(data.value[mask], dtype=torch.float32),
+        "costate": torch.as_tensor(data.costate[mask], dtype=torch.float32),
+    }
+
+
+def _loss(
+    net: ValueNetwork, batch: dict[str, torch.Tensor], s_v2: float, s_l2: float, c: float, create_graph: bool
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    v, lam = net.value_and_costate(batch["x"], batch["t"], create_graph=create_graph)
+    lv = ((v - batch["value"]) ** 2).sum(-1).mean() / s_v2
+    ll = ((lam - batch["costate"]) ** 2).sum((-1, -2)).mean() / s_l2
+    return lv + c * ll, lv, ll
+
+
+def train_value_model(
+    config: TrainConfig,
+    params: GameParams = DEFAULT_PARAMS,
+    data: TrajectoryData | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Fit the value network of ``config.theta`` (does not save; see :func:`run_train`).
+
+    Parameters
+    ----------
+    config : TrainConfig
+        The run's hyper-parameters.
+    params : GameParams
+        Game constants; the data set must have been made under them.
+    data : TrajectoryData, optional
+        Training points; default ``load_split(config.data, config.theta, "train")``.
+    progress : bool
+        Show a tqdm bar.
+
+    Returns
+    -------
+    TrainResult
+        The model (best validation state) and metrics: losses, SPEC §5 errors on the
+        training and validation points, steps, seconds.
+    """
+    torch.set_num_threads(config.threads)
+    if data is None:
+        data = load_split(config.data, config.theta, "train", params, certified_only=config.certified_only)
+    arch = config.arch_config()
+    train_cases, val_cases = split_cases(len(data.case_ids), config.val_fraction, config.seed)
+    train = _subset(data, train_cases)
+    val = _subset(data, val_cases) if len(val_cases) else None
+    norm = Normalisation.fit(train["x"].numpy(), train["t"].numpy(), train["value"].numpy(), arch.output)
+    gen = torch.Generator().manual_seed(config.seed)
+    net = ValueNetwork(theta_pair(config.theta), params, arch, norm, generator=gen)
+    s_v2 = float((train["value"] ** 2).sum(-1).mean())
+    s_l2 = float((train["costate"] ** 2).sum((-1, -2)).mean())
+    s_v2, s_l2 = max(s_v2, 1e-12), max(s_l2, 1e-12)
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr)
+    lr_min = config.lr * config.lr_final_fraction
+
+    n = train["t"].shape[0]
+    best = (math.inf, None, 0)
+    history: list[dict[str, float]] = []
+    start = time.perf_counter()
+    budget = 60.0 * config.max_minutes
+    bar = tqdm(range(config.epochs), desc=f"train {config.theta}", disable=not progress, file=sys.stderr)
+    step = 0
+    stop_reason = "epochs"
+    for step in bar:
+        frac = step / max(config.epochs - 1, 1)
+        for group in opt.param_groups:
+            group["lr"] = lr_min + 0.5 * (config.lr - lr_min) * (1.0 + math.cos(math.pi * frac))
+        if config.batch_size and config.batch_size < n:
+            idx = torch.randint(0, n, (config.batch_size,), generator=gen)
+            batch = {k: v[idx] for k, v in train.items()}
+        else:
+            batch = train
+        opt.zero_grad(set_to_none=True)
+        loss, lv, ll = _loss(net, batch, s_v2, s_l2, config.costate_weight, create_graph=True)
+        loss.backward()
+        opt.step()
+        last = step % config.val_every == 0 or step == config.epochs - 1
+        if last:
+            if val is not None:
+                vloss = float(_loss(net, val, s_v2, s_l2, config.costate_weight, create_graph=False)[0].detach())
+            else:
+                vloss = float(loss.detach())
+            history.append(
+                {
+                    "step": step,
+                    "loss": float(loss.detach()),
+                    "value_loss": float(lv.detach()),
+                    "costate_loss": float(ll.detach()),
+                    "val_loss": vloss,
+                }
+            )
+            if vloss < best[0]:
+                best = (vloss, {k: v.detach().clone() for k, v in net.state_dict().items()}, step)
+            bar.set_postfix(loss=f"{float(loss.detach()):.2e}", val=f"{vloss:.2e}", best=f"{best[0]:.2e}")
+            if step - best[2] >= config.patience:
+                stop_reason = "early stopping"
+                break
+        if time.perf_counter() - start > budget:
+            stop_reason = "time budget"
+            break
+    bar.close()
+    if best[1] is not None:
+        net.load_state_dict(best[1])
+    if config.lbfgs_steps and stop_reason != "time budget":
+        best, lbfgs_done = _polish_lbfgs(net, train, val, (s_v2, s_l2), config, best, start + budget, history, progress)
+    else:
+        lbfgs_done = 0
+    seconds = time.perf_counter() - start
+    if best[1] is not None:
+        net.load_state_dict(best[1])
+    model = ValueModel(config.theta, net)
+    metrics: dict[str, Any] = {
+        "steps": step + 1,
+        "lbfgs_steps": lbfgs_done,
+        "best_step": best[2],
+        "best_val_loss": best[0],
+        "stop_reason": stop_reason,
+        "train_seconds": seconds,
+        "n_train_cases": len(train_cases),
+        "n_val_cases": len(val_cases),
+        "n_train_points": int(n),
+        "loss_scales": {"s_v2": s_v2, "s_lambda2": s_l2},
+        "train": _accuracy_tensors(model, train),
+        "history": history[-50:],
+    }
+    if val is not None:
+        metrics["val"] = _accuracy_tensors(model, val)
+    model.metadata = {"train_config": asdict(config), "metrics": metrics}
+    return TrainResult(model, metrics)
+
+
+def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress):
+    """Full-batch L-BFGS after Adam, in chunks of ``val_every`` iterations with a validation check each."""
+    s_v2, s_l2 = scales
+    c = config.costate_weight
+    opt = torch.optim.LBFGS(
+        net.parameters(), lr=1.0, max_iter=config.val_every, history_size=50, line_search_fn="strong_wolfe"
+    )
+
+    def closure():
+        opt.zero_grad(set_to_none=True)
+        loss = _loss(net, train, s_v2, s_l2, c, create_graph=True)[0]
+        loss.backward()
+        return loss
+
+    done = 0
+    bar = tqdm(total=config.lbfgs_steps, desc=f"L-BFGS {config.theta}", disable=not progress, file=sys.stderr)
+    while done < config.lbfgs_steps and time.perf_counter() < deadline:
+        loss = float(opt.step(closure).detach())
+        done += config.val_every
+        bar.update(config.val_every)
+        if not math.isfinite(loss):
+            break
+        vloss = float(_loss(net, val, s_v2, s_l2, c, create_graph=False)[0].detach()) if val is not None else loss
+        history.append({"step": -done, "loss": loss, "val_loss": vloss})
+        bar.set_postfix(loss=f"{loss:.2e}", val=f"{vloss:.2e}", best=f"{best[0]:.2e}")
+        if vloss < best[0]:
+            best = (vloss, {k: v.detach().clone() for k, v in net.state_dict().items()}, best[2])
+    bar.close()
+    return best, done
+
+
+def _accuracy_tensors(model: ValueModel, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    return accuracy(model, batch["x"].numpy(), batch["t"].numpy(), batch["value"].numpy(), batch["costate"].numpy())
+
+
+def accuracy(
+    model: ValueModel,
+    x: np.ndarray,
+    t: np.ndarray,
+    value: np.ndarray,
+    costate: np.ndarray,
+    chunk: int = 65536,
+) -> dict[str, float]:
+    """SPEC §5 errors of ``model`` on points (x (M, 4), t (M,)) with targets value (M, 2), costate (M, 2, 4).
+
+    Returns ``value_rel_mae`` = mean|V̂ − V| / mean|V| and ``costate_rel_err`` =
+    mean‖∇V̂ − λ‖ / mean‖λ‖, both pooled over both players and all points.
+    """
+    v_err = lam_err = 0.0
+    for s in range(0, len(t), chunk):
+        sl = slice(s, s + chunk)
+        v_err += float(np.abs(model(x[sl], t[sl]) - value[sl]).sum())
+        lam_err += float(np.linalg.norm(model.costate(x[sl], t[sl]) - costate[sl], axis=-1).sum())
+    v_norm = float(np.abs(value).astype(np.float64).sum())
+    lam_norm = float(np.linalg.norm(costate.astype(np.float64), axis=-1).sum())
+    return {
+        "value_rel_mae": v_err / max(v_norm, 1e-300),
+        "costate_rel_err": lam_err / max(lam_norm, 1e-300),
+        "n_points": len(t),
+    }
+
+
+def run_train(config: TrainConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True) -> TrainResult:
+    """Train and save ``<config.out>/<theta>.pt`` (+ ``.json`` with config and metrics)."""
+    result = train_value_model(config, params, progress=progress)
+    path = Path(config.out) / f"{config.theta}.pt"
+    result.model.save(path)
+    return result
+
+
+def value_report(
+    data: str | Path = "data/nash",
+    models: str | Path | None = None,
+    thetas: tuple[str, ...] = THETA_PAIRS,
+    params: GameParams = DEFAULT_PARAMS,
+) -> dict[str, dict[str, float]]:
+    """SPEC §5 test-split errors of the models in ``models`` (default: shipped), keyed by θ pair."""
+    out = {}
+    for theta in thetas:
+        model = load_value_model(theta, models, params)
+        test = load_split(data, theta, "test", params)
+        acc = accuracy(model, test.x, test.t, test.value, test.costate)
+        acc["n_cases"] = len(test.case_ids)
+        out[theta] = acc
+    return out
+
+
+# ------------------------------------------------------------------------ command line
+def _cmd_train(args: argparse.Namespace) -> int:
+    thetas = args.theta or list(THETA_PAIRS)
+    summary = {}
+    for theta in thetas:
+        overrides = {
+            f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name, None) is not None
+        }
+        overrides["theta"] = theta
+        try:
+            config = TrainConfig(**overrides)
+            result = run_train(config, progress=not args.no_progress)
+        except (ValueError, FileNotFoundError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        m = result.metrics
+        summary[theta] = {
+            "seconds": round(m["train_seconds"], 1),
+            "steps": m["steps"],
+            "val_value_rel_mae": m.get("val", m["train"])["value_rel_mae"],
+            "val_costate_rel_err": m.get("val", m["train"])["costate_rel_err"],
+        }
+        print(
+            f"{theta}: {m['train_seconds']:.0f} s, {m['steps']} steps ({m['stop_reason']}), validation "
+            f"value rel MAE {100 * summary[theta]['val_value_rel_mae']:.2f} %, co-state rel err "
+            f"{100 * summary[theta]['val_costate_rel_err']:.2f} % -> {Path(config.out) / (theta + '.pt')}"
+        )
+    return 0
+
+
+def _cmd_value_report(args: argparse.Namespace) -> int:
+    try:
+        report = value_report(args.data, args.models, tuple(args.theta or THETA_PAIRS))
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    k: {"value_rel_mae": v["value_rel_mae"], "costate_rel_err": v["costate_rel_err"]}
+                    for k, v in report.items()
+                },
+                indent=1,
+            )
+        )
+        return 0
+    print(f"Value-network accuracy on the test split of {args.data} (SPEC §5; pooled over both cars and all points)")
+    print(f"{'theta':7s} {'cases':>5s} {'points':>7s} {'value rel MAE':>14s} {'co-state rel err':>17s}  target")
+    for theta, r in report.items():
+        ok = r["value_rel_mae"] <= TARGETS["value_rel_mae"] and r["costate_rel_err"] <= TARGETS["costate_rel_err"]
+        print(
+            f"{theta:7s} {r['n_cases']:5d} {r['n_points']:7d} {100 * r['value_rel_mae']:13.2f}% "
+            f"{100 * r['costate_rel_err']:16.2f}%  {'met' if ok else 'MISSED'}"
+        )
+    print(
+        f"paper: value rel MAE {100 * PAPER_NUMBERS['value_rel_mae_na']:.2f} % (non-aggressive), "
+        f"{100 * PAPER_NUMBERS['value_rel_mae_a']:.2f} % (aggressive); co-state rel err "
+        f"{100 * PAPER_NUMBERS['costate_rel_err_hardest']:.2f} % (hardest case). "
+        f"Targets: <= {100 * TARGETS['value_rel_mae']:.0f} % / <= {100 * TARGETS['costate_rel_err']:.0f} %."
+    )
+    return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add this module's subcommands (none yet)."""
+    """Add ``train``, ``value-report`` and ``closed-loop``."""
+    p = subparsers.add_parser("train", help="train the value networks on a Nash data set")
+    p.add_argument("--theta", action="append", choices=THETA_PAIRS, help="θ pair (repeatable; default all four)")
+    p.add_argument("--data", default="data/nash", help="Nash data-set directory (default data/nash)")
+    p.add_argument("--out", default=str(MODEL_DIR), help="output directory (default: the package's agents/models)")
+    p.add_argument("--arch", choices=tuple(ARCH_PRESETS), default="default", help="architecture preset")
+    p.add_argument("--hidden", type=int, help="override the preset's hidden width")
+    p.add_argument("--epochs", type=int, help=f"max optimisation steps (default {TrainConfig.epochs})")
+    p.add_argument("--lr", type=float, help=f"Adam learning rate (default {TrainConfig.lr})")
+    p.add_argument("--costate-weight", dest="costate_weight", type=float, help="C (default 1)")
+    p.add_argument("--batch-size", dest="batch_size", type=int, help="0 = full batch (default)")
+    p.add_argument(
+        "--max-minutes", dest="max_minutes", type=float, help=f"time budget (default {TrainConfig.max_minutes})"
+    )
+    p.add_argument("--seed", type=int, help="seed (default 0)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_train)
+
+    p = subparsers.add_parser("value-report", help="value / co-state errors of the value networks on the test split")
+    p.add_argument("--data", default="data/nash", help="Nash data-set directory (default data/nash)")
+    p.add_argument("--models", default=None, help="model directory (default: the shipped agents/models)")
+    p.add_argument("--theta", action="append", choices=THETA_PAIRS, help="θ pair (repeatable; default all four)")
+    p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair")
+    p.set_defaults(func=_cmd_value_report)

@@ -1,0 +1,646 @@
+"""Value networks V̂(x, t; θ) of both cars, one per θ pair (SPEC §5), and the shipped models.
+
+Architecture (a gated mixture of small tanh MLPs, "experts")::
+
+    V̂(x, t) = v_shift + v_scale ⊙ Σ_e w_e(d1, d2) · f_e(z(x, t))
+
+- ``z`` are the network inputs: the state and time normalised by buffers stored in the
+  model (``x_mean``, ``x_scale``, ``t_mean``, ``t_scale``), optionally followed by four
+  physical features, the zone sigmoids σ(γ(dᵢ − (R/2 − θᵢW/2))) and σ(γ(dᵢ − (R/2 + W/2 + L)))
+  of each car, computed on **physical** positions.
+- ``f_e`` are MLPs ``fc-(fc{hidden}-tanh)×depth-(fc2[-tanh])``.
+- The gate weights ``w_e`` are computed on **physical** positions (never on normalised
+  inputs) from pᵢ = σ(κ(dᵢ − zone_exit)), "car i has passed the intersection zone"
+  (zone_exit = R/2 + W/2 + L = 38.75 m, κ = γ = 10 1/m by default, the sharpness with which
+  the collision term itself switches off):
+
+  * ``gating="any"`` (the paper): two experts, η = 1 − (1 − p1)(1 − p2) ("one of the cars
+    has passed"), V̂ = η f1 + (1 − η) f2;
+  * ``gating="per_car"``: four experts weighted (1−p1)(1−p2), p1(1−p2), (1−p1)p2, p1p2,
+    so that "car 1 passed" and "car 2 passed" each get their own function (after either
+    car has passed the collision risk is resolved and the value jumps for the trailing car).
+
+``ARCH_PRESETS["paper"]`` is exactly the paper's fc5-(fc16-tanh)×3-(fc2-tanh) with one gate;
+``ARCH_PRESETS["default"]`` is the more accurate configuration (see the README's
+"Value networks" section for the measured comparison).
+
+Weights of all experts are stacked into tensors of shape (E, fan_in, fan_out), so one
+batched matmul per layer evaluates every expert; :class:`ValueModelSet` stacks the θ pairs
+too, so every θ pair and expert is evaluated in one call per layer (numpy for small
+batches, where it has less per-call overhead than torch, torch for large ones).
+
+Saved file ``<theta>.pt``: a dict of plain tensors plus a JSON metadata string (format
+version, θ pair, game constants, architecture, normalisation, training metrics, SHA-256 of
+the weights), read with ``torch.load(..., weights_only=True)``; a sidecar ``<theta>.json``
+holds the same metadata for humans. A file made under other game constants, a corrupted
+file or a missing θ pair raise a ``ValueError`` / ``FileNotFoundError`` that says so.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+from torch import nn
+
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
+
+__all__ = [
+    "ARCH_PRESETS",
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "MODEL_DIR",
+    "ArchConfig",
+    "Normalisation",
+    "ValueModel",
+    "ValueModelSet",
+    "ValueNetwork",
+    "load_value_model",
+    "load_value_models",
+    "model_path",
+]
+
+FORMAT_NAME = "intersection-value-net"
+FORMAT_VERSION = 1
+MODEL_DIR = Path(__file__).resolve().parent / "models"
+"""Directory of the shipped models (``agents/models``)."""
+
+GATINGS = ("any", "per_car")
+OUTPUTS = ("tanh", "linear")
+_SMALL_BATCH = 512
+"""Below this many points per θ pair the numpy forward path is used (less per-call overhead)."""
+
+
+@dataclass(frozen=True)
+class ArchConfig:
+    """Architecture of a value network (saved with the model)."""
+
+    gating: str = "per_car"
+    """``any``: 2 experts gated by "one car has passed" (paper); ``per_car``: 4 experts, one per passed-combination."""
+    hidden: int = 32
+    """Width of each hidden layer of each expert."""
+    depth: int = 3
+    """Number of hidden tanh layers of each expert."""
+    output: str = "linear"
+    """Activation of each expert's 2 outputs: ``tanh`` (paper) or ``linear``."""
+    physical_features: bool = True
+    """Append the four zone sigmoids (physical positions) to the normalised (x, t) inputs."""
+    gate_sharpness: float | None = None
+    """κ of the gates [1/m]; ``None`` = the game's sigmoid sharpness γ."""
+
+    def __post_init__(self) -> None:
+        if self.gating not in GATINGS:
+            raise ValueError(f"ArchConfig.gating must be one of {GATINGS} (got {self.gating!r})")
+        if self.output not in OUTPUTS:
+            raise ValueError(f"ArchConfig.output must be one of {OUTPUTS} (got {self.output!r})")
+        if int(self.hidden) != self.hidden or self.hidden < 1 or int(self.depth) != self.depth or self.depth < 1:
+            raise ValueError(f"ArchConfig.hidden and depth must be positive integers (got {self.hidden}, {self.depth})")
+        if self.gate_sharpness is not None and not self.gate_sharpness > 0:
+            raise ValueError(f"ArchConfig.gate_sharpness must be > 0 or None (got {self.gate_sharpness})")
+
+    @property
+    def n_experts(self) -> int:
+        """Number of gated expert MLPs (2 or 4)."""
+        return 2 if self.gating == "any" else 4
+
+    @property
+    def n_inputs(self) -> int:
+        """Width of the expert input z: 5 (x, t), plus 4 physical features if enabled."""
+        return 9 if self.physical_features else 5
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (JSON-serialisable)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ArchConfig:
+        """Inverse of :meth:`to_dict`; unknown keys are an error."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown ArchConfig field(s) {unknown}; accepted: {sorted(names)}")
+        return cls(**data)
+
+
+ARCH_PRESETS: dict[str, ArchConfig] = {
+    "paper": ArchConfig(gating="any", hidden=16, depth=3, output="tanh", physical_features=False),
+    "default": ArchConfig(),
+}
+"""Named architectures: the paper's gated fc5-(fc16-tanh)×3-(fc2-tanh), and the project default."""
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """Affine input normalisation and output scaling stored inside a model.
+
+    ``z = (x − x_mean) / x_scale``, ``τ = (t − t_mean) / t_scale``, ``V = v_shift + v_scale · y``.
+    """
+
+    x_mean: tuple[float, float, float, float] = (25.0, 18.0, 25.0, 18.0)
+    x_scale: tuple[float, float, float, float] = (10.0, 5.0, 10.0, 5.0)
+    t_mean: float = 1.5
+    t_scale: float = 1.0
+    v_shift: tuple[float, float] = (0.0, 0.0)
+    v_scale: tuple[float, float] = (1.0, 1.0)
+
+    @classmethod
+    def fit(cls, x: NDArray, t: NDArray, value: NDArray, output: str) -> Normalisation:
+        """Normalisation from training data: inputs to zero mean / unit std, outputs to about [−1, 1].
+
+        For ``tanh`` outputs the value range is mapped into [−0.9, 0.9] (tanh must not saturate).
+        """
+        x_mean = x.mean(axis=0)
+        x_scale = np.maximum(x.std(axis=0), 1e-3)
+        if output == "tanh":
+            lo, hi = value.min(axis=0), value.max(axis=0)
+            shift = 0.5 * (lo + hi)
+            scale = np.maximum(0.5 * (hi - lo) / 0.9, 1e-3)
+        else:
+            shift = value.mean(axis=0)
+            scale = np.maximum(value.std(axis=0), 1e-3)
+        return cls(
+            x_mean=tuple(float(v) for v in x_mean),
+            x_scale=tuple(float(v) for v in x_scale),
+            t_mean=float(t.mean()),
+            t_scale=float(max(t.std(), 1e-3)),
+            v_shift=tuple(float(v) for v in shift),
+            v_scale=tuple(float(v) for v in scale),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (JSON-serialisable)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Normalisation:
+        """Inverse of :meth:`to_dict`."""
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+# ------------------------------------------------------------------ forward passes
+def _torch_forward(
+    weights: Sequence[torch.Tensor],
+    biases: Sequence[torch.Tensor],
+    buf: dict[str, torch.Tensor],
+    x: torch.Tensor,
+    t: torch.Tensor,
+    arch: ArchConfig,
+) -> torch.Tensor:
+    """Values of P stacked models: x (P, N, 4), t (P, N) -> (P, N, 2).
+
+    ``weights[l]`` has shape (P, E, fan_in, fan_out), ``biases[l]`` (P, E, 1, fan_out);
+    every buffer has a leading P axis.
+    """
+    p, n = t.shape
+    e = arch.n_experts
+    d1, d2 = x[..., 0], x[..., 2]
+    parts = [
+        (x - buf["x_mean"][:, None, :]) / buf["x_scale"][:, None, :],
+        ((t - buf["t_mean"]) / buf["t_scale"])[..., None],
+    ]
+    gam = buf["gamma"]
+    exit_ = buf["zone_exit"]
+    if arch.physical_features:
+        entry = buf["zone_entry"]  # (P, 2)
+        parts.append(
+            torch.stack(
+                [
+                    torch.sigmoid(gam * (d1 - entry[:, 0:1])),
+                    torch.sigmoid(gam * (d1 - exit_)),
+                    torch.sigmoid(gam * (d2 - entry[:, 1:2])),
+                    torch.sigmoid(gam * (d2 - exit_)),
+                ],
+                dim=-1,
+            )
+        )
+    z = torch.cat(parts, dim=-1)  # (P, N, F)
+    h = z[:, None].expand(p, e, n, z.shape[-1]).reshape(p * e, n, z.shape[-1])
+    n_layers = len(weights)
+    for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
+        h = torch.baddbmm(b.reshape(p * e, 1, -1), h, w.reshape(p * e, w.shape[-2], w.shape[-1]))
+        if k < n_layers - 1 or arch.output == "tanh":
+            h = torch.tanh(h)
+    out = h.reshape(p, e, n, 2)
+    kappa = buf["kappa"]
+    p1 = torch.sigmoid(kappa * (d1 - exit_))
+    p2 = torch.sigmoid(kappa * (d2 - exit_))
+    if arch.gating == "any":
+        eta = 1.0 - (1.0 - p1) * (1.0 - p2)
+        gates = torch.stack([eta, 1.0 - eta], dim=1)
+    else:
+        q1, q2 = 1.0 - p1, 1.0 - p2
+        gates = torch.stack([q1 * q2, p1 * q2, q1 * p2, p1 * p2], dim=1)  # (P, E, N)
+    y = (gates[..., None] * out).sum(dim=1)
+    return buf["v_shift"][:, None, :] + buf["v_scale"][:, None, :] * y
+
+
+def _np_sigmoid(z: NDArray) -> NDArray:
+    # 0.5(1 + tanh(z/2)) is the logistic function without overflow for any z
+    return 0.5 * (1.0 + np.tanh(0.5 * z))
+
+
+def _numpy_forward(
+    weights: Sequence[NDArray],
+    biases: Sequence[NDArray],
+    buf: dict[str, NDArray],
+    x: NDArray,
+    t: NDArray,
+    arch: ArchConfig,
+) -> NDArray:
+    """Numpy twin of :func:`_torch_forward` (same shapes), for small batches."""
+    d1, d2 = x[..., 0], x[..., 2]
+    gam = buf["gamma"]
+    exit_ = buf["zone_exit"]
+    parts = [
+        (x - buf["x_mean"][:, None, :]) / buf["x_scale"][:, None, :],
+        ((t - buf["t_mean"]) / buf["t_scale"])[..., None],
+    ]
+    if arch.physical_features:
+        entry = buf["zone_entry"]
+        parts.append(
+            np.stack(
+                [
+                    _np_sigmoid(gam * (d1 - entry[:, 0:1])),
+                    _np_sigmoid(gam * (d1 - exit_)),
+                    _np_sigmoid(gam * (d2 - entry[:, 1:2])),
+                    _np_sigmoid(gam * (d2 - exit_)),
+                ],
+                axis=-1,
+            )
+        )
+    h = np.concatenate(parts, axis=-1)[:, None]  # (P, 1, N, F), broadcast over experts
+    n_layers = len(weights)
+    for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
+        h = h @ w + b
+        if k < n_layers - 1 or arch.output == "tanh":
+            h = np.tanh(h)
+    kappa = buf["kappa"]
+    p1 = _np_sigmoid(kappa * (d1 - exit_))
+    p2 = _np_sigmoid(kappa * (d2 - exit_))
+    if arch.gating == "any":
+        eta = 1.0 - (1.0 - p1) * (1.0 - p2)
+        gates = np.stack([eta, 1.0 - eta], axis=1)
+    else:
+        q1, q2 = 1.0 - p1, 1.0 - p2
+        gates = np.stack([q1 * q2, p1 * q2, q1 * p2, p1 * p2], axis=1)
+    y = np.einsum("pen,penk->pnk", gates, h)
+    return buf["v_shift"][:, None, :] + buf["v_scale"][:, None, :] * y
+
+
+def _buffers(theta: tuple[float, float], params: GameParams, arch: ArchConfig, norm: Normalisation) -> dict:
+    """Constant tensors of one model (no leading axis)."""
+    kappa = params.sigmoid_sharpness if arch.gate_sharpness is None else arch.gate_sharpness
+    return {
+        "x_mean": torch.tensor(norm.x_mean, dtype=torch.float32),
+        "x_scale": torch.tensor(norm.x_scale, dtype=torch.float32),
+        "t_mean": torch.tensor([norm.t_mean], dtype=torch.float32),
+        "t_scale": torch.tensor([norm.t_scale], dtype=torch.float32),
+        "v_shift": torch.tensor(norm.v_shift, dtype=torch.float32),
+        "v_scale": torch.tensor(norm.v_scale, dtype=torch.float32),
+        "gamma": torch.tensor([params.sigmoid_sharpness], dtype=torch.float32),
+        "kappa": torch.tensor([kappa], dtype=torch.float32),
+        "zone_exit": torch.tensor([params.zone_exit], dtype=torch.float32),
+        "zone_entry": torch.tensor([params.zone_entry(theta[0]), params.zone_entry(theta[1])], dtype=torch.float32),
+    }
+
+
+class ValueNetwork(nn.Module):
+    """Torch module of one θ pair's value network: ``forward(x (N, 4), t (N,)) -> (N, 2)``.
+
+    Parameters
+    ----------
+    theta : (θ1, θ2)
+        Aggressiveness of both cars (for the physical zone features).
+    params : GameParams
+        Game constants (zone positions, γ).
+    arch : ArchConfig
+        Architecture.
+    norm : Normalisation
+        Input normalisation and output scaling (stored as buffers).
+    generator : torch.Generator, optional
+        Source of the initial weights (Glorot-uniform, zero biases).
+    """
+
+    def __init__(
+        self,
+        theta: tuple[float, float],
+        params: GameParams = DEFAULT_PARAMS,
+        arch: ArchConfig = ARCH_PRESETS["default"],
+        norm: Normalisation | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        self.arch = arch
+        self.theta = (float(theta[0]), float(theta[1]))
+        self.params = params
+        self.norm = norm or Normalisation()
+        for name, value in _buffers(self.theta, params, arch, self.norm).items():
+            self.register_buffer(name, value)
+        sizes = [arch.n_inputs] + [arch.hidden] * arch.depth + [2]
+        e = arch.n_experts
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in itertools.pairwise(sizes):
+            bound = float(np.sqrt(6.0 / (fan_in + fan_out)))
+            w = (torch.rand(e, fan_in, fan_out, generator=generator) * 2.0 - 1.0) * bound
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(torch.zeros(e, 1, fan_out)))
+
+    def buffer_dict(self) -> dict[str, torch.Tensor]:
+        """The constant tensors (normalisation, zone positions, gate sharpness)."""
+        return dict(self.named_buffers())
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Values (V̂1, V̂2) of shape (N, 2) at states x (N, 4) [m, m/s] and times t (N,) [s]."""
+        buf = {k: v[None] for k, v in self.named_buffers()}
+        ws = [w[None] for w in self.weights]
+        bs = [b[None] for b in self.biases]
+        return _torch_forward(ws, bs, buf, x[None], t[None], self.arch)[0]
+
+    def value_and_costate(self, x: torch.Tensor, t: torch.Tensor, create_graph: bool = False):
+        """Values (N, 2) and co-states ∇ₓV̂ᵢ (N, 2, 4) by autograd (``create_graph`` for training)."""
+        with torch.enable_grad():
+            x = x.detach().requires_grad_(True)
+            v = self.forward(x, t)
+            rows = [
+                torch.autograd.grad(v[:, i].sum(), x, create_graph=create_graph, retain_graph=True)[0] for i in range(2)
+            ]
+        return v, torch.stack(rows, dim=1)
+
+
+# --------------------------------------------------------------------- persistence
+def _weights_digest(state: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(state):
+        h.update(k.encode())
+        h.update(state[k].detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def model_path(theta: str, directory: str | os.PathLike | None = None) -> Path:
+    """Path of the saved model of θ pair ``theta`` (``<directory>/<theta>.pt``; default the shipped ones)."""
+    if theta not in THETA_PAIRS:
+        raise ValueError(f"unknown theta pair {theta!r}; accepted: {', '.join(THETA_PAIRS)}")
+    return Path(MODEL_DIR if directory is None else directory) / f"{theta}.pt"
+
+
+class ValueModel:
+    """A trained value network of one θ pair, called with numpy arrays.
+
+    ``model(x (N, 4), t (N,)) -> V (N, 2)``; ``model.costate(x, t) -> (N, 2, 4)``, row i = ∇ₓV̂ᵢ.
+
+    Attributes
+    ----------
+    theta_pair : str
+        Name of the θ pair (e.g. ``"a_na"``).
+    params : GameParams
+        Game constants the model was trained under.
+    network : ValueNetwork
+        The torch module.
+    metadata : dict
+        Architecture, normalisation, training config and metrics.
+    """
+
+    def __init__(self, theta_pair_name: str, network: ValueNetwork, metadata: dict[str, Any] | None = None) -> None:
+        theta = theta_pair(theta_pair_name)
+        if tuple(network.theta) != theta:
+            raise ValueError(f"network was built for θ = {network.theta}, not {theta_pair_name} = {theta}")
+        self.theta_pair = theta_pair_name
+        self.network = network.eval()
+        self.params = network.params
+        self.metadata = dict(metadata or {})
+
+    @property
+    def arch(self) -> ArchConfig:
+        """Architecture of the network."""
+        return self.network.arch
+
+    def _inputs(self, x: ArrayLike, t: ArrayLike) -> tuple[torch.Tensor, torch.Tensor]:
+        x = np.asarray(x, dtype=np.float64)
+        t = np.asarray(t, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != 4:
+            raise ValueError(f"x must have shape (N, 4) as (d1, v1, d2, v2); got {x.shape}")
+        if t.shape != (x.shape[0],):
+            raise ValueError(f"t must have shape (N,) = ({x.shape[0]},); got {t.shape}")
+        dtype = next(self.network.parameters()).dtype
+        return torch.as_tensor(x, dtype=dtype), torch.as_tensor(t, dtype=dtype)
+
+    def __call__(self, x: ArrayLike, t: ArrayLike) -> NDArray[np.float64]:
+        """Values (V̂1, V̂2), shape (N, 2), at states x (N, 4) [m, m/s] and times t (N,) [s]."""
+        xt, tt = self._inputs(x, t)
+        with torch.inference_mode():
+            return self.network(xt, tt).double().numpy()
+
+    def costate(self, x: ArrayLike, t: ArrayLike) -> NDArray[np.float64]:
+        """Co-states ∇ₓV̂ᵢ by autograd, shape (N, 2, 4): row i belongs to car i."""
+        xt, tt = self._inputs(x, t)
+        _, lam = self.network.value_and_costate(xt, tt)
+        return lam.detach().double().numpy()
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write ``path`` (.pt: tensors + metadata) and its sidecar ``.json``; returns the .pt path.
+
+        Both are written to a temporary file first and renamed, so a crash never leaves a
+        half-written model behind.
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().cpu().clone() for k, v in self.network.state_dict().items()}
+        meta = {
+            **self.metadata,
+            "format": FORMAT_NAME,
+            "format_version": FORMAT_VERSION,
+            "theta_pair": self.theta_pair,
+            "theta": list(self.network.theta),
+            "game_params": self.params.to_dict(),
+            "arch": self.arch.to_dict(),
+            "normalisation": self.network.norm.to_dict(),
+            "weights_sha256": _weights_digest(state),
+        }
+        blob = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "metadata": json.dumps(meta), "state": state}
+        tmp = path.with_name(f".{path.name}.tmp")
+        torch.save(blob, tmp)
+        os.replace(tmp, path)
+        side = path.with_suffix(".json")
+        tmp_json = side.with_name(f".{side.name}.tmp")
+        tmp_json.write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+        os.replace(tmp_json, side)
+        self.metadata = meta
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, params: GameParams | None = DEFAULT_PARAMS) -> ValueModel:
+        """Read a model written by :meth:`save`.
+
+        Raises ``FileNotFoundError`` when there is no file, ``ValueError`` when it is corrupted
+        or not a value network, or was trained under game constants other than ``params``
+        (pass ``None`` to accept any).
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no value network at {path}")
+        try:
+            blob = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # torch raises several types for damaged archives
+            raise ValueError(f"value network file {path} is corrupted or not a torch file ({exc})") from exc
+        if not isinstance(blob, dict) or blob.get("format") != FORMAT_NAME:
+            raise ValueError(f"{path} is not a {FORMAT_NAME} file")
+        if blob.get("format_version") != FORMAT_VERSION:
+            raise ValueError(
+                f"{path} has format version {blob.get('format_version')!r}; this code reads version {FORMAT_VERSION}"
+            )
+        try:
+            meta = json.loads(blob["metadata"])
+            state = blob["state"]
+            theta_name = meta["theta_pair"]
+            stored_params = GameParams.from_dict(meta["game_params"])
+            arch = ArchConfig.from_dict(meta["arch"])
+            norm = Normalisation.from_dict(meta["normalisation"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"value network file {path} is corrupted: metadata unreadable ({exc!r})") from exc
+        if _weights_digest(state) != meta.get("weights_sha256"):
+            raise ValueError(f"value network file {path} is corrupted: weights do not match their SHA-256 checksum")
+        if params is not None:
+            diff = params.mismatch(stored_params)
+            if diff:
+                detail = ", ".join(f"{k}: ours {a} vs model {b}" for k, (a, b) in diff.items())
+                raise ValueError(
+                    f"value network {path} was trained under other game constants ({detail}); "
+                    "retrain it with `python -m training train` under the current constants"
+                )
+        network = ValueNetwork(theta_pair(theta_name), stored_params, arch, norm)
+        try:
+            network.load_state_dict(state, strict=True)
+        except RuntimeError as exc:
+            raise ValueError(f"value network file {path} is corrupted: tensors do not fit its architecture") from exc
+        return cls(theta_name, network, meta)
+
+
+def load_value_model(
+    theta: str, directory: str | os.PathLike | None = None, params: GameParams | None = DEFAULT_PARAMS
+) -> ValueModel:
+    """The trained value network of θ pair ``theta`` (``"a_a"``, ``"a_na"``, ``"na_a"``, ``"na_na"``).
+
+    Parameters
+    ----------
+    theta : str
+        θ-pair name, car 1 first.
+    directory : path, optional
+        Directory of ``<theta>.pt`` files; default the shipped models (``agents/models``).
+    params : GameParams or None
+        Refuse a model trained under other constants (``None``: accept any).
+    """
+    path = model_path(theta, directory)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"no value network for theta pair {theta!r}: {path} does not exist "
+            f"(train it with `python -m training train --theta {theta} --out {path.parent}`)"
+        )
+    model = ValueModel.load(path, params)
+    if model.theta_pair != theta:
+        raise ValueError(f"{path} holds the model of theta pair {model.theta_pair!r}, not {theta!r}")
+    return model
+
+
+class ValueModelSet:
+    """Value networks of several θ pairs evaluated in one batched call (implements ``ValueSet``).
+
+    All models must share one architecture; their weights are stacked once into arrays of
+    shape (P, E, fan_in, fan_out), so :meth:`values` runs one matmul per layer for every θ
+    pair and expert together.
+
+    Parameters
+    ----------
+    models : sequence of ValueModel
+        One per θ pair, in the order of axis 0 of :meth:`values`.
+    """
+
+    def __init__(self, models: Sequence[ValueModel]) -> None:
+        models = list(models)
+        if not models:
+            raise ValueError("ValueModelSet needs at least one model")
+        names = [m.theta_pair for m in models]
+        if len(set(names)) != len(names):
+            raise ValueError(f"duplicate theta pairs in ValueModelSet: {names}")
+        arch = models[0].arch
+        for m in models[1:]:
+            if m.arch != arch:
+                raise ValueError(
+                    f"models of one ValueModelSet must share an architecture ({models[0].theta_pair}: {arch}, "
+                    f"{m.theta_pair}: {m.arch})"
+                )
+            if m.params.mismatch(models[0].params):
+                raise ValueError(f"models {models[0].theta_pair} and {m.theta_pair} were trained under other constants")
+        self.models = {m.theta_pair: m for m in models}
+        self.theta_pairs: tuple[str, ...] = tuple(names)
+        self.params: GameParams = models[0].params
+        self.arch = arch
+        nets = [m.network for m in models]
+        with torch.no_grad():
+            self._w = [torch.stack([n.weights[k].detach().float() for n in nets]) for k in range(len(nets[0].weights))]
+            self._b = [torch.stack([n.biases[k].detach().float() for n in nets]) for k in range(len(nets[0].biases))]
+            self._buf = {k: torch.stack([n.buffer_dict()[k].float() for n in nets]) for k in nets[0].buffer_dict()}
+        self._w_np = [w.numpy().astype(np.float64) for w in self._w]
+        self._b_np = [b.numpy().astype(np.float64) for b in self._b]
+        self._buf_np = {k: v.numpy().astype(np.float64) for k, v in self._buf.items()}
+
+    def __getitem__(self, name: str) -> ValueModel:
+        """The single model of θ pair ``name``."""
+        try:
+            return self.models[name]
+        except KeyError:
+            raise KeyError(f"theta pair {name!r} is not in this set; it holds {', '.join(self.theta_pairs)}") from None
+
+    def __len__(self) -> int:
+        return len(self.theta_pairs)
+
+    def __iter__(self):
+        return iter(self.theta_pairs)
+
+    def values(self, x: ArrayLike, t: ArrayLike) -> NDArray[np.float64]:
+        """Values of both cars under every θ pair in one call.
+
+        Parameters
+        ----------
+        x : array (P, N, 4)
+            Joint states [m, m/s]; axis 0 follows ``theta_pairs``.
+        t : array (P, N)
+            Times [s].
+
+        Returns
+        -------
+        array (P, N, 2)
+            (V̂1, V̂2) of θ pair p at (x[p, n], t[p, n]).
+        """
+        x = np.asarray(x, dtype=np.float64)
+        t = np.asarray(t, dtype=np.float64)
+        p = len(self.theta_pairs)
+        if x.ndim != 3 or x.shape[0] != p or x.shape[2] != 4:
+            raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {self.theta_pairs}; got {x.shape}")
+        if t.shape != x.shape[:2]:
+            raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
+        if x.shape[1] <= _SMALL_BATCH:
+            return _numpy_forward(self._w_np, self._b_np, self._buf_np, x, t, self.arch)
+        with torch.inference_mode():
+            out = _torch_forward(
+                self._w, self._b, self._buf, torch.from_numpy(x).float(), torch.from_numpy(t).float(), self.arch
+            )
+        return out.double().numpy()
+
+
+def load_value_models(
+    names: Iterable[str] = THETA_PAIRS,
+    directory: str | os.PathLike | None = None,
+    params: GameParams | None = DEFAULT_PARAMS,
+) -> ValueModelSet:
+    """The value networks of θ pairs ``names`` (default all four, shipped) as one :class:`ValueModelSet`."""
+    return ValueModelSet([load_value_model(name, directory, params) for name in names])

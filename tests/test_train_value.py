@@ -1,0 +1,196 @@
+"""Training pipeline on a tiny closed-form data set (CI never trains on the real data)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from agents.value_net import MODEL_DIR, load_value_model
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
+from training.__main__ import main
+from training.dataset import case_id, load_split, new_manifest, write_case, write_manifest
+from training.train_value import TrainConfig, accuracy, split_cases, train_value_model, value_report
+
+REPO_DATA = Path(__file__).resolve().parents[1] / "data" / "nash"
+
+
+def closed_form(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth stand-in for the equilibrium values and its exact gradient: V (M, 2), ∇ₓV (M, 2, 4)."""
+    d1, v1, d2, v2 = x.T
+    a1, a2 = np.tanh((d1 - 30.0) / 4.0), np.tanh((d2 - 28.0) / 5.0)
+    value = np.column_stack(
+        [
+            -50.0 - 40.0 * a1 - 2.0 * (v1 - 18.0) ** 2 + 10.0 * t,
+            -80.0 - 30.0 * a2 - (v2 - 16.0) ** 2 + 5.0 * t + 0.5 * (d1 - 30.0),
+        ]
+    )
+    grad = np.zeros((len(t), 2, 4))
+    grad[:, 0, 0] = -10.0 * (1.0 - a1**2)
+    grad[:, 0, 1] = -4.0 * (v1 - 18.0)
+    grad[:, 1, 0] = 0.5
+    grad[:, 1, 2] = -6.0 * (1.0 - a2**2)
+    grad[:, 1, 3] = -2.0 * (v2 - 16.0)
+    return value, grad
+
+
+def write_tiny_dataset(directory: Path, theta: str = "a_a") -> None:
+    """Straight-line trajectories (constant speeds) from a grid of x0, labelled with :func:`closed_form`."""
+    manifest = new_manifest(DEFAULT_PARAMS, {"kind": "closed-form test data"}, "test")
+    t = np.linspace(0.0, 1.0, 21)
+    speeds = ((16.0, 16.0), (16.0, 20.0), (20.0, 16.0), (20.0, 20.0))
+    x0s = {
+        "train": [(d1, v1, d2, v2) for d1 in (15.0, 20.0) for d2 in (15.0, 20.0) for v1, v2 in speeds],
+        "test": [(17.5, 18.0, 17.5, 18.0), (16.0, 17.0, 19.0, 19.0)],  # inside the training hull
+    }
+    for split, starts in x0s.items():
+        for k, x0 in enumerate(starts):
+            d1, v1, d2, v2 = x0
+            x = np.column_stack([d1 + v1 * t, np.full_like(t, v1), d2 + v2 * t, np.full_like(t, v2)])
+            value, grad = closed_form(x, t)
+            cid = case_id(theta, split, k)
+            rel = write_case(directory, cid, t, x, grad, value)
+            manifest["cases"][cid] = {
+                "theta": theta,
+                "split": split,
+                "certified": True,
+                "file": rel,
+                "x0": list(x0),
+                "first": 1,
+            }
+    write_manifest(directory, manifest)
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory) -> Path:
+    directory = tmp_path_factory.mktemp("nash")
+    write_tiny_dataset(directory)
+    return directory
+
+
+def _config(data: Path, **kw) -> TrainConfig:
+    base = {
+        "theta": "a_a",
+        "data": str(data),
+        "hidden": 16,
+        "epochs": 100,
+        "lbfgs_steps": 100,
+        "val_every": 25,
+        "max_minutes": 1.0,
+    }
+    return TrainConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_data):
+    return train_value_model(_config(tiny_data), progress=False)
+
+
+def test_training_fits_closed_form(tiny_data, trained) -> None:
+    test = load_split(tiny_data, "a_a", "test")
+    acc = accuracy(trained.model, test.x, test.t, test.value, test.costate)
+    # independent evaluation of the same metrics from the closed form
+    v_hat = trained.model(test.x, test.t)
+    v_true, g_true = closed_form(test.x.astype(np.float64), test.t.astype(np.float64))
+    assert acc["value_rel_mae"] == pytest.approx(np.abs(v_hat - v_true).mean() / np.abs(v_true).mean(), rel=1e-3)
+    assert acc["value_rel_mae"] < 0.03  # unseen trajectories, 16 training cases
+    assert acc["costate_rel_err"] < 0.2
+    assert trained.metrics["train"]["value_rel_mae"] < 0.01  # the optimiser really fits
+    lam = trained.model.costate(test.x, test.t)
+    err = np.linalg.norm(lam - g_true, axis=-1).mean() / np.linalg.norm(g_true, axis=-1).mean()
+    assert err == pytest.approx(acc["costate_rel_err"], rel=1e-3)
+    m = trained.metrics
+    assert m["n_train_cases"] + m["n_val_cases"] == 16 and m["n_val_cases"] >= 1
+    assert m["val"]["value_rel_mae"] < 0.03 and m["lbfgs_steps"] == 100
+
+
+def test_accuracy_metric_by_hand() -> None:
+    class Offset:
+        """V̂ = V + 1 everywhere, ∇V̂ = λ + (1, 0, 0, 0): the errors are known by hand."""
+
+        def __call__(self, x, t):
+            return closed_form(x, t)[0] + 1.0
+
+        def costate(self, x, t):
+            g = closed_form(x, t)[1].copy()
+            g[..., 0] += 1.0
+            return g
+
+    x = np.array([[20.0, 18.0, 20.0, 18.0], [36.0, 15.0, 33.0, 20.0]])
+    t = np.array([0.0, 1.0])
+    v, g = closed_form(x, t)
+    acc = accuracy(Offset(), x, t, v, g)
+    assert acc["value_rel_mae"] == pytest.approx(1.0 / np.abs(v).mean())
+    assert acc["costate_rel_err"] == pytest.approx(1.0 / np.linalg.norm(g, axis=-1).mean())
+
+
+def test_validation_split_is_by_case_and_seeded() -> None:
+    tr, va = split_cases(121, 0.15, seed=3)
+    assert len(np.intersect1d(tr, va)) == 0 and len(tr) + len(va) == 121 and len(va) == 18
+    _, va2 = split_cases(121, 0.15, seed=3)
+    np.testing.assert_array_equal(va, va2)
+    assert not np.array_equal(va, split_cases(121, 0.15, seed=4)[1])
+    assert len(split_cases(1, 0.5, seed=0)[0]) == 1  # never an empty training set
+
+
+def test_same_seed_same_weights(tiny_data) -> None:
+    a = train_value_model(_config(tiny_data, epochs=15, lbfgs_steps=0, seed=5), progress=False).model.network
+    b = train_value_model(_config(tiny_data, epochs=15, lbfgs_steps=0, seed=5), progress=False).model.network
+    c = train_value_model(_config(tiny_data, epochs=15, lbfgs_steps=0, seed=6), progress=False).model.network
+    for wa, wb in zip(a.parameters(), b.parameters(), strict=True):
+        assert torch.equal(wa, wb)
+    assert not all(torch.equal(wa, wc) for wa, wc in zip(a.parameters(), c.parameters(), strict=True))
+
+
+def test_config_rejects_bad_values() -> None:
+    with pytest.raises(ValueError, match="accepted: a_a, a_na, na_a, na_na"):
+        TrainConfig(theta="x")
+    with pytest.raises(ValueError, match="accepted: paper, default"):
+        TrainConfig(arch="big")
+    with pytest.raises(ValueError, match="val_fraction"):
+        TrainConfig(val_fraction=1.0)
+
+
+def test_cli_train_and_report(tiny_data, tmp_path, capsys) -> None:
+    out = tmp_path / "models"
+    argv = ["train", "--theta", "a_a", "--data", str(tiny_data), "--out", str(out), "--epochs", "40", "--hidden", "8"]
+    assert main([*argv, "--arch", "paper", "--seed", "2", "--no-progress"]) == 0
+    side = json.loads((out / "a_a.json").read_text())
+    assert side["train_config"]["arch"] == "paper" and side["train_config"]["seed"] == 2
+    assert side["arch"]["gating"] == "any" and side["arch"]["hidden"] == 8
+    assert side["game_params"] == DEFAULT_PARAMS.to_dict()
+    capsys.readouterr()
+    assert main(["value-report", "--data", str(tiny_data), "--models", str(out), "--theta", "a_a", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    model = load_value_model("a_a", out)
+    test = load_split(tiny_data, "a_a", "test")
+    assert report["a_a"]["value_rel_mae"] == pytest.approx(
+        accuracy(model, test.x, test.t, test.value, test.costate)["value_rel_mae"]
+    )
+    assert set(report["a_a"]) == {"value_rel_mae", "costate_rel_err"}
+    # a missing model is a clear error, not a traceback
+    assert main(["value-report", "--data", str(tiny_data), "--models", str(tmp_path / "none"), "--theta", "a_a"]) == 2
+    assert "train it with" in capsys.readouterr().err
+
+
+def _real_test_split_present() -> bool:
+    try:
+        cases = json.loads((REPO_DATA / "manifest.json").read_text())["cases"].values()
+    except (OSError, ValueError, KeyError):
+        return False
+    have = {(c["theta"], c["split"]) for c in cases}
+    return all((theta, "test") in have for theta in THETA_PAIRS) and (MODEL_DIR / "a_a.pt").is_file()
+
+
+@pytest.mark.skipif(
+    not _real_test_split_present(),
+    reason="data/nash (not tracked by git; `python -m training generate`) has no test split, or no shipped models",
+)
+def test_shipped_models_meet_accuracy_targets_on_test_split() -> None:
+    report = value_report(REPO_DATA)
+    for theta, r in report.items():
+        assert r["value_rel_mae"] <= 0.03, theta
+        assert r["costate_rel_err"] <= 0.25, theta
