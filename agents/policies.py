@@ -40,7 +40,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from intersection_env.params import THETA_PAIRS, GameParams
 
-from .belief import DEFAULT_EPSILON, Belief, joint_argmax, nearest_grid_index, nonempathetic_estimate
+from .belief import (
+    DEFAULT_EPSILON,
+    Belief,
+    joint_argmax,
+    nearest_grid_index,
+    nonempathetic_estimate,
+    update_log_belief,
+)
 from .hypotheses import BETAS, THETA_NAMES, beta_index, pair_index
 from .protocols import ValueSet
 from .q_values import DEFAULT_GRID, action_values, check_grid, pair_order, resolve_params
@@ -266,9 +273,9 @@ class GamePolicy:
         ``np.array([u], dtype=float32)`` (continuous) or the grid index of u (discrete).
         """
         x, k, prev_u = self._parse(observation)
+        belief = self._belief
         if k == 0:
-            if self._k is not None:
-                self.reset()  # t back to 0: a new episode
+            log_p = belief.log_p0  # a new episode (t back to 0) starts from the prior
         else:
             if self._k != k - 1 or self._q is None:
                 last = "no step yet" if self._k is None else f"step {self._k}"
@@ -276,15 +283,24 @@ class GamePolicy:
                     f"{self.agent}: observation at step {k} but the policy's last step was {last}; "
                     "a policy must see every step of an episode from t = 0 (call reset() between episodes)"
                 )
-            self._belief.update(self._q, nearest_grid_index(prev_u, self.grid))
-        est, pair = planning_estimate(
-            self._belief.log_p[None], self.index, self._mode_code, self.own_beta, self._other_theta
-        )
+            # the same batched update the engine runs, on a batch of one
+            log_p = update_log_belief(
+                belief.log_p[None],
+                belief.log_p0,
+                self._q[None],
+                nearest_grid_index(prev_u, self.grid)[None],
+                belief.epsilon,
+            )[0]
+        est, pair = planning_estimate(log_p[None], self.index, self._mode_code, self.own_beta, self._other_theta)
         pair_i = int(pair[0])
         q = action_values(
             self.value_set, x[None], np.array([k * self.params.dt]), prev_u[None], self.grid, self.params
         )[0][self._order]
         a = int(np.argmax(q[pair_i, self.index]))
+        # commit only now: a call that raised above has left the policy as it was
+        if k == 0:
+            self.reset()
+        belief.log_p = log_p if k else belief.log_p0.copy()
         self._q, self._k = q, k
         self.log.append(StepRecord(k, THETA_NAMES[int(est[0])], THETA_PAIRS[pair_i], float(self.grid[a])))
         if self.action_type == "discrete":

@@ -11,6 +11,7 @@ from agents.belief import log_prior, update_log_belief
 from agents.hypotheses import prior
 from agents.policies import AGENTS, CompleteInformationPolicy, EmpatheticPolicy, NonEmpatheticPolicy
 from agents.q_values import DEFAULT_GRID, action_values, pair_order
+from intersection_env.dynamics import step
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams
 
 P = DEFAULT_PARAMS
@@ -65,8 +66,6 @@ def test_plain_env_loop(action_type):
 
 def _drive(policy_pairs, x0, n_steps):
     """Step both policies with observations built here (exact ZOH), returning states and actions."""
-    from intersection_env.dynamics import step
-
     x, prev = np.array(x0, dtype=np.float64), np.zeros(2)
     xs, us = [x], []
     for k in range(n_steps):
@@ -220,3 +219,37 @@ def test_default_value_set_is_the_shipped_models():
     assert tuple(sorted(pol.value_set.theta_pairs)) == tuple(sorted(THETA_PAIRS))
     a = pol.act(_obs("car_1", (17.0, 18.0, 17.0, 18.0), 0, (0.0, 0.0)))
     assert a.shape == (1,) and float(a[0]) in DEFAULT_GRID
+
+
+class FlakyValueSet(AnalyticValueSet):
+    """Fails on one chosen call, then works again."""
+
+    def __init__(self, fail_at):
+        super().__init__()
+        self.fail_at = fail_at
+
+    def values(self, x, t):
+        if self.calls == self.fail_at:
+            self.calls += 1
+            raise RuntimeError("value model failed")
+        return super().values(x, t)
+
+
+def test_a_failed_step_leaves_the_policy_unchanged():
+    flaky = EmpatheticPolicy("car_1", "a", prior="a", value_set=FlakyValueSet(fail_at=3))
+    sound = EmpatheticPolicy("car_1", "a", prior="a", value_set=VS)
+    x, prev = np.array([17.0, 18.0, 17.0, 18.0]), np.zeros(2)
+    for k in range(6):
+        o = _obs("car_1", x, k, prev)
+        if k == 3:
+            before = (flaky.log_belief, len(flaky.log))
+            with pytest.raises(RuntimeError, match="value model failed"):
+                flaky.act(o)
+            np.testing.assert_array_equal(flaky.log_belief, before[0])
+            assert len(flaky.log) == before[1]
+        flaky.act(o)
+        sound.act(o)
+        assert flaky.log[-1] == sound.log[-1]
+        np.testing.assert_array_equal(flaky.belief, sound.belief)
+        u = np.array([sound.log[-1].action, 3.0])
+        x, prev = step(x, u, P.dt), u

@@ -1,5 +1,8 @@
 """The batched engine equals the env stepped with the policy objects, episode by episode."""
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 from analytic_values import AnalyticValueSet
@@ -168,3 +171,23 @@ def test_bad_engine_arguments_are_refused():
         run_scenarios(SCENARIOS[:1], AnalyticValueSet(), grid=(0.0, 12.0))
     with pytest.raises(ValueError, match="lacks theta pair"):
         run_scenarios(SCENARIOS[:1], AnalyticValueSet(theta_pairs=("a_a",)))
+
+
+MODELS = Path(__file__).resolve().parents[1] / "agents" / "models"
+SHIPPED = importlib.util.find_spec("agents.value_net") is not None and all(
+    (MODELS / f"{p}.pt").is_file() for p in THETA_PAIRS
+)
+
+
+@pytest.mark.skipif(not SHIPPED, reason="shipped value models not in agents/models yet")
+def test_engine_equals_env_with_the_shipped_models():
+    """The default path of the evaluation: shipped networks, engine vs env + policy objects."""
+    from agents.policies import default_value_set
+
+    vs = default_value_set()
+    batch = run_scenarios(SCENARIOS, vs)
+    for s_i, s in enumerate(SCENARIOS):
+        ep = _env_episode(s, vs, "discrete")
+        np.testing.assert_array_equal(ep["actions"], batch.actions[s_i], err_msg=f"scenario {s_i}")
+        np.testing.assert_allclose(ep["rewards"].sum(axis=0), batch.values[s_i], rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(ep["beliefs"][:, 0], batch.beliefs[s_i, :-1], rtol=1e-9, atol=1e-12)
