@@ -14,6 +14,9 @@ previous actions that enter Q and the likelihoods are rounded to float32, as the
 float32 observation rounds them, so a sweep here is the env stepped with the policy objects,
 decision for decision (the physics and rewards use the exact float64 states, as the env
 does). Pass ``observation_dtype=np.float64`` to let the agents see exact states.
+Actions are applied as the exact grid values, as the env's discrete actions are; a
+continuous-action env receives them as float32, which is the same number for every grid
+value that float32 represents exactly (the default grid does).
 """
 
 from __future__ import annotations
