@@ -19,6 +19,19 @@ from .policies import (
 from .protocols import ValueSet
 from .q_values import DEFAULT_GRID, action_values
 
+# The value networks need torch; they are imported on first use (PEP 562) so that `import agents`
+# stays light for users who bring their own ValueSet.
+_VALUE_NET_NAMES = ("ValueModel", "ValueModelSet", "load_value_model", "load_value_models")
+
+
+def __getattr__(name: str):
+    if name in _VALUE_NET_NAMES:
+        from . import value_net
+
+        return getattr(value_net, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 __all__ = [
     "BETAS",
     "BETA_NAMES",
@@ -29,12 +42,16 @@ __all__ = [
     "EmpatheticPolicy",
     "GamePolicy",
     "NonEmpatheticPolicy",
+    "ValueModel",
+    "ValueModelSet",
     "ValueSet",
     "action_values",
     "beta_index",
     "check_prior",
     "default_value_set",
     "empathetic_estimate",
+    "load_value_model",
+    "load_value_models",
     "log_prior",
     "marginals",
     "nonempathetic_estimate",

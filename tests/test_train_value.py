@@ -13,7 +13,15 @@ from agents.value_net import MODEL_DIR, load_value_model
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
 from training.__main__ import main
 from training.dataset import case_id, load_split, new_manifest, write_case, write_manifest
-from training.train_value import TrainConfig, accuracy, split_cases, train_value_model, value_report
+from training.train_value import (
+    TrainConfig,
+    accuracy,
+    closed_loop_report,
+    closed_loop_rollout,
+    split_cases,
+    train_value_model,
+    value_report,
+)
 
 REPO_DATA = Path(__file__).resolve().parents[1] / "data" / "nash"
 
@@ -194,3 +202,42 @@ def test_shipped_models_meet_accuracy_targets_on_test_split() -> None:
     for theta, r in report.items():
         assert r["value_rel_mae"] <= 0.03, theta
         assert r["costate_rel_err"] <= 0.25, theta
+
+
+class ZeroValues:
+    """A ValueSet with V̂ ≡ 0: argmax Q is then argmax of dt·fᵢ, i.e. u = 0 for both cars."""
+
+    theta_pairs = ("a_na",)
+    params = DEFAULT_PARAMS
+
+    def values(self, x, t):
+        return np.zeros((*np.shape(t), 2))
+
+
+def test_closed_loop_rollout_against_hand_computation() -> None:
+    from intersection_env.rewards import collision_term, terminal_reward
+
+    x0 = np.array([[20.0, 18.0, 15.0, 18.0], [15.0, 17.0, 19.0, 18.5]])
+    states, ret = closed_loop_rollout(ZeroValues(), "a_na", x0)
+    p = DEFAULT_PARAMS
+    t = np.arange(p.n_steps + 1) * p.dt
+    # u = 0 throughout: constant speeds, return = −b·Σ dt·C(x_k) + cᵢ(x_T)
+    straight = x0[:, None, :] + t[None, :, None] * np.array([1.0, 0.0, 1.0, 0.0]) * x0[:, None, [1, 1, 3, 3]]
+    np.testing.assert_allclose(states, straight, atol=1e-9)
+    penalty = p.collision_weight * p.dt * collision_term(straight[:, :-1], np.array([1.0, 5.0])).sum(axis=1)
+    np.testing.assert_allclose(ret, terminal_reward(straight[:, -1]) - penalty[:, None], rtol=1e-10)
+
+
+def test_closed_loop_report_on_tiny_data(tiny_data, trained, tmp_path, capsys) -> None:
+    trained.model.save(tmp_path / "a_a.pt")
+    report = closed_loop_report(tiny_data, tmp_path, ("a_a",))["a_a"]
+    test = load_split(tiny_data, "a_a", "test")
+    assert report["n_cases"] == len(test.case_ids) == 2
+    for k, case in enumerate(report["cases"]):
+        v0 = test.value[(test.case == k) & (test.t == 0.0)][0]
+        assert case["bvp_social_value"] == pytest.approx(float(v0.sum()), rel=1e-6)
+        gap = (case["closed_loop_social_value"] - case["bvp_social_value"]) / abs(case["bvp_social_value"])
+        assert case["rel_gap"] == pytest.approx(gap)
+    assert report["both"] <= min(report["same_first"], report["within_tolerance"])
+    assert main(["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--theta", "a_a", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["a_a"]["n_cases"] == 2

@@ -39,6 +39,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from agents.protocols import ValueSet
+from agents.q_values import DEFAULT_GRID, action_values
 from agents.value_net import (
     ARCH_PRESETS,
     MODEL_DIR,
@@ -48,7 +50,9 @@ from agents.value_net import (
     ValueNetwork,
     load_value_model,
 )
+from intersection_env.dynamics import step
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
+from intersection_env.rewards import running_reward, terminal_reward
 from training.dataset import TrajectoryData, load_split
 
 __all__ = [
@@ -56,6 +60,8 @@ __all__ = [
     "TrainConfig",
     "TrainResult",
     "accuracy",
+    "closed_loop_report",
+    "closed_loop_rollout",
     "register",
     "split_cases",
     "train_value_model",
@@ -377,6 +383,106 @@ def value_report(
     return out
 
 
+def closed_loop_rollout(
+    value_set: ValueSet, theta: str, x0: np.ndarray, params: GameParams = DEFAULT_PARAMS
+) -> tuple[np.ndarray, np.ndarray]:
+    """Both cars act by argmax Q under the true θ pair ``theta`` from every x0 at once (SPEC §5).
+
+    Car i's Q pairs its candidates with the other car's previous action (0 at the first step);
+    ties go to the first grid action. Rewards are the environment's: dt·fᵢ(x_k, u_k; θ) per step
+    plus cᵢ(x_T) at the end.
+
+    Parameters
+    ----------
+    value_set : ValueSet
+        Must contain ``theta``.
+    theta : str
+        True θ pair of both cars.
+    x0 : array (K, 4)
+        Initial states.
+
+    Returns
+    -------
+    states : array (K, n_steps + 1, 4)
+        The closed-loop trajectories.
+    values : array (K, 2)
+        Each car's episode return v_i.
+    """
+    p = value_set.theta_pairs.index(theta)
+    th = np.array(theta_pair(theta))
+    grid = np.asarray(DEFAULT_GRID)
+    x = np.asarray(x0, dtype=np.float64).copy()
+    k_cases = x.shape[0]
+    prev_u = np.zeros((k_cases, 2))
+    ret = np.zeros((k_cases, 2))
+    states = [x]
+    for k in range(params.n_steps):
+        t = np.full(k_cases, k * params.dt)
+        q = action_values(value_set, x, t, prev_u, grid, params)  # (K, P, 2, A)
+        u = grid[np.argmax(q[:, p], axis=-1)]  # (K, 2)
+        ret += params.dt * running_reward(x, u, th, params)
+        x = step(x, u, params.dt)
+        prev_u = u
+        states.append(x)
+    ret += terminal_reward(x, params)
+    return np.stack(states, axis=1), ret
+
+
+def closed_loop_report(
+    data: str | Path = "data/nash",
+    models: str | Path | None = None,
+    thetas: tuple[str, ...] = THETA_PAIRS,
+    params: GameParams = DEFAULT_PARAMS,
+    tolerance: float = 0.05,
+) -> dict[str, dict[str, Any]]:
+    """Closed-loop argmax-Q play vs the BVP equilibria of the test split (the paper's Fig. 4e,f).
+
+    Per θ pair: for every certified test x0, the relative social-value gap
+    (v1 + v2 − (V1 + V2)) / |V1 + V2| against the equilibrium's values at t = 0, and whether the
+    same car reaches the physical zone start R/2 − W/2 first (the manifest's ``first``).
+    """
+    from agents.value_net import load_value_models
+    from intersection_env.nash.solver import first_to_zone  # the one definition of "passes first"
+    from training.dataset import load_manifest
+
+    manifest = load_manifest(data, params)
+    value_set = load_value_models(thetas, models, params)
+    times = np.arange(params.n_steps + 1) * params.dt
+    out: dict[str, dict[str, Any]] = {}
+    for theta in thetas:
+        test = load_split(data, theta, "test", params)
+        first0 = test.case == np.arange(len(test.case_ids))[:, None]
+        bvp_social = np.array([test.value[m][np.argmin(test.t[m])].sum() for m in first0], dtype=np.float64)
+        bvp_first = np.array([int(manifest["cases"][cid]["first"]) for cid in test.case_ids])
+        states, ret = closed_loop_rollout(value_set, theta, test.x0, params)
+        cl_first = np.array([first_to_zone(times, s, params) for s in states])
+        gap = (ret.sum(-1) - bvp_social) / np.abs(bvp_social)
+        same = cl_first == bvp_first
+        close = np.abs(gap) <= tolerance
+        out[theta] = {
+            "n_cases": len(test.case_ids),
+            "same_first": float(same.mean()),
+            "within_tolerance": float(close.mean()),
+            "both": float((same & close).mean()),
+            "mean_abs_gap": float(np.abs(gap).mean()),
+            "median_abs_gap": float(np.median(np.abs(gap))),
+            "max_abs_gap": float(np.abs(gap).max()),
+            "cases": [
+                {
+                    "case": cid,
+                    "x0": [float(v) for v in test.x0[k]],
+                    "bvp_social_value": float(bvp_social[k]),
+                    "closed_loop_social_value": float(ret[k].sum()),
+                    "rel_gap": float(gap[k]),
+                    "bvp_first": int(bvp_first[k]),
+                    "closed_loop_first": int(cl_first[k]),
+                }
+                for k, cid in enumerate(test.case_ids)
+            ],
+        }
+    return out
+
+
 # ------------------------------------------------------------------------ command line
 def _cmd_train(args: argparse.Namespace) -> int:
     thetas = args.theta or list(THETA_PAIRS)
@@ -441,6 +547,30 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_closed_loop(args: argparse.Namespace) -> int:
+    try:
+        report = closed_loop_report(args.data, args.models, tuple(args.theta or THETA_PAIRS), tolerance=args.tolerance)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(report, indent=1))
+        return 0
+    tol = 100 * args.tolerance
+    print(f"Closed loop (both cars argmax Q, true θ, grid {DEFAULT_GRID}) vs BVP equilibria, test split of {args.data}")
+    print(
+        f"{'theta':7s} {'cases':>5s} {'same first':>10s} {f'|gap|<={tol:g}%':>11s} {'both':>6s} "
+        f"{'mean|gap|':>9s} {'median':>7s} {'max|gap|':>8s}  target (both >= 90%)"
+    )
+    for theta, r in report.items():
+        print(
+            f"{theta:7s} {r['n_cases']:5d} {100 * r['same_first']:9.1f}% {100 * r['within_tolerance']:10.1f}% "
+            f"{100 * r['both']:5.1f}% {100 * r['mean_abs_gap']:8.2f}% {100 * r['median_abs_gap']:6.2f}% "
+            f"{100 * r['max_abs_gap']:7.2f}%  {'met' if r['both'] >= 0.9 else 'MISSED'}"
+        )
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``train``, ``value-report`` and ``closed-loop``."""
     p = subparsers.add_parser("train", help="train the value networks on a Nash data set")
@@ -466,3 +596,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--theta", action="append", choices=THETA_PAIRS, help="θ pair (repeatable; default all four)")
     p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair")
     p.set_defaults(func=_cmd_value_report)
+
+    p = subparsers.add_parser("closed-loop", help="argmax-Q play with the value networks vs the BVP equilibria")
+    p.add_argument("--data", default="data/nash", help="Nash data-set directory (default data/nash)")
+    p.add_argument("--models", default=None, help="model directory (default: the shipped agents/models)")
+    p.add_argument("--theta", action="append", choices=THETA_PAIRS, help="θ pair (repeatable; default all four)")
+    p.add_argument("--tolerance", type=float, default=0.05, help="relative social-value tolerance (default 0.05)")
+    p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair")
+    p.set_defaults(func=_cmd_closed_loop)
