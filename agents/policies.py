@@ -25,14 +25,17 @@ Per call of :meth:`GamePolicy.act` at step k (t = k·dt):
 
 Every policy keeps its own copy of the common belief; two policies that see the same
 observations hold the same table. Observed actions that are not on the grid are mapped to
-the nearest grid action for the likelihood. The time in the observation is snapped to the
-decision grid k·dt (observations may be float32). A new episode is detected when t returns
-to 0 (calling :meth:`GamePolicy.reset` does the same explicitly); a call at any step other
-than the one after the previous call raises, because the kept Q table would not match.
+the nearest grid action for the likelihood (and a policy warns, once per episode, when the env
+applied an action other than the one it chose: e.g. a discrete env with another action grid).
+The time in the observation is snapped to the decision grid k·dt (observations may be
+float32). A new episode is detected when t returns to 0 (calling :meth:`GamePolicy.reset`
+does the same explicitly); a call at any step other than the one after the previous call
+raises, because the kept Q table would not match.
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -216,6 +219,7 @@ class GamePolicy:
         self._belief.reset()
         self._q: NDArray[np.float64] | None = None
         self._k: int | None = None
+        self._warned = False
         self.log: list[StepRecord] = []
         """Per-step decisions of the current episode."""
 
@@ -282,6 +286,15 @@ class GamePolicy:
                 raise RuntimeError(
                     f"{self.agent}: observation at step {k} but the policy's last step was {last}; "
                     "a policy must see every step of an episode from t = 0 (call reset() between episodes)"
+                )
+            own_applied = prev_u[self.index]
+            if abs(own_applied - self.log[-1].action) > 1e-4 and not self._warned:
+                self._warned = True  # once per episode: an override or a mismatched env grid
+                warnings.warn(
+                    f"{self.agent}: the env applied {own_applied:g} m/s² but the policy chose "
+                    f"{self.log[-1].action:g}; if the env is discrete its action_grid must be the policy's "
+                    f"{self.grid.tolist()} (the belief uses the applied action)",
+                    stacklevel=2,
                 )
             # the same batched update the engine runs, on a batch of one
             log_p = update_log_belief(

@@ -127,8 +127,9 @@ def test_off_grid_observed_actions_use_the_nearest_grid_action():
     for pol in (a, b):
         pol.act(_obs("car_1", x0, 0, (0.0, 0.0)))
     x1 = x0 + np.array([0.9, 0.0, 0.9, 0.0])
-    a.act(_obs("car_1", x1, 1, (3.0, 7.0)))
-    b.act(_obs("car_1", x1, 1, (2.6, 7.4)))  # e.g. a continuous learner's actions
+    own = a.log[-1].action
+    a.act(_obs("car_1", x1, 1, (own, 7.0)))
+    b.act(_obs("car_1", x1, 1, (own, 7.4)))  # the other car is e.g. a continuous learner
     np.testing.assert_array_equal(a.belief, b.belief)
     assert not np.array_equal(a.belief, prior("na"))
 
@@ -253,3 +254,16 @@ def test_a_failed_step_leaves_the_policy_unchanged():
         np.testing.assert_array_equal(flaky.belief, sound.belief)
         u = np.array([sound.log[-1].action, 3.0])
         x, prev = step(x, u, P.dt), u
+
+
+def test_a_mismatched_env_grid_is_reported():
+    env_module = pytest.importorskip("intersection_env.env", reason="the environment is not in the tree yet")
+    env = env_module.parallel_env(action_type="discrete", action_grid=DEFAULT_GRID)
+    own_grid = (-4.0, 0.0, 2.0, 6.0, 9.0)  # same length, other values: indices mean other accelerations
+    policies = {
+        a: EmpatheticPolicy(a, "na", value_set=VS, action_grid=own_grid, action_type="discrete") for a in AGENTS
+    }
+    obs, _ = env.reset(seed=0)
+    with pytest.warns(UserWarning, match="action_grid must be the policy's"):
+        for _ in range(5):
+            obs, *_ = env.step({a: policies[a].act(obs[a]) for a in env.agents})
