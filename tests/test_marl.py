@@ -272,3 +272,24 @@ def test_ppo_learns_against_an_empathetic_opponent_with_the_shipped_networks():
         obs, _, terminated, truncated, _ = env.step(action)
         steps, done = steps + 1, terminated or truncated
     assert steps == N_STEPS and env.opponent.estimate is not None
+
+
+def test_shared_policy_example_runs_and_reports(capsys):
+    pytest.importorskip("supersuit")
+    pytest.importorskip("stable_baselines3")
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "examples" / "ppo_shared.py"
+    spec = importlib.util.spec_from_file_location("ppo_shared_example", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    assert example.main(["--timesteps", "480", "--copies", "2", "--seed", "0"]) == 0
+    out = capsys.readouterr().out
+    lines = {line.split()[0]: line for line in out.splitlines() if line.split()[0] in ("before", "after")}
+    assert set(lines) == {"before", "after"}
+    # the 36-state grid is symmetric in (d1, d2) and the policy is shared: both cars' mean returns agree
+    for line in lines.values():
+        words = line.split()
+        assert words[words.index("car_1") + 1] == words[words.index("car_2") + 1]
+    assert "timesteps/s" in out
