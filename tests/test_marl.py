@@ -85,6 +85,8 @@ def test_supersuit_vec_env_matches_plain_envs_across_episode_boundary():
 
 
 def _short_ppo(seed: int, total: int = 480):
+    pytest.importorskip("supersuit")
+    pytest.importorskip("stable_baselines3")
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import VecMonitor
@@ -158,6 +160,11 @@ def test_torchrl_pettingzoo_wrapper_passes_check_env_specs(action_type):
 def test_single_car_view_passes_gymnasium_check_env(learner, action_type):
     opponent = constant(3.0) if action_type == "continuous" else (lambda obs: 2)
     check_env(SingleCarEnv(opponent, learner=learner, action_type=action_type), skip_render_check=True)
+    try:
+        from stable_baselines3.common.env_checker import check_env as sb3_check_env
+    except ImportError:
+        return
+    sb3_check_env(SingleCarEnv(opponent, learner=learner, action_type=action_type))
 
 
 def test_single_car_view_with_game_policy_passes_check_env_and_renders():
