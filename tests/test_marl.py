@@ -254,6 +254,22 @@ def test_seeded_single_car_view_with_stochastic_opponent_is_reproducible():
     assert episode(3) != episode(4)
 
 
+def test_sb3_seed_reaches_the_single_car_view():
+    pytest.importorskip("stable_baselines3")
+    from stable_baselines3 import PPO
+
+    def run(seed):
+        env = SingleCarEnv(constant(0.0), learner="car_2")
+        model = PPO("MlpPolicy", env, n_steps=N_STEPS, batch_size=N_STEPS, n_epochs=1, seed=seed, device="cpu")
+        model.learn(total_timesteps=2 * N_STEPS)
+        return model.rollout_buffer.observations.copy(), model.rollout_buffer.actions.copy()
+
+    (obs_a, act_a), (obs_b, act_b), (obs_c, _) = run(5), run(5), run(6)
+    np.testing.assert_array_equal(obs_a, obs_b)
+    np.testing.assert_array_equal(act_a, act_b)
+    assert not np.array_equal(obs_a[0], obs_c[0])  # another seed, another initial state
+
+
 # ------------------------------------------------------------ learning vs agents
 def test_ppo_learns_against_an_empathetic_opponent_with_the_shipped_networks():
     pytest.importorskip("stable_baselines3")
