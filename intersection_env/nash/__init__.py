@@ -1,0 +1,26 @@
+"""Certified complete-information open-loop Nash equilibria of the intersection game (SPEC §3).
+
+- :mod:`.bvp`: the Pontryagin boundary-value problem with analytic Jacobians;
+- :mod:`.certificate`: best responses by direct transcription (the certificate);
+- :mod:`.solver`: :func:`solve_nash`, guesses, staged meshes, selection, :class:`NashResult`.
+"""
+
+from .bvp import NashBVP, full_solution
+from .certificate import CertificateResult, CertificateSettings, best_response, certify, grid_objective
+from .solver import GUESSES, NashResult, SolverSettings, first_to_zone, initial_guess, solve_nash
+
+__all__ = [
+    "GUESSES",
+    "CertificateResult",
+    "CertificateSettings",
+    "NashBVP",
+    "NashResult",
+    "SolverSettings",
+    "best_response",
+    "certify",
+    "first_to_zone",
+    "full_solution",
+    "grid_objective",
+    "initial_guess",
+    "solve_nash",
+]

@@ -1,0 +1,517 @@
+"""Certified open-loop Nash equilibria of the intersection game (SPEC §3).
+
+:func:`solve_nash` runs the Pontryagin BVP (:mod:`.bvp`) with ``scipy.integrate.solve_bvp``
+from several initial guesses, certifies the converged candidates by best responses
+(:mod:`.certificate`) and returns a :class:`NashResult`.
+
+Choices (and why):
+
+- **Guesses.** The paper's: the leader keeps its initial speed, the trailer brakes at u_min
+  until t1 (its front reaches its own danger zone) and then restores v_ref by T, with mesh
+  nodes packed around t1 and t2 (the leader leaves the zone); made once with car 1 and once
+  with car 2 leading, because at equal distances either may go first. Plus the constant-action
+  guesses (10, −5), (−5, 10), (−5, −5), (10, 10). Costate guesses are λ_i[v_i] = 2u_i,
+  λ_i[d_i] = α; value guesses integrate the rewards of the guessed trajectory.
+- **Staged mesh.** ``solve_bvp`` only ever adds nodes; from a rough guess its first Newton
+  iterations refine everywhere and the mesh explodes (10⁴ nodes, seconds per solve). So each
+  stage is capped (``stage_nodes``); when a stage hits the cap, its solution is resampled on a
+  fresh mesh — uniform plus dense nodes around the times where a car crosses a boundary of its
+  danger zone (where ∂C/∂d is nearly a delta function) — and solved again. The converged stage
+  meets ``tol`` (relative collocation residual, ≤ 5e-3) on its own mesh.
+- **Selection.** Equilibria are not unique (who goes first). Candidates are certified in
+  descending V1 + V2 and the first certified one is returned: the same answer as certifying
+  all and keeping the largest V1 + V2 among the certified, with fewer certificates.
+- **No false claims.** If no candidate certifies, the result says so (``certified=False``,
+  ``status=1``) and carries the best-sum candidate only for inspection.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.integrate import solve_bvp
+
+from ..dynamics import D1, D2, V1, V2
+from ..params import DEFAULT_PARAMS, GameParams
+from .bvp import N_BVP, P1D, P1V, P2D, P2V, NashBVP, full_solution
+from .certificate import CertificateResult, CertificateSettings, certify
+
+__all__ = ["GUESSES", "NashResult", "SolverSettings", "first_to_zone", "initial_guess", "solve_nash"]
+
+GUESSES: tuple[str, ...] = ("paper_1", "paper_2", "const_10_-5", "const_-5_10", "const_-5_-5", "const_10_10")
+"""Names of the initial guesses: paper_<leader> and const_<u1>_<u2>."""
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Settings of :func:`solve_nash` (recorded in data-set manifests)."""
+
+    tol: float = 1e-3
+    """``solve_bvp`` tolerance on the relative collocation residual (≤ 5e-3)."""
+    bc_tol: float = 1e-6
+    """``solve_bvp`` tolerance on the boundary residuals."""
+    stage_nodes: int = 800
+    """Node cap of one ``solve_bvp`` stage; a capped stage is re-meshed and restarted."""
+    max_stages: int = 10
+    """Stages per guess before giving up on it."""
+    base_nodes: int = 151
+    """Uniform nodes of a fresh mesh (plus the dense nodes around zone crossings)."""
+    dense_halfwidth: float = 0.03
+    """Half-width of the dense windows around zone crossings [s]."""
+    dense_spacing: float = 1e-3
+    """Node spacing in the dense windows [s] (a car at 18 m/s crosses a sigmoid of width 1/γ in 5.6 ms)."""
+    n_fine: int = 12001
+    """Uniform grid on which cross co-states and values are integrated (0.25 ms steps)."""
+    guesses: tuple[str, ...] = GUESSES
+    """Initial guesses to try (see :data:`GUESSES`)."""
+    certificate: CertificateSettings = field(default_factory=CertificateSettings)
+    """Best-response certificate settings."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.tol <= 5e-3:
+            raise ValueError(f"SolverSettings.tol must be in (0, 5e-3] (got {self.tol})")
+        unknown = [g for g in self.guesses if not _parse_guess(g)]
+        if unknown or not self.guesses:
+            raise ValueError(f"unknown guess name(s) {unknown}; accepted: paper_1, paper_2, const_<u1>_<u2>")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-serialisable dict."""
+        d = asdict(self)
+        d["guesses"] = list(self.guesses)
+        d["certificate"] = self.certificate.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SolverSettings:
+        """Inverse of :meth:`to_dict`."""
+        d = dict(data)
+        cert = dict(d.pop("certificate", {}))
+        if "starts" in cert:
+            cert["starts"] = tuple(cert["starts"])
+        if "guesses" in d:
+            d["guesses"] = tuple(d["guesses"])
+        return cls(**d, certificate=CertificateSettings(**cert))
+
+
+@dataclass
+class NashResult:
+    """Result of :func:`solve_nash` (in the spirit of scipy's ``OptimizeResult``).
+
+    Attributes
+    ----------
+    status : int
+        0: certified equilibrium; 1: BVP candidates converged but none certified;
+        2: no guess converged.
+    message : str
+    success, certified : bool
+        True only for a certified equilibrium (status 0).
+    gains, tolerance : array (2,)
+        Best-response gains of the returned candidate and the accepted gains (NaN if none).
+    guess : str
+        The initial guess whose solution is returned ("" if none).
+    method : str
+        "bvp".
+    seconds : float
+        Wall time of the whole solve [s].
+    t : array (m,)
+        The solver's mesh [s].
+    x : array (m, 4); costate : array (m, 2, 4); value : array (m, 2); control : array (m, 2)
+        State, co-states (row i = λ_i), reward-to-go V_i(t) and controls on the mesh.
+    values : array (2,)
+        V_i(0).
+    first : int
+        1 or 2: whose front reaches the physical zone start R/2 − W/2 first (0 if no solution).
+    sol : callable
+        ``sol(t)`` for any t (array (n,)) → dict with "x" (n, 4), "costate" (n, 2, 4),
+        "value" (n, 2), "control" (n, 2) (C¹ cubic interpolant of ``solve_bvp``).
+    candidates : list of dict
+        Every converged candidate: guess, values, certified (None = not checked), gains.
+    certificate : CertificateResult or None
+    x0, theta
+    """
+
+    status: int
+    message: str
+    certified: bool
+    gains: NDArray[np.float64]
+    tolerance: NDArray[np.float64]
+    guess: str
+    seconds: float
+    t: NDArray[np.float64]
+    x: NDArray[np.float64]
+    costate: NDArray[np.float64]
+    value: NDArray[np.float64]
+    control: NDArray[np.float64]
+    first: int
+    sol: Callable[[ArrayLike], dict[str, NDArray[np.float64]]] | None
+    candidates: list[dict[str, Any]]
+    certificate: CertificateResult | None
+    x0: NDArray[np.float64]
+    theta: tuple[float, float]
+    method: str = "bvp"
+
+    @property
+    def success(self) -> bool:
+        """True for a certified equilibrium."""
+        return self.certified
+
+    @property
+    def values(self) -> NDArray[np.float64]:
+        """V_i(0), shape (2,) (NaN if no solution)."""
+        return self.value[0] if self.value.shape[0] else np.full(2, np.nan)
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-serialisable summary (no trajectories)."""
+        return {
+            "values": [float(v) for v in self.values],
+            "certified": bool(self.certified),
+            "gains": [float(g) for g in self.gains],
+            "tolerance": [float(g) for g in self.tolerance],
+            "first": int(self.first),
+            "status": int(self.status),
+            "message": self.message,
+            "guess": self.guess,
+            "method": self.method,
+            "seconds": float(self.seconds),
+            "x0": [float(v) for v in self.x0],
+            "theta": [float(v) for v in self.theta],
+            "mesh_nodes": int(self.t.shape[0]),
+            "candidates": self.candidates,
+        }
+
+
+# --------------------------------------------------------------------------- guesses
+def _parse_guess(name: str) -> tuple[str, Any] | None:
+    if name in ("paper_1", "paper_2"):
+        return ("paper", int(name[-1]))
+    if name.startswith("const_"):
+        parts = name[len("const_") :].split("_")
+        try:
+            if len(parts) == 2:
+                return ("const", (float(parts[0]), float(parts[1])))
+        except ValueError:
+            return None
+    return None
+
+
+def _crossing_time(d0: float, v0: float, u: float, target: float) -> float:
+    """First t ≥ 0 with d0 + v0 t + u t²/2 = target (inf if never)."""
+    gap = target - d0
+    if gap <= 0:
+        return 0.0
+    if abs(u) < 1e-12:
+        return gap / v0 if v0 > 0 else np.inf
+    disc = v0 * v0 + 2.0 * u * gap
+    if disc < 0:
+        return np.inf
+    return (-v0 + np.sqrt(disc)) / u
+
+
+def _paper_plan(x0: NDArray, theta: tuple[float, float], leader: int, params: GameParams):
+    """Controls u(t) (callable) and the predicted t1, t2 of the paper's guess."""
+    lead, trail = leader - 1, 2 - leader
+    dl, vl = x0[2 * lead], x0[2 * lead + 1]
+    dtr, vtr = x0[2 * trail], x0[2 * trail + 1]
+    t2 = _crossing_time(dl, vl, 0.0, params.zone_exit)
+    t1 = _crossing_time(dtr, vtr, params.u_min, params.zone_entry(theta[trail]))
+    T = params.horizon
+    t_brake = min(t1, 0.95 * T) if np.isfinite(t1) else 0.5 * T
+    v_low = vtr + params.u_min * t_brake
+    u_back = np.clip((params.v_ref - v_low) / (T - t_brake), params.u_min, params.u_max)
+
+    def control(t: NDArray) -> NDArray:
+        u = np.zeros((t.shape[0], 2))
+        u[:, trail] = np.where(t < t_brake, params.u_min, u_back)
+        return u
+
+    return control, t1, t2
+
+
+def _rollout(x0: NDArray, control: Callable[[NDArray], NDArray], t: NDArray) -> tuple[NDArray, NDArray]:
+    """States (m, 4) under u(t) integrated exactly on the (fine) grid t, and the controls (m, 2)."""
+    u = control(t)
+    x = np.empty((t.shape[0], 4))
+    x[0] = x0
+    h = np.diff(t)
+    for i, (d, v) in enumerate(((D1, V1), (D2, V2))):
+        ui = u[:-1, i]
+        x[:, v] = x0[v] + np.concatenate([[0.0], np.cumsum(ui * h)])
+        x[:, d] = x0[d] + np.concatenate([[0.0], np.cumsum(x[:-1, v] * h + 0.5 * ui * h * h)])
+    return x, u
+
+
+def _bvp_state(x: NDArray, u: NDArray, params: GameParams) -> NDArray:
+    """BVP state (8, m) from a state/control trajectory: λ_i[v_i] = 2u_i (so u* = u), λ_i[d_i] = α."""
+    y = np.zeros((N_BVP, x.shape[0]))
+    y[0:4] = x.T
+    y[P1D] = params.progress_weight
+    y[P1V] = 2.0 * u[:, 0]
+    y[P2D] = params.progress_weight
+    y[P2V] = 2.0 * u[:, 1]
+    return y
+
+
+def _dense_mesh(events: Sequence[float], settings: SolverSettings, params: GameParams) -> NDArray:
+    T = params.horizon
+    parts = [np.linspace(0.0, T, settings.base_nodes)]
+    k = round(settings.dense_halfwidth / settings.dense_spacing)
+    for te in events:
+        if np.isfinite(te) and 0.0 < te < T:
+            parts.append(te + settings.dense_spacing * np.arange(-k, k + 1))
+    mesh = np.unique(np.clip(np.concatenate(parts), 0.0, T))
+    # solve_bvp needs strictly increasing nodes; drop near-duplicates
+    keep = np.concatenate([[True], np.diff(mesh) > 1e-9])
+    return mesh[keep]
+
+
+def initial_guess(
+    name: str,
+    x0: ArrayLike,
+    theta: tuple[float, float],
+    params: GameParams = DEFAULT_PARAMS,
+    settings: SolverSettings | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Mesh (m,) and BVP state (14, m) of the initial guess ``name`` (see :data:`GUESSES`)."""
+    settings = settings or SolverSettings()
+    parsed = _parse_guess(name)
+    if parsed is None:
+        raise ValueError(f"unknown guess {name!r}; accepted: paper_1, paper_2, const_<u1>_<u2>")
+    x0 = np.asarray(x0, dtype=np.float64)
+    kind, arg = parsed
+    if kind == "paper":
+        control, t1, t2 = _paper_plan(x0, theta, arg, params)
+        events = [t1, t2]
+    else:
+        ua = np.clip(np.asarray(arg, dtype=np.float64), params.u_min, params.u_max)
+
+        def control(t: NDArray) -> NDArray:
+            return np.broadcast_to(ua, (t.shape[0], 2)).copy()
+
+        events = []
+    mesh = _dense_mesh(events, settings, params)
+    x, u = _rollout(x0, control, mesh)
+    events = events + _zone_events(mesh, x, theta, params)
+    mesh = _dense_mesh(events, settings, params)
+    x, u = _rollout(x0, control, mesh)
+    return mesh, _bvp_state(x, u, params)
+
+
+def _zone_events(t: NDArray, x: NDArray, theta: tuple[float, float], params: GameParams) -> list[float]:
+    """Times where a car's front crosses an edge of its danger zone (linear interpolation)."""
+    out = []
+    for i, d in enumerate((x[:, D1], x[:, D2])):
+        for edge in (params.zone_entry(theta[i]), params.zone_exit):
+            s = d - edge
+            idx = np.nonzero((s[:-1] < 0) & (s[1:] >= 0))[0]
+            for k in idx:
+                out.append(float(t[k] - s[k] * (t[k + 1] - t[k]) / (s[k + 1] - s[k])))
+    return out
+
+
+# --------------------------------------------------------------------------- solve
+def _solve_guess(prob: NashBVP, mesh: NDArray, y: NDArray, settings: SolverSettings):
+    """Staged solve_bvp from one guess; returns the converged scipy result or None, and stages used."""
+    params = prob.params
+    for stage in range(settings.max_stages):
+        res = solve_bvp(
+            prob.fun,
+            prob.bc,
+            mesh,
+            y,
+            fun_jac=prob.fun_jac,
+            bc_jac=prob.bc_jac,
+            tol=settings.tol,
+            bc_tol=settings.bc_tol,
+            max_nodes=settings.stage_nodes,
+        )
+        if res.status == 0:
+            return res, stage + 1
+        if res.status == 2:  # singular Jacobian: this guess is hopeless
+            return None, stage + 1
+        fine = np.linspace(0.0, params.horizon, 3001)
+        yf = res.sol(fine)
+        events = _zone_events(fine, yf[0:4].T, prob.theta, params)
+        mesh = _dense_mesh(events, settings, params)
+        y = res.sol(mesh)
+    return None, settings.max_stages
+
+
+def first_to_zone(t: NDArray, x: NDArray, params: GameParams = DEFAULT_PARAMS) -> int:
+    """1 or 2: whose front reaches the physical zone start R/2 − W/2 first.
+
+    Crossing times are linearly interpolated on ``t``; a car that never reaches it counts as
+    infinitely late; if neither does, the car further along at T.
+    """
+    lo = params.physical_zone[0]
+    times = []
+    for d in (x[:, D1], x[:, D2]):
+        s = d - lo
+        if s[0] >= 0:
+            times.append(0.0)
+            continue
+        idx = np.nonzero(s >= 0)[0]
+        if idx.size == 0:
+            times.append(np.inf)
+            continue
+        k = idx[0]
+        times.append(float(t[k - 1] - s[k - 1] * (t[k] - t[k - 1]) / (s[k] - s[k - 1])))
+    if np.isinf(times[0]) and np.isinf(times[1]):
+        return 1 if x[-1, D1] >= x[-1, D2] else 2
+    return 1 if times[0] <= times[1] else 2
+
+
+class _Candidate:
+    """A converged BVP solution with its dense passive parts (cross co-states, values)."""
+
+    def __init__(self, guess: str, prob: NashBVP, res: Any, n_fine: int) -> None:
+        self.guess = guess
+        self.prob = prob
+        self.res = res
+        self.fine_t = np.linspace(0.0, prob.params.horizon, n_fine)
+        self.fine = full_solution(prob, self.fine_t, res.sol(self.fine_t))
+        self.values = self.fine["value"][0].copy()
+
+    def control(self, t: NDArray) -> NDArray:
+        return self.prob.controls(self.res.sol(t))
+
+    def __call__(self, t: ArrayLike) -> dict[str, NDArray[np.float64]]:
+        """Dense output at times t (n,): x and own co-states from the BVP's C¹ cubic, the rest interpolated."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        y = self.res.sol(t)
+        costate = np.empty((t.shape[0], 2, 4))
+        for i in range(2):
+            for k in range(4):
+                costate[:, i, k] = np.interp(t, self.fine_t, self.fine["costate"][:, i, k])
+        costate[:, 0, D1], costate[:, 0, V1] = y[P1D], y[P1V]
+        costate[:, 1, D2], costate[:, 1, V2] = y[P2D], y[P2V]
+        value = np.stack([np.interp(t, self.fine_t, self.fine["value"][:, i]) for i in range(2)], axis=-1)
+        return {"x": y[0:4].T.copy(), "costate": costate, "value": value, "control": self.prob.controls(y)}
+
+
+def solve_nash(
+    x0: ArrayLike,
+    theta: tuple[float, float] | Sequence[float],
+    params: GameParams = DEFAULT_PARAMS,
+    settings: SolverSettings | None = None,
+) -> NashResult:
+    """Certified complete-information open-loop Nash equilibrium from ``x0``.
+
+    Parameters
+    ----------
+    x0 : array (4,)
+        Initial joint state (d1, v1, d2, v2) [m, m/s].
+    theta : (θ1, θ2)
+        Aggressiveness of car 1 and car 2 (e.g. ``theta_pair("a_na")``).
+    params : GameParams
+    settings : SolverSettings
+
+    Returns
+    -------
+    NashResult
+        Numerical failure is reported in ``status``/``message``, not raised.
+    """
+    start = time.perf_counter()
+    settings = settings or SolverSettings()
+    x0 = np.asarray(x0, dtype=np.float64)
+    if x0.shape != (4,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"x0 must be 4 finite numbers (d1, v1, d2, v2); got {x0!r}")
+    theta = tuple(float(v) for v in theta)
+    if len(theta) != 2 or not all(np.isfinite(theta)) or min(theta) <= 0:
+        raise ValueError(f"theta must be two positive numbers (θ1, θ2); got {theta!r}")
+    prob = NashBVP(x0, theta, params)
+
+    distinct: list[_Candidate] = []
+    candidates: list[dict[str, Any]] = []
+    for name in settings.guesses:
+        mesh, y = initial_guess(name, x0, theta, params, settings)
+        res, stages = _solve_guess(prob, mesh, y, settings)
+        if res is None:
+            candidates.append({"guess": name, "converged": False, "stages": stages})
+            continue
+        cand = _Candidate(name, prob, res, settings.n_fine)
+        entry = {
+            "guess": name,
+            "converged": True,
+            "stages": stages,
+            "values": [float(v) for v in cand.values],
+            "nodes": int(res.x.shape[0]),
+            "certified": None,
+        }
+        # the same equilibrium reached from another guess: keep the first
+        dup = next((c for c in distinct if np.allclose(c.values, cand.values, rtol=1e-4, atol=1e-3)), None)
+        if dup is not None:
+            entry["duplicate_of"] = dup.guess
+        else:
+            distinct.append(cand)
+        candidates.append(entry)
+
+    by_guess = {c["guess"]: c for c in candidates}
+    chosen: _Candidate | None = None
+    cert: CertificateResult | None = None
+    for cand in sorted(distinct, key=lambda c: -float(c.values.sum())):
+        c = certify(cand.control, x0, theta, cand.values, params, settings.certificate)
+        entry = by_guess[cand.guess]
+        entry.update(
+            certified=c.certified, gains=[float(g) for g in c.gains], tolerance=[float(g) for g in c.tolerance]
+        )
+        if c.certified:
+            chosen, cert = cand, c
+            break
+    if chosen is not None:
+        status, message = 0, f"certified equilibrium from guess {chosen.guess} ({len(distinct)} distinct candidate(s))"
+        gains, tol = cert.gains, cert.tolerance
+    elif distinct:
+        chosen = max(distinct, key=lambda c: float(c.values.sum()))
+        entry = by_guess[chosen.guess]
+        gains, tol = np.asarray(entry["gains"]), np.asarray(entry["tolerance"])
+        status = 1
+        message = f"{len(distinct)} distinct BVP candidate(s) converged but none is certified as an equilibrium"
+    else:
+        status, message = 2, "no initial guess converged"
+        gains = tol = np.full(2, np.nan)
+
+    if chosen is None:
+        return NashResult(
+            status=status,
+            message=message,
+            certified=False,
+            gains=gains,
+            tolerance=tol,
+            guess="",
+            seconds=time.perf_counter() - start,
+            t=np.zeros(0),
+            x=np.zeros((0, 4)),
+            costate=np.zeros((0, 2, 4)),
+            value=np.zeros((0, 2)),
+            control=np.zeros((0, 2)),
+            first=0,
+            sol=None,
+            candidates=candidates,
+            certificate=None,
+            x0=x0,
+            theta=theta,
+        )
+    arrays = chosen(chosen.res.x)
+    first = first_to_zone(chosen.fine_t, chosen.fine["x"], params)
+    return NashResult(
+        status=status,
+        message=message,
+        certified=status == 0,
+        gains=np.asarray(gains, dtype=np.float64),
+        tolerance=np.asarray(tol, dtype=np.float64),
+        guess=chosen.guess,
+        seconds=time.perf_counter() - start,
+        t=chosen.res.x.copy(),
+        first=first,
+        sol=chosen,
+        candidates=candidates,
+        certificate=cert,
+        x0=x0,
+        theta=theta,
+        **arrays,
+    )
