@@ -181,7 +181,12 @@ SHIPPED = importlib.util.find_spec("agents.value_net") is not None and all(
 
 @pytest.mark.skipif(not SHIPPED, reason="shipped value models not in agents/models yet")
 def test_engine_equals_env_with_the_shipped_models():
-    """The default path of the evaluation: shipped networks, engine vs env + policy objects."""
+    """The default path of the evaluation: shipped networks, engine vs env + policy objects.
+
+    Decisions, trajectories and values must agree exactly; beliefs to float32 precision, because the
+    networks evaluate in float32 and a policy's batch of one and the engine's large batch may take
+    different (numpy / torch) kernels.
+    """
     from agents.policies import default_value_set
 
     vs = default_value_set()
@@ -190,4 +195,5 @@ def test_engine_equals_env_with_the_shipped_models():
         ep = _env_episode(s, vs, "discrete")
         np.testing.assert_array_equal(ep["actions"], batch.actions[s_i], err_msg=f"scenario {s_i}")
         np.testing.assert_allclose(ep["rewards"].sum(axis=0), batch.values[s_i], rtol=1e-12, atol=1e-9)
-        np.testing.assert_allclose(ep["beliefs"][:, 0], batch.beliefs[s_i, :-1], rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(ep["states"], batch.states[s_i], err_msg=f"scenario {s_i}")
+        np.testing.assert_allclose(ep["beliefs"][:, 0], batch.beliefs[s_i, :-1], rtol=0, atol=1e-5)
