@@ -57,11 +57,11 @@ def _same_data(a: Path, b: Path) -> None:
 def test_interrupted_generate_resumes_to_the_same_data_set(tmp_path):
     """Kill a 2-worker run after its first case is on disk; the rerun completes the same data set."""
     ref = tmp_path / "reference"
-    manifest = run_generate(ref, ["a_na"], "test", workers=1, limit=2, progress=False, settings=FAST)
-    assert len(manifest["cases"]) == 2 and all(e["certified"] for e in manifest["cases"].values())
+    manifest = run_generate(ref, ["a_na"], "test", workers=1, limit=3, progress=False, settings=FAST)
+    assert len(manifest["cases"]) == 3 and all(e["certified"] for e in manifest["cases"].values())
 
     out = tmp_path / "interrupted"
-    args = _cli("generate", "--out", str(out), "--theta", "a_na", "--split", "test", "--limit", "2")
+    args = _cli("generate", "--out", str(out), "--theta", "a_na", "--split", "test", "--limit", "3")
     args += ["--workers", "2", "--guesses", *GUESSES]
     proc = subprocess.Popen(
         args, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
@@ -72,18 +72,19 @@ def test_interrupted_generate_resumes_to_the_same_data_set(tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)  # the parent and its workers, mid-run
     proc.wait()
     n_first = _n_cases(out)
-    assert n_first == 1, "the run should have been killed between its first and last case"
+    # two workers start on cases 0 and 1; case 2 waits for one of them: killed before the end
+    assert 1 <= n_first < 3, "the run should have been killed between its first and last case"
 
     done = subprocess.run(args, env=_env(), capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    assert "2 cases" in done.stdout
+    assert "3 cases" in done.stdout
     _same_data(ref, out)
 
     # the trainer's reader sees the cases on the 0.01 s grid
     data = load_split(out, "a_na", "test")
-    assert len(data) == 2 * 301 and data.case_ids == ("a_na/test_000", "a_na/test_001")
+    assert len(data) == 3 * 301 and data.case_ids == ("a_na/test_000", "a_na/test_001", "a_na/test_002")
     np.testing.assert_allclose(data.t[:301], data_grid(), atol=1e-6)
-    np.testing.assert_allclose(data.x0, initial_states("test")[:2])
+    np.testing.assert_allclose(data.x0, initial_states("test")[:3])
     np.testing.assert_allclose(data.x[0], initial_states("test")[0], atol=1e-5)
     entry = manifest["cases"]["a_na/test_000"]
     assert set(entry) >= {"theta", "split", "x0", "certified", "values", "seconds", "file", "gains", "guess"}
