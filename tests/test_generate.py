@@ -128,3 +128,8 @@ def test_solve_json(capsys):
     assert max(out["gains"]) <= max(out["tolerance"])
     # car 1 is 5 m ahead and goes first; car 2 pays for braking and for restoring its speed
     assert out["values"][1] < out["values"][0] < 0
+
+
+def test_solve_bad_input_is_an_error_message(capsys):
+    assert main(["solve", "--theta", "a_a", "--x0", "15", "nan", "15", "18"]) == 2
+    assert "x0 must be 4 finite numbers" in capsys.readouterr().err

@@ -216,7 +216,11 @@ def run_generate(
 
 # ------------------------------------------------------------------------- CLI
 def _cmd_solve(args: argparse.Namespace) -> int:
-    result = solve_nash(np.asarray(args.x0, dtype=np.float64), theta_pair(args.theta))
+    try:
+        result = solve_nash(np.asarray(args.x0, dtype=np.float64), theta_pair(args.theta))
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     summary = result.summary() | {"theta_pair": args.theta}
     if args.json:
         print(json.dumps(summary))
@@ -264,7 +268,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "solve",
         help="certified open-loop Nash equilibrium from one initial state",
         description="Solve the Pontryagin BVP from several guesses and certify by best responses. "
-        "Exit code 0 when certified, 1 otherwise.",
+        "Exit code 0 when certified, 1 when not, 2 for bad input.",
     )
     p.add_argument("--theta", required=True, choices=THETA_PAIRS, help="θ pair, car 1 first (a = aggressive)")
     p.add_argument(
