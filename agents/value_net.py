@@ -2,7 +2,11 @@
 
 Architecture (a gated mixture of small tanh MLPs, "experts")::
 
-    V̂(x, t) = v_shift + v_scale ⊙ Σ_e w_e(d1, d2) · f_e(z(x, t))
+    V̂(x, t) = [V_free(x, t)] + Σ_e w_e(d1, d2) · (v_shift + v_scale ⊙ f_e(z(x, t)))
+
+- ``V_free`` (optional, on by default, :func:`free_value`) is the closed-form value of each car
+  when the collision term is off, −(vᵢ − v_ref)²/(1 + T − t) + α·dᵢ: once the crossing is
+  resolved it is the equilibrium value, so the experts only learn the interaction part.
 
 - ``z`` are the network inputs: the state and time normalised by buffers stored in the
   model (``x_mean``, ``x_scale``, ``t_mean``, ``t_scale``), optionally followed by four
@@ -18,11 +22,16 @@ Architecture (a gated mixture of small tanh MLPs, "experts")::
     has passed"), V̂ = η f1 + (1 − η) f2;
   * ``gating="per_car"``: four experts weighted (1−p1)(1−p2), p1(1−p2), (1−p1)p2, p1p2,
     so that "car 1 passed" and "car 2 passed" each get their own function (after either
-    car has passed the collision risk is resolved and the value jumps for the trailing car).
+    car has passed the collision risk is resolved and the value jumps for the trailing car);
+  * ``gating="unresolved"`` (default): one expert weighted (1−p1)(1−p2). Once either car is
+    through, the collision term is zero for the rest of the game (its exit sigmoid is the same
+    σ(−γ(dᵢ − zone_exit))), so V̂ = V_free exactly there and the expert spends its capacity on
+    the interaction alone.
 
-``ARCH_PRESETS["paper"]`` is exactly the paper's fc5-(fc16-tanh)×3-(fc2-tanh) with one gate;
-``ARCH_PRESETS["default"]`` is the more accurate configuration (see the README's
-"Value networks" section for the measured comparison).
+``ARCH_PRESETS["paper"]`` is exactly the paper's fc5-(fc16-tanh)×3-(fc2-tanh) with one gate (no
+baseline, no extra features); ``ARCH_PRESETS["default"]`` is the more accurate configuration and
+``"per_car"`` the four-expert variant (see the README's "Value networks" section for the
+measured comparison).
 
 Weights of all experts are stacked into tensors of shape (E, fan_in, fan_out), so one
 batched matmul per layer evaluates every expert; :class:`ValueModelSet` stacks the θ pairs
@@ -64,6 +73,7 @@ __all__ = [
     "ValueModel",
     "ValueModelSet",
     "ValueNetwork",
+    "free_value",
     "load_value_model",
     "load_value_models",
     "model_path",
@@ -74,9 +84,9 @@ FORMAT_VERSION = 1
 MODEL_DIR = Path(__file__).resolve().parent / "models"
 """Directory of the shipped models (``agents/models``)."""
 
-GATINGS = ("any", "per_car")
+GATINGS = ("any", "per_car", "unresolved")
 OUTPUTS = ("tanh", "linear")
-_SMALL_BATCH = 512
+_SMALL_BATCH = 64
 """Below this many points per θ pair the numpy forward path is used (less per-call overhead)."""
 
 
@@ -84,8 +94,10 @@ _SMALL_BATCH = 512
 class ArchConfig:
     """Architecture of a value network (saved with the model)."""
 
-    gating: str = "per_car"
-    """``any``: 2 experts gated by "one car has passed" (paper); ``per_car``: 4 experts, one per passed-combination."""
+    gating: str = "unresolved"
+    """``any``: 2 experts gated by "one car has passed" (paper); ``per_car``: 4 experts, one per
+    passed-combination; ``unresolved``: 1 expert weighted (1 − p1)(1 − p2), zero once either car has passed
+    (with ``baseline`` the value is then the closed-form free value, exactly as in the game)."""
     hidden: int = 32
     """Width of each hidden layer of each expert."""
     depth: int = 3
@@ -96,6 +108,11 @@ class ArchConfig:
     """Append the four zone sigmoids (physical positions) to the normalised (x, t) inputs."""
     gate_sharpness: float | None = None
     """κ of the gates [1/m]; ``None`` = the game's sigmoid sharpness γ."""
+    gap_features: bool = True
+    """Append the position gap (d1 − d2)/1 m and the gap of constant-speed times to the zone exit,
+    (zone_exit − d1)/v1 − (zone_exit − d2)/v2 [s]: who goes first flips sharply across them."""
+    baseline: bool = True
+    """Add the closed-form value without interaction (:func:`free_value`); the experts learn the rest."""
 
     def __post_init__(self) -> None:
         if self.gating not in GATINGS:
@@ -110,12 +127,12 @@ class ArchConfig:
     @property
     def n_experts(self) -> int:
         """Number of gated expert MLPs (2 or 4)."""
-        return 2 if self.gating == "any" else 4
+        return {"any": 2, "per_car": 4, "unresolved": 1}[self.gating]
 
     @property
     def n_inputs(self) -> int:
-        """Width of the expert input z: 5 (x, t), plus 4 physical features if enabled."""
-        return 9 if self.physical_features else 5
+        """Width of the expert input z: 5 (x, t), plus 4 zone features and 2 gap features if enabled."""
+        return 5 + 4 * bool(self.physical_features) + 2 * bool(self.gap_features)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON-serialisable)."""
@@ -132,8 +149,11 @@ class ArchConfig:
 
 
 ARCH_PRESETS: dict[str, ArchConfig] = {
-    "paper": ArchConfig(gating="any", hidden=16, depth=3, output="tanh", physical_features=False),
+    "paper": ArchConfig(
+        gating="any", hidden=16, depth=3, output="tanh", physical_features=False, gap_features=False, baseline=False
+    ),
     "default": ArchConfig(),
+    "per_car": ArchConfig(gating="per_car"),
 }
 """Named architectures: the paper's gated fc5-(fc16-tanh)×3-(fc2-tanh), and the project default."""
 
@@ -222,6 +242,9 @@ def _torch_forward(
                 dim=-1,
             )
         )
+    if arch.gap_features:
+        v1, v2 = x[..., 1].clamp(min=1.0), x[..., 3].clamp(min=1.0)  # a stopped car: finite, large time
+        parts.append(torch.stack([d1 - d2, (exit_ - d1) / v1 - (exit_ - d2) / v2], dim=-1))
     z = torch.cat(parts, dim=-1)  # (P, N, F)
     h = z[:, None].expand(p, e, n, z.shape[-1]).reshape(p * e, n, z.shape[-1])
     n_layers = len(weights)
@@ -236,11 +259,19 @@ def _torch_forward(
     if arch.gating == "any":
         eta = 1.0 - (1.0 - p1) * (1.0 - p2)
         gates = torch.stack([eta, 1.0 - eta], dim=1)
+    elif arch.gating == "unresolved":
+        gates = ((1.0 - p1) * (1.0 - p2))[:, None]
     else:
         q1, q2 = 1.0 - p1, 1.0 - p2
         gates = torch.stack([q1 * q2, p1 * q2, q1 * p2, p1 * p2], dim=1)  # (P, E, N)
     y = (gates[..., None] * out).sum(dim=1)
-    return buf["v_shift"][:, None, :] + buf["v_scale"][:, None, :] * y
+    # the shift is gated like the experts: with "unresolved" gating the learnt part vanishes once a car has passed
+    v = buf["v_shift"][:, None, :] * gates.sum(dim=1)[..., None] + buf["v_scale"][:, None, :] * y
+    if arch.baseline:
+        tau = buf["horizon"] - t  # (P, N)
+        speed_err = x[..., 1::2] - buf["v_ref"][:, None, :]
+        v = v - speed_err * speed_err / (1.0 + tau[..., None]) + buf["alpha"][:, None, :] * x[..., 0::2]
+    return v
 
 
 def _np_sigmoid(z: NDArray) -> NDArray:
@@ -277,6 +308,9 @@ def _numpy_forward(
                 axis=-1,
             )
         )
+    if arch.gap_features:
+        v1, v2 = np.maximum(x[..., 1], 1.0), np.maximum(x[..., 3], 1.0)
+        parts.append(np.stack([d1 - d2, (exit_ - d1) / v1 - (exit_ - d2) / v2], axis=-1))
     h = np.concatenate(parts, axis=-1)[:, None]  # (P, 1, N, F), broadcast over experts
     n_layers = len(weights)
     for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
@@ -289,11 +323,33 @@ def _numpy_forward(
     if arch.gating == "any":
         eta = 1.0 - (1.0 - p1) * (1.0 - p2)
         gates = np.stack([eta, 1.0 - eta], axis=1)
+    elif arch.gating == "unresolved":
+        gates = ((1.0 - p1) * (1.0 - p2))[:, None]
     else:
         q1, q2 = 1.0 - p1, 1.0 - p2
         gates = np.stack([q1 * q2, p1 * q2, q1 * p2, p1 * p2], axis=1)
     y = np.einsum("pen,penk->pnk", gates, h)
-    return buf["v_shift"][:, None, :] + buf["v_scale"][:, None, :] * y
+    v = buf["v_shift"][:, None, :] * gates.sum(axis=1)[..., None] + buf["v_scale"][:, None, :] * y
+    if arch.baseline:
+        tau = buf["horizon"] - t
+        speed_err = x[..., 1::2] - buf["v_ref"][:, None, :]
+        v = v - speed_err * speed_err / (1.0 + tau[..., None]) + buf["alpha"][:, None, :] * x[..., 0::2]
+    return v
+
+
+def free_value(x: ArrayLike, t: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
+    """Value of each car with the collision term switched off: −(vᵢ − v_ref)²/(1 + T − t) + α·dᵢ, (..., 2).
+
+    With C ≡ 0 car i maximises −∫u² + α dᵢ(T) − (vᵢ(T) − v_ref)² alone; the optimal acceleration
+    is constant, u = −(vᵢ − v_ref)/(1 + τ) with τ = T − t, which gives −(vᵢ − v_ref)²/(1 + τ)
+    (the α terms, ~1e-4, are kept only as α·dᵢ so that the baseline equals cᵢ exactly at t = T).
+    Once the crossing is resolved this *is* the equilibrium value, so the default network adds it
+    and learns only the interaction part.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    tau = params.horizon - np.asarray(t, dtype=np.float64)
+    speed_err = x[..., 1::2] - params.v_ref
+    return -(speed_err**2) / (1.0 + tau[..., None]) + params.progress_weight * x[..., 0::2]
 
 
 def _buffers(theta: tuple[float, float], params: GameParams, arch: ArchConfig, norm: Normalisation) -> dict:
@@ -310,6 +366,9 @@ def _buffers(theta: tuple[float, float], params: GameParams, arch: ArchConfig, n
         "kappa": torch.tensor([kappa], dtype=torch.float32),
         "zone_exit": torch.tensor([params.zone_exit], dtype=torch.float32),
         "zone_entry": torch.tensor([params.zone_entry(theta[0]), params.zone_entry(theta[1])], dtype=torch.float32),
+        "v_ref": torch.tensor([params.v_ref], dtype=torch.float32),
+        "horizon": torch.tensor([params.horizon], dtype=torch.float32),
+        "alpha": torch.tensor([params.progress_weight], dtype=torch.float32),
     }
 
 
@@ -589,9 +648,10 @@ class ValueModelSet:
             self._w = [torch.stack([n.weights[k].detach().float() for n in nets]) for k in range(len(nets[0].weights))]
             self._b = [torch.stack([n.biases[k].detach().float() for n in nets]) for k in range(len(nets[0].biases))]
             self._buf = {k: torch.stack([n.buffer_dict()[k].float() for n in nets]) for k in nets[0].buffer_dict()}
-        self._w_np = [w.numpy().astype(np.float64) for w in self._w]
-        self._b_np = [b.numpy().astype(np.float64) for b in self._b]
-        self._buf_np = {k: v.numpy().astype(np.float64) for k, v in self._buf.items()}
+        # float32 like the torch path (numpy's float32 tanh is vectorised, float64's is ~4x slower)
+        self._w_np = [w.numpy() for w in self._w]
+        self._b_np = [b.numpy() for b in self._b]
+        self._buf_np = {k: v.numpy() for k, v in self._buf.items()}
 
     def __getitem__(self, name: str) -> ValueModel:
         """The single model of θ pair ``name``."""
@@ -629,7 +689,10 @@ class ValueModelSet:
         if t.shape != x.shape[:2]:
             raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
         if x.shape[1] <= _SMALL_BATCH:
-            return _numpy_forward(self._w_np, self._b_np, self._buf_np, x, t, self.arch)
+            out = _numpy_forward(
+                self._w_np, self._b_np, self._buf_np, x.astype(np.float32), t.astype(np.float32), self.arch
+            )
+            return out.astype(np.float64)
         with torch.inference_mode():
             out = _torch_forward(
                 self._w, self._b, self._buf, torch.from_numpy(x).float(), torch.from_numpy(t).float(), self.arch

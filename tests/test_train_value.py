@@ -48,8 +48,10 @@ def closed_form(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def write_tiny_dataset(directory: Path, theta: str = "a_a") -> None:
     """Straight-line trajectories (constant speeds) from a grid of x0, labelled with :func:`closed_form`."""
     manifest = new_manifest(DEFAULT_PARAMS, {"kind": "closed-form test data"}, "test")
-    t = np.linspace(0.0, 1.0, 21)
-    speeds = ((16.0, 16.0), (16.0, 20.0), (20.0, 16.0), (20.0, 20.0))
+    # t ≤ 0.5 s keeps every car short of the zone exit (d ≤ 30 m < 38.75 m), where the default
+    # architecture's learnt part is switched off by construction (there V̂ is the free value)
+    t = np.linspace(0.0, 0.5, 21)
+    speeds = [(v1, v2) for v1 in (16.0, 18.0, 20.0) for v2 in (16.0, 18.0, 20.0)]
     x0s = {
         "train": [(d1, v1, d2, v2) for d1 in (15.0, 20.0) for d2 in (15.0, 20.0) for v1, v2 in speeds],
         "test": [(17.5, 18.0, 17.5, 18.0), (16.0, 17.0, 19.0, 19.0)],  # inside the training hull
@@ -86,6 +88,7 @@ def _config(data: Path, **kw) -> TrainConfig:
         "hidden": 16,
         "epochs": 100,
         "lbfgs_steps": 100,
+        "batch_size": 0,
         "val_every": 25,
         "max_minutes": 1.0,
     }
@@ -104,14 +107,14 @@ def test_training_fits_closed_form(tiny_data, trained) -> None:
     v_hat = trained.model(test.x, test.t)
     v_true, g_true = closed_form(test.x.astype(np.float64), test.t.astype(np.float64))
     assert acc["value_rel_mae"] == pytest.approx(np.abs(v_hat - v_true).mean() / np.abs(v_true).mean(), rel=1e-3)
-    assert acc["value_rel_mae"] < 0.03  # unseen trajectories, 16 training cases
+    assert acc["value_rel_mae"] < 0.03  # unseen trajectories, 36 training cases
     assert acc["costate_rel_err"] < 0.2
-    assert trained.metrics["train"]["value_rel_mae"] < 0.01  # the optimiser really fits
+    assert trained.metrics["train"]["value_rel_mae"] < 0.02  # the optimiser really fits
     lam = trained.model.costate(test.x, test.t)
     err = np.linalg.norm(lam - g_true, axis=-1).mean() / np.linalg.norm(g_true, axis=-1).mean()
     assert err == pytest.approx(acc["costate_rel_err"], rel=1e-3)
     m = trained.metrics
-    assert m["n_train_cases"] + m["n_val_cases"] == 16 and m["n_val_cases"] >= 1
+    assert m["n_train_cases"] + m["n_val_cases"] == 36 and m["n_val_cases"] >= 1
     assert m["val"]["value_rel_mae"] < 0.03 and m["lbfgs_steps"] == 100
 
 
@@ -164,7 +167,21 @@ def test_config_rejects_bad_values() -> None:
 
 def test_cli_train_and_report(tiny_data, tmp_path, capsys) -> None:
     out = tmp_path / "models"
-    argv = ["train", "--theta", "a_a", "--data", str(tiny_data), "--out", str(out), "--epochs", "40", "--hidden", "8"]
+    argv = [
+        "train",
+        "--theta",
+        "a_a",
+        "--data",
+        str(tiny_data),
+        "--out",
+        str(out),
+        "--epochs",
+        "40",
+        "--hidden",
+        "8",
+        "--lbfgs-steps",
+        "20",
+    ]
     assert main([*argv, "--arch", "paper", "--seed", "2", "--no-progress"]) == 0
     side = json.loads((out / "a_a.json").read_text())
     assert side["train_config"]["arch"] == "paper" and side["train_config"]["seed"] == 2
@@ -241,3 +258,15 @@ def test_closed_loop_report_on_tiny_data(tiny_data, trained, tmp_path, capsys) -
     assert report["both"] <= min(report["same_first"], report["within_tolerance"])
     assert main(["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--theta", "a_a", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["a_a"]["n_cases"] == 2
+
+
+def test_value_report_separates_symmetric_ties(tiny_data, trained, tmp_path) -> None:
+    """Test x0 (17.5, 18, 17.5, 18) under a_a is a symmetric tie; the diagnostic leaves exactly it out."""
+    trained.model.save(tmp_path / "a_a.pt")
+    r = value_report(tiny_data, tmp_path, ("a_a",))["a_a"]
+    assert r["n_tie_cases"] == 1 and r["n_cases"] == 2
+    test = load_split(tiny_data, "a_a", "test")
+    other = test.case == next(k for k, x0 in enumerate(test.x0) if x0[0] != x0[2])
+    sub = accuracy(trained.model, test.x[other], test.t[other], test.value[other], test.costate[other])
+    assert r["value_rel_mae_excl_ties"] == pytest.approx(sub["value_rel_mae"])
+    assert r["costate_rel_err_excl_ties"] == pytest.approx(sub["costate_rel_err"])

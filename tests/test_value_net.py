@@ -16,10 +16,12 @@ from agents.value_net import (
     ValueModel,
     ValueModelSet,
     ValueNetwork,
+    free_value,
     load_value_model,
     load_value_models,
 )
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
+from intersection_env.rewards import terminal_reward
 
 NORM = Normalisation(
     x_mean=(25.0, 18.0, 25.0, 18.0),
@@ -48,7 +50,7 @@ def _states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return x, rng.uniform(0.0, 3.0, size=n)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default"])
+@pytest.mark.parametrize("arch", ["paper", "default", "per_car"])
 def test_gradcheck_float64(arch: str) -> None:
     net = _model(arch=arch).network.double()
     x, t = _states(4, seed=1)
@@ -57,7 +59,7 @@ def test_gradcheck_float64(arch: str) -> None:
     assert torch.autograd.gradcheck(lambda a: net(a, tt), (xt,), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default"])
+@pytest.mark.parametrize("arch", ["paper", "default", "per_car"])
 def test_costate_matches_central_differences(arch: str) -> None:
     model = _model(arch=arch)
     model.network.double()
@@ -91,7 +93,7 @@ def test_paper_gate_switches_on_physical_position() -> None:
 
 
 def test_per_car_gates_separate_which_car_passed() -> None:
-    model = _model(arch="default")
+    model = _model(arch="per_car")
     net = model.network
     consts = np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [4.0, 0.0]])  # none, car 1, car 2, both passed
     with torch.no_grad():
@@ -103,8 +105,34 @@ def test_per_car_gates_separate_which_car_passed() -> None:
     cases = [((far_before, far_before), 1.0), ((far_after, far_before), 2.0), ((far_before, far_after), 3.0)]
     cases.append(((far_after, far_after), 4.0))
     for (d1, d2), want in cases:
-        v = model(np.array([[d1, 18.0, d2, 18.0]]), np.array([1.0]))
-        assert v[0, 0] == pytest.approx(NORM.v_shift[0] + NORM.v_scale[0] * want, rel=1e-5)
+        x, t = np.array([[d1, 17.0, d2, 18.0]]), np.array([1.0])
+        v = model(x, t)
+        base = free_value(x, t)[0, 0]  # -(17 - 18)^2 / (1 + 2) + α d1
+        assert v[0, 0] == pytest.approx(base + NORM.v_shift[0] + NORM.v_scale[0] * want, rel=1e-5)
+
+
+def test_default_is_free_value_once_a_car_has_passed() -> None:
+    """Default gating: after either car is through the zone, V̂ is the closed-form free value."""
+    model = _model(arch="default")
+    x, t = _states(200, seed=8)
+    x[:100, 0] = 60.0  # car 1 well past 38.75 m
+    x[100:, 2] = 60.0  # car 2 well past
+    np.testing.assert_allclose(model(x, t), free_value(x, t), rtol=1e-5, atol=1e-4)
+    inside = x.copy()
+    inside[:, [0, 2]] = 36.0  # both in the crossing: the learnt part matters
+    assert np.abs(model(inside, t) - free_value(inside, t)).max() > 1.0
+
+
+def test_free_value_is_the_optimal_solo_value() -> None:
+    """Brute force: the best constant acceleration of one car without collision term gives free_value."""
+    p = DEFAULT_PARAMS
+    v, t = 14.0, 1.2
+    tau = p.horizon - t
+    u = np.linspace(-5, 10, 300001)
+    best = np.max(-(u**2) * tau - (v + u * tau - p.v_ref) ** 2)
+    x = np.array([[20.0, v, 20.0, p.v_ref]])
+    assert free_value(x, np.array([t]))[0, 0] - p.progress_weight * 20.0 == pytest.approx(best, abs=1e-8)
+    assert free_value(x, np.array([p.horizon]))[0] == pytest.approx(terminal_reward(x)[0])
 
 
 def test_save_load_round_trip(tmp_path) -> None:

@@ -48,6 +48,7 @@ from agents.value_net import (
     Normalisation,
     ValueModel,
     ValueNetwork,
+    free_value,
     load_value_model,
 )
 from intersection_env.dynamics import step
@@ -99,12 +100,12 @@ class TrainConfig:
     """Adam learning rate at the start."""
     lr_final_fraction: float = 0.01
     """The cosine schedule ends at lr · this."""
-    epochs: int = 4000
-    """Maximum number of Adam steps (full-batch epochs unless batch_size is set)."""
-    lbfgs_steps: int = 0
+    epochs: int = 1000
+    """Maximum number of Adam steps (minibatches of ``batch_size`` points)."""
+    lbfgs_steps: int = 1500
     """L-BFGS iterations (strong-Wolfe line search, full batch) after Adam, to polish the fit; 0 = none."""
-    batch_size: int = 0
-    """Points per minibatch; 0 = full batch (deterministic, fastest on 2 cores)."""
+    batch_size: int = 4096
+    """Points per Adam minibatch (drawn with the seeded generator); 0 = full batch."""
     val_fraction: float = 0.15
     """Fraction of the training *cases* held out for validation and early stopping."""
     val_every: int = 20
@@ -112,7 +113,7 @@ class TrainConfig:
     patience: int = 1000
     """Stop after this many steps without a better validation loss."""
     max_minutes: float = 4.5
-    """Wall-clock budget of the optimisation [min]."""
+    """Wall-clock budget of Adam + L-BFGS [min]; whichever limit comes first ends the run."""
     seed: int = 0
     """Seed of the weight initialisation, validation split and minibatch order."""
     threads: int = 1
@@ -211,7 +212,10 @@ def train_value_model(
     train_cases, val_cases = split_cases(len(data.case_ids), config.val_fraction, config.seed)
     train = _subset(data, train_cases)
     val = _subset(data, val_cases) if len(val_cases) else None
-    norm = Normalisation.fit(train["x"].numpy(), train["t"].numpy(), train["value"].numpy(), arch.output)
+    target = train["value"].numpy().astype(np.float64)
+    if arch.baseline:  # the experts fit the residual; scale their outputs to it
+        target = target - free_value(train["x"].numpy(), train["t"].numpy(), params)
+    norm = Normalisation.fit(train["x"].numpy(), train["t"].numpy(), target, arch.output)
     gen = torch.Generator().manual_seed(config.seed)
     net = ValueNetwork(theta_pair(config.theta), params, arch, norm, generator=gen)
     s_v2 = float((train["value"] ** 2).sum(-1).mean())
@@ -379,6 +383,18 @@ def value_report(
         test = load_split(data, theta, "test", params)
         acc = accuracy(model, test.x, test.t, test.value, test.costate)
         acc["n_cases"] = len(test.case_ids)
+        # Diagnostic beside the SPEC metric: with θ1 = θ2 and d1 = d2 the game is symmetric and the two
+        # mirror-image equilibria (car 1 first / car 2 first) have the same social value, so which one the
+        # data set holds is a numerical coin flip that no function of (x, t) can predict.
+        tie_case = np.zeros(len(test.case_ids), dtype=bool)
+        if theta_pair(theta)[0] == theta_pair(theta)[1]:
+            tie_case = np.isclose(test.x0[:, 0], test.x0[:, 2]) & np.isclose(test.x0[:, 1], test.x0[:, 3])
+        keep = ~tie_case[test.case]
+        acc["n_tie_cases"] = int(tie_case.sum())
+        if tie_case.any() and keep.any():
+            sub = accuracy(model, test.x[keep], test.t[keep], test.value[keep], test.costate[keep])
+            acc["value_rel_mae_excl_ties"] = sub["value_rel_mae"]
+            acc["costate_rel_err_excl_ties"] = sub["costate_rel_err"]
         out[theta] = acc
     return out
 
@@ -459,6 +475,10 @@ def closed_loop_report(
         gap = (ret.sum(-1) - bvp_social) / np.abs(bvp_social)
         same = cl_first == bvp_first
         close = np.abs(gap) <= tolerance
+        # symmetric ties (θ1 = θ2, d1 = d2): both mirror equilibria are equally valid, see value_report
+        tie = np.zeros(len(test.case_ids), dtype=bool)
+        if theta_pair(theta)[0] == theta_pair(theta)[1]:
+            tie = np.isclose(test.x0[:, 0], test.x0[:, 2]) & np.isclose(test.x0[:, 1], test.x0[:, 3])
         out[theta] = {
             "n_cases": len(test.case_ids),
             "same_first": float(same.mean()),
@@ -467,6 +487,8 @@ def closed_loop_report(
             "mean_abs_gap": float(np.abs(gap).mean()),
             "median_abs_gap": float(np.median(np.abs(gap))),
             "max_abs_gap": float(np.abs(gap).max()),
+            "n_tie_cases": int(tie.sum()),
+            "both_excl_ties": float((same & close)[~tie].mean()) if (~tie).any() else float("nan"),
             "cases": [
                 {
                     "case": cid,
@@ -476,6 +498,7 @@ def closed_loop_report(
                     "rel_gap": float(gap[k]),
                     "bvp_first": int(bvp_first[k]),
                     "closed_loop_first": int(cl_first[k]),
+                    "symmetric_tie": bool(tie[k]),
                 }
                 for k, cid in enumerate(test.case_ids)
             ],
@@ -531,12 +554,21 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
         )
         return 0
     print(f"Value-network accuracy on the test split of {args.data} (SPEC §5; pooled over both cars and all points)")
-    print(f"{'theta':7s} {'cases':>5s} {'points':>7s} {'value rel MAE':>14s} {'co-state rel err':>17s}  target")
+    print(
+        f"{'theta':7s} {'cases':>5s} {'points':>7s} {'value rel MAE':>14s} {'co-state rel err':>17s}  target   "
+        "| without symmetric-tie x0 (θ1 = θ2, d1 = d2): ties, value, co-state"
+    )
     for theta, r in report.items():
         ok = r["value_rel_mae"] <= TARGETS["value_rel_mae"] and r["costate_rel_err"] <= TARGETS["costate_rel_err"]
+        extra = "| -"
+        if "value_rel_mae_excl_ties" in r:
+            extra = (
+                f"| {r['n_tie_cases']} ties, {100 * r['value_rel_mae_excl_ties']:.2f}%, "
+                f"{100 * r['costate_rel_err_excl_ties']:.2f}%"
+            )
         print(
             f"{theta:7s} {r['n_cases']:5d} {r['n_points']:7d} {100 * r['value_rel_mae']:13.2f}% "
-            f"{100 * r['costate_rel_err']:16.2f}%  {'met' if ok else 'MISSED'}"
+            f"{100 * r['costate_rel_err']:16.2f}%  {'met   ' if ok else 'MISSED'}   {extra}"
         )
     print(
         f"paper: value rel MAE {100 * PAPER_NUMBERS['value_rel_mae_na']:.2f} % (non-aggressive), "
@@ -560,13 +592,14 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
     print(f"Closed loop (both cars argmax Q, true θ, grid {DEFAULT_GRID}) vs BVP equilibria, test split of {args.data}")
     print(
         f"{'theta':7s} {'cases':>5s} {'same first':>10s} {f'|gap|<={tol:g}%':>11s} {'both':>6s} "
-        f"{'mean|gap|':>9s} {'median':>7s} {'max|gap|':>8s}  target (both >= 90%)"
+        f"{'mean|gap|':>9s} {'median':>7s} {'max|gap|':>8s}  target (both >= 90%) | both, without symmetric ties"
     )
     for theta, r in report.items():
         print(
             f"{theta:7s} {r['n_cases']:5d} {100 * r['same_first']:9.1f}% {100 * r['within_tolerance']:10.1f}% "
             f"{100 * r['both']:5.1f}% {100 * r['mean_abs_gap']:8.2f}% {100 * r['median_abs_gap']:6.2f}% "
-            f"{100 * r['max_abs_gap']:7.2f}%  {'met' if r['both'] >= 0.9 else 'MISSED'}"
+            f"{100 * r['max_abs_gap']:7.2f}%  {'met   ' if r['both'] >= 0.9 else 'MISSED'}"
+            f"               | {100 * r['both_excl_ties']:.1f}% ({r['n_tie_cases']} ties left out)"
         )
     return 0
 
@@ -579,10 +612,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=str(MODEL_DIR), help="output directory (default: the package's agents/models)")
     p.add_argument("--arch", choices=tuple(ARCH_PRESETS), default="default", help="architecture preset")
     p.add_argument("--hidden", type=int, help="override the preset's hidden width")
-    p.add_argument("--epochs", type=int, help=f"max optimisation steps (default {TrainConfig.epochs})")
+    p.add_argument("--epochs", type=int, help=f"max Adam steps (default {TrainConfig.epochs})")
+    p.add_argument(
+        "--lbfgs-steps",
+        dest="lbfgs_steps",
+        type=int,
+        help=f"L-BFGS iterations after Adam (default {TrainConfig.lbfgs_steps})",
+    )
     p.add_argument("--lr", type=float, help=f"Adam learning rate (default {TrainConfig.lr})")
     p.add_argument("--costate-weight", dest="costate_weight", type=float, help="C (default 1)")
-    p.add_argument("--batch-size", dest="batch_size", type=int, help="0 = full batch (default)")
+    p.add_argument(
+        "--batch-size", dest="batch_size", type=int, help=f"Adam minibatch (default {TrainConfig.batch_size})"
+    )
     p.add_argument(
         "--max-minutes", dest="max_minutes", type=float, help=f"time budget (default {TrainConfig.max_minutes})"
     )

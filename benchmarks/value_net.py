@@ -1,0 +1,95 @@
+"""Per-call latency of the value networks (all four θ pairs in one batched call).
+
+    python benchmarks/value_net.py [--arch default|paper|per_car] [--shipped]
+
+Prints, for several points-per-θ-pair N, the wall and CPU time of one
+``ValueModelSet.values`` call on the numpy path (used for N <= agents.value_net._SMALL_BATCH)
+and on the torch path, and of one single-model co-state call. CPU time is reported beside
+wall time because the machines this runs on are shared.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
+from agents.value_net import (
+    _SMALL_BATCH,
+    ARCH_PRESETS,
+    ValueModel,
+    ValueModelSet,
+    ValueNetwork,
+    _numpy_forward,
+    _torch_forward,
+    load_value_models,
+)
+from intersection_env.params import THETA_PAIRS, theta_pair
+
+
+def _time(fn, reps: int) -> tuple[float, float]:
+    fn()  # warm-up
+    w0, c0 = time.perf_counter(), time.process_time()
+    for _ in range(reps):
+        fn()
+    return (time.perf_counter() - w0) / reps, (time.process_time() - c0) / reps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--arch", default="default", choices=tuple(ARCH_PRESETS))
+    parser.add_argument("--shipped", action="store_true", help="time the shipped models instead of untrained ones")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.shipped:
+        models = load_value_models()
+        label = "shipped"
+    else:
+        g = torch.Generator().manual_seed(0)
+        nets = [ValueNetwork(theta_pair(p), arch=ARCH_PRESETS[args.arch], generator=g) for p in THETA_PAIRS]
+        models = ValueModelSet([ValueModel(p, n) for p, n in zip(THETA_PAIRS, nets, strict=True)])
+        label = f"untrained '{args.arch}'"
+    print(f"{label} networks, arch {models.arch}; numpy path for N <= {_SMALL_BATCH}; torch threads {args.threads}")
+    print(
+        f"{'N per pair':>10s} {'numpy wall':>11s} {'numpy cpu':>10s} {'torch wall':>11s} {'torch cpu':>10s} [us/call]"
+    )
+    rng = np.random.default_rng(0)
+    for n in (1, 10, 40, 200, 1000, 10000):
+        x = rng.uniform([15.0, 10.0, 15.0, 10.0], [80.0, 25.0, 80.0, 25.0], size=(len(models), n, 4))
+        t = rng.uniform(0.0, 3.0, size=(len(models), n))
+        reps = max(3, min(2000, 20000 // n))
+        x32, t32 = x.astype(np.float32), t.astype(np.float32)
+
+        def numpy_call(x32=x32, t32=t32) -> None:
+            _numpy_forward(models._w_np, models._b_np, models._buf_np, x32, t32, models.arch)
+
+        def torch_call(x=x, t=t) -> None:
+            with torch.inference_mode():
+                _torch_forward(
+                    models._w,
+                    models._b,
+                    models._buf,
+                    torch.from_numpy(x).float(),
+                    torch.from_numpy(t).float(),
+                    models.arch,
+                )
+
+        nw, nc = _time(numpy_call, reps)
+        tw, tc = _time(torch_call, reps)
+        print(f"{n:10d} {1e6 * nw:11.0f} {1e6 * nc:10.0f} {1e6 * tw:11.0f} {1e6 * tc:10.0f}")
+    single = models[THETA_PAIRS[0]]
+    x = rng.uniform([15.0, 10.0, 15.0, 10.0], [80.0, 25.0, 80.0, 25.0], size=(10, 4))
+    t = rng.uniform(0.0, 3.0, size=10)
+    cw, cc = _time(lambda: single.costate(x, t), 200)
+    print(f"single-model co-state, N = 10: {1e6 * cw:.0f} us wall, {1e6 * cc:.0f} us cpu")
+
+
+if __name__ == "__main__":
+    main()
