@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -87,6 +88,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
     torch.set_num_threads(1)  # a tiny MLP: more threads only add synchronisation on small CPUs
+    # SB3's VecEnv wrappers ask SuperSuit's vector env for render_mode via get_attr, which it lacks; harmless.
+    warnings.filterwarnings("ignore", message="The `render_mode` attribute is not defined")
     set_random_seed(args.seed)
     vec = VecNormalize(VecMonitor(make_vec_env(args.copies, args.seed, args.action_type)))
     model = PPO(

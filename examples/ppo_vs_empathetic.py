@@ -5,18 +5,21 @@ Usage::
     pip install -e ".[marl]"
     python examples/ppo_vs_empathetic.py [--timesteps 6000] [--learner car_1] [--learner-theta a]
                                          [--opponent-theta na] [--prior na] [--opponent empathetic]
+                                         [--action-type discrete] [--seed 0]
 
 The other car is :class:`agents.EmpatheticPolicy` with the shipped value networks: it starts from
 the common prior ``--prior``, updates its belief about both cars' (θ, λ) from the actions it sees
-(including the learner's) and plays argmax Q of the Nash values under its estimate.
+(the learner's included) and plays argmax Q of the Nash values under its estimate.
 :func:`agents.single_agent.make_single_car_env` builds the :class:`intersection_env.SingleCarEnv`
 so that the env's true θ are the two cars' and the opponent plans with its own.
 
-Before and after training, the learner's deterministic policy is evaluated on the 36 initial
-states of the paper's grid: the learner's mean return, the opponent's, the social value and the
-fraction of episodes with overlapping car bodies, next to a baseline learner that keeps its speed
-(u = 0). Training runs the opponent's belief update and Q evaluation at every step, so it is
-slower per step than the shared-policy example.
+The learner's deterministic policy is evaluated on the 36 initial states of the paper's grid
+before and after training: the learner's mean return, the opponent's, the social value (their sum)
+and the fraction of episodes with overlapping car bodies. For reference, the same table for a
+game-theoretic learner: the learner's car driven by the same kind of policy as the opponent (with
+its own θ and the same prior), i.e. the paper's pairing. Discrete actions over the paper's grid
+(−5, 0, 3, 7, 10) m/s² are the default: PPO learns them much faster here than a Gaussian policy on
+[−5, 10] (``--action-type continuous``).
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from agents.single_agent import OPPONENT_KINDS, make_single_car_env  # noqa: E402
+from agents.single_agent import OPPONENT_KINDS, make_opponent, make_single_car_env  # noqa: E402
 
 GRID = [(d1, d2) for d1 in range(15, 21) for d2 in range(15, 21)]
 """The paper's test grid of initial positions [m] (both speeds 18 m/s)."""
@@ -54,8 +57,8 @@ def evaluate(env, act) -> dict[str, float]:
 
 def report(label: str, result: dict[str, float]) -> None:
     print(
-        f"{label:<16} learner {result['learner']:9.1f}  opponent {result['opponent']:9.1f}  "
-        f"social {result['social']:9.1f}  collisions {100 * result['collisions']:5.1f} %"
+        f"{label:<24} learner {result['learner']:8.1f}  opponent {result['opponent']:8.1f}  "
+        f"social {result['social']:8.1f}  collisions {100 * result['collisions']:5.1f} %"
     )
 
 
@@ -67,6 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--opponent-theta", choices=("a", "na"), default="na", help="opponent's true aggressiveness")
     parser.add_argument("--prior", choices=("na", "a"), default="na", help="the opponent's common prior p0")
     parser.add_argument("--opponent", choices=tuple(OPPONENT_KINDS), default="empathetic")
+    parser.add_argument("--action-type", choices=("discrete", "continuous"), default="discrete")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     try:
@@ -83,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             learner_theta=args.learner_theta,
             opponent_theta=args.opponent_theta,
             prior=args.prior,
+            action_type=args.action_type,
         )
     except (FileNotFoundError, ValueError) as err:
         print(f"could not build the opponent: {err}")
@@ -90,10 +95,22 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)  # a tiny MLP: more threads only add synchronisation on small CPUs
     print(
-        f"PPO for {args.learner} (θ = {args.learner_theta}) against a {args.opponent} {env.other} "
-        f"(θ = {args.opponent_theta}, prior p0^{args.prior}); {args.timesteps} timesteps, seed {args.seed}"
+        f"PPO for {args.learner} (θ = {args.learner_theta}) against {args.opponent} {env.other} "
+        f"(θ = {args.opponent_theta}, prior p0^{args.prior}); {args.timesteps} timesteps, "
+        f"{args.action_type} actions, seed {args.seed}"
     )
     print(f"evaluation: deterministic learner on the {len(GRID)} initial states d1, d2 in 15..20 m, v = 18 m/s")
+    game_theoretic = make_opponent(
+        args.opponent,
+        args.learner,
+        args.learner_theta,
+        args.opponent_theta,
+        prior=args.prior,
+        value_set=env.opponent.value_set,
+        action_type=args.action_type,
+    )
+    report(f"reference: {args.opponent} car", evaluate(env, game_theoretic.act))
+
     # Rewards span 1e-3 (effort) to 500 per step (collision): normalise observations and returns for PPO.
     vec = VecNormalize(DummyVecEnv([lambda: env]))
     model = PPO(
@@ -103,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         batch_size=100,
         n_epochs=10,
         learning_rate=1e-3,
-        policy_kwargs={"log_std_init": 1.0},
+        policy_kwargs={"log_std_init": 1.0} if args.action_type == "continuous" else None,
         seed=args.seed,  # reaches the env: DummyVecEnv passes it to SingleCarEnv.reset(seed=...)
         device="cpu",
         verbose=0,
@@ -112,12 +129,12 @@ def main(argv: list[str] | None = None) -> int:
     def policy(obs):
         return model.predict(vec.normalize_obs(obs), deterministic=True)[0]
 
-    report("PPO before", evaluate(env, policy))
+    report("PPO before training", evaluate(env, policy))
     start = time.perf_counter()
     model.learn(total_timesteps=args.timesteps)
     elapsed = time.perf_counter() - start
     vec.training = False  # freeze the observation statistics for evaluation
-    report("PPO after", evaluate(env, policy))
+    report("PPO after training", evaluate(env, policy))
     print(f"trained {model.num_timesteps} timesteps in {elapsed:.1f} s ({model.num_timesteps / elapsed:,.0f} steps/s)")
     return 0
 
