@@ -234,4 +234,4 @@ def test_shipped_models_load_and_agree_with_terminal_reward() -> None:
     x = np.array([[80.0, 18.0, 75.0, 16.0], [85.0, 20.0, 70.0, 15.0]])
     c = terminal_reward(x)
     v = models["na_na"](x, np.full(2, DEFAULT_PARAMS.horizon))
-    np.testing.assert_allclose(v, c, atol=5.0)
+    np.testing.assert_allclose(v, c, rtol=1e-5, atol=1e-4)

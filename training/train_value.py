@@ -52,7 +52,7 @@ from agents.value_net import (
     load_value_model,
 )
 from intersection_env.dynamics import step
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair, theta_pair_name
 from intersection_env.rewards import running_reward, terminal_reward
 from training.dataset import TrajectoryData, load_split
 
@@ -63,6 +63,7 @@ __all__ = [
     "accuracy",
     "closed_loop_report",
     "closed_loop_rollout",
+    "mirror",
     "register",
     "split_cases",
     "train_value_model",
@@ -120,6 +121,9 @@ class TrainConfig:
     """torch CPU threads (1 is fastest for these small networks, and robust on a shared machine)."""
     certified_only: bool = True
     """Train only on cases certified as equilibria."""
+    mirror: bool = True
+    """Add the training cases of the mirror θ pair (θ2, θ1) with the cars swapped (:func:`mirror`): exact
+    equilibria of this pair that fill in the other side of the offset training grid (never the test split)."""
 
     def __post_init__(self) -> None:
         if self.theta not in THETA_PAIRS:
@@ -180,11 +184,32 @@ def _loss(
     return lv + c * ll, lv, ll
 
 
+def mirror(data: TrajectoryData) -> TrajectoryData:
+    """The same equilibria with the cars' names swapped: data of θ pair (θ1, θ2) become data of (θ2, θ1).
+
+    x' = (d2, v2, d1, v1), V' = (V2, V1), λ'₁ = P λ₂, λ'₂ = P λ₁ with P the same swap of state
+    entries (∇ of V'ᵢ(x') = V_j(P x') is P ∇V_j: P is a permutation). The game is symmetric under
+    this swap (same dynamics, rewards and zones per car), so these are exact equilibria too.
+    """
+    perm = [2, 3, 0, 1]
+    return TrajectoryData(
+        t=data.t,
+        x=data.x[:, perm],
+        costate=data.costate[:, ::-1][:, :, perm].copy(),
+        value=data.value[:, ::-1].copy(),
+        case=data.case,
+        case_ids=tuple(f"mirror:{c}" for c in data.case_ids),
+        x0=data.x0[:, perm],
+        certified=data.certified,
+    )
+
+
 def train_value_model(
     config: TrainConfig,
     params: GameParams = DEFAULT_PARAMS,
     data: TrajectoryData | None = None,
     progress: bool = True,
+    mirror_data: TrajectoryData | None = None,
 ) -> TrainResult:
     """Fit the value network of ``config.theta`` (does not save; see :func:`run_train`).
 
@@ -196,6 +221,9 @@ def train_value_model(
         Game constants; the data set must have been made under them.
     data : TrajectoryData, optional
         Training points; default ``load_split(config.data, config.theta, "train")``.
+    mirror_data : TrajectoryData, optional
+        Extra training cases already mirrored into this θ pair (see :func:`mirror`); default, when
+        ``config.mirror``, the mirrored training split of the mirror θ pair (θ2, θ1) from ``config.data``.
     progress : bool
         Show a tqdm bar.
 
@@ -212,6 +240,20 @@ def train_value_model(
     train_cases, val_cases = split_cases(len(data.case_ids), config.val_fraction, config.seed)
     train = _subset(data, train_cases)
     val = _subset(data, val_cases) if len(val_cases) else None
+    n_mirror = 0
+    if config.mirror and mirror_data is None and config.data:
+        th = theta_pair(config.theta)
+        mirror_data = mirror(
+            load_split(config.data, theta_pair_name(th[1], th[0]), "train", params, config.certified_only)
+        )
+    if config.mirror and mirror_data is not None:
+        # a self-mirror pair (a_a, na_na) would see its validation cases' mirror images: keep those out
+        keep = np.arange(len(mirror_data.case_ids))
+        if theta_pair(config.theta)[0] == theta_pair(config.theta)[1]:
+            keep = train_cases
+        extra = _subset(mirror_data, keep)
+        train = {k: torch.cat([train[k], extra[k]]) for k in train}
+        n_mirror = len(keep)
     target = train["value"].numpy().astype(np.float64)
     if arch.baseline:  # the experts fit the residual; scale their outputs to it
         target = target - free_value(train["x"].numpy(), train["t"].numpy(), params)
@@ -274,6 +316,8 @@ def train_value_model(
         net.load_state_dict(best[1])
     if config.lbfgs_steps and stop_reason != "time budget":
         best, lbfgs_done = _polish_lbfgs(net, train, val, (s_v2, s_l2), config, best, start + budget, history, progress)
+        if lbfgs_done < config.lbfgs_steps:
+            stop_reason = f"time budget after {lbfgs_done} L-BFGS iterations"
     else:
         lbfgs_done = 0
     seconds = time.perf_counter() - start
@@ -289,6 +333,7 @@ def train_value_model(
         "train_seconds": seconds,
         "n_train_cases": len(train_cases),
         "n_val_cases": len(val_cases),
+        "n_mirror_cases": n_mirror,
         "n_train_points": int(n),
         "loss_scales": {"s_v2": s_v2, "s_lambda2": s_l2},
         "train": _accuracy_tensors(model, train),
@@ -400,7 +445,11 @@ def value_report(
 
 
 def closed_loop_rollout(
-    value_set: ValueSet, theta: str, x0: np.ndarray, params: GameParams = DEFAULT_PARAMS
+    value_set: ValueSet,
+    theta: str,
+    x0: np.ndarray,
+    params: GameParams = DEFAULT_PARAMS,
+    grid: tuple[float, ...] = DEFAULT_GRID,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Both cars act by argmax Q under the true θ pair ``theta`` from every x0 at once (SPEC §5).
 
@@ -416,6 +465,8 @@ def closed_loop_rollout(
         True θ pair of both cars.
     x0 : array (K, 4)
         Initial states.
+    grid : tuple of float
+        Candidate accelerations [m/s²] (default the paper's (−5, 0, 3, 7, 10)).
 
     Returns
     -------
@@ -426,7 +477,7 @@ def closed_loop_rollout(
     """
     p = value_set.theta_pairs.index(theta)
     th = np.array(theta_pair(theta))
-    grid = np.asarray(DEFAULT_GRID)
+    grid = np.asarray(grid, dtype=np.float64)
     x = np.asarray(x0, dtype=np.float64).copy()
     k_cases = x.shape[0]
     prev_u = np.zeros((k_cases, 2))
@@ -450,6 +501,7 @@ def closed_loop_report(
     thetas: tuple[str, ...] = THETA_PAIRS,
     params: GameParams = DEFAULT_PARAMS,
     tolerance: float = 0.05,
+    grid: tuple[float, ...] = DEFAULT_GRID,
 ) -> dict[str, dict[str, Any]]:
     """Closed-loop argmax-Q play vs the BVP equilibria of the test split (the paper's Fig. 4e,f).
 
@@ -470,7 +522,7 @@ def closed_loop_report(
         first0 = test.case == np.arange(len(test.case_ids))[:, None]
         bvp_social = np.array([test.value[m][np.argmin(test.t[m])].sum() for m in first0], dtype=np.float64)
         bvp_first = np.array([int(manifest["cases"][cid]["first"]) for cid in test.case_ids])
-        states, ret = closed_loop_rollout(value_set, theta, test.x0, params)
+        states, ret = closed_loop_rollout(value_set, theta, test.x0, params, grid)
         cl_first = np.array([first_to_zone(times, s, params) for s in states])
         gap = (ret.sum(-1) - bvp_social) / np.abs(bvp_social)
         same = cl_first == bvp_first
@@ -487,6 +539,7 @@ def closed_loop_report(
             "mean_abs_gap": float(np.abs(gap).mean()),
             "median_abs_gap": float(np.median(np.abs(gap))),
             "max_abs_gap": float(np.abs(gap).max()),
+            "median_abs_diff": float(np.median(np.abs(ret.sum(-1) - bvp_social))),
             "n_tie_cases": int(tie.sum()),
             "both_excl_ties": float((same & close)[~tie].mean()) if (~tie).any() else float("nan"),
             "cases": [
@@ -581,7 +634,10 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
 
 def _cmd_closed_loop(args: argparse.Namespace) -> int:
     try:
-        report = closed_loop_report(args.data, args.models, tuple(args.theta or THETA_PAIRS), tolerance=args.tolerance)
+        grid = tuple(float(g) for g in args.grid.split(",")) if args.grid else DEFAULT_GRID
+        report = closed_loop_report(
+            args.data, args.models, tuple(args.theta or THETA_PAIRS), tolerance=args.tolerance, grid=grid
+        )
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -589,16 +645,18 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
         print(json.dumps(report, indent=1))
         return 0
     tol = 100 * args.tolerance
-    print(f"Closed loop (both cars argmax Q, true θ, grid {DEFAULT_GRID}) vs BVP equilibria, test split of {args.data}")
+    grid = args.grid or ",".join(f"{g:g}" for g in DEFAULT_GRID)
+    print(f"Closed loop (both cars argmax Q, true θ, grid {grid}) vs BVP equilibria, test split of {args.data}")
     print(
         f"{'theta':7s} {'cases':>5s} {'same first':>10s} {f'|gap|<={tol:g}%':>11s} {'both':>6s} "
-        f"{'mean|gap|':>9s} {'median':>7s} {'max|gap|':>8s}  target (both >= 90%) | both, without symmetric ties"
+        f"{'mean|gap|':>9s} {'median':>7s} {'max|gap|':>8s} {'median|ΔSV|':>11s}  target (both >= 90%) "
+        "| both, without symmetric ties"
     )
     for theta, r in report.items():
         print(
             f"{theta:7s} {r['n_cases']:5d} {100 * r['same_first']:9.1f}% {100 * r['within_tolerance']:10.1f}% "
             f"{100 * r['both']:5.1f}% {100 * r['mean_abs_gap']:8.2f}% {100 * r['median_abs_gap']:6.2f}% "
-            f"{100 * r['max_abs_gap']:7.2f}%  {'met   ' if r['both'] >= 0.9 else 'MISSED'}"
+            f"{100 * r['max_abs_gap']:7.2f}% {r['median_abs_diff']:11.2f}  {'met   ' if r['both'] >= 0.9 else 'MISSED'}"
             f"               | {100 * r['both_excl_ties']:.1f}% ({r['n_tie_cases']} ties left out)"
         )
     return 0
@@ -628,6 +686,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--max-minutes", dest="max_minutes", type=float, help=f"time budget (default {TrainConfig.max_minutes})"
     )
     p.add_argument("--seed", type=int, help="seed (default 0)")
+    p.add_argument(
+        "--no-mirror", dest="mirror", action="store_false", default=None, help="no car-swapped cases of the mirror pair"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_train)
 
@@ -643,5 +704,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--models", default=None, help="model directory (default: the shipped agents/models)")
     p.add_argument("--theta", action="append", choices=THETA_PAIRS, help="θ pair (repeatable; default all four)")
     p.add_argument("--tolerance", type=float, default=0.05, help="relative social-value tolerance (default 0.05)")
+    p.add_argument("--grid", default=None, help="comma-separated accelerations (default the paper's -5,0,3,7,10)")
     p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair")
     p.set_defaults(func=_cmd_closed_loop)
