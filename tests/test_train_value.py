@@ -189,6 +189,9 @@ def test_cli_train_and_report(tiny_data, tmp_path, capsys) -> None:
     assert side["train_config"]["arch"] == "paper" and side["train_config"]["seed"] == 2
     assert side["arch"]["gating"] == "any" and side["arch"]["hidden"] == 8
     assert side["game_params"] == DEFAULT_PARAMS.to_dict()
+    before = (out / "a_a.pt").read_bytes()
+    assert main([*argv, "--skip-existing", "--no-progress"]) == 0  # resuming leaves finished models alone
+    assert (out / "a_a.pt").read_bytes() == before
     capsys.readouterr()
     assert main(["value-report", "--data", str(tiny_data), "--models", str(out), "--theta", "a_a", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)

@@ -16,12 +16,12 @@ Loss (the paper's Σ‖V̂ − V‖² + C·‖∇ₓV̂ − λ‖², made dimens
 
     L = mean_points Σᵢ (V̂ᵢ − Vᵢ)² / s_V²  +  C · mean_points Σᵢ ‖∇ₓV̂ᵢ − λᵢ‖² / s_λ²
 
-with s_V² = mean Σᵢ Vᵢ² and s_λ² = mean Σᵢ ‖λᵢ‖² over the training points: values reach
-~10³ and co-states ~10³ near a close call, so without the scales C = 1 would mean
-something different for every θ pair and unit choice. Optimiser: Adam (lr 0.01 by
-default) on full batches with cosine decay, early stopping on the validation loss
-(held-out training *cases*, never points of a case seen in training), the best
-validation state kept.
+with s_V² = mean Σᵢ Vᵢ² and s_λ² = mean Σᵢ ‖λᵢ‖² over the training points: without the scales
+C = 1 would mean something different for every θ pair and unit choice. Optimiser: Adam (lr 0.01,
+cosine decay, seeded minibatches) and then full-batch L-BFGS (strong-Wolfe line search) until the
+step or wall-clock budget is spent; validation on held-out training *cases* (never points of a
+case seen in training) decides early stopping and which state is kept. The training split of the
+mirror θ pair, with the cars swapped (:func:`mirror`), is added by default.
 """
 
 from __future__ import annotations
@@ -564,6 +564,9 @@ def _cmd_train(args: argparse.Namespace) -> int:
     thetas = args.theta or list(THETA_PAIRS)
     summary = {}
     for theta in thetas:
+        if args.skip_existing and (Path(args.out) / f"{theta}.pt").is_file():
+            print(f"{theta}: {Path(args.out) / (theta + '.pt')} exists, skipped (--skip-existing)")
+            continue
         overrides = {
             f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name, None) is not None
         }
@@ -690,6 +693,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--no-mirror", dest="mirror", action="store_false", default=None, help="no car-swapped cases of the mirror pair"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--skip-existing", action="store_true", help="resume: leave θ pairs whose model already exists in --out"
+    )
     p.set_defaults(func=_cmd_train)
 
     p = subparsers.add_parser("value-report", help="value / co-state errors of the value networks on the test split")
