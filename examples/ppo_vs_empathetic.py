@@ -3,7 +3,7 @@
 Usage::
 
     pip install -e ".[marl]"
-    python examples/ppo_vs_empathetic.py [--timesteps 6000] [--learner car_1] [--learner-theta a]
+    python examples/ppo_vs_empathetic.py [--timesteps 12000] [--learner car_1] [--learner-theta a]
                                          [--opponent-theta na] [--prior na] [--opponent empathetic]
                                          [--action-type discrete] [--seed 0]
 
@@ -64,7 +64,7 @@ def report(label: str, result: dict[str, float]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--timesteps", type=int, default=6_000, help="PPO timesteps (100 episodes of 60 steps)")
+    parser.add_argument("--timesteps", type=int, default=12_000, help="PPO timesteps (200 episodes of 60 steps)")
     parser.add_argument("--learner", choices=("car_1", "car_2"), default="car_1")
     parser.add_argument("--learner-theta", choices=("a", "na"), default="a", help="learner's true aggressiveness")
     parser.add_argument("--opponent-theta", choices=("a", "na"), default="na", help="opponent's true aggressiveness")
