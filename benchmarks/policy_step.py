@@ -63,7 +63,7 @@ def time_policy(vs, episodes: int) -> tuple[list[float], float]:
     CPU time (``time.process_time``) is reported beside wall time because these machines are shared: it
     is what the decision costs, whatever else runs.
     """
-    from intersection_env.env import parallel_env
+    from intersection_env.environment import parallel_env
 
     env = parallel_env()
     policies = {

@@ -7,7 +7,7 @@ Importing the package registers the environment in PettingZoo's registries (1.27
 import pettingzoo as _pettingzoo
 
 from .dynamics import make_state, state_derivative, state_view, step
-from .env import ENV_ID, IntersectionParallelEnv, env, parallel_env, raw_env
+from .environment import ENV_ID, IntersectionParallelEnv, env, parallel_env, raw_env
 from .params import DEFAULT_PARAMS, LAMBDA_VALUES, THETA_PAIRS, THETA_VALUES, GameParams, theta_pair, theta_pair_name
 from .rewards import (
     car_distance,
@@ -50,5 +50,5 @@ __all__ = [
 ]
 
 if hasattr(_pettingzoo, "register"):  # the registry exists from PettingZoo 1.27 on
-    _pettingzoo.register("parallel", ENV_ID, entry_point="intersection_env.env:parallel_env")
-    _pettingzoo.register("aec", ENV_ID, entry_point="intersection_env.env:env")
+    _pettingzoo.register("parallel", ENV_ID, entry_point="intersection_env.environment:parallel_env")
+    _pettingzoo.register("aec", ENV_ID, entry_point="intersection_env.environment:env")

@@ -19,7 +19,7 @@ import gymnasium
 import numpy as np
 from numpy.typing import NDArray
 
-from .env import parallel_env
+from .environment import parallel_env
 
 __all__ = ["SingleCarEnv"]
 

@@ -31,7 +31,8 @@ def _obs(agent, x, k, prev_u):
 
 @pytest.mark.parametrize("action_type", ["continuous", "discrete"])
 def test_plain_env_loop(action_type):
-    env_module = pytest.importorskip("intersection_env.env", reason="the environment is not in the tree yet")
+    from intersection_env import environment as env_module
+
     kwargs = {"action_type": action_type}
     if action_type == "discrete":
         kwargs["action_grid"] = DEFAULT_GRID
@@ -257,7 +258,8 @@ def test_a_failed_step_leaves_the_policy_unchanged():
 
 
 def test_a_mismatched_env_grid_is_reported():
-    env_module = pytest.importorskip("intersection_env.env", reason="the environment is not in the tree yet")
+    from intersection_env import environment as env_module
+
     env = env_module.parallel_env(action_type="discrete", action_grid=DEFAULT_GRID)
     own_grid = (-4.0, 0.0, 2.0, 6.0, 9.0)  # same length, other values: indices mean other accelerations
     policies = {
