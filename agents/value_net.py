@@ -86,7 +86,6 @@ MODEL_DIR = Path(__file__).resolve().parent / "models"
 
 GATINGS = ("any", "per_car", "unresolved")
 OUTPUTS = ("tanh", "linear")
-_SMALL_BATCH = 64
 """Below this many points per θ pair the numpy forward path is used (less per-call overhead)."""
 
 
@@ -287,7 +286,7 @@ def _numpy_forward(
     t: NDArray,
     arch: ArchConfig,
 ) -> NDArray:
-    """Numpy twin of :func:`_torch_forward` (same shapes), for small batches."""
+    """Numpy twin of :func:`_torch_forward` (same shapes); :meth:`ValueModelSet.values` runs it in float64."""
     d1, d2 = x[..., 0], x[..., 2]
     gam = buf["gamma"]
     exit_ = buf["zone_exit"]
@@ -648,10 +647,13 @@ class ValueModelSet:
             self._w = [torch.stack([n.weights[k].detach().float() for n in nets]) for k in range(len(nets[0].weights))]
             self._b = [torch.stack([n.biases[k].detach().float() for n in nets]) for k in range(len(nets[0].biases))]
             self._buf = {k: torch.stack([n.buffer_dict()[k].float() for n in nets]) for k in nets[0].buffer_dict()}
-        # float32 like the torch path (numpy's float32 tanh is vectorised, float64's is ~4x slower)
-        self._w_np = [w.numpy() for w in self._w]
-        self._b_np = [b.numpy() for b in self._b]
-        self._buf_np = {k: v.numpy() for k, v in self._buf.items()}
+        # float64 numpy for every batch size: a state's value must not depend on what else is in the batch
+        # (the policy objects ask for ~40 rows, the sweep engine for thousands; float32 kernels of different
+        # shapes round differently and the belief amplifies λ·Q differences of 1e-4), and float64 costs
+        # well under a millisecond per decision.
+        self._w_np = [np.stack([n.weights[k].detach().double().numpy() for n in nets]) for k in range(len(self._w))]
+        self._b_np = [np.stack([n.biases[k].detach().double().numpy() for n in nets]) for k in range(len(self._b))]
+        self._buf_np = {k: torch.stack([n.buffer_dict()[k].double() for n in nets]).numpy() for k in self._buf}
 
     def __getitem__(self, name: str) -> ValueModel:
         """The single model of θ pair ``name``."""
@@ -688,16 +690,7 @@ class ValueModelSet:
             raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {self.theta_pairs}; got {x.shape}")
         if t.shape != x.shape[:2]:
             raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
-        if x.shape[1] <= _SMALL_BATCH:
-            out = _numpy_forward(
-                self._w_np, self._b_np, self._buf_np, x.astype(np.float32), t.astype(np.float32), self.arch
-            )
-            return out.astype(np.float64)
-        with torch.inference_mode():
-            out = _torch_forward(
-                self._w, self._b, self._buf, torch.from_numpy(x).float(), torch.from_numpy(t).float(), self.arch
-            )
-        return out.double().numpy()
+        return _numpy_forward(self._w_np, self._b_np, self._buf_np, x, t, self.arch)
 
 
 def load_value_models(

@@ -3,8 +3,8 @@
     python benchmarks/value_net.py [--arch default|paper|per_car] [--shipped]
 
 Prints, for several points-per-θ-pair N, the wall and CPU time of one
-``ValueModelSet.values`` call on the numpy path (used for N <= agents.value_net._SMALL_BATCH)
-and on the torch path, and of one single-model co-state call. CPU time is reported beside
+``ValueModelSet.values`` call (numpy float64, the path the agents use at every batch size)
+and of the float32 torch forward for reference, and of one single-model co-state call. CPU time is reported beside
 wall time because the machines this runs on are shared.
 """
 
@@ -21,12 +21,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 from agents.value_net import (
-    _SMALL_BATCH,
     ARCH_PRESETS,
     ValueModel,
     ValueModelSet,
     ValueNetwork,
-    _numpy_forward,
     _torch_forward,
     load_value_models,
 )
@@ -56,19 +54,18 @@ def main() -> None:
         nets = [ValueNetwork(theta_pair(p), arch=ARCH_PRESETS[args.arch], generator=g) for p in THETA_PAIRS]
         models = ValueModelSet([ValueModel(p, n) for p, n in zip(THETA_PAIRS, nets, strict=True)])
         label = f"untrained '{args.arch}'"
-    print(f"{label} networks, arch {models.arch}; numpy path for N <= {_SMALL_BATCH}; torch threads {args.threads}")
+    print(f"{label} networks, arch {models.arch}; values() is numpy float64; torch threads {args.threads}")
     print(
-        f"{'N per pair':>10s} {'numpy wall':>11s} {'numpy cpu':>10s} {'torch wall':>11s} {'torch cpu':>10s} [us/call]"
+        f"{'N per pair':>10s} {'values wall':>11s} {'values cpu':>10s} {'torch wall':>11s} {'torch cpu':>10s} [us/call]"
     )
     rng = np.random.default_rng(0)
     for n in (1, 10, 40, 200, 1000, 10000):
         x = rng.uniform([15.0, 10.0, 15.0, 10.0], [80.0, 25.0, 80.0, 25.0], size=(len(models), n, 4))
         t = rng.uniform(0.0, 3.0, size=(len(models), n))
         reps = max(3, min(2000, 20000 // n))
-        x32, t32 = x.astype(np.float32), t.astype(np.float32)
 
-        def numpy_call(x32=x32, t32=t32) -> None:
-            _numpy_forward(models._w_np, models._b_np, models._buf_np, x32, t32, models.arch)
+        def numpy_call(x=x, t=t) -> None:
+            models.values(x, t)
 
         def torch_call(x=x, t=t) -> None:
             with torch.inference_mode():
