@@ -64,8 +64,20 @@ def test_outputs_agree_with_the_engine(tmp_path):
     with (tmp_path / "episodes.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == 4 * 2 * 2 * 3
-    required = {"d1", "d2", "prior", "theta", "empathy", "value_1", "value_2", "social_value", "collision",
-                "min_distance", "correct_1", "correct_2"}
+    required = {
+        "d1",
+        "d2",
+        "prior",
+        "theta",
+        "empathy",
+        "value_1",
+        "value_2",
+        "social_value",
+        "collision",
+        "min_distance",
+        "correct_1",
+        "correct_2",
+    }
     assert required <= set(rows[0])
     for r, s in zip(rows, range(len(rows)), strict=True):
         np.testing.assert_allclose(float(r["social_value"]), res.batch.values[s].sum(), rtol=1e-12)
@@ -75,8 +87,14 @@ def test_outputs_agree_with_the_engine(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     # recompute one H1 comparison from the CSV
     h1 = {(c["theta"], c["prior"]): c for c in summary["hypotheses"]["H1"]["cases"]}
-    sel = {e: {(r["d1"], r["d2"]): float(r["social_value"]) for r in rows
-               if r["theta"] == "a_a" and r["prior"] == "na" and r["empathy"] == e} for e in ("e_e", "ne_ne")}
+    sel = {
+        e: {
+            (r["d1"], r["d2"]): float(r["social_value"])
+            for r in rows
+            if r["theta"] == "a_a" and r["prior"] == "na" and r["empathy"] == e
+        }
+        for e in ("e_e", "ne_ne")
+    }
     keys = sorted(sel["e_e"])
     diff = np.array([sel["e_e"][k] - sel["ne_ne"][k] for k in keys])
     assert h1[("a_a", "na")]["wins"] == int((diff > 1e-6).sum())
