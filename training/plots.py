@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.collections import LineCollection
-from matplotlib.colors import Normalize
+from matplotlib.colors import Normalize, SymLogNorm
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 from numpy.typing import NDArray
@@ -255,7 +255,8 @@ def plot_correct_policy(path: Path, result: EvalResult, empathy: str) -> Path | 
 
 
 def plot_social_value_heatmap(path: Path, result: EvalResult, a: str = "e_e", b: str = "ne_ne") -> Path | None:
-    """Heat map over x0 of the social-value difference (a − b) per (θ*, prior)."""
+    """Heat map over x0 of the social-value difference (a − b) per (θ*, prior); symmetric-log colour scale
+    (linear within ±10) because a few collisions dominate the differences."""
     if a not in result.config.empathy or b not in result.config.empathy:
         return None
     groups = _groups(result)
@@ -284,8 +285,7 @@ def plot_social_value_heatmap(path: Path, result: EvalResult, a: str = "e_e", b:
             grid,
             origin="lower",
             cmap="RdBu",
-            vmin=-lim,
-            vmax=lim,
+            norm=SymLogNorm(linthresh=10.0, vmin=-lim, vmax=lim),
             extent=(d[0] - 0.5, d[-1] + 0.5, d[0] - 0.5, d[-1] + 0.5) if d.size > 1 else None,
         )
         belief = "wrong" if theta.split("_") != [prior, prior] else "right"
