@@ -643,17 +643,15 @@ class ValueModelSet:
         self.params: GameParams = models[0].params
         self.arch = arch
         nets = [m.network for m in models]
-        with torch.no_grad():
-            self._w = [torch.stack([n.weights[k].detach().float() for n in nets]) for k in range(len(nets[0].weights))]
-            self._b = [torch.stack([n.biases[k].detach().float() for n in nets]) for k in range(len(nets[0].biases))]
-            self._buf = {k: torch.stack([n.buffer_dict()[k].float() for n in nets]) for k in nets[0].buffer_dict()}
         # float64 numpy for every batch size: a state's value must not depend on what else is in the batch
         # (the policy objects ask for ~40 rows, the sweep engine for thousands; float32 kernels of different
         # shapes round differently and the belief amplifies λ·Q differences of 1e-4), and float64 costs
         # well under a millisecond per decision.
-        self._w_np = [np.stack([n.weights[k].detach().double().numpy() for n in nets]) for k in range(len(self._w))]
-        self._b_np = [np.stack([n.biases[k].detach().double().numpy() for n in nets]) for k in range(len(self._b))]
-        self._buf_np = {k: torch.stack([n.buffer_dict()[k].double() for n in nets]).numpy() for k in self._buf}
+        with torch.no_grad():
+            self._w_np = [np.stack([n.weights[k].double().numpy() for n in nets]) for k in range(len(nets[0].weights))]
+            self._b_np = [np.stack([n.biases[k].double().numpy() for n in nets]) for k in range(len(nets[0].biases))]
+            buffers = [n.buffer_dict() for n in nets]
+            self._buf_np = {k: np.stack([b[k].double().numpy() for b in buffers]) for k in buffers[0]}
 
     def __getitem__(self, name: str) -> ValueModel:
         """The single model of θ pair ``name``."""
