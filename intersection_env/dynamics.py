@@ -20,6 +20,7 @@ __all__ = [
     "V2",
     "StateView",
     "car_step",
+    "car_trajectory",
     "clip_action",
     "clip_scalar",
     "make_state",
@@ -115,6 +116,35 @@ def car_step(d, v, u, dt: float):
     no numpy overhead) or broadcastable arrays [m, m/s, m/s², s].
     """
     return d + v * dt + u * (0.5 * dt * dt), v + u * dt
+
+
+def car_trajectory(
+    d0: float, v0: float, u: ArrayLike, dt: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Exact zero-order-hold trajectory of one car under a control sequence (:func:`car_step`, accumulated).
+
+    Parameters
+    ----------
+    d0, v0 : float
+        Initial position [m] and speed [m/s].
+    u : array (N,)
+        Accelerations held over the N steps [m/s²].
+    dt : float or array (N,)
+        Step lengths [s] (a non-uniform grid is allowed).
+
+    Returns
+    -------
+    d, v : arrays (N + 1,)
+        Positions and speeds at the N + 1 grid times.
+    """
+    u = np.asarray(u, dtype=np.float64)
+    if u.ndim != 1:
+        raise ValueError(f"u must be a 1-D control sequence (N,); got shape {u.shape}")
+    dt = np.broadcast_to(np.asarray(dt, dtype=np.float64), u.shape)
+    _, dv = car_step(0.0, 0.0, u, dt)
+    v = v0 + np.concatenate([[0.0], np.cumsum(dv)])
+    dd, _ = car_step(0.0, v[:-1], u, dt)
+    return d0 + np.concatenate([[0.0], np.cumsum(dd)]), v
 
 
 def state_derivative(x: ArrayLike, u: ArrayLike) -> NDArray[np.float64]:

@@ -31,6 +31,7 @@ from .params import DEFAULT_PARAMS, GameParams
 __all__ = [
     "car_distance",
     "car_distance_scalar",
+    "car_terminal_reward",
     "collision_gradient",
     "collision_hessian",
     "collision_term",
@@ -97,8 +98,8 @@ def _effort(u):
     return -(u * u)
 
 
-def _terminal(d, v, params: GameParams):
-    """c = α·d − (v − v_ref)² of one car."""
+def car_terminal_reward(d, v, params: GameParams = DEFAULT_PARAMS):
+    """c = α·d − (v − v_ref)² of one car, floats or arrays (the formula behind :func:`terminal_reward`)."""
     dv = v - params.v_ref
     return params.progress_weight * d - dv * dv  # dv·dv, not dv**2: for floats ** is libm pow, a different rounding
 
@@ -135,7 +136,7 @@ def terminal_reward_scalar(
     d1: float, v1: float, d2: float, v2: float, params: GameParams = DEFAULT_PARAMS
 ) -> tuple[float, float]:
     """:func:`terminal_reward` of one state as Python floats: (c1, c2)."""
-    return _terminal(d1, v1, params), _terminal(d2, v2, params)
+    return car_terminal_reward(d1, v1, params), car_terminal_reward(d2, v2, params)
 
 
 def car_distance_scalar(d1: float, d2: float, params: GameParams = DEFAULT_PARAMS) -> float:
@@ -233,7 +234,7 @@ def running_reward(
 def terminal_reward(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
     """cᵢ(x) = α·dᵢ − (vᵢ − v_ref)² of both cars, shape (..., 2)."""
     d1, v1, d2, v2 = state_view(x)
-    return np.stack([_terminal(d1, v1, params), _terminal(d2, v2, params)], axis=-1)
+    return np.stack([car_terminal_reward(d1, v1, params), car_terminal_reward(d2, v2, params)], axis=-1)
 
 
 def terminal_reward_gradient(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:

@@ -172,3 +172,22 @@ def test_physical_collision_and_distance():
         [rng.uniform(30, 42, 2000), np.full(2000, 18.0), rng.uniform(30, 42, 2000), np.full(2000, 18.0)]
     )
     np.testing.assert_array_equal(physical_collision(x), car_distance(x) == 0.0)
+
+
+def test_car_trajectory_equals_repeated_steps_on_uniform_and_nonuniform_grids():
+    from intersection_env.dynamics import car_trajectory
+
+    rng = np.random.default_rng(5)
+    u = rng.uniform(-5, 10, size=(40, 2))
+    for dt in (0.05, rng.uniform(0.01, 0.1, size=40)):
+        h = np.broadcast_to(dt, (40,))
+        x = [np.array([16.0, 18.0, 19.0, 17.0])]
+        for k in range(40):
+            x.append(step(x[-1], u[k], float(h[k])))
+        x = np.array(x)
+        for i, (di, vi) in enumerate([(0, 1), (2, 3)]):
+            d, v = car_trajectory(x[0, di], x[0, vi], u[:, i], dt)
+            np.testing.assert_allclose(d, x[:, di], rtol=1e-12)
+            np.testing.assert_allclose(v, x[:, vi], rtol=1e-12)
+    with pytest.raises(ValueError, match="1-D"):
+        car_trajectory(0.0, 0.0, np.zeros((3, 2)), 0.1)

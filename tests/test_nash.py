@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from intersection_env.dynamics import D1, D2, V1, V2, step
+from intersection_env.dynamics import D1, D2, V1, V2, car_trajectory, step
 from intersection_env.nash import (
     NashBVP,
     SolverSettings,
@@ -15,7 +15,6 @@ from intersection_env.nash import (
     initial_guess,
     solve_nash,
 )
-from intersection_env.nash.certificate import _trajectory
 from intersection_env.params import DEFAULT_PARAMS, GameParams, theta_pair
 from intersection_env.rewards import collision_term, running_reward, terminal_reward, terminal_reward_gradient
 
@@ -152,7 +151,7 @@ def test_cross_costate_is_the_sensitivity_to_the_other_cars_initial_state():
     n = 6000
     dt = DEFAULT_PARAMS.horizon / n
     u = res.sol((np.arange(n) + 0.5) * dt)["control"]
-    d2 = _trajectory(x0[D2], x0[V2], u[:, 1], dt)[0]
+    d2 = car_trajectory(x0[D2], x0[V2], u[:, 1], dt)[0]
     tk = dt * np.arange(n + 1)
     eps = 1e-4
     dj_dd = (

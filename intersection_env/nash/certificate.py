@@ -40,9 +40,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
-from ..dynamics import D1, D2, V1, V2
+from ..dynamics import D1, D2, V1, V2, car_trajectory
 from ..params import DEFAULT_PARAMS, GameParams
-from ..rewards import zone_factor
+from ..rewards import car_terminal_reward, zone_factor
 
 __all__ = ["CertificateResult", "CertificateSettings", "best_response", "certify", "grid_objective"]
 
@@ -103,13 +103,6 @@ class CertificateResult:
     best_start: list[str] = field(default_factory=list)
 
 
-def _trajectory(d0: float, v0: float, u: NDArray, dt: float) -> tuple[NDArray, NDArray]:
-    """Positions and speeds (N + 1,) of one car under piecewise-constant u (N,)."""
-    v = v0 + dt * np.concatenate([[0.0], np.cumsum(u)])
-    d = d0 + np.concatenate([[0.0], np.cumsum(v[:-1] * dt + 0.5 * dt * dt * u)])
-    return d, v
-
-
 class _OwnControlProblem:
     """Car ``car``'s fine-grid objective with the other car's trajectory fixed.
 
@@ -137,12 +130,12 @@ class _OwnControlProblem:
 
     def __call__(self, u: NDArray, with_grad: bool = True) -> tuple[float, NDArray | None]:
         p, dt = self.params, self.dt
-        d, v = _trajectory(self.d0, self.v0, u, dt)
+        d, v = car_trajectory(self.d0, self.v0, u, dt)
         g, dg, _ = zone_factor(d, self.theta_own, p)
-        e_v = v[-1] - p.v_ref
-        obj = -dt * float(u @ u) - float(self.weight @ g) + p.progress_weight * d[-1] - e_v * e_v
+        obj = -dt * float(u @ u) - float(self.weight @ g) + float(car_terminal_reward(d[-1], v[-1], p))
         if not with_grad:
             return obj, None
+        e_v = v[-1] - p.v_ref  # ∂c/∂d = α, ∂c/∂v = −2(v − v_ref) (rewards.terminal_reward_gradient)
         gd = -self.weight * dg
         gd[-1] += p.progress_weight
         # reverse pass: ∂d_k/∂u_j = δ²(k − j − ½) for k > j, ∂v_N/∂u_j = δ
@@ -263,7 +256,7 @@ def certify(
     def sample(m: int) -> tuple[NDArray, list[NDArray]]:
         dt = params.horizon / m
         u = np.clip(np.asarray(control((np.arange(m) + 0.5) * dt)), params.u_min, params.u_max)  # (m, 2)
-        pos = [_trajectory(x0[D1], x0[V1], u[:, 0], dt)[0], _trajectory(x0[D2], x0[V2], u[:, 1], dt)[0]]
+        pos = [car_trajectory(x0[D1], x0[V1], u[:, 0], dt)[0], car_trajectory(x0[D2], x0[V2], u[:, 1], dt)[0]]
         return u, pos
 
     u_cand, pos = sample(n)

@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.integrate import solve_bvp
 
-from ..dynamics import D1, D2, V1, V2
+from ..dynamics import D1, D2, V1, V2, car_trajectory
 from ..params import DEFAULT_PARAMS, GameParams
 from .bvp import N_BVP, P1D, P1V, P2D, P2V, NashBVP, full_solution
 from .certificate import CertificateResult, CertificateSettings, certify
@@ -239,9 +239,7 @@ def _rollout(x0: NDArray, control: Callable[[NDArray], NDArray], t: NDArray) -> 
     x[0] = x0
     h = np.diff(t)
     for i, (d, v) in enumerate(((D1, V1), (D2, V2))):
-        ui = u[:-1, i]
-        x[:, v] = x0[v] + np.concatenate([[0.0], np.cumsum(ui * h)])
-        x[:, d] = x0[d] + np.concatenate([[0.0], np.cumsum(x[:-1, v] * h + 0.5 * ui * h * h)])
+        x[:, d], x[:, v] = car_trajectory(x0[d], x0[v], u[:-1, i], h)
     return x, u
 
 
