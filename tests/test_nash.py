@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -14,6 +16,7 @@ from intersection_env.nash import (
     grid_objective,
     initial_guess,
     solve_nash,
+    swap_cars,
 )
 from intersection_env.params import DEFAULT_PARAMS, GameParams, theta_pair
 from intersection_env.rewards import collision_term, running_reward, terminal_reward, terminal_reward_gradient
@@ -175,6 +178,33 @@ def test_swapping_the_cars_swaps_the_values():
     assert res.certified and swapped.certified
     np.testing.assert_allclose(swapped.values, res.values[::-1], rtol=1e-4, atol=1e-3)
     assert {res.first, swapped.first} == {1, 2}
+    # swap_cars turns one solve into the other, independent one (whole trajectories, co-states included)
+    mirrored = swap_cars(res)
+    assert mirrored.first == swapped.first and mirrored.theta == swapped.theta
+    t = np.linspace(0.0, DEFAULT_PARAMS.horizon, 61)
+    a, b = mirrored.sol(t), swapped.sol(t)
+    np.testing.assert_allclose(a["x"], b["x"], atol=2e-3)
+    np.testing.assert_allclose(a["value"], b["value"], atol=2e-2)
+    np.testing.assert_allclose(a["costate"], b["costate"], atol=0.05 * np.abs(b["costate"]).max())
+    np.testing.assert_allclose(mirrored.gains, res.gains[::-1])
+
+
+def test_symmetric_tie_goes_to_car_1_first_and_stays_certified():
+    """θ1 = θ2, d1 = d2: the mirror equilibria tie on V1 + V2; the rule picks car 1 first, an equilibrium."""
+    x0 = np.array([16.0, 18.0, 16.0, 18.0])
+    theta = theta_pair("a_a")
+    settings = SolverSettings(guesses=("paper_2",))  # converges to car 2 first
+    raw = solve_nash(x0, theta, settings=replace(settings, symmetric_tie="as_solved"))
+    tied = solve_nash(x0, theta, settings=settings)
+    assert raw.certified and raw.first == 2
+    assert tied.certified and tied.first == 1 and "mirror image" in tied.message
+    np.testing.assert_allclose(tied.values, raw.values[::-1])
+    assert tied.values[0] > tied.values[1]  # the car that goes first does better
+    # an independent certificate of the returned controls (not the swapped numbers of the original)
+    cert = certify(lambda tt: tied.sol(tt)["control"], x0, theta, tied.values)
+    assert cert.certified
+    with pytest.raises(ValueError, match="symmetric_tie"):
+        SolverSettings(symmetric_tie="car_2")
 
 
 def test_both_go_false_equilibrium_converges_but_is_rejected():

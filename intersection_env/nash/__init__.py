@@ -7,10 +7,20 @@
 
 from .bvp import NashBVP, full_solution
 from .certificate import CertificateResult, CertificateSettings, best_response, certify, grid_objective
-from .solver import GUESSES, NashResult, SolverSettings, first_to_zone, initial_guess, solve_nash
+from .solver import (
+    GUESSES,
+    SYMMETRIC_TIES,
+    NashResult,
+    SolverSettings,
+    first_to_zone,
+    initial_guess,
+    solve_nash,
+    swap_cars,
+)
 
 __all__ = [
     "GUESSES",
+    "SYMMETRIC_TIES",
     "CertificateResult",
     "CertificateSettings",
     "NashBVP",
@@ -23,4 +33,5 @@ __all__ = [
     "grid_objective",
     "initial_guess",
     "solve_nash",
+    "swap_cars",
 ]

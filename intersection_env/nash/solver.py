@@ -21,6 +21,13 @@ Choices (and why):
 - **Selection.** Equilibria are not unique (who goes first). Candidates are certified in
   descending V1 + V2 and the first certified one is returned: the same answer as certifying
   all and keeping the largest V1 + V2 among the certified, with fewer certificates.
+- **Symmetric ties.** With θ1 = θ2 and x0 symmetric (d1 = d2, v1 = v2) the game is
+  symmetric under swapping the cars, so the two mirror-image equilibria (car 1 first, car 2
+  first) have exactly the same V1 + V2 and "largest V1 + V2" does not decide: which one wins
+  would be floating-point noise. By default (``symmetric_tie="car_1_first"``) such a solution
+  is returned with car 1 first: a car-2-first result is replaced by its exact mirror image
+  (cars swapped; an equilibrium of the same game with the same values, swapped, and the same
+  certificate gains, swapped), so the data set and the value networks follow one convention.
 - **No false claims.** If no candidate certifies, the result says so (``certified=False``,
   ``status=1``) and carries the best-sum candidate only for inspection.
 """
@@ -29,7 +36,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -41,7 +48,29 @@ from ..params import DEFAULT_PARAMS, GameParams
 from .bvp import N_BVP, P1D, P1V, P2D, P2V, NashBVP, full_solution
 from .certificate import CertificateResult, CertificateSettings, certify
 
-__all__ = ["GUESSES", "NashResult", "SolverSettings", "first_to_zone", "initial_guess", "solve_nash"]
+__all__ = [
+    "GUESSES",
+    "SYMMETRIC_TIES",
+    "NashResult",
+    "SolverSettings",
+    "first_to_zone",
+    "initial_guess",
+    "solve_nash",
+    "swap_cars",
+]
+
+SYMMETRIC_TIES = ("car_1_first", "as_solved")
+"""Accepted values of ``SolverSettings.symmetric_tie``."""
+_SWAP = [D2, V2, D1, V1]
+"""State permutation that swaps the cars."""
+_PER_CAR_CERT_FIELDS = (
+    "gains",
+    "tolerance",
+    "candidate_objective",
+    "best_objective",
+    "discretisation_error",
+    "value_mismatch",
+)
 
 GUESSES: tuple[str, ...] = ("paper_1", "paper_2", "const_10_-5", "const_-5_10", "const_-5_-5", "const_10_10")
 """Names of the initial guesses: paper_<leader> and const_<u1>_<u2>."""
@@ -71,6 +100,9 @@ class SolverSettings:
     """Initial guesses to try (see :data:`GUESSES`)."""
     certificate: CertificateSettings = field(default_factory=CertificateSettings)
     """Best-response certificate settings."""
+    symmetric_tie: str = "car_1_first"
+    """Which mirror equilibrium a symmetric instance (θ1 = θ2, d1 = d2, v1 = v2) returns: ``car_1_first``
+    (the mirror image of a car-2-first solution) or ``as_solved`` (whichever round-off ranked first)."""
 
     def __post_init__(self) -> None:
         if not 0 < self.tol <= 5e-3:
@@ -78,6 +110,10 @@ class SolverSettings:
         unknown = [g for g in self.guesses if not _parse_guess(g)]
         if unknown or not self.guesses:
             raise ValueError(f"unknown guess name(s) {unknown}; accepted: paper_1, paper_2, const_<u1>_<u2>")
+        if self.symmetric_tie not in SYMMETRIC_TIES:
+            raise ValueError(
+                f"SolverSettings.symmetric_tie must be one of {SYMMETRIC_TIES} (got {self.symmetric_tie!r})"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-serialisable dict."""
@@ -496,7 +532,7 @@ def solve_nash(
         )
     arrays = chosen(chosen.res.x)
     first = first_to_zone(chosen.fine_t, chosen.fine["x"], params)
-    return NashResult(
+    result = NashResult(
         status=status,
         message=message,
         certified=status == 0,
@@ -512,4 +548,52 @@ def solve_nash(
         x0=x0,
         theta=theta,
         **arrays,
+    )
+    symmetric = theta[0] == theta[1] and x0[D1] == x0[D2] and x0[V1] == x0[V2]
+    if symmetric and first == 2 and settings.symmetric_tie == "car_1_first":
+        result = swap_cars(result)
+        result.message += "; symmetric instance: returned as the mirror image with car 1 first"
+    return result
+
+
+def _swap_dense(d: dict[str, NDArray[np.float64]]) -> dict[str, NDArray[np.float64]]:
+    """Dense arrays (x (n, 4), costate (n, 2, 4), value (n, 2), control (n, 2)) with the cars swapped."""
+    return {
+        "x": d["x"][:, _SWAP],
+        "costate": d["costate"][:, ::-1][:, :, _SWAP].copy(),
+        "value": d["value"][:, ::-1].copy(),
+        "control": d["control"][:, ::-1].copy(),
+    }
+
+
+def swap_cars(result: NashResult) -> NashResult:
+    """The same solution with the cars' names swapped: an equilibrium of the game with θ reversed from Px0.
+
+    x' = Px with P = (d2, v2, d1, v1); V'ᵢ = V_j; λ'ᵢ = P λ_j (P is a permutation); gains, tolerances
+    and the certificate's per-car numbers swap; ``first`` becomes the other car.
+    """
+    if result.sol is None:
+        raise ValueError("swap_cars needs a solution (this result has none)")
+    original = result.sol
+
+    def sol(t: ArrayLike) -> dict[str, NDArray[np.float64]]:
+        return _swap_dense(original(t))
+
+    cert = result.certificate
+    if cert is not None:
+        cert = replace(
+            cert,
+            **{f: np.asarray(getattr(cert, f))[::-1].copy() for f in _PER_CAR_CERT_FIELDS},
+            best_start=list(cert.best_start)[::-1],
+        )
+    return replace(
+        result,
+        gains=result.gains[::-1].copy(),
+        tolerance=result.tolerance[::-1].copy(),
+        first={1: 2, 2: 1}.get(result.first, result.first),
+        sol=sol,
+        certificate=cert,
+        x0=result.x0[_SWAP],
+        theta=(result.theta[1], result.theta[0]),
+        **_swap_dense({k: getattr(result, k) for k in ("x", "costate", "value", "control")}),
     )
