@@ -10,6 +10,8 @@ network). Rewards and dynamics are :mod:`intersection_env`'s; the values come fr
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -65,16 +67,20 @@ def check_grid(grid: ArrayLike, params: GameParams) -> NDArray[np.float64]:
     return arr
 
 
-def pair_order(value_set: ValueSet) -> NDArray[np.intp]:
+def pair_order(value_set: ValueSet, needed: Iterable[str] = THETA_PAIRS) -> NDArray[np.intp]:
     """Indices ``o`` such that ``Q[:, o]`` has its θ-pair axis in ``THETA_PAIRS`` order.
 
-    Raises ValueError if the value set lacks one of the four θ pairs (beliefs need all four).
+    A pair the value set lacks gets index −1; that is allowed only for pairs outside ``needed``
+    (default all four: beliefs need all of them), otherwise a ValueError names the missing pairs.
     """
     names = tuple(value_set.theta_pairs)
-    missing = [p for p in THETA_PAIRS if p not in names]
+    missing = [p for p in needed if p not in names]
     if missing:
-        raise ValueError(f"value set lacks theta pair(s) {missing}; beliefs need all of {THETA_PAIRS}")
-    return np.array([names.index(p) for p in THETA_PAIRS], dtype=np.intp)
+        raise ValueError(
+            f"value set lacks theta pair(s) {missing}; beliefs need all of {THETA_PAIRS}, "
+            "complete-information play only the true pairs"
+        )
+    return np.array([names.index(p) if p in names else -1 for p in THETA_PAIRS], dtype=np.intp)
 
 
 def action_values(

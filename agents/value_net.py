@@ -26,17 +26,23 @@ Architecture (a gated mixture of small tanh MLPs, "experts")::
   * ``gating="unresolved"`` (default): one expert weighted (1−p1)(1−p2). Once either car is
     through, the collision term is zero for the rest of the game (its exit sigmoid is the same
     σ(−γ(dᵢ − zone_exit))), so V̂ = V_free exactly there and the expert spends its capacity on
-    the interaction alone.
+    the interaction alone;
+  * ``gating="branches"``: three experts under the ``unresolved`` weight: the interaction part of
+    the "car 1 passes first" equilibrium, of "car 2 first", and a selector whose sign (s₀ − s₁ ≥ 0:
+    car 1 first) picks one of the two, so the value may jump where the equilibrium switches
+    (:func:`_pick_branch_a`; an exactly symmetric state of a symmetric pair goes to car 1, the
+    data set's convention).
 
 ``ARCH_PRESETS["paper"]`` is exactly the paper's fc5-(fc16-tanh)×3-(fc2-tanh) with one gate (no
-baseline, no extra features); ``ARCH_PRESETS["default"]`` is the more accurate configuration and
-``"per_car"`` the four-expert variant (see the README's "Value networks" section for the
-measured comparison).
+baseline, no extra features); ``ARCH_PRESETS["default"]`` is the more accurate configuration;
+``"per_car"``, ``"branches"``, ``"conflict"`` (six kinematic timing features) and
+``"branches_conflict"`` are variants that measured no better (see the README's "Value networks"
+section for the comparison).
 
 Weights of all experts are stacked into tensors of shape (E, fan_in, fan_out), so one
 batched matmul per layer evaluates every expert; :class:`ValueModelSet` stacks the θ pairs
-too, so every θ pair and expert is evaluated in one call per layer (numpy for small
-batches, where it has less per-call overhead than torch, torch for large ones).
+too, so every θ pair and expert is evaluated in one call per layer (a float64 numpy twin of the
+torch forward, at every batch size).
 
 Saved file ``<theta>.pt``: a dict of plain tensors plus a JSON metadata string (format
 version, θ pair, game constants, architecture, normalisation, training metrics, SHA-256 of
@@ -84,9 +90,10 @@ FORMAT_VERSION = 1
 MODEL_DIR = Path(__file__).resolve().parent / "models"
 """Directory of the shipped models (``agents/models``)."""
 
-GATINGS = ("any", "per_car", "unresolved")
+GATINGS = ("any", "per_car", "unresolved", "branches")
+"""Accepted ``ArchConfig.gating`` values."""
 OUTPUTS = ("tanh", "linear")
-"""Below this many points per θ pair the numpy forward path is used (less per-call overhead)."""
+"""Accepted ``ArchConfig.output`` values."""
 
 
 @dataclass(frozen=True)
@@ -94,7 +101,10 @@ class ArchConfig:
     """Architecture of a value network (saved with the model)."""
 
     gating: str = "unresolved"
-    """``any``: 2 experts gated by "one car has passed" (paper); ``per_car``: 4 experts, one per
+    """``branches``: three experts, the interaction part of the "car 1 passes first" equilibrium, of "car 2
+    first", and a selector whose sign picks one (each branch is smooth; the jump between them is where the
+    value is discontinuous), all weighted (1 − p1)(1 − p2) like ``unresolved``;
+    ``any``: 2 experts gated by "one car has passed" (paper); ``per_car``: 4 experts, one per
     passed-combination; ``unresolved``: 1 expert weighted (1 − p1)(1 − p2), zero once either car has passed
     (with ``baseline`` the value is then the closed-form free value, exactly as in the game)."""
     hidden: int = 32
@@ -110,6 +120,11 @@ class ArchConfig:
     gap_features: bool = True
     """Append the position gap (d1 − d2)/1 m and the gap of constant-speed times to the zone exit,
     (zone_exit − d1)/v1 − (zone_exit − d2)/v2 [s]: who goes first flips sharply across them."""
+    conflict_features: bool = False
+    """Append six kinematic timing features (:func:`_conflict_features`): each car's earliest time to leave the
+    zone (full throttle) and latest time to enter its danger zone (full braking), and the two unavoidable
+    overlaps "car 1 first" e₁ − l₂ and "car 2 first" e₂ − l₁ [s]. The collision cost near the who-goes-first
+    boundary is a steep function of exactly these."""
     baseline: bool = True
     """Add the closed-form value without interaction (:func:`free_value`); the experts learn the rest."""
 
@@ -125,13 +140,13 @@ class ArchConfig:
 
     @property
     def n_experts(self) -> int:
-        """Number of gated expert MLPs (2 or 4)."""
-        return {"any": 2, "per_car": 4, "unresolved": 1}[self.gating]
+        """Number of expert MLPs (1 to 4)."""
+        return {"any": 2, "per_car": 4, "unresolved": 1, "branches": 3}[self.gating]
 
     @property
     def n_inputs(self) -> int:
-        """Width of the expert input z: 5 (x, t), plus 4 zone features and 2 gap features if enabled."""
-        return 5 + 4 * bool(self.physical_features) + 2 * bool(self.gap_features)
+        """Width of the expert input z: 5 (x, t), plus 4 zone, 2 gap and 6 conflict features if enabled."""
+        return 5 + 4 * bool(self.physical_features) + 2 * bool(self.gap_features) + 6 * bool(self.conflict_features)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON-serialisable)."""
@@ -153,6 +168,9 @@ ARCH_PRESETS: dict[str, ArchConfig] = {
     ),
     "default": ArchConfig(),
     "per_car": ArchConfig(gating="per_car"),
+    "conflict": ArchConfig(conflict_features=True),
+    "branches": ArchConfig(gating="branches"),
+    "branches_conflict": ArchConfig(gating="branches", conflict_features=True),
 }
 """Named architectures: the paper's gated fc5-(fc16-tanh)×3-(fc2-tanh), and the project default."""
 
@@ -206,6 +224,35 @@ class Normalisation:
 
 
 # ------------------------------------------------------------------ forward passes
+TIME_CAP = 4.0
+"""Timing features are capped at this many seconds (a car that can stop before its zone never enters it)."""
+
+
+def _time_to_cover(dist, v, a: float, lib):
+    """Time [s] to cover ``dist`` ≥ 0 m from speed ``v`` at constant acceleration ``a`` ≠ 0, capped at ``TIME_CAP``.
+
+    Works on numpy arrays (``lib=np``) and torch tensors (``lib=torch``) alike.
+    """
+    dist = dist.clip(min=0.0)
+    v = v.clip(min=0.0)
+    disc = v * v + 2.0 * a * dist
+    root = lib.sqrt(disc.clip(min=1e-9))
+    t = (root - v) / a  # a > 0: the positive root; a < 0: the first time the distance is reached
+    if a < 0:
+        t = lib.where(disc > 1e-9, t, t * 0.0 + TIME_CAP)  # stops before covering it
+    return t.clip(max=TIME_CAP)
+
+
+def _conflict_features(d1, v1, d2, v2, entry1, entry2, exit_, u_min: float, u_max: float, lib) -> list:
+    """[e₁, l₁, e₂, l₂, e₁ − l₂, e₂ − l₁]: eᵢ = earliest time car i can leave the zone (u = u_max),
+    lᵢ = latest time it can enter its danger zone (u = u_min), from the current state [s]."""
+    e1 = _time_to_cover(exit_ - d1, v1, u_max, lib)
+    e2 = _time_to_cover(exit_ - d2, v2, u_max, lib)
+    l1 = _time_to_cover(entry1 - d1, v1, u_min, lib)
+    l2 = _time_to_cover(entry2 - d2, v2, u_min, lib)
+    return [e1, l1, e2, l2, e1 - l2, e2 - l1]
+
+
 def _torch_forward(
     weights: Sequence[torch.Tensor],
     biases: Sequence[torch.Tensor],
@@ -213,11 +260,13 @@ def _torch_forward(
     x: torch.Tensor,
     t: torch.Tensor,
     arch: ArchConfig,
+    experts_only: bool = False,
 ) -> torch.Tensor:
     """Values of P stacked models: x (P, N, 4), t (P, N) -> (P, N, 2).
 
     ``weights[l]`` has shape (P, E, fan_in, fan_out), ``biases[l]`` (P, E, 1, fan_out);
-    every buffer has a leading P axis.
+    every buffer has a leading P axis. With ``experts_only`` the raw expert outputs (P, E, N, 2)
+    are returned instead (before gates, scaling and baseline).
     """
     p, n = t.shape
     e = arch.n_experts
@@ -244,6 +293,13 @@ def _torch_forward(
     if arch.gap_features:
         v1, v2 = x[..., 1].clamp(min=1.0), x[..., 3].clamp(min=1.0)  # a stopped car: finite, large time
         parts.append(torch.stack([d1 - d2, (exit_ - d1) / v1 - (exit_ - d2) / v2], dim=-1))
+    if arch.conflict_features:
+        entry = buf["zone_entry"]
+        bounds = buf["u_bounds"][0]  # the same game for every stacked model
+        feats = _conflict_features(
+            d1, x[..., 1], d2, x[..., 3], entry[:, 0:1], entry[:, 1:2], exit_, float(bounds[0]), float(bounds[1]), torch
+        )
+        parts.append(torch.stack(feats, dim=-1))
     z = torch.cat(parts, dim=-1)  # (P, N, F)
     h = z[:, None].expand(p, e, n, z.shape[-1]).reshape(p * e, n, z.shape[-1])
     n_layers = len(weights)
@@ -252,10 +308,16 @@ def _torch_forward(
         if k < n_layers - 1 or arch.output == "tanh":
             h = torch.tanh(h)
     out = h.reshape(p, e, n, 2)
+    if experts_only:
+        return out
     kappa = buf["kappa"]
     p1 = torch.sigmoid(kappa * (d1 - exit_))
     p2 = torch.sigmoid(kappa * (d2 - exit_))
-    if arch.gating == "any":
+    if arch.gating == "branches":
+        pick_a = _pick_branch_a(out[:, 2], x, buf["zone_entry"])
+        out = torch.where(pick_a[:, None, :, None], out[:, 0:1], out[:, 1:2])
+        gates = ((1.0 - p1) * (1.0 - p2))[:, None]
+    elif arch.gating == "any":
         eta = 1.0 - (1.0 - p1) * (1.0 - p2)
         gates = torch.stack([eta, 1.0 - eta], dim=1)
     elif arch.gating == "unresolved":
@@ -271,6 +333,20 @@ def _torch_forward(
         speed_err = x[..., 1::2] - buf["v_ref"][:, None, :]
         v = v - speed_err * speed_err / (1.0 + tau[..., None]) + buf["alpha"][:, None, :] * x[..., 0::2]
     return v
+
+
+def _pick_branch_a(selector, x, zone_entry):
+    """Where the ``branches`` model uses expert 0 ("car 1 passes first"), bool (P, N).
+
+    ``selector`` (P, N, 2) are the selector expert's outputs, logit = s₀ − s₁ ≥ 0 for car 1 first.
+    An exactly symmetric state of a symmetric pair (θ1 = θ2, i.e. equal zone entries; d1 = d2,
+    v1 = v2) is a tie between the mirror equilibria and goes to car 1, the data set's convention
+    (``SolverSettings.symmetric_tie``). Numpy arrays or torch tensors.
+    """
+    logit = selector[..., 0] - selector[..., 1]
+    sym_pair = zone_entry[:, 0:1] == zone_entry[:, 1:2]  # (P, 1)
+    tie = sym_pair & (x[..., 0] == x[..., 2]) & (x[..., 1] == x[..., 3])
+    return (logit >= 0) | tie
 
 
 def _np_sigmoid(z: NDArray) -> NDArray:
@@ -310,6 +386,13 @@ def _numpy_forward(
     if arch.gap_features:
         v1, v2 = np.maximum(x[..., 1], 1.0), np.maximum(x[..., 3], 1.0)
         parts.append(np.stack([d1 - d2, (exit_ - d1) / v1 - (exit_ - d2) / v2], axis=-1))
+    if arch.conflict_features:
+        entry = buf["zone_entry"]
+        bounds = buf["u_bounds"][0]
+        feats = _conflict_features(
+            d1, x[..., 1], d2, x[..., 3], entry[:, 0:1], entry[:, 1:2], exit_, float(bounds[0]), float(bounds[1]), np
+        )
+        parts.append(np.stack(feats, axis=-1))
     h = np.concatenate(parts, axis=-1)[:, None]  # (P, 1, N, F), broadcast over experts
     n_layers = len(weights)
     for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
@@ -319,7 +402,11 @@ def _numpy_forward(
     kappa = buf["kappa"]
     p1 = _np_sigmoid(kappa * (d1 - exit_))
     p2 = _np_sigmoid(kappa * (d2 - exit_))
-    if arch.gating == "any":
+    if arch.gating == "branches":
+        pick_a = _pick_branch_a(h[:, 2], x, buf["zone_entry"])
+        h = np.where(pick_a[:, None, :, None], h[:, 0:1], h[:, 1:2])
+        gates = ((1.0 - p1) * (1.0 - p2))[:, None]
+    elif arch.gating == "any":
         eta = 1.0 - (1.0 - p1) * (1.0 - p2)
         gates = np.stack([eta, 1.0 - eta], axis=1)
     elif arch.gating == "unresolved":
@@ -354,7 +441,10 @@ def free_value(x: ArrayLike, t: ArrayLike, params: GameParams = DEFAULT_PARAMS) 
 def _buffers(theta: tuple[float, float], params: GameParams, arch: ArchConfig, norm: Normalisation) -> dict:
     """Constant tensors of one model (no leading axis)."""
     kappa = params.sigmoid_sharpness if arch.gate_sharpness is None else arch.gate_sharpness
-    return {
+    extra = {}
+    if arch.conflict_features:  # only then: models of other architectures keep loading strictly
+        extra["u_bounds"] = torch.tensor([params.u_min, params.u_max], dtype=torch.float32)
+    return extra | {
         "x_mean": torch.tensor(norm.x_mean, dtype=torch.float32),
         "x_scale": torch.tensor(norm.x_scale, dtype=torch.float32),
         "t_mean": torch.tensor([norm.t_mean], dtype=torch.float32),
@@ -423,6 +513,13 @@ class ValueNetwork(nn.Module):
         ws = [w[None] for w in self.weights]
         bs = [b[None] for b in self.biases]
         return _torch_forward(ws, bs, buf, x[None], t[None], self.arch)[0]
+
+    def expert_outputs(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Raw outputs of every expert MLP, shape (E, N, 2), before gates, scaling and baseline."""
+        buf = {k: v[None] for k, v in self.named_buffers()}
+        ws = [w[None] for w in self.weights]
+        bs = [b[None] for b in self.biases]
+        return _torch_forward(ws, bs, buf, x[None], t[None], self.arch, experts_only=True)[0]
 
     def value_and_costate(self, x: torch.Tensor, t: torch.Tensor, create_graph: bool = False):
         """Values (N, 2) and co-states ∇ₓV̂ᵢ (N, 2, 4) by autograd (``create_graph`` for training)."""

@@ -17,7 +17,6 @@ from training.train_value import (
     TrainConfig,
     accuracy,
     closed_loop_report,
-    closed_loop_rollout,
     mirror,
     split_cases,
     train_value_model,
@@ -46,8 +45,16 @@ def closed_form(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return value, grad
 
 
-def write_tiny_dataset(directory: Path, theta: str = "a_a") -> None:
-    """Straight-line trajectories (constant speeds) from a grid of x0, labelled with :func:`closed_form`."""
+BRANCH_JUMP = np.array([-60.0, 40.0])
+"""Value jump of the "car 2 first" cases in :func:`write_tiny_dataset` with ``jump=True``."""
+
+
+def write_tiny_dataset(directory: Path, theta: str = "a_a", jump: bool = False) -> None:
+    """Straight-line trajectories (constant speeds) from a grid of x0, labelled with :func:`closed_form`.
+
+    No car reaches the crossing, so "who passes first" is the car further along at the end; with ``jump`` the
+    values of the cases where that is car 2 are shifted by ``BRANCH_JUMP`` (a discontinuity between branches).
+    """
     manifest = new_manifest(DEFAULT_PARAMS, {"kind": "closed-form test data"}, "test")
     # t ≤ 0.5 s keeps every car short of the zone exit (d ≤ 30 m < 38.75 m), where the default
     # architecture's learnt part is switched off by construction (there V̂ is the free value)
@@ -57,11 +64,16 @@ def write_tiny_dataset(directory: Path, theta: str = "a_a") -> None:
         "train": [(d1, v1, d2, v2) for d1 in (15.0, 20.0) for d2 in (15.0, 20.0) for v1, v2 in speeds],
         "test": [(17.5, 18.0, 17.5, 18.0), (16.0, 17.0, 19.0, 19.0)],  # inside the training hull
     }
+    if jump:  # a clear leader in every case, both kinds in the test split
+        x0s["train"] = [x0 for x0 in x0s["train"] if x0[0] != x0[2]]
+        x0s["test"] = [(16.0, 17.0, 19.0, 19.0), (19.0, 19.0, 16.0, 17.0), (19.5, 17.0, 15.5, 18.0)]
     for split, starts in x0s.items():
         for k, x0 in enumerate(starts):
             d1, v1, d2, v2 = x0
             x = np.column_stack([d1 + v1 * t, np.full_like(t, v1), d2 + v2 * t, np.full_like(t, v2)])
             value, grad = closed_form(x, t)
+            if jump and x[-1, 2] > x[-1, 0]:
+                value = value + BRANCH_JUMP
             cid = case_id(theta, split, k)
             rel = write_case(directory, cid, t, x, grad, value)
             manifest["cases"][cid] = {
@@ -244,11 +256,15 @@ class ZeroValues:
         return np.zeros((*np.shape(t), 2))
 
 
-def test_closed_loop_rollout_against_hand_computation() -> None:
+def test_complete_information_rollout_needs_only_the_true_pair_against_hand_computation() -> None:
+    """The engine plays complete information with a one-pair value set (the closed-loop check's use)."""
     from intersection_env.rewards import collision_term, terminal_reward
+    from training.rollout import Scenario, run_scenarios
 
     x0 = np.array([[20.0, 18.0, 15.0, 18.0], [15.0, 17.0, 19.0, 18.5]])
-    states, ret = closed_loop_rollout(ZeroValues(), "a_na", x0)
+    scenarios = [Scenario(tuple(x), theta=("a", "na"), empathy=("complete", "complete")) for x in x0]
+    batch = run_scenarios(scenarios, ZeroValues(), observation_dtype=np.float64)
+    states, ret = batch.states, batch.values
     p = DEFAULT_PARAMS
     t = np.arange(p.n_steps + 1) * p.dt
     # u = 0 throughout: constant speeds, return = −b·Σ dt·C(x_k) + cᵢ(x_T)
@@ -256,6 +272,12 @@ def test_closed_loop_rollout_against_hand_computation() -> None:
     np.testing.assert_allclose(states, straight, atol=1e-9)
     penalty = p.collision_weight * p.dt * collision_term(straight[:, :-1], np.array([1.0, 5.0])).sum(axis=1)
     np.testing.assert_allclose(ret, terminal_reward(straight[:, -1]) - penalty[:, None], rtol=1e-10)
+    np.testing.assert_allclose(batch.beliefs, np.broadcast_to(batch.beliefs[:, :1], batch.beliefs.shape))
+    # a car that estimates needs all four pairs, and so does a scenario with another true pair
+    with pytest.raises(ValueError, match="lacks theta pair"):
+        run_scenarios([Scenario(tuple(x0[0]), theta=("a", "na"), empathy=("e", "complete"))], ZeroValues())
+    with pytest.raises(ValueError, match=r"lacks theta pair.*'a_a'"):
+        run_scenarios([Scenario(tuple(x0[0]), theta=("a", "a"), empathy=("complete", "complete"))], ZeroValues())
 
 
 def test_closed_loop_report_on_tiny_data(tiny_data, trained, tmp_path, capsys) -> None:
@@ -313,3 +335,69 @@ def test_mirror_cases_join_training_only(tiny_data) -> None:
     # a_a is its own mirror: the mirror images of validation cases stay out of training
     assert m["n_mirror_cases"] == m["n_train_cases"]
     assert m["n_train_points"] == 2 * 21 * m["n_train_cases"]
+
+
+def test_branches_fit_both_sides_of_a_jump_and_select_the_right_one(tmp_path) -> None:
+    """Two smooth branches and a selector reproduce a value that jumps between "car 1 first" and "car 2 first"."""
+    write_tiny_dataset(tmp_path, jump=True)
+    r = train_value_model(_config(tmp_path, arch="branches", epochs=150, lbfgs_steps=100), progress=False)
+    test = load_split(tmp_path, "a_a", "test")
+    x, t = test.x.astype(np.float64), test.t.astype(np.float64)
+    v_true, g_true = closed_form(x, t)
+    car2_first = (test.x0[:, 2] > test.x0[:, 0])[test.case]
+    v_true = v_true + np.where(car2_first[:, None], BRANCH_JUMP, 0.0)
+    v_hat = r.model(x, t)
+    assert np.abs(v_hat - v_true).mean() / np.abs(v_true).mean() < 0.03
+    # the jump is taken: every test point is on its own side (error far below the 40-60 jump)
+    assert np.abs(v_hat - v_true).max() < 10.0
+    lam = r.model.costate(x, t)
+    assert np.linalg.norm(lam - g_true, axis=-1).mean() / np.linalg.norm(g_true, axis=-1).mean() < 0.25
+    parts = r.metrics["parts"]
+    assert set(parts) == {"branch_1", "branch_2", "selector"} and parts["selector"]["val_point_accuracy"] == 1.0
+    # a single smooth network under the same budget smears the jump
+    single = train_value_model(_config(tmp_path, arch="default", epochs=150, lbfgs_steps=100), progress=False)
+    assert np.abs(single.model(x, t) - v_true).max() > np.abs(v_hat - v_true).max()
+
+
+def test_dropping_resolved_points_leaves_the_gradient_unchanged() -> None:
+    """Where the learnt part is gated off the loss does not depend on the weights: same gradient without them."""
+    from agents.value_net import ARCH_PRESETS, Normalisation, ValueNetwork
+    from training.train_value import _drop_resolved, _loss
+
+    rng = np.random.default_rng(0)
+    n = 400
+    x = rng.uniform([15.0, 10.0, 15.0, 10.0], [70.0, 25.0, 70.0, 25.0], size=(n, 4))
+    batch = {
+        "x": torch.tensor(x, dtype=torch.float64),
+        "t": torch.tensor(rng.uniform(0.0, 3.0, n)),
+        "value": torch.tensor(rng.normal(-20.0, 5.0, (n, 2))),
+        "costate": torch.tensor(rng.normal(0.0, 3.0, (n, 2, 4))),
+    }
+    kept = _drop_resolved(batch, DEFAULT_PARAMS, ARCH_PRESETS["default"])
+    assert 0 < kept["t"].shape[0] < n
+    # by hand: kept iff both cars are short of the exit by more than ln(1e6)/γ ≈ 1.4 m (or both nearly so)
+    d = x[:, 0::2]
+    gate = np.prod(1.0 / (1.0 + np.exp(10.0 * (d - DEFAULT_PARAMS.zone_exit))), axis=1)
+    assert kept["t"].shape[0] == int((gate >= 1e-6).sum())
+    net = ValueNetwork((1.0, 1.0), DEFAULT_PARAMS, ARCH_PRESETS["default"], Normalisation()).double()
+
+    def grad(b: dict, scale: float) -> torch.Tensor:
+        net.zero_grad()
+        (scale * _loss(net, b, 400.0, 5000.0, 1.0, create_graph=True)[0]).backward()
+        return torch.cat([p.grad.flatten() for p in net.parameters()])
+
+    g_all = grad(batch, 1.0)
+    g_kept = grad(kept, kept["t"].shape[0] / n)
+    torch.testing.assert_close(g_kept, g_all, rtol=1e-5, atol=1e-8 * float(g_all.abs().max()))
+
+
+def test_time_stride_keeps_every_nth_point_of_each_case(tiny_data) -> None:
+    from training.train_value import _subset
+
+    data = load_split(tiny_data, "a_a", "train")
+    cases = np.array([0, 3, 5])
+    sub = _subset(data, cases, stride=4)
+    want = np.concatenate([data.x[data.case == k][::4] for k in cases])
+    np.testing.assert_array_equal(sub["x"].numpy(), want)
+    with pytest.raises(ValueError, match="time_stride"):
+        TrainConfig(time_stride=0)

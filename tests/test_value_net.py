@@ -50,7 +50,7 @@ def _states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return x, rng.uniform(0.0, 3.0, size=n)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default", "per_car"])
+@pytest.mark.parametrize("arch", ["paper", "default", "per_car", "branches_conflict"])
 def test_gradcheck_float64(arch: str) -> None:
     net = _model(arch=arch).network.double()
     x, t = _states(4, seed=1)
@@ -59,7 +59,7 @@ def test_gradcheck_float64(arch: str) -> None:
     assert torch.autograd.gradcheck(lambda a: net(a, tt), (xt,), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default", "per_car"])
+@pytest.mark.parametrize("arch", ["paper", "default", "per_car", "branches_conflict"])
 def test_costate_matches_central_differences(arch: str) -> None:
     model = _model(arch=arch)
     model.network.double()
@@ -109,6 +109,44 @@ def test_per_car_gates_separate_which_car_passed() -> None:
         v = model(x, t)
         base = free_value(x, t)[0, 0]  # -(17 - 18)^2 / (1 + 2) + α d1
         assert v[0, 0] == pytest.approx(base + NORM.v_shift[0] + NORM.v_scale[0] * want, rel=1e-5)
+
+
+@pytest.mark.parametrize("theta", ["a_a", "a_na"])
+def test_branches_use_the_selected_expert_and_ties_go_to_car_1(theta: str) -> None:
+    """Constant experts A (car 1 first), B (car 2 first) and selector logit s₀ − s₁: V̂ = free + gate·(A or B)."""
+    model = _model(theta, arch="branches")
+    net = model.network
+    a, b = np.array([1.0, -2.0]), np.array([-3.0, 0.5])
+    x = np.array([[20.0, 18.0, 20.0, 18.0], [20.0, 18.0, 21.0, 17.0], [36.0, 19.0, 33.0, 15.0]])  # 1 symmetric
+    t = np.array([0.0, 0.5, 1.0])
+    gate = np.prod(1.0 / (1.0 + np.exp(10.0 * (x[:, 0::2] - DEFAULT_PARAMS.zone_exit))), axis=1)[:, None]
+    for logit, pick_a in ((2.0, [True] * 3), (-2.0, [theta == "a_a", False, False])):
+        with torch.no_grad():
+            for w in net.weights:
+                w.zero_()
+            net.biases[-1][0, 0] = torch.tensor(a)
+            net.biases[-1][1, 0] = torch.tensor(b)
+            net.biases[-1][2, 0] = torch.tensor([logit, 0.0])
+        y = np.where(np.array(pick_a)[:, None], a, b)
+        expected = free_value(x, t) + gate * (np.array(NORM.v_shift) + np.array(NORM.v_scale) * y)
+        np.testing.assert_allclose(model(x, t), expected, rtol=1e-5)
+        np.testing.assert_allclose(ValueModelSet([model]).values(x[None], t[None])[0], expected, rtol=1e-6)
+
+
+def test_conflict_feature_times_match_a_simulated_car() -> None:
+    """Time to cover a distance at full throttle / full braking against stepping the dynamics (dt = 1e-4 s)."""
+    from agents.value_net import TIME_CAP, _time_to_cover
+    from intersection_env.dynamics import step
+
+    for dist, v, a in [(10.0, 18.0, 10.0), (16.0, 18.0, -5.0), (3.0, 4.0, -5.0), (0.0, 18.0, 10.0)]:
+        x, t = np.array([0.0, v, 0.0, 0.0]), 0.0
+        while x[0] < dist and x[1] > 0 and t < TIME_CAP:
+            x = step(x, np.array([a, 0.0]), 1e-4)
+            t += 1e-4
+        expected = t if x[0] >= dist else TIME_CAP
+        for lib, arr in ((np, np.asarray), (torch, lambda z: torch.tensor(z, dtype=torch.float64))):
+            got = float(_time_to_cover(arr([dist]), arr([v]), a, lib)[0])
+            assert got == pytest.approx(expected, abs=2e-4), (dist, v, a, lib.__name__)
 
 
 def test_default_is_free_value_once_a_car_has_passed() -> None:
@@ -197,10 +235,10 @@ def test_bad_input_shapes() -> None:
         models.values(np.zeros((3, 5, 4)), np.zeros((3, 5)))
 
 
-@pytest.mark.parametrize("n", [7, 2000])  # numpy path and torch path
-def test_model_set_equals_single_models(tmp_path, n: int) -> None:
+@pytest.mark.parametrize(("n", "arch"), [(7, "default"), (2000, "default"), (300, "branches_conflict")])
+def test_model_set_equals_single_models(tmp_path, n: int, arch: str) -> None:
     for k, name in enumerate(THETA_PAIRS):
-        _model(name, seed=10 + k).save(tmp_path / f"{name}.pt")
+        _model(name, arch=arch, seed=10 + k).save(tmp_path / f"{name}.pt")
     models = load_value_models(directory=tmp_path)
     assert isinstance(models, ValueSet)
     assert models.theta_pairs == THETA_PAIRS

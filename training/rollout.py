@@ -33,7 +33,7 @@ from agents.policies import EMPATHY_MODES, default_value_set, planning_estimate
 from agents.protocols import ValueSet
 from agents.q_values import DEFAULT_GRID, action_values, check_grid, greedy_action_index, pair_order, resolve_params
 from intersection_env.dynamics import step
-from intersection_env.params import THETA_VALUES, GameParams
+from intersection_env.params import THETA_PAIRS, THETA_VALUES, GameParams
 from intersection_env.rewards import car_distance, physical_collision, running_reward, terminal_reward
 
 __all__ = ["RolloutBatch", "Scenario", "run_scenarios"]
@@ -131,7 +131,9 @@ def run_scenarios(
     scenarios : list of Scenario
         The S interactions.
     value_set : ValueSet, optional
-        Values for all four θ pairs; default the shipped networks.
+        Values for all four θ pairs; default the shipped networks. When every scenario is
+        complete-information for both cars, the scenarios' true θ pairs suffice (the belief is
+        then not updated: ``beliefs`` stay p0).
     grid : array (A,)
         Action grid [m/s²] (both cars).
     epsilon : float
@@ -157,7 +159,12 @@ def run_scenarios(
     vs = default_value_set() if value_set is None else value_set
     params = resolve_params(vs, params)
     grid = check_grid(grid, params)
-    order = pair_order(vs)
+    # beliefs need Q under all four θ pairs; if no car estimates, the true pairs are enough (beliefs stay p0)
+    complete_only = all(s.empathy == ("complete", "complete") for s in scenarios)
+    needed = sorted({f"{s.theta[0]}_{s.theta[1]}" for s in scenarios})
+    order = pair_order(vs, needed if complete_only else THETA_PAIRS)
+    present = order >= 0
+    update_beliefs = bool(present.all())
     seen = np.dtype(observation_dtype)
     if seen.kind != "f":
         raise ValueError(f"observation_dtype must be a float type such as np.float32 (got {observation_dtype!r})")
@@ -202,15 +209,21 @@ def run_scenarios(
             # other priors / empathy, or trajectories that have not yet diverged): evaluate each once
             rows, inverse = np.unique(np.concatenate([seen_x, seen_u], axis=1), axis=0, return_inverse=True)
             q_rows = action_values(vs, rows[:, :4], np.full(len(rows), k * dt), rows[:, 4:], grid, params)
-            q = q_rows[inverse.reshape(-1)][:, order]
+            q_raw = q_rows[inverse.reshape(-1)]
         else:
-            q = action_values(vs, seen_x, np.full(n, k * dt), seen_u, grid, params)[:, order]
+            q_raw = action_values(vs, seen_x, np.full(n, k * dt), seen_u, grid, params)
+        if update_beliefs:
+            q = q_raw[:, order]
+        else:  # θ pairs nobody plans with are absent: NaN, never read
+            q = np.full((n, len(THETA_PAIRS), *q_raw.shape[2:]), np.nan)
+            q[:, present] = q_raw[:, order[present]]
         idx = greedy_action_index(q, planning[:, k])
         u = grid[idx]
         action_index[:, k], actions[:, k] = idx, u
         rewards[:, k] = dt * running_reward(x, u, theta_star, params)
         x = step(x, u, dt)
-        log_p = update_log_belief(log_p, log_p0, q, idx, epsilon)
+        if update_beliefs:
+            log_p = update_log_belief(log_p, log_p0, q, idx, epsilon)
         prev_u = u
     states[:, n_steps] = x
     beliefs[:, n_steps] = np.exp(log_p)

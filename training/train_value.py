@@ -21,7 +21,13 @@ C = 1 would mean something different for every θ pair and unit choice. Optimise
 cosine decay, seeded minibatches) and then full-batch L-BFGS (strong-Wolfe line search) until the
 step or wall-clock budget is spent; validation on held-out training *cases* (never points of a
 case seen in training) decides early stopping and which state is kept. The training split of the
-mirror θ pair, with the cars swapped (:func:`mirror`), is added by default.
+mirror θ pair, with the cars swapped (:func:`mirror`), is added by default. Points where a car has
+already passed are left out of the fit (``drop_resolved``): the default network is the closed-form
+free value there whatever its weights, so they only cost time (about two thirds of every trajectory).
+
+With ``--arch branches`` one smooth expert is fitted per equilibrium branch ("car 1 passes first" /
+"car 2 first", the label of each training case) and a selector by logistic regression on the same
+labels; the three are stacked into one model (see :mod:`agents.value_net`).
 """
 
 from __future__ import annotations
@@ -39,8 +45,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from agents.protocols import ValueSet
-from agents.q_values import DEFAULT_GRID, action_values
+from agents.q_values import DEFAULT_GRID
 from agents.value_net import (
     ARCH_PRESETS,
     MODEL_DIR,
@@ -51,9 +56,8 @@ from agents.value_net import (
     free_value,
     load_value_model,
 )
-from intersection_env.dynamics import step
+from intersection_env.nash import first_to_zone
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair, theta_pair_name
-from intersection_env.rewards import running_reward, terminal_reward
 from training.dataset import TrajectoryData, load_split
 
 __all__ = [
@@ -62,7 +66,6 @@ __all__ = [
     "TrainResult",
     "accuracy",
     "closed_loop_report",
-    "closed_loop_rollout",
     "mirror",
     "register",
     "split_cases",
@@ -124,6 +127,13 @@ class TrainConfig:
     mirror: bool = True
     """Add the training cases of the mirror θ pair (θ2, θ1) with the cars swapped (:func:`mirror`): exact
     equilibria of this pair that fill in the other side of the offset training grid (never the test split)."""
+    time_stride: int = 1
+    """Fit every this-many-th point of each trajectory (the data step is 0.01 s: neighbours are nearly the same
+    point, so a stride of 2–3 loses little and makes every step faster); accuracy is reported on all points."""
+    drop_resolved: bool = True
+    """With ``unresolved`` gating, leave out points where the learnt part's gate (1 − p1)(1 − p2) is below
+    1e-6: there V̂ is the closed-form free value (or its shift) whatever the weights, so those points add cost
+    to every step but nothing to the gradient (about two thirds of each trajectory, after a car has passed)."""
 
     def __post_init__(self) -> None:
         if self.theta not in THETA_PAIRS:
@@ -132,7 +142,7 @@ class TrainConfig:
             raise ValueError(f"unknown arch {self.arch!r}; accepted: {', '.join(ARCH_PRESETS)}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1) (got {self.val_fraction})")
-        for name in ("epochs", "val_every", "patience", "threads"):
+        for name in ("epochs", "val_every", "patience", "threads", "time_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1 (got {getattr(self, name)})")
         if self.batch_size < 0 or self.lr <= 0 or self.costate_weight < 0 or self.max_minutes <= 0:
@@ -165,9 +175,20 @@ def split_cases(n_cases: int, val_fraction: float, seed: int) -> tuple[np.ndarra
     return np.sort(order[n_val:]), np.sort(order[:n_val])
 
 
-def _subset(data: TrajectoryData, cases: np.ndarray) -> dict[str, torch.Tensor]:
+def _subset(data: TrajectoryData, cases: np.ndarray, stride: int = 1) -> dict[str, torch.Tensor]:
+    """Points of ``cases`` as float32 tensors; with ``stride`` > 1 only every stride-th point of each case."""
     mask = np.isin(data.case, cases)
+    if stride > 1:
+        starts = np.flatnonzero(np.r_[True, data.case[1:] != data.case[:-1]])  # cases are contiguous
+        within = np.arange(len(data.case)) - np.repeat(starts, np.diff(np.r_[starts, len(data.case)]))
+        mask &= within % stride == 0
+    first = np.array(
+        [first_to_zone(data.t[data.case == k].astype(float), data.x[data.case == k].astype(float)) for k in cases]
+    )
+    label = np.zeros(len(data.case_ids), dtype=np.int64)
+    label[np.asarray(cases, dtype=np.int64)] = first
     return {
+        "first": torch.as_tensor(label[data.case[mask]]),
         "x": torch.as_tensor(data.x[mask], dtype=torch.float32),
         "t": torch.as_tensor(data.t[mask], dtype=torch.float32),
         "value": torch.as_tensor(data.value[mask], dtype=torch.float32),
@@ -182,6 +203,19 @@ def _loss(
     lv = ((v - batch["value"]) ** 2).sum(-1).mean() / s_v2
     ll = ((lam - batch["costate"]) ** 2).sum((-1, -2)).mean() / s_l2
     return lv + c * ll, lv, ll
+
+
+RESOLVED_GATE = 1e-6
+"""Below this gate weight a point is "resolved" (see ``TrainConfig.drop_resolved``)."""
+
+
+def _drop_resolved(batch: dict[str, torch.Tensor], params: GameParams, arch: ArchConfig) -> dict[str, torch.Tensor]:
+    """The points of ``batch`` where the ``unresolved`` gate (1 − p1)(1 − p2) is at least ``RESOLVED_GATE``."""
+    kappa = params.sigmoid_sharpness if arch.gate_sharpness is None else arch.gate_sharpness
+    d = batch["x"][:, 0::2].double()
+    gate = torch.sigmoid(-kappa * (d - params.zone_exit)).prod(-1)
+    keep = gate >= RESOLVED_GATE
+    return {k: v[keep] for k, v in batch.items()}
 
 
 def mirror(data: TrajectoryData) -> TrajectoryData:
@@ -234,12 +268,13 @@ def train_value_model(
         training and validation points, steps, seconds.
     """
     torch.set_num_threads(config.threads)
+    start = time.perf_counter()
     if data is None:
         data = load_split(config.data, config.theta, "train", params, certified_only=config.certified_only)
     arch = config.arch_config()
     train_cases, val_cases = split_cases(len(data.case_ids), config.val_fraction, config.seed)
-    train = _subset(data, train_cases)
-    val = _subset(data, val_cases) if len(val_cases) else None
+    train = _subset(data, train_cases, config.time_stride)
+    val = _subset(data, val_cases, config.time_stride) if len(val_cases) else None
     n_mirror = 0
     if config.mirror and mirror_data is None and config.data:
         th = theta_pair(config.theta)
@@ -251,27 +286,97 @@ def train_value_model(
         keep = np.arange(len(mirror_data.case_ids))
         if theta_pair(config.theta)[0] == theta_pair(config.theta)[1]:
             keep = train_cases
-        extra = _subset(mirror_data, keep)
+        extra = _subset(mirror_data, keep, config.time_stride)
         train = {k: torch.cat([train[k], extra[k]]) for k in train}
         n_mirror = len(keep)
+    s_v2 = float((train["value"] ** 2).sum(-1).mean())
+    s_l2 = float((train["costate"] ** 2).sum((-1, -2)).mean())
+    scales = (max(s_v2, 1e-12), max(s_l2, 1e-12))
+    train_full, val_full = train, val
+    if config.drop_resolved and arch.gating in ("unresolved", "branches"):
+        train = _drop_resolved(train, params, arch)
+        val = _drop_resolved(val, params, arch) if val is not None else None
     target = train["value"].numpy().astype(np.float64)
     if arch.baseline:  # the experts fit the residual; scale their outputs to it
         target = target - free_value(train["x"].numpy(), train["t"].numpy(), params)
     norm = Normalisation.fit(train["x"].numpy(), train["t"].numpy(), target, arch.output)
     gen = torch.Generator().manual_seed(config.seed)
-    net = ValueNetwork(theta_pair(config.theta), params, arch, norm, generator=gen)
-    s_v2 = float((train["value"] ** 2).sum(-1).mean())
-    s_l2 = float((train["costate"] ** 2).sum((-1, -2)).mean())
-    s_v2, s_l2 = max(s_v2, 1e-12), max(s_l2, 1e-12)
+    theta = theta_pair(config.theta)
+    budget = 60.0 * config.max_minutes
+    n = int(train["t"].shape[0])
+    metrics: dict[str, Any] = {}
+    if arch.gating != "branches":
+        net = ValueNetwork(theta, params, arch, norm, generator=gen)
+        fit = _fit_values(net, train, val, scales, config, gen, start + budget, config.theta, progress)
+        metrics |= fit
+    else:
+        # one smooth expert per equilibrium branch, each fitted on the cases of its branch only, then a selector
+        single = ArchConfig(**{**arch.to_dict(), "gating": "unresolved"})
+        branch_nets, fits = [], {}
+        n_branch = [int((train["first"] == b).sum()) for b in (1, 2)]
+        t0 = time.perf_counter()
+        for b in (1, 2):
+            net_b = ValueNetwork(theta, params, single, norm, generator=gen)
+            tr_b = {k: v[train["first"] == b] for k, v in train.items()}
+            va_b = {k: v[val["first"] == b] for k, v in val.items()} if val is not None else None
+            if va_b is not None and va_b["t"].shape[0] == 0:
+                va_b = None
+            # half the time in equal parts (Adam costs the same per branch), half in proportion to the points
+            share = (1.0 - SELECTOR_BUDGET) * (0.25 + 0.5 * n_branch[0] / max(sum(n_branch), 1))
+            deadline = t0 + (budget - (t0 - start)) * (share if b == 1 else 1.0 - SELECTOR_BUDGET)
+            if tr_b["t"].shape[0] == 0:
+                raise ValueError(f"no training case of {config.theta} has car {b} passing first: cannot fit branch {b}")
+            fits[f"branch_{b}"] = _fit_values(
+                net_b, tr_b, va_b, scales, config, gen, deadline, f"{config.theta} car {b} first", progress
+            )
+            branch_nets.append(net_b)
+        sel = ValueNetwork(theta, params, single, norm, generator=gen)
+        fits["selector"] = _fit_selector(sel, train, val, config, gen, start + budget, progress)
+        net = ValueNetwork(theta, params, arch, norm)
+        with torch.no_grad():
+            for k in range(len(net.weights)):
+                net.weights[k].copy_(torch.cat([m.weights[k] for m in (*branch_nets, sel)]))
+                net.biases[k].copy_(torch.cat([m.biases[k] for m in (*branch_nets, sel)]))
+        metrics |= {
+            "steps": sum(f["steps"] for k, f in fits.items() if k != "selector"),
+            "lbfgs_steps": sum(f["lbfgs_steps"] for k, f in fits.items() if k != "selector"),
+            "best_step": fits["branch_1"]["best_step"],
+            "best_val_loss": sum(f["best_val_loss"] for k, f in fits.items() if k != "selector"),
+            "stop_reason": "; ".join(f"{k}: {f['stop_reason']}" for k, f in fits.items()),
+            "history": fits["branch_1"]["history"][-25:] + fits["branch_2"]["history"][-25:],
+            "parts": {k: {m: v for m, v in f.items() if m != "history"} for k, f in fits.items()},
+        }
+    model = ValueModel(config.theta, net)
+    metrics |= {
+        "train_seconds": time.perf_counter() - start,
+        "n_train_cases": len(train_cases),
+        "n_val_cases": len(val_cases),
+        "n_mirror_cases": n_mirror,
+        "n_train_points": int(train_full["t"].shape[0]),
+        "n_fit_points": n,
+        "loss_scales": {"s_v2": scales[0], "s_lambda2": scales[1]},
+        "train": _accuracy_tensors(model, train_full),
+    }
+    if val_full is not None:
+        metrics["val"] = _accuracy_tensors(model, val_full)
+    model.metadata = {"train_config": asdict(config), "metrics": metrics}
+    return TrainResult(model, metrics)
+
+
+SELECTOR_BUDGET = 0.1
+"""Fraction of the time budget kept for the ``branches`` selector (it needs no co-states: cheap)."""
+
+
+def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress) -> dict[str, Any]:
+    """Adam (cosine lr, seeded minibatches) then full-batch L-BFGS on the value + C·co-state loss, until
+    ``config`` limits or the wall-clock ``deadline``; leaves ``net`` at its best validation state."""
+    s_v2, s_l2 = scales
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
     lr_min = config.lr * config.lr_final_fraction
-
     n = train["t"].shape[0]
     best = (math.inf, None, 0)
     history: list[dict[str, float]] = []
-    start = time.perf_counter()
-    budget = 60.0 * config.max_minutes
-    bar = tqdm(range(config.epochs), desc=f"train {config.theta}", disable=not progress, file=sys.stderr)
+    bar = tqdm(range(config.epochs), desc=f"train {desc}", disable=not progress, file=sys.stderr)
     step = 0
     stop_reason = "epochs"
     for step in bar:
@@ -308,41 +413,81 @@ def train_value_model(
             if step - best[2] >= config.patience:
                 stop_reason = "early stopping"
                 break
-        if time.perf_counter() - start > budget:
+        if time.perf_counter() > deadline:
             stop_reason = "time budget"
             break
     bar.close()
     if best[1] is not None:
         net.load_state_dict(best[1])
+    lbfgs_done = 0
     if config.lbfgs_steps and stop_reason != "time budget":
-        best, lbfgs_done = _polish_lbfgs(net, train, val, (s_v2, s_l2), config, best, start + budget, history, progress)
+        best, lbfgs_done = _polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress)
         if lbfgs_done < config.lbfgs_steps:
             stop_reason = f"time budget after {lbfgs_done} L-BFGS iterations"
-    else:
-        lbfgs_done = 0
-    seconds = time.perf_counter() - start
     if best[1] is not None:
         net.load_state_dict(best[1])
-    model = ValueModel(config.theta, net)
-    metrics: dict[str, Any] = {
+    return {
         "steps": step + 1,
         "lbfgs_steps": lbfgs_done,
         "best_step": best[2],
         "best_val_loss": best[0],
         "stop_reason": stop_reason,
-        "train_seconds": seconds,
-        "n_train_cases": len(train_cases),
-        "n_val_cases": len(val_cases),
-        "n_mirror_cases": n_mirror,
-        "n_train_points": int(n),
-        "loss_scales": {"s_v2": s_v2, "s_lambda2": s_l2},
-        "train": _accuracy_tensors(model, train),
         "history": history[-50:],
     }
-    if val is not None:
-        metrics["val"] = _accuracy_tensors(model, val)
-    model.metadata = {"train_config": asdict(config), "metrics": metrics}
-    return TrainResult(model, metrics)
+
+
+def _selector_loss(net, batch) -> torch.Tensor:
+    out = net.expert_outputs(batch["x"], batch["t"])[0]
+    logit = out[:, 0] - out[:, 1]
+    return torch.nn.functional.binary_cross_entropy_with_logits(logit, (batch["first"] == 1).float())
+
+
+def _fit_selector(net, train, val, config, gen, deadline, progress, adam_steps: int = 500) -> dict[str, Any]:
+    """Logistic regression of "car 1 passes first" (the branch of each training case) with the selector
+    expert: full-batch Adam then L-BFGS, best validation loss kept; reports validation point accuracy."""
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr)
+    best = (math.inf, None)
+    val_batch = val if val is not None else train
+    for k in tqdm(range(adam_steps), desc="selector", disable=not progress, file=sys.stderr):
+        opt.zero_grad(set_to_none=True)
+        loss = _selector_loss(net, train)
+        loss.backward()
+        opt.step()
+        if k % config.val_every == 0 or k == adam_steps - 1:
+            with torch.no_grad():
+                vloss = float(_selector_loss(net, val_batch))
+            if vloss < best[0]:
+                best = (vloss, {k: v.detach().clone() for k, v in net.state_dict().items()})
+        if time.perf_counter() > deadline:
+            break
+    lbfgs = torch.optim.LBFGS(net.parameters(), lr=1.0, max_iter=config.val_every, line_search_fn="strong_wolfe")
+
+    def closure():
+        lbfgs.zero_grad(set_to_none=True)
+        loss = _selector_loss(net, train)
+        loss.backward()
+        return loss
+
+    for _ in range(10):
+        if time.perf_counter() > deadline:
+            break
+        lbfgs.step(closure)
+        with torch.no_grad():
+            vloss = float(_selector_loss(net, val_batch))
+        if vloss < best[0]:
+            best = (vloss, {k: v.detach().clone() for k, v in net.state_dict().items()})
+    if best[1] is not None:
+        net.load_state_dict(best[1])
+    with torch.no_grad():
+        out = net.expert_outputs(val_batch["x"], val_batch["t"])[0]
+        acc = float(((out[:, 0] - out[:, 1] >= 0) == (val_batch["first"] == 1)).float().mean())
+    return {
+        "best_val_loss": best[0],
+        "val_point_accuracy": acc,
+        "steps": adam_steps,
+        "lbfgs_steps": 0,
+        "stop_reason": "done",
+    }
 
 
 def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress):
@@ -429,8 +574,9 @@ def value_report(
         acc = accuracy(model, test.x, test.t, test.value, test.costate)
         acc["n_cases"] = len(test.case_ids)
         # Diagnostic beside the SPEC metric: with θ1 = θ2 and d1 = d2 the game is symmetric and the two
-        # mirror-image equilibria (car 1 first / car 2 first) have the same social value, so which one the
-        # data set holds is a numerical coin flip that no function of (x, t) can predict.
+        # mirror-image equilibria (car 1 first / car 2 first) have the same social value. The data set holds
+        # the car-1-first one by convention (SolverSettings.symmetric_tie), but the training grid has no such
+        # x0 (d1 − d2 = 0.1 + 0.5k): these test trajectories sit on the edge of each branch's data.
         tie_case = np.zeros(len(test.case_ids), dtype=bool)
         if theta_pair(theta)[0] == theta_pair(theta)[1]:
             tie_case = np.isclose(test.x0[:, 0], test.x0[:, 2]) & np.isclose(test.x0[:, 1], test.x0[:, 3])
@@ -442,57 +588,6 @@ def value_report(
             acc["costate_rel_err_excl_ties"] = sub["costate_rel_err"]
         out[theta] = acc
     return out
-
-
-def closed_loop_rollout(
-    value_set: ValueSet,
-    theta: str,
-    x0: np.ndarray,
-    params: GameParams = DEFAULT_PARAMS,
-    grid: tuple[float, ...] = DEFAULT_GRID,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Both cars act by argmax Q under the true θ pair ``theta`` from every x0 at once (SPEC §5).
-
-    Car i's Q pairs its candidates with the other car's previous action (0 at the first step);
-    ties go to the first grid action. Rewards are the environment's: dt·fᵢ(x_k, u_k; θ) per step
-    plus cᵢ(x_T) at the end.
-
-    Parameters
-    ----------
-    value_set : ValueSet
-        Must contain ``theta``.
-    theta : str
-        True θ pair of both cars.
-    x0 : array (K, 4)
-        Initial states.
-    grid : tuple of float
-        Candidate accelerations [m/s²] (default the paper's (−5, 0, 3, 7, 10)).
-
-    Returns
-    -------
-    states : array (K, n_steps + 1, 4)
-        The closed-loop trajectories.
-    values : array (K, 2)
-        Each car's episode return v_i.
-    """
-    p = value_set.theta_pairs.index(theta)
-    th = np.array(theta_pair(theta))
-    grid = np.asarray(grid, dtype=np.float64)
-    x = np.asarray(x0, dtype=np.float64).copy()
-    k_cases = x.shape[0]
-    prev_u = np.zeros((k_cases, 2))
-    ret = np.zeros((k_cases, 2))
-    states = [x]
-    for k in range(params.n_steps):
-        t = np.full(k_cases, k * params.dt)
-        q = action_values(value_set, x, t, prev_u, grid, params)  # (K, P, 2, A)
-        u = grid[np.argmax(q[:, p], axis=-1)]  # (K, 2)
-        ret += params.dt * running_reward(x, u, th, params)
-        x = step(x, u, params.dt)
-        prev_u = u
-        states.append(x)
-    ret += terminal_reward(x, params)
-    return np.stack(states, axis=1), ret
 
 
 def closed_loop_report(
@@ -510,8 +605,8 @@ def closed_loop_report(
     same car reaches the physical zone start R/2 − W/2 first (the manifest's ``first``).
     """
     from agents.value_net import load_value_models
-    from intersection_env.nash.solver import first_to_zone  # the one definition of "passes first"
     from training.dataset import load_manifest
+    from training.rollout import Scenario, run_scenarios
 
     manifest = load_manifest(data, params)
     value_set = load_value_models(thetas, models, params)
@@ -522,7 +617,11 @@ def closed_loop_report(
         first0 = test.case == np.arange(len(test.case_ids))[:, None]
         bvp_social = np.array([test.value[m][np.argmin(test.t[m])].sum() for m in first0], dtype=np.float64)
         bvp_first = np.array([int(manifest["cases"][cid]["first"]) for cid in test.case_ids])
-        states, ret = closed_loop_rollout(value_set, theta, test.x0, params, grid)
+        th1, th2 = theta.split("_")
+        scenarios = [Scenario(tuple(x0), theta=(th1, th2), empathy=("complete", "complete")) for x0 in test.x0]
+        # the cars see exact states: this checks the networks, not the env's float32 observations
+        batch = run_scenarios(scenarios, value_set, grid, params=params, observation_dtype=np.float64)
+        states, ret = batch.states, batch.values
         cl_first = np.array([first_to_zone(times, s, params) for s in states])
         gap = (ret.sum(-1) - bvp_social) / np.abs(bvp_social)
         same = cl_first == bvp_first
@@ -637,7 +736,7 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
 
 def _cmd_closed_loop(args: argparse.Namespace) -> int:
     try:
-        grid = tuple(float(g) for g in args.grid.split(",")) if args.grid else DEFAULT_GRID
+        grid = tuple(args.grid) if args.grid else DEFAULT_GRID
         report = closed_loop_report(
             args.data, args.models, tuple(args.theta or THETA_PAIRS), tolerance=args.tolerance, grid=grid
         )
@@ -648,7 +747,7 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
         print(json.dumps(report, indent=1))
         return 0
     tol = 100 * args.tolerance
-    grid = args.grid or ",".join(f"{g:g}" for g in DEFAULT_GRID)
+    grid = ",".join(f"{g:g}" for g in (args.grid or DEFAULT_GRID))
     print(f"Closed loop (both cars argmax Q, true θ, grid {grid}) vs BVP equilibria, test split of {args.data}")
     print(
         f"{'theta':7s} {'cases':>5s} {'same first':>10s} {f'|gap|<={tol:g}%':>11s} {'both':>6s} "
@@ -690,6 +789,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, help="seed (default 0)")
     p.add_argument(
+        "--time-stride",
+        dest="time_stride",
+        type=int,
+        help=f"fit every n-th point of each trajectory (default {TrainConfig.time_stride})",
+    )
+    p.add_argument(
+        "--keep-resolved",
+        dest="drop_resolved",
+        action="store_false",
+        default=None,
+        help="also fit the points where a car has passed (the learnt part is gated off there)",
+    )
+    p.add_argument(
         "--no-mirror", dest="mirror", action="store_false", default=None, help="no car-swapped cases of the mirror pair"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -710,6 +822,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--models", default=None, help="model directory (default: the shipped agents/models)")
     p.add_argument("--theta", action="append", choices=THETA_PAIRS, help="θ pair (repeatable; default all four)")
     p.add_argument("--tolerance", type=float, default=0.05, help="relative social-value tolerance (default 0.05)")
-    p.add_argument("--grid", default=None, help="comma-separated accelerations (default the paper's -5,0,3,7,10)")
+    p.add_argument("--grid", nargs="+", type=float, help="acceleration grid [m/s²] (default the paper's -5 0 3 7 10)")
     p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair")
     p.set_defaults(func=_cmd_closed_loop)
