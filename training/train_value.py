@@ -129,11 +129,13 @@ class TrainConfig:
     equilibria of this pair that fill in the other side of the offset training grid (never the test split)."""
     time_stride: int = 1
     """Fit every this-many-th point of each trajectory (the data step is 0.01 s: neighbours are nearly the same
-    point, so a stride of 2–3 loses little and makes every step faster); accuracy is reported on all points."""
+    point, so a stride of 2–3 loses little and makes every step faster); ``value-report`` uses every test
+    point."""
     drop_resolved: bool = True
-    """With ``unresolved`` gating, leave out points where the learnt part's gate (1 − p1)(1 − p2) is below
-    1e-6: there V̂ is the closed-form free value (or its shift) whatever the weights, so those points add cost
-    to every step but nothing to the gradient (about two thirds of each trajectory, after a car has passed)."""
+    """With ``unresolved`` or ``branches`` gating, leave out points where the learnt part's gate
+    (1 − p1)(1 − p2) is below 1e-6: there V̂ is the closed-form free value (or its shift) whatever the
+    weights, so those points add cost to every step but nothing to the gradient (about two thirds of each
+    trajectory, after a car has passed)."""
 
     def __post_init__(self) -> None:
         if self.theta not in THETA_PAIRS:
