@@ -1,0 +1,80 @@
+"""Benchmark: value-network training time and test accuracy per θ pair (issue 4 targets).
+
+Trains with the default ``TrainConfig`` (or the given overrides) into a temporary directory,
+two θ pairs at a time (one process per pair, 1 torch thread each, as the shipped models were
+made), and prints per θ pair the wall time, the optimiser iterations, why it stopped, and the
+SPEC §5 test errors. Targets: ≤ 5 minutes per model on 2 cores; value rel. MAE ≤ 3 %, co-state
+rel. err ≤ 25 %.
+
+    python benchmarks/value_training.py                       # all four pairs (~9 min on 2 cores)
+    python benchmarks/value_training.py --theta na_na --arch conflict
+    python benchmarks/value_training.py --max-minutes 0.2     # a quick smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from agents.value_net import ARCH_PRESETS
+from intersection_env.params import THETA_PAIRS
+from training.dataset import load_split
+from training.train_value import TARGETS, TrainConfig, accuracy, run_train
+
+
+def _one(config: TrainConfig) -> dict:
+    result = run_train(config, progress=False)
+    test = load_split(config.data, config.theta, "test")
+    acc = accuracy(result.model, test.x, test.t, test.value, test.costate)
+    m = result.metrics
+    return {
+        "theta": config.theta,
+        "seconds": m["train_seconds"],
+        "adam": m["steps"],
+        "lbfgs": m["lbfgs_steps"],
+        "stop": m["stop_reason"],
+        "value": acc["value_rel_mae"],
+        "costate": acc["costate_rel_err"],
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--theta", nargs="+", choices=THETA_PAIRS, default=list(THETA_PAIRS))
+    parser.add_argument("--data", default="data/nash", help="Nash data set (default data/nash)")
+    parser.add_argument("--arch", choices=tuple(ARCH_PRESETS), default="default")
+    parser.add_argument("--max-minutes", type=float, default=TrainConfig.max_minutes)
+    parser.add_argument("--workers", type=int, default=2, help="θ pairs trained at the same time (default 2)")
+    parser.add_argument("--out", default=None, help="keep the models here (default: a temporary directory)")
+    args = parser.parse_args(argv)
+    if args.workers < 1:
+        parser.error("--workers must be >= 1")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = args.out or tmp
+        base = TrainConfig(data=args.data, out=out, arch=args.arch, max_minutes=args.max_minutes)
+        configs = [replace(base, theta=theta) for theta in args.theta]
+        with ProcessPoolExecutor(max_workers=args.workers) as pool:
+            rows = list(pool.map(_one, configs))
+    print(f"value-network training, arch {args.arch}, {args.workers} at a time ({os.cpu_count()} CPUs)")
+    print(f"{'theta':6s} {'seconds':>8s} {'Adam':>5s} {'L-BFGS':>6s} {'value':>7s} {'co-state':>8s}  stop")
+    ok = True
+    for r in rows:
+        met = r["value"] <= TARGETS["value_rel_mae"] and r["costate"] <= TARGETS["costate_rel_err"]
+        ok &= met and r["seconds"] <= 300.0
+        print(
+            f"{r['theta']:6s} {r['seconds']:8.1f} {r['adam']:5d} {r['lbfgs']:6d} {100 * r['value']:6.2f}% "
+            f"{100 * r['costate']:7.2f}%  {r['stop']}"
+        )
+    print(f"targets (value <= 3 %, co-state <= 25 %, <= 300 s per model): {'met' if ok else 'missed'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
