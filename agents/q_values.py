@@ -37,14 +37,18 @@ _TIME_TOL = 1e-9  # t + dt within this of T counts as the last step
 
 
 def resolve_params(value_set: ValueSet, params: GameParams | None) -> GameParams:
-    """The game constants to use with ``value_set``: its own, and ``params`` only if identical."""
+    """The game constants to use with ``value_set``: its own, or ``params`` if they describe the same game.
+
+    ``params`` may differ from the value set's in the decision step ``dt`` only (the networks are
+    continuous-time values); any other difference is a ``ValueError``.
+    """
     own = getattr(value_set, "params", None)
     if params is None:
         if own is None:
             raise ValueError("value_set has no .params; pass params= explicitly")
         return own
     if own is not None and params != own:  # dataclass equality first: mismatch() is slow, and this runs per call
-        diff = params.mismatch(own)
+        diff = params.game_mismatch(own)
         if diff:
             raise ValueError(
                 f"value_set was made under other game constants {diff} (ours, value set's); "

@@ -665,7 +665,7 @@ class ValueModel:
         if _weights_digest(state) != meta.get("weights_sha256"):
             raise ValueError(f"value network file {path} is corrupted: weights do not match their SHA-256 checksum")
         if params is not None:
-            diff = params.mismatch(stored_params)
+            diff = params.game_mismatch(stored_params)
             if diff:
                 detail = ", ".join(f"{k}: ours {a} vs model {b}" for k, (a, b) in diff.items())
                 raise ValueError(
@@ -733,7 +733,7 @@ class ValueModelSet:
                     f"models of one ValueModelSet must share an architecture ({models[0].theta_pair}: {arch}, "
                     f"{m.theta_pair}: {m.arch})"
                 )
-            if m.params.mismatch(models[0].params):
+            if m.params.game_mismatch(models[0].params):
                 raise ValueError(f"models {models[0].theta_pair} and {m.theta_pair} were trained under other constants")
         self.models = {m.theta_pair: m for m in models}
         self.theta_pairs: tuple[str, ...] = tuple(names)

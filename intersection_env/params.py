@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 __all__ = [
+    "DECISION_FIELDS",
     "DEFAULT_PARAMS",
     "LAMBDA_VALUES",
     "THETA_PAIRS",
@@ -121,17 +122,33 @@ class GameParams:
             raise ValueError(f"unknown GameParams field(s) {unknown}; accepted: {sorted(names)}")
         return cls(**{k: float(v) for k, v in data.items()})
 
-    def mismatch(self, other: dict[str, Any] | GameParams) -> dict[str, tuple[float, float]]:
-        """Fields whose values differ from ``other`` as {name: (ours, theirs)}; empty when equal."""
+    def mismatch(
+        self, other: dict[str, Any] | GameParams, ignore: tuple[str, ...] = ()
+    ) -> dict[str, tuple[float, float]]:
+        """Fields whose values differ from ``other`` as {name: (ours, theirs)}; empty when equal.
+
+        ``ignore``: field names left out of the comparison.
+        """
         theirs = other.to_dict() if isinstance(other, GameParams) else dict(other)
         ours = self.to_dict()
         out = {}
-        for k in sorted(set(ours) | set(theirs)):
+        for k in sorted((set(ours) | set(theirs)) - set(ignore)):
             a, b = ours.get(k, math.nan), theirs.get(k, math.nan)
             if not (isinstance(b, (int, float)) and math.isclose(a, float(b), rel_tol=1e-12, abs_tol=0.0)):
                 out[k] = (a, b)
         return out
 
+    def game_mismatch(self, other: dict[str, Any] | GameParams) -> dict[str, tuple[float, float]]:
+        """:meth:`mismatch` of the continuous-time game only (leaves out :data:`DECISION_FIELDS`).
+
+        What value networks and Nash data sets must agree on: their values and co-states are
+        functions of (x, t) in continuous time, the same whatever step the env and agents decide at.
+        """
+        return self.mismatch(other, ignore=DECISION_FIELDS)
+
+
+DECISION_FIELDS: tuple[str, ...] = ("dt",)
+"""Fields that set how often the env and agents decide, not the continuous-time game."""
 
 DEFAULT_PARAMS = GameParams()
 """The paper's game."""

@@ -54,6 +54,9 @@ def test_params_roundtrip_and_mismatch():
     q = GameParams.from_dict(P.to_dict())
     assert q == P and P.mismatch(q) == {}
     assert set(P.mismatch(GameParams(collision_weight=1.0))) == {"collision_weight"}
+    # the decision step is not part of the continuous-time game
+    assert set(P.mismatch(GameParams(dt=0.01))) == {"dt"} and P.game_mismatch(GameParams(dt=0.01)) == {}
+    assert set(P.game_mismatch(GameParams(dt=0.01, horizon=2.0))) == {"horizon"}
     with pytest.raises(ValueError, match="unknown"):
         GameParams.from_dict({"bogus": 1.0})
 

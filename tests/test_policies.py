@@ -183,7 +183,7 @@ def test_bad_observations_are_refused(obs, match):
         ({"action_type": "box"}, "action_type"),
         ({"action_grid": (0.0, 20.0)}, "grid"),
         ({"value_set": AnalyticValueSet(theta_pairs=("a_a", "na_na"))}, "lacks theta pair"),
-        ({"params": GameParams(dt=0.1)}, "other game constants"),
+        ({"params": GameParams(collision_weight=1.0)}, "other game constants"),
         ({"epsilon": -0.1}, "epsilon"),
     ],
 )

@@ -22,8 +22,9 @@ class NoCallValueSet(AnalyticValueSet):
         raise AssertionError("value_set.values must not be called at the last step")
 
 
-def _loop_q(vs, x, t, prev_u, grid):
+def _loop_q(vs, x, t, prev_u, grid, params=P):
     """Q by explicit loops over states, θ pairs, cars and actions (one state at a time)."""
+    dt = params.dt
     n, a_n = x.shape[0], len(grid)
     out = np.empty((n, len(vs.theta_pairs), 2, a_n))
     for i_n in range(n):
@@ -32,12 +33,12 @@ def _loop_q(vs, x, t, prev_u, grid):
             for i in (0, 1):
                 for i_a, a in enumerate(grid):
                     u = np.array([a, prev_u[i_n, 1]]) if i == 0 else np.array([prev_u[i_n, 0], a])
-                    xn = step(x[i_n], u, P.dt)
-                    run = P.dt * running_reward(x[i_n], u, theta)[i]
-                    if t[i_n] + P.dt >= P.horizon - 1e-9:
+                    xn = step(x[i_n], u, dt)
+                    run = dt * running_reward(x[i_n], u, theta)[i]
+                    if t[i_n] + dt >= P.horizon - 1e-9:
                         cont = terminal_reward(xn)[i]
                     else:
-                        cont = vs.value(xn, np.asarray(t[i_n] + P.dt), theta)[i]
+                        cont = vs.value(xn, np.asarray(t[i_n] + dt), theta)[i]
                     out[i_n, i_p, i, i_a] = run + cont
     return out
 
@@ -59,6 +60,18 @@ def test_matches_a_direct_loop_including_terminal_rows():
     assert q.shape == (n, 4, 2, 5)
     assert vs.calls == 1  # one value call for every θ pair × candidate × car
     np.testing.assert_allclose(q, _loop_q(vs, x, t, prev_u, GRID), rtol=1e-13, atol=1e-9)
+
+
+def test_another_decision_step_uses_it_with_the_same_value_set():
+    """The value set is a continuous-time value: an env deciding every 0.1 s uses it with dt = 0.1."""
+    rng = np.random.default_rng(1)
+    x = _states(rng, 4)
+    t = np.array([0.0, 1.0, 2.8, 2.9])  # the last row is the terminal step at dt = 0.1
+    prev_u = rng.choice(GRID, size=(4, 2))
+    coarse = GameParams(dt=0.1)
+    q = action_values(AnalyticValueSet(), x, t, prev_u, GRID, params=coarse)
+    np.testing.assert_allclose(q, _loop_q(AnalyticValueSet(), x, t, prev_u, GRID, coarse), rtol=1e-13, atol=1e-9)
+    assert not np.allclose(q, action_values(AnalyticValueSet(), x, t, prev_u, GRID))
 
 
 def _sig(z):

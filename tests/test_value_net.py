@@ -193,6 +193,9 @@ def test_refuses_other_game_constants(tmp_path) -> None:
     with pytest.raises(ValueError, match=r"other game constants.*collision_weight"):
         load_value_model("a_a", tmp_path)
     assert load_value_model("a_a", tmp_path, params=other).params == other
+    # another decision step is the same continuous-time game: the model loads
+    finer = dataclasses.replace(other, dt=0.01)
+    assert load_value_model("a_a", tmp_path, params=finer).params == other
 
 
 def test_refuses_corrupted_files(tmp_path) -> None:

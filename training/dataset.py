@@ -162,7 +162,7 @@ def load_manifest(directory: str | os.PathLike, params: GameParams | None = DEFA
             f"(got format={manifest.get('format')!r}, version={manifest.get('format_version')!r})"
         )
     if params is not None:
-        diff = params.mismatch(manifest.get("game_params", {}))
+        diff = params.game_mismatch(manifest.get("game_params", {}))
         if diff:
             detail = ", ".join(f"{k}: ours {a} vs data {b}" for k, (a, b) in diff.items())
             raise ValueError(f"data set at {directory} was made under other game constants ({detail}); refusing to mix")

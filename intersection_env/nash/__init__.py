@@ -14,6 +14,7 @@ from .solver import (
     SolverSettings,
     first_to_zone,
     initial_guess,
+    replay_return,
     solve_nash,
     swap_cars,
 )
@@ -32,6 +33,7 @@ __all__ = [
     "full_solution",
     "grid_objective",
     "initial_guess",
+    "replay_return",
     "solve_nash",
     "swap_cars",
 ]

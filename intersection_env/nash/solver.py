@@ -43,9 +43,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.integrate import solve_bvp
 
-from ..dynamics import D1, D2, V1, V2, car_trajectory
+from ..dynamics import D1, D2, V1, V2, car_trajectory, step
 from ..params import DEFAULT_PARAMS, GameParams
-from .bvp import N_BVP, P1D, P1V, P2D, P2V, NashBVP, full_solution
+from ..rewards import running_reward, terminal_reward
+from .bvp import N_BVP, P1D, P1V, P2D, P2V, NashBVP, controls_from_costates, full_solution
 from .certificate import CertificateResult, CertificateSettings, certify
 
 __all__ = [
@@ -55,6 +56,7 @@ __all__ = [
     "SolverSettings",
     "first_to_zone",
     "initial_guess",
+    "replay_return",
     "solve_nash",
     "swap_cars",
 ]
@@ -597,3 +599,64 @@ def swap_cars(result: NashResult) -> NashResult:
         theta=(result.theta[1], result.theta[0]),
         **_swap_dense({k: getattr(result, k) for k in ("x", "costate", "value", "control")}),
     )
+
+
+def replay_return(
+    t: NDArray,
+    lam_v: NDArray,
+    x0: NDArray,
+    theta: tuple[float, float],
+    params: GameParams = DEFAULT_PARAMS,
+    substeps: int = 20,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """What the environment pays an equilibrium: its controls replayed on the env's step grid.
+
+    The equilibrium control u*(t) = clip(λ_i[v_i]/2) is averaged over each env step
+    [k·dt, (k+1)·dt] (``substeps`` + 1 trapezoid points, linear interpolation on ``t``), held over
+    the step with the env's exact dynamics, and scored exactly like the env: r_k = dt·f_i(x_k, u_k)
+    for k = 0..n_steps−1 plus c_i(x_n). This is the like-for-like reference for a closed-loop
+    return; it differs from the BVP's V_i(0) by the left-point quadrature of the collision term,
+    whose sigmoid edges (width 1/γ = 0.1 m, ~6 ms at 18 m/s) are far shorter than dt.
+
+    Parameters
+    ----------
+    t : array (M,)
+        Solution times [s], increasing, covering [0, T].
+    lam_v : array (M, 2)
+        λ1[v1], λ2[v2] at ``t``.
+    x0 : array (4,)
+        Initial joint state.
+    theta : (θ1, θ2)
+    params : GameParams
+        Its ``dt`` and ``n_steps`` define the replay grid.
+
+    Returns
+    -------
+    returns : array (2,)
+        Both cars' env returns (reward-to-go from t = 0).
+    states : array (n_steps + 1, 4)
+        The replayed states at the env's step times.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    lam_v = np.asarray(lam_v, dtype=np.float64)
+    if t.ndim != 1 or lam_v.shape != (t.size, 2):
+        raise ValueError(f"t must have shape (M,) and lam_v (M, 2); got {t.shape} and {lam_v.shape}")
+    if np.any(np.diff(t) < 0):
+        raise ValueError("t must be non-decreasing")
+    if t[0] > 1e-9 or t[-1] < params.horizon - 1e-9:
+        raise ValueError(f"t must cover [0, T] = [0, {params.horizon:g}] s; got [{t[0]:g}, {t[-1]:g}]")
+    u_star = controls_from_costates(lam_v, params)
+    th = np.asarray(theta, dtype=np.float64)
+    states = np.empty((params.n_steps + 1, 4))
+    states[0] = np.asarray(x0, dtype=np.float64)
+    total = np.zeros(2)
+    frac = np.linspace(0.0, 1.0, substeps + 1)
+    weights = np.full(substeps + 1, 1.0 / substeps)
+    weights[[0, -1]] *= 0.5
+    for k in range(params.n_steps):
+        ts = (k + frac) * params.dt
+        u = np.array([weights @ np.interp(ts, t, u_star[:, i]) for i in range(2)])
+        total += params.dt * running_reward(states[k], u, th, params)
+        states[k + 1] = step(states[k], u, params.dt)
+    total += terminal_reward(states[-1], params)
+    return total, states
