@@ -1,6 +1,7 @@
 """Benchmark: value-network training time and test accuracy per θ pair (issue 4 targets).
 
-Trains with the default ``TrainConfig`` (or the given overrides) into a temporary directory,
+Trains with the settings of the shipped models (``SHIPPED_SETTINGS``: the default ``TrainConfig`` with
+C = 0.1 and 500 L-BFGS iterations; ``--costate-weight``, ``--lbfgs-steps`` override) into a temporary directory,
 two θ pairs at a time (one process per pair, 1 torch thread each, as the shipped models were
 made), and prints per θ pair the wall time, the optimiser iterations, why it stopped, and the
 SPEC §5 test errors. Targets: ≤ 5 minutes per model on 2 cores; value rel. MAE ≤ 3 %, co-state
@@ -9,6 +10,7 @@ rel. err ≤ 25 %.
     python benchmarks/value_training.py                       # all four pairs (~9 min on 2 cores)
     python benchmarks/value_training.py --theta na_na --arch conflict
     python benchmarks/value_training.py --max-minutes 0.2     # a quick smoke run
+    python benchmarks/value_training.py --costate-weight 1 --lbfgs-steps 1500   # the CLI defaults
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from agents.value_net import ARCH_PRESETS
 from intersection_env.params import THETA_PAIRS
 from training.dataset import load_split
-from training.train_value import TARGETS, TrainConfig, accuracy, run_train
+from training.train_value import SHIPPED_SETTINGS, TARGETS, TrainConfig, accuracy, run_train
 
 
 def _one(config: TrainConfig) -> dict:
@@ -51,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", default="data/nash", help="Nash data set (default data/nash)")
     parser.add_argument("--arch", choices=tuple(ARCH_PRESETS), default="default")
     parser.add_argument("--max-minutes", type=float, default=TrainConfig.max_minutes)
+    parser.add_argument("--costate-weight", type=float, default=SHIPPED_SETTINGS["costate_weight"], help="C")
+    parser.add_argument("--lbfgs-steps", type=int, default=SHIPPED_SETTINGS["lbfgs_steps"])
     parser.add_argument("--workers", type=int, default=2, help="θ pairs trained at the same time (default 2)")
     parser.add_argument("--out", default=None, help="keep the models here (default: a temporary directory)")
     args = parser.parse_args(argv)
@@ -58,11 +62,21 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--workers must be >= 1")
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or tmp
-        base = TrainConfig(data=args.data, out=out, arch=args.arch, max_minutes=args.max_minutes)
+        base = TrainConfig(
+            data=args.data,
+            out=out,
+            arch=args.arch,
+            max_minutes=args.max_minutes,
+            costate_weight=args.costate_weight,
+            lbfgs_steps=args.lbfgs_steps,
+        )
         configs = [replace(base, theta=theta) for theta in args.theta]
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             rows = list(pool.map(_one, configs))
-    print(f"value-network training, arch {args.arch}, {args.workers} at a time ({os.cpu_count()} CPUs)")
+    print(
+        f"value-network training, arch {args.arch}, C = {args.costate_weight:g}, {args.lbfgs_steps} L-BFGS "
+        f"iterations, {args.workers} at a time ({os.cpu_count()} CPUs)"
+    )
     print(f"{'theta':6s} {'seconds':>8s} {'Adam':>5s} {'L-BFGS':>6s} {'value':>7s} {'co-state':>8s}  stop")
     ok = True
     for r in rows:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -227,10 +229,8 @@ def _real_test_split_present() -> bool:
     return all((theta, "test") in have for theta in THETA_PAIRS) and (MODEL_DIR / "a_a.pt").is_file()
 
 
-# The issue's targets are 3 % (values) and 25 % (co-states). The shipped models reach 4-7 % on values
-# (measured, reported in the README and the issue note); this guards what they do reach, so a retrained or
-# corrupted model that is worse fails here, and the co-state target is asserted as it stands.
-SHIPPED_VALUE_MAE_BOUND = 0.08
+# The issue's targets, asserted on the shipped models as they stand (measured: 1.5-2.2 % values, 7-16 % co-states).
+SHIPPED_VALUE_MAE_BOUND = 0.03
 COSTATE_TARGET = 0.25
 
 
@@ -244,6 +244,19 @@ def test_shipped_models_accuracy_on_test_split() -> None:
     for theta, r in report.items():
         assert r["value_rel_mae"] <= SHIPPED_VALUE_MAE_BOUND, (theta, r)
         assert r["costate_rel_err"] <= COSTATE_TARGET, (theta, r)
+
+
+def test_shipped_models_were_trained_with_the_documented_settings() -> None:
+    """Every shipped file's saved TrainConfig is the default one with SHIPPED_SETTINGS (what the README says)."""
+    from dataclasses import asdict
+
+    from training.train_value import SHIPPED_SETTINGS
+
+    for theta in THETA_PAIRS:
+        saved = load_value_model(theta).metadata["train_config"]
+        expected = asdict(TrainConfig(theta=theta, **SHIPPED_SETTINGS))
+        differ = {k: (saved.get(k), v) for k, v in expected.items() if k not in ("data", "out") and saved.get(k) != v}
+        assert not differ, (theta, differ)
 
 
 class ZeroValues:
@@ -291,8 +304,37 @@ def test_closed_loop_report_on_tiny_data(tiny_data, trained, tmp_path, capsys) -
         gap = (case["closed_loop_social_value"] - case["bvp_social_value"]) / abs(case["bvp_social_value"])
         assert case["rel_gap"] == pytest.approx(gap)
     assert report["both"] <= min(report["same_first"], report["within_tolerance"])
+    # these trajectories stop at 0.5 s: no replay of the equilibrium over the horizon
+    assert math.isnan(report["replay_within_tolerance"]) and math.isnan(report["cases"][0]["replay_social_value"])
     assert main(["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--theta", "a_a", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["a_a"]["n_cases"] == 2
+    args = ["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--theta", "a_a", "--dt", "0.1"]
+    assert main(args) == 0
+    assert "every 0.1 s" in capsys.readouterr().out
+    assert main([*args[:-1], "0.07"]) == 2
+    assert "whole multiple of dt" in capsys.readouterr().err
+
+
+def test_closed_loop_replay_reference_on_the_shipped_data() -> None:
+    """The replayed equilibrium is :func:`replay_return` of each case; with dt = 0.01 it is within 1 % of V(0)."""
+    from intersection_env.nash import replay_return
+
+    report = closed_loop_report(REPO_DATA, None, ("na_a",), replace(DEFAULT_PARAMS, dt=0.01))["na_a"]
+    test = load_split(REPO_DATA, "na_a", "test")
+    k = 7
+    m = test.case == k
+    lam = test.costate[m].astype(float)
+    ret, _ = replay_return(
+        test.t[m].astype(float),
+        np.stack([lam[:, 0, 1], lam[:, 1, 3]], -1),
+        test.x0[k],
+        (5.0, 1.0),
+        replace(DEFAULT_PARAMS, dt=0.01),
+    )
+    case = report["cases"][k]
+    assert case["replay_social_value"] == pytest.approx(ret.sum(), rel=1e-12)
+    assert case["rel_gap_env"] == pytest.approx((case["closed_loop_social_value"] - ret.sum()) / abs(ret.sum()))
+    assert report["replay_within_tolerance"] == 1.0 and report["replay_median_abs_gap"] < 0.01
 
 
 def test_value_report_separates_symmetric_ties(tiny_data, trained, tmp_path) -> None:

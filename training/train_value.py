@@ -24,6 +24,8 @@ case seen in training) decides early stopping and which state is kept. The train
 mirror θ pair, with the cars swapped (:func:`mirror`), is added by default. Points where a car has
 already passed are left out of the fit (``drop_resolved``): the default network is the closed-form
 free value there whatever its weights, so they only cost time (about two thirds of every trajectory).
+C = 1 is the default (the paper's); the shipped models use C = 0.1 (:data:`SHIPPED_SETTINGS`), which
+halves the value error for a few points of co-state error.
 
 With ``--arch branches`` one smooth expert is fitted per equilibrium branch ("car 1 passes first" /
 "car 2 first", the label of each training case) and a selector by logistic regression on the same
@@ -37,7 +39,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -56,12 +58,13 @@ from agents.value_net import (
     free_value,
     load_value_model,
 )
-from intersection_env.nash import first_to_zone
+from intersection_env.nash import first_to_zone, replay_return
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair, theta_pair_name
 from training.dataset import TrajectoryData, load_split
 
 __all__ = [
     "PAPER_NUMBERS",
+    "SHIPPED_SETTINGS",
     "TrainConfig",
     "TrainResult",
     "accuracy",
@@ -83,6 +86,12 @@ PAPER_NUMBERS = {
 TARGETS = {"value_rel_mae": 0.03, "costate_rel_err": 0.25}
 """Issue targets per θ pair."""
 
+SHIPPED_SETTINGS: dict[str, Any] = {"costate_weight": 0.1, "lbfgs_steps": 500}
+"""How the shipped models differ from the default :class:`TrainConfig` (``python -m training train
+--costate-weight 0.1 --lbfgs-steps 500``): C = 0.1 halves the test value error of C = 1 for a few points
+of co-state error, and 500 L-BFGS iterations end inside the time budget (so the run stops on its
+iteration count, not on the clock: the same weights on any machine at least as fast as ours)."""
+
 
 @dataclass
 class TrainConfig:
@@ -99,7 +108,8 @@ class TrainConfig:
     hidden: int | None = None
     """Override the preset's hidden width (None: keep the preset)."""
     costate_weight: float = 1.0
-    """C: weight of the normalised co-state error against the normalised value error."""
+    """C: weight of the normalised co-state error against the normalised value error (the paper's 1; the
+    shipped models use 0.1, see :data:`SHIPPED_SETTINGS`)."""
     lr: float = 0.01
     """Adam learning rate at the start."""
     lr_final_fraction: float = 0.01
@@ -431,7 +441,7 @@ def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress) 
     return {
         "steps": step + 1,
         "lbfgs_steps": lbfgs_done,
-        "best_step": best[2],
+        "best_step": best[2],  # Adam step of the kept state; negative: after that many L-BFGS iterations
         "best_val_loss": best[0],
         "stop_reason": stop_reason,
         "history": history[-50:],
@@ -518,7 +528,7 @@ def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, prog
         history.append({"step": -done, "loss": loss, "val_loss": vloss})
         bar.set_postfix(loss=f"{loss:.2e}", val=f"{vloss:.2e}", best=f"{best[0]:.2e}")
         if vloss < best[0]:
-            best = (vloss, {k: v.detach().clone() for k, v in net.state_dict().items()}, best[2])
+            best = (vloss, {k: v.detach().clone() for k, v in net.state_dict().items()}, -done)
     bar.close()
     return best, done
 
@@ -592,6 +602,24 @@ def value_report(
     return out
 
 
+def _replay_social(data: TrajectoryData, mask: np.ndarray, theta: tuple[float, float], params: GameParams) -> float:
+    """Social value the env pays the equilibrium of one case (:func:`replay_return`); NaN if the case's
+    trajectory does not span the horizon (test data sets may hold partial trajectories)."""
+    t = data.t[mask].astype(np.float64)
+    if t.min() > 1e-6 or t.max() < params.horizon - 1e-6:
+        return math.nan
+    order = np.argsort(t, kind="stable")
+    lam = data.costate[mask][order].astype(np.float64)
+    x0 = data.x[mask][order[0]].astype(np.float64)
+    returns, _ = replay_return(t[order], np.stack([lam[:, 0, 1], lam[:, 1, 3]], axis=-1), x0, theta, params)
+    return float(returns.sum())
+
+
+def _nan_mean(flags: np.ndarray, keep: np.ndarray) -> float:
+    """Mean of ``flags[keep]``; NaN when nothing is kept."""
+    return float(flags[keep].mean()) if keep.any() else math.nan
+
+
 def closed_loop_report(
     data: str | Path = "data/nash",
     models: str | Path | None = None,
@@ -604,7 +632,14 @@ def closed_loop_report(
 
     Per θ pair: for every certified test x0, the relative social-value gap
     (v1 + v2 − (V1 + V2)) / |V1 + V2| against the equilibrium's values at t = 0, and whether the
-    same car reaches the physical zone start R/2 − W/2 first (the manifest's ``first``).
+    same car reaches the physical zone start R/2 − W/2 first (the manifest's ``first``). The cars
+    decide every ``params.dt`` (a finer step than the env's separates the networks' error from the
+    env's discretisation: the networks are continuous-time values).
+
+    Beside it (``*_env``, ``replay_*``): the equilibrium's own controls replayed with the same step and
+    rewards (:func:`~intersection_env.nash.replay_return`). Its gap to V1 + V2 is the discretisation
+    floor: the env sums the collision term at the step starts only, and its sigmoid edges (~6 ms) are
+    far shorter than 0.05 s, so even the exact equilibrium is paid a few per cent more or less.
     """
     from agents.value_net import load_value_models
     from training.dataset import load_manifest
@@ -618,6 +653,8 @@ def closed_loop_report(
         test = load_split(data, theta, "test", params)
         first0 = test.case == np.arange(len(test.case_ids))[:, None]
         bvp_social = np.array([test.value[m][np.argmin(test.t[m])].sum() for m in first0], dtype=np.float64)
+        th = theta_pair(theta)
+        replay_social = np.array([_replay_social(test, m, th, params) for m in first0])
         bvp_first = np.array([int(manifest["cases"][cid]["first"]) for cid in test.case_ids])
         th1, th2 = theta.split("_")
         scenarios = [Scenario(tuple(x0), theta=(th1, th2), empathy=("complete", "complete")) for x0 in test.x0]
@@ -626,8 +663,12 @@ def closed_loop_report(
         states, ret = batch.states, batch.values
         cl_first = np.array([first_to_zone(times, s, params) for s in states])
         gap = (ret.sum(-1) - bvp_social) / np.abs(bvp_social)
+        gap_env = (ret.sum(-1) - replay_social) / np.abs(replay_social)
+        floor = (replay_social - bvp_social) / np.abs(bvp_social)
         same = cl_first == bvp_first
         close = np.abs(gap) <= tolerance
+        close_env = np.abs(gap_env) <= tolerance
+        replayed = np.isfinite(replay_social)
         # symmetric ties (θ1 = θ2, d1 = d2): both mirror equilibria are equally valid, see value_report
         tie = np.zeros(len(test.case_ids), dtype=bool)
         if theta_pair(theta)[0] == theta_pair(theta)[1]:
@@ -641,6 +682,13 @@ def closed_loop_report(
             "median_abs_gap": float(np.median(np.abs(gap))),
             "max_abs_gap": float(np.abs(gap).max()),
             "median_abs_diff": float(np.median(np.abs(ret.sum(-1) - bvp_social))),
+            # like-for-like reference: the equilibrium's own controls replayed in the env
+            # (NaN when no case spans the horizon)
+            "within_tolerance_env": _nan_mean(close_env, replayed),
+            "both_env": _nan_mean(same & close_env, replayed),
+            "median_abs_gap_env": float(np.median(np.abs(gap_env[replayed]))) if replayed.any() else math.nan,
+            "replay_within_tolerance": _nan_mean(np.abs(floor) <= tolerance, replayed),
+            "replay_median_abs_gap": float(np.median(np.abs(floor[replayed]))) if replayed.any() else math.nan,
             "n_tie_cases": int(tie.sum()),
             "both_excl_ties": float((same & close)[~tie].mean()) if (~tie).any() else float("nan"),
             "cases": [
@@ -650,6 +698,8 @@ def closed_loop_report(
                     "bvp_social_value": float(bvp_social[k]),
                     "closed_loop_social_value": float(ret[k].sum()),
                     "rel_gap": float(gap[k]),
+                    "replay_social_value": float(replay_social[k]),
+                    "rel_gap_env": float(gap_env[k]),
                     "bvp_first": int(bvp_first[k]),
                     "closed_loop_first": int(cl_first[k]),
                     "symmetric_tie": bool(tie[k]),
@@ -739,8 +789,9 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
 def _cmd_closed_loop(args: argparse.Namespace) -> int:
     try:
         grid = tuple(args.grid) if args.grid else DEFAULT_GRID
+        params = DEFAULT_PARAMS if args.dt is None else replace(DEFAULT_PARAMS, dt=args.dt)
         report = closed_loop_report(
-            args.data, args.models, tuple(args.theta or THETA_PAIRS), tolerance=args.tolerance, grid=grid
+            args.data, args.models, tuple(args.theta or THETA_PAIRS), params, tolerance=args.tolerance, grid=grid
         )
     except (ValueError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -749,20 +800,33 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
         print(json.dumps(report, indent=1))
         return 0
     tol = 100 * args.tolerance
-    grid = ",".join(f"{g:g}" for g in (args.grid or DEFAULT_GRID))
-    print(f"Closed loop (both cars argmax Q, true θ, grid {grid}) vs BVP equilibria, test split of {args.data}")
+    values = args.grid or DEFAULT_GRID
+    grid = ",".join(f"{g:g}" for g in values)
+    if len(values) > 8:
+        grid = f"{len(values)} values {min(values):g}…{max(values):g}"
+    dt = DEFAULT_PARAMS.dt if args.dt is None else args.dt
+    print(
+        f"Closed loop (both cars argmax Q every {dt:g} s, true θ, grid {grid}) vs BVP equilibria, "
+        f"test split of {args.data}"
+    )
     print(
         f"{'theta':7s} {'cases':>5s} {'same first':>10s} {f'|gap|<={tol:g}%':>11s} {'both':>6s} "
         f"{'mean|gap|':>9s} {'median':>7s} {'max|gap|':>8s} {'median|ΔSV|':>11s}  target (both >= 90%) "
-        "| both, without symmetric ties"
+        f"| both, no ties | replay <={tol:g}%"
     )
     for theta, r in report.items():
         print(
             f"{theta:7s} {r['n_cases']:5d} {100 * r['same_first']:9.1f}% {100 * r['within_tolerance']:10.1f}% "
             f"{100 * r['both']:5.1f}% {100 * r['mean_abs_gap']:8.2f}% {100 * r['median_abs_gap']:6.2f}% "
             f"{100 * r['max_abs_gap']:7.2f}% {r['median_abs_diff']:11.2f}  {'met   ' if r['both'] >= 0.9 else 'MISSED'}"
-            f"               | {100 * r['both_excl_ties']:.1f}% ({r['n_tie_cases']} ties left out)"
+            f"               | {100 * r['both_excl_ties']:5.1f}% ({r['n_tie_cases']})"
+            f" | {100 * r['replay_within_tolerance']:5.1f}%"
         )
+    print(
+        f"replay: the equilibrium's own controls held over each {dt:g} s step and scored like the env; the share "
+        f"within {tol:g}% of the BVP value is the best any step-{dt:g} policy can be expected to reach "
+        "(left-point sums of the collision term, whose edges last ~6 ms)"
+    )
     return 0
 
 
@@ -825,5 +889,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--theta", action="append", choices=THETA_PAIRS, help="θ pair (repeatable; default all four)")
     p.add_argument("--tolerance", type=float, default=0.05, help="relative social-value tolerance (default 0.05)")
     p.add_argument("--grid", nargs="+", type=float, help="acceleration grid [m/s²] (default the paper's -5 0 3 7 10)")
+    p.add_argument(
+        "--dt",
+        type=float,
+        help="decision step [s] of the closed loop (default the env's 0.05; must divide T = 3 s): a finer step "
+        "separates the networks' error from the env's discretisation",
+    )
     p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair")
     p.set_defaults(func=_cmd_closed_loop)
