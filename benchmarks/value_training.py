@@ -1,7 +1,8 @@
 """Benchmark: value-network training time and test accuracy per θ pair (issue 4 targets).
 
 Trains with the settings of the shipped models (``SHIPPED_SETTINGS``: the default ``TrainConfig`` with
-C = 0.1 and 500 L-BFGS iterations; ``--costate-weight``, ``--lbfgs-steps`` override) into a temporary directory,
+C = 0.1, own-velocity co-states weighted 5× and 500 L-BFGS iterations; ``--costate-weight``,
+``--own-costate-weight``, ``--lbfgs-steps`` override) into a temporary directory,
 two θ pairs at a time (one process per pair, 1 torch thread each, as the shipped models were
 made), and prints per θ pair the wall time, the optimiser iterations, why it stopped, and the
 SPEC §5 test errors. Targets: ≤ 5 minutes per model on 2 cores; value rel. MAE ≤ 3 %, co-state
@@ -10,7 +11,7 @@ rel. err ≤ 25 %.
     python benchmarks/value_training.py                       # all four pairs (~9 min on 2 cores)
     python benchmarks/value_training.py --theta na_na --arch conflict
     python benchmarks/value_training.py --max-minutes 0.2     # a quick smoke run
-    python benchmarks/value_training.py --costate-weight 1 --lbfgs-steps 1500   # the CLI defaults
+    python benchmarks/value_training.py --costate-weight 1 --own-costate-weight 1 --lbfgs-steps 1500  # CLI defaults
 """
 
 from __future__ import annotations
@@ -54,6 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--arch", choices=tuple(ARCH_PRESETS), default="default")
     parser.add_argument("--max-minutes", type=float, default=TrainConfig.max_minutes)
     parser.add_argument("--costate-weight", type=float, default=SHIPPED_SETTINGS["costate_weight"], help="C")
+    parser.add_argument(
+        "--own-costate-weight", type=float, default=SHIPPED_SETTINGS["own_costate_weight"], help="weight of λi[vi]"
+    )
     parser.add_argument("--lbfgs-steps", type=int, default=SHIPPED_SETTINGS["lbfgs_steps"])
     parser.add_argument("--workers", type=int, default=2, help="θ pairs trained at the same time (default 2)")
     parser.add_argument("--out", default=None, help="keep the models here (default: a temporary directory)")
@@ -68,13 +72,15 @@ def main(argv: list[str] | None = None) -> int:
             arch=args.arch,
             max_minutes=args.max_minutes,
             costate_weight=args.costate_weight,
+            own_costate_weight=args.own_costate_weight,
             lbfgs_steps=args.lbfgs_steps,
         )
         configs = [replace(base, theta=theta) for theta in args.theta]
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             rows = list(pool.map(_one, configs))
     print(
-        f"value-network training, arch {args.arch}, C = {args.costate_weight:g}, {args.lbfgs_steps} L-BFGS "
+        f"value-network training, arch {args.arch}, C = {args.costate_weight:g}, own-velocity co-state weight "
+        f"{args.own_costate_weight:g}, {args.lbfgs_steps} L-BFGS "
         f"iterations, {args.workers} at a time ({os.cpu_count()} CPUs)"
     )
     print(f"{'theta':6s} {'seconds':>8s} {'Adam':>5s} {'L-BFGS':>6s} {'value':>7s} {'co-state':>8s}  stop")

@@ -255,7 +255,9 @@ def test_shipped_models_were_trained_with_the_documented_settings() -> None:
     for theta in THETA_PAIRS:
         saved = load_value_model(theta).metadata["train_config"]
         expected = asdict(TrainConfig(theta=theta, **SHIPPED_SETTINGS))
-        differ = {k: (saved.get(k), v) for k, v in expected.items() if k not in ("data", "out") and saved.get(k) != v}
+        default = asdict(TrainConfig(theta=theta))  # fields added after a model was made had their default then
+        saved = {**default, **saved}
+        differ = {k: (saved[k], v) for k, v in expected.items() if k not in ("data", "out") and saved[k] != v}
         assert not differ, (theta, differ)
 
 
@@ -443,3 +445,29 @@ def test_time_stride_keeps_every_nth_point_of_each_case(tiny_data) -> None:
     np.testing.assert_array_equal(sub["x"].numpy(), want)
     with pytest.raises(ValueError, match="time_stride"):
         TrainConfig(time_stride=0)
+
+
+def test_own_costate_weight_scales_only_the_control_components() -> None:
+    """Loss with own weight W = the plain loss + (W − 1)·C·mean Σᵢ (∂V̂ᵢ/∂vᵢ − λᵢ[vᵢ])² / s_λ², by hand in numpy."""
+    from agents.value_net import ARCH_PRESETS, Normalisation, ValueNetwork
+    from training.train_value import _loss
+
+    rng = np.random.default_rng(3)
+    n = 50
+    x = rng.uniform([15.0, 15.0, 15.0, 15.0], [30.0, 21.0, 30.0, 21.0], size=(n, 4))
+    batch = {
+        "x": torch.tensor(x),
+        "t": torch.tensor(rng.uniform(0.0, 3.0, n)),
+        "value": torch.tensor(rng.normal(-20.0, 5.0, (n, 2))),
+        "costate": torch.tensor(rng.normal(0.0, 3.0, (n, 2, 4))),
+    }
+    net = ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS["default"], Normalisation()).double()
+    plain, lv, ll = (float(a.detach()) for a in _loss(net, batch, 400.0, 5000.0, 0.1, create_graph=False))
+    weighted, lv5, _ = (float(a.detach()) for a in _loss(net, batch, 400.0, 5000.0, 0.1, False, own_weight=5.0))
+    _, lam = net.value_and_costate(batch["x"], batch["t"])
+    err = (lam.detach().numpy() - batch["costate"].numpy()) ** 2
+    own = (err[:, 0, 1] + err[:, 1, 3]).mean() / 5000.0
+    assert lv5 == pytest.approx(lv) and plain == pytest.approx(lv + 0.1 * ll)
+    assert weighted == pytest.approx(plain + 4.0 * 0.1 * own, rel=1e-10)
+    with pytest.raises(ValueError, match="own_costate_weight"):
+        TrainConfig(own_costate_weight=0.0)

@@ -24,8 +24,8 @@ case seen in training) decides early stopping and which state is kept. The train
 mirror θ pair, with the cars swapped (:func:`mirror`), is added by default. Points where a car has
 already passed are left out of the fit (``drop_resolved``): the default network is the closed-form
 free value there whatever its weights, so they only cost time (about two thirds of every trajectory).
-C = 1 is the default (the paper's); the shipped models use C = 0.1 (:data:`SHIPPED_SETTINGS`), which
-halves the value error for a few points of co-state error.
+C = 1 is the default (the paper's); the shipped models use C = 0.1 and weight the own-velocity co-states
+5× (:data:`SHIPPED_SETTINGS`).
 
 With ``--arch branches`` one smooth expert is fitted per equilibrium branch ("car 1 passes first" /
 "car 2 first", the label of each training case) and a selector by logistic regression on the same
@@ -86,10 +86,12 @@ PAPER_NUMBERS = {
 TARGETS = {"value_rel_mae": 0.03, "costate_rel_err": 0.25}
 """Issue targets per θ pair."""
 
-SHIPPED_SETTINGS: dict[str, Any] = {"costate_weight": 0.1, "lbfgs_steps": 500}
+SHIPPED_SETTINGS: dict[str, Any] = {"costate_weight": 0.1, "own_costate_weight": 5.0, "lbfgs_steps": 500}
 """How the shipped models differ from the default :class:`TrainConfig` (``python -m training train
---costate-weight 0.1 --lbfgs-steps 500``): C = 0.1 halves the test value error of C = 1 for a few points
-of co-state error, and 500 L-BFGS iterations end inside the time budget (so the run stops on its
+--costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 500``): C = 0.1 halves the test value error of
+C = 1 for a few points of co-state error; weighting each car's own-velocity co-state 5× (what its control
+is made of) makes argmax-Q play follow the equilibria more closely; 500 L-BFGS iterations end inside the
+time budget (so the run stops on its
 iteration count, not on the clock: the same weights on any machine at least as fast as ours)."""
 
 
@@ -110,6 +112,9 @@ class TrainConfig:
     costate_weight: float = 1.0
     """C: weight of the normalised co-state error against the normalised value error (the paper's 1; the
     shipped models use 0.1, see :data:`SHIPPED_SETTINGS`)."""
+    own_costate_weight: float = 1.0
+    """Extra weight of each car's own-velocity co-state λ1[v1], λ2[v2] in the co-state error (1 = the paper's
+    plain ‖∇ₓV̂ − λ‖²): the controls are made of exactly these, u_i = λ_i[v_i]/2, so argmax-Q play hinges on them."""
     lr: float = 0.01
     """Adam learning rate at the start."""
     lr_final_fraction: float = 0.01
@@ -159,6 +164,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1 (got {getattr(self, name)})")
         if self.batch_size < 0 or self.lr <= 0 or self.costate_weight < 0 or self.max_minutes <= 0:
             raise ValueError("batch_size >= 0, lr > 0, costate_weight >= 0 and max_minutes > 0 are required")
+        if not (math.isfinite(self.own_costate_weight) and self.own_costate_weight > 0):
+            raise ValueError(f"own_costate_weight must be a finite number > 0 (got {self.own_costate_weight})")
 
     def arch_config(self) -> ArchConfig:
         """The architecture this run trains."""
@@ -208,12 +215,28 @@ def _subset(data: TrajectoryData, cases: np.ndarray, stride: int = 1) -> dict[st
     }
 
 
+def costate_weights(own: float) -> torch.Tensor:
+    """Weights (2, 4) of the squared co-state errors: ``own`` on λ1[v1] and λ2[v2], 1 elsewhere."""
+    w = torch.ones(2, 4)
+    w[0, 1] = w[1, 3] = own
+    return w
+
+
 def _loss(
-    net: ValueNetwork, batch: dict[str, torch.Tensor], s_v2: float, s_l2: float, c: float, create_graph: bool
+    net: ValueNetwork,
+    batch: dict[str, torch.Tensor],
+    s_v2: float,
+    s_l2: float,
+    c: float,
+    create_graph: bool,
+    own_weight: float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     v, lam = net.value_and_costate(batch["x"], batch["t"], create_graph=create_graph)
     lv = ((v - batch["value"]) ** 2).sum(-1).mean() / s_v2
-    ll = ((lam - batch["costate"]) ** 2).sum((-1, -2)).mean() / s_l2
+    sq = (lam - batch["costate"]) ** 2
+    if own_weight != 1.0:
+        sq = sq * costate_weights(own_weight)
+    ll = sq.sum((-1, -2)).mean() / s_l2
     return lv + c * ll, lv, ll
 
 
@@ -401,13 +424,14 @@ def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress) 
         else:
             batch = train
         opt.zero_grad(set_to_none=True)
-        loss, lv, ll = _loss(net, batch, s_v2, s_l2, config.costate_weight, create_graph=True)
+        loss, lv, ll = _loss(net, batch, s_v2, s_l2, config.costate_weight, True, config.own_costate_weight)
         loss.backward()
         opt.step()
         last = step % config.val_every == 0 or step == config.epochs - 1
         if last:
             if val is not None:
-                vloss = float(_loss(net, val, s_v2, s_l2, config.costate_weight, create_graph=False)[0].detach())
+                vl = _loss(net, val, s_v2, s_l2, config.costate_weight, False, config.own_costate_weight)[0]
+                vloss = float(vl.detach())
             else:
                 vloss = float(loss.detach())
             history.append(
@@ -512,7 +536,7 @@ def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, prog
 
     def closure():
         opt.zero_grad(set_to_none=True)
-        loss = _loss(net, train, s_v2, s_l2, c, create_graph=True)[0]
+        loss = _loss(net, train, s_v2, s_l2, c, True, config.own_costate_weight)[0]
         loss.backward()
         return loss
 
@@ -524,7 +548,10 @@ def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, prog
         bar.update(config.val_every)
         if not math.isfinite(loss):
             break
-        vloss = float(_loss(net, val, s_v2, s_l2, c, create_graph=False)[0].detach()) if val is not None else loss
+        if val is not None:
+            vloss = float(_loss(net, val, s_v2, s_l2, c, False, config.own_costate_weight)[0].detach())
+        else:
+            vloss = loss
         history.append({"step": -done, "loss": loss, "val_loss": vloss})
         bar.set_postfix(loss=f"{loss:.2e}", val=f"{vloss:.2e}", best=f"{best[0]:.2e}")
         if vloss < best[0]:
@@ -847,6 +874,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--lr", type=float, help=f"Adam learning rate (default {TrainConfig.lr})")
     p.add_argument("--costate-weight", dest="costate_weight", type=float, help="C (default 1)")
+    p.add_argument(
+        "--own-costate-weight",
+        dest="own_costate_weight",
+        type=float,
+        help="extra weight of λ1[v1], λ2[v2] (what the controls are made of) in the co-state error (default 1)",
+    )
     p.add_argument(
         "--batch-size", dest="batch_size", type=int, help=f"Adam minibatch (default {TrainConfig.batch_size})"
     )
