@@ -91,8 +91,8 @@ SHIPPED_SETTINGS: dict[str, Any] = {"costate_weight": 0.1, "own_costate_weight":
 --costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 500``): C = 0.1 halves the test value error of
 C = 1 for a few points of co-state error; weighting each car's own-velocity co-state 5× (what its control
 is made of) makes argmax-Q play follow the equilibria more closely; 500 L-BFGS iterations end inside the
-time budget (so the run stops on its
-iteration count, not on the clock: the same weights on any machine at least as fast as ours)."""
+time budget (so the run stops on its iteration count, not on the clock: the same weights on any machine
+at least as fast as ours)."""
 
 
 @dataclass
@@ -851,7 +851,7 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
         )
     print(
         f"replay: the equilibrium's own controls held over each {dt:g} s step and scored like the env; the share "
-        f"within {tol:g}% of the BVP value is the best any step-{dt:g} policy can be expected to reach "
+        f"within {tol:g}% of the BVP value is what the step alone does to the exact equilibrium "
         "(left-point sums of the collision term, whose edges last ~6 ms)"
     )
     return 0
