@@ -281,25 +281,21 @@ def test_bad_input_is_refused_with_a_clear_message():
         SolverSettings(guesses=("nonsense",))
 
 
-def _data_case(theta: str, index: int):
+def _data_case(theta: str, index: int) -> dict[str, np.ndarray]:
     from pathlib import Path
 
     from training.dataset import load_split
 
-    data = load_split(Path(__file__).resolve().parents[1] / "data" / "nash", theta, "test")
-    m = data.case == index
-    order = np.argsort(data.t[m], kind="stable")
-    t = data.t[m][order].astype(np.float64)
-    lam = data.costate[m][order].astype(np.float64)
-    return t, np.stack([lam[:, 0, 1], lam[:, 1, 3]], axis=-1), data.x[m][order].astype(np.float64), data.value[m][order]
+    return load_split(Path(__file__).resolve().parents[1] / "data" / "nash", theta, "test").case_points(index)
 
 
 def test_replay_return_is_what_the_env_pays_for_those_controls():
     """Second implementation: the PettingZoo env stepped with the replay's controls."""
     from intersection_env import parallel_env
 
-    t, lam_v, x, _ = _data_case("a_na", 20)
-    returns, states = replay_return(t, lam_v, x[0], theta_pair("a_na"))
+    p = _data_case("a_na", 20)
+    x = p["x"]
+    returns, states = replay_return(p["t"], p["costate"], x[0], theta_pair("a_na"))
     controls = np.diff(states[:, [V1, V2]], axis=0) / DEFAULT_PARAMS.dt
     env = parallel_env(theta=theta_pair("a_na"))
     env.reset(seed=0, options={"initial_state": tuple(x[0])})
@@ -312,10 +308,10 @@ def test_replay_return_is_what_the_env_pays_for_those_controls():
 
 def test_replay_return_converges_to_the_bvp_value_as_the_step_shrinks():
     """Left-point quadrature of the collision term is the only difference: it vanishes with dt."""
-    t, lam_v, x, value = _data_case("na_na", 14)  # (17, 17): a close call, collision term matters
+    p = _data_case("na_na", 14)  # (17, 17): a close call, collision term matters
     theta = theta_pair("na_na")
-    v0 = value[0].astype(np.float64)
-    coarse, _ = replay_return(t, lam_v, x[0], theta)
-    fine, _ = replay_return(t, lam_v, x[0], theta, replace(DEFAULT_PARAMS, dt=0.001), substeps=4)
+    v0 = p["value"][0]
+    coarse, _ = replay_return(p["t"], p["costate"], p["x"][0], theta)
+    fine, _ = replay_return(p["t"], p["costate"], p["x"][0], theta, replace(DEFAULT_PARAMS, dt=0.001), substeps=4)
     assert np.abs(fine - v0).max() < 1e-3 * np.abs(v0).max()
     assert np.abs(coarse - v0).max() > 5 * np.abs(fine - v0).max()

@@ -324,15 +324,8 @@ def test_closed_loop_replay_reference_on_the_shipped_data() -> None:
     report = closed_loop_report(REPO_DATA, None, ("na_a",), replace(DEFAULT_PARAMS, dt=0.01))["na_a"]
     test = load_split(REPO_DATA, "na_a", "test")
     k = 7
-    m = test.case == k
-    lam = test.costate[m].astype(float)
-    ret, _ = replay_return(
-        test.t[m].astype(float),
-        np.stack([lam[:, 0, 1], lam[:, 1, 3]], -1),
-        test.x0[k],
-        (5.0, 1.0),
-        replace(DEFAULT_PARAMS, dt=0.01),
-    )
+    m = test.case == k  # the stored points of a case are in time order: no helper needed here
+    ret, _ = replay_return(test.t[m], test.costate[m], test.x0[k], (5.0, 1.0), replace(DEFAULT_PARAMS, dt=0.01))
     case = report["cases"][k]
     assert case["replay_social_value"] == pytest.approx(ret.sum(), rel=1e-12)
     assert case["rel_gap_env"] == pytest.approx((case["closed_loop_social_value"] - ret.sum()) / abs(ret.sum()))

@@ -189,6 +189,15 @@ class TrajectoryData:
     def __len__(self) -> int:
         return int(self.t.shape[0])
 
+    def case_points(self, k: int) -> dict[str, NDArray[np.float64]]:
+        """Points of case ``k`` in time order, as float64.
+
+        Keys ``t`` (P,) [s], ``x`` (P, 4), ``costate`` (P, 2, 4), ``value`` (P, 2).
+        """
+        mask = self.case == k
+        order = np.argsort(self.t[mask], kind="stable")
+        return {name: getattr(self, name)[mask][order].astype(np.float64) for name in ("t", "x", "costate", "value")}
+
 
 def load_split(
     directory: str | os.PathLike,

@@ -629,16 +629,13 @@ def value_report(
     return out
 
 
-def _replay_social(data: TrajectoryData, mask: np.ndarray, theta: tuple[float, float], params: GameParams) -> float:
-    """Social value the env pays the equilibrium of one case (:func:`replay_return`); NaN if the case's
+def _replay_social(data: TrajectoryData, k: int, theta: tuple[float, float], params: GameParams) -> float:
+    """Social value the env pays the equilibrium of case ``k`` (:func:`replay_return`); NaN if the case's
     trajectory does not span the horizon (test data sets may hold partial trajectories)."""
-    t = data.t[mask].astype(np.float64)
-    if t.min() > 1e-6 or t.max() < params.horizon - 1e-6:
+    p = data.case_points(k)
+    if p["t"][0] > 1e-6 or p["t"][-1] < params.horizon - 1e-6:
         return math.nan
-    order = np.argsort(t, kind="stable")
-    lam = data.costate[mask][order].astype(np.float64)
-    x0 = data.x[mask][order[0]].astype(np.float64)
-    returns, _ = replay_return(t[order], np.stack([lam[:, 0, 1], lam[:, 1, 3]], axis=-1), x0, theta, params)
+    returns, _ = replay_return(p["t"], p["costate"], p["x"][0], theta, params)
     return float(returns.sum())
 
 
@@ -681,7 +678,7 @@ def closed_loop_report(
         first0 = test.case == np.arange(len(test.case_ids))[:, None]
         bvp_social = np.array([test.value[m][np.argmin(test.t[m])].sum() for m in first0], dtype=np.float64)
         th = theta_pair(theta)
-        replay_social = np.array([_replay_social(test, m, th, params) for m in first0])
+        replay_social = np.array([_replay_social(test, k, th, params) for k in range(len(test.case_ids))])
         bvp_first = np.array([int(manifest["cases"][cid]["first"]) for cid in test.case_ids])
         th1, th2 = theta.split("_")
         scenarios = [Scenario(tuple(x0), theta=(th1, th2), empathy=("complete", "complete")) for x0 in test.x0]

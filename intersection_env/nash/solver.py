@@ -603,7 +603,7 @@ def swap_cars(result: NashResult) -> NashResult:
 
 def replay_return(
     t: NDArray,
-    lam_v: NDArray,
+    costate: NDArray,
     x0: NDArray,
     theta: tuple[float, float],
     params: GameParams = DEFAULT_PARAMS,
@@ -622,8 +622,8 @@ def replay_return(
     ----------
     t : array (M,)
         Solution times [s], increasing, covering [0, T].
-    lam_v : array (M, 2)
-        λ1[v1], λ2[v2] at ``t``.
+    costate : array (M, 2, 4)
+        Both cars' co-states at ``t`` (row i = λ_i); the controls use λ1[v1] and λ2[v2].
     x0 : array (4,)
         Initial joint state.
     theta : (θ1, θ2)
@@ -638,14 +638,14 @@ def replay_return(
         The replayed states at the env's step times.
     """
     t = np.asarray(t, dtype=np.float64)
-    lam_v = np.asarray(lam_v, dtype=np.float64)
-    if t.ndim != 1 or lam_v.shape != (t.size, 2):
-        raise ValueError(f"t must have shape (M,) and lam_v (M, 2); got {t.shape} and {lam_v.shape}")
+    costate = np.asarray(costate, dtype=np.float64)
+    if t.ndim != 1 or costate.shape != (t.size, 2, 4):
+        raise ValueError(f"t must have shape (M,) and costate (M, 2, 4); got {t.shape} and {costate.shape}")
     if np.any(np.diff(t) < 0):
         raise ValueError("t must be non-decreasing")
     if t[0] > 1e-9 or t[-1] < params.horizon - 1e-9:
         raise ValueError(f"t must cover [0, T] = [0, {params.horizon:g}] s; got [{t[0]:g}, {t[-1]:g}]")
-    u_star = controls_from_costates(lam_v, params)
+    u_star = controls_from_costates(np.stack([costate[:, 0, V1], costate[:, 1, V2]], axis=-1), params)
     th = np.asarray(theta, dtype=np.float64)
     states = np.empty((params.n_steps + 1, 4))
     states[0] = np.asarray(x0, dtype=np.float64)
