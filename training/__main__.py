@@ -12,6 +12,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from training.errors import CLIError
+
 SUBCOMMAND_MODULES = (
     "training.generate_data",  # solve, generate
     "training.train_value",  # train, value-report, closed-loop
@@ -38,7 +40,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except CLIError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
