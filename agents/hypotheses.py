@@ -21,12 +21,15 @@ from intersection_env.params import LAMBDA_VALUES, THETA_PAIRS, THETA_VALUES
 __all__ = [
     "BETAS",
     "BETA_NAMES",
+    "EMPATHY_MODES",
+    "EMPATHY_PAIRS",
     "LAMBDA_GRID",
     "LAMBDA_NAMES",
     "PRIOR_NAMES",
     "THETA_NAMES",
     "beta_index",
     "check_prior",
+    "empathy_pair",
     "pair_index",
     "prior",
 ]
@@ -43,6 +46,17 @@ BETA_NAMES: tuple[str, ...] = tuple(f"{th},{lam}" for th, lam in BETAS)
 """``"θ,λ"`` labels of :data:`BETAS`, e.g. for table headers."""
 PRIOR_NAMES: tuple[str, str] = ("na", "a")
 """Named priors: p0^na believes both cars non-aggressive, p0^a both aggressive."""
+
+EMPATHY_MODES: tuple[str, str, str] = ("e", "ne", "complete")
+"""How one car estimates: empathetic (e), non-empathetic (ne), or complete information (knows θ*)."""
+EMPATHY_PAIRS: dict[str, tuple[str, str]] = {
+    "e_e": ("e", "e"),
+    "ne_ne": ("ne", "ne"),
+    "e_ne": ("e", "ne"),
+    "ne_e": ("ne", "e"),
+    "complete": ("complete", "complete"),
+}
+"""Empathy settings of both cars by name: estimation mode of (car 1, car 2)."""
 
 _BELIEVED = 0.8  # Pr(believed θ) of a named prior (SPEC §6)
 _LESS_NOISY = 0.8  # Pr(λ = ln) of a named prior
@@ -113,3 +127,19 @@ def prior(spec: str | ArrayLike) -> NDArray[np.float64]:
             raise ValueError(f"unknown prior {spec!r}; accepted: 'na', 'a' or a 4x4 non-negative table")
         return _named_prior(spec)
     return check_prior(spec)
+
+
+def empathy_pair(spec: str | tuple[str, str] | list[str]) -> tuple[str, tuple[str, str]]:
+    """An empathy setting as (name, (mode of car 1, mode of car 2)): a name of :data:`EMPATHY_PAIRS`
+    or a pair of :data:`EMPATHY_MODES`; anything else is a ValueError saying what is accepted."""
+    if isinstance(spec, str) and spec in EMPATHY_PAIRS:
+        return spec, EMPATHY_PAIRS[spec]
+    if isinstance(spec, (tuple, list)) and len(spec) == 2 and all(m in EMPATHY_MODES for m in spec):
+        pair = (str(spec[0]), str(spec[1]))
+        for name, modes in EMPATHY_PAIRS.items():
+            if modes == pair:
+                return name, pair
+        return f"{pair[0]}_{pair[1]}", pair
+    raise ValueError(
+        f"empathy must be one of {list(EMPATHY_PAIRS)} or a pair of modes from {EMPATHY_MODES}; got {spec!r}"
+    )

@@ -13,12 +13,16 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 __all__ = [
+    "ACTION_TYPES",
+    "AGENTS",
     "DECISION_FIELDS",
+    "DEFAULT_ACTION_GRID",
     "DEFAULT_PARAMS",
     "LAMBDA_VALUES",
     "THETA_PAIRS",
     "THETA_VALUES",
     "GameParams",
+    "parse_theta_pair",
     "theta_pair",
     "theta_pair_name",
 ]
@@ -178,3 +182,51 @@ def theta_pair_name(theta1: float, theta2: float) -> str:
         return f"{names[float(theta1)]}_{names[float(theta2)]}"
     except KeyError:
         raise ValueError(f"theta pair ({theta1}, {theta2}) has no name; named values are {THETA_VALUES}") from None
+
+
+AGENTS: tuple[str, str] = ("car_1", "car_2")
+"""Agent names; ``car_1`` drives the horizontal road (position d1), ``car_2`` the vertical one (d2)."""
+
+ACTION_TYPES: tuple[str, str] = ("continuous", "discrete")
+"""Action types of the environment and the policies."""
+
+DEFAULT_ACTION_GRID: tuple[float, ...] = (-5.0, 0.0, 3.0, 7.0, 10.0)
+"""Accelerations [m/s²] of the discrete actions: the paper's grid U_d."""
+
+
+def parse_theta_pair(value: Any) -> tuple[str, tuple[float, float]]:
+    """Any spelling of a named θ pair as (name, (θ1, θ2)): the one θ parser of every public entry point.
+
+    Accepted: a pair name ``"a_na"``; two names ``("a", "na")`` or ``"a,na"``; two numbers
+    ``(1, 5)`` or ``"1,5"`` (θ values that have names: 1 = a, 5 = na). Anything else is a
+    ValueError that says what is accepted.
+    """
+    accepted = (
+        f"a pair name ({', '.join(THETA_PAIRS)}), two names such as ('a', 'na') or 'a,na', "
+        f"or two numbers from {sorted(THETA_VALUES.values())} such as (1, 5)"
+    )
+    if isinstance(value, str):
+        text = value.strip()
+        if text in THETA_PAIRS:
+            return text, theta_pair(text)
+        parts = [p.strip() for p in text.replace(" ", ",").split(",") if p.strip()]
+    elif isinstance(value, (tuple, list)) or hasattr(value, "tolist"):
+        parts = list(value.tolist() if hasattr(value, "tolist") else value)
+    else:
+        raise ValueError(f"theta pair must be {accepted}; got {value!r}")
+    if len(parts) != 2:
+        raise ValueError(f"theta pair must be {accepted}; got {value!r}")
+    numbers = []
+    for part in parts:
+        if isinstance(part, str) and part in THETA_VALUES:
+            numbers.append(THETA_VALUES[part])
+            continue
+        try:
+            numbers.append(float(part))
+        except (TypeError, ValueError):
+            raise ValueError(f"theta pair must be {accepted}; got {value!r}") from None
+    try:
+        name = theta_pair_name(*numbers)
+    except ValueError:
+        raise ValueError(f"theta pair must be {accepted}; got {value!r}") from None
+    return name, theta_pair(name)

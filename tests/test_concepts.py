@@ -1,0 +1,78 @@
+"""The concepts with one home: swapping the cars, symmetric ties, who goes first, θ and empathy parsing."""
+
+import numpy as np
+import pytest
+
+from agents.hypotheses import EMPATHY_PAIRS, empathy_pair
+from intersection_env.game import first_to_zone, swap_state, symmetric_tie
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, parse_theta_pair, theta_pair
+
+
+def test_swap_state_is_the_named_permutation_and_its_own_inverse():
+    x = np.arange(12.0).reshape(3, 4)
+    np.testing.assert_array_equal(swap_state(x), x[:, [2, 3, 0, 1]])
+    np.testing.assert_array_equal(swap_state(swap_state(x)), x)
+    with pytest.raises(ValueError, match=r"\(\.\.\., 4\)"):
+        swap_state(np.zeros(3))
+
+
+def test_symmetric_tie_needs_equal_theta_positions_and_speeds():
+    x = np.array([[17.0, 18.0, 17.0, 18.0], [17.0, 18.0, 17.0, 18.5], [16.0, 18.0, 17.0, 18.0]])
+    np.testing.assert_array_equal(symmetric_tie(x, (5.0, 5.0)), [True, False, False])
+    np.testing.assert_array_equal(symmetric_tie(x[0], [(1.0, 1.0), (1.0, 5.0)]), [True, False])
+
+
+def _constant_speed(d1, d2, v=18.0, n=61):
+    t = np.linspace(0.0, 3.0, n)
+    return t, np.stack([d1 + v * t, np.full(n, v), d2 + v * t, np.full(n, v)], axis=-1)
+
+
+def test_first_to_zone_by_hand():
+    lo = DEFAULT_PARAMS.physical_zone[0]  # 34.25 m
+    t, x = _constant_speed(16.0, 17.0)  # car 2 is 1 m ahead at the same speed: it crosses 1/18 s earlier
+    assert first_to_zone(t, x) == 2
+    assert first_to_zone(t, swap_state(x)) == 1
+    # both cross between the same two grid times (1 s steps): the interpolated times decide
+    t, x = _constant_speed(lo - 0.81, lo - 0.855, n=4)  # car 1 is 0.045 m closer: it crosses 2.5 ms earlier
+    assert first_to_zone(t, x) == 1
+    assert first_to_zone(t, swap_state(x)) == 2
+    # equal crossing times go to car 1; a car starting inside counts as crossing at t[0]
+    t, x = _constant_speed(16.0, 16.0)
+    assert first_to_zone(t, x) == 1
+    t, x = _constant_speed(40.0, 16.0)
+    assert first_to_zone(t, x) == 1
+    # nobody reaches the zone: the car further along at the end
+    t = np.linspace(0.0, 1.0, 3)
+    x = np.zeros((3, 4))
+    x[:, 0], x[:, 2] = [0.0, 1.0, 2.0], [0.0, 2.0, 3.0]
+    assert first_to_zone(t, x) == 2
+    # batched: one answer per trajectory
+    stacked = np.stack([_constant_speed(16.0, 17.0)[1], _constant_speed(17.0, 16.0)[1]])
+    np.testing.assert_array_equal(first_to_zone(np.linspace(0, 3, 61), stacked), [2, 1])
+
+
+@pytest.mark.parametrize(
+    "spelling", ["a_na", ("a", "na"), ["a", "na"], "a,na", "a na", (1, 5), (1.0, 5.0), "1,5", np.array([1.0, 5.0])]
+)
+def test_parse_theta_pair_accepts_names_and_numbers(spelling):
+    assert parse_theta_pair(spelling) == ("a_na", (1.0, 5.0))
+
+
+@pytest.mark.parametrize("bad", ["a_b", (1, 2), (1,), "x", 3, None, (1, 5, 5)])
+def test_parse_theta_pair_refuses_with_what_is_accepted(bad):
+    with pytest.raises(ValueError, match="pair name"):
+        parse_theta_pair(bad)
+
+
+def test_every_named_pair_round_trips():
+    for name in THETA_PAIRS:
+        assert parse_theta_pair(theta_pair(name)) == (name, theta_pair(name))
+
+
+def test_empathy_pair_names_and_modes():
+    for name, modes in EMPATHY_PAIRS.items():
+        assert empathy_pair(name) == (name, modes)
+        assert empathy_pair(modes) == (name, modes)
+    assert empathy_pair(("complete", "e")) == ("complete_e", ("complete", "e"))
+    with pytest.raises(ValueError, match="empathy must be one of"):
+        empathy_pair("empathetic")
