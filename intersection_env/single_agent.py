@@ -29,7 +29,7 @@ class SingleCarEnv(gymnasium.Env):
 
     ## Description
 
-    Two cars approach an uncontrolled intersection (SPEC §2). The car named ``learner`` is
+    Two cars approach an uncontrolled intersection (the game: docs/game.md). The car named ``learner`` is
     controlled through :meth:`step`; the other car is driven by ``opponent``, which sees its own
     observation of the same step (ego first, like the learner's). Both act simultaneously: the
     opponent chooses from the observation of step k, before it knows the learner's action of step k.
@@ -140,6 +140,10 @@ class SingleCarEnv(gymnasium.Env):
         self._opponent_reset = reset if callable(reset) else None
         self._opponent_reset_takes_seed = self._opponent_reset is not None and _accepts_seed(self._opponent_reset)
         self._opponent_obs: NDArray[np.float32] | None = None
+        # The env's own action check (no state change), so a bad learner action is refused before the opponent acts.
+        self._parse_action: Callable[[str, Any], Any] | None = getattr(
+            getattr(env, "unwrapped", env), "parse_action", None
+        )
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -183,9 +187,18 @@ class SingleCarEnv(gymnasium.Env):
         -------
         obs, reward, terminated, truncated, info
             The learner's transition; ``info`` adds ``opponent_action`` and ``opponent_reward``.
+
+        Raises
+        ------
+        ValueError
+            If ``action`` is not an action of the learner's action space. The call is all-or-nothing:
+            the learner's action is validated before the opponent acts, so after a refused call
+            neither the opponent nor the env has moved and the episode continues as if it never happened.
         """
         if self._opponent_obs is None:
             raise RuntimeError("step() called before reset(); call reset() first")
+        if self._parse_action is not None:
+            self._parse_action(self.learner, action)  # raises a ValueError naming the learner; changes nothing
         opponent_action = self._opponent_act(self._opponent_obs)
         observations, rewards, terminations, truncations, infos = self.base_env.step(
             {self.learner: action, self.other: opponent_action}

@@ -235,6 +235,38 @@ def test_single_car_view_rejects_bad_arguments():
         make_single_car_env(constant(0.0), learner_theta="mild")
 
 
+@pytest.mark.parametrize("action_type, bad", [("continuous", np.nan), ("discrete", 99)])
+def test_a_refused_learner_action_leaves_the_single_car_episode_untouched(action_type, bad):
+    """step(bad) raises before the opponent acts: the episode equals one where the bad calls never happened."""
+    values = AnalyticValueSet()
+    rng = np.random.default_rng(2)
+    if action_type == "discrete":
+        actions = [int(a) for a in rng.integers(0, 5, size=N_STEPS)]
+    else:
+        actions = [rng.uniform(-5.0, 10.0, size=1).astype(np.float32) for _ in range(N_STEPS)]
+
+    def episode(disturb: bool):
+        env = make_single_car_env("empathetic", learner="car_1", value_set=values, action_type=action_type)
+        out = [env.reset(seed=4)[0]]
+        for k, u in enumerate(actions):
+            if disturb and k in (0, 1, 30, N_STEPS - 1):
+                with pytest.raises(ValueError, match="action for car_1"):
+                    env.step(bad)
+            obs, reward, terminated, truncated, info = env.step(u)
+            out.append((obs, reward, terminated, truncated, info))
+        return out, env.opponent
+
+    plain, plain_opponent = episode(disturb=False)
+    disturbed, disturbed_opponent = episode(disturb=True)
+    np.testing.assert_array_equal(plain[0], disturbed[0])
+    for (o1, r1, te1, tr1, i1), (o2, r2, te2, tr2, i2) in zip(plain[1:], disturbed[1:], strict=True):
+        np.testing.assert_array_equal(o1, o2)
+        assert (r1, te1, tr1, i1) == (r2, te2, tr2, i2)
+    assert plain[-1][2]  # the disturbed episode also ran to its end
+    assert plain_opponent.log == disturbed_opponent.log
+    np.testing.assert_array_equal(plain_opponent.log_belief, disturbed_opponent.log_belief)
+
+
 def test_seeded_single_car_view_with_stochastic_opponent_is_reproducible():
     class Noisy:
         """A stochastic opponent that takes its randomness from the seed reset() hands it."""
