@@ -1,4 +1,4 @@
-"""Empathetic, non-empathetic and complete-information driving policies (SPEC §6, paper Alg. 1).
+"""Empathetic, non-empathetic and complete-information driving policies (docs/agents.md, paper Alg. 1).
 
 Each policy object drives one car from the environment's 7-float observation alone:
 
@@ -27,21 +27,32 @@ Every policy keeps its own copy of the common belief; two policies that see the 
 observations hold the same table. Observed actions that are not on the grid are mapped to
 the nearest grid action for the likelihood (and a policy warns, once per episode, when the env
 applied an action other than the one it chose: e.g. a discrete env with another action grid).
-The time in the observation is snapped to the decision grid k·dt (observations may be
-float32). A new episode is detected when t returns to 0 (calling :meth:`GamePolicy.reset`
-does the same explicitly); a call at any step other than the one after the previous call
-raises, because the kept Q table would not match.
+
+Time is the policy's own step count: step k is the k-th call since the episode began, and the
+values are evaluated at t = k·dt exactly, whatever the float32 observation's t rounds to. The
+observation's t is only checked against k·dt, with a tolerance for float32 rounding: a new
+episode is detected when t returns to 0 (calling :meth:`GamePolicy.reset` does the same
+explicitly); a call whose t is another step than the one after the previous call raises,
+because the kept Q table would not match (the message names the policy's dt and the step the
+observations advanced by, so an env built with another dt is told apart).
+
+A policy object is one car in one episode at a time: a call of :meth:`GamePolicy.act` while
+another thread is inside it raises a RuntimeError (it never waits, so two threads can not
+interleave two episodes into one belief); give each thread its own policy,
+:meth:`GamePolicy.clone`.
 """
 
 from __future__ import annotations
 
+import threading
 import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from intersection_env.params import THETA_PAIRS, GameParams
+from intersection_env.params import ACTION_TYPES, AGENTS, THETA_PAIRS, GameParams, parse_theta_pair
 
 from .belief import (
     DEFAULT_EPSILON,
@@ -51,13 +62,11 @@ from .belief import (
     nonempathetic_estimate,
     update_log_belief,
 )
-from .hypotheses import BETAS, THETA_NAMES, beta_index, pair_index
+from .hypotheses import BETAS, EMPATHY_MODES, THETA_NAMES, beta_index, pair_index
 from .protocols import ValueSet
 from .q_values import DEFAULT_GRID, action_values, check_grid, pair_order, resolve_params
 
 __all__ = [
-    "AGENTS",
-    "EMPATHY_MODES",
     "CompleteInformationPolicy",
     "EmpatheticPolicy",
     "GamePolicy",
@@ -67,11 +76,11 @@ __all__ = [
     "planning_estimate",
 ]
 
-AGENTS: tuple[str, str] = ("car_1", "car_2")
-"""Agent names; index 0 is car 1 (position d1)."""
-EMPATHY_MODES: tuple[str, str, str] = ("e", "ne", "complete")
-"""Estimation modes: empathetic, non-empathetic, complete information; codes 0, 1, 2."""
-ACTION_TYPES = ("continuous", "discrete")
+# AGENTS, ACTION_TYPES (intersection_env.params) and EMPATHY_MODES (agents.hypotheses) stay importable from
+# here for older imports (training.rollout, tests/test_rollout.py); their one home is where they are imported from.
+
+_F32_REL = 2.0**-21
+"""Relative tolerance of an observation's t against k·dt: 8 float32 ulps (float32 rounds t by ≤ 2^-24·t)."""
 
 _default_value_set: ValueSet | None = None
 
@@ -106,7 +115,7 @@ def planning_estimate(
     agent : {0, 1}
         The planning car.
     mode : int array (...)
-        Index into :data:`EMPATHY_MODES` (0 empathetic, 1 non-empathetic, 2 complete).
+        Index into :data:`agents.hypotheses.EMPATHY_MODES` (0 empathetic, 1 non-empathetic, 2 complete).
     own_beta : int array (...)
         The car's true β index (its θ is planned with; its λ conditions the non-empathetic estimate).
     other_theta : int array (...)
@@ -161,8 +170,8 @@ class GamePolicy:
     ----------
     agent : {"car_1", "car_2"}
         Which car this policy drives.
-    theta : {"a", "na"}
-        The car's own true aggressiveness.
+    theta : {"a", "na"} or {1, 5}
+        The car's own true aggressiveness, by name or θ value.
     lam : {"n", "ln"}
         The car's own true rationality (default ``"ln"``); it selects the row/column the
         non-empathetic estimate conditions on.
@@ -199,10 +208,12 @@ class GamePolicy:
             raise ValueError(f"unknown agent {agent!r}; accepted: {', '.join(AGENTS)}")
         if action_type not in ACTION_TYPES:
             raise ValueError(f"unknown action_type {action_type!r}; accepted: {', '.join(ACTION_TYPES)}")
+        theta = theta_name(theta)
         self.agent = agent
         self.index = AGENTS.index(agent)
         self.own_beta = beta_index(theta, lam)
         self.theta, self.lam = theta, lam
+        self._busy = threading.Lock()  # held during act()/reset(): concurrent use is refused, never interleaved
         self.value_set = default_value_set() if value_set is None else value_set
         self.params = resolve_params(self.value_set, params)
         self.grid = check_grid(action_grid, self.params)
@@ -216,12 +227,46 @@ class GamePolicy:
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Start a new episode: belief back to the prior, log and kept Q table cleared."""
+        with self._exclusive():
+            self._clear()
+
+    def _clear(self) -> None:
         self._belief.reset()
         self._q: NDArray[np.float64] | None = None
         self._k: int | None = None
+        self._t_obs = 0.0  # the observation's t at step _k (the step the env's observations advance by)
         self._warned = False
         self.log: list[StepRecord] = []
         """Per-step decisions of the current episode."""
+
+    def _exclusive(self) -> _Exclusive:
+        return _Exclusive(self)
+
+    def clone(self) -> GamePolicy:
+        """An independent copy in the same state (belief, log, step), sharing the read-only value set and grid.
+
+        Cheap (no value-set copy): the way to drive the same policy from several threads, one clone each.
+        """
+        with self._exclusive():
+            new = object.__new__(type(self))
+            new.__dict__.update(self.__dict__)
+            new._busy = threading.Lock()
+            new._belief = Belief.__new__(Belief)
+            new._belief.__dict__.update(self._belief.__dict__)
+            new._belief.log_p = self._belief.log_p.copy()
+            new.log = list(self.log)  # StepRecords are frozen
+            return new
+
+    __copy__ = clone  # copy.copy(policy) is a clone too (a plain shallow copy would share the belief and log)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        del state["_busy"]  # a lock does not pickle or copy; a copy gets its own
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._busy = threading.Lock()
 
     @property
     def belief(self) -> NDArray[np.float64]:
@@ -244,7 +289,8 @@ class GamePolicy:
         return None if self._q is None else self._q.copy()
 
     # ------------------------------------------------------------------- act
-    def _parse(self, observation: ArrayLike) -> tuple[NDArray[np.float64], int, NDArray[np.float64]]:
+    def _parse(self, observation: ArrayLike) -> tuple[NDArray[np.float64], int, NDArray[np.float64], float]:
+        """(x (4,), step k, previous actions (2,) in car order, observed t) of an observation, or an error."""
         obs = np.asarray(observation, dtype=np.float64).reshape(-1)
         if obs.shape != (7,) or not np.isfinite(obs).all():
             raise ValueError(
@@ -252,17 +298,37 @@ class GamePolicy:
                 f"previous acceleration); got {np.asarray(observation).tolist()!r}"
             )
         own_d, own_v, other_d, other_v, t, own_u, other_u = obs.tolist()
-        p = self.params
-        k = round(t / p.dt)
-        if abs(t / p.dt - k) > 1e-3 or not 0 <= k < p.n_steps:
-            raise ValueError(f"{self.agent}: observation time {t} s is not a decision time k·dt < T")
+        k = 0 if self._k is None or _near(t, 0.0, self.params.dt) else self._k + 1
+        if not _near(t, k * self.params.dt, self.params.dt):
+            self._refuse_time(t, k)
         if self.index == 0:
             x = np.array([own_d, own_v, other_d, other_v])
             prev_u = np.array([own_u, other_u])
         else:
             x = np.array([other_d, other_v, own_d, own_v])
             prev_u = np.array([other_u, own_u])
-        return x, k, prev_u
+        return x, k, prev_u, t
+
+    def _refuse_time(self, t: float, k: int) -> None:
+        """Raise for an observation whose t is not this policy's step k (a skipped step or another dt)."""
+        p = self.params
+        last = "no step yet" if self._k is None else f"step {self._k}"
+        advanced = "" if self._k is None else f"; the observations advanced by {t - self._t_obs:.6g} s since then"
+        hint = (
+            f"{advanced}. A policy must see every step of an episode from t = 0 (call reset() between episodes) "
+            f"and decide at the env's dt: this policy's dt is {p.dt:g} s, so build it with "
+            f"params=env.params (or GameParams(dt=<the env's dt>))"
+        )
+        k_obs = round(t / p.dt)
+        if not (_near(t, k_obs * p.dt, p.dt) and 0 <= k_obs < p.n_steps):
+            raise ValueError(
+                f"{self.agent}: observation time {t:.9g} s is not a decision time k·dt < T = {p.horizon:g} s "
+                f"of this policy (dt = {p.dt:g} s); the policy's last step was {last}{hint}"
+            )
+        raise RuntimeError(
+            f"{self.agent}: observation at step {k_obs} (t = {t:.9g} s at dt = {p.dt:g} s) but the policy's "
+            f"last step was {last}{hint}"
+        )
 
     def act(self, observation: ArrayLike) -> NDArray[np.float32] | int:
         """Update the belief with the last actions, estimate, and choose this step's action.
@@ -276,17 +342,15 @@ class GamePolicy:
         -------
         ``np.array([u], dtype=float32)`` (continuous) or the grid index of u (discrete).
         """
-        x, k, prev_u = self._parse(observation)
+        with self._exclusive():
+            return self._act(observation)
+
+    def _act(self, observation: ArrayLike) -> NDArray[np.float32] | int:
+        x, k, prev_u, t_obs = self._parse(observation)
         belief = self._belief
         if k == 0:
             log_p = belief.log_p0  # a new episode (t back to 0) starts from the prior
         else:
-            if self._k != k - 1 or self._q is None:
-                last = "no step yet" if self._k is None else f"step {self._k}"
-                raise RuntimeError(
-                    f"{self.agent}: observation at step {k} but the policy's last step was {last}; "
-                    "a policy must see every step of an episode from t = 0 (call reset() between episodes)"
-                )
             own_applied = prev_u[self.index]
             if abs(own_applied - self.log[-1].action) > 1e-4 and not self._warned:
                 self._warned = True  # once per episode: an override or a mismatched env grid
@@ -312,9 +376,9 @@ class GamePolicy:
         a = int(np.argmax(q[pair_i, self.index]))
         # commit only now: a call that raised above has left the policy as it was
         if k == 0:
-            self.reset()
+            self._clear()
         belief.log_p = log_p if k else belief.log_p0.copy()
-        self._q, self._k = q, k
+        self._q, self._k, self._t_obs = q, k, t_obs
         self.log.append(StepRecord(k, THETA_NAMES[int(est[0])], THETA_PAIRS[pair_i], float(self.grid[a])))
         if self.action_type == "discrete":
             return a
@@ -341,16 +405,50 @@ class CompleteInformationPolicy(GamePolicy):
 
     Parameters
     ----------
-    other_theta : {"a", "na"}
-        The other car's true aggressiveness (keyword-only).
+    other_theta : {"a", "na"} or {1, 5}
+        The other car's true aggressiveness (keyword-only), by name or θ value.
     **kwargs
         As :class:`GamePolicy`.
     """
 
     mode = "complete"
 
-    def __init__(self, agent: str, theta: str, *, other_theta: str, **kwargs) -> None:
-        if other_theta not in THETA_NAMES:
-            raise ValueError(f"unknown other_theta {other_theta!r}; accepted: {', '.join(THETA_NAMES)}")
+    def __init__(self, agent: str, theta: str | float, *, other_theta: str | float, **kwargs: Any) -> None:
+        other_theta = theta_name(other_theta, "other_theta")
         super().__init__(agent, theta, **kwargs)
         self._other_theta = THETA_NAMES.index(other_theta)
+
+
+def theta_name(value: str | float, what: str = "theta") -> str:
+    """One car's θ as its name (``"a"``/``"na"``) from a name or a θ value (1, 5), via the one θ parser."""
+    try:
+        name, _ = parse_theta_pair((value, value))
+    except ValueError:
+        raise ValueError(
+            f"unknown {what} {value!r}; accepted: {', '.join(THETA_NAMES)} or the θ values 1 (a), 5 (na)"
+        ) from None
+    return name.split("_")[0]
+
+
+def _near(t: float, t_k: float, dt: float) -> bool:
+    """Whether an observed time t [s] is the decision time t_k, up to float32 rounding (and 1e-3·dt)."""
+    return abs(t - t_k) <= max(1e-3 * dt, _F32_REL * max(abs(t), abs(t_k)))
+
+
+class _Exclusive:
+    """Context manager: hold a policy's lock without waiting, or raise naming the policy (concurrent use)."""
+
+    __slots__ = ("_policy",)
+
+    def __init__(self, policy: GamePolicy) -> None:
+        self._policy = policy
+
+    def __enter__(self) -> None:
+        if not self._policy._busy.acquire(blocking=False):
+            raise RuntimeError(
+                f"{self._policy!r} is being used from two threads at once; give each thread its own policy "
+                "(policy.clone() or copy.copy(policy))"
+            )
+
+    def __exit__(self, *exc: object) -> None:
+        self._policy._busy.release()

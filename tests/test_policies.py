@@ -1,6 +1,9 @@
 """Policy objects: the plain env loop, Alg. 1's order of belief update / estimate / action, bad input."""
 
+import copy
 import importlib.util
+import pickle
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -9,10 +12,10 @@ from analytic_values import AnalyticValueSet
 
 from agents.belief import log_prior, update_log_belief
 from agents.hypotheses import prior
-from agents.policies import AGENTS, CompleteInformationPolicy, EmpatheticPolicy, NonEmpatheticPolicy
+from agents.policies import CompleteInformationPolicy, EmpatheticPolicy, NonEmpatheticPolicy
 from agents.q_values import DEFAULT_GRID, action_values, pair_order
 from intersection_env.dynamics import step
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams
+from intersection_env.params import AGENTS, DEFAULT_PARAMS, THETA_PAIRS, GameParams
 
 P = DEFAULT_PARAMS
 GRID = np.array(DEFAULT_GRID)
@@ -269,3 +272,140 @@ def test_a_mismatched_env_grid_is_reported():
     with pytest.warns(UserWarning, match="action_grid must be the policy's"):
         for _ in range(5):
             obs, *_ = env.step({a: policies[a].act(obs[a]) for a in env.agents})
+
+
+# ------------------------------------------------------------------ time from the step count
+class RecordingValueSet:
+    """Values 0 for every θ pair (so Q is the step reward alone); records the times it is asked about."""
+
+    theta_pairs = THETA_PAIRS
+
+    def __init__(self, params):
+        self.params = params
+        self.times = []
+
+    def values(self, x, t):
+        self.times.append(np.asarray(t, dtype=np.float64)[0, 0])
+        return np.zeros((*np.shape(x)[:2], 2))
+
+
+def test_time_is_the_step_count_not_the_float32_observation():
+    """At dt = 1e-4 the float32 t of step 20001 is off k·dt by 2.4e-3·dt: the policy must still decide at k·dt."""
+    params = GameParams(dt=1e-4, horizon=2.0002)  # 20002 steps: the old t-snapping failed at step 20001
+    n = params.n_steps
+    vs = RecordingValueSet(params)
+    pol = EmpatheticPolicy("car_1", "na", value_set=vs, params=params)
+    # the float32 t of the last step is off k·dt by more than the old 1e-3·dt snapping tolerance
+    t_last = params.horizon * ((n - 1) / n)
+    assert abs(float(np.float32(t_last)) - t_last) > 1e-3 * params.dt
+    for k in range(n):
+        t32 = params.horizon * (k / n)  # the env's t = T·k/n, emitted as float32 below
+        u = pol.log[-1].action if pol.log else 0.0
+        pol.act(np.array([17.0, 18.0, 17.0, 18.0, t32, u, 0.0], dtype=np.float32))  # only time matters here
+    assert [r.k for r in pol.log] == list(range(n))
+    # Q at step k asks the values at t + dt with t = k·dt (the last step uses the terminal reward, no values)
+    expected = np.arange(n - 1) * params.dt + params.dt
+    np.testing.assert_allclose(np.array(vs.times), expected, rtol=0, atol=1e-12)
+
+
+def test_an_env_at_another_dt_is_named_in_the_error():
+    from intersection_env import environment as env_module
+
+    env = env_module.parallel_env(params=GameParams(dt=0.1))
+    pol = EmpatheticPolicy("car_1", "na", value_set=VS)  # dt 0.05, the value set's
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step({"car_1": pol.act(obs["car_1"]), "car_2": np.zeros(1, np.float32)})
+    with pytest.raises(RuntimeError, match=r"advanced by 0\.1 s.*dt is 0\.05 s.*params=env\.params"):
+        pol.act(obs["car_1"])
+    # the other way round (env dt 0.05, policy dt 0.1): t = 0.05 is no decision time of the policy
+    slow = EmpatheticPolicy("car_1", "na", value_set=VS, params=GameParams(dt=0.1))
+    env = env_module.parallel_env()
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step({"car_1": slow.act(obs["car_1"]), "car_2": np.zeros(1, np.float32)})
+    with pytest.raises(ValueError, match=r"not a decision time.*dt = 0\.1 s.*advanced by 0\.05 s.*GameParams\(dt="):
+        slow.act(obs["car_1"])
+    assert len(slow.log) == 1  # refused calls change nothing
+
+
+# ------------------------------------------------------------------ one policy, two threads
+class HoldingValueSet(AnalyticValueSet):
+    """Holds the ``hold_at``-th values() call until released, so a second thread reliably calls in meanwhile."""
+
+    def __init__(self, hold_at):
+        super().__init__()
+        self.hold_at = hold_at
+        self.inside, self.release = threading.Event(), threading.Event()
+
+    def values(self, x, t):
+        if self.calls == self.hold_at and not self.inside.is_set():  # the first caller only
+            self.inside.set()
+            assert self.release.wait(10), "the test never released the held call"
+        return super().values(x, t)
+
+
+def _episode_observations(n_steps):
+    """Observations of car 1 along an episode driven by a serial twin (its own choices fed back), and the twin."""
+    twin = EmpatheticPolicy("car_1", "a", prior="na", value_set=VS)
+    x, prev, observations = np.array([17.0, 18.0, 16.0, 18.0]), np.zeros(2), []
+    for k in range(n_steps):
+        observations.append(_obs("car_1", x, k, prev))
+        twin.act(observations[-1])
+        prev = np.array([twin.log[-1].action, 3.0])
+        x = step(x, prev, P.dt)
+    return observations, twin
+
+
+def test_a_policy_refuses_a_second_thread_and_the_owner_is_undisturbed():
+    observations, twin = _episode_observations(6)
+    held = HoldingValueSet(hold_at=2)
+    pol = EmpatheticPolicy("car_1", "a", prior="na", value_set=held)
+    errors = {}
+
+    def owner():
+        try:
+            for o in observations:
+                pol.act(o)
+        except Exception as err:  # reported below
+            errors["owner"] = err
+
+    def intruder():
+        held.inside.wait(10)  # the owner is inside act() at step 2
+        try:
+            pol.act(_obs("car_1", (20.0, 18.0, 15.0, 18.0), 0, (0.0, 0.0)))  # another episode's first step
+        except RuntimeError as err:
+            errors["intruder"] = err
+        finally:
+            held.release.set()
+
+    threads = [threading.Thread(target=owner), threading.Thread(target=intruder)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(20)
+    assert "owner" not in errors
+    assert "intruder" in errors, "the second thread's call was not refused"
+    msg = str(errors["intruder"])
+    assert "EmpatheticPolicy(agent='car_1'" in msg and "two threads at once" in msg and "clone()" in msg
+    # the owner's episode is exactly the serial one: the refused call left no trace
+    assert pol.log == twin.log
+    np.testing.assert_array_equal(pol.log_belief, twin.log_belief)
+    np.testing.assert_array_equal(pol.last_q, twin.last_q)
+
+
+def test_clone_is_an_independent_policy_in_the_same_state():
+    observations, twin = _episode_observations(6)
+    pol = EmpatheticPolicy("car_1", "a", prior="na", value_set=VS)
+    for o in observations[:3]:
+        pol.act(o)
+    clone, copied = pol.clone(), copy.copy(pol)
+    assert clone.value_set is pol.value_set  # cheap: the read-only value set is shared
+    pol.act(_obs("car_1", (20.0, 18.0, 15.0, 18.0), 0, (0.0, 0.0)))  # the original starts another episode
+    for other in (clone, copied):
+        for o in observations[3:]:
+            other.act(o)
+        assert other.log == twin.log
+        np.testing.assert_array_equal(other.log_belief, twin.log_belief)
+    assert len(pol.log) == 1
+    np.testing.assert_allclose(pol.belief, prior("na"), rtol=1e-14)
+    restored = pickle.loads(pickle.dumps(clone))
+    assert restored.log == twin.log and restored.clone().log == twin.log
