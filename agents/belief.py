@@ -1,4 +1,4 @@
-"""The common belief over both cars' β and the estimates drawn from it (SPEC §6, paper Sec. III-A).
+"""The common belief over both cars' β and the estimates drawn from it (docs/agents.md, paper Sec. III-A).
 
 Pure, batched functions (any leading shape ``...``) used by both the policy objects
 (:mod:`agents.policies`) and the batched rollout engine (:mod:`training.rollout`), so
@@ -25,7 +25,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .hypotheses import LAMBDA_GRID, pair_index, prior
+from .hypotheses import LAMBDA_GRID, prior
 
 __all__ = [
     "Belief",
@@ -38,13 +38,12 @@ __all__ = [
     "nearest_grid_index",
     "nonempathetic_estimate",
     "normalize_log",
-    "planning_pair",
     "probabilities",
     "update_log_belief",
 ]
 
 DEFAULT_EPSILON = 0.05
-"""ε of the mixing step (SPEC §6)."""
+"""ε of the mixing step: the weight of the prior mixed back in before each Bayes update (docs/agents.md)."""
 
 
 def log_prior(spec: str | ArrayLike) -> NDArray[np.float64]:
@@ -219,13 +218,6 @@ def nearest_grid_index(u: ArrayLike, grid: ArrayLike) -> NDArray[np.intp]:
     u = np.asarray(u, dtype=np.float64)
     grid = np.asarray(grid, dtype=np.float64)
     return np.argmin(np.abs(u[..., None] - grid), axis=-1)
-
-
-def planning_pair(agent: int, own_theta: ArrayLike, other_theta: ArrayLike) -> NDArray[np.intp]:
-    """θ-pair index (into ``THETA_PAIRS``) car ``agent`` plans with, from θ indices of itself and the other."""
-    if agent == 0:
-        return pair_index(own_theta, other_theta)
-    return pair_index(other_theta, own_theta)
 
 
 class Belief:

@@ -16,11 +16,10 @@ from typing import Any
 
 from numpy.typing import ArrayLike
 
-from intersection_env.params import THETA_VALUES, GameParams
+from intersection_env.params import AGENTS, GameParams, parse_theta_pair
 from intersection_env.single_agent import SingleCarEnv
 
-from .hypotheses import THETA_NAMES
-from .policies import AGENTS, CompleteInformationPolicy, EmpatheticPolicy, GamePolicy, NonEmpatheticPolicy
+from .policies import CompleteInformationPolicy, EmpatheticPolicy, GamePolicy, NonEmpatheticPolicy, theta_name
 from .protocols import ValueSet
 from .q_values import DEFAULT_GRID
 
@@ -31,14 +30,29 @@ OPPONENT_KINDS: dict[str, type[GamePolicy]] = {
     "non_empathetic": NonEmpatheticPolicy,
     "complete_information": CompleteInformationPolicy,
 }
-"""Names accepted by :func:`make_opponent` and the policy class each builds."""
+"""Names accepted by :func:`make_opponent` and the policy class each builds (their
+:data:`agents.hypotheses.EMPATHY_MODES` codes ``"e"``, ``"ne"``, ``"complete"`` are accepted too)."""
+
+_KIND_BY_MODE: dict[str, str] = {cls.mode: name for name, cls in OPPONENT_KINDS.items()}
+
+
+def _kind(kind: str) -> str:
+    """The :data:`OPPONENT_KINDS` name of a kind name or empathy-mode code."""
+    if kind in OPPONENT_KINDS:
+        return kind
+    if kind in _KIND_BY_MODE:
+        return _KIND_BY_MODE[kind]
+    raise ValueError(
+        f"unknown opponent kind {kind!r}; accepted: {', '.join(OPPONENT_KINDS)} "
+        f"or the empathy modes {', '.join(_KIND_BY_MODE)}"
+    )
 
 
 def make_opponent(
     kind: str,
     agent: str,
-    theta: str,
-    other_theta: str,
+    theta: str | float,
+    other_theta: str | float,
     *,
     lam: str = "ln",
     prior: str | ArrayLike = "na",
@@ -51,20 +65,18 @@ def make_opponent(
 
     Parameters
     ----------
-    kind : {"empathetic", "non_empathetic", "complete_information"}
-        Which policy of :mod:`agents.policies`.
+    kind : {"empathetic", "non_empathetic", "complete_information"} or {"e", "ne", "complete"}
+        Which policy of :mod:`agents.policies`, by name or empathy-mode code.
     agent : {"car_1", "car_2"}
         The car it drives.
-    theta, other_theta : {"a", "na"}
-        Its own true aggressiveness and the other car's; only the complete-information policy
-        is told ``other_theta``, the others estimate it.
+    theta, other_theta : {"a", "na"} or {1, 5}
+        Its own true aggressiveness and the other car's, by name or θ value; only the
+        complete-information policy is told ``other_theta``, the others estimate it.
     lam, prior, value_set, action_type, action_grid, params
         As :class:`agents.policies.GamePolicy`.
     """
-    if kind not in OPPONENT_KINDS:
-        raise ValueError(f"unknown opponent kind {kind!r}; accepted: {', '.join(OPPONENT_KINDS)}")
-    if other_theta not in THETA_NAMES:
-        raise ValueError(f"unknown other_theta {other_theta!r}; accepted: {', '.join(THETA_NAMES)}")
+    kind = _kind(kind)
+    other_theta = theta_name(other_theta, "other_theta")
     kwargs: dict[str, Any] = dict(
         lam=lam, prior=prior, value_set=value_set, action_type=action_type, action_grid=action_grid, params=params
     )
@@ -77,8 +89,8 @@ def make_single_car_env(
     opponent: str | Any = "empathetic",
     *,
     learner: str = "car_1",
-    learner_theta: str = "na",
-    opponent_theta: str = "na",
+    learner_theta: str | float = "na",
+    opponent_theta: str | float = "na",
     opponent_lam: str = "ln",
     prior: str | ArrayLike = "na",
     value_set: ValueSet | None = None,
@@ -91,13 +103,13 @@ def make_single_car_env(
 
     Parameters
     ----------
-    opponent : {"empathetic", "non_empathetic", "complete_information"} or policy or callable
-        A kind name builds the policy with :func:`make_opponent`; anything else is passed to
+    opponent : {"empathetic", "non_empathetic", "complete_information", "e", "ne", "complete"} or policy or callable
+        A kind name or empathy-mode code builds the policy with :func:`make_opponent`; anything else is passed to
         :class:`SingleCarEnv` unchanged (an object with ``act(obs)`` or a callable).
     learner : {"car_1", "car_2"}
         The learned car.
-    learner_theta, opponent_theta : {"a", "na"}
-        True aggressiveness of the two cars: the env rewards both with these
+    learner_theta, opponent_theta : {"a", "na"} or {1, 5}
+        True aggressiveness of the two cars, by name or θ value: the env rewards both with these
         (θ = 1 for "a", 5 for "na"), and a built opponent plans with its own.
     opponent_lam, prior, value_set
         The built opponent's true rationality, common prior p0 and value networks
@@ -112,13 +124,13 @@ def make_single_car_env(
     render_mode : {None, "rgb_array", "human"}
         Passed to the env.
     """
-    for name, value in (("learner_theta", learner_theta), ("opponent_theta", opponent_theta)):
-        if value not in THETA_NAMES:
-            raise ValueError(f"unknown {name} {value!r}; accepted: {', '.join(THETA_NAMES)}")
+    learner_theta = theta_name(learner_theta, "learner_theta")
+    opponent_theta = theta_name(opponent_theta, "opponent_theta")
     if learner not in AGENTS:
         raise ValueError(f"unknown learner {learner!r}; accepted: {', '.join(AGENTS)}")
     other = AGENTS[1 - AGENTS.index(learner)]
     by_car = {learner: learner_theta, other: opponent_theta}
+    _, theta = parse_theta_pair((by_car[AGENTS[0]], by_car[AGENTS[1]]))  # (θ1, θ2) in car order
     grid = DEFAULT_GRID if action_grid is None else action_grid
     if isinstance(opponent, str):
         opponent = make_opponent(
@@ -134,7 +146,7 @@ def make_single_car_env(
             params=params,
         )
     env_kwargs: dict[str, Any] = dict(
-        theta=(THETA_VALUES[by_car[AGENTS[0]]], THETA_VALUES[by_car[AGENTS[1]]]),
+        theta=theta,
         action_type=action_type,
         render_mode=render_mode,
     )

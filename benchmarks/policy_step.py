@@ -10,7 +10,7 @@ builds networks of the shipped architecture with seeded random weights (same cos
 trained ones, to time the agents before the models exist; ``--arch`` picks the preset). The decision time
 is measured around :meth:`GamePolicy.act` alone (belief update + estimate + Q + argmax), in
 the plain PettingZoo loop of the real environment. ``--sweep`` also times the batched engine
-on the default interaction space of SPEC §7 (36 x0 × 2 priors × 2 θ* × 5 empathy pairs = 720
+on the default interaction space of the evaluation (docs/evaluation.md: 36 x0 × 2 priors × 2 θ* × 5 empathy pairs = 720
 episodes of 60 steps).
 """
 
@@ -28,7 +28,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from agents.policies import AGENTS, EmpatheticPolicy, NonEmpatheticPolicy  # noqa: E402
+from agents.policies import EmpatheticPolicy, NonEmpatheticPolicy  # noqa: E402
+from intersection_env.params import AGENTS  # noqa: E402
 
 
 def value_set(kind: str, arch: str = "default"):

@@ -32,8 +32,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import intersection_env  # noqa: E402
+from intersection_env.params import AGENTS  # noqa: E402
 
-AGENTS = ("car_1", "car_2")
 GRID = [(d1, d2) for d1 in range(15, 21) for d2 in range(15, 21)]
 """The paper's test grid of initial positions [m] (both speeds 18 m/s)."""
 

@@ -267,6 +267,21 @@ def test_a_refused_learner_action_leaves_the_single_car_episode_untouched(action
     np.testing.assert_array_equal(plain_opponent.log_belief, disturbed_opponent.log_belief)
 
 
+def test_single_car_view_takes_theta_values_and_empathy_codes():
+    values = AnalyticValueSet()
+    by_name = make_single_car_env(
+        "non_empathetic", learner="car_2", learner_theta="a", opponent_theta="na", value_set=values
+    )
+    by_value = make_single_car_env("ne", learner="car_2", learner_theta=1, opponent_theta=5.0, value_set=values)
+    assert by_name.base_env.theta == by_value.base_env.theta == (5.0, 1.0)  # car order: the opponent is car 1
+    assert type(by_value.opponent) is type(by_name.opponent) and by_value.opponent.theta == "na"
+    assert make_opponent("complete", "car_1", 1, 5, value_set=values)._other_theta == 1  # index of "na"
+    with pytest.raises(ValueError, match=r"opponent kind.*e, ne, complete"):
+        make_opponent("x", "car_1", "a", "a", value_set=values)
+    with pytest.raises(ValueError, match="opponent_theta"):
+        make_single_car_env("e", opponent_theta=2, value_set=values)
+
+
 def test_seeded_single_car_view_with_stochastic_opponent_is_reproducible():
     class Noisy:
         """A stochastic opponent that takes its randomness from the seed reset() hands it."""

@@ -409,3 +409,17 @@ def test_clone_is_an_independent_policy_in_the_same_state():
     np.testing.assert_allclose(pol.belief, prior("na"), rtol=1e-14)
     restored = pickle.loads(pickle.dumps(clone))
     assert restored.log == twin.log and restored.clone().log == twin.log
+
+
+def test_theta_by_name_or_value():
+    """θ 1 and 5 are the names a and na (the one θ parser); a policy built either way decides the same."""
+    x = (17.0, 18.0, 17.0, 18.0)
+    for value, name in ((1, "a"), (5.0, "na")):
+        by_value = CompleteInformationPolicy("car_2", value, other_theta=6.0 - value, value_set=VS)
+        by_name = CompleteInformationPolicy("car_2", name, other_theta="na" if name == "a" else "a", value_set=VS)
+        assert by_value.theta == name and by_value.own_beta == by_name.own_beta
+        by_value.act(_obs("car_2", x, 0, (0.0, 0.0)))
+        by_name.act(_obs("car_2", x, 0, (0.0, 0.0)))
+        assert by_value.log == by_name.log
+    with pytest.raises(ValueError, match=r"unknown theta 3.*1 \(a\), 5 \(na\)"):
+        EmpatheticPolicy("car_1", 3, value_set=VS)
