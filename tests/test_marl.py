@@ -235,6 +235,53 @@ def test_single_car_view_rejects_bad_arguments():
         make_single_car_env(constant(0.0), learner_theta="mild")
 
 
+@pytest.mark.parametrize("action_type, bad", [("continuous", np.nan), ("discrete", 99)])
+def test_a_refused_learner_action_leaves_the_single_car_episode_untouched(action_type, bad):
+    """step(bad) raises before the opponent acts: the episode equals one where the bad calls never happened."""
+    values = AnalyticValueSet()
+    rng = np.random.default_rng(2)
+    if action_type == "discrete":
+        actions = [int(a) for a in rng.integers(0, 5, size=N_STEPS)]
+    else:
+        actions = [rng.uniform(-5.0, 10.0, size=1).astype(np.float32) for _ in range(N_STEPS)]
+
+    def episode(disturb: bool):
+        env = make_single_car_env("empathetic", learner="car_1", value_set=values, action_type=action_type)
+        out = [env.reset(seed=4)[0]]
+        for k, u in enumerate(actions):
+            if disturb and k in (0, 1, 30, N_STEPS - 1):
+                with pytest.raises(ValueError, match="action for car_1"):
+                    env.step(bad)
+            obs, reward, terminated, truncated, info = env.step(u)
+            out.append((obs, reward, terminated, truncated, info))
+        return out, env.opponent
+
+    plain, plain_opponent = episode(disturb=False)
+    disturbed, disturbed_opponent = episode(disturb=True)
+    np.testing.assert_array_equal(plain[0], disturbed[0])
+    for (o1, r1, te1, tr1, i1), (o2, r2, te2, tr2, i2) in zip(plain[1:], disturbed[1:], strict=True):
+        np.testing.assert_array_equal(o1, o2)
+        assert (r1, te1, tr1, i1) == (r2, te2, tr2, i2)
+    assert plain[-1][2]  # the disturbed episode also ran to its end
+    assert plain_opponent.log == disturbed_opponent.log
+    np.testing.assert_array_equal(plain_opponent.log_belief, disturbed_opponent.log_belief)
+
+
+def test_single_car_view_takes_theta_values_and_empathy_codes():
+    values = AnalyticValueSet()
+    by_name = make_single_car_env(
+        "non_empathetic", learner="car_2", learner_theta="a", opponent_theta="na", value_set=values
+    )
+    by_value = make_single_car_env("ne", learner="car_2", learner_theta=1, opponent_theta=5.0, value_set=values)
+    assert by_name.base_env.theta == by_value.base_env.theta == (5.0, 1.0)  # car order: the opponent is car 1
+    assert type(by_value.opponent) is type(by_name.opponent) and by_value.opponent.theta == "na"
+    assert make_opponent("complete", "car_1", 1, 5, value_set=values)._other_theta == 1  # index of "na"
+    with pytest.raises(ValueError, match=r"opponent kind.*e, ne, complete"):
+        make_opponent("x", "car_1", "a", "a", value_set=values)
+    with pytest.raises(ValueError, match="opponent_theta"):
+        make_single_car_env("e", opponent_theta=2, value_set=values)
+
+
 def test_seeded_single_car_view_with_stochastic_opponent_is_reproducible():
     class Noisy:
         """A stochastic opponent that takes its randomness from the seed reset() hands it."""
