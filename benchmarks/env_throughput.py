@@ -1,4 +1,4 @@
-"""Throughput of the intersection environment (and of MPE2's simple_spread_v3 when installed), as a table.
+"""Throughput of the intersection environment (and of MPE2's simple_spread when installed), as a table.
 
     python benchmarks/env_throughput.py            # ~30 s
     python benchmarks/env_throughput.py --seconds 1 --no-mpe
@@ -13,14 +13,19 @@ Rows:
 "steps/s (CPU)" divides by this process's CPU time, which is what one core delivers even when
 other jobs share the machine; "steps/s (wall)" by elapsed time. The process is pinned to one
 core when the OS allows it. Target (issue 2): >= 40,000 parallel steps/s on one core.
+
+The MPE2 rows use the newest ``simple_spread_v<N>`` module the installed mpe2 has (mpe2 1.0 ships
+``simple_spread_v3``, 1.1+ ``simple_spread_v4``); ``pip install mpe2`` to get them.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import io
 import os
+import pkgutil
 import platform
 import re
 import sys
@@ -28,6 +33,7 @@ import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 
@@ -84,6 +90,25 @@ def intersection_actions(action_type: str, n: int, seed: int = 0) -> list[dict]:
     return [{"car_1": int(idx[k, 0]), "car_2": int(idx[k, 1])} for k in range(n)]
 
 
+def mpe2_simple_spread() -> tuple[str, ModuleType] | None:
+    """(module name, module) of the newest ``mpe2.simple_spread_v<N>`` installed, or None (with a note on stderr)."""
+    try:
+        import mpe2
+    except ImportError:
+        print("mpe2 is not installed (pip install mpe2): simple_spread not measured", file=sys.stderr)
+        return None
+    versions = [
+        (int(m.group(1)), info.name)
+        for info in pkgutil.iter_modules(mpe2.__path__)
+        if (m := re.fullmatch(r"simple_spread_v(\d+)", info.name))
+    ]
+    if not versions:
+        print("the installed mpe2 has no simple_spread_v<N> module: not measured", file=sys.stderr)
+        return None
+    name = max(versions)[1]
+    return name, importlib.import_module(f"mpe2.{name}")
+
+
 def measure(seconds: float, with_mpe: bool) -> list[Row]:
     rows: list[Row] = []
     for action_type in ("continuous", "discrete"):
@@ -104,35 +129,29 @@ def measure(seconds: float, with_mpe: bool) -> list[Row]:
         )
     if not with_mpe:
         return rows
-    try:
-        from mpe2 import simple_spread_v3
-    except ImportError:
-        print("mpe2 is not installed (pip install mpe2): simple_spread_v3 not measured", file=sys.stderr)
+    found = mpe2_simple_spread()
+    if found is None:
         return rows
-    env = simple_spread_v3.parallel_env()
+    name, spread = found
+    env = spread.parallel_env()
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     n_actions = env.action_space(env.agents[0]).n
     actions = [{a: int(rng.integers(n_actions)) for a in env.possible_agents} for _ in range(600)]
+    n_agents = len(env.possible_agents)
     env.close()
-    rate = time_parallel_loop(lambda: simple_spread_v3.parallel_env(), actions, seconds)
-    rows.append(("mpe2 simple_spread_v3", "parallel loop, discrete (3 agents)", *rate))
+    rate = time_parallel_loop(lambda: spread.parallel_env(), actions, seconds)
+    rows.append((f"mpe2 {name}", f"parallel loop, discrete ({n_agents} agents)", *rate))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        rows.append(
-            (
-                "mpe2 simple_spread_v3",
-                "performance_benchmark (AEC)",
-                *time_performance_benchmark(simple_spread_v3.env()),
-            )
-        )
+        rows.append((f"mpe2 {name}", "performance_benchmark (AEC)", *time_performance_benchmark(spread.env())))
     return rows
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=4.0, help="duration of each parallel-loop measurement [s]")
-    parser.add_argument("--no-mpe", action="store_true", help="skip mpe2's simple_spread_v3")
+    parser.add_argument("--no-mpe", action="store_true", help="skip mpe2's simple_spread")
     parser.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU core")
     args = parser.parse_args(argv)
     if args.seconds <= 0:
@@ -143,10 +162,9 @@ def main(argv: list[str] | None = None) -> int:
         os.sched_setaffinity(0, {core})
         pinned = f"core {core}"
     rows = measure(args.seconds, with_mpe=not args.no_mpe)
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
         f"python {platform.python_version()}, numpy {np.__version__}, {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores, pinned: {pinned}, load average (1 min): {load:.2f}"
+        f"{os.cpu_count()} cores, pinned: {pinned}"
     )
     header = ("env", "loop", "steps/s (wall)", "steps/s (CPU)", "µs/step (CPU)")
     widths = (22, 42, 15, 14, 13)
