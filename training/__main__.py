@@ -1,49 +1,106 @@
 """Command line: ``python -m training <subcommand>`` (also installed as ``intersection``).
 
-Each module in :data:`SUBCOMMAND_MODULES` defines ``register(subparsers)``, which
-adds its subcommands with ``set_defaults(func=...)``; ``func(args)`` returns the
-process exit code.
+The top-level parser is built from the static table :data:`COMMANDS` without importing
+any subcommand module (so ``--help`` does not load torch). Only the module of the chosen
+subcommand is imported; its ``register(subparsers)`` adds the real arguments with
+``set_defaults(func=...)``, and ``func(args)`` returns the process exit code.
+
+Errors are handled here, in one place: a :class:`training.errors.CLIError`, or a
+``ValueError`` / ``OSError`` that a command raises for bad input, is printed as one line
+``error: <message>`` on stderr with exit code 2. Set ``TRAINING_TRACEBACK=1`` (or run
+Python in development mode, ``-X dev`` / ``PYTHONDEVMODE=1``) to get the traceback instead.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
+from types import ModuleType
 
 from training.errors import CLIError
 
-SUBCOMMAND_MODULES = (
-    "training.generate_data",  # solve, generate
-    "training.train_value",  # train, value-report, closed-loop
-    "training.evaluate",  # evaluate
-)
+COMMANDS: dict[str, tuple[tuple[str, ...], str]] = {
+    "solve": (("training.generate_data",), "solve one Nash equilibrium (BVP) from an initial state and print it"),
+    "generate": (("training.generate_data",), "generate the Nash data set (certified equilibria) of the θ pairs"),
+    "train": (("training.train_value",), "train the value network of a θ pair on the Nash data set"),
+    "value-report": (
+        ("training.value_report", "training.train_value"),
+        "accuracy of the value networks on the test split",
+    ),
+    "closed-loop": (
+        ("training.value_report", "training.train_value"),
+        "closed-loop check of the value networks against the certified equilibria",
+    ),
+    "evaluate": (
+        ("training.evaluate",),
+        "the paper's evaluation: sweep the interaction space, test H1/H2, write tables, report and pictures",
+    ),
+}
+"""{command: (modules, one-line help)}: the first of ``modules`` that exists defines the command
+(``training.value_report`` is split out of ``training.train_value``; until it exists the latter serves)."""
+
+TRACEBACK_ENV = "TRAINING_TRACEBACK"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every subcommand registered."""
+def _parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     parser = argparse.ArgumentParser(
         prog="python -m training",
         description="Empathetic and non-empathetic agents at an uncontrolled intersection.",
+        epilog=f"Bad input gives one line 'error: ...' and exit code 2; {TRACEBACK_ENV}=1 shows the traceback.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="<command>")
-    for name in SUBCOMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+    return parser, parser.add_subparsers(dest="command", metavar="<command>")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The top-level parser: every command with its one-line help, no module imported."""
+    parser, sub = _parser()
+    for name, (_, text) in COMMANDS.items():
+        sub.add_parser(name, help=text, add_help=False)
     return parser
+
+
+def command_module(command: str) -> ModuleType:
+    """Import the module that defines ``command``: the first of its table entry that exists."""
+    modules = COMMANDS[command][0]
+    for name in modules[:-1]:
+        try:
+            return importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name != name:  # the module exists but something it imports does not: a real error
+                raise
+    return importlib.import_module(modules[-1])
+
+
+def command_parser(command: str) -> argparse.ArgumentParser:
+    """The parser with the real arguments of ``command`` (and whatever else its module registers)."""
+    parser, sub = _parser()
+    command_module(command).register(sub)
+    return parser
+
+
+def _show_traceback() -> bool:
+    return os.environ.get(TRACEBACK_ENV, "") not in ("", "0") or sys.flags.dev_mode
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit code."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if getattr(args, "func", None) is None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in COMMANDS:
+        parser = build_parser()
+        parser.parse_args(argv)  # prints the help (exit 0) or the error (exit 2)
         parser.print_help()
         return 2
+    args = command_parser(argv[0]).parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except CLIError as err:
-        print(f"error: {err}", file=sys.stderr)
+    except (CLIError, ValueError, OSError) as err:
+        if _show_traceback() and not isinstance(err, CLIError):
+            raise
+        message = " ".join(str(err).split()) or type(err).__name__
+        print(f"error: {message}", file=sys.stderr)
         return 2
 
 

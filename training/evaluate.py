@@ -1,17 +1,24 @@
 """The paper's evaluation: roll the agents out over an interaction space and test H1/H2.
 
 ``python -m training evaluate [--out DIR] [--quick]`` is the project's main job. It builds
-every scenario s = (x0, p0, θ*, empathy pair) of the interaction space (SPEC §7), runs them
-all together with the batched engine (:func:`training.rollout.run_scenarios`) and writes:
+every scenario s = (x0, p0, θ*, empathy pair) of the interaction space (docs/evaluation.md
+describes it), runs them all together with the batched engine
+(:func:`training.rollout.run_scenarios`) and writes one directory that describes exactly
+this run (file formats in :mod:`training.results`):
 
 - ``episodes.csv``: one row per episode (values under the true θ*, social value, physical
   collision, closest approach, each car's fraction of steps with the right estimate of the
-  other's θ, who passed first);
+  other's θ, who reached the crossing first by :func:`intersection_env.game.first_to_zone`);
 - ``trajectories.npz``: states, actions, beliefs and estimates of every step, for re-plotting;
 - ``summary.json``: the hypotheses as paired comparisons over x0 (wins / losses / ties,
   mean difference, Wilcoxon signed-rank and sign-test p-values) per (θ*, prior);
 - the pictures (:mod:`training.plots`) and ``report.md`` (:mod:`training.report`);
-- ``config.json``: the :class:`EvalConfig` of the run.
+- ``config.json``: the :class:`EvalConfig` of the run and the list of files it wrote.
+
+Rerunning into the same ``--out`` removes the files the previous run listed and this run
+did not write (e.g. the pictures after ``--no-plots``); a non-empty directory that no run
+wrote is refused unless ``--force`` (and then nothing in it is removed); a file is refused
+before any work.
 
 Hypotheses (paper, Sec. IV-C), compared on the social value v1 + v2 for the same x0:
 
@@ -28,25 +35,30 @@ ignore ties (Wilcoxon ``zero_method="wilcox"``; sign test over wins vs losses).
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import math
+import pickle
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy import stats
 
-from agents.q_values import DEFAULT_GRID
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams
-from training.rollout import RolloutBatch, Scenario, run_scenarios
+from agents.hypotheses import EMPATHY_PAIRS, PRIOR_NAMES, empathy_pair
+from intersection_env.game import first_to_zone
+from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, THETA_PAIRS, parse_theta_pair
+from training.errors import CLIError
+from training.results import (
+    EvalConfig,
+    EvalResult,
+    build_scenarios,
+    previous_run_files,
+    remove_stale_files,
+)
+from training.rollout import RolloutBatch, run_scenarios
 
 __all__ = [
-    "EMPATHY_PAIRS",
     "EvalConfig",
     "EvalResult",
     "build_scenarios",
@@ -56,124 +68,17 @@ __all__ = [
     "summarise",
 ]
 
-EMPATHY_PAIRS: dict[str, tuple[str, str]] = {
-    "e_e": ("e", "e"),
-    "ne_ne": ("ne", "ne"),
-    "e_ne": ("e", "ne"),
-    "ne_e": ("ne", "e"),
-    "complete": ("complete", "complete"),
+HYPOTHESIS_NEEDS = {
+    "H1": "needs e_e and ne_ne with a wrong-belief prior: θ* a_a with prior na, or na_na with prior a",
+    "H2": "needs e_e and ne_ne with a right-belief prior: θ* a_a with prior a, or na_na with prior na",
 }
-"""Empathy settings by name: estimation mode of (car 1, car 2)."""
-
-PRIORS = ("na", "a")
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """One evaluation run: the interaction space and the agents' settings."""
-
-    d_values: tuple[float, ...] = (15.0, 16.0, 17.0, 18.0, 19.0, 20.0)
-    """Initial positions [m]; x0 runs over d_values² with both speeds ``v0``."""
-    v0: float = DEFAULT_PARAMS.v0
-    """Initial speed of both cars [m/s]."""
-    priors: tuple[str, ...] = PRIORS
-    """Common priors p0: ``na`` (all believed non-aggressive) and/or ``a``."""
-    thetas: tuple[str, ...] = ("a_a", "na_na")
-    """True θ* pairs (car 1 first); ``a_na`` and ``na_a`` are available too."""
-    empathy: tuple[str, ...] = ("e_e", "ne_ne", "e_ne", "ne_e", "complete")
-    """Empathy settings (see :data:`EMPATHY_PAIRS`); ``e_e`` and ``ne_ne`` are needed for H1/H2."""
-    lam: tuple[str, str] = ("ln", "ln")
-    """True rationality λ* of the two cars."""
-    action_grid: tuple[float, ...] = tuple(float(u) for u in DEFAULT_GRID)
-    """Acceleration grid U_d of both cars [m/s²]."""
-    epsilon: float = 0.05
-    """Mixing weight ε of the belief update."""
-    tie_tolerance: float = 1e-6
-    """Two social values closer than this (absolute) are a tie."""
-    models: str | None = None
-    """Directory of value networks; None = the shipped ones."""
-    plots: bool = True
-    """Write the pictures and report.md."""
-
-    def __post_init__(self) -> None:
-        if not self.d_values or not all(math.isfinite(d) for d in self.d_values):
-            raise ValueError(f"d_values must be a non-empty list of finite positions (got {self.d_values!r})")
-        for name, chosen, accepted in (
-            ("priors", self.priors, PRIORS),
-            ("thetas", self.thetas, THETA_PAIRS),
-            ("empathy", self.empathy, tuple(EMPATHY_PAIRS)),
-        ):
-            bad = [c for c in chosen if c not in accepted]
-            if not chosen or bad:
-                raise ValueError(f"{name} must be a non-empty subset of {accepted} (got {list(chosen)!r})")
-        if not 0.0 <= self.epsilon <= 1.0:
-            raise ValueError(f"epsilon must be in [0, 1] (got {self.epsilon})")
-
-    @classmethod
-    def quick(cls, **overrides: Any) -> EvalConfig:
-        """A small space for smoke tests: x0 on {15, 17.5, 20}², both priors, the paper's θ*, e_e / ne_ne."""
-        base = {"d_values": (15.0, 17.5, 20.0), "empathy": ("e_e", "ne_ne", "complete")}
-        base.update(overrides)
-        return cls(**base)
-
-
-@dataclass
-class EvalResult:
-    """Outputs of :func:`evaluate`."""
-
-    config: EvalConfig
-    batch: RolloutBatch
-    rows: list[dict[str, Any]]
-    summary: dict[str, Any]
-    seconds: dict[str, float] = field(default_factory=dict)
-
-
-def build_scenarios(config: EvalConfig) -> tuple[list[Scenario], list[dict[str, Any]]]:
-    """All scenarios of the interaction space and a label dict for each (same order)."""
-    scenarios, labels = [], []
-    for theta in config.thetas:
-        th1, th2 = theta.split("_")
-        for prior in config.priors:
-            for emp in config.empathy:
-                for d1 in config.d_values:
-                    for d2 in config.d_values:
-                        scenarios.append(
-                            Scenario(
-                                x0=(d1, config.v0, d2, config.v0),
-                                prior=prior,
-                                theta=(th1, th2),
-                                lam=config.lam,
-                                empathy=EMPATHY_PAIRS[emp],
-                            )
-                        )
-                        labels.append({"d1": d1, "d2": d2, "prior": prior, "theta": theta, "empathy": emp})
-    return scenarios, labels
-
-
-def first_to_pass(states: NDArray[np.float64], params: GameParams) -> NDArray[np.int64]:
-    """Which car's front enters the physical zone first (1 or 2; 0 if neither does), states (S, K+1, 4)."""
-    start = params.physical_zone[0]
-    k_big = states.shape[1] + 1
-
-    def entry_step(d: NDArray) -> NDArray:
-        inside = d >= start
-        return np.where(inside.any(axis=1), inside.argmax(axis=1), k_big)
-
-    k1, k2 = entry_step(states[:, :, 0]), entry_step(states[:, :, 2])
-    # equal entry steps: the one further in at that step counts as first
-    tie_first = np.where(
-        states[np.arange(len(k1)), np.minimum(k1, states.shape[1] - 1), 0]
-        >= states[np.arange(len(k1)), np.minimum(k2, states.shape[1] - 1), 2],
-        1,
-        2,
-    )
-    out = np.where(k1 < k2, 1, np.where(k2 < k1, 2, tie_first))
-    return np.where((k1 == k_big) & (k2 == k_big), 0, out)
+"""Why a hypothesis is "not tested" when the run's settings lack the comparison it rests on."""
 
 
 def episode_rows(batch: RolloutBatch, labels: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """One dict per episode with the columns of ``episodes.csv``."""
-    first = first_to_pass(batch.states, batch.params)
+    t = np.arange(batch.states.shape[1]) * batch.params.dt
+    first = first_to_zone(t, batch.states, batch.params)
     rows = []
     for s, label in enumerate(labels):
         rows.append(
@@ -269,6 +174,7 @@ def summarise(rows: list[dict[str, Any]], config: EvalConfig) -> dict[str, Any]:
                 supported = not (c["mean_difference"] < 0 and c["wilcoxon_p"] < 0.05)
                 significant = c["losses"] > 0 and c["mean_difference"] < 0 and c["wilcoxon_p"] < 0.05
             cases.append({**c, "supported": bool(supported), "significant": bool(significant)})
+        tested = bool(cases)
         hypotheses[name] = {
             "statement": (
                 "belief wrong: (e,e) has a higher social value than (ne,ne) for some x0"
@@ -276,7 +182,9 @@ def summarise(rows: list[dict[str, Any]], config: EvalConfig) -> dict[str, Any]:
                 else "belief right: (e,e) is not significantly worse than (ne,ne)"
             ),
             "cases": cases,
-            "supported": bool(cases) and all(c["supported"] for c in cases),
+            "tested": tested,
+            "supported": all(c["supported"] for c in cases) if tested else None,
+            **({} if tested else {"not_tested": HYPOTHESIS_NEEDS[name]}),
         }
     settings = []
     for theta in config.thetas:
@@ -301,58 +209,48 @@ def summarise(rows: list[dict[str, Any]], config: EvalConfig) -> dict[str, Any]:
     return {"hypotheses": hypotheses, "comparisons": comparisons, "settings": settings}
 
 
-CSV_COLUMNS = (
-    "d1", "d2", "prior", "theta", "empathy", "value_1", "value_2", "social_value", "collision", "min_distance",
-    "correct_1", "correct_2", "first",
-)  # fmt: skip
+def load_models(directory: str | Path | None) -> Any:
+    """The value networks of every θ pair in ``directory`` (None: the shipped ones).
 
+    A missing directory, a directory without ``<pair>.pt`` for each of the four θ pairs, or a
+    file that does not load is a ValueError naming the directory (the ``--models`` flag).
+    """
+    from agents.value_net import load_value_models
 
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
-def write_outputs(result: EvalResult, out: Path) -> None:
-    """Write episodes.csv, trajectories.npz, summary.json and config.json into ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = out / ".episodes.csv.tmp"
-    with tmp.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
-        writer.writeheader()
-        writer.writerows(result.rows)
-    tmp.replace(out / "episodes.csv")
-    b = result.batch
-    np.savez_compressed(
-        out / "trajectories.npz",
-        states=b.states,
-        actions=b.actions,
-        beliefs=b.beliefs.astype(np.float32),
-        other_theta=b.other_theta.astype(np.int8),
-        planning=b.planning.astype(np.int8),
-        rewards=b.rewards,
-        labels=np.array(
-            [json.dumps({k: r[k] for k in ("d1", "d2", "prior", "theta", "empathy")}) for r in result.rows]
-        ),
-    )
-    summary = {**result.summary, "seconds": result.seconds, "episodes": len(result.rows)}
-    _write_text_atomic(out / "summary.json", json.dumps(summary, indent=1))
-    config = {**asdict(result.config), "game_params": b.params.to_dict()}
-    _write_text_atomic(out / "config.json", json.dumps(config, indent=1))
+    if directory is None:
+        return load_value_models()
+    where = f"--models {directory}"
+    path = Path(directory)
+    if not path.is_dir():
+        raise ValueError(f"{where}: not a directory (give a directory of value networks <pair>.pt)")
+    missing = [f"{p}.pt" for p in THETA_PAIRS if not (path / f"{p}.pt").is_file()]
+    if missing:
+        raise ValueError(f"{where}: not a value-network directory, it lacks {', '.join(missing)}")
+    try:
+        return load_value_models(directory=path)
+    except (OSError, ValueError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
+        first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"{where}: the value networks do not load ({first_line})") from err
 
 
 def evaluate(
-    config: EvalConfig, out: str | Path | None = "results", value_set: Any = None, progress: bool = True
+    config: EvalConfig,
+    out: str | Path | None = "results",
+    value_set: Any = None,
+    progress: bool = True,
+    force: bool = False,
 ) -> EvalResult:
     """Run the sweep of ``config``; write the outputs into ``out`` unless it is None.
 
     ``value_set`` defaults to the networks in ``config.models`` (the shipped ones if None).
+    ``out`` is checked before any work (:func:`training.results.previous_run_files`: a file, or
+    a non-empty directory no run wrote without ``force``, is refused); after writing, the files
+    of the previous run there that this run did not write are removed (``result.removed``).
     """
     t0 = time.perf_counter()
+    previous = previous_run_files(out, force) if out is not None else []
     if value_set is None:
-        from agents.value_net import load_value_models
-
-        value_set = load_value_models(directory=config.models)
+        value_set = load_models(config.models)
     t_load = time.perf_counter()
     scenarios, labels = build_scenarios(config)
     batch = run_scenarios(scenarios, value_set, grid=config.action_grid, epsilon=config.epsilon, progress=progress)
@@ -363,24 +261,34 @@ def evaluate(
     result.seconds = {"load_models": t_load - t0, "sweep": t_run - t_load, "episodes": float(len(rows))}
     if out is not None:
         out = Path(out)
-        write_outputs(result, out)
+        written: list[str] = []
         if config.plots:
             from training import plots, report
 
+            # until the run is complete, config.json lists every file it or the previous run may leave
+            result.save(out, extra_files=[*previous, *plots.FIGURE_FILES, report.REPORT_FILE])
             t_plot = time.perf_counter()
             figures = plots.evaluation_figures(result, out, value_set=value_set)
             result.seconds["plots"] = time.perf_counter() - t_plot
-            report.write_report(result, out, figures)
+            written = [Path(f).name for f in figures.values()]
+            written.append(report.write_report(result, out, figures).name)
         result.seconds["total"] = time.perf_counter() - t0
-        write_outputs(result, out)  # again, with the final timings
+        result.files = result.save(out, extra_files=written)
+        result.removed = remove_stale_files(out, previous, result.files)
     return result
+
+
+def _verdict(h: dict[str, Any]) -> str:
+    if not h["tested"]:
+        return f"not tested ({h['not_tested']})"
+    return "supported" if h["supported"] else "NOT supported"
 
 
 def _print_summary(result: EvalResult) -> None:
     s = result.seconds
     print(f"{len(result.rows)} episodes: sweep {s['sweep']:.1f} s (models {s['load_models']:.1f} s)")
     for name, h in result.summary["hypotheses"].items():
-        print(f"{name}: {h['statement']} -> {'supported' if h['supported'] else 'NOT supported'}")
+        print(f"{name}: {h['statement']} -> {_verdict(h)}")
         for c in h["cases"]:
             print(
                 f"  theta*={c['theta']:6s} prior={c['prior']:3s} wins/losses/ties {c['wins']}/{c['losses']}/{c['ties']}"
@@ -388,25 +296,80 @@ def _print_summary(result: EvalResult) -> None:
             )
 
 
-def _cmd_evaluate(args: argparse.Namespace) -> int:
+def _numbers(flag: str, values: Sequence[str]) -> tuple[float, ...]:
+    out = []
+    for v in values:
+        try:
+            x = float(v)
+        except ValueError:
+            raise CLIError(f"{flag} {v!r}: not a number") from None
+        if not math.isfinite(x):
+            raise CLIError(f"{flag} {v!r}: must be a finite number")
+        out.append(x)
+    return tuple(out)
+
+
+def _names(flag: str, values: Sequence[str], parse: Any) -> tuple[str, ...]:
+    out = []
+    for v in values:
+        try:
+            out.append(parse(v))
+        except ValueError as err:
+            raise CLIError(f"{flag} {v!r}: {err}") from None
+    return tuple(out)
+
+
+def _theta_name(value: str) -> str:
+    return parse_theta_pair(value)[0]
+
+
+def _empathy_name(value: str) -> str:
+    parts = value.split(",")
+    name = empathy_pair(tuple(p.strip() for p in parts) if len(parts) == 2 else value)[0]
+    if name not in EMPATHY_PAIRS:
+        raise ValueError(f"empathy must be one of {list(EMPATHY_PAIRS)}; got {value!r}")
+    return name
+
+
+def _prior_name(value: str) -> str:
+    if value not in PRIOR_NAMES:
+        raise ValueError(f"accepted priors: {', '.join(PRIOR_NAMES)}")
+    return value
+
+
+def config_from_args(args: argparse.Namespace) -> EvalConfig:
+    """The :class:`EvalConfig` of the command line's flags; bad values are a one-line CLIError naming the flag."""
     kwargs: dict[str, Any] = {"models": args.models, "plots": not args.no_plots}
-    for name in ("thetas", "priors", "empathy"):
-        if getattr(args, name):
-            kwargs[name] = tuple(getattr(args, name))
+    if args.thetas:
+        kwargs["thetas"] = _names("--theta", args.thetas, _theta_name)
+    if args.priors:
+        kwargs["priors"] = _names("--prior", args.priors, _prior_name)
+    if args.empathy:
+        kwargs["empathy"] = _names("--empathy", args.empathy, _empathy_name)
     if args.d_values:
-        kwargs["d_values"] = tuple(args.d_values)
+        kwargs["d_values"] = _numbers("--d-values", args.d_values)
     if args.grid:
-        kwargs["action_grid"] = tuple(args.grid)
+        kwargs["action_grid"] = _numbers("--grid", args.grid)
     if args.epsilon is not None:
-        kwargs["epsilon"] = args.epsilon
+        kwargs["epsilon"] = _numbers("--epsilon", [args.epsilon])[0]
+    flags = {"thetas": "--theta", "priors": "--prior", "empathy": "--empathy", "d_values": "--d-values"}
+    flags.update({"action_grid": "--grid", "action grid": "--grid", "epsilon": "--epsilon"})
     try:
-        config = EvalConfig.quick(**kwargs) if args.quick else EvalConfig(**kwargs)
+        return EvalConfig.quick(**kwargs) if args.quick else EvalConfig(**kwargs)
     except ValueError as err:
-        print(f"error: {err}")
-        return 2
-    result = evaluate(config, out=args.out, progress=not args.no_progress)
+        flag = next((f for key, f in flags.items() if str(err).startswith(key)), "evaluate")
+        raise CLIError(f"{flag}: {err}") from None
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    config = config_from_args(args)
+    previous_run_files(args.out, args.force)  # refuse a bad --out before loading anything
+    value_set = load_models(config.models)
+    result = evaluate(config, out=args.out, value_set=value_set, progress=not args.no_progress, force=args.force)
     _print_summary(result)
-    print(f"wrote {args.out}/ (episodes.csv, summary.json, report.md, pictures)")
+    print(f"wrote {args.out}/ ({', '.join(result.files)})")
+    if result.removed:
+        print(f"removed the previous run's {', '.join(result.removed)}")
     return 0
 
 
@@ -418,14 +381,36 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__.split("\n\n")[0],
     )
     p.add_argument("--out", default="results", help="output directory (default: results)")
+    p.add_argument(
+        "--force", action="store_true", help="write into a non-empty directory no evaluation wrote (nothing removed)"
+    )
     p.add_argument("--quick", action="store_true", help="a small interaction space (smoke test, a few seconds)")
-    p.add_argument("--theta", dest="thetas", nargs="+", choices=THETA_PAIRS, help="true θ* pairs (default a_a na_na)")
-    p.add_argument("--prior", dest="priors", nargs="+", choices=PRIORS, help="common priors (default na a)")
-    p.add_argument("--empathy", nargs="+", choices=tuple(EMPATHY_PAIRS), help="empathy settings (default all)")
-    p.add_argument("--d-values", nargs="+", type=float, help="initial positions [m] (default 15 16 ... 20)")
-    p.add_argument("--grid", nargs="+", type=float, help="acceleration grid [m/s²] (default -5 0 3 7 10)")
-    p.add_argument("--epsilon", type=float, help="belief mixing weight (default 0.05)")
-    p.add_argument("--models", help="directory of value networks (default: the shipped ones)")
+    p.add_argument(
+        "--theta",
+        dest="thetas",
+        nargs="+",
+        metavar="THETA",
+        help=f"true θ* pairs: names ({', '.join(THETA_PAIRS)}) or numbers such as 1,5 (default a_a na_na)",
+    )
+    p.add_argument(
+        "--prior", dest="priors", nargs="+", metavar="PRIOR", help=f"common priors from {', '.join(PRIOR_NAMES)}"
+    )
+    p.add_argument(
+        "--empathy",
+        nargs="+",
+        metavar="SETTING",
+        help=f"empathy settings from {', '.join(EMPATHY_PAIRS)} or mode pairs such as e,ne (default all)",
+    )
+    p.add_argument("--d-values", nargs="+", metavar="D", help="initial positions [m] (default 15 16 ... 20)")
+    p.add_argument(
+        "--grid",
+        nargs="+",
+        metavar="U",
+        help=f"acceleration grid [m/s²] in [{DEFAULT_PARAMS.u_min:g}, {DEFAULT_PARAMS.u_max:g}] "
+        f"(default {' '.join(f'{u:g}' for u in DEFAULT_ACTION_GRID)})",
+    )
+    p.add_argument("--epsilon", metavar="EPS", help="belief mixing weight in [0, 1] (default 0.05)")
+    p.add_argument("--models", help="directory of value networks <pair>.pt (default: the shipped ones)")
     p.add_argument("--no-plots", action="store_true", help="skip pictures and report.md")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_evaluate)

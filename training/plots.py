@@ -1,15 +1,15 @@
-"""Pictures of the evaluation (SPEC §7; paper figure numbers in brackets).
+"""Pictures of the evaluation (docs/evaluation.md; paper figure numbers in brackets).
 
-Every function writes one PNG and returns its path. They read only arrays (a
-:class:`training.rollout.RolloutBatch`, the Nash data set) so they can be re-run from
-saved outputs. Figures are built with ``matplotlib.figure.Figure`` (no pyplot state,
-no backend change for the caller).
+Every function writes one PNG and returns its path. They read only a
+:class:`training.results.EvalResult` (its arrays) and the Nash data set, so they can be
+re-run from saved outputs (``EvalResult.load(out)``). Figures are built with
+``matplotlib.figure.Figure`` (no pyplot state, no backend change for the caller).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from matplotlib.axes import Axes
@@ -21,11 +21,10 @@ from numpy.typing import NDArray
 
 from intersection_env.params import DEFAULT_PARAMS, GameParams, theta_pair
 from intersection_env.rewards import collision_term
-
-if TYPE_CHECKING:
-    from training.evaluate import EvalResult
+from training.results import EvalResult
 
 __all__ = [
+    "FIGURE_FILES",
     "evaluation_figures",
     "plot_belief_over_time",
     "plot_collision_term",
@@ -37,6 +36,12 @@ __all__ = [
 ]
 
 DEFAULT_DATA = Path("data/nash")
+FIGURES: tuple[str, ...] = (
+    "collision_term", "value_over_time", "equilibria", "interactions", "correct_policy_e", "correct_policy_ne",
+    "social_value_difference", "belief_over_time",
+)  # fmt: skip
+"""Names of the pictures :func:`evaluation_figures` may draw (each into ``<name>.png``)."""
+FIGURE_FILES: tuple[str, ...] = tuple(f"{name}.png" for name in FIGURES)
 _LIMITS = (14.0, 70.0)
 
 
@@ -332,16 +337,17 @@ def evaluation_figures(
     """Write every picture into ``out``; returns {name: path} of those that were drawn."""
     out = Path(out)
     params = result.batch.params
+    path = {name: out / file for name, file in zip(FIGURES, FIGURE_FILES, strict=True)}
     figs: dict[str, Path | None] = {
-        "collision_term": plot_collision_term(out / "collision_term.png", params),
-        "value_over_time": plot_value_over_time(out / "value_over_time.png", value_set, data_dir, params)
+        "collision_term": plot_collision_term(path["collision_term"], params),
+        "value_over_time": plot_value_over_time(path["value_over_time"], value_set, data_dir, params)
         if value_set is not None
         else None,
-        "equilibria": plot_equilibria(out / "equilibria.png", result, data_dir),
-        "interactions": plot_interactions(out / "interactions.png", result),
-        "correct_policy_e": plot_correct_policy(out / "correct_policy_e.png", result, "e_e"),
-        "correct_policy_ne": plot_correct_policy(out / "correct_policy_ne.png", result, "ne_ne"),
-        "social_value_difference": plot_social_value_heatmap(out / "social_value_difference.png", result),
-        "belief_over_time": plot_belief_over_time(out / "belief_over_time.png", result),
+        "equilibria": plot_equilibria(path["equilibria"], result, data_dir),
+        "interactions": plot_interactions(path["interactions"], result),
+        "correct_policy_e": plot_correct_policy(path["correct_policy_e"], result, "e_e"),
+        "correct_policy_ne": plot_correct_policy(path["correct_policy_ne"], result, "ne_ne"),
+        "social_value_difference": plot_social_value_heatmap(path["social_value_difference"], result),
+        "belief_over_time": plot_belief_over_time(path["belief_over_time"], result),
     }
     return {k: v for k, v in figs.items() if v is not None}

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    from training.evaluate import EvalResult
+from training.results import EvalResult
 
-__all__ = ["write_report"]
+__all__ = ["REPORT_FILE", "write_report"]
+
+REPORT_FILE = "report.md"
 
 _CAPTIONS = {
     "collision_term": "Collision term C over (d1, d2) for (a, a) and (na, na) [paper Fig. 3a].",
@@ -54,6 +54,9 @@ def write_report(result: EvalResult, out: Path, figures: dict[str, Path]) -> Pat
         "",
     ]
     for name, h in summary["hypotheses"].items():
+        if not h.get("tested", True):
+            parts += [f"**{name}** — {h['statement']}: **not tested** ({h['not_tested']})", ""]
+            continue
         parts.append(f"**{name}** — {h['statement']}: **{'supported' if h['supported'] else 'not supported'}**")
         parts.append("")
         rows = [
@@ -126,6 +129,6 @@ def write_report(result: EvalResult, out: Path, figures: dict[str, Path]) -> Pat
     ]
     for name, path in figures.items():
         parts += [f"![{name}]({Path(path).name})", "", _CAPTIONS.get(name, name), ""]
-    path = Path(out) / "report.md"
+    path = Path(out) / REPORT_FILE
     path.write_text("\n".join(parts))
     return path
