@@ -1,7 +1,12 @@
-"""The evaluation harness: paired statistics by hand, outputs consistent with the engine, CLI end to end."""
+"""The evaluation harness: paired statistics by hand, outputs consistent with the engine, one run per
+output directory, results that re-load, modules that import alone, CLI end to end."""
 
+import ast
 import csv
 import json
+import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +14,10 @@ import pytest
 from analytic_values import AnalyticValueSet
 
 from intersection_env.params import DEFAULT_PARAMS
-from training.evaluate import EvalConfig, build_scenarios, evaluate, first_to_pass, paired_comparison
+from training.evaluate import EvalConfig, build_scenarios, evaluate, paired_comparison, summarise
+from training.results import EvalResult, strict_json
+
+TRAINING = Path(__file__).resolve().parent.parent / "training"
 
 
 def test_paired_comparison_by_hand():
@@ -36,6 +44,14 @@ def test_config_validation():
         EvalConfig(empathy=("kind",))
     with pytest.raises(ValueError, match="epsilon"):
         EvalConfig(epsilon=2.0)
+    with pytest.raises(ValueError, match="duplicates"):
+        EvalConfig(thetas=("a_na", "1,5"))
+    for grid in ((100.0,), (float("nan"),), (0.0, 0.0)):
+        with pytest.raises(ValueError, match="action grid"):
+            EvalConfig(action_grid=grid)
+    # every spelling parse_theta_pair / empathy_pair accept, stored as names
+    cfg = EvalConfig(thetas=("1,5", ("na", "a")), empathy=(("e", "ne"), "e_e"))
+    assert cfg.thetas == ("a_na", "na_a") and cfg.empathy == ("e_ne", "e_e")
 
 
 def test_scenario_space_size_and_labels():
@@ -47,15 +63,21 @@ def test_scenario_space_size_and_labels():
     assert s.x0 == (lab["d1"], 18.0, lab["d2"], 18.0) and s.theta == tuple(lab["theta"].split("_"))
 
 
-def test_first_to_pass():
+def _first_by_hand(states: np.ndarray, dt: float) -> int:
+    """Who reaches the zone start first: linear interpolation of each car's crossing time, ties to car 1."""
     lo = DEFAULT_PARAMS.physical_zone[0]
-    traj = np.zeros((3, 3, 4))
-    traj[0, :, 0] = [lo - 2, lo - 1, lo + 1]  # car 1 enters at step 2
-    traj[0, :, 2] = [lo - 2, lo - 1.5, lo - 0.5]  # car 2 never does
-    traj[1, :, 0] = [lo - 3, lo - 2, lo + 0.1]
-    traj[1, :, 2] = [lo - 3, lo + 0.5, lo + 1]  # car 2 first
-    traj[2, :, 0] = traj[2, :, 2] = lo - 5  # nobody
-    np.testing.assert_array_equal(first_to_pass(traj, DEFAULT_PARAMS), [1, 2, 0])
+    times = []
+    for d in (states[:, 0], states[:, 2]):
+        k = next((k for k in range(len(d)) if d[k] >= lo), None)
+        if k is None:
+            times.append(math.inf)
+        elif k == 0:
+            times.append(0.0)
+        else:
+            times.append((k - 1 + (lo - d[k - 1]) / (d[k] - d[k - 1])) * dt)
+    if math.isinf(times[0]) and math.isinf(times[1]):
+        return 1 if states[-1, 0] >= states[-1, 2] else 2
+    return 1 if times[0] <= times[1] else 2
 
 
 def test_outputs_agree_with_the_engine(tmp_path):
@@ -80,6 +102,7 @@ def test_outputs_agree_with_the_engine(tmp_path):
     }
     assert required <= set(rows[0])
     for r, s in zip(rows, range(len(rows)), strict=True):
+        assert int(r["first"]) == _first_by_hand(res.batch.states[s], DEFAULT_PARAMS.dt)
         np.testing.assert_allclose(float(r["social_value"]), res.batch.values[s].sum(), rtol=1e-12)
         assert int(r["collision"]) == int(res.batch.collision[s])
         if r["empathy"] == "complete":
@@ -119,3 +142,156 @@ def test_quick_cli_end_to_end(tmp_path):
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["episodes"] == 9 * 2 * 2 * 3
     assert (tmp_path / "report.md").exists() and (tmp_path / "episodes.csv").exists()
+
+
+SMALL = {"d_values": (15.0, 18.0), "empathy": ("e_e", "ne_ne")}
+
+
+@pytest.fixture
+def fast_figures(monkeypatch):
+    """evaluation_figures that writes two small placeholder pictures under their real names (the real
+    pictures are drawn in test_outputs_agree_with_the_engine)."""
+    from training import plots
+
+    def figures(result, out, value_set=None, data_dir=None):
+        paths = {name: Path(out) / f"{name}.png" for name in plots.FIGURES[:2]}
+        for path in paths.values():
+            path.write_bytes(b"png")
+        return paths
+
+    monkeypatch.setattr(plots, "evaluation_figures", figures)
+
+
+def test_rerun_removes_only_its_own_stale_files(tmp_path, fast_figures):
+    out = tmp_path / "run"
+    first = evaluate(EvalConfig(**SMALL), out=out, value_set=AnalyticValueSet(), progress=False)
+    pngs = sorted(p.name for p in out.glob("*.png"))
+    assert pngs and (out / "report.md").exists() and set(pngs) <= set(first.files)
+    (out / "notes.txt").write_text("mine")  # a file the user put there
+    second = evaluate(
+        EvalConfig(**SMALL, thetas=("a_a",), plots=False), out=out, value_set=AnalyticValueSet(), progress=False
+    )
+    left = sorted(p.name for p in out.iterdir())
+    assert left == sorted(["config.json", "episodes.csv", "summary.json", "trajectories.npz", "notes.txt"])
+    assert sorted(second.removed) == sorted([*pngs, "report.md"])
+    config = json.loads((out / "config.json").read_text())
+    assert config["thetas"] == ["a_a"] and sorted(config["files"]) == sorted(second.files)
+    with (out / "episodes.csv").open() as fh:
+        assert {r["theta"] for r in csv.DictReader(fh)} == {"a_a"}
+
+
+class _NoSweep:
+    """A value set that fails the moment a sweep uses it."""
+
+    theta_pairs = ("a_a", "a_na", "na_a", "na_na")
+
+    def values(self, *args, **kwargs):
+        raise AssertionError("the sweep started")
+
+
+def test_out_that_is_a_file_or_foreign_directory_is_refused_before_work(tmp_path):
+    target = tmp_path / "results"
+    target.write_text("not a directory")
+    with pytest.raises(NotADirectoryError, match="is a file"):
+        evaluate(EvalConfig(**SMALL), out=target, value_set=_NoSweep(), progress=False)
+    assert target.read_text() == "not a directory"
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "report.md").write_text("someone else's")
+    with pytest.raises(FileExistsError, match="--force"):
+        evaluate(EvalConfig(**SMALL), out=foreign, value_set=_NoSweep(), progress=False)
+    assert sorted(p.name for p in foreign.iterdir()) == ["report.md"]
+    # with force it writes, and a rerun never removes the file it did not write
+    evaluate(EvalConfig(**SMALL, plots=False), out=foreign, value_set=AnalyticValueSet(), progress=False, force=True)
+    evaluate(EvalConfig(**SMALL, plots=False), out=foreign, value_set=AnalyticValueSet(), progress=False)
+    assert (foreign / "report.md").read_text() == "someone else's"
+
+
+def test_hypotheses_without_their_comparison_are_not_tested(tmp_path, capsys, fast_figures):
+    from training.evaluate import _print_summary
+
+    res = evaluate(
+        EvalConfig(d_values=(15.0,), empathy=("e_e",)), out=tmp_path, value_set=AnalyticValueSet(), progress=False
+    )
+    for name in ("H1", "H2"):
+        h = res.summary["hypotheses"][name]
+        assert h["tested"] is False and h["supported"] is None and h["cases"] == []
+        assert "needs e_e and ne_ne" in h["not_tested"]
+    _print_summary(res)
+    out = capsys.readouterr().out
+    assert "H1" in out and "not tested (needs e_e and ne_ne with a wrong-belief prior" in out
+    assert "NOT supported" not in out
+    report = (tmp_path / "report.md").read_text()
+    assert "**not tested**" in report and "not supported" not in report
+    # only the right-belief settings: H2 tested, H1 not
+    rows = res.rows
+    part = summarise(rows, EvalConfig(d_values=(15.0,), thetas=("a_a",), priors=("a",), empathy=("e_e", "ne_ne")))
+    assert part["hypotheses"]["H1"]["tested"] is False and part["hypotheses"]["H2"]["tested"] is False
+    res2 = evaluate(
+        EvalConfig(d_values=(15.0,), thetas=("a_a",), priors=("a",), empathy=("e_e", "ne_ne")),
+        out=None,
+        value_set=AnalyticValueSet(),
+        progress=False,
+    )
+    assert res2.summary["hypotheses"]["H1"]["tested"] is False
+    assert res2.summary["hypotheses"]["H2"]["tested"] is True
+
+
+def _strict(text: str):
+    def refuse(token):
+        raise ValueError(f"invalid JSON constant {token}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_json_is_strict(tmp_path):
+    assert _strict(strict_json({"p": float("nan"), "q": [float("inf"), 1.5]})) == {"p": None, "q": [None, 1.5]}
+    res = evaluate(EvalConfig(**SMALL, plots=False), out=None, value_set=AnalyticValueSet(), progress=False)
+    res.summary["comparisons"][0]["wilcoxon_p"] = float("nan")
+    res.seconds["sweep"] = float("nan")
+    res.save(tmp_path)
+    summary = _strict((tmp_path / "summary.json").read_text())
+    assert summary["comparisons"][0]["wilcoxon_p"] is None and summary["seconds"]["sweep"] is None
+    _strict((tmp_path / "config.json").read_text())
+
+
+def test_result_round_trips_through_its_files(tmp_path):
+    res = evaluate(EvalConfig(**SMALL, plots=False), out=tmp_path, value_set=AnalyticValueSet(), progress=False)
+    back = EvalResult.load(tmp_path)
+    assert back.config == res.config and back.rows == res.rows and back.summary == res.summary
+    assert back.seconds == res.seconds and sorted(back.files) == sorted(res.files)
+    for name in ("states", "actions", "action_index", "other_theta", "planning", "rewards", "values", "collision"):
+        np.testing.assert_array_equal(getattr(back.batch, name), getattr(res.batch, name), err_msg=name)
+    np.testing.assert_array_equal(back.batch.min_distance, res.batch.min_distance)
+    np.testing.assert_array_equal(back.batch.correct, res.batch.correct)
+    np.testing.assert_allclose(back.batch.beliefs, res.batch.beliefs, rtol=1e-6, atol=1e-7)  # stored as float32
+    assert back.batch.params == res.batch.params and [s.x0 for s in back.batch.scenarios] == [
+        s.x0 for s in res.batch.scenarios
+    ]
+    # the pictures redraw from the loaded result alone
+    from training import plots
+
+    assert plots.plot_interactions(tmp_path / "again.png", back).stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("module", ["training.results", "training.evaluate", "training.plots", "training.report"])
+def test_each_module_imports_alone(module):
+    subprocess.run([sys.executable, "-c", f"import {module}"], check=True, cwd=TRAINING.parent)
+
+
+def _imports(path: Path) -> set[str]:
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+            names |= {f"{node.module}.{a.name}" for a in node.names}
+    return names
+
+
+def test_no_import_circle_between_evaluate_plots_report():
+    for reader in ("plots", "report", "results"):
+        imported = _imports(TRAINING / f"{reader}.py")
+        others = {f"training.{m}" for m in ("evaluate", "plots", "report") if m != reader}
+        assert not imported & others, f"training/{reader}.py imports {imported & others}"

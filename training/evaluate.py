@@ -215,9 +215,9 @@ def load_models(directory: str | Path | None) -> Any:
     A missing directory, a directory without ``<pair>.pt`` for each of the four θ pairs, or a
     file that does not load is a ValueError naming the directory (the ``--models`` flag).
     """
-    from agents.value_net import load_value_models
-
     if directory is None:
+        from agents.value_net import load_value_models
+
         return load_value_models()
     where = f"--models {directory}"
     path = Path(directory)
@@ -226,6 +226,8 @@ def load_models(directory: str | Path | None) -> Any:
     missing = [f"{p}.pt" for p in THETA_PAIRS if not (path / f"{p}.pt").is_file()]
     if missing:
         raise ValueError(f"{where}: not a value-network directory, it lacks {', '.join(missing)}")
+    from agents.value_net import load_value_models
+
     try:
         return load_value_models(directory=path)
     except (OSError, ValueError, RuntimeError, EOFError, pickle.UnpicklingError) as err:

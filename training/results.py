@@ -60,6 +60,13 @@ def _unique(name: str, values: Iterable[str]) -> tuple[str, ...]:
     return out
 
 
+def _named(field_name: str, parse: Any, value: Any) -> str:
+    try:
+        return parse(value)[0]
+    except ValueError as err:
+        raise ValueError(f"{field_name}: {err}") from None
+
+
 @dataclass(frozen=True)
 class EvalConfig:
     """One evaluation run: the interaction space and the agents' settings (docs/evaluation.md)."""
@@ -93,12 +100,12 @@ class EvalConfig:
         d_values = tuple(float(d) for d in self.d_values)
         if not d_values or not all(math.isfinite(d) for d in d_values):
             raise ValueError(f"d_values must be a non-empty list of finite positions (got {self.d_values!r})")
-        thetas = _unique("thetas", (parse_theta_pair(t)[0] for t in self.thetas))
+        thetas = _unique("thetas", (_named("thetas", parse_theta_pair, t) for t in self.thetas))
         priors = _unique("priors", self.priors)
         bad = [p for p in priors if p not in PRIOR_NAMES]
         if bad:
             raise ValueError(f"priors must be names from {PRIOR_NAMES} (got {list(priors)!r})")
-        empathy = _unique("empathy", (empathy_pair(e)[0] for e in self.empathy))
+        empathy = _unique("empathy", (_named("empathy", empathy_pair, e) for e in self.empathy))
         bad = [e for e in empathy if e not in EMPATHY_PAIRS]
         if bad:
             raise ValueError(f"empathy must be settings from {list(EMPATHY_PAIRS)} (got {bad!r})")

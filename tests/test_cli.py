@@ -1,0 +1,185 @@
+"""The command line: a light top level, the chosen command's module only, and every bad input one line, exit 2."""
+
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import pytest
+
+import training.__main__ as cli
+from training.__main__ import COMMANDS, command_module, main
+
+ROOT = Path(__file__).resolve().parent.parent
+HEAVY = ("torch", "numpy", "scipy", "matplotlib", "training.evaluate", "training.train_value", "training.generate_data")
+
+
+def test_top_level_help_imports_no_command_module():
+    code = (
+        "import sys\n"
+        "from training.__main__ import main\n"
+        "try:\n    main(['--help'])\nexcept SystemExit as e:\n    assert e.code == 0\n"
+        f"print(sorted(m for m in {HEAVY!r} if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, cwd=ROOT).stdout
+    assert "evaluate" in out and "closed-loop" in out  # the help lists the commands
+    assert out.strip().splitlines()[-1] == "[]"
+
+
+def test_command_help_shows_its_flags(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["evaluate", "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for flag in ("--out", "--force", "--theta", "--prior", "--empathy", "--grid", "--models", "--no-plots"):
+        assert flag in out
+
+
+def test_every_command_is_registered_by_its_module():
+    import argparse
+
+    for command in COMMANDS:
+        sub = argparse.ArgumentParser().add_subparsers()
+        command_module(command).register(sub)
+        assert command in sub.choices, f"{command_module(command).__name__} does not register {command!r}"
+
+
+def _fake_module(monkeypatch, name, func):
+    mod = types.ModuleType(name)
+
+    def register(sub):
+        sub.add_parser("boom").set_defaults(func=func)
+
+    mod.register = register
+    monkeypatch.setitem(sys.modules, name, mod)
+    monkeypatch.setitem(COMMANDS, "boom", (("training_missing_module_xyz", name), "a test command"))
+    return mod
+
+
+def test_first_existing_module_serves_and_inner_import_errors_surface(monkeypatch):
+    mod = _fake_module(monkeypatch, "fake_cli_cmd", lambda args: 0)
+    assert command_module("boom") is mod  # the first module is missing: the fallback serves
+    real_import = cli.importlib.import_module
+
+    def import_module(name, *args, **kwargs):
+        if name == "fake_cli_outer":  # exists, but something it imports does not
+            err = ModuleNotFoundError("No module named 'fake_cli_dependency'")
+            err.name = "fake_cli_dependency"
+            raise err
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(cli.importlib, "import_module", import_module)
+    monkeypatch.setitem(COMMANDS, "boom2", (("fake_cli_outer", "fake_cli_cmd"), "x"))
+    with pytest.raises(ModuleNotFoundError, match="fake_cli_dependency"):
+        command_module("boom2")  # not hidden by the fallback
+
+
+@pytest.mark.parametrize(
+    "error", [ValueError("bad value\n  for --x"), FileNotFoundError(2, "No such file", "/nope"), cli.CLIError("bad")]
+)
+def test_command_errors_are_one_line_exit_2(monkeypatch, capsys, error):
+    def func(args):
+        raise error
+
+    _fake_module(monkeypatch, "fake_cli_cmd", func)
+    monkeypatch.delenv(cli.TRACEBACK_ENV, raising=False)
+    assert main(["boom"]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and captured.out == ""
+    if isinstance(error, ValueError):
+        assert lines[0] == "error: bad value for --x"
+
+
+def test_traceback_switch_and_bugs_stay_visible(monkeypatch):
+    def bad_input(args):
+        raise ValueError("bad value")
+
+    _fake_module(monkeypatch, "fake_cli_cmd", bad_input)
+    monkeypatch.setenv(cli.TRACEBACK_ENV, "1")
+    with pytest.raises(ValueError, match="bad value"):
+        main(["boom"])
+    monkeypatch.delenv(cli.TRACEBACK_ENV)
+
+    def bug(args):
+        raise TypeError("a genuine bug")
+
+    _fake_module(monkeypatch, "fake_cli_cmd", bug)
+    with pytest.raises(TypeError, match="genuine bug"):
+        main(["boom"])
+
+
+@pytest.fixture
+def no_sweep(monkeypatch):
+    """Fail the test if the evaluation gets as far as a sweep."""
+    import training.evaluate as ev
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the sweep started")
+
+    monkeypatch.setattr(ev, "run_scenarios", refuse)
+    monkeypatch.delenv(cli.TRACEBACK_ENV, raising=False)
+
+
+def _bad_evaluate_inputs(tmp: Path) -> list[tuple[list[str], str]]:
+    (tmp / "empty").mkdir()
+    (tmp / "afile").write_text("x")
+    (tmp / "fake_models").mkdir()
+    for pair in ("a_a", "a_na", "na_a", "na_na"):
+        (tmp / "fake_models" / f"{pair}.pt").write_bytes(b"not a torch file")
+    return [
+        (["--models", str(tmp / "missing")], "--models"),
+        (["--models", str(tmp / "empty")], "--models"),
+        (["--models", str(tmp / "afile")], "--models"),
+        (["--models", str(tmp / "fake_models")], "--models"),
+        (["--grid", "100"], "--grid"),
+        (["--grid", "nan"], "--grid"),
+        (["--grid", "fast"], "--grid"),
+        (["--grid", "0", "0"], "--grid"),
+        (["--theta", "a_b"], "--theta"),
+        (["--theta", "2,3"], "--theta"),
+        (["--theta", "a_a", "1,1"], "--theta"),
+        (["--prior", "maybe"], "--prior"),
+        (["--empathy", "kind"], "--empathy"),
+        (["--empathy", "e,kind"], "--empathy"),
+        (["--d-values", "inf"], "--d-values"),
+        (["--epsilon", "2"], "--epsilon"),
+        (["--out", str(tmp / "afile")], "--out"),
+    ]
+
+
+def test_bad_evaluate_input_is_one_line_before_any_sweep(tmp_path, capsys, no_sweep):
+    for flags, flag in _bad_evaluate_inputs(tmp_path):
+        out = tmp_path / "out"
+        args = ["evaluate", "--no-progress", *(["--out", str(out)] if "--out" not in flags else []), *flags]
+        assert main(args) == 2, flags
+        captured = capsys.readouterr()
+        lines = captured.err.splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"error: {flag}"), (flags, captured.err)
+        assert not out.exists(), flags  # nothing written
+    assert (tmp_path / "afile").read_text() == "x"
+
+
+def test_numbers_and_names_both_accepted_for_theta(tmp_path):
+    import argparse
+
+    from training.evaluate import config_from_args, register
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    register(sub)
+    args = sub.choices["evaluate"].parse_args(["--theta", "1,5", "na_a", "--empathy", "e,ne", "--grid", "-5", "10"])
+    cfg = config_from_args(args)
+    assert cfg.thetas == ("a_na", "na_a") and cfg.empathy == ("e_ne",) and cfg.action_grid == (-5.0, 10.0)
+
+
+def test_empathy_alone_says_not_tested(tmp_path, capsys):
+    from agents.value_net import MODEL_DIR
+
+    if not (Path(MODEL_DIR) / "a_a.pt").exists():
+        pytest.skip("shipped value networks are not in agents/models")
+    args = ["evaluate", "--empathy", "e_e", "--d-values", "15", "--no-plots", "--no-progress", "--out", str(tmp_path)]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "H1: " in out and "not tested (needs e_e and ne_ne with a wrong-belief prior" in out
+    assert "H2: " in out and "not tested (needs e_e and ne_ne with a right-belief prior" in out
+    assert "NOT supported" not in out
