@@ -1,8 +1,9 @@
-"""PettingZoo environment of the two-car uncontrolled intersection (SPEC §2).
+"""PettingZoo environment of the two-car uncontrolled intersection (the game: docs/game.md).
 
-A thin, seeded shell over the game model: every transition and reward comes from
-:mod:`intersection_env.dynamics` and :mod:`intersection_env.rewards`, the same functions
-the Nash solver and the agents call. See :class:`IntersectionParallelEnv` for the spec.
+A thin, seeded shell over the game's functional core :mod:`intersection_env.game`: the initial
+state, every transition, reward and observation come from it, the same functions the rollout
+engine, the agents' action values and the Nash solver's replay call. See
+:class:`IntersectionParallelEnv` for the spec.
 """
 
 from __future__ import annotations
@@ -21,14 +22,11 @@ from pettingzoo import AECEnv, ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
-from .dynamics import car_step, clip_scalar
-from .params import DEFAULT_PARAMS, GameParams
-from .rewards import (
-    car_distance_scalar,
-    physical_collision_scalar,
-    running_reward_terms_scalar,
-    terminal_reward_scalar,
-)
+from .dynamics import clip_scalar
+from .game import REWARD_MODES, check_reward_mode, observation_scalar, step_scalar
+from .game import initial_state as random_initial_state
+from .params import ACTION_TYPES, AGENTS, DEFAULT_ACTION_GRID, DEFAULT_PARAMS, GameParams, parse_theta_pair
+from .rewards import car_distance_scalar, physical_collision_scalar
 
 __all__ = [
     "AGENTS",
@@ -38,6 +36,7 @@ __all__ = [
     "MAX_INITIAL_POSITION",
     "MAX_INITIAL_SPEED",
     "RESET_OPTIONS",
+    "REWARD_MODES",
     "IntersectionParallelEnv",
     "env",
     "parallel_env",
@@ -47,14 +46,8 @@ __all__ = [
 ENV_ID = "intersection_env/UncontrolledIntersection-v0"
 """Id of the environment in PettingZoo's registries (``pettingzoo.make("parallel", ENV_ID)``)."""
 
-AGENTS = ("car_1", "car_2")
-"""Agent names; ``car_1`` drives the horizontal road (position d1), ``car_2`` the vertical one (d2)."""
-
 DEFAULT_THETA = (5.0, 5.0)
 """True aggressiveness (θ1, θ2) when none is given: both non-aggressive, the paper's cautious default."""
-
-DEFAULT_ACTION_GRID = (-5.0, 0.0, 3.0, 7.0, 10.0)
-"""Accelerations [m/s²] of the discrete actions (the paper's grid U_d)."""
 
 MAX_INITIAL_POSITION = 1000.0
 """Largest |d_i| [m] accepted in ``reset(options={"initial_state": ...})``."""
@@ -65,7 +58,6 @@ MAX_INITIAL_SPEED = 100.0
 RESET_OPTIONS = ("initial_state", "theta")
 """Keys understood in ``reset(options=...)``."""
 
-ACTION_TYPES = ("continuous", "discrete")
 RENDER_MODES = ("human", "rgb_array")
 
 
@@ -89,7 +81,16 @@ def _finite_vector(value: Any, length: int, what: str, accepted: str) -> tuple[f
 
 
 def _check_theta(value: Any, what: str) -> tuple[float, float]:
-    accepted = "2 positive finite numbers (θ1, θ2), e.g. (1, 5); 1 = aggressive, 5 = non-aggressive"
+    """(θ1, θ2) as floats: 2 positive finite numbers, or a named pair such as "a_na" / ("a", "na")."""
+    accepted = (
+        "2 positive finite numbers (θ1, θ2), e.g. (1, 5), or a named pair such as 'a_na' or ('a', 'na'); "
+        "1 = aggressive (a), 5 = non-aggressive (na)"
+    )
+    if isinstance(value, str) or (isinstance(value, (tuple, list)) and any(isinstance(v, str) for v in value)):
+        try:
+            return parse_theta_pair(value)[1]
+        except ValueError:
+            raise ValueError(f"{what} must be {accepted}; got {value!r}") from None
     theta = _finite_vector(value, 2, what, accepted)
     if min(theta) <= 0:
         raise ValueError(f"{what} must be {accepted}; got {_fmt(theta)}")
@@ -108,7 +109,7 @@ class IntersectionParallelEnv(ParallelEnv):
     zones at once. How early a car starts to worry is its private aggressiveness θ
     (1 = aggressive, 5 = non-aggressive): car i's danger zone is
     d_i ∈ [R/2 − θ_i·W/2, R/2 + W/2 + L]. All physics and rewards are
-    :mod:`intersection_env.dynamics` and :mod:`intersection_env.rewards` (SPEC §2).
+    :mod:`intersection_env.game` (docs/game.md).
 
     ## Action Space
 
@@ -142,9 +143,13 @@ class IntersectionParallelEnv(ParallelEnv):
 
     At step k (state x_k, applied actions u_k), car i receives
     r_i,k = dt·f_i(x_k, u_k; θ*) with f_i = −u_i² − b·C(x_k; θ*) (b = 1e4), plus the terminal
-    reward c_i(x_60) = α·d_i − (v_i − 18)² on the last step. ``infos[agent]`` holds (all floats)
-    ``applied_action``, ``reward_effort`` = −dt·u_i², ``reward_collision`` = −dt·b·C(x_k),
-    ``reward_terminal`` (0 before the last step) — the reward is their sum — and
+    reward c_i(x_60) = α·d_i − (v_i − 18)² on the last step (``reward_mode="sampled"``, the
+    paper's, default). With ``reward_mode="integrated"`` the running part is ∫ f_i over the step
+    under the step's constant accelerations instead (the effort term is the same, the collision
+    term −b·∫C ds follows the cars through the zone's sharp edges; docs/game.md).
+    ``infos[agent]`` holds (all floats)
+    ``applied_action``, ``reward_effort`` = −dt·u_i², ``reward_collision`` = −dt·b·C(x_k)
+    (integrated: −b·∫C ds), ``reward_terminal`` (0 before the last step) — the reward is their sum — and
     ``collision`` (1.0 when the car bodies overlap at the new state, else 0.0) and ``distance``
     (between the car bodies at the new state, m). The episode return is the car's value v_i.
 
@@ -166,7 +171,9 @@ class IntersectionParallelEnv(ParallelEnv):
 
     ``params``: :class:`GameParams` (default :data:`DEFAULT_PARAMS`, the paper's game);
     ``dt``, ``horizon``: overrides of ``params.dt`` and ``params.horizon`` [s];
-    ``theta``: default true (θ1, θ2), default (5, 5); ``action_type``: "continuous" or "discrete";
+    ``theta``: default true (θ1, θ2), default (5, 5) (numbers, or a pair name such as "a_na");
+    ``reward_mode``: "sampled" (default) or "integrated" (see Rewards);
+    ``action_type``: "continuous" or "discrete";
     ``action_grid``: accelerations of the discrete actions (only with "discrete");
     ``render_mode``: None, "rgb_array" (``render()`` returns an H×W×3 uint8 image) or "human"
     (a matplotlib window; without a display it warns once and shows nothing).
@@ -190,6 +197,7 @@ class IntersectionParallelEnv(ParallelEnv):
         action_type: str = "continuous",
         action_grid: Sequence[float] | None = None,
         render_mode: str | None = None,
+        reward_mode: str = "sampled",
     ) -> None:
         if not isinstance(params, GameParams):
             raise ValueError(f"params must be a GameParams instance; got {type(params).__name__}")
@@ -223,6 +231,8 @@ class IntersectionParallelEnv(ParallelEnv):
 
         self.params = params
         """The game's constants (:class:`GameParams`)."""
+        self.reward_mode = check_reward_mode(reward_mode)
+        """How the running reward of a step is computed: "sampled" or "integrated"."""
         self.action_type = action_type
         self.action_grid: tuple[float, ...] | None = grid
         """Accelerations of the discrete actions [m/s²], or None for continuous actions."""
@@ -253,7 +263,7 @@ class IntersectionParallelEnv(ParallelEnv):
         # The episode's state as Python floats: the game model's *_scalar kernels then cost a few µs a step.
         self._x: tuple[float, float, float, float] | None = None  # joint state (d1, v1, d2, v2)
         self._theta: tuple[float, float] = self._default_theta
-        self._dt, self._n_steps = params.dt, params.n_steps
+        self._n_steps = params.n_steps
         self._k = 0  # steps taken in this episode
         self._u_prev = (0.0, 0.0)
         self._renderer = None
@@ -326,9 +336,7 @@ class IntersectionParallelEnv(ParallelEnv):
         if seed is not None or self._np_random is None:
             self._np_random, self._np_random_seed = seeding.np_random(None if seed is None else int(seed))
         if initial_state is None:
-            p = self.params
-            d1, d2 = self._np_random.uniform(p.d0_low, p.d0_high, size=2).tolist()
-            self._x = (d1, p.v0, d2, p.v0)
+            self._x = tuple(random_initial_state(self._np_random, self.params).tolist())
         else:
             self._x = initial_state  # type: ignore[assignment]
         self._theta = self._default_theta if theta is None else theta
@@ -375,25 +383,22 @@ class IntersectionParallelEnv(ParallelEnv):
             )
         raw = (self.parse_action(AGENTS[0], actions[AGENTS[0]]), self.parse_action(AGENTS[1], actions[AGENTS[1]]))
         # --- validated: from here on nothing can fail
-        p, dt = self.params, self._dt
+        p = self.params
         u1, u2 = clip_scalar(raw[0], p), clip_scalar(raw[1], p)
-        d1, v1, d2, v2 = self._x
-        th1, th2 = self._theta
-        effort1, effort2, collision = running_reward_terms_scalar(d1, d2, u1, u2, th1, th2, p)  # at (x_k, u_k)
-        d1, v1 = car_step(d1, v1, u1, dt)
-        d2, v2 = car_step(d2, v2, u2, dt)
-        self._x = (d1, v1, d2, v2)
-        self._u_prev = (u1, u2)
         self._k += 1
         done = self._k >= self._n_steps
-        term1, term2 = terminal_reward_scalar(d1, v1, d2, v2, p) if done else (0.0, 0.0)
+        x, (r_eff1, r_eff2), r_coll, (term1, term2), (r1, r2) = step_scalar(
+            self._x, u1, u2, self._theta, p, done, self.reward_mode
+        )
+        self._x = x
+        self._u_prev = (u1, u2)
+        d1, _, d2, _ = x
         collided = 1.0 if physical_collision_scalar(d1, d2, p) else 0.0
         distance = car_distance_scalar(d1, d2, p)
-        r_coll, r_eff1, r_eff2 = dt * collision, dt * effort1, dt * effort2
         info1 = self._info(u1, r_eff1, r_coll, term1, collided, distance)
         info2 = self._info(u2, r_eff2, r_coll, term2, collided, distance)
         c1, c2 = AGENTS
-        rewards = {c1: r_eff1 + r_coll + term1, c2: r_eff2 + r_coll + term2}
+        rewards = {c1: r1, c2: r2}
         terminations = {c1: done, c2: done}
         truncations = {c1: False, c2: False}
         observations = self._observations()
@@ -504,13 +509,8 @@ class IntersectionParallelEnv(ParallelEnv):
         return initial_state, theta
 
     def _observations(self) -> dict[str, NDArray[np.float32]]:
-        d1, v1, d2, v2 = self._x
-        t = self.params.horizon * (self._k / self._n_steps)
-        u1, u2 = self._u_prev
-        return {
-            AGENTS[0]: np.array([d1, v1, d2, v2, t, u1, u2], dtype=np.float32),
-            AGENTS[1]: np.array([d2, v2, d1, v1, t, u2, u1], dtype=np.float32),
-        }
+        obs1, obs2 = observation_scalar(self._x, self.params.horizon * (self._k / self._n_steps), self._u_prev)
+        return {AGENTS[0]: obs1, AGENTS[1]: obs2}
 
     @staticmethod
     def _info(applied, effort, collision, terminal, collided, distance) -> dict[str, float]:

@@ -1,4 +1,15 @@
-"""The game's structure that more than one part of the project needs, written once.
+"""The game's functional core and the structure that more than one part of the project needs, written once.
+
+The core, in the style of Gymnasium's ``FuncEnv`` (pure, batched functions, with a fast scalar path
+for the env): :func:`initial_state`, :func:`transition`, :func:`step` (transition and the step's
+reward: THE episode rule r_k = dt·f(x_k, u_k) for k = 0..K−1, plus c(x_K) on the last step),
+:func:`running_reward`, :func:`terminal_reward`, :func:`observation` and :func:`episode_return`
+of a control sequence. The env, the rollout engine, the agents' action values and the
+equilibrium replay all call it. Two reward modes (:data:`REWARD_MODES`, docs/game.md): "sampled"
+(the paper's left-point dt·f(x_k, u_k), the default) and "integrated" (∫ f over the step under the
+step's constant accelerations: effort exactly, the collision term by composite Gauss–Legendre).
+
+Shared structure:
 
 - :func:`swap_state` / :data:`SWAP`: the cars' names swapped (the game is symmetric under it);
 - :func:`symmetric_tie`: a symmetric instance (θ1 = θ2, d1 = d2, v1 = v2), where the two
@@ -8,13 +19,38 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .dynamics import D1, D2, V1, V2
+from .dynamics import D1, D2, V1, V2, _as_state, car_step, make_state
+from .dynamics import step as _dynamics_step
 from .params import DEFAULT_PARAMS, GameParams
+from .rewards import _collision_core, _effort, _sigmoid_float, car_terminal_reward, sigmoid
+from .rewards import terminal_reward as _terminal_reward
 
-__all__ = ["SWAP", "first_to_zone", "swap_state", "symmetric_tie"]
+__all__ = [
+    "REWARD_MODES",
+    "SWAP",
+    "Episode",
+    "StepOutcome",
+    "check_reward_mode",
+    "episode_return",
+    "first_to_zone",
+    "initial_state",
+    "observation",
+    "observation_scalar",
+    "running_reward",
+    "step",
+    "step_reward",
+    "step_scalar",
+    "swap_state",
+    "symmetric_tie",
+    "terminal_reward",
+    "transition",
+]
 
 SWAP: tuple[int, int, int, int] = (D2, V2, D1, V1)
 """Permutation P of the joint state that swaps the cars: P(d1, v1, d2, v2) = (d2, v2, d1, v1)."""
@@ -73,3 +109,261 @@ def first_to_zone(t: ArrayLike, x: ArrayLike, params: GameParams = DEFAULT_PARAM
     by_time = np.where(t1 <= t2, 1, 2)
     by_position = np.where(x[..., -1, D1] >= x[..., -1, D2], 1, 2)
     return np.where(neither, by_position, by_time).astype(np.int64)
+
+
+# ----------------------------------------------------------------------------- the functional core
+# Gymnasium-FuncEnv style: pure functions of (state, action, θ, params). Each function below runs on
+# Python floats (the env's per-step fast path) or on broadcastable arrays (the batched API) through
+# the same formula code, so the episode rule exists once.
+
+REWARD_MODES: tuple[str, str] = ("sampled", "integrated")
+"""How a step's running reward is computed: ``"sampled"`` = dt·f(x_k, u_k) (the paper's, the default);
+``"integrated"`` = ∫ f over the step under the step's constant accelerations (see docs/game.md)."""
+
+_GL_PANELS, _GL_NODES = 8, 8
+_gl_x, _gl_w = np.polynomial.legendre.leggauss(_GL_NODES)
+_GL_FRAC = ((np.arange(_GL_PANELS)[:, None] + (_gl_x + 1.0) / 2.0) / _GL_PANELS).ravel()
+"""Nodes of the composite Gauss–Legendre rule on [0, 1] (8 panels × 8 nodes)."""
+_GL_WEIGHT = np.tile(_gl_w / 2.0, _GL_PANELS) / _GL_PANELS
+"""Its weights (they sum to 1)."""
+_GL_FRAC.setflags(write=False)
+_GL_WEIGHT.setflags(write=False)
+
+
+class StepOutcome(NamedTuple):
+    """One step of the game: next state and the step's reward, split into its named terms [reward]."""
+
+    next_state: Any
+    """(..., 4) joint state x_{k+1} (a tuple of 4 floats on the scalar path)."""
+    effort: Any
+    """(..., 2) effort terms of both cars over the step: −dt·u_i² (exact in both modes)."""
+    collision: Any
+    """(...) collision term over the step (shared by both cars): −dt·b·C(x_k) or −b·∫C ds."""
+    terminal: Any
+    """(..., 2) terminal reward c_i(x_{k+1}) on the last step, else 0."""
+    reward: Any
+    """(..., 2) the step's reward of each car: effort_i + collision + terminal_i."""
+
+
+class Episode(NamedTuple):
+    """An episode of a control sequence: returns (..., 2), rewards (..., K, 2), states (..., K+1, 4)."""
+
+    returns: NDArray[np.float64]
+    rewards: NDArray[np.float64]
+    states: NDArray[np.float64]
+
+
+def check_reward_mode(reward_mode: str) -> str:
+    """``reward_mode`` if it is one of :data:`REWARD_MODES`, else a ValueError naming the accepted ones."""
+    if reward_mode not in REWARD_MODES:
+        raise ValueError(f"reward_mode must be one of {REWARD_MODES}; got {reward_mode!r}")
+    return reward_mode
+
+
+def initial_state(
+    rng: np.random.Generator, params: GameParams = DEFAULT_PARAMS, size: int | tuple[int, ...] | None = None
+) -> NDArray[np.float64]:
+    """Random initial joint state(s): d_i ~ U[d0_low, d0_high] independently, v_i = v0.
+
+    One draw of ``rng.uniform`` of shape (*size, 2); returns (4,) when ``size`` is None, else (*size, 4).
+    """
+    shape = () if size is None else ((size,) if isinstance(size, int) else tuple(size))
+    d = rng.uniform(params.d0_low, params.d0_high, size=(*shape, 2))
+    v = np.full(shape, float(params.v0))
+    return np.stack([d[..., 0], v, d[..., 1], v], axis=-1)
+
+
+def transition(x: ArrayLike, u: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
+    """x_{k+1}: exact zero-order hold of the accelerations u (..., 2) over one step params.dt, x (..., 4)."""
+    return _dynamics_step(x, u, params.dt)
+
+
+def _sampled_collision(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, sig: Callable):
+    """−dt·b·C(x_k): the collision term at the step's start, held over the step [reward]."""
+    return params.dt * (-params.collision_weight * _collision_core(d1, d2, th1, th2, params, sig))
+
+
+def _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams):
+    """−b·∫₀^dt C(d1(s), d2(s)) ds with d(s) = d + v·s + u·s²/2 [reward], composite Gauss–Legendre.
+
+    64 nodes over the step (8 panels of dt/8 = 6.25 ms, about one sigmoid edge at 18 m/s each);
+    benchmarks/reward_modes.py measures the error against scipy's adaptive quadrature.
+    """
+    s = params.dt * _GL_FRAC  # (Q,)
+
+    def path(d, v, u):
+        d, v, u = (np.asarray(a, dtype=np.float64)[..., None] for a in (d, v, u))
+        return car_step(d, v, u, s)[0]
+
+    th1 = np.asarray(th1, dtype=np.float64)[..., None]
+    th2 = np.asarray(th2, dtype=np.float64)[..., None]
+    c = _collision_core(path(d1, v1, u1), path(d2, v2, u2), th1, th2, params)
+    return -params.collision_weight * params.dt * (c @ _GL_WEIGHT)
+
+
+def _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, last, reward_mode: str, sig: Callable):
+    """THE episode rule, on floats or arrays: r_k = dt·f(x_k, u_k) (or ∫ f over the step), plus c(x_K) on the last."""
+    dt = params.dt
+    if reward_mode == "sampled":
+        collision = _sampled_collision(d1, v1, d2, v2, u1, u2, th1, th2, params, sig)
+    else:
+        collision = _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params)
+    effort1, effort2 = dt * _effort(u1), dt * _effort(u2)  # u is constant over the step: exact in both modes
+    nd1, nv1 = car_step(d1, v1, u1, dt)
+    nd2, nv2 = car_step(d2, v2, u2, dt)
+    if last is True:
+        term1, term2 = car_terminal_reward(nd1, nv1, params), car_terminal_reward(nd2, nv2, params)
+    elif last is False:
+        term1 = term2 = 0.0
+    else:  # per-row last-step flags (...)
+        term1 = np.where(last, car_terminal_reward(nd1, nv1, params), 0.0)
+        term2 = np.where(last, car_terminal_reward(nd2, nv2, params), 0.0)
+    return (nd1, nv1, nd2, nv2), (effort1, effort2), collision, (term1, term2)
+
+
+def step_scalar(
+    x: tuple[float, float, float, float],
+    u1: float,
+    u2: float,
+    theta: tuple[float, float],
+    params: GameParams = DEFAULT_PARAMS,
+    last: bool = False,
+    reward_mode: str = "sampled",
+) -> StepOutcome:
+    """:func:`step` of one state given as Python floats (the env's fast path); fields are floats/tuples."""
+    d1, v1, d2, v2 = x
+    nxt, (e1, e2), coll, (t1, t2) = _step_core(
+        d1, v1, d2, v2, u1, u2, theta[0], theta[1], params, bool(last), reward_mode, _sigmoid_float
+    )
+    coll = float(coll)
+    return StepOutcome(nxt, (e1, e2), coll, (t1, t2), (e1 + coll + t1, e2 + coll + t2))
+
+
+def step(
+    x: ArrayLike,
+    u: ArrayLike,
+    theta: ArrayLike,
+    params: GameParams = DEFAULT_PARAMS,
+    last: bool | ArrayLike = False,
+    reward_mode: str = "sampled",
+) -> StepOutcome:
+    """One step of the game, batched: transition and the step's reward r_k of both cars.
+
+    Parameters
+    ----------
+    x : array (..., 4)
+        Joint states x_k (d1, v1, d2, v2) [m, m/s].
+    u : array (..., 2)
+        Accelerations held over the step [m/s²] (not clipped here).
+    theta : array (..., 2)
+        (θ1, θ2) the rewards are computed under; x, u, theta broadcast together.
+    params : GameParams
+        Its ``dt`` is the step length [s].
+    last : bool or bool array (...)
+        Whether this is the episode's last step (then c(x_{k+1}) is added).
+    reward_mode : "sampled" or "integrated"
+
+    Returns
+    -------
+    StepOutcome
+        Arrays of the broadcast shape; ``reward = effort + collision + terminal``.
+    """
+    check_reward_mode(reward_mode)
+    x = _as_state(x)
+    u = np.asarray(u, dtype=np.float64)
+    if u.ndim == 0 or u.shape[-1] != 2:
+        raise ValueError(f"joint action must have shape (..., 2) as (u1, u2); got shape {u.shape}")
+    theta = np.asarray(theta, dtype=np.float64)
+    if theta.ndim == 0 or theta.shape[-1] != 2:
+        raise ValueError(f"theta must have shape (..., 2) as (theta1, theta2); got shape {theta.shape}")
+    if not isinstance(last, bool):
+        last = np.asarray(last, dtype=bool)
+    d1, v1, d2, v2 = (x[..., i] for i in range(4))
+    nxt, (e1, e2), coll, (t1, t2) = _step_core(
+        d1, v1, d2, v2, u[..., 0], u[..., 1], theta[..., 0], theta[..., 1], params, last, reward_mode, sigmoid
+    )
+    shape = np.broadcast_shapes(np.shape(coll), np.shape(e1), np.shape(e2), np.shape(t1), np.shape(t2))
+    reward = np.stack(np.broadcast_arrays(e1 + coll + t1, e2 + coll + t2), axis=-1)
+    effort = np.stack(np.broadcast_arrays(np.broadcast_to(e1, shape), e2), axis=-1)
+    terminal = np.stack(np.broadcast_arrays(np.broadcast_to(np.asarray(t1, dtype=np.float64), shape), t2), axis=-1)
+    return StepOutcome(make_state(*nxt), effort, np.broadcast_to(coll, shape), terminal, reward)
+
+
+def step_reward(
+    x: ArrayLike,
+    u: ArrayLike,
+    theta: ArrayLike,
+    params: GameParams = DEFAULT_PARAMS,
+    last: bool | ArrayLike = False,
+    reward_mode: str = "sampled",
+) -> NDArray[np.float64]:
+    """r_k of both cars, shape (..., 2): the running reward of the step plus c(x_{k+1}) if ``last`` (:func:`step`)."""
+    return step(x, u, theta, params, last, reward_mode).reward
+
+
+def running_reward(
+    x: ArrayLike, u: ArrayLike, theta: ArrayLike, params: GameParams = DEFAULT_PARAMS, reward_mode: str = "sampled"
+) -> NDArray[np.float64]:
+    """The running reward of one step of both cars, shape (..., 2) [reward] (no terminal term)."""
+    return step(x, u, theta, params, False, reward_mode).reward
+
+
+def terminal_reward(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
+    """c_i(x_K) = α·d_i − (v_i − v_ref)² of both cars, shape (..., 2) (:mod:`intersection_env.rewards`' formula)."""
+    return _terminal_reward(x, params)
+
+
+def episode_return(
+    x0: ArrayLike,
+    u: ArrayLike,
+    theta: ArrayLike,
+    params: GameParams = DEFAULT_PARAMS,
+    reward_mode: str = "sampled",
+) -> Episode:
+    """Play a control sequence from x0: the rewards of every step (terminal reward on the last) and their sum.
+
+    x0 (..., 4); u (..., K, 2) accelerations held over each step of params.dt; theta (..., 2).
+    Returns :class:`Episode` with returns (..., 2), rewards (..., K, 2), states (..., K+1, 4).
+    """
+    x = _as_state(x0)
+    u = np.asarray(u, dtype=np.float64)
+    if u.ndim < 2 or u.shape[-1] != 2 or u.shape[-2] == 0:
+        raise ValueError(f"control sequence must have shape (..., K, 2) with K >= 1; got shape {u.shape}")
+    n = u.shape[-2]
+    states, rewards = [x], []
+    for k in range(n):
+        out = step(x, u[..., k, :], theta, params, k == n - 1, reward_mode)
+        x = out.next_state
+        states.append(x)
+        rewards.append(out.reward)
+    rewards_arr = np.stack(np.broadcast_arrays(*rewards), axis=-2)
+    states_arr = np.stack(np.broadcast_arrays(*states), axis=-2)
+    return Episode(rewards_arr.sum(axis=-2), rewards_arr, states_arr)
+
+
+def observation_scalar(
+    x: tuple[float, float, float, float], t: float, u_prev: tuple[float, float]
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """:func:`observation` of one state as Python floats: (car 1's, car 2's) float32 arrays (7,)."""
+    d1, v1, d2, v2 = x
+    u1, u2 = u_prev
+    return (
+        np.array([d1, v1, d2, v2, t, u1, u2], dtype=np.float32),
+        np.array([d2, v2, d1, v1, t, u2, u1], dtype=np.float32),
+    )
+
+
+def observation(x: ArrayLike, t: ArrayLike, u_prev: ArrayLike) -> NDArray[np.float32]:
+    """Both cars' observations, ego first, float32 (..., 2, 7): (own d, own v, other d, other v, t, own u†, other u†).
+
+    x (..., 4) [m, m/s], t (...) [s], u_prev (..., 2) previous applied accelerations [m/s²]; row 1 is
+    car 2's view (:func:`swap_state` of the state, the accelerations swapped).
+    """
+    x = _as_state(x)
+    u_prev = np.asarray(u_prev, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    shape = np.broadcast_shapes(x.shape[:-1], t.shape, u_prev.shape[:-1])
+    x, u_prev, t = np.broadcast_to(x, (*shape, 4)), np.broadcast_to(u_prev, (*shape, 2)), np.broadcast_to(t, shape)
+    own = np.concatenate([x, t[..., None], u_prev], axis=-1)
+    other = np.concatenate([swap_state(x), t[..., None], u_prev[..., ::-1]], axis=-1)
+    return np.stack([own, other], axis=-2).astype(np.float32)
