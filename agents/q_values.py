@@ -1,11 +1,12 @@
-"""Action values Q_i of both cars for every θ pair and candidate action (SPEC §5).
+"""Action values Q_i of both cars for every θ pair and candidate action (docs/agents.md).
 
-    Q_i(x, t, (u_i, u_j); θ) = dt·f_i(x, u; θ) + V̂_i(step(x, u), t + dt; θ)
+    Q_i(x, t, (u_i, u_j); θ) = r_i(x, u; θ) + V̂_i(x⁺, t + dt; θ)
 
-with u_j the other car's action at the previous step (0 at the first step) and
-V̂_i(·, T) = c_i, the terminal reward itself (used whenever t + dt ≥ T − 1e-9, never the
-network). Rewards and dynamics are :mod:`intersection_env`'s; the values come from any
-:class:`agents.protocols.ValueSet`, called once for all θ pairs × candidates × both cars.
+with r_i the step reward of the game's core (:func:`intersection_env.game.step`, "sampled":
+dt·f_i(x, u; θ), plus c_i(x⁺) on the last step), x⁺ the next state, u_j the other car's action
+at the previous step (0 at the first step) and V̂_i(·, T) = 0 on the last step (t + dt ≥ T − 1e-9:
+the terminal reward is then part of the step reward, the network is never asked). The values
+come from any :class:`agents.protocols.ValueSet`, called once for all θ pairs × candidates × both cars.
 """
 
 from __future__ import annotations
@@ -15,9 +16,8 @@ from collections.abc import Iterable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from intersection_env.dynamics import step
-from intersection_env.params import THETA_PAIRS, GameParams, theta_pair
-from intersection_env.rewards import running_reward, terminal_reward
+from intersection_env import game
+from intersection_env.params import DEFAULT_ACTION_GRID, THETA_PAIRS, GameParams, theta_pair
 
 from .protocols import ValueSet
 
@@ -30,8 +30,8 @@ __all__ = [
     "resolve_params",
 ]
 
-DEFAULT_GRID: tuple[float, ...] = (-5.0, 0.0, 3.0, 7.0, 10.0)
-"""The paper's acceleration grid U_d [m/s²]."""
+DEFAULT_GRID: tuple[float, ...] = DEFAULT_ACTION_GRID
+"""The paper's acceleration grid U_d [m/s²] (:data:`intersection_env.params.DEFAULT_ACTION_GRID`)."""
 
 _TIME_TOL = 1e-9  # t + dt within this of T counts as the last step
 
@@ -116,9 +116,9 @@ def action_values(
     Returns
     -------
     array (N, P, 2, A)
-        ``Q[n, p, i, a]`` = dt·f_i(x_n, u; θ_p) + V̂_i(step(x_n, u), t_n + dt; θ_p) with
-        u_i = grid[a], u_j = prev_u[n, j]; the terminal reward c_i replaces V̂_i when
-        t_n + dt ≥ T.
+        ``Q[n, p, i, a]`` = r_i(x_n, u; θ_p) + V̂_i(x⁺, t_n + dt; θ_p) with u_i = grid[a],
+        u_j = prev_u[n, j] and r_i the core's step reward (:func:`intersection_env.game.step`);
+        when t_n + dt ≥ T the step reward holds c_i(x⁺) and V̂_i is 0.
     """
     params = resolve_params(value_set, params)
     x = np.asarray(x, dtype=np.float64)
@@ -150,15 +150,18 @@ def action_values(
     u[:, 0, :, 1] = prev_u[:, 1, None]
     u[:, 1, :, 0] = prev_u[:, 0, None]
     u[:, 1, :, 1] = grid
-    x_next = step(x[:, None, None, :], u, dt)  # (N, 2, A, 4)
-
-    f = running_reward(x[:, None, None, None, :], u[:, None], theta[:, None, None, :], params)  # (N, P, 2, A, 2)
-    run = f.diagonal(axis1=2, axis2=4).transpose(0, 1, 3, 2)  # (N, P, 2, A): car i's own reward
+    x_next = game.transition(x[:, None, None, :], u, params)  # (N, 2, A, 4)
 
     last = t + dt >= horizon - _TIME_TOL
     n_last = int(last.sum())
+    flags = True if n_last == n else (False if n_last == 0 else last[:, None, None, None])
+    r = game.step_reward(
+        x[:, None, None, None, :], u[:, None], theta[:, None, None, :], params, flags
+    )  # (N, P, 2, A, 2): the step's reward, the terminal reward included on the last step
+    run = r.diagonal(axis1=2, axis2=4).transpose(0, 1, 3, 2)  # (N, P, 2, A): car i's own reward
+
     if n_last == n:
-        cont = _own_terminal(x_next, params)[:, None]  # (N, 1, 2, A)
+        cont = np.zeros((n, 1, 2, n_act))
     else:
         inner = slice(None) if n_last == 0 else ~last
         xs = x_next[inner]
@@ -180,8 +183,8 @@ def action_values(
         else:
             cont = np.empty((n, n_pairs, 2, n_act))
             cont[inner] = own
-            cont[last] = _own_terminal(x_next[last], params)[:, None]
-    return dt * run + cont
+            cont[last] = 0.0
+    return run + cont
 
 
 _THETA_CACHE: dict[tuple[str, ...], NDArray[np.float64]] = {}
@@ -194,11 +197,6 @@ def _theta_array(names: tuple[str, ...]) -> NDArray[np.float64]:
         arr = _THETA_CACHE[names] = np.array([theta_pair(p) for p in names], dtype=np.float64)
         arr.setflags(write=False)
     return arr
-
-
-def _own_terminal(x_next: NDArray[np.float64], params: GameParams) -> NDArray[np.float64]:
-    """Each car's own terminal reward c_i at its candidate next states: (M, 2, A, 4) -> (M, 2, A)."""
-    return terminal_reward(x_next, params).diagonal(axis1=1, axis2=3).transpose(0, 2, 1)
 
 
 def greedy_action_index(q: NDArray[np.float64], planning: ArrayLike) -> NDArray[np.intp]:

@@ -6,8 +6,10 @@ actions × both cars), and the belief update, the estimates and the greedy choic
 same batched functions the policy objects of :mod:`agents.policies` call, so an episode
 here equals the env stepped with those policies (tests/test_rollout.py checks this).
 
-Rewards use the true θ* and :mod:`intersection_env`'s reward functions exactly as the
-env: ``r_k = dt·f(x_k, u_k; θ*)`` for k = 0..K−1, plus ``c(x_K)`` on the last step.
+Rewards use the true θ* and the game's core :func:`intersection_env.game.step` exactly as the
+env: ``r_k = dt·f(x_k, u_k; θ*)`` for k = 0..K−1, plus ``c(x_K)`` on the last step ("sampled",
+the rewards and values the decisions and the evaluation use), and alongside it the same episode
+with "integrated" rewards (∫ f over each step; ``values_integrated``, docs/game.md).
 
 What the agents *see* is what the env's observations carry: by default the states and
 previous actions that enter Q and the likelihoods are rounded to float32, as the env's
@@ -32,9 +34,9 @@ from agents.hypotheses import LAMBDA_NAMES, THETA_NAMES, beta_index
 from agents.policies import EMPATHY_MODES, default_value_set, planning_estimate
 from agents.protocols import ValueSet
 from agents.q_values import DEFAULT_GRID, action_values, check_grid, greedy_action_index, pair_order, resolve_params
-from intersection_env.dynamics import step
+from intersection_env import game
 from intersection_env.params import THETA_PAIRS, THETA_VALUES, GameParams
-from intersection_env.rewards import car_distance, physical_collision, running_reward, terminal_reward
+from intersection_env.rewards import car_distance, physical_collision
 
 __all__ = ["RolloutBatch", "Scenario", "run_scenarios"]
 
@@ -98,9 +100,11 @@ class RolloutBatch:
     planning: NDArray[np.intp]
     """(S, K, 2) index into ``THETA_PAIRS`` of the θ pair car i planned with."""
     rewards: NDArray[np.float64]
-    """(S, K, 2) rewards under the true θ* (terminal reward included in the last step)."""
+    """(S, K, 2) rewards under the true θ*, reward mode "sampled" (terminal reward included in the last step)."""
     values: NDArray[np.float64]
-    """(S, 2) sum of each car's rewards."""
+    """(S, 2) sum of each car's rewards (sampled)."""
+    values_integrated: NDArray[np.float64]
+    """(S, 2) each car's return of the same trajectory with "integrated" rewards (∫ f over each step)."""
     collision: NDArray[np.bool_]
     """(S,) physical collision at any of x_0..x_K."""
     min_distance: NDArray[np.float64]
@@ -110,8 +114,13 @@ class RolloutBatch:
 
     @property
     def social_value(self) -> NDArray[np.float64]:
-        """(S,) v1 + v2."""
+        """(S,) v1 + v2 (sampled)."""
         return self.values.sum(axis=-1)
+
+    @property
+    def social_value_integrated(self) -> NDArray[np.float64]:
+        """(S,) v1 + v2 with integrated rewards."""
+        return self.values_integrated.sum(axis=-1)
 
 
 def run_scenarios(
@@ -188,6 +197,7 @@ def run_scenarios(
     other_theta = np.empty((n, n_steps, 2), dtype=np.intp)
     planning = np.empty((n, n_steps, 2), dtype=np.intp)
     rewards = np.empty((n, n_steps, 2))
+    rewards_integrated = np.empty((n, n_steps, 2))
 
     log_p = log_p0.copy()
     prev_u = np.zeros((n, 2))
@@ -220,14 +230,16 @@ def run_scenarios(
         idx = greedy_action_index(q, planning[:, k])
         u = grid[idx]
         action_index[:, k], actions[:, k] = idx, u
-        rewards[:, k] = dt * running_reward(x, u, theta_star, params)
-        x = step(x, u, dt)
+        last = k == n_steps - 1
+        outcome = game.step(x, u, theta_star, params, last)
+        rewards[:, k] = outcome.reward
+        rewards_integrated[:, k] = game.step_reward(x, u, theta_star, params, last, "integrated")
+        x = outcome.next_state
         if update_beliefs:
             log_p = update_log_belief(log_p, log_p0, q, idx, epsilon)
         prev_u = u
     states[:, n_steps] = x
     beliefs[:, n_steps] = np.exp(log_p)
-    rewards[:, n_steps - 1] += terminal_reward(x, params)
 
     correct = (other_theta == true_theta[:, None, ::-1]).mean(axis=1)
     return RolloutBatch(
@@ -242,6 +254,7 @@ def run_scenarios(
         planning=planning,
         rewards=rewards,
         values=rewards.sum(axis=1),
+        values_integrated=rewards_integrated.sum(axis=1),
         collision=physical_collision(states, params).any(axis=1),
         min_distance=car_distance(states, params).min(axis=1),
         correct=correct,

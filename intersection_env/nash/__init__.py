@@ -1,10 +1,11 @@
-"""Certified complete-information open-loop Nash equilibria of the intersection game (SPEC §3).
+"""Certified complete-information open-loop Nash equilibria of the intersection game (docs/nash.md).
 
 - :mod:`.bvp`: the Pontryagin boundary-value problem with analytic Jacobians;
 - :mod:`.certificate`: best responses by direct transcription (the certificate);
 - :mod:`.solver`: :func:`solve_nash`, guesses, staged meshes, selection, :class:`NashResult`.
 """
 
+from ..game import first_to_zone  # re-exported: "who goes first" has its home in intersection_env.game
 from .bvp import NashBVP, full_solution
 from .certificate import CertificateResult, CertificateSettings, best_response, certify, grid_objective
 from .solver import (
@@ -12,7 +13,6 @@ from .solver import (
     SYMMETRIC_TIES,
     NashResult,
     SolverSettings,
-    first_to_zone,
     initial_guess,
     replay_return,
     solve_nash,

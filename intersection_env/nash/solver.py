@@ -1,4 +1,4 @@
-"""Certified open-loop Nash equilibria of the intersection game (SPEC §3).
+"""Certified open-loop Nash equilibria of the intersection game (docs/nash.md).
 
 :func:`solve_nash` runs the Pontryagin BVP (:mod:`.bvp`) with ``scipy.integrate.solve_bvp``
 from several initial guesses, certifies the converged candidates by best responses
@@ -43,9 +43,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.integrate import solve_bvp
 
-from ..dynamics import D1, D2, V1, V2, car_trajectory, step
+from ..dynamics import D1, D2, V1, V2, car_trajectory
+from ..game import check_reward_mode, episode_return, first_to_zone, swap_state, symmetric_tie
 from ..params import DEFAULT_PARAMS, GameParams
-from ..rewards import running_reward, terminal_reward
 from .bvp import N_BVP, P1D, P1V, P2D, P2V, NashBVP, controls_from_costates, full_solution
 from .certificate import CertificateResult, CertificateSettings, certify
 
@@ -54,7 +54,6 @@ __all__ = [
     "SYMMETRIC_TIES",
     "NashResult",
     "SolverSettings",
-    "first_to_zone",
     "initial_guess",
     "replay_return",
     "solve_nash",
@@ -63,8 +62,6 @@ __all__ = [
 
 SYMMETRIC_TIES = ("car_1_first", "as_solved")
 """Accepted values of ``SolverSettings.symmetric_tie``."""
-_SWAP = [D2, V2, D1, V1]
-"""State permutation that swaps the cars."""
 _PER_CAR_CERT_FIELDS = (
     "gains",
     "tolerance",
@@ -377,30 +374,6 @@ def _solve_guess(prob: NashBVP, mesh: NDArray, y: NDArray, settings: SolverSetti
     return None, settings.max_stages
 
 
-def first_to_zone(t: NDArray, x: NDArray, params: GameParams = DEFAULT_PARAMS) -> int:
-    """1 or 2: whose front reaches the physical zone start R/2 − W/2 first.
-
-    Crossing times are linearly interpolated on ``t``; a car that never reaches it counts as
-    infinitely late; if neither does, the car further along at T.
-    """
-    lo = params.physical_zone[0]
-    times = []
-    for d in (x[:, D1], x[:, D2]):
-        s = d - lo
-        if s[0] >= 0:
-            times.append(0.0)
-            continue
-        idx = np.nonzero(s >= 0)[0]
-        if idx.size == 0:
-            times.append(np.inf)
-            continue
-        k = idx[0]
-        times.append(float(t[k - 1] - s[k - 1] * (t[k] - t[k - 1]) / (s[k] - s[k - 1])))
-    if np.isinf(times[0]) and np.isinf(times[1]):
-        return 1 if x[-1, D1] >= x[-1, D2] else 2
-    return 1 if times[0] <= times[1] else 2
-
-
 class _Candidate:
     """A converged BVP solution with its dense passive parts (cross co-states, values)."""
 
@@ -533,7 +506,7 @@ def solve_nash(
             theta=theta,
         )
     arrays = chosen(chosen.res.x)
-    first = first_to_zone(chosen.fine_t, chosen.fine["x"], params)
+    first = int(first_to_zone(chosen.fine_t, chosen.fine["x"], params))
     result = NashResult(
         status=status,
         message=message,
@@ -551,8 +524,7 @@ def solve_nash(
         theta=theta,
         **arrays,
     )
-    symmetric = theta[0] == theta[1] and x0[D1] == x0[D2] and x0[V1] == x0[V2]
-    if symmetric and first == 2 and settings.symmetric_tie == "car_1_first":
+    if bool(symmetric_tie(x0, theta)) and first == 2 and settings.symmetric_tie == "car_1_first":
         result = swap_cars(result)
         result.message += "; symmetric instance: returned as the mirror image with car 1 first"
     return result
@@ -561,8 +533,8 @@ def solve_nash(
 def _swap_dense(d: dict[str, NDArray[np.float64]]) -> dict[str, NDArray[np.float64]]:
     """Dense arrays (x (n, 4), costate (n, 2, 4), value (n, 2), control (n, 2)) with the cars swapped."""
     return {
-        "x": d["x"][:, _SWAP],
-        "costate": d["costate"][:, ::-1][:, :, _SWAP].copy(),
+        "x": swap_state(d["x"]),
+        "costate": swap_state(d["costate"][:, ::-1]),
         "value": d["value"][:, ::-1].copy(),
         "control": d["control"][:, ::-1].copy(),
     }
@@ -595,7 +567,7 @@ def swap_cars(result: NashResult) -> NashResult:
         first={1: 2, 2: 1}.get(result.first, result.first),
         sol=sol,
         certificate=cert,
-        x0=result.x0[_SWAP],
+        x0=swap_state(result.x0),
         theta=(result.theta[1], result.theta[0]),
         **_swap_dense({k: getattr(result, k) for k in ("x", "costate", "value", "control")}),
     )
@@ -608,15 +580,19 @@ def replay_return(
     theta: tuple[float, float],
     params: GameParams = DEFAULT_PARAMS,
     substeps: int = 20,
+    reward_mode: str = "sampled",
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """What the environment pays an equilibrium: its controls replayed on the env's step grid.
 
     The equilibrium control u*(t) = clip(λ_i[v_i]/2) is averaged over each env step
     [k·dt, (k+1)·dt] (``substeps`` + 1 trapezoid points, linear interpolation on ``t``), held over
-    the step with the env's exact dynamics, and scored exactly like the env: r_k = dt·f_i(x_k, u_k)
-    for k = 0..n_steps−1 plus c_i(x_n). This is the like-for-like reference for a closed-loop
-    return; it differs from the BVP's V_i(0) by the left-point quadrature of the collision term,
-    whose sigmoid edges (width 1/γ = 0.1 m, ~6 ms at 18 m/s) are far shorter than dt.
+    the step, and scored by the game's core exactly like the env
+    (:func:`intersection_env.game.episode_return`): with ``reward_mode="sampled"``
+    r_k = dt·f_i(x_k, u_k) for k = 0..n_steps−1 plus c_i(x_n). This is the like-for-like reference
+    for a closed-loop return; it differs from the BVP's V_i(0) mostly by the left-point quadrature of
+    the collision term, whose sigmoid edges (width 1/γ = 0.1 m, ~6 ms at 18 m/s) are far shorter
+    than dt. ``reward_mode="integrated"`` integrates f over each step instead; what is left is
+    the hold of the controls.
 
     Parameters
     ----------
@@ -629,6 +605,9 @@ def replay_return(
     theta : (θ1, θ2)
     params : GameParams
         Its ``dt`` and ``n_steps`` define the replay grid.
+    substeps : int
+        Trapezoid intervals per step of the control average.
+    reward_mode : "sampled" or "integrated"
 
     Returns
     -------
@@ -645,18 +624,14 @@ def replay_return(
         raise ValueError("t must be non-decreasing")
     if t[0] > 1e-9 or t[-1] < params.horizon - 1e-9:
         raise ValueError(f"t must cover [0, T] = [0, {params.horizon:g}] s; got [{t[0]:g}, {t[-1]:g}]")
+    check_reward_mode(reward_mode)
     u_star = controls_from_costates(np.stack([costate[:, 0, V1], costate[:, 1, V2]], axis=-1), params)
-    th = np.asarray(theta, dtype=np.float64)
-    states = np.empty((params.n_steps + 1, 4))
-    states[0] = np.asarray(x0, dtype=np.float64)
-    total = np.zeros(2)
     frac = np.linspace(0.0, 1.0, substeps + 1)
     weights = np.full(substeps + 1, 1.0 / substeps)
     weights[[0, -1]] *= 0.5
-    for k in range(params.n_steps):
-        ts = (k + frac) * params.dt
-        u = np.array([weights @ np.interp(ts, t, u_star[:, i]) for i in range(2)])
-        total += params.dt * running_reward(states[k], u, th, params)
-        states[k + 1] = step(states[k], u, params.dt)
-    total += terminal_reward(states[-1], params)
-    return total, states
+    ts = (np.arange(params.n_steps)[:, None] + frac) * params.dt  # (n_steps, substeps + 1)
+    u = np.stack([np.interp(ts, t, u_star[:, i]) @ weights for i in range(2)], axis=-1)  # (n_steps, 2)
+    episode = episode_return(
+        np.asarray(x0, dtype=np.float64), u, np.asarray(theta, dtype=np.float64), params, reward_mode
+    )
+    return episode.returns, episode.states
