@@ -6,7 +6,7 @@ Importing the package registers the environment in PettingZoo's registries (1.27
 
 import pettingzoo as _pettingzoo
 
-from .dynamics import make_state, state_derivative, state_view, step
+from .dynamics import make_state, state_view, step
 from .environment import ENV_ID, IntersectionParallelEnv, env, parallel_env, raw_env
 from .params import DEFAULT_PARAMS, LAMBDA_VALUES, THETA_PAIRS, THETA_VALUES, GameParams, theta_pair, theta_pair_name
 from .rewards import (
@@ -40,7 +40,6 @@ __all__ = [
     "physical_collision",
     "raw_env",
     "running_reward",
-    "state_derivative",
     "state_view",
     "step",
     "terminal_reward",

@@ -24,7 +24,6 @@ __all__ = [
     "clip_action",
     "clip_scalar",
     "make_state",
-    "state_derivative",
     "state_view",
     "step",
 ]
@@ -145,11 +144,3 @@ def car_trajectory(
     v = v0 + np.concatenate([[0.0], np.cumsum(dv)])
     dd, _ = car_step(0.0, v[:-1], u, dt)
     return d0 + np.concatenate([[0.0], np.cumsum(dd)]), v
-
-
-def state_derivative(x: ArrayLike, u: ArrayLike) -> NDArray[np.float64]:
-    """Continuous-time dynamics h(x, u) = (v1, u1, v2, u2), shape (..., 4)."""
-    x = _as_state(x)
-    u = _as_action(u)
-    _, v1, _, v2 = state_view(x)
-    return make_state(v1, u[..., 0], v2, u[..., 1])

@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .params import DEFAULT_PARAMS, GameParams
 
-__all__ = ["CAR_COLORS", "HumanWindow", "IntersectionRenderer", "render_frame"]
+__all__ = ["CAR_COLORS", "HumanWindow", "IntersectionRenderer"]
 
 CAR_COLORS = ((31, 119, 180), (255, 127, 14))
 """RGB of car 1 (blue) and car 2 (orange)."""
@@ -189,16 +189,6 @@ class IntersectionRenderer:
         label = f"car2 θ={theta2:g}"
         draw_text(img, label, 2 * scale, self.size - (4 * len(label) + 2) * scale, scale, CAR_COLORS[1])
         return img
-
-
-def render_frame(
-    x: ArrayLike, t: float, theta: ArrayLike, params: GameParams = DEFAULT_PARAMS, size: int = 512
-) -> NDArray[np.uint8]:
-    """One picture of state ``x`` (4,) at time ``t`` [s] with danger zones of ``theta`` (2,); (size, size, 3) uint8.
-
-    Builds a renderer per call; keep an :class:`IntersectionRenderer` to draw many frames.
-    """
-    return IntersectionRenderer(params, size).frame(x, t, theta)
 
 
 class HumanWindow:

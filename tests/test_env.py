@@ -26,7 +26,7 @@ def _quiet_api_test_option():
         yield
 
 
-# --------------------------------------------------------------------------- independent references (SPEC §2)
+# ------------------------------------------------------------- independent references (the game of docs/game.md)
 def hand_running(x, u, theta):
     """f_i = −u_i² − b·C with C the product of four sigmoids; σ through tanh (not the model's expit)."""
     r, length, w, gamma, b = 70.0, 3.0, 1.5, 10.0, 1e4

@@ -209,7 +209,7 @@ def test_symmetric_tie_goes_to_car_1_first_and_stays_certified():
 
 
 def test_both_go_false_equilibrium_converges_but_is_rejected():
-    """SPEC §3: from symmetric starts the BVP converges to 'both go' (both ≈ −1705); yielding is better."""
+    """From symmetric starts (docs/nash.md) the BVP converges to 'both go' (both ≈ −1705); yielding is better."""
     x0 = [15.0, 18.0, 15.0, 18.0]
     theta = theta_pair("a_a")
     bad = solve_nash(x0, theta, settings=SolverSettings(guesses=("const_10_10",)))

@@ -1,4 +1,4 @@
-"""Best-response certificate of a candidate open-loop Nash equilibrium (SPEC §3).
+"""Best-response certificate of a candidate open-loop Nash equilibrium (docs/nash.md).
 
 A candidate (u1(t), u2(t)) is an open-loop Nash equilibrium when neither car can raise
 its own reward by changing its own control trajectory while the other keeps its own.
