@@ -377,11 +377,23 @@ def test_aec_refuses_a_bad_action_at_the_agent_that_gave_it():
         ({"action_type": "discrete", "action_grid": (0.0, np.nan)}, "finite"),
         ({"render_mode": "ansi"}, "render_mode"),
         ({"params": {"dt": 0.05}}, "GameParams"),
+        ({"reward_mode": "exact"}, r"reward_mode must be one of \('sampled', 'integrated'\)"),
+        ({"reward_mode": None}, "reward_mode must be one of"),
+        ({"theta": "a_b"}, "theta.*named pair"),
+        ({"theta": ("a", "fast")}, "theta.*named pair"),
     ],
 )
 def test_bad_constructor_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         intersection_env.parallel_env(**kwargs)
+
+
+def test_theta_accepts_pair_names_as_the_numbers_they_name():
+    for spelling in ("a_na", ("a", "na"), "a,na", "1,5"):
+        assert intersection_env.parallel_env(theta=spelling).theta == (1.0, 5.0)
+    env = intersection_env.parallel_env()
+    env.reset(options={"theta": "na_a"})
+    assert env.theta == (5.0, 1.0)
 
 
 @pytest.mark.parametrize(

@@ -315,3 +315,16 @@ def test_replay_return_converges_to_the_bvp_value_as_the_step_shrinks():
     fine, _ = replay_return(p["t"], p["costate"], p["x"][0], theta, replace(DEFAULT_PARAMS, dt=0.001), substeps=4)
     assert np.abs(fine - v0).max() < 1e-3 * np.abs(v0).max()
     assert np.abs(coarse - v0).max() > 5 * np.abs(fine - v0).max()
+
+
+def test_integrated_replay_pays_the_equilibrium_its_value_at_the_env_step():
+    """Integrated rewards leave only the hold of the controls: within 1 % at dt = 0.05 where sampled is not."""
+    p = _data_case("na_na", 14)  # (17, 17): a close call, collision term matters
+    theta = theta_pair("na_na")
+    v0 = p["value"][0].sum()
+    sampled, s_states = replay_return(p["t"], p["costate"], p["x"][0], theta)
+    integrated, i_states = replay_return(p["t"], p["costate"], p["x"][0], theta, reward_mode="integrated")
+    np.testing.assert_array_equal(s_states, i_states)  # the same trajectory, paid two ways
+    assert abs(integrated.sum() - v0) < 0.01 * abs(v0) < abs(sampled.sum() - v0)
+    with pytest.raises(ValueError, match="reward_mode"):
+        replay_return(p["t"], p["costate"], p["x"][0], theta, reward_mode="left_point")

@@ -114,6 +114,38 @@ def test_outcomes_are_recomputed_from_the_trajectories(batch):
     assert batch.social_value.shape == (len(SCENARIOS),)
 
 
+def test_integrated_values_are_the_trajectories_paid_with_integrated_rewards(batch):
+    """values_integrated: the integrated env replaying the batch's actions, and a fine trapezoid by hand."""
+    p = DEFAULT_PARAMS
+    for s_i, s in enumerate(SCENARIOS):
+        env = env_module.parallel_env(theta=tuple(THETA_VALUES[t] for t in s.theta), reward_mode="integrated")
+        env.reset(options={"initial_state": s.x0})
+        total = np.zeros(2)
+        for u in batch.actions[s_i]:
+            _, r, *_ = env.step({AGENTS[0]: np.array([u[0]]), AGENTS[1]: np.array([u[1]])})
+            total += [r[a] for a in AGENTS]
+        np.testing.assert_allclose(batch.values_integrated[s_i], total, rtol=1e-12, atol=1e-9)
+    np.testing.assert_array_equal(batch.social_value_integrated, batch.values_integrated.sum(axis=-1))
+    # the scenario the modes disagree on most, by hand: 4001-point trapezoid of −b·C along each step's quadratic
+    s_i = int(np.argmax(np.abs(batch.social_value - batch.social_value_integrated)))
+    assert abs(batch.social_value[s_i] - batch.social_value_integrated[s_i]) > 1.0  # the modes really differ
+    theta = np.array([THETA_VALUES[t] for t in SCENARIOS[s_i].theta])
+    sub = np.linspace(0.0, p.dt, 4001)
+    by_hand = np.zeros(2)
+    for x, u in zip(batch.states[s_i, :-1], batch.actions[s_i], strict=True):
+        d1 = x[0] + x[1] * sub + 0.5 * u[0] * sub**2
+        d2 = x[2] + x[3] * sub + 0.5 * u[1] * sub**2
+        g = [
+            (1 / (1 + np.exp(-p.sigmoid_sharpness * (d - p.crossing + th * p.car_width / 2))))
+            * (1 / (1 + np.exp(p.sigmoid_sharpness * (d - p.zone_exit))))
+            for d, th in ((d1, theta[0]), (d2, theta[1]))
+        ]
+        by_hand += -p.dt * u**2 - p.collision_weight * np.trapezoid(g[0] * g[1], sub)
+    x_end = batch.states[s_i, -1]
+    by_hand += p.progress_weight * x_end[[0, 2]] - (x_end[[1, 3]] - p.v_ref) ** 2
+    np.testing.assert_allclose(batch.values_integrated[s_i], by_hand, rtol=0, atol=1e-2)
+
+
 def test_one_value_call_per_step():
     vs = AnalyticValueSet()
     run_scenarios(SCENARIOS[:3], vs)
