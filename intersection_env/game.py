@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from .dynamics import D1, D2, V1, V2, _as_state, car_step, make_state
 from .dynamics import step as _dynamics_step
 from .params import DEFAULT_PARAMS, GameParams
-from .rewards import _collision_core, _effort, _sigmoid_float, car_terminal_reward, sigmoid
+from .rewards import _collision_core, _sigmoid_float, car_terminal_reward, sigmoid
 from .rewards import terminal_reward as _terminal_reward
 
 __all__ = [
@@ -178,11 +178,6 @@ def transition(x: ArrayLike, u: ArrayLike, params: GameParams = DEFAULT_PARAMS) 
     return _dynamics_step(x, u, params.dt)
 
 
-def _sampled_collision(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, sig: Callable):
-    """−dt·b·C(x_k): the collision term at the step's start, held over the step [reward]."""
-    return params.dt * (-params.collision_weight * _collision_core(d1, d2, th1, th2, params, sig))
-
-
 def _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams):
     """−b·∫₀^dt C(d1(s), d2(s)) ds with d(s) = d + v·s + u·s²/2 [reward], composite Gauss–Legendre.
 
@@ -202,13 +197,19 @@ def _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams):
 
 
 def _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, last, reward_mode: str, sig: Callable):
-    """THE episode rule, on floats or arrays: r_k = dt·f(x_k, u_k) (or ∫ f over the step), plus c(x_K) on the last."""
+    """THE episode rule, on floats or arrays: r_k = dt·f(x_k, u_k) (or ∫ f over the step), plus c(x_K) on the last.
+
+    Returns a :class:`StepOutcome` of floats/tuples (scalar path) or of per-car components (arrays).
+    """
     dt = params.dt
-    if reward_mode == "sampled":
-        collision = _sampled_collision(d1, v1, d2, v2, u1, u2, th1, th2, params, sig)
+    if reward_mode == "sampled":  # −dt·b·C(x_k): the collision term at the step's start, held over the step
+        collision = dt * (-params.collision_weight * _collision_core(d1, d2, th1, th2, params, sig))
     else:
         collision = _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params)
-    effort1, effort2 = dt * _effort(u1), dt * _effort(u2)  # u is constant over the step: exact in both modes
+        if sig is _sigmoid_float:
+            collision = float(collision)
+    # effort dt·(−u²) (rewards' −u·u inline: this is the env's per-step path); u is held, so exact in both modes
+    effort1, effort2 = dt * -(u1 * u1), dt * -(u2 * u2)
     nd1, nv1 = car_step(d1, v1, u1, dt)
     nd2, nv2 = car_step(d2, v2, u2, dt)
     if last is True:
@@ -218,7 +219,17 @@ def _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, last, rewar
     else:  # per-row last-step flags (...)
         term1 = np.where(last, car_terminal_reward(nd1, nv1, params), 0.0)
         term2 = np.where(last, car_terminal_reward(nd2, nv2, params), 0.0)
-    return (nd1, nv1, nd2, nv2), (effort1, effort2), collision, (term1, term2)
+    # tuple.__new__: the NamedTuple's own constructor costs a few tenths of a µs on the env's per-step path
+    return tuple.__new__(
+        StepOutcome,
+        (
+            (nd1, nv1, nd2, nv2),
+            (effort1, effort2),
+            collision,
+            (term1, term2),
+            (effort1 + collision + term1, effort2 + collision + term2),
+        ),
+    )
 
 
 def step_scalar(
@@ -230,13 +241,13 @@ def step_scalar(
     last: bool = False,
     reward_mode: str = "sampled",
 ) -> StepOutcome:
-    """:func:`step` of one state given as Python floats (the env's fast path); fields are floats/tuples."""
+    """:func:`step` of one state given as Python floats (the env's fast path): fields are floats and tuples.
+
+    ``theta`` must be 2 Python floats, ``reward_mode`` valid (the env checks both once, at construction).
+    """
     d1, v1, d2, v2 = x
-    nxt, (e1, e2), coll, (t1, t2) = _step_core(
-        d1, v1, d2, v2, u1, u2, theta[0], theta[1], params, bool(last), reward_mode, _sigmoid_float
-    )
-    coll = float(coll)
-    return StepOutcome(nxt, (e1, e2), coll, (t1, t2), (e1 + coll + t1, e2 + coll + t2))
+    th1, th2 = theta
+    return _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params, bool(last), reward_mode, _sigmoid_float)
 
 
 def step(
@@ -279,7 +290,7 @@ def step(
     if not isinstance(last, bool):
         last = np.asarray(last, dtype=bool)
     d1, v1, d2, v2 = (x[..., i] for i in range(4))
-    nxt, (e1, e2), coll, (t1, t2) = _step_core(
+    nxt, (e1, e2), coll, (t1, t2), _ = _step_core(
         d1, v1, d2, v2, u[..., 0], u[..., 1], theta[..., 0], theta[..., 1], params, last, reward_mode, sigmoid
     )
     shape = np.broadcast_shapes(np.shape(coll), np.shape(e1), np.shape(e2), np.shape(t1), np.shape(t2))
