@@ -6,6 +6,7 @@
 Rows:
 - ``parallel loop``: ``ParallelEnv.step`` with actions drawn beforehand from a seeded generator
   (the policy's cost is not counted), resetting at the end of each episode; one step = both cars.
+  ``integrated``: the same with ``reward_mode="integrated"`` (a 64-node quadrature per step).
 - ``performance_benchmark (AEC)``: PettingZoo's own ``pettingzoo.test.performance_benchmark`` on
   the AEC version (samples actions from the action spaces, 5 s, wall clock); a *cycle* is one
   step of every agent, i.e. one parallel step.
@@ -93,6 +94,12 @@ def measure(seconds: float, with_mpe: bool) -> list[Row]:
             seconds,
         )
         rows.append(("intersection", f"parallel loop, {action_type}", *rate))
+    rate = time_parallel_loop(
+        lambda: intersection_env.parallel_env(reward_mode="integrated"),
+        intersection_actions("continuous", 600),
+        seconds,
+    )
+    rows.append(("intersection", "parallel loop, continuous, integrated", *rate))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         rows.append(
@@ -155,7 +162,9 @@ def main(argv: list[str] | None = None) -> int:
     for env_name, loop, wall, cpu in rows:
         cells = (env_name, loop, f"{wall:,.0f}", f"{cpu:,.0f}", f"{1e6 / cpu:.1f}")
         print(" | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)))
-    worst = min(cpu for name, loop, _, cpu in rows if name == "intersection" and "parallel" in loop)
+    worst = min(  # the target is the default (sampled) env's
+        cpu for name, loop, _, cpu in rows if name == "intersection" and "parallel" in loop and "integrated" not in loop
+    )
     print(
         f"target >= 40,000 parallel steps/s on one core: {'met' if worst >= 40_000 else 'MISSED'} "
         f"(slowest intersection loop: {worst:,.0f} steps/s CPU)"

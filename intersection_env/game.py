@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from .dynamics import D1, D2, V1, V2, _as_state, car_step, make_state
 from .dynamics import step as _dynamics_step
 from .params import DEFAULT_PARAMS, GameParams
-from .rewards import _collision_core, _sigmoid_float, car_terminal_reward, sigmoid
+from .rewards import _collision_core, _sigmoid_float, _zone_constants, _zone_parts, car_terminal_reward, sigmoid
 from .rewards import terminal_reward as _terminal_reward
 
 __all__ = [
@@ -178,13 +178,28 @@ def transition(x: ArrayLike, u: ArrayLike, params: GameParams = DEFAULT_PARAMS) 
     return _dynamics_step(x, u, params.dt)
 
 
-def _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams):
+_NEGLIGIBLE = 1e-30
+"""Below this bound on C² over a step the integrated collision term is 0 (error < 1e-15·b·dt)."""
+
+
+def _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, sig: Callable = sigmoid):
     """−b·∫₀^dt C(d1(s), d2(s)) ds with d(s) = d + v·s + u·s²/2 [reward], composite Gauss–Legendre.
 
     64 nodes over the step (8 panels of dt/8 = 6.25 ms, about one sigmoid edge at 18 m/s each);
-    benchmarks/reward_modes.py measures the error against scipy's adaptive quadrature.
+    benchmarks/reward_modes.py measures the error against scipy's adaptive quadrature. A step that
+    stays far from a zone is 0 without quadrature: each car is within r = |v|·dt + |u|·dt²/2 of its
+    start, so g(d(s)) ≤ min(σ_in(d + r), σ_out(d − r)) ≤ √(σ_in(d + r)·σ_out(d − r)), and the
+    product of both cars' four sigmoids bounds C² (Python floats skip the quadrature; arrays get 0 there).
     """
-    s = params.dt * _GL_FRAC  # (Q,)
+    dt = params.dt
+    consts = _zone_constants(params)
+    bound = 1.0
+    for d, v, u, th in ((d1, v1, u1, th1), (d2, v2, u2, th2)):
+        r = abs(v) * dt + abs(u) * (0.5 * dt * dt)
+        bound = bound * _zone_parts(d + r, th, consts, sig)[0] * _zone_parts(d - r, th, consts, sig)[1]
+    if sig is _sigmoid_float and bound < _NEGLIGIBLE:
+        return 0.0
+    s = dt * _GL_FRAC  # (Q,)
 
     def path(d, v, u):
         d, v, u = (np.asarray(a, dtype=np.float64)[..., None] for a in (d, v, u))
@@ -193,7 +208,10 @@ def _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams):
     th1 = np.asarray(th1, dtype=np.float64)[..., None]
     th2 = np.asarray(th2, dtype=np.float64)[..., None]
     c = _collision_core(path(d1, v1, u1), path(d2, v2, u2), th1, th2, params)
-    return -params.collision_weight * params.dt * (c @ _GL_WEIGHT)
+    integral = -params.collision_weight * dt * (c @ _GL_WEIGHT)
+    if sig is _sigmoid_float:
+        return float(integral)
+    return np.where(bound < _NEGLIGIBLE, 0.0, integral)
 
 
 def _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, last, reward_mode: str, sig: Callable):
@@ -205,9 +223,7 @@ def _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, last, rewar
     if reward_mode == "sampled":  # −dt·b·C(x_k): the collision term at the step's start, held over the step
         collision = dt * (-params.collision_weight * _collision_core(d1, d2, th1, th2, params, sig))
     else:
-        collision = _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params)
-        if sig is _sigmoid_float:
-            collision = float(collision)
+        collision = _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params, sig)
     # effort dt·(−u²) (rewards' −u·u inline: this is the env's per-step path); u is held, so exact in both modes
     effort1, effort2 = dt * -(u1 * u1), dt * -(u2 * u2)
     nd1, nv1 = car_step(d1, v1, u1, dt)

@@ -76,3 +76,13 @@ def test_empathy_pair_names_and_modes():
     assert empathy_pair(("complete", "e")) == ("complete_e", ("complete", "e"))
     with pytest.raises(ValueError, match="empathy must be one of"):
         empathy_pair("empathetic")
+
+
+def test_the_solver_and_nash_package_use_the_game_s_concepts():
+    """One home: intersection_env.nash re-exports game.first_to_zone; the solver swaps with game.swap_state."""
+    import intersection_env.nash as nash
+    from intersection_env import game
+    from intersection_env.nash import solver
+
+    assert nash.first_to_zone is game.first_to_zone
+    assert not hasattr(solver, "_SWAP") and "first_to_zone" not in solver.__all__

@@ -187,3 +187,17 @@ def test_initial_state_and_observation():
         env = parallel_env()
         env_obs, _ = env.reset(seed=1)
         np.testing.assert_array_equal(env_obs["car_1"], game.observation(env.state()[:4], 0.0, (0.0, 0.0))[0])
+
+
+def test_integrated_collision_far_from_a_zone_is_zero_on_both_paths():
+    """The quadrature is skipped where a bound says C < 1e-15 over the step; the true integral is that small."""
+    theta = (5.0, 5.0)
+    for x in ((0.0, 18.0, 0.0, 18.0), (35.0, 18.0, 10.0, 18.0), (50.0, 18.0, 35.0, 0.0)):
+        u = (10.0, -5.0)
+        assert abs(quad_collision(x, u, theta)) < 1e-15 * B_DT
+        assert game.step_scalar(x, *u, theta, P, False, "integrated").collision == 0.0
+        assert float(game.step(x, u, theta, reward_mode="integrated").collision) == 0.0
+    # next to the zone the bound does not fire: a tiny but non-zero integral is computed
+    near = game.step_scalar((30.0, 18.0, 34.0, 18.0), 0.0, 0.0, theta, P, False, "integrated").collision
+    assert near == pytest.approx(quad_collision((30.0, 18.0, 34.0, 18.0), (0.0, 0.0), theta), rel=1e-6)
+    assert near < 0.0
