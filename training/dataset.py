@@ -1,19 +1,26 @@
-"""On-disk format of the Nash data set (SPEC §4), shared by the generator and the trainer.
+"""On-disk format of the Nash data set (docs/nash.md, "data set"), shared by the generator and the trainer.
 
-Layout of a data directory::
+Layout of a data directory (default :func:`default_data_dir`, ``data/nash`` in the repository)::
 
     DIR/manifest.json                  constants, solver settings, one entry per finished case
     DIR/cases/<theta>/<split>_<k>.npz  one certified-or-not solution, resampled on a uniform grid
 
 Each case file holds float32 arrays ``t`` (M,) [s], ``x`` (M, 4), ``costate`` (M, 2, 4)
-(row i is λᵢ = ∇ₓVᵢ) and ``value`` (M, 2). Files and the manifest are written atomically
-(temporary file + ``os.replace``), so a run killed at any moment leaves only complete
-cases behind and can resume. A directory made under other game constants is refused.
+(row i is λᵢ = ∇ₓVᵢ) and ``value`` (M, 2); its manifest entry records the file's ``sha256``
+(manifests written before that have none; their files are checked by loading them). Files
+and the manifest are written atomically (temporary file + ``os.replace``, mode 0666 minus
+the umask), and a case file's bytes depend only on its arrays, so a run killed at any moment
+leaves only complete cases behind and resumes to the same bytes. A directory made under
+other game constants is refused; a damaged case file or manifest is a ``ValueError`` that
+names the file.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
+import math
 import os
 import tempfile
 from collections.abc import Iterable
@@ -32,7 +39,10 @@ __all__ = [
     "SPLITS",
     "TrajectoryData",
     "case_id",
+    "default_data_dir",
+    "file_sha256",
     "initial_states",
+    "jsonable",
     "load_manifest",
     "load_split",
     "new_manifest",
@@ -44,10 +54,43 @@ __all__ = [
 FORMAT_NAME = "intersection-nash-dataset"
 FORMAT_VERSION = 1
 SPLITS = ("train", "test")
+CASE_ARRAYS = ("t", "x", "costate", "value")
+
+
+def default_data_dir() -> Path:
+    """The shipped data set's directory, ``data/nash`` in the repository (not the working directory).
+
+    Anchored on this package's location like ``agents.value_net.MODEL_DIR``, so every command
+    finds the same data set whatever directory it is started from.
+    """
+    return Path(__file__).resolve().parents[1] / "data" / "nash"
+
+
+def jsonable(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, ±inf) replaced by ``None``, for strict JSON.
+
+    Recurses into dicts, lists and tuples (tuples become lists); numpy scalars become Python numbers.
+    """
+    if isinstance(obj, dict):
+        return {k: jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def initial_states(split: str, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
-    """SPEC §4 meshes of initial states, shape (K, 4), d1-major order.
+    """The data set's meshes of initial states (docs/nash.md), shape (K, 4), d1-major order.
 
     train: d1 ∈ {15.1, 15.6, …, 20.1} × d2 ∈ {15.0, 15.5, …, 20.0} (121);
     test: d1, d2 ∈ {15, 16, …, 20} (36); v1 = v2 = ``params.v0``.
@@ -73,13 +116,21 @@ def case_id(theta: str, split: str, index: int) -> str:
     return f"{theta}/{split}_{index:03d}"
 
 
-def _atomic_write_bytes(path: Path, write) -> None:
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Replace ``path`` by ``data`` atomically, with the mode a plain ``open(path, "w")`` would give."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
-            write(fh)
+            fh.write(data)
             fh.flush()
+            os.fchmod(fh.fileno(), 0o666 & ~_umask())  # mkstemp creates 0600
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
@@ -115,14 +166,44 @@ def write_case(
         if not np.all(np.isfinite(arrays[name])):
             raise ValueError(f"case {cid}: {name} has non-finite entries")
     rel = f"cases/{cid}.npz"
-    _atomic_write_bytes(Path(directory) / rel, lambda fh: np.savez_compressed(fh, **arrays))
+    _atomic_write_bytes(Path(directory) / rel, _npz_bytes(arrays))
     return rel
 
 
-def read_case(directory: str | os.PathLike, rel: str) -> dict[str, NDArray[np.float32]]:
-    """Arrays of one case file (see :func:`write_case`)."""
-    with np.load(Path(directory) / rel) as data:
-        return {k: data[k] for k in ("t", "x", "costate", "value")}
+def _npz_bytes(arrays: dict[str, NDArray]) -> bytes:
+    """``np.savez_compressed`` into memory (numpy stamps members 1980-01-01: same arrays, same bytes)."""
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def read_case(directory: str | os.PathLike, rel: str, sha256: str | None = None) -> dict[str, NDArray[np.float32]]:
+    """Arrays of one case file (see :func:`write_case`), checked.
+
+    Raises ``ValueError`` naming the file when it is missing, not a readable ``.npz``, lacks
+    one of the arrays ``t``, ``x``, ``costate``, ``value``, has inconsistent shapes, or (when
+    ``sha256`` is given) has other bytes than recorded.
+    """
+    path = Path(directory) / rel
+    try:
+        raw = path.read_bytes()
+    except OSError as err:
+        raise ValueError(f"case file {path} cannot be read ({err.strerror or err}); rerun generate") from None
+    if sha256 is not None and hashlib.sha256(raw).hexdigest() != sha256:
+        raise ValueError(f"case file {path} is damaged: its SHA-256 differs from the manifest's")
+    try:
+        with np.load(io.BytesIO(raw), allow_pickle=False) as data:
+            arrays = {k: data[k] for k in CASE_ARRAYS}
+    except KeyError as err:
+        raise ValueError(f"case file {path} is damaged: it has no array {err}") from None
+    except Exception as err:  # BadZipFile, truncated members, not an npz at all, ...
+        raise ValueError(f"case file {path} is damaged: {type(err).__name__}: {err}") from None
+    m = arrays["t"].shape[0] if arrays["t"].ndim == 1 else -1
+    expected = {"t": (m,), "x": (m, 4), "costate": (m, 2, 4), "value": (m, 2)}
+    for name, shape in expected.items():
+        if arrays[name].shape != shape:
+            raise ValueError(f"case file {path} is damaged: {name} has shape {arrays[name].shape}, expected {shape}")
+    return arrays
 
 
 def new_manifest(params: GameParams, solver: dict[str, Any], software_version: str) -> dict[str, Any]:
@@ -138,24 +219,41 @@ def new_manifest(params: GameParams, solver: dict[str, Any], software_version: s
 
 
 def write_manifest(directory: str | os.PathLike, manifest: dict[str, Any]) -> None:
-    """Write ``DIR/manifest.json`` atomically."""
-    text = json.dumps(manifest, indent=1, sort_keys=True).encode()
-    _atomic_write_bytes(Path(directory) / "manifest.json", lambda fh: fh.write(text))
+    """Write ``DIR/manifest.json`` atomically, as strict JSON (NaN/inf stored as null).
+
+    When the file already holds exactly these bytes it is left alone (bytes, mode and time stamp).
+    """
+    text = json.dumps(jsonable(manifest), indent=1, sort_keys=True, allow_nan=False).encode()
+    path = Path(directory) / "manifest.json"
+    try:
+        if path.read_bytes() == text:
+            return
+    except OSError:
+        pass
+    _atomic_write_bytes(path, text)
 
 
 def load_manifest(directory: str | os.PathLike, params: GameParams | None = DEFAULT_PARAMS) -> dict[str, Any]:
     """Read and validate ``DIR/manifest.json``.
 
-    Raises ``FileNotFoundError`` when there is none and ``ValueError`` when it is of another
-    format or was made under game constants other than ``params`` (pass ``None`` to skip
-    that check).
+    Raises ``FileNotFoundError`` when there is none and ``ValueError`` (naming the file) when
+    it is not JSON, not a manifest object with a ``cases`` mapping, of another format, or was
+    made under game constants other than ``params`` (pass ``None`` to skip that check).
     """
     path = Path(directory) / "manifest.json"
     if not path.is_file():
         raise FileNotFoundError(
             f"no data set at {directory}: {path} does not exist (run `python -m training generate`)"
         )
-    manifest = json.loads(path.read_text())
+    try:
+        manifest = json.loads(path.read_bytes())
+    except (ValueError, UnicodeDecodeError) as err:  # JSONDecodeError is a ValueError
+        raise ValueError(f"{path} is not valid JSON ({err}); delete the directory to regenerate it") from None
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("cases"), dict):
+        raise ValueError(
+            f"{path} is not a {FORMAT_NAME} manifest: expected a JSON object with a 'cases' mapping "
+            f"(got {'an object without one' if isinstance(manifest, dict) else type(manifest).__name__})"
+        )
     if manifest.get("format") != FORMAT_NAME or manifest.get("format_version") != FORMAT_VERSION:
         raise ValueError(
             f"{path} is not a {FORMAT_NAME} v{FORMAT_VERSION} manifest "
@@ -209,7 +307,7 @@ def load_split(
     """Pool the trajectory points of θ pair ``theta`` and ``split`` ("train", "test" or both).
 
     Cases not certified as equilibria are left out unless ``certified_only=False``.
-    Raises ``ValueError`` when no case matches.
+    Raises ``ValueError`` when no case matches or a case file is damaged (the message names it).
     """
     if theta not in THETA_PAIRS:
         raise ValueError(f"unknown theta pair {theta!r}; accepted: {', '.join(THETA_PAIRS)}")
@@ -230,7 +328,7 @@ def load_split(
         )
     parts: dict[str, list[NDArray]] = {"t": [], "x": [], "costate": [], "value": [], "case": []}
     for k, (_, entry) in enumerate(chosen):
-        arrays = read_case(directory, entry["file"])
+        arrays = read_case(directory, entry["file"], entry.get("sha256"))
         for name in ("t", "x", "costate", "value"):
             parts[name].append(arrays[name])
         parts["case"].append(np.full(arrays["t"].shape[0], k, dtype=np.int64))
