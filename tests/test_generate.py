@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -15,9 +17,9 @@ import pytest
 
 from intersection_env.nash import SolverSettings
 from intersection_env.params import GameParams
-from training.__main__ import main
+from training.__main__ import build_parser, main
 from training.dataset import initial_states, load_manifest, load_split, new_manifest, read_case, write_manifest
-from training.generate_data import data_grid, run_generate, solver_record
+from training.generate_data import LOCK_NAME, data_grid, run_generate, solver_record
 
 ROOT = Path(__file__).resolve().parents[1]
 GUESSES = ("paper_1", "paper_2")  # two guesses keep the end-to-end runs short
@@ -133,3 +135,248 @@ def test_solve_json(capsys):
 def test_solve_bad_input_is_an_error_message(capsys):
     assert main(["solve", "--theta", "a_a", "--x0", "15", "nan", "15", "18"]) == 2
     assert "x0 must be 4 finite numbers" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------- issue 11: nothing lost, nothing stale
+def _runner(out: Path, workers: int, theta: str = "a_na", limit: int = 3) -> list[str]:
+    """A `generate` run in a subprocess without the CLI's other subcommands (no torch import: fast start)."""
+    code = (
+        "import sys; from intersection_env.nash import SolverSettings; "
+        "from training.generate_data import run_generate; "
+        f"run_generate(sys.argv[1], [{theta!r}], 'test', workers={workers}, limit={limit}, progress=False, "
+        f"settings=SolverSettings(guesses={GUESSES!r}))"
+    )
+    return [sys.executable, "-c", code, str(out)]
+
+
+def _case_bytes(out: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted((out / "cases").rglob("*.npz"))}
+
+
+def _strict_json(text: str):
+    def refuse(name: str):
+        raise ValueError(f"not strict JSON: {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def _children(pid: int) -> list[int]:
+    """PIDs of the live child processes of ``pid`` (psutil when installed, else /proc)."""
+    try:
+        import psutil
+
+        return [c.pid for c in psutil.Process(pid).children(recursive=True)]
+    except ImportError:
+        kids = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                kids.append(int(stat.parent.name))
+        return kids
+
+
+def _alive(pid: int) -> bool:
+    """True while ``pid`` runs (a zombie waiting to be reaped by init counts as gone)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+def test_second_writer_is_refused_and_no_entry_is_lost(tmp_path, capsys):
+    """Two runs into one directory at once: the second is refused (exit 2, the directory and the first
+    run's PID named); after the first ends, the second run adds its cases next to the first's."""
+    out = tmp_path / "data"
+    build_parser()  # import every subcommand now, not while the first run works
+    first = subprocess.Popen(_runner(out, 1, "a_a", 3), env=_env(), stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / "manifest.json").exists() and first.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert first.poll() is None, "the first run should still be solving"
+        second = ["generate", "--out", str(out), "--theta", "na_na", "--split", "test", "--limit", "1"]
+        second += ["--workers", "1", "--guesses", *GUESSES]
+        assert main(second) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: "), err
+        assert str(out) in err[0] and f"PID {first.pid}" in err[0]
+    finally:
+        first.wait(timeout=120)
+    assert first.returncode == 0, first.stderr.read()
+    assert main(second) == 0  # now the directory is free
+    manifest = load_manifest(out)
+    assert sorted(manifest["cases"]) == ["a_a/test_000", "a_a/test_001", "a_a/test_002", "na_na/test_000"]
+    assert load_split(out, "a_a", "test").case_ids == ("a_a/test_000", "a_a/test_001", "a_a/test_002")
+    assert load_split(out, "na_na", "test").case_ids == ("na_na/test_000",)
+    assert not (out / LOCK_NAME).exists()  # the lock file goes with the run
+
+
+def test_damaged_case_files_are_resolved_on_resume(tmp_path, capsys):
+    """A truncated file and a file with other contents are solved again (to the same bytes); an intact
+    file listed by an old manifest without checksums is kept and gains its sha256."""
+    out = tmp_path / "data"
+    run_generate(out, ["a_na"], "test", workers=1, limit=3, progress=False, settings=FAST)
+    original = _case_bytes(out)
+    listed = load_manifest(out)["cases"]
+    for cid, entry in listed.items():  # the recorded checksum is the file's
+        assert entry["sha256"] == hashlib.sha256((out / entry["file"]).read_bytes()).hexdigest(), cid
+
+    f0, f1, f2 = (out / listed[f"a_na/test_00{k}"]["file"] for k in range(3))
+    f0.write_bytes(f0.read_bytes()[:100])  # truncated
+    arrays = read_case(out, listed["a_na/test_001"]["file"])
+    np.savez_compressed(f1, **(arrays | {"value": arrays["value"] + 1}))  # loads, but other contents
+    manifest = load_manifest(out)
+    del manifest["cases"]["a_na/test_002"]["sha256"]  # as written before checksums existed
+    write_manifest(out, manifest)
+    stamp2 = f2.stat().st_mtime_ns
+    capsys.readouterr()
+
+    resumed = run_generate(out, ["a_na"], "test", workers=1, limit=3, progress=False, settings=FAST)
+    said = capsys.readouterr().out
+    assert "re-solving 2 damaged or missing case file(s)" in said
+    assert str(f0) in said and str(f1) in said and str(f2) not in said
+    assert _case_bytes(out) == original
+    assert f2.stat().st_mtime_ns == stamp2  # not re-solved
+    assert resumed["cases"]["a_na/test_002"]["sha256"] == hashlib.sha256(original[str(f2.relative_to(out))]).hexdigest()
+    assert load_split(out, "a_na", "test").case_ids == ("a_na/test_000", "a_na/test_001", "a_na/test_002")
+
+
+def test_workers_die_with_their_parent(tmp_path):
+    """SIGKILL on a 2-worker run's parent: its workers (and the resource tracker) end within seconds
+    and write no further case."""
+    out = tmp_path / "data"
+    proc = subprocess.Popen(_runner(out, 2, "a_a", 4), env=_env(), stderr=subprocess.DEVNULL)
+    kids: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:
+            kids = _children(proc.pid)
+            if len(kids) >= 3:  # the resource tracker and two workers
+                break
+            time.sleep(0.05)
+        time.sleep(1.0)  # the workers import and start solving
+        kids = sorted(set(kids) | set(_children(proc.pid)))
+        assert proc.poll() is None and len(kids) >= 2, kids
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        written = _case_bytes(out) if (out / "cases").exists() else {}
+        deadline = time.monotonic() + 5
+        while any(_alive(k) for k in kids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        survivors = [k for k in kids if _alive(k)]
+        time.sleep(0.5)
+        after = _case_bytes(out) if (out / "cases").exists() else {}
+    finally:
+        for k in kids:  # processes this test started: never leave them running
+            if _alive(k):
+                os.kill(k, signal.SIGKILL)
+    assert survivors == [], f"processes outlived their parent: {survivors}"
+    assert after == written, "a case was written after the parent died"
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory) -> tuple[Path, float]:
+    """A 3-case run that nobody interrupted, and its wall time [s]."""
+    ref = tmp_path_factory.mktemp("uninterrupted")
+    start = time.perf_counter()
+    subprocess.run(_runner(ref, 1), env=_env(), check=True, timeout=300)
+    return ref, time.perf_counter() - start
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_generate_killed_at_random_points_resumes_to_identical_bytes(tmp_path, workers, uninterrupted):
+    """Three SIGKILLs (of the whole process group) at seeded random times, then an uninterrupted
+    rerun: the case files are byte-identical to a run that was never interrupted."""
+    ref, t_ref = uninterrupted
+    reference = _case_bytes(ref)
+    assert len(reference) == 3
+
+    out = tmp_path / "killed"
+    rng = np.random.default_rng(11 + workers)
+    for k, frac in enumerate(rng.uniform([0.2, 0.1, 0.1], [0.6, 0.9, 0.9])):
+        proc = subprocess.Popen(_runner(out, workers), env=_env(), stderr=subprocess.DEVNULL, start_new_session=True)
+        time.sleep(frac * t_ref)
+        running = proc.poll() is None
+        if running:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+        if k == 0:
+            assert running, "the first kill should land while the run is working"
+    subprocess.run(_runner(out, workers), env=_env(), check=True, timeout=300)
+    assert _case_bytes(out) == reference
+    manifest = load_manifest(out)
+    assert sorted(manifest["cases"]) == sorted(load_manifest(ref)["cases"])
+    for entry in manifest["cases"].values():
+        assert entry["sha256"] == hashlib.sha256((out / entry["file"]).read_bytes()).hexdigest()
+    assert not list(out.rglob("*.tmp")) and not (out / LOCK_NAME).exists()
+
+
+def test_generate_onto_a_file_or_a_read_only_directory_is_one_error_line(tmp_path, capsys, monkeypatch):
+    args = ["--theta", "a_a", "--split", "test", "--limit", "1", "--workers", "1", "--guesses", *GUESSES]
+    target = tmp_path / "a_file"
+    target.write_text("not a directory")
+    assert main(["generate", "--out", str(target), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and str(target) in err[0], err
+    assert target.read_text() == "not a directory"
+
+    ro = tmp_path / "read_only"
+    ro.mkdir()
+    if os.geteuid() == 0:  # root writes anywhere: make the file system refuse writes under ro instead
+        real_open = os.open
+
+        def refusing_open(path, flags, *rest, **kw):
+            if str(path).startswith(str(ro)) and flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT):
+                raise PermissionError(13, "Permission denied", str(path))
+            return real_open(path, flags, *rest, **kw)
+
+        monkeypatch.setattr(os, "open", refusing_open)
+    else:
+        ro.chmod(0o555)
+    try:
+        assert main(["generate", "--out", str(ro), *args]) == 2
+    finally:
+        ro.chmod(0o755)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and str(ro) in err[0], err
+    assert list(ro.iterdir()) == []
+
+
+def test_solve_json_is_strict_json(capsys, monkeypatch):
+    """A result with NaN / inf entries (no guess converged) prints null, never NaN."""
+    import training.generate_data as gd
+
+    seen = {}
+
+    class Unsolved:
+        certified = False
+
+        def summary(self):
+            return {"values": [math.nan, math.nan], "gains": [math.inf, -math.inf], "certified": False, "x0": [1.0]}
+
+    def fake_solve(x0, theta, *rest):
+        seen["theta"] = theta
+        return Unsolved()
+
+    monkeypatch.setattr(gd, "solve_nash", fake_solve)
+    assert main(["solve", "--theta", "1,5", "--x0", "20", "18", "15", "18", "--json"]) == 1
+    out = _strict_json(capsys.readouterr().out)
+    assert out["values"] == [None, None] and out["gains"] == [None, None] and out["x0"] == [1.0]
+    assert out["theta_pair"] == "a_na" and seen["theta"] == (1.0, 5.0)  # numbers accepted, named
+
+
+def test_theta_arguments_accept_names_and_numbers(tmp_path, capsys):
+    out = tmp_path / "data"
+    args = ["--split", "test", "--limit", "1", "--workers", "1", "--guesses", *GUESSES]
+    assert main(["generate", "--out", str(out), "--theta", "na,a", *args]) == 0
+    assert list(load_manifest(out)["cases"]) == ["na_a/test_000"]
+    capsys.readouterr()
+    assert main(["generate", "--out", str(out), "--theta", "2,5", *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "theta pair must be" in err[0] and "a_na" in err[0], err
+    assert main(["solve", "--theta", "x", "--x0", "20", "18", "15", "18"]) == 2
+    assert "theta pair must be" in capsys.readouterr().err
