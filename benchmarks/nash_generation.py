@@ -1,7 +1,8 @@
-"""Benchmark: the full Nash data set (SPEC §4, 628 cases) with 2 workers.
+"""Benchmark: the full Nash data set (docs/nash.md, 628 cases) with 2 workers.
 
-Prints seconds per solve (median, max; wall and CPU) per θ pair, the certified fraction and
-the wall time of the whole run. Targets (issue 3): every case certified; ≤ 10 minutes with
+Prints seconds per solve (median, max; wall and CPU) per θ pair, the certified fraction, how
+many case files pass verification (their manifest SHA-256, or loading them) and the wall time
+of the whole run. Targets (issue 3): every case certified; ≤ 10 minutes with
 2 workers on a 2-core machine.
 
     python benchmarks/nash_generation.py                    # generate into a fresh temp dir, then report
@@ -23,7 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from intersection_env.params import THETA_PAIRS
-from training.dataset import load_manifest
+from training.dataset import load_manifest, read_case
 from training.generate_data import run_generate
 
 
@@ -55,12 +56,22 @@ def report(directory: str | os.PathLike, wall: float | None) -> int:
             print(f"  not certified: {cid} gains={e['gains']} tol={e['tolerance']}: {e['message']}")
     for cid, e in sorted(failed.items()):
         print(f"  no solution: {cid}: {e['message']}")
+    damaged = []
+    for cid, e in sorted(manifest["cases"].items()):
+        try:
+            read_case(directory, e["file"], e.get("sha256"))
+        except ValueError as err:
+            damaged.append(f"  damaged: {cid}: {err}")
+    n_sha = sum("sha256" in e for e in cases)
+    print(f"case files verified: {len(cases) - len(damaged)}/{len(cases)} ({n_sha} by SHA-256, the rest by loading)")
+    for line in damaged:
+        print(line)
     sec_all = np.array([e["seconds"] for e in cases])
     cpu_all = np.array([e.get("cpu_seconds", np.nan) for e in cases])
     print(f"sum of per-case wall seconds {sec_all.sum():.0f}, of CPU seconds {np.nansum(cpu_all):.0f}")
     if wall is not None:
         print(f"wall time of this run: {wall:.1f} s = {wall / 60:.2f} min (target <= 10 min)")
-    return 0 if n_cert == total == 628 else 1
+    return 0 if n_cert == total == 628 and not damaged else 1
 
 
 def main() -> int:

@@ -346,11 +346,12 @@ def test_generate_onto_a_file_or_a_read_only_directory_is_one_error_line(tmp_pat
     assert list(ro.iterdir()) == []
 
 
-def test_solve_json_is_strict_json(capsys, monkeypatch):
-    """A result with NaN / inf entries (no guess converged) prints null, never NaN."""
+@pytest.fixture
+def unsolved(monkeypatch) -> dict:
+    """``solve`` answered by a stand-in whose result has NaN / inf entries (as when no guess converges)."""
     import training.generate_data as gd
 
-    seen = {}
+    seen: dict = {}
 
     class Unsolved:
         certified = False
@@ -363,13 +364,19 @@ def test_solve_json_is_strict_json(capsys, monkeypatch):
         return Unsolved()
 
     monkeypatch.setattr(gd, "solve_nash", fake_solve)
-    assert main(["solve", "--theta", "1,5", "--x0", "20", "18", "15", "18", "--json"]) == 1
+    return seen
+
+
+def test_solve_json_is_strict_json(capsys, unsolved):
+    """A result with NaN / inf entries prints null, never NaN."""
+    assert main(["solve", "--theta", "a_na", "--x0", "20", "18", "15", "18", "--json"]) == 1
     out = _strict_json(capsys.readouterr().out)
     assert out["values"] == [None, None] and out["gains"] == [None, None] and out["x0"] == [1.0]
-    assert out["theta_pair"] == "a_na" and seen["theta"] == (1.0, 5.0)  # numbers accepted, named
 
 
-def test_theta_arguments_accept_names_and_numbers(tmp_path, capsys):
+def test_theta_arguments_accept_names_and_numbers(tmp_path, capsys, unsolved):
+    assert main(["solve", "--theta", "1,5", "--x0", "20", "18", "15", "18", "--json"]) == 1
+    assert _strict_json(capsys.readouterr().out)["theta_pair"] == "a_na" and unsolved["theta"] == (1.0, 5.0)
     out = tmp_path / "data"
     args = ["--split", "test", "--limit", "1", "--workers", "1", "--guesses", *GUESSES]
     assert main(["generate", "--out", str(out), "--theta", "na,a", *args]) == 0
