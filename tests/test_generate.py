@@ -374,9 +374,12 @@ def test_solve_json_is_strict_json(capsys, unsolved):
     assert out["values"] == [None, None] and out["gains"] == [None, None] and out["x0"] == [1.0]
 
 
-def test_theta_arguments_accept_names_and_numbers(tmp_path, capsys, unsolved):
+def test_solve_theta_accepts_numbers(capsys, unsolved):
     assert main(["solve", "--theta", "1,5", "--x0", "20", "18", "15", "18", "--json"]) == 1
     assert _strict_json(capsys.readouterr().out)["theta_pair"] == "a_na" and unsolved["theta"] == (1.0, 5.0)
+
+
+def test_theta_arguments_accept_names_and_numbers(tmp_path, capsys):
     out = tmp_path / "data"
     args = ["--split", "test", "--limit", "1", "--workers", "1", "--guesses", *GUESSES]
     assert main(["generate", "--out", str(out), "--theta", "na,a", *args]) == 0

@@ -251,7 +251,7 @@ def load_manifest(directory: str | os.PathLike, params: GameParams | None = DEFA
         raise ValueError(f"{path} is not valid JSON ({err}); delete the directory to regenerate it") from None
     if not isinstance(manifest, dict) or not isinstance(manifest.get("cases"), dict):
         raise ValueError(
-            f"{path} is not a {FORMAT_NAME} manifest: expected a JSON object with a 'cases' mapping "
+            f"{path} is not a manifest of format {FORMAT_NAME}: expected a JSON object with a 'cases' mapping "
             f"(got {'an object without one' if isinstance(manifest, dict) else type(manifest).__name__})"
         )
     if manifest.get("format") != FORMAT_NAME or manifest.get("format_version") != FORMAT_VERSION:
