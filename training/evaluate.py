@@ -87,6 +87,9 @@ def episode_rows(batch: RolloutBatch, labels: list[dict[str, Any]]) -> list[dict
                 "value_1": float(batch.values[s, 0]),
                 "value_2": float(batch.values[s, 1]),
                 "social_value": float(batch.values[s].sum()),
+                "value_1_integrated": float(batch.values_integrated[s, 0]),
+                "value_2_integrated": float(batch.values_integrated[s, 1]),
+                "social_value_integrated": float(batch.values_integrated[s].sum()),
                 "collision": int(batch.collision[s]),
                 "min_distance": float(batch.min_distance[s]),
                 "correct_1": float(batch.correct[s, 0]),
@@ -129,25 +132,83 @@ def paired_comparison(a: Sequence[float], b: Sequence[float], tie_tolerance: flo
     }
 
 
-def _social(rows: list[dict[str, Any]], theta: str, prior: str, empathy: str) -> dict[tuple[float, float], float]:
+REWARD_MODES: dict[str, str] = {"sampled": "social_value", "integrated": "social_value_integrated"}
+"""The two social values of an episode by reward mode, and their ``episodes.csv`` column: "sampled" pays
+dt·f(x_k, u_k) per step (the paper's simulation), "integrated" ∫ f over each step (the game's value)."""
+
+
+def _social(
+    rows: list[dict[str, Any]], theta: str, prior: str, empathy: str, column: str = "social_value"
+) -> dict[tuple[float, float], float]:
     return {
-        (r["d1"], r["d2"]): r["social_value"]
+        (r["d1"], r["d2"]): r[column]
         for r in rows
         if r["theta"] == theta and r["prior"] == prior and r["empathy"] == empathy
     }
 
 
 def summarise(rows: list[dict[str, Any]], config: EvalConfig) -> dict[str, Any]:
-    """H1/H2 verdicts, every paired comparison against (ne, ne), and per-setting means."""
+    """H1/H2 verdicts, every paired comparison against (ne, ne), and per-setting means.
+
+    ``hypotheses`` and ``comparisons`` compare the sampled social value (the paper's simulation);
+    ``integrated`` holds the same two under integrated rewards (docs/game.md, reward modes).
+    """
+    hypotheses, comparisons = _hypotheses(rows, config, REWARD_MODES["sampled"])
+    hyp_int, comp_int = _hypotheses(rows, config, REWARD_MODES["integrated"])
+    settings = []
+    for theta in config.thetas:
+        for prior in config.priors:
+            for emp in config.empathy:
+                sel = [r for r in rows if r["theta"] == theta and r["prior"] == prior and r["empathy"] == emp]
+                if not sel:
+                    continue
+                settings.append(
+                    {
+                        "theta": theta,
+                        "prior": prior,
+                        "empathy": emp,
+                        "episodes": len(sel),
+                        "mean_social_value": float(np.mean([r["social_value"] for r in sel])),
+                        "mean_social_value_integrated": float(np.mean([r["social_value_integrated"] for r in sel])),
+                        "collision_rate": float(np.mean([r["collision"] for r in sel])),
+                        "mean_min_distance": float(np.mean([r["min_distance"] for r in sel])),
+                        "mean_correct_1": float(np.mean([r["correct_1"] for r in sel])),
+                        "mean_correct_2": float(np.mean([r["correct_2"] for r in sel])),
+                    }
+                )
+    return {
+        "hypotheses": hypotheses,
+        "comparisons": comparisons,
+        "settings": settings,
+        "integrated": {"hypotheses": hyp_int, "comparisons": comp_int, "vs_sampled": _mode_gap(rows)},
+    }
+
+
+def _mode_gap(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """How far the sampled social value is from the integrated one over the episodes of a run."""
+    sampled = np.array([r["social_value"] for r in rows])
+    integrated = np.array([r["social_value_integrated"] for r in rows])
+    gap = np.abs(sampled - integrated)
+    return {
+        "share_over_5_percent": float(np.mean(gap > 0.05 * np.abs(integrated))),
+        "mean_abs_difference": float(gap.mean()),
+        "max_abs_difference": float(gap.max()),
+    }
+
+
+def _hypotheses(
+    rows: list[dict[str, Any]], config: EvalConfig, column: str
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """H1/H2 and every comparison against (ne, ne) on the social value in ``column``."""
     comparisons = []
     for theta in config.thetas:
         for prior in config.priors:
-            base = _social(rows, theta, prior, "ne_ne")
+            base = _social(rows, theta, prior, "ne_ne", column)
             wrong = theta.split("_") != [prior, prior]
             for emp in config.empathy:
                 if emp == "ne_ne" or not base:
                     continue
-                other = _social(rows, theta, prior, emp)
+                other = _social(rows, theta, prior, emp, column)
                 keys = sorted(set(base) & set(other))
                 comp = paired_comparison([other[k] for k in keys], [base[k] for k in keys], config.tie_tolerance)
                 comparisons.append(
@@ -186,27 +247,7 @@ def summarise(rows: list[dict[str, Any]], config: EvalConfig) -> dict[str, Any]:
             "supported": all(c["supported"] for c in cases) if tested else None,
             **({} if tested else {"not_tested": HYPOTHESIS_NEEDS[name]}),
         }
-    settings = []
-    for theta in config.thetas:
-        for prior in config.priors:
-            for emp in config.empathy:
-                sel = [r for r in rows if r["theta"] == theta and r["prior"] == prior and r["empathy"] == emp]
-                if not sel:
-                    continue
-                settings.append(
-                    {
-                        "theta": theta,
-                        "prior": prior,
-                        "empathy": emp,
-                        "episodes": len(sel),
-                        "mean_social_value": float(np.mean([r["social_value"] for r in sel])),
-                        "collision_rate": float(np.mean([r["collision"] for r in sel])),
-                        "mean_min_distance": float(np.mean([r["min_distance"] for r in sel])),
-                        "mean_correct_1": float(np.mean([r["correct_1"] for r in sel])),
-                        "mean_correct_2": float(np.mean([r["correct_2"] for r in sel])),
-                    }
-                )
-    return {"hypotheses": hypotheses, "comparisons": comparisons, "settings": settings}
+    return hypotheses, comparisons
 
 
 def load_models(directory: str | Path | None) -> Any:
@@ -289,7 +330,21 @@ def _verdict(h: dict[str, Any]) -> str:
 def _print_summary(result: EvalResult) -> None:
     s = result.seconds
     print(f"{len(result.rows)} episodes: sweep {s['sweep']:.1f} s (models {s['load_models']:.1f} s)")
-    for name, h in result.summary["hypotheses"].items():
+    for mode, hyps in (
+        ("sampled", result.summary["hypotheses"]),
+        ("integrated", result.summary["integrated"]["hypotheses"]),
+    ):
+        print(f"social value with {mode} rewards ({'paper' if mode == 'sampled' else 'game value'}):")
+        _print_hypotheses(hyps)
+    gap = result.summary["integrated"]["vs_sampled"]
+    print(
+        f"sampled vs integrated social value: over 5 % apart in {gap['share_over_5_percent']:.0%} of episodes "
+        f"(mean |diff| {gap['mean_abs_difference']:.1f}, max {gap['max_abs_difference']:.1f})"
+    )
+
+
+def _print_hypotheses(hyps: dict[str, Any]) -> None:
+    for name, h in hyps.items():
         print(f"{name}: {h['statement']} -> {_verdict(h)}")
         for c in h["cases"]:
             print(

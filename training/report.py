@@ -35,25 +35,16 @@ def _fmt_p(p: float) -> str:
     return f"{p:.3g}"
 
 
-def write_report(result: EvalResult, out: Path, figures: dict[str, Path]) -> Path:
-    """Write ``out/report.md`` from an evaluation result and its figures; returns the path."""
-    cfg, summary, seconds = result.config, result.summary, result.seconds
-    grid = ", ".join(f"{d:g}" for d in cfg.d_values)
-    parts = [
-        "# Empathy at an uncontrolled intersection: evaluation report",
-        "",
-        f"{len(result.rows)} episodes: x0 on {{{grid}}}² m at v0 = {cfg.v0:g} m/s; "
-        f"priors {', '.join(cfg.priors)}; true θ* {', '.join(cfg.thetas)}; empathy settings {', '.join(cfg.empathy)}; "
-        f"action grid {list(cfg.action_grid)} m/s²; ε = {cfg.epsilon}. "
-        f"Sweep {seconds.get('sweep', float('nan')):.1f} s.",
-        "",
-        "## Hypotheses",
-        "",
-        "Paired over x0: (e, e) vs (ne, ne) social value; a tie is a difference within "
-        f"{cfg.tie_tolerance:g}. p-values: two-sided Wilcoxon signed-rank over non-tied pairs, and sign test.",
-        "",
-    ]
-    for name, h in summary["hypotheses"].items():
+_MODE_NOTE = {
+    "sampled": "dt·f(x_k, u_k) per step, the paper's simulation",
+    "integrated": "∫ f over each step, the game's value; docs/game.md",
+}
+
+
+def _hypothesis_tables(hyps: dict) -> list[str]:
+    """The markdown lines of one reward mode's H1/H2 verdicts and case tables."""
+    parts: list[str] = []
+    for name, h in hyps.items():
         if not h.get("tested", True):
             parts += [f"**{name}** — {h['statement']}: **not tested** ({h['not_tested']})", ""]
             continue
@@ -79,6 +70,30 @@ def write_report(result: EvalResult, out: Path, figures: dict[str, Path]) -> Pat
             )
         )
         parts.append("")
+    return parts
+
+
+def write_report(result: EvalResult, out: Path, figures: dict[str, Path]) -> Path:
+    """Write ``out/report.md`` from an evaluation result and its figures; returns the path."""
+    cfg, summary, seconds = result.config, result.summary, result.seconds
+    grid = ", ".join(f"{d:g}" for d in cfg.d_values)
+    parts = [
+        "# Empathy at an uncontrolled intersection: evaluation report",
+        "",
+        f"{len(result.rows)} episodes: x0 on {{{grid}}}² m at v0 = {cfg.v0:g} m/s; "
+        f"priors {', '.join(cfg.priors)}; true θ* {', '.join(cfg.thetas)}; empathy settings {', '.join(cfg.empathy)}; "
+        f"action grid {list(cfg.action_grid)} m/s²; ε = {cfg.epsilon}. "
+        f"Sweep {seconds.get('sweep', float('nan')):.1f} s.",
+        "",
+        "## Hypotheses",
+        "",
+        "Paired over x0: (e, e) vs (ne, ne) social value; a tie is a difference within "
+        f"{cfg.tie_tolerance:g}. p-values: two-sided Wilcoxon signed-rank over non-tied pairs, and sign test.",
+        "",
+    ]
+    for mode, hyps in (("sampled", summary["hypotheses"]), ("integrated", summary["integrated"]["hypotheses"])):
+        parts += [f"### Social value with {mode} rewards ({_MODE_NOTE[mode]})", ""]
+        parts += _hypothesis_tables(hyps)
     parts += ["## Every setting against (ne, ne)", ""]
     rows = [
         [
@@ -101,6 +116,7 @@ def write_report(result: EvalResult, out: Path, figures: dict[str, Path]) -> Pat
             s["empathy"],
             str(s["episodes"]),
             f"{s['mean_social_value']:.1f}",
+            f"{s['mean_social_value_integrated']:.1f}",
             f"{s['collision_rate']:.0%}",
             f"{s['mean_min_distance']:.2f}",
             f"{s['mean_correct_1']:.0%}",
@@ -115,7 +131,8 @@ def write_report(result: EvalResult, out: Path, figures: dict[str, Path]) -> Pat
                 "prior",
                 "empathy",
                 "episodes",
-                "mean social value",
+                "mean social value (sampled)",
+                "(integrated)",
                 "collisions",
                 "mean closest [m]",
                 "car 1 correct",

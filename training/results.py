@@ -156,7 +156,8 @@ def build_scenarios(config: EvalConfig) -> tuple[list[Scenario], list[dict[str, 
 
 CSV_COLUMNS: dict[str, type] = {
     "d1": float, "d2": float, "prior": str, "theta": str, "empathy": str, "value_1": float, "value_2": float,
-    "social_value": float, "collision": int, "min_distance": float, "correct_1": float, "correct_2": float,
+    "social_value": float, "value_1_integrated": float, "value_2_integrated": float,
+    "social_value_integrated": float, "collision": int, "min_distance": float, "correct_1": float, "correct_2": float,
     "first": int,
 }  # fmt: skip
 """Columns of ``episodes.csv`` and the type of each. ``first`` is the car (1 or 2) whose front reached
@@ -229,6 +230,7 @@ class EvalResult:
                 planning=b.planning.astype(np.int8),
                 rewards=b.rewards,
                 values=b.values,
+                values_integrated=b.values_integrated,
                 collision=b.collision,
                 min_distance=b.min_distance,
                 correct=b.correct,
@@ -273,6 +275,7 @@ class EvalResult:
                 planning=z["planning"].astype(np.intp),
                 rewards=z["rewards"],
                 values=z["values"],
+                values_integrated=z["values_integrated"],
                 collision=z["collision"],
                 min_distance=z["min_distance"],
                 correct=z["correct"],
