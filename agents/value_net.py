@@ -1,4 +1,4 @@
-"""Value networks V̂(x, t; θ) of both cars, one per θ pair (SPEC §5), and the shipped models.
+"""Value networks V̂(x, t; θ) of both cars, one per θ pair (docs/value_networks.md), and the shipped models.
 
 Architecture (a gated mixture of small tanh MLPs, "experts")::
 
@@ -11,44 +11,36 @@ Architecture (a gated mixture of small tanh MLPs, "experts")::
 - ``z`` are the network inputs: the state and time normalised by buffers stored in the
   model (``x_mean``, ``x_scale``, ``t_mean``, ``t_scale``), optionally followed by four
   physical features, the zone sigmoids σ(γ(dᵢ − (R/2 − θᵢW/2))) and σ(γ(dᵢ − (R/2 + W/2 + L)))
-  of each car, computed on **physical** positions.
+  of each car, computed on **physical** positions, and two gap features.
 - ``f_e`` are MLPs ``fc-(fc{hidden}-tanh)×depth-(fc2[-tanh])``.
 - The gate weights ``w_e`` are computed on **physical** positions (never on normalised
   inputs) from pᵢ = σ(κ(dᵢ − zone_exit)), "car i has passed the intersection zone"
-  (zone_exit = R/2 + W/2 + L = 38.75 m, κ = γ = 10 1/m by default, the sharpness with which
-  the collision term itself switches off):
+  (zone_exit = R/2 + W/2 + L = 38.75 m, κ = γ = 10 1/m by default, :func:`gate_sharpness`: the
+  sharpness with which the collision term itself switches off):
 
   * ``gating="any"`` (the paper): two experts, η = 1 − (1 − p1)(1 − p2) ("one of the cars
     has passed"), V̂ = η f1 + (1 − η) f2;
-  * ``gating="per_car"``: four experts weighted (1−p1)(1−p2), p1(1−p2), (1−p1)p2, p1p2,
-    so that "car 1 passed" and "car 2 passed" each get their own function (after either
-    car has passed the collision risk is resolved and the value jumps for the trailing car);
   * ``gating="unresolved"`` (default): one expert weighted (1−p1)(1−p2). Once either car is
     through, the collision term is zero for the rest of the game (its exit sigmoid is the same
     σ(−γ(dᵢ − zone_exit))), so V̂ = V_free exactly there and the expert spends its capacity on
-    the interaction alone;
-  * ``gating="branches"``: three experts under the ``unresolved`` weight: the interaction part of
-    the "car 1 passes first" equilibrium, of "car 2 first", and a selector whose sign (s₀ − s₁ ≥ 0:
-    car 1 first) picks one of the two, so the value may jump where the equilibrium switches
-    (:func:`_pick_branch_a`; an exactly symmetric state of a symmetric pair goes to car 1, the
-    data set's convention).
+    the interaction alone.
 
 ``ARCH_PRESETS["paper"]`` is exactly the paper's fc5-(fc16-tanh)×3-(fc2-tanh) with one gate (no
-baseline, no extra features); ``ARCH_PRESETS["default"]`` is the more accurate configuration;
-``"per_car"``, ``"branches"``, ``"conflict"`` (six kinematic timing features) and
-``"branches_conflict"`` are variants that measured no better (see the README's "Value networks"
-section for the comparison).
+baseline, no extra features); ``ARCH_PRESETS["default"]`` is the more accurate configuration of the
+shipped models. Variants that were measured and not kept are in docs/value_networks_ablations.md.
 
 Weights of all experts are stacked into tensors of shape (E, fan_in, fan_out), so one
 batched matmul per layer evaluates every expert; :class:`ValueModelSet` stacks the θ pairs
-too, so every θ pair and expert is evaluated in one call per layer (a float64 numpy twin of the
-torch forward, at every batch size).
+too, so every θ pair and expert is evaluated in one call per layer. The forward pass is written
+once (:func:`_forward`) over two small operation sets: torch (training, co-states by autograd)
+and float64 numpy (:meth:`ValueModelSet.values`, at every batch size).
 
 Saved file ``<theta>.pt``: a dict of plain tensors plus a JSON metadata string (format
 version, θ pair, game constants, architecture, normalisation, training metrics, SHA-256 of
 the weights), read with ``torch.load(..., weights_only=True)``; a sidecar ``<theta>.json``
-holds the same metadata for humans. A file made under other game constants, a corrupted
-file or a missing θ pair raise a ``ValueError`` / ``FileNotFoundError`` that says so.
+holds the same metadata for humans and must agree with it. A file made under other game
+constants, a corrupted file, a sidecar that contradicts its model or a missing θ pair raise a
+``ValueError`` / ``FileNotFoundError`` that names the file(s).
 """
 
 from __future__ import annotations
@@ -57,6 +49,7 @@ import hashlib
 import itertools
 import json
 import os
+import pickle
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -80,6 +73,7 @@ __all__ = [
     "ValueModelSet",
     "ValueNetwork",
     "free_value",
+    "gate_sharpness",
     "load_value_model",
     "load_value_models",
     "model_path",
@@ -90,8 +84,10 @@ FORMAT_VERSION = 1
 MODEL_DIR = Path(__file__).resolve().parent / "models"
 """Directory of the shipped models (``agents/models``)."""
 
-GATINGS = ("any", "per_car", "unresolved", "branches")
+GATINGS = ("any", "unresolved")
 """Accepted ``ArchConfig.gating`` values."""
+REMOVED_GATINGS = ("per_car", "branches")
+"""Gatings of measured-only variants that left the product (docs/value_networks_ablations.md)."""
 OUTPUTS = ("tanh", "linear")
 """Accepted ``ArchConfig.output`` values."""
 
@@ -101,12 +97,9 @@ class ArchConfig:
     """Architecture of a value network (saved with the model)."""
 
     gating: str = "unresolved"
-    """``branches``: three experts, the interaction part of the "car 1 passes first" equilibrium, of "car 2
-    first", and a selector whose sign picks one (each branch is smooth; the jump between them is where the
-    value is discontinuous), all weighted (1 − p1)(1 − p2) like ``unresolved``;
-    ``any``: 2 experts gated by "one car has passed" (paper); ``per_car``: 4 experts, one per
-    passed-combination; ``unresolved``: 1 expert weighted (1 − p1)(1 − p2), zero once either car has passed
-    (with ``baseline`` the value is then the closed-form free value, exactly as in the game)."""
+    """``any``: 2 experts gated by "one car has passed" (paper); ``unresolved``: 1 expert weighted
+    (1 − p1)(1 − p2), zero once either car has passed (with ``baseline`` the value is then the closed-form
+    free value, exactly as in the game)."""
     hidden: int = 32
     """Width of each hidden layer of each expert."""
     depth: int = 3
@@ -120,11 +113,6 @@ class ArchConfig:
     gap_features: bool = True
     """Append the position gap (d1 − d2)/1 m and the gap of constant-speed times to the zone exit,
     (zone_exit − d1)/v1 − (zone_exit − d2)/v2 [s]: who goes first flips sharply across them."""
-    conflict_features: bool = False
-    """Append six kinematic timing features (:func:`_conflict_features`): each car's earliest time to leave the
-    zone (full throttle) and latest time to enter its danger zone (full braking), and the two unavoidable
-    overlaps "car 1 first" e₁ − l₂ and "car 2 first" e₂ − l₁ [s]. The collision cost near the who-goes-first
-    boundary is a steep function of exactly these."""
     baseline: bool = True
     """Add the closed-form value without interaction (:func:`free_value`); the experts learn the rest."""
 
@@ -140,13 +128,13 @@ class ArchConfig:
 
     @property
     def n_experts(self) -> int:
-        """Number of expert MLPs (1 to 4)."""
-        return {"any": 2, "per_car": 4, "unresolved": 1, "branches": 3}[self.gating]
+        """Number of expert MLPs (1 or 2)."""
+        return {"any": 2, "unresolved": 1}[self.gating]
 
     @property
     def n_inputs(self) -> int:
-        """Width of the expert input z: 5 (x, t), plus 4 zone, 2 gap and 6 conflict features if enabled."""
-        return 5 + 4 * bool(self.physical_features) + 2 * bool(self.gap_features) + 6 * bool(self.conflict_features)
+        """Width of the expert input z: 5 (x, t), plus 4 zone and 2 gap features if enabled."""
+        return 5 + 4 * bool(self.physical_features) + 2 * bool(self.gap_features)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict (JSON-serialisable)."""
@@ -154,7 +142,17 @@ class ArchConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ArchConfig:
-        """Inverse of :meth:`to_dict`; unknown keys are an error."""
+        """Inverse of :meth:`to_dict`; unknown keys are an error.
+
+        ``conflict_features: false`` (written by earlier versions, the shipped models among them) is accepted
+        and dropped; an architecture removed from the product is an error that says so.
+        """
+        data = dict(data)
+        if data.pop("conflict_features", False) or data.get("gating") in REMOVED_GATINGS:
+            raise ValueError(
+                "architecture no longer supported (a measured-only variant, see docs/value_networks_ablations.md): "
+                f"{data}"
+            )
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
@@ -167,10 +165,6 @@ ARCH_PRESETS: dict[str, ArchConfig] = {
         gating="any", hidden=16, depth=3, output="tanh", physical_features=False, gap_features=False, baseline=False
     ),
     "default": ArchConfig(),
-    "per_car": ArchConfig(gating="per_car"),
-    "conflict": ArchConfig(conflict_features=True),
-    "branches": ArchConfig(gating="branches"),
-    "branches_conflict": ArchConfig(gating="branches", conflict_features=True),
 }
 """Named architectures: the paper's gated fc5-(fc16-tanh)×3-(fc2-tanh), and the project default."""
 
@@ -223,52 +217,110 @@ class Normalisation:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
-# ------------------------------------------------------------------ forward passes
-TIME_CAP = 4.0
-"""Timing features are capped at this many seconds (a car that can stop before its zone never enters it)."""
+# ------------------------------------------------------------------ forward pass
+class _TorchOps:
+    """The array operations of :func:`_forward` on torch tensors (autograd, float32 or float64)."""
+
+    @staticmethod
+    def sigmoid(z):
+        return torch.sigmoid(z)
+
+    @staticmethod
+    def stack(arrays, axis):
+        return torch.stack(arrays, dim=axis)
+
+    @staticmethod
+    def concat(arrays):
+        return torch.cat(arrays, dim=-1)
+
+    @staticmethod
+    def at_least(a, lo: float):
+        return a.clamp(min=lo)
+
+    @staticmethod
+    def tanh(a):
+        return torch.tanh(a)
+
+    @staticmethod
+    def sum(a, axis: int):
+        return a.sum(dim=axis)
+
+    @staticmethod
+    def experts_in(z, e: int):
+        """(P, N, F) -> the experts' batched input, (P·E, N, F)."""
+        p, n, f = z.shape
+        return z[:, None].expand(p, e, n, f).reshape(p * e, n, f)
+
+    @staticmethod
+    def affine(h, w, b):
+        """One layer of every expert: h (P·E, N, in), w (P, E, in, out), b (P, E, 1, out)."""
+        pe = w.shape[0] * w.shape[1]
+        return torch.baddbmm(b.reshape(pe, 1, -1), h, w.reshape(pe, w.shape[-2], w.shape[-1]))
+
+    @staticmethod
+    def experts_out(h, p: int, e: int):
+        """(P·E, N, 2) -> (P, E, N, 2)."""
+        return h.reshape(p, e, h.shape[-2], h.shape[-1])
+
+    @staticmethod
+    def gated_sum(gates, out):
+        """Σ_e gates (P, E, N) · out (P, E, N, 2) -> (P, N, 2)."""
+        return (gates[..., None] * out).sum(dim=1)
 
 
-def _time_to_cover(dist, v, a: float, lib):
-    """Time [s] to cover ``dist`` ≥ 0 m from speed ``v`` at constant acceleration ``a`` ≠ 0, capped at ``TIME_CAP``.
+class _NumpyOps:
+    """The array operations of :func:`_forward` on numpy arrays (:class:`ValueModelSet` runs it in float64)."""
 
-    Works on numpy arrays (``lib=np``) and torch tensors (``lib=torch``) alike.
+    @staticmethod
+    def sigmoid(z):
+        # 0.5(1 + tanh(z/2)) is the logistic function without overflow for any z
+        return 0.5 * (1.0 + np.tanh(0.5 * z))
+
+    @staticmethod
+    def stack(arrays, axis):
+        return np.stack(arrays, axis=axis)
+
+    @staticmethod
+    def concat(arrays):
+        return np.concatenate(arrays, axis=-1)
+
+    @staticmethod
+    def at_least(a, lo: float):
+        return np.maximum(a, lo)
+
+    @staticmethod
+    def tanh(a):
+        return np.tanh(a)
+
+    @staticmethod
+    def sum(a, axis: int):
+        return a.sum(axis=axis)
+
+    @staticmethod
+    def experts_in(z, e: int):
+        return z[:, None]  # (P, 1, N, F), broadcast over the experts by the first layer
+
+    @staticmethod
+    def affine(h, w, b):
+        return h @ w + b
+
+    @staticmethod
+    def experts_out(h, p: int, e: int):
+        return h
+
+    @staticmethod
+    def gated_sum(gates, out):
+        return np.einsum("pen,penk->pnk", gates, out)
+
+
+def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops, experts_only: bool = False):
+    """Values of P stacked models, written once for torch (``ops=_TorchOps``) and numpy (``_NumpyOps``).
+
+    x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2). ``weights[l]`` has shape (P, E, fan_in, fan_out),
+    ``biases[l]`` (P, E, 1, fan_out); every buffer has a leading P axis. With ``experts_only`` the raw
+    expert outputs (P, E, N, 2) are returned instead (before gates, scaling and baseline).
     """
-    dist = dist.clip(min=0.0)
-    v = v.clip(min=0.0)
-    disc = v * v + 2.0 * a * dist
-    root = lib.sqrt(disc.clip(min=1e-9))
-    t = (root - v) / a  # a > 0: the positive root; a < 0: the first time the distance is reached
-    if a < 0:
-        t = lib.where(disc > 1e-9, t, t * 0.0 + TIME_CAP)  # stops before covering it
-    return t.clip(max=TIME_CAP)
-
-
-def _conflict_features(d1, v1, d2, v2, entry1, entry2, exit_, u_min: float, u_max: float, lib) -> list:
-    """[e₁, l₁, e₂, l₂, e₁ − l₂, e₂ − l₁]: eᵢ = earliest time car i can leave the zone (u = u_max),
-    lᵢ = latest time it can enter its danger zone (u = u_min), from the current state [s]."""
-    e1 = _time_to_cover(exit_ - d1, v1, u_max, lib)
-    e2 = _time_to_cover(exit_ - d2, v2, u_max, lib)
-    l1 = _time_to_cover(entry1 - d1, v1, u_min, lib)
-    l2 = _time_to_cover(entry2 - d2, v2, u_min, lib)
-    return [e1, l1, e2, l2, e1 - l2, e2 - l1]
-
-
-def _torch_forward(
-    weights: Sequence[torch.Tensor],
-    biases: Sequence[torch.Tensor],
-    buf: dict[str, torch.Tensor],
-    x: torch.Tensor,
-    t: torch.Tensor,
-    arch: ArchConfig,
-    experts_only: bool = False,
-) -> torch.Tensor:
-    """Values of P stacked models: x (P, N, 4), t (P, N) -> (P, N, 2).
-
-    ``weights[l]`` has shape (P, E, fan_in, fan_out), ``biases[l]`` (P, E, 1, fan_out);
-    every buffer has a leading P axis. With ``experts_only`` the raw expert outputs (P, E, N, 2)
-    are returned instead (before gates, scaling and baseline).
-    """
-    p, n = t.shape
+    p = t.shape[0]
     e = arch.n_experts
     d1, d2 = x[..., 0], x[..., 2]
     parts = [
@@ -279,145 +331,38 @@ def _torch_forward(
     exit_ = buf["zone_exit"]
     if arch.physical_features:
         entry = buf["zone_entry"]  # (P, 2)
-        parts.append(
-            torch.stack(
-                [
-                    torch.sigmoid(gam * (d1 - entry[:, 0:1])),
-                    torch.sigmoid(gam * (d1 - exit_)),
-                    torch.sigmoid(gam * (d2 - entry[:, 1:2])),
-                    torch.sigmoid(gam * (d2 - exit_)),
-                ],
-                dim=-1,
-            )
-        )
+        zone = [
+            ops.sigmoid(gam * (d1 - entry[:, 0:1])),
+            ops.sigmoid(gam * (d1 - exit_)),
+            ops.sigmoid(gam * (d2 - entry[:, 1:2])),
+            ops.sigmoid(gam * (d2 - exit_)),
+        ]
+        parts.append(ops.stack(zone, -1))
     if arch.gap_features:
-        v1, v2 = x[..., 1].clamp(min=1.0), x[..., 3].clamp(min=1.0)  # a stopped car: finite, large time
-        parts.append(torch.stack([d1 - d2, (exit_ - d1) / v1 - (exit_ - d2) / v2], dim=-1))
-    if arch.conflict_features:
-        entry = buf["zone_entry"]
-        bounds = buf["u_bounds"][0]  # the same game for every stacked model
-        feats = _conflict_features(
-            d1, x[..., 1], d2, x[..., 3], entry[:, 0:1], entry[:, 1:2], exit_, float(bounds[0]), float(bounds[1]), torch
-        )
-        parts.append(torch.stack(feats, dim=-1))
-    z = torch.cat(parts, dim=-1)  # (P, N, F)
-    h = z[:, None].expand(p, e, n, z.shape[-1]).reshape(p * e, n, z.shape[-1])
+        v1, v2 = ops.at_least(x[..., 1], 1.0), ops.at_least(x[..., 3], 1.0)  # a stopped car: finite, large time
+        parts.append(ops.stack([d1 - d2, (exit_ - d1) / v1 - (exit_ - d2) / v2], -1))
+    h = ops.experts_in(ops.concat(parts), e)
     n_layers = len(weights)
     for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
-        h = torch.baddbmm(b.reshape(p * e, 1, -1), h, w.reshape(p * e, w.shape[-2], w.shape[-1]))
+        h = ops.affine(h, w, b)
         if k < n_layers - 1 or arch.output == "tanh":
-            h = torch.tanh(h)
-    out = h.reshape(p, e, n, 2)
+            h = ops.tanh(h)
+    out = ops.experts_out(h, p, e)  # (P, E, N, 2)
     if experts_only:
         return out
     kappa = buf["kappa"]
-    p1 = torch.sigmoid(kappa * (d1 - exit_))
-    p2 = torch.sigmoid(kappa * (d2 - exit_))
-    if arch.gating == "branches":
-        pick_a = _pick_branch_a(out[:, 2], x, buf["zone_entry"])
-        out = torch.where(pick_a[:, None, :, None], out[:, 0:1], out[:, 1:2])
-        gates = ((1.0 - p1) * (1.0 - p2))[:, None]
-    elif arch.gating == "any":
+    p1 = ops.sigmoid(kappa * (d1 - exit_))
+    p2 = ops.sigmoid(kappa * (d2 - exit_))
+    if arch.gating == "any":
         eta = 1.0 - (1.0 - p1) * (1.0 - p2)
-        gates = torch.stack([eta, 1.0 - eta], dim=1)
-    elif arch.gating == "unresolved":
+        gates = ops.stack([eta, 1.0 - eta], 1)
+    else:  # "unresolved"
         gates = ((1.0 - p1) * (1.0 - p2))[:, None]
-    else:
-        q1, q2 = 1.0 - p1, 1.0 - p2
-        gates = torch.stack([q1 * q2, p1 * q2, q1 * p2, p1 * p2], dim=1)  # (P, E, N)
-    y = (gates[..., None] * out).sum(dim=1)
+    y = ops.gated_sum(gates, out)
     # the shift is gated like the experts: with "unresolved" gating the learnt part vanishes once a car has passed
-    v = buf["v_shift"][:, None, :] * gates.sum(dim=1)[..., None] + buf["v_scale"][:, None, :] * y
+    v = buf["v_shift"][:, None, :] * ops.sum(gates, 1)[..., None] + buf["v_scale"][:, None, :] * y
     if arch.baseline:
         tau = buf["horizon"] - t  # (P, N)
-        speed_err = x[..., 1::2] - buf["v_ref"][:, None, :]
-        v = v - speed_err * speed_err / (1.0 + tau[..., None]) + buf["alpha"][:, None, :] * x[..., 0::2]
-    return v
-
-
-def _pick_branch_a(selector, x, zone_entry):
-    """Where the ``branches`` model uses expert 0 ("car 1 passes first"), bool (P, N).
-
-    ``selector`` (P, N, 2) are the selector expert's outputs, logit = s₀ − s₁ ≥ 0 for car 1 first.
-    An exactly symmetric state of a symmetric pair (θ1 = θ2, i.e. equal zone entries; d1 = d2,
-    v1 = v2) is a tie between the mirror equilibria and goes to car 1, the data set's convention
-    (``SolverSettings.symmetric_tie``). Numpy arrays or torch tensors.
-    """
-    logit = selector[..., 0] - selector[..., 1]
-    sym_pair = zone_entry[:, 0:1] == zone_entry[:, 1:2]  # (P, 1)
-    tie = sym_pair & (x[..., 0] == x[..., 2]) & (x[..., 1] == x[..., 3])
-    return (logit >= 0) | tie
-
-
-def _np_sigmoid(z: NDArray) -> NDArray:
-    # 0.5(1 + tanh(z/2)) is the logistic function without overflow for any z
-    return 0.5 * (1.0 + np.tanh(0.5 * z))
-
-
-def _numpy_forward(
-    weights: Sequence[NDArray],
-    biases: Sequence[NDArray],
-    buf: dict[str, NDArray],
-    x: NDArray,
-    t: NDArray,
-    arch: ArchConfig,
-) -> NDArray:
-    """Numpy twin of :func:`_torch_forward` (same shapes); :meth:`ValueModelSet.values` runs it in float64."""
-    d1, d2 = x[..., 0], x[..., 2]
-    gam = buf["gamma"]
-    exit_ = buf["zone_exit"]
-    parts = [
-        (x - buf["x_mean"][:, None, :]) / buf["x_scale"][:, None, :],
-        ((t - buf["t_mean"]) / buf["t_scale"])[..., None],
-    ]
-    if arch.physical_features:
-        entry = buf["zone_entry"]
-        parts.append(
-            np.stack(
-                [
-                    _np_sigmoid(gam * (d1 - entry[:, 0:1])),
-                    _np_sigmoid(gam * (d1 - exit_)),
-                    _np_sigmoid(gam * (d2 - entry[:, 1:2])),
-                    _np_sigmoid(gam * (d2 - exit_)),
-                ],
-                axis=-1,
-            )
-        )
-    if arch.gap_features:
-        v1, v2 = np.maximum(x[..., 1], 1.0), np.maximum(x[..., 3], 1.0)
-        parts.append(np.stack([d1 - d2, (exit_ - d1) / v1 - (exit_ - d2) / v2], axis=-1))
-    if arch.conflict_features:
-        entry = buf["zone_entry"]
-        bounds = buf["u_bounds"][0]
-        feats = _conflict_features(
-            d1, x[..., 1], d2, x[..., 3], entry[:, 0:1], entry[:, 1:2], exit_, float(bounds[0]), float(bounds[1]), np
-        )
-        parts.append(np.stack(feats, axis=-1))
-    h = np.concatenate(parts, axis=-1)[:, None]  # (P, 1, N, F), broadcast over experts
-    n_layers = len(weights)
-    for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
-        h = h @ w + b
-        if k < n_layers - 1 or arch.output == "tanh":
-            h = np.tanh(h)
-    kappa = buf["kappa"]
-    p1 = _np_sigmoid(kappa * (d1 - exit_))
-    p2 = _np_sigmoid(kappa * (d2 - exit_))
-    if arch.gating == "branches":
-        pick_a = _pick_branch_a(h[:, 2], x, buf["zone_entry"])
-        h = np.where(pick_a[:, None, :, None], h[:, 0:1], h[:, 1:2])
-        gates = ((1.0 - p1) * (1.0 - p2))[:, None]
-    elif arch.gating == "any":
-        eta = 1.0 - (1.0 - p1) * (1.0 - p2)
-        gates = np.stack([eta, 1.0 - eta], axis=1)
-    elif arch.gating == "unresolved":
-        gates = ((1.0 - p1) * (1.0 - p2))[:, None]
-    else:
-        q1, q2 = 1.0 - p1, 1.0 - p2
-        gates = np.stack([q1 * q2, p1 * q2, q1 * p2, p1 * p2], axis=1)
-    y = np.einsum("pen,penk->pnk", gates, h)
-    v = buf["v_shift"][:, None, :] * gates.sum(axis=1)[..., None] + buf["v_scale"][:, None, :] * y
-    if arch.baseline:
-        tau = buf["horizon"] - t
         speed_err = x[..., 1::2] - buf["v_ref"][:, None, :]
         v = v - speed_err * speed_err / (1.0 + tau[..., None]) + buf["alpha"][:, None, :] * x[..., 0::2]
     return v
@@ -438,13 +383,15 @@ def free_value(x: ArrayLike, t: ArrayLike, params: GameParams = DEFAULT_PARAMS) 
     return -(speed_err**2) / (1.0 + tau[..., None]) + params.progress_weight * x[..., 0::2]
 
 
+def gate_sharpness(arch: ArchConfig, params: GameParams = DEFAULT_PARAMS) -> float:
+    """κ of the gates [1/m]: ``arch.gate_sharpness``, or by default the game's sigmoid sharpness γ."""
+    return params.sigmoid_sharpness if arch.gate_sharpness is None else arch.gate_sharpness
+
+
 def _buffers(theta: tuple[float, float], params: GameParams, arch: ArchConfig, norm: Normalisation) -> dict:
     """Constant tensors of one model (no leading axis)."""
-    kappa = params.sigmoid_sharpness if arch.gate_sharpness is None else arch.gate_sharpness
-    extra = {}
-    if arch.conflict_features:  # only then: models of other architectures keep loading strictly
-        extra["u_bounds"] = torch.tensor([params.u_min, params.u_max], dtype=torch.float32)
-    return extra | {
+    kappa = gate_sharpness(arch, params)
+    return {
         "x_mean": torch.tensor(norm.x_mean, dtype=torch.float32),
         "x_scale": torch.tensor(norm.x_scale, dtype=torch.float32),
         "t_mean": torch.tensor([norm.t_mean], dtype=torch.float32),
@@ -512,14 +459,14 @@ class ValueNetwork(nn.Module):
         buf = {k: v[None] for k, v in self.named_buffers()}
         ws = [w[None] for w in self.weights]
         bs = [b[None] for b in self.biases]
-        return _torch_forward(ws, bs, buf, x[None], t[None], self.arch)[0]
+        return _forward(ws, bs, buf, x[None], t[None], self.arch, _TorchOps)[0]
 
     def expert_outputs(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Raw outputs of every expert MLP, shape (E, N, 2), before gates, scaling and baseline."""
         buf = {k: v[None] for k, v in self.named_buffers()}
         ws = [w[None] for w in self.weights]
         bs = [b[None] for b in self.biases]
-        return _torch_forward(ws, bs, buf, x[None], t[None], self.arch, experts_only=True)[0]
+        return _forward(ws, bs, buf, x[None], t[None], self.arch, _TorchOps, experts_only=True)[0]
 
     def value_and_costate(self, x: torch.Tensor, t: torch.Tensor, create_graph: bool = False):
         """Values (N, 2) and co-states ∇ₓV̂ᵢ (N, 2, 4) by autograd (``create_graph`` for training)."""
@@ -546,6 +493,31 @@ def model_path(theta: str, directory: str | os.PathLike | None = None) -> Path:
     if theta not in THETA_PAIRS:
         raise ValueError(f"unknown theta pair {theta!r}; accepted: {', '.join(THETA_PAIRS)}")
     return Path(MODEL_DIR if directory is None else directory) / f"{theta}.pt"
+
+
+def _check_sidecar(path: Path, meta: dict[str, Any]) -> None:
+    """Refuse a sidecar ``<name>.json`` that contradicts the metadata inside ``path`` (none at all is fine)."""
+    side = path.with_suffix(".json")
+    if not side.exists():
+        return
+    try:
+        stored = json.loads(side.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        what = type(exc).__name__
+        raise ValueError(f"sidecar {side} of value network {path} is unreadable or not JSON ({what})") from None
+    if not isinstance(stored, dict):
+        raise ValueError(f"sidecar {side} of value network {path} is not a JSON object")
+    differ = sorted(k for k in set(stored) | set(meta) if _canonical(stored, k) != _canonical(meta, k))
+    if differ:
+        raise ValueError(
+            f"sidecar {side} contradicts value network {path} (differing: {', '.join(differ)}); "
+            "the .pt is authoritative: delete or restore the sidecar"
+        )
+
+
+def _canonical(meta: dict[str, Any], key: str) -> str | None:
+    """``meta[key]`` as canonical JSON (NaN equals NaN here), None when absent."""
+    return json.dumps(meta[key], sort_keys=True) if key in meta else None
 
 
 class ValueModel:
@@ -645,8 +617,14 @@ class ValueModel:
             raise FileNotFoundError(f"no value network at {path}")
         try:
             blob = torch.load(path, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as exc:
+            # torch's message advises weights_only=False, i.e. running arbitrary code from the file: never pass it on
+            raise ValueError(
+                f"{path} is not a valid model file of this project (it holds objects other than tensors and plain "
+                "data; it is not loaded)"
+            ) from exc
         except Exception as exc:  # torch raises several types for damaged archives
-            raise ValueError(f"value network file {path} is corrupted or not a torch file ({exc})") from exc
+            raise ValueError(f"value network file {path} is corrupted or not a model file of this project") from exc
         if not isinstance(blob, dict) or blob.get("format") != FORMAT_NAME:
             raise ValueError(f"{path} is not a {FORMAT_NAME} file")
         if blob.get("format_version") != FORMAT_VERSION:
@@ -662,8 +640,9 @@ class ValueModel:
             norm = Normalisation.from_dict(meta["normalisation"])
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"value network file {path} is corrupted: metadata unreadable ({exc!r})") from exc
-        if _weights_digest(state) != meta.get("weights_sha256"):
+        if not isinstance(state, dict) or _weights_digest(state) != meta.get("weights_sha256"):
             raise ValueError(f"value network file {path} is corrupted: weights do not match their SHA-256 checksum")
+        _check_sidecar(path, meta)
         if params is not None:
             diff = params.game_mismatch(stored_params)
             if diff:
@@ -785,7 +764,7 @@ class ValueModelSet:
             raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {self.theta_pairs}; got {x.shape}")
         if t.shape != x.shape[:2]:
             raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
-        return _numpy_forward(self._w_np, self._b_np, self._buf_np, x, t, self.arch)
+        return _forward(self._w_np, self._b_np, self._buf_np, x, t, self.arch, _NumpyOps)
 
 
 def load_value_models(

@@ -1,6 +1,6 @@
 """Per-call latency of the value networks (all four θ pairs in one batched call).
 
-    python benchmarks/value_net.py [--arch default|paper|per_car] [--shipped]
+    python benchmarks/value_net.py [--arch default|paper] [--shipped]
 
 Prints, for several points-per-θ-pair N, the wall and CPU time of one
 ``ValueModelSet.values`` call (numpy float64, the path the agents use at every batch size)
@@ -25,7 +25,8 @@ from agents.value_net import (
     ValueModel,
     ValueModelSet,
     ValueNetwork,
-    _torch_forward,
+    _forward,
+    _TorchOps,
     load_value_models,
 )
 from intersection_env.params import THETA_PAIRS, theta_pair
@@ -73,13 +74,14 @@ def main() -> None:
 
         def torch_call(x=x, t=t) -> None:
             with torch.inference_mode():
-                _torch_forward(
+                _forward(
                     w32,
                     b32,
                     buf32,
                     torch.from_numpy(x).float(),
                     torch.from_numpy(t).float(),
                     models.arch,
+                    _TorchOps,
                 )
 
         nw, nc = _time(numpy_call, reps)

@@ -5,11 +5,11 @@ C = 0.1, own-velocity co-states weighted 5× and 500 L-BFGS iterations; ``--cost
 ``--own-costate-weight``, ``--lbfgs-steps`` override) into a temporary directory,
 two θ pairs at a time (one process per pair, 1 torch thread each, as the shipped models were
 made), and prints per θ pair the wall time, the optimiser iterations, why it stopped, and the
-SPEC §5 test errors. Targets: ≤ 5 minutes per model on 2 cores; value rel. MAE ≤ 3 %, co-state
+test errors of docs/value_networks.md. Targets: ≤ 5 minutes per model on 2 cores; value rel. MAE ≤ 3 %, co-state
 rel. err ≤ 25 %.
 
     python benchmarks/value_training.py                       # all four pairs (~9 min on 2 cores)
-    python benchmarks/value_training.py --theta na_na --arch conflict
+    python benchmarks/value_training.py --theta na_na --arch paper
     python benchmarks/value_training.py --max-minutes 0.2     # a quick smoke run
     python benchmarks/value_training.py --costate-weight 1 --own-costate-weight 1 --lbfgs-steps 1500  # CLI defaults
 """
@@ -29,7 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from agents.value_net import ARCH_PRESETS
 from intersection_env.params import THETA_PAIRS
 from training.dataset import load_split
-from training.train_value import SHIPPED_SETTINGS, TARGETS, TrainConfig, accuracy, run_train
+from training.train_value import SHIPPED_SETTINGS, TrainConfig, run_train
+from training.value_report import TARGETS, accuracy
 
 
 def _one(config: TrainConfig) -> dict:

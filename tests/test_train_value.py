@@ -15,15 +15,8 @@ from agents.value_net import MODEL_DIR, load_value_model
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
 from training.__main__ import main
 from training.dataset import case_id, load_split, new_manifest, write_case, write_manifest
-from training.train_value import (
-    TrainConfig,
-    accuracy,
-    closed_loop_report,
-    mirror,
-    split_cases,
-    train_value_model,
-    value_report,
-)
+from training.train_value import DEFAULT_OUT, TrainConfig, mirror, split_cases, train_value_model
+from training.value_report import accuracy, closed_loop_report, value_report
 
 REPO_DATA = Path(__file__).resolve().parents[1] / "data" / "nash"
 
@@ -47,16 +40,8 @@ def closed_form(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return value, grad
 
 
-BRANCH_JUMP = np.array([-60.0, 40.0])
-"""Value jump of the "car 2 first" cases in :func:`write_tiny_dataset` with ``jump=True``."""
-
-
-def write_tiny_dataset(directory: Path, theta: str = "a_a", jump: bool = False) -> None:
-    """Straight-line trajectories (constant speeds) from a grid of x0, labelled with :func:`closed_form`.
-
-    No car reaches the crossing, so "who passes first" is the car further along at the end; with ``jump`` the
-    values of the cases where that is car 2 are shifted by ``BRANCH_JUMP`` (a discontinuity between branches).
-    """
+def write_tiny_dataset(directory: Path, theta: str = "a_a") -> None:
+    """Straight-line trajectories (constant speeds) from a grid of x0, labelled with :func:`closed_form`."""
     manifest = new_manifest(DEFAULT_PARAMS, {"kind": "closed-form test data"}, "test")
     # t ≤ 0.5 s keeps every car short of the zone exit (d ≤ 30 m < 38.75 m), where the default
     # architecture's learnt part is switched off by construction (there V̂ is the free value)
@@ -66,16 +51,11 @@ def write_tiny_dataset(directory: Path, theta: str = "a_a", jump: bool = False) 
         "train": [(d1, v1, d2, v2) for d1 in (15.0, 20.0) for d2 in (15.0, 20.0) for v1, v2 in speeds],
         "test": [(17.5, 18.0, 17.5, 18.0), (16.0, 17.0, 19.0, 19.0)],  # inside the training hull
     }
-    if jump:  # a clear leader in every case, both kinds in the test split
-        x0s["train"] = [x0 for x0 in x0s["train"] if x0[0] != x0[2]]
-        x0s["test"] = [(16.0, 17.0, 19.0, 19.0), (19.0, 19.0, 16.0, 17.0), (19.5, 17.0, 15.5, 18.0)]
     for split, starts in x0s.items():
         for k, x0 in enumerate(starts):
             d1, v1, d2, v2 = x0
             x = np.column_stack([d1 + v1 * t, np.full_like(t, v1), d2 + v2 * t, np.full_like(t, v2)])
             value, grad = closed_form(x, t)
-            if jump and x[-1, 2] > x[-1, 0]:
-                value = value + BRANCH_JUMP
             cid = case_id(theta, split, k)
             rel = write_case(directory, cid, t, x, grad, value)
             manifest["cases"][cid] = {
@@ -173,10 +153,12 @@ def test_same_seed_same_weights(tiny_data) -> None:
 
 
 def test_config_rejects_bad_values() -> None:
-    with pytest.raises(ValueError, match="accepted: a_a, a_na, na_a, na_na"):
+    with pytest.raises(ValueError, match="a_a, a_na, na_a, na_na"):
         TrainConfig(theta="x")
-    with pytest.raises(ValueError, match="accepted: paper, default"):
+    with pytest.raises(ValueError, match=r"accepted: paper, default$"):
         TrainConfig(arch="big")
+    for spelling in ("na_a", ("na", "a"), "na,a", (5, 1), "5,1"):  # the one θ parser: names and numbers
+        assert TrainConfig(theta=spelling).theta == "na_a"
     with pytest.raises(ValueError, match="val_fraction"):
         TrainConfig(val_fraction=1.0)
 
@@ -242,8 +224,8 @@ def test_shipped_models_accuracy_on_test_split() -> None:
     report = value_report(REPO_DATA)
     assert set(report) == set(THETA_PAIRS)
     for theta, r in report.items():
-        assert r["value_rel_mae"] <= SHIPPED_VALUE_MAE_BOUND, (theta, r)
-        assert r["costate_rel_err"] <= COSTATE_TARGET, (theta, r)
+        assert r.value_rel_mae <= SHIPPED_VALUE_MAE_BOUND, (theta, r)
+        assert r.costate_rel_err <= COSTATE_TARGET, (theta, r)
 
 
 def test_shipped_models_were_trained_with_the_documented_settings() -> None:
@@ -299,17 +281,20 @@ def test_closed_loop_report_on_tiny_data(tiny_data, trained, tmp_path, capsys) -
     trained.model.save(tmp_path / "a_a.pt")
     report = closed_loop_report(tiny_data, tmp_path, ("a_a",))["a_a"]
     test = load_split(tiny_data, "a_a", "test")
-    assert report["n_cases"] == len(test.case_ids) == 2
-    for k, case in enumerate(report["cases"]):
+    assert report.n_cases == len(test.case_ids) == 2
+    for k, case in enumerate(report.cases):
         v0 = test.value[(test.case == k) & (test.t == 0.0)][0]
-        assert case["bvp_social_value"] == pytest.approx(float(v0.sum()), rel=1e-6)
-        gap = (case["closed_loop_social_value"] - case["bvp_social_value"]) / abs(case["bvp_social_value"])
-        assert case["rel_gap"] == pytest.approx(gap)
-    assert report["both"] <= min(report["same_first"], report["within_tolerance"])
+        assert case.bvp_social_value == pytest.approx(float(v0.sum()), rel=1e-6)
+        gap = (case.closed_loop_social_value - case.bvp_social_value) / abs(case.bvp_social_value)
+        assert case.rel_gap == pytest.approx(gap)
+        assert case.symmetric_tie == (k == 0)  # (17.5, 18, 17.5, 18) under a_a
+    assert report.both <= min(report.same_first, report.within_tolerance)
     # these trajectories stop at 0.5 s: no replay of the equilibrium over the horizon
-    assert math.isnan(report["replay_within_tolerance"]) and math.isnan(report["cases"][0]["replay_social_value"])
-    assert main(["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--theta", "a_a", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["a_a"]["n_cases"] == 2
+    assert math.isnan(report.replay_within_tolerance) and math.isnan(report.cases[0].replay_social_value)
+    assert main(["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--theta", "a,a", "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)["a_a"]  # strict JSON: NaN is null
+    assert printed["n_cases"] == 2 and printed["replay_within_tolerance"] is None
+    assert set(printed) == set(report.to_dict()) and set(printed["cases"][0]) == set(report.to_dict()["cases"][0])
     args = ["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--theta", "a_a", "--dt", "0.1"]
     assert main(args) == 0
     assert "every 0.1 s" in capsys.readouterr().out
@@ -321,7 +306,7 @@ def test_closed_loop_replay_reference_on_the_shipped_data() -> None:
     """The replayed equilibrium is :func:`replay_return` of each case; with dt = 0.01 it is within 1 % of V(0)."""
     from intersection_env.nash import replay_return
 
-    report = closed_loop_report(REPO_DATA, None, ("na_a",), replace(DEFAULT_PARAMS, dt=0.01))["na_a"]
+    report = closed_loop_report(REPO_DATA, None, ("na_a",), replace(DEFAULT_PARAMS, dt=0.01))["na_a"].to_dict()
     test = load_split(REPO_DATA, "na_a", "test")
     k = 7
     m = test.case == k  # the stored points of a case are in time order: no helper needed here
@@ -336,19 +321,21 @@ def test_value_report_separates_symmetric_ties(tiny_data, trained, tmp_path) -> 
     """Test x0 (17.5, 18, 17.5, 18) under a_a is a symmetric tie; the diagnostic leaves exactly it out."""
     trained.model.save(tmp_path / "a_a.pt")
     r = value_report(tiny_data, tmp_path, ("a_a",))["a_a"]
-    assert r["n_tie_cases"] == 1 and r["n_cases"] == 2
+    assert r.n_tie_cases == 1 and r.n_cases == 2
     test = load_split(tiny_data, "a_a", "test")
     other = test.case == next(k for k, x0 in enumerate(test.x0) if x0[0] != x0[2])
     sub = accuracy(trained.model, test.x[other], test.t[other], test.value[other], test.costate[other])
-    assert r["value_rel_mae_excl_ties"] == pytest.approx(sub["value_rel_mae"])
-    assert r["costate_rel_err_excl_ties"] == pytest.approx(sub["costate_rel_err"])
+    assert r.value_rel_mae_excl_ties == pytest.approx(sub["value_rel_mae"])
+    assert r.costate_rel_err_excl_ties == pytest.approx(sub["costate_rel_err"])
 
 
 def test_mirror_swaps_cars_consistently(tiny_data) -> None:
     """Mirrored co-states are the gradients of the mirrored values (checked by central differences)."""
     data = load_split(tiny_data, "a_a", "train")
     m = mirror(data)
-    perm = [2, 3, 0, 1]
+    assert m.x.dtype == data.x.dtype and m.costate.dtype == data.costate.dtype
+    perm = [2, 3, 0, 1]  # written out here, independently of intersection_env.game.SWAP
+    np.testing.assert_array_equal(m.x0, data.x0[:, perm])
 
     def mirrored_value(xp: np.ndarray) -> np.ndarray:  # V'(x') = swap(V(P x'))
         return closed_form(xp[:, perm], m.t.astype(np.float64))[0][:, ::-1]
@@ -372,28 +359,6 @@ def test_mirror_cases_join_training_only(tiny_data) -> None:
     # a_a is its own mirror: the mirror images of validation cases stay out of training
     assert m["n_mirror_cases"] == m["n_train_cases"]
     assert m["n_train_points"] == 2 * 21 * m["n_train_cases"]
-
-
-def test_branches_fit_both_sides_of_a_jump_and_select_the_right_one(tmp_path) -> None:
-    """Two smooth branches and a selector reproduce a value that jumps between "car 1 first" and "car 2 first"."""
-    write_tiny_dataset(tmp_path, jump=True)
-    r = train_value_model(_config(tmp_path, arch="branches", epochs=150, lbfgs_steps=100), progress=False)
-    test = load_split(tmp_path, "a_a", "test")
-    x, t = test.x.astype(np.float64), test.t.astype(np.float64)
-    v_true, g_true = closed_form(x, t)
-    car2_first = (test.x0[:, 2] > test.x0[:, 0])[test.case]
-    v_true = v_true + np.where(car2_first[:, None], BRANCH_JUMP, 0.0)
-    v_hat = r.model(x, t)
-    assert np.abs(v_hat - v_true).mean() / np.abs(v_true).mean() < 0.03
-    # the jump is taken: every test point is on its own side (error far below the 40-60 jump)
-    assert np.abs(v_hat - v_true).max() < 10.0
-    lam = r.model.costate(x, t)
-    assert np.linalg.norm(lam - g_true, axis=-1).mean() / np.linalg.norm(g_true, axis=-1).mean() < 0.25
-    parts = r.metrics["parts"]
-    assert set(parts) == {"branch_1", "branch_2", "selector"} and parts["selector"]["val_point_accuracy"] == 1.0
-    # a single smooth network under the same budget smears the jump
-    single = train_value_model(_config(tmp_path, arch="default", epochs=150, lbfgs_steps=100), progress=False)
-    assert np.abs(single.model(x, t) - v_true).max() > np.abs(v_hat - v_true).max()
 
 
 def test_dropping_resolved_points_leaves_the_gradient_unchanged() -> None:
@@ -464,3 +429,54 @@ def test_own_costate_weight_scales_only_the_control_components() -> None:
     assert weighted == pytest.approx(plain + 4.0 * 0.1 * own, rel=1e-10)
     with pytest.raises(ValueError, match="own_costate_weight"):
         TrainConfig(own_costate_weight=0.0)
+
+
+def _train_parser_defaults(argv: list[str]):
+    import argparse
+
+    from training.train_value import register
+
+    parser = argparse.ArgumentParser()
+    register(parser.add_subparsers(dest="command"))
+    return parser.parse_args(argv)
+
+
+def test_default_output_is_outside_the_package(tmp_path, monkeypatch) -> None:
+    """`train` without --out writes under the current directory, never into the shipped agents/models."""
+    monkeypatch.chdir(tmp_path)
+    out = Path(_train_parser_defaults(["train"]).out).resolve()
+    assert out == (tmp_path / DEFAULT_OUT).resolve() and TrainConfig().out == DEFAULT_OUT
+    assert MODEL_DIR.resolve() not in (out, *out.parents) and MODEL_DIR.parent.resolve() not in (out, *out.parents)
+
+
+def test_train_refuses_to_replace_an_existing_model_before_training(tiny_data, trained, tmp_path, capsys) -> None:
+    """A model already in --out is kept unless --force; the refusal comes before any θ pair is trained."""
+    out = tmp_path / "models"
+    trained.model.save(out / "na_na.pt")
+    before = (out / "na_na.pt").read_bytes()
+    quick = ["--data", str(tiny_data), "--out", str(out), "--epochs", "3", "--lbfgs-steps", "0", "--hidden", "8"]
+    argv = ["train", "--theta", "a_a", "--theta", "na_na", *quick, "--no-mirror", "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and str(out / "na_na.pt") in err and "--force" in err
+    assert (out / "na_na.pt").read_bytes() == before and not (out / "a_a.pt").exists()  # nothing trained
+    with pytest.raises(FileExistsError, match=r"na_na\.pt"):
+        from training.train_value import run_train
+
+        run_train(_config(tiny_data, theta="na_na", out=str(out)))
+    # --force replaces it (a_a data stand in for na_na here: only the file handling is under test)
+    trained.model.save(out / "a_a.pt")
+    a_before = (out / "a_a.pt").read_bytes()
+    assert main(["train", "--theta", "a_a", *quick, "--no-mirror", "--no-progress", "--force"]) == 0
+    assert (out / "a_a.pt").read_bytes() != a_before
+
+
+def test_train_cli_theta_spellings_and_bad_theta(tmp_path, capsys) -> None:
+    assert main(["train", "--theta", "aggressive", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --theta") and "a_a, a_na, na_a, na_na" in err and "\n" not in err
+    assert main(["value-report", "--theta", "7,7", "--models", str(tmp_path)]) == 2
+    assert "--theta" in capsys.readouterr().err
+    from training.value_report import theta_names
+
+    assert theta_names(["a,na", (5, 5), "a_na"]) == ("a_na", "na_na")

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -11,7 +13,9 @@ import torch
 from agents.protocols import ValueSet
 from agents.value_net import (
     ARCH_PRESETS,
+    FORMAT_NAME,
     MODEL_DIR,
+    ArchConfig,
     Normalisation,
     ValueModel,
     ValueModelSet,
@@ -50,7 +54,7 @@ def _states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return x, rng.uniform(0.0, 3.0, size=n)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default", "per_car", "branches_conflict"])
+@pytest.mark.parametrize("arch", ["paper", "default"])
 def test_gradcheck_float64(arch: str) -> None:
     net = _model(arch=arch).network.double()
     x, t = _states(4, seed=1)
@@ -59,7 +63,7 @@ def test_gradcheck_float64(arch: str) -> None:
     assert torch.autograd.gradcheck(lambda a: net(a, tt), (xt,), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default", "per_car", "branches_conflict"])
+@pytest.mark.parametrize("arch", ["paper", "default"])
 def test_costate_matches_central_differences(arch: str) -> None:
     model = _model(arch=arch)
     model.network.double()
@@ -90,63 +94,6 @@ def test_paper_gate_switches_on_physical_position() -> None:
     eta = 1.0 / (1.0 + np.exp(-gam * (d - exit_)))
     expected = np.array(NORM.v_shift) + np.array(NORM.v_scale) * (eta[:, None] * a + (1 - eta[:, None]) * b)
     np.testing.assert_allclose(model(x, np.zeros(5)), expected, rtol=1e-5)
-
-
-def test_per_car_gates_separate_which_car_passed() -> None:
-    model = _model(arch="per_car")
-    net = model.network
-    consts = np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0], [4.0, 0.0]])  # none, car 1, car 2, both passed
-    with torch.no_grad():
-        for w in net.weights:
-            w.zero_()
-        for e in range(4):
-            net.biases[-1][e, 0] = torch.tensor(consts[e])
-    far_before, far_after = 20.0, 60.0
-    cases = [((far_before, far_before), 1.0), ((far_after, far_before), 2.0), ((far_before, far_after), 3.0)]
-    cases.append(((far_after, far_after), 4.0))
-    for (d1, d2), want in cases:
-        x, t = np.array([[d1, 17.0, d2, 18.0]]), np.array([1.0])
-        v = model(x, t)
-        base = free_value(x, t)[0, 0]  # -(17 - 18)^2 / (1 + 2) + α d1
-        assert v[0, 0] == pytest.approx(base + NORM.v_shift[0] + NORM.v_scale[0] * want, rel=1e-5)
-
-
-@pytest.mark.parametrize("theta", ["a_a", "a_na"])
-def test_branches_use_the_selected_expert_and_ties_go_to_car_1(theta: str) -> None:
-    """Constant experts A (car 1 first), B (car 2 first) and selector logit s₀ − s₁: V̂ = free + gate·(A or B)."""
-    model = _model(theta, arch="branches")
-    net = model.network
-    a, b = np.array([1.0, -2.0]), np.array([-3.0, 0.5])
-    x = np.array([[20.0, 18.0, 20.0, 18.0], [20.0, 18.0, 21.0, 17.0], [36.0, 19.0, 33.0, 15.0]])  # 1 symmetric
-    t = np.array([0.0, 0.5, 1.0])
-    gate = np.prod(1.0 / (1.0 + np.exp(10.0 * (x[:, 0::2] - DEFAULT_PARAMS.zone_exit))), axis=1)[:, None]
-    for logit, pick_a in ((2.0, [True] * 3), (-2.0, [theta == "a_a", False, False])):
-        with torch.no_grad():
-            for w in net.weights:
-                w.zero_()
-            net.biases[-1][0, 0] = torch.tensor(a)
-            net.biases[-1][1, 0] = torch.tensor(b)
-            net.biases[-1][2, 0] = torch.tensor([logit, 0.0])
-        y = np.where(np.array(pick_a)[:, None], a, b)
-        expected = free_value(x, t) + gate * (np.array(NORM.v_shift) + np.array(NORM.v_scale) * y)
-        np.testing.assert_allclose(model(x, t), expected, rtol=1e-5)
-        np.testing.assert_allclose(ValueModelSet([model]).values(x[None], t[None])[0], expected, rtol=1e-6)
-
-
-def test_conflict_feature_times_match_a_simulated_car() -> None:
-    """Time to cover a distance at full throttle / full braking against stepping the dynamics (dt = 1e-4 s)."""
-    from agents.value_net import TIME_CAP, _time_to_cover
-    from intersection_env.dynamics import step
-
-    for dist, v, a in [(10.0, 18.0, 10.0), (16.0, 18.0, -5.0), (3.0, 4.0, -5.0), (0.0, 18.0, 10.0)]:
-        x, t = np.array([0.0, v, 0.0, 0.0]), 0.0
-        while x[0] < dist and x[1] > 0 and t < TIME_CAP:
-            x = step(x, np.array([a, 0.0]), 1e-4)
-            t += 1e-4
-        expected = t if x[0] >= dist else TIME_CAP
-        for lib, arr in ((np, np.asarray), (torch, lambda z: torch.tensor(z, dtype=torch.float64))):
-            got = float(_time_to_cover(arr([dist]), arr([v]), a, lib)[0])
-            assert got == pytest.approx(expected, abs=2e-4), (dist, v, a, lib.__name__)
 
 
 def test_default_is_free_value_once_a_car_has_passed() -> None:
@@ -217,6 +164,103 @@ def test_refuses_corrupted_files(tmp_path) -> None:
         load_value_model("a_a", tmp_path)
 
 
+def test_torch_loading_advice_never_reaches_the_user(tmp_path) -> None:
+    """A .pt that holds arbitrary objects is refused as not a model of this project, without torch's advice."""
+    path = tmp_path / "a_a.pt"
+    torch.save({"format": FORMAT_NAME, "format_version": 1, "state": argparse.Namespace(a=1)}, path)
+    with pytest.raises(ValueError) as err:
+        load_value_model("a_a", tmp_path)
+    msg = str(err.value)
+    assert str(path) in msg and "not a valid model file of this project" in msg
+    assert "weights_only" not in msg and "\n" not in msg
+
+
+def test_truncated_and_missing_files_name_the_file_in_one_line(tmp_path) -> None:
+    path = _model("a_a").save(tmp_path / "a_a.pt")
+    path.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(ValueError) as err:
+        load_value_model("a_a", tmp_path)
+    assert str(path) in str(err.value) and "\n" not in str(err.value)
+    path.unlink()
+    with pytest.raises(FileNotFoundError, match=str(path)):
+        load_value_model("a_a", tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("key", "value"),
+    [
+        ("weights_sha256", "0" * 64),
+        ("theta_pair", "na_na"),
+        ("arch", dataclasses.asdict(dataclasses.replace(ARCH_PRESETS["default"], hidden=8))),
+        ("train_config", None),  # a key the .pt does not have
+    ],
+)
+def test_sidecar_that_contradicts_its_model_is_an_error_naming_both(tmp_path, key: str, value) -> None:
+    path = _model("a_a").save(tmp_path / "a_a.pt")
+    side = path.with_suffix(".json")
+    assert load_value_model("a_a", tmp_path).theta_pair == "a_a"  # as written: consistent
+    meta = json.loads(side.read_text())
+    meta[key] = value
+    side.write_text(json.dumps(meta))
+    with pytest.raises(ValueError) as err:
+        load_value_model("a_a", tmp_path)
+    msg = str(err.value)
+    assert str(path) in msg and str(side) in msg and key in msg and "\n" not in msg
+
+
+def test_sidecar_unreadable_is_an_error_and_absent_is_fine(tmp_path) -> None:
+    model = _model("a_a")
+    path = model.save(tmp_path / "a_a.pt")
+    side = path.with_suffix(".json")
+    side.write_text("{not json")
+    with pytest.raises(ValueError, match=r"sidecar .*a_a\.json.*not JSON"):
+        load_value_model("a_a", tmp_path)
+    side.unlink()  # the .pt is self-contained
+    x, t = _states(5)
+    np.testing.assert_array_equal(load_value_model("a_a", tmp_path)(x, t), model(x, t))
+
+
+def test_removed_architectures_are_refused_and_old_metadata_loads() -> None:
+    legacy = {**ARCH_PRESETS["default"].to_dict(), "conflict_features": False}  # as the shipped files store it
+    assert ArchConfig.from_dict(legacy) == ARCH_PRESETS["default"]
+    removed = [{**legacy, "conflict_features": True}, {**legacy, "gating": "per_car"}, {**legacy, "gating": "branches"}]
+    for arch in removed:
+        with pytest.raises(ValueError, match="value_networks_ablations"):
+            ArchConfig.from_dict(arch)
+    assert set(ARCH_PRESETS) == {"paper", "default"}
+
+
+def _stacked_torch_and_numpy(models: list[ValueModel], x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The torch forward of each float64 network and the numpy forward of their ValueModelSet, (P, N, 2) each."""
+    for m in models:
+        m.network.double()
+    with torch.no_grad():
+        by_torch = np.stack([m.network(torch.tensor(x[p]), torch.tensor(t[p])).numpy() for p, m in enumerate(models)])
+    return by_torch, ValueModelSet(models).values(x, t)
+
+
+@pytest.mark.parametrize("arch", ["paper", "default"])
+def test_torch_and_numpy_forward_agree_to_1e_12_in_float64(arch: str) -> None:
+    """The one forward pass over two operation sets: the same numbers in float64, states on both zones' edges."""
+    models = [_model(name, arch=arch, seed=20 + k) for k, name in enumerate(THETA_PAIRS)]
+    rng = np.random.default_rng(11)
+    x = rng.uniform([15.0, 0.0, 15.0, 0.0], [45.0, 28.0, 45.0, 28.0], size=(4, 300, 4))
+    t = rng.uniform(0.0, 3.0, size=(4, 300))
+    by_torch, by_numpy = _stacked_torch_and_numpy(models, x, t)
+    assert by_torch.dtype == by_numpy.dtype == np.float64
+    np.testing.assert_allclose(by_numpy, by_torch, rtol=1e-12, atol=1e-12 * np.abs(by_torch).max())
+
+
+@pytest.mark.skipif(not (MODEL_DIR / "a_a.pt").is_file(), reason="no shipped models in agents/models yet")
+def test_shipped_models_torch_and_numpy_forward_agree_to_1e_12() -> None:
+    models = [load_value_model(name) for name in THETA_PAIRS]
+    rng = np.random.default_rng(12)
+    x = rng.uniform([10.0, 5.0, 10.0, 5.0], [80.0, 28.0, 80.0, 28.0], size=(4, 500, 4))
+    t = rng.uniform(0.0, 3.0, size=(4, 500))
+    by_torch, by_numpy = _stacked_torch_and_numpy(models, x, t)
+    np.testing.assert_allclose(by_numpy, by_torch, rtol=1e-12, atol=1e-12 * np.abs(by_torch).max())
+
+
 def test_missing_and_unknown_theta_pair(tmp_path) -> None:
     with pytest.raises(FileNotFoundError, match=r"a_na.*a_na\.pt"):
         load_value_model("a_na", tmp_path)
@@ -238,7 +282,7 @@ def test_bad_input_shapes() -> None:
         models.values(np.zeros((3, 5, 4)), np.zeros((3, 5)))
 
 
-@pytest.mark.parametrize(("n", "arch"), [(7, "default"), (2000, "default"), (300, "branches_conflict")])
+@pytest.mark.parametrize(("n", "arch"), [(7, "default"), (2000, "default"), (300, "paper")])
 def test_model_set_equals_single_models(tmp_path, n: int, arch: str) -> None:
     for k, name in enumerate(THETA_PAIRS):
         _model(name, arch=arch, seed=10 + k).save(tmp_path / f"{name}.pt")
