@@ -313,12 +313,11 @@ class _NumpyOps:
         return np.einsum("pen,penk->pnk", gates, out)
 
 
-def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops, experts_only: bool = False):
+def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops):
     """Values of P stacked models, written once for torch (``ops=_TorchOps``) and numpy (``_NumpyOps``).
 
     x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2). ``weights[l]`` has shape (P, E, fan_in, fan_out),
-    ``biases[l]`` (P, E, 1, fan_out); every buffer has a leading P axis. With ``experts_only`` the raw
-    expert outputs (P, E, N, 2) are returned instead (before gates, scaling and baseline).
+    ``biases[l]`` (P, E, 1, fan_out); every buffer has a leading P axis.
     """
     p = t.shape[0]
     e = arch.n_experts
@@ -348,8 +347,6 @@ def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops, experts_only: bo
         if k < n_layers - 1 or arch.output == "tanh":
             h = ops.tanh(h)
     out = ops.experts_out(h, p, e)  # (P, E, N, 2)
-    if experts_only:
-        return out
     kappa = buf["kappa"]
     p1 = ops.sigmoid(kappa * (d1 - exit_))
     p2 = ops.sigmoid(kappa * (d2 - exit_))
@@ -460,13 +457,6 @@ class ValueNetwork(nn.Module):
         ws = [w[None] for w in self.weights]
         bs = [b[None] for b in self.biases]
         return _forward(ws, bs, buf, x[None], t[None], self.arch, _TorchOps)[0]
-
-    def expert_outputs(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """Raw outputs of every expert MLP, shape (E, N, 2), before gates, scaling and baseline."""
-        buf = {k: v[None] for k, v in self.named_buffers()}
-        ws = [w[None] for w in self.weights]
-        bs = [b[None] for b in self.biases]
-        return _forward(ws, bs, buf, x[None], t[None], self.arch, _TorchOps, experts_only=True)[0]
 
     def value_and_costate(self, x: torch.Tensor, t: torch.Tensor, create_graph: bool = False):
         """Values (N, 2) and co-states ∇ₓV̂ᵢ (N, 2, 4) by autograd (``create_graph`` for training)."""
