@@ -60,7 +60,7 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
 
 __all__ = [
     "ARCH_PRESETS",
@@ -478,11 +478,13 @@ def _weights_digest(state: dict[str, torch.Tensor]) -> str:
     return h.hexdigest()
 
 
-def model_path(theta: str, directory: str | os.PathLike | None = None) -> Path:
-    """Path of the saved model of θ pair ``theta`` (``<directory>/<theta>.pt``; default the shipped ones)."""
-    if theta not in THETA_PAIRS:
-        raise ValueError(f"unknown theta pair {theta!r}; accepted: {', '.join(THETA_PAIRS)}")
-    return Path(MODEL_DIR if directory is None else directory) / f"{theta}.pt"
+def model_path(theta: Any, directory: str | os.PathLike | None = None) -> Path:
+    """Path of the saved model of θ pair ``theta`` (``<directory>/<name>.pt``; default the shipped ones).
+
+    ``theta``: any spelling :func:`~intersection_env.params.parse_theta_pair` accepts ("a_na", ("a", "na"), (1, 5)).
+    """
+    name = parse_theta_pair(theta)[0]
+    return Path(MODEL_DIR if directory is None else directory) / f"{name}.pt"
 
 
 def _check_sidecar(path: Path, meta: dict[str, Any]) -> None:
@@ -650,19 +652,21 @@ class ValueModel:
 
 
 def load_value_model(
-    theta: str, directory: str | os.PathLike | None = None, params: GameParams | None = DEFAULT_PARAMS
+    theta: Any, directory: str | os.PathLike | None = None, params: GameParams | None = DEFAULT_PARAMS
 ) -> ValueModel:
     """The trained value network of θ pair ``theta`` (``"a_a"``, ``"a_na"``, ``"na_a"``, ``"na_na"``).
 
     Parameters
     ----------
-    theta : str
-        θ-pair name, car 1 first.
+    theta : str or pair
+        θ pair, car 1 first: a name or any other spelling :func:`~intersection_env.params.parse_theta_pair`
+        accepts.
     directory : path, optional
         Directory of ``<theta>.pt`` files; default the shipped models (``agents/models``).
     params : GameParams or None
         Refuse a model trained under other constants (``None``: accept any).
     """
+    theta = parse_theta_pair(theta)[0]
     path = model_path(theta, directory)
     if not path.is_file():
         raise FileNotFoundError(

@@ -129,6 +129,8 @@ def test_save_load_round_trip(tmp_path) -> None:
     np.testing.assert_array_equal(loaded(x, t), model(x, t))
     np.testing.assert_array_equal(loaded.costate(x, t), model.costate(x, t))
     assert loaded.theta_pair == "na_a"
+    for spelling in (("na", "a"), "na,a", (5, 1), "5,1"):  # the one θ parser: names and numbers
+        assert load_value_model(spelling, tmp_path).theta_pair == "na_a"
     assert loaded.params == DEFAULT_PARAMS
     assert loaded.arch == model.arch
     assert loaded.metadata["note"] == "test"
@@ -264,7 +266,7 @@ def test_shipped_models_torch_and_numpy_forward_agree_to_1e_12() -> None:
 def test_missing_and_unknown_theta_pair(tmp_path) -> None:
     with pytest.raises(FileNotFoundError, match=r"a_na.*a_na\.pt"):
         load_value_model("a_na", tmp_path)
-    with pytest.raises(ValueError, match="accepted: a_a, a_na, na_a, na_na"):
+    with pytest.raises(ValueError, match=r"a pair name \(a_a, a_na, na_a, na_na\)"):
         load_value_model("aggressive", tmp_path)
     _model("a_a").save(tmp_path / "a_na.pt")  # a file under the wrong name
     with pytest.raises(ValueError, match="holds the model of theta pair 'a_a'"):
