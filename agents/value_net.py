@@ -612,8 +612,8 @@ class ValueModel:
         except pickle.UnpicklingError as exc:
             # torch's message advises weights_only=False, i.e. running arbitrary code from the file: never pass it on
             raise ValueError(
-                f"{path} is not a valid model file of this project (it holds objects other than tensors and plain "
-                "data; it is not loaded)"
+                f"{path} is not a valid model file of this project (damaged, or it holds objects other than tensors "
+                "and plain data; not loaded)"
             ) from exc
         except Exception as exc:  # torch raises several types for damaged archives
             raise ValueError(f"value network file {path} is corrupted or not a model file of this project") from exc
