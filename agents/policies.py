@@ -76,9 +76,6 @@ __all__ = [
     "planning_estimate",
 ]
 
-# AGENTS, ACTION_TYPES (intersection_env.params) and EMPATHY_MODES (agents.hypotheses) stay importable from
-# here for older imports (training.rollout, tests/test_rollout.py); their one home is where they are imported from.
-
 _F32_REL = 2.0**-21
 """Relative tolerance of an observation's t against k·dt: 8 float32 ulps (float32 rounds t by ≤ 2^-24·t)."""
 

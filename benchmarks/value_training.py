@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.value_net import ARCH_PRESETS
 from intersection_env.params import THETA_PAIRS
-from training.dataset import load_split
+from training.dataset import default_data_dir, load_split
 from training.train_value import SHIPPED_SETTINGS, TrainConfig, run_train
 from training.value_report import TARGETS, accuracy
 
@@ -52,7 +52,9 @@ def _one(config: TrainConfig) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--theta", nargs="+", choices=THETA_PAIRS, default=list(THETA_PAIRS))
-    parser.add_argument("--data", default="data/nash", help="Nash data set (default data/nash)")
+    parser.add_argument(
+        "--data", default=str(default_data_dir()), help="Nash data set (default: the shipped data/nash)"
+    )
     parser.add_argument("--arch", choices=tuple(ARCH_PRESETS), default="default")
     parser.add_argument("--max-minutes", type=float, default=TrainConfig.max_minutes)
     parser.add_argument("--costate-weight", type=float, default=SHIPPED_SETTINGS["costate_weight"], help="C")

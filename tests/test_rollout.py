@@ -8,10 +8,10 @@ import pytest
 from analytic_values import AnalyticValueSet
 
 from agents.hypotheses import prior
-from agents.policies import AGENTS, CompleteInformationPolicy, EmpatheticPolicy, NonEmpatheticPolicy
+from agents.policies import CompleteInformationPolicy, EmpatheticPolicy, NonEmpatheticPolicy
 from agents.q_values import DEFAULT_GRID
 from intersection_env import environment as env_module
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, THETA_VALUES
+from intersection_env.params import AGENTS, DEFAULT_PARAMS, THETA_PAIRS, THETA_VALUES
 from intersection_env.rewards import car_distance, physical_collision
 from training.rollout import Scenario, run_scenarios
 

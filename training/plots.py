@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from intersection_env.params import DEFAULT_PARAMS, GameParams, theta_pair
 from intersection_env.rewards import collision_term
+from training.dataset import default_data_dir
 from training.results import EvalResult
 
 __all__ = [
@@ -35,7 +36,7 @@ __all__ = [
     "plot_value_over_time",
 ]
 
-DEFAULT_DATA = Path("data/nash")
+DEFAULT_DATA = default_data_dir()
 FIGURES: tuple[str, ...] = (
     "collision_term", "value_over_time", "equilibria", "interactions", "correct_policy_e", "correct_policy_ne",
     "social_value_difference", "belief_over_time",

@@ -30,8 +30,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from agents.belief import DEFAULT_EPSILON, log_prior, update_log_belief
-from agents.hypotheses import LAMBDA_NAMES, THETA_NAMES, beta_index
-from agents.policies import EMPATHY_MODES, default_value_set, planning_estimate
+from agents.hypotheses import EMPATHY_MODES, LAMBDA_NAMES, THETA_NAMES, beta_index
+from agents.policies import default_value_set, planning_estimate
 from agents.protocols import ValueSet
 from agents.q_values import DEFAULT_GRID, action_values, check_grid, greedy_action_index, pair_order, resolve_params
 from intersection_env import game

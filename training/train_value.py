@@ -48,7 +48,7 @@ from agents.value_net import (
 )
 from intersection_env.game import swap_state
 from intersection_env.params import DEFAULT_PARAMS, GameParams, parse_theta_pair, theta_pair, theta_pair_name
-from training.dataset import TrajectoryData, load_split
+from training.dataset import TrajectoryData, default_data_dir, load_split
 from training.errors import CLIError
 from training.value_report import _cli_thetas, accuracy
 
@@ -82,7 +82,7 @@ class TrainConfig:
 
     theta: str = "a_a"
     """θ pair to train: any spelling :func:`~intersection_env.params.parse_theta_pair` accepts, kept as its name."""
-    data: str = "data/nash"
+    data: str = str(default_data_dir())
     """Directory of the Nash data set."""
     out: str = DEFAULT_OUT
     """Directory to write ``<theta>.pt`` and ``<theta>.json`` to."""
@@ -505,7 +505,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="append",
         help="θ pair: a name (a_na), two names (a,na) or two numbers (1,5); repeatable; default all four",
     )
-    p.add_argument("--data", default="data/nash", help="Nash data-set directory (default data/nash)")
+    p.add_argument(
+        "--data", default=str(default_data_dir()), help="Nash data-set directory (default: the shipped data/nash)"
+    )
     p.add_argument(
         "--out",
         default=DEFAULT_OUT,
@@ -558,9 +560,3 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     existing.add_argument("--force", action="store_true", help="replace models that already exist in --out")
     p.set_defaults(func=_cmd_train)
-    # Transitional: training/__main__ lists only this module for the three value-network commands; until it
-    # registers training.value_report itself, bring its commands along (value_report.register skips names
-    # already registered, so both orders work).
-    from training import value_report
-
-    value_report.register(subparsers)

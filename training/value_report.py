@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from agents.q_values import DEFAULT_GRID
 from intersection_env.game import first_to_zone, symmetric_tie
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
+from training.dataset import default_data_dir
 from training.errors import CLIError
 
 __all__ = [
@@ -127,7 +128,7 @@ class ValueReport:
 
 
 def value_report(
-    data: str | Path = "data/nash",
+    data: str | Path | None = None,
     models: str | Path | None = None,
     thetas: Iterable[Any] = THETA_PAIRS,
     params: GameParams = DEFAULT_PARAMS,
@@ -138,6 +139,8 @@ def value_report(
     """
     from agents.value_net import load_value_model
     from training.dataset import load_split
+
+    data = default_data_dir() if data is None else data
 
     out = {}
     for theta in theta_names(thetas):
@@ -243,7 +246,7 @@ def _nan_mean(flags: NDArray, keep: NDArray) -> float:
 
 
 def closed_loop_report(
-    data: str | Path = "data/nash",
+    data: str | Path | None = None,
     models: str | Path | None = None,
     thetas: Iterable[Any] = THETA_PAIRS,
     params: GameParams = DEFAULT_PARAMS,
@@ -266,6 +269,8 @@ def closed_loop_report(
     """
     from agents.value_net import load_value_models
     from training.dataset import load_manifest, load_split
+
+    data = default_data_dir() if data is None else data
     from training.rollout import Scenario, run_scenarios
 
     thetas = theta_names(thetas)
@@ -428,7 +433,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         p = subparsers.add_parser(
             "value-report", help="value / co-state errors of the value networks on the test split"
         )
-        p.add_argument("--data", default="data/nash", help="Nash data-set directory (default data/nash)")
+        p.add_argument(
+            "--data", default=str(default_data_dir()), help="Nash data-set directory (default: the shipped data/nash)"
+        )
         p.add_argument("--models", default=None, help="model directory (default: the shipped agents/models)")
         p.add_argument("--theta", action="append", help=theta_help)
         p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair")
@@ -436,7 +443,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     if "closed-loop" not in subparsers.choices:
         p = subparsers.add_parser("closed-loop", help="argmax-Q play with the value networks vs the BVP equilibria")
-        p.add_argument("--data", default="data/nash", help="Nash data-set directory (default data/nash)")
+        p.add_argument(
+            "--data", default=str(default_data_dir()), help="Nash data-set directory (default: the shipped data/nash)"
+        )
         p.add_argument("--models", default=None, help="model directory (default: the shipped agents/models)")
         p.add_argument("--theta", action="append", help=theta_help)
         p.add_argument("--tolerance", type=float, default=0.05, help="relative social-value tolerance (default 0.05)")
