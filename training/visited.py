@@ -77,6 +77,7 @@ __all__ = [
     "load_visited",
     "query_states",
     "register",
+    "solve_plan",
     "visited_accuracy",
 ]
 
@@ -269,9 +270,10 @@ def _solve_item(task: tuple) -> tuple[str, dict[str, Any]]:
     """Worker: one certified equilibrium from x with ``steps`` decision steps left; returns (key, record)."""
     key, x, steps, theta, params_dict, settings_dict, solver = task
     params = GameParams.from_dict(params_dict)
+    item = {"x": [float(v) for v in x], "steps": int(steps), "theta": theta}
     x = np.asarray(x, dtype=np.float64)
     if steps == 0:  # at T the value is the terminal reward itself
-        return key, {
+        return key, item | {
             "values": terminal_reward(x, params).tolist(),
             "costate": terminal_reward_gradient(x, params).tolist(),
             "certified": True,
@@ -287,7 +289,7 @@ def _solve_item(task: tuple) -> tuple[str, dict[str, Any]]:
     result = (solver or solve_nash)(x, theta_pair(theta), params=shifted, settings=settings)
     cpu = time.process_time() - cpu
     has = result.costate.shape[0] > 0
-    return key, {
+    return key, item | {
         "values": [float(v) for v in result.values],
         "costate": result.costate[0].tolist() if has else np.full((2, 4), np.nan).tolist(),
         "certified": bool(result.certified),
@@ -299,7 +301,7 @@ def _solve_item(task: tuple) -> tuple[str, dict[str, Any]]:
     }
 
 
-def _solve_plan(q: QueryStates, config: VisitedConfig, params: GameParams) -> dict[str, tuple[list[float], int, str]]:
+def solve_plan(q: QueryStates, config: VisitedConfig, params: GameParams) -> dict[str, tuple[list[float], int, str]]:
     """Every solve the test set needs, {key: (x, remaining steps, θ pair)} (duplicates share a key)."""
     grid = np.asarray(config.grid, dtype=np.float64)
     plan: dict[str, tuple[list[float], int, str]] = {}
@@ -408,7 +410,7 @@ def build_visited(
     q = query_states(config, vs, params)
     rollout_seconds = time.perf_counter() - t0
 
-    plan = _solve_plan(q, config, params)
+    plan = solve_plan(q, config, params)
     cache = {key: _read_cache(out / "cache" / f"{key}.json") for key in plan}
     todo = [
         (key, x, steps, theta, params.to_dict(), settings.to_dict(), solver)
