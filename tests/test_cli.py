@@ -52,26 +52,8 @@ def _fake_module(monkeypatch, name, func):
 
     mod.register = register
     monkeypatch.setitem(sys.modules, name, mod)
-    monkeypatch.setitem(COMMANDS, "boom", (("training_missing_module_xyz", name), "a test command"))
+    monkeypatch.setitem(COMMANDS, "boom", (name, "a test command"))
     return mod
-
-
-def test_first_existing_module_serves_and_inner_import_errors_surface(monkeypatch):
-    mod = _fake_module(monkeypatch, "fake_cli_cmd", lambda args: 0)
-    assert command_module("boom") is mod  # the first module is missing: the fallback serves
-    real_import = cli.importlib.import_module
-
-    def import_module(name, *args, **kwargs):
-        if name == "fake_cli_outer":  # exists, but something it imports does not
-            err = ModuleNotFoundError("No module named 'fake_cli_dependency'")
-            err.name = "fake_cli_dependency"
-            raise err
-        return real_import(name, *args, **kwargs)
-
-    monkeypatch.setattr(cli.importlib, "import_module", import_module)
-    monkeypatch.setitem(COMMANDS, "boom2", (("fake_cli_outer", "fake_cli_cmd"), "x"))
-    with pytest.raises(ModuleNotFoundError, match="fake_cli_dependency"):
-        command_module("boom2")  # not hidden by the fallback
 
 
 @pytest.mark.parametrize(

@@ -22,25 +22,19 @@ from types import ModuleType
 
 from training.errors import CLIError
 
-COMMANDS: dict[str, tuple[tuple[str, ...], str]] = {
-    "solve": (("training.generate_data",), "solve one Nash equilibrium (BVP) from an initial state and print it"),
-    "generate": (("training.generate_data",), "generate the Nash data set (certified equilibria) of the θ pairs"),
-    "train": (("training.train_value",), "train the value network of a θ pair on the Nash data set"),
-    "value-report": (
-        ("training.value_report", "training.train_value"),
-        "accuracy of the value networks on the test split",
-    ),
-    "closed-loop": (
-        ("training.value_report", "training.train_value"),
-        "closed-loop check of the value networks against the certified equilibria",
-    ),
+COMMANDS: dict[str, tuple[str, str]] = {
+    "solve": ("training.generate_data", "solve one Nash equilibrium (BVP) from an initial state and print it"),
+    "generate": ("training.generate_data", "generate the Nash data set (certified equilibria) of the θ pairs"),
+    "train": ("training.train_value", "train the value network of a θ pair on the Nash data set"),
+    "value-report": ("training.value_report", "accuracy of the value networks on the test split"),
+    "closed-loop": ("training.value_report", "closed-loop check of the value networks against the equilibria"),
+    "visited": ("training.visited", "build the visited-state test set (certified equilibria where the agents look)"),
     "evaluate": (
-        ("training.evaluate",),
+        "training.evaluate",
         "the paper's evaluation: sweep the interaction space, test H1/H2, write tables, report and pictures",
     ),
 }
-"""{command: (modules, one-line help)}: the first of ``modules`` that exists defines the command
-(``training.value_report`` is split out of ``training.train_value``; until it exists the latter serves)."""
+"""{command: (module that registers it, one-line help)}."""
 
 TRACEBACK_ENV = "TRAINING_TRACEBACK"
 
@@ -63,15 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def command_module(command: str) -> ModuleType:
-    """Import the module that defines ``command``: the first of its table entry that exists."""
-    modules = COMMANDS[command][0]
-    for name in modules[:-1]:
-        try:
-            return importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            if err.name != name:  # the module exists but something it imports does not: a real error
-                raise
-    return importlib.import_module(modules[-1])
+    """Import the module that defines ``command``."""
+    return importlib.import_module(COMMANDS[command][0])
 
 
 def command_parser(command: str) -> argparse.ArgumentParser:
