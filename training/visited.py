@@ -45,7 +45,6 @@ import json
 import math
 import os
 import time
-import zipfile
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -61,7 +60,7 @@ from intersection_env.dynamics import step
 from intersection_env.nash import SolverSettings, solve_nash
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
 from intersection_env.rewards import running_reward, terminal_reward, terminal_reward_gradient
-from training.dataset import _atomic_write_bytes, initial_states
+from training.dataset import _atomic_write_bytes, _npz_bytes, initial_states
 from training.errors import CLIError
 from training.evaluate import EvalConfig, build_scenarios
 
@@ -329,22 +328,12 @@ def _read_cache(path: Path) -> dict[str, Any] | None:
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    text = (json.dumps(data, indent=1, sort_keys=True) + "\n").encode()
-    _atomic_write_bytes(path, lambda fh: fh.write(text))
+    _atomic_write_bytes(path, (json.dumps(data, indent=1, sort_keys=True) + "\n").encode())
 
 
 def _write_npz(path: Path, arrays: dict[str, NDArray]) -> None:
-    """Atomic, byte-reproducible .npz (fixed zip timestamps, sorted members), readable by ``np.load``."""
-
-    def write(fh) -> None:
-        with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-            for name in sorted(arrays):
-                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-                info.compress_type = zipfile.ZIP_DEFLATED
-                with zf.open(info, "w") as member:
-                    np.lib.format.write_array(member, np.ascontiguousarray(arrays[name]), allow_pickle=False)
-
-    _atomic_write_bytes(path, write)
+    """Atomic, byte-reproducible .npz (numpy stamps every member 1980-01-01), readable by ``np.load``."""
+    _atomic_write_bytes(path, _npz_bytes(arrays))
 
 
 def _value_set_record(vs: ValueSet) -> dict[str, Any]:
