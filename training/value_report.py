@@ -120,6 +120,10 @@ class ValueReport:
     """``value_rel_mae`` without the tie cases (None when there are none, or nothing else)."""
     costate_rel_err_excl_ties: float | None = None
     """``costate_rel_err`` without the tie cases."""
+    visited: dict[str, float] | None = None
+    """Accuracy where the agents look (:func:`training.visited.visited_accuracy`: ``visited_value_rel_mae``,
+    ``visited_costate_rel_err``, ``visited_free_value_violations``, ``visited_q_agreement``,
+    ``x0_value_rel_mae`` and counts); None without a visited-state test set."""
 
     @property
     def meets_targets(self) -> bool:
@@ -127,23 +131,38 @@ class ValueReport:
         return self.value_rel_mae <= TARGETS["value_rel_mae"] and self.costate_rel_err <= TARGETS["costate_rel_err"]
 
 
+def default_visited_dir() -> Path:
+    """The visited-state test set's directory, ``data/visited`` in the repository."""
+    return default_data_dir().parent / "visited"
+
+
 def value_report(
     data: str | Path | None = None,
     models: str | Path | None = None,
     thetas: Iterable[Any] = THETA_PAIRS,
     params: GameParams = DEFAULT_PARAMS,
+    visited: str | Path | None = None,
 ) -> dict[str, ValueReport]:
     """Test-split errors of the models in ``models`` (default: shipped), keyed by θ-pair name.
 
     ``thetas``: θ pairs in any spelling :func:`~intersection_env.params.parse_theta_pair` accepts.
+    ``visited``: the visited-state test set (default ``data/visited``; skipped when it has no
+    ``manifest.json``), whose metrics fill :attr:`ValueReport.visited`.
     """
-    from agents.value_net import load_value_model
+    from agents.value_net import load_value_model, load_value_models
     from training.dataset import load_split
 
     data = default_data_dir() if data is None else data
+    visited = default_visited_dir() if visited is None else Path(visited)
+    at_visited: dict[str, dict[str, float]] = {}
+    names = theta_names(thetas)
+    if (visited / "manifest.json").is_file():
+        from training.visited import visited_accuracy
+
+        at_visited = visited_accuracy(load_value_models(names, models, params), visited, params)
 
     out = {}
-    for theta in theta_names(thetas):
+    for theta in names:
         model = load_value_model(theta, models, params)
         test = load_split(data, theta, "test", params)
         acc = accuracy(model, test.x, test.t, test.value, test.costate)
@@ -167,6 +186,7 @@ def value_report(
             n_points=acc["n_points"],
             n_cases=len(test.case_ids),
             n_tie_cases=int(tie_case.sum()),
+            visited=at_visited.get(theta),
             **excl,
         )
     return out
@@ -349,12 +369,13 @@ def _strict_json(obj: Any) -> Any:
 # ------------------------------------------------------------------------ command line
 def _cmd_value_report(args: argparse.Namespace) -> int:
     try:
-        report = value_report(args.data, args.models, _cli_thetas(args.theta))
+        report = value_report(args.data, args.models, _cli_thetas(args.theta), visited=args.visited)
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from None
     if args.json:
         keys = ("value_rel_mae", "costate_rel_err")
-        print(json.dumps({k: {m: getattr(r, m) for m in keys} for k, r in report.items()}, indent=1))
+        table = {k: {m: getattr(r, m) for m in keys} | (r.visited or {}) for k, r in report.items()}
+        print(json.dumps(_strict_json(table), indent=1, allow_nan=False))
         return 0
     print(
         f"Value-network accuracy on the test split of {args.data} (docs/value_networks.md; pooled over both cars "
@@ -381,6 +402,28 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
         f"{100 * PAPER_NUMBERS['costate_rel_err_hardest']:.2f} % (hardest case). "
         f"Targets: <= {100 * TARGETS['value_rel_mae']:.0f} % / <= {100 * TARGETS['costate_rel_err']:.0f} %."
     )
+    if any(r.visited for r in report.values()):
+        print()
+        print("Where the agents look (visited-state test set; docs/value_networks.md): certified equilibria at states")
+        print("of evaluation rollouts (t in (0, 1.5] s) and at fresh random x0 (t = 0)")
+        print(
+            f"{'theta':7s} {'states':>6s} {'value rel MAE':>14s} {'co-state rel err':>17s} {'V > V_free':>10s} "
+            f"{'Q argmax agree':>15s} {'x0 value rel MAE':>17s}"
+        )
+        for theta, r in report.items():
+            m = r.visited
+            if not m:
+                continue
+            print(
+                f"{theta:7s} {m['n_states']:6d} {100 * m['visited_value_rel_mae']:13.2f}% "
+                f"{100 * m['visited_costate_rel_err']:16.2f}% {100 * m['visited_free_value_violations']:9.1f}% "
+                f"{100 * m['visited_q_agreement']:10.1f}% ({m['n_q_triples']:2d}) "
+                f"{100 * m['x0_value_rel_mae']:16.2f}%"
+            )
+        print(
+            "targets: visited value <= 5 %, Q agreement >= 95 % (triples whose exact best and second Q differ > 0.1),"
+        )
+        print("random x0 <= 3 %")
     return 0
 
 
@@ -438,6 +481,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         )
         p.add_argument("--models", default=None, help="model directory (default: the shipped agents/models)")
         p.add_argument("--theta", action="append", help=theta_help)
+        p.add_argument(
+            "--visited", default=None, help="visited-state test set (default: data/visited; skipped when absent)"
+        )
         p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair")
         p.set_defaults(func=_cmd_value_report)
 
