@@ -4,6 +4,12 @@ Layout of a data directory (default :func:`default_data_dir`, ``data/nash`` in t
 
     DIR/manifest.json                  constants, solver settings, one entry per finished case
     DIR/cases/<theta>/<split>_<k>.npz  one certified-or-not solution, resampled on a uniform grid
+    DIR/starts/<theta>/<split>.npz     a stored start set: x0 (N, 4) and t0 (N,) of split <split>
+
+Splits: the built-in "train" and "test" meshes and the seeded random "wide" split
+(:data:`BUILTIN_SPLITS`, :func:`split_starts`); any other name is a start set stored in the
+directory (:func:`write_starts`). A case may start at t0 = k·dt > 0: it is the equilibrium of
+the remaining horizon T − t0 and its file stores the true times t0 … T.
 
 Each case file holds float32 arrays ``t`` (M,) [s], ``x`` (M, 4), ``costate`` (M, 2, 4)
 (row i is λᵢ = ∇ₓVᵢ) and ``value`` (M, 2); its manifest entry records the file's ``sha256``
@@ -22,38 +28,54 @@ import io
 import json
 import math
 import os
+import re
 import tempfile
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams
 
 __all__ = [
+    "BUILTIN_SPLITS",
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "SPLITS",
+    "WIDE_BOX",
+    "WIDE_COUNT",
+    "WIDE_SEED",
     "TrajectoryData",
     "case_id",
+    "check_split_name",
     "default_data_dir",
     "file_sha256",
     "initial_states",
     "jsonable",
     "load_manifest",
     "load_split",
+    "load_splits",
     "new_manifest",
     "read_case",
+    "split_starts",
+    "start_step",
+    "stored_start_sets",
+    "wide_starts",
     "write_case",
     "write_manifest",
+    "write_starts",
 ]
 
 FORMAT_NAME = "intersection-nash-dataset"
 FORMAT_VERSION = 1
 SPLITS = ("train", "test")
+"""The paper's meshes of initial states (t0 = 0, v = v0)."""
+BUILTIN_SPLITS = (*SPLITS, "wide")
+"""Splits defined in code; any other split name is a start set stored in the data directory."""
+_SPLIT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
 CASE_ARRAYS = ("t", "x", "costate", "value")
 
 
@@ -107,13 +129,163 @@ def initial_states(split: str, params: GameParams = DEFAULT_PARAMS) -> NDArray[n
     return np.column_stack([g1.ravel(), v, g2.ravel(), v])
 
 
-def case_id(theta: str, split: str, index: int) -> str:
-    """Stable name of a case, e.g. ``a_na/train_007``."""
+WIDE_SEED = 3131
+"""Seed of the wide split (one stream per θ pair: ``SeedSequence(WIDE_SEED, spawn_key=(θ index,))``).
+
+Differs from the visited-state test set's seed (1212, ``training.visited.DEFAULT_SEED``) and from
+training's seed 0, so the wide split shares no random stream with either."""
+WIDE_COUNT = 200
+"""Starts per θ pair in the wide split."""
+WIDE_BOX: dict[str, float] = {
+    "t0_max": 1.5,  # [s] start times t0 = k·dt in [0, t0_max]
+    "v_low": 12.0,  # [m/s] speeds v1, v2 ~ U[v_low, v_high]
+    "v_high": 28.0,
+    "slow": 12.0,  # [m/s] d_i >= d0_low + slow·t0: no car is slower than this from its start
+    "fast": 23.0,  # [m/s] d_i <= d0_high + fast·t0 (and <= the zone exit)
+    "max_separation": 9.0,  # [m] |d1 − d2|
+}
+"""The wide split's domain (docs/nash.md, "the wide split"), chosen to cover the states the evaluation's
+rollouts reach at t <= 1.5 s before either car has left the zone (measured: v in [12.25, 27.35] m/s,
+d_i in [15 + 14.8 t, 20 + 22.0 t] ∩ [15, zone exit], |d1 − d2| <= 8.2 m)."""
+
+
+def check_split_name(split: str) -> str:
+    """``split`` if it is a valid split name (letters, digits, ``_``, ``-``; not "all"), else ``ValueError``."""
+    if not isinstance(split, str) or not _SPLIT_NAME.fullmatch(split) or split == "all":
+        raise ValueError(
+            f"bad split name {split!r}; accepted: {', '.join(BUILTIN_SPLITS)} or a start-set name "
+            "(1-64 letters, digits, '_' or '-', starting with a letter or digit; not 'all')"
+        )
+    return split
+
+
+def _theta_index(theta: str) -> int:
     if theta not in THETA_PAIRS:
         raise ValueError(f"unknown theta pair {theta!r}; accepted: {', '.join(THETA_PAIRS)}")
-    if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; accepted: {', '.join(SPLITS)}")
-    return f"{theta}/{split}_{index:03d}"
+    return THETA_PAIRS.index(theta)
+
+
+def wide_starts(
+    theta: str, params: GameParams = DEFAULT_PARAMS, n: int = WIDE_COUNT, seed: int = WIDE_SEED
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The wide split's starts of θ pair ``theta``: x0 (n, 4) [m, m/s] and t0 (n,) [s], seeded.
+
+    t0 = k·dt with k uniform on {0, …, round(t0_max/dt)}; v1, v2 ~ U[v_low, v_high]; d1, d2 uniform
+    on [d0_low + slow·t0, min(d0_high + fast·t0, zone exit)] (:data:`WIDE_BOX`); draws with
+    |d1 − d2| > max_separation are rejected. Each θ pair has its own stream.
+    """
+    box = WIDE_BOX
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(_theta_index(theta),)))
+    k_max = round(box["t0_max"] / params.dt + 1e-9)
+    xs, ts = [], []
+    while sum(len(t) for t in ts) < n:
+        k = rng.integers(0, k_max + 1, size=n)
+        t0 = k * params.dt
+        lo = params.d0_low + box["slow"] * t0
+        hi = np.minimum(params.d0_high + box["fast"] * t0, params.zone_exit)
+        d = lo[:, None] + (hi - lo)[:, None] * rng.random((n, 2))
+        v = rng.uniform(box["v_low"], box["v_high"], size=(n, 2))
+        ok = np.abs(d[:, 0] - d[:, 1]) <= box["max_separation"]
+        xs.append(np.column_stack([d[:, 0], v[:, 0], d[:, 1], v[:, 1]])[ok])
+        ts.append(np.round(k[ok] * params.dt, 12))
+    return np.concatenate(xs)[:n], np.concatenate(ts)[:n]
+
+
+def start_step(t0: float, params: GameParams = DEFAULT_PARAMS) -> int:
+    """k with t0 = k·dt, 0 <= k < T/dt; ``ValueError`` when t0 is not such a decision time."""
+    k = round(float(t0) / params.dt)
+    if not (math.isfinite(float(t0)) and abs(k * params.dt - float(t0)) <= 1e-9 and 0 <= k < params.n_steps):
+        raise ValueError(f"start time t0={t0!r} must be k·dt (dt={params.dt} s) with 0 <= t0 < T={params.horizon} s")
+    return k
+
+
+def _starts_path(directory: str | os.PathLike, theta: str, split: str) -> Path:
+    _theta_index(theta)
+    return Path(directory) / "starts" / theta / f"{check_split_name(split)}.npz"
+
+
+def write_starts(
+    directory: str | os.PathLike,
+    theta: str,
+    split: str,
+    x0: ArrayLike,
+    t0: ArrayLike,
+    params: GameParams = DEFAULT_PARAMS,
+) -> Path:
+    """Store start set ``split`` of θ pair ``theta``: x0 (N, 4) [m, m/s], t0 (N,) [s]; returns its file.
+
+    Written atomically to ``DIR/starts/<theta>/<split>.npz`` (float64). Writing the same contents
+    again is a no-op; different contents for an existing start set are a ``ValueError`` naming the
+    file (its cases may already be solved: a start set never changes). Built-in split names are refused.
+    """
+    if check_split_name(split) in BUILTIN_SPLITS:
+        raise ValueError(f"split {split!r} is built in; a stored start set needs another name")
+    x0 = np.array(x0, dtype=np.float64)
+    t0 = np.array(t0, dtype=np.float64).reshape(-1)
+    if x0.ndim != 2 or x0.shape[1] != 4 or x0.shape[0] == 0 or t0.shape != (x0.shape[0],):
+        raise ValueError(f"start set {split!r}: x0 must be (N, 4) and t0 (N,) with N >= 1 (got {x0.shape}, {t0.shape})")
+    if not np.all(np.isfinite(x0)):
+        raise ValueError(f"start set {split!r}: x0 has non-finite entries")
+    for t in t0:
+        start_step(t, params)
+    path = _starts_path(directory, theta, split)
+    data = _npz_bytes({"x0": x0, "t0": t0})
+    if path.exists():
+        if path.read_bytes() == data:
+            return path
+        raise ValueError(
+            f"start set file {path} exists with other starts; a start set never changes "
+            "(its cases may be solved already): pick another split name"
+        )
+    _atomic_write_bytes(path, data)
+    return path
+
+
+def stored_start_sets(directory: str | os.PathLike, theta: str) -> list[str]:
+    """Names of the start sets stored in ``directory`` for θ pair ``theta`` (sorted)."""
+    folder = Path(directory) / "starts" / theta
+    _theta_index(theta)
+    if not folder.is_dir():
+        return []
+    return sorted(p.stem for p in folder.glob("*.npz") if _SPLIT_NAME.fullmatch(p.stem) and p.stem != "all")
+
+
+def split_starts(
+    split: str, theta: str, params: GameParams = DEFAULT_PARAMS, directory: str | os.PathLike | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Starts of ``split`` for θ pair ``theta``: x0 (N, 4) [m, m/s] and t0 (N,) [s].
+
+    "train" / "test": the meshes (:func:`initial_states`, t0 = 0); "wide": :func:`wide_starts`;
+    any other name: the start set stored in ``directory`` (default :func:`default_data_dir`).
+    ``ValueError`` naming the file when that start set does not exist or is damaged.
+    """
+    check_split_name(split)
+    _theta_index(theta)
+    if split in SPLITS:
+        x0 = initial_states(split, params)
+        return x0, np.zeros(x0.shape[0])
+    if split == "wide":
+        return wide_starts(theta, params)
+    path = _starts_path(default_data_dir() if directory is None else directory, theta, split)
+    if not path.is_file():
+        raise ValueError(
+            f"split {split!r} has no starts for theta={theta}: {path} does not exist "
+            f"(built-in splits: {', '.join(BUILTIN_SPLITS)}; store a start set with training.dataset.write_starts)"
+        )
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            x0, t0 = np.asarray(data["x0"], dtype=np.float64), np.asarray(data["t0"], dtype=np.float64)
+    except Exception as err:
+        raise ValueError(f"start set file {path} is damaged: {type(err).__name__}: {err}") from None
+    if x0.ndim != 2 or x0.shape[1] != 4 or t0.shape != (x0.shape[0],):
+        raise ValueError(f"start set file {path} is damaged: x0 {x0.shape}, t0 {t0.shape}")
+    return x0, t0
+
+
+def case_id(theta: str, split: str, index: int) -> str:
+    """Stable name of a case, e.g. ``a_na/train_007``."""
+    _theta_index(theta)
+    return f"{theta}/{check_split_name(split)}_{index:03d}"
 
 
 def _umask() -> int:
@@ -269,10 +441,11 @@ def load_manifest(directory: str | os.PathLike, params: GameParams | None = DEFA
 
 @dataclass(frozen=True)
 class TrajectoryData:
-    """All trajectory points of one θ pair and split, pooled over cases.
+    """All trajectory points of one θ pair and one or more splits, pooled over cases.
 
-    Attributes: t (M,) [s]; x (M, 4); costate (M, 2, 4); value (M, 2); case (M,) index into
-    ``case_ids``; x0 (K, 4) initial state of each case; certified (K,) bool.
+    Attributes: t (M,) [s] (true time: a case starting at t0 holds t0 … T); x (M, 4);
+    costate (M, 2, 4); value (M, 2); case (M,) index into ``case_ids``; x0 (K, 4) start state
+    of each case; certified (K,) bool; t0 (K,) start time of each case [s] (default zeros).
     """
 
     t: NDArray[np.float32]
@@ -283,6 +456,11 @@ class TrajectoryData:
     case_ids: tuple[str, ...]
     x0: NDArray[np.float64]
     certified: NDArray[np.bool_]
+    t0: NDArray[np.float64] | None = field(default=None)
+
+    def __post_init__(self) -> None:
+        if self.t0 is None:
+            object.__setattr__(self, "t0", np.zeros(np.shape(self.x0)[0]))
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -297,35 +475,44 @@ class TrajectoryData:
         return {name: getattr(self, name)[mask][order].astype(np.float64) for name in ("t", "x", "costate", "value")}
 
 
-def load_split(
+def _split_cases(
+    manifest: dict[str, Any], theta: str, split: str, certified_only: bool
+) -> list[tuple[str, dict[str, Any]]]:
+    return sorted(
+        (cid, entry)
+        for cid, entry in manifest["cases"].items()
+        if entry["theta"] == theta and entry["split"] == split and (entry["certified"] or not certified_only)
+    )
+
+
+def load_splits(
     directory: str | os.PathLike,
     theta: str,
-    split: str | Iterable[str] = "train",
+    splits: Iterable[str],
     params: GameParams = DEFAULT_PARAMS,
     certified_only: bool = True,
 ) -> TrajectoryData:
-    """Pool the trajectory points of θ pair ``theta`` and ``split`` ("train", "test" or both).
+    """Pool the trajectory points of θ pair ``theta`` over ``splits`` (any split names), in that order.
 
-    Cases not certified as equilibria are left out unless ``certified_only=False``.
-    Raises ``ValueError`` when no case matches or a case file is damaged (the message names it).
+    Within a split the cases are in case-id order; case indices run over all of them and every
+    case id appears once (a split named twice is read once). Cases not certified as equilibria
+    are left out unless ``certified_only=False``. Raises ``ValueError`` when a split has no
+    matching case or a case file is damaged (the message names it).
     """
-    if theta not in THETA_PAIRS:
-        raise ValueError(f"unknown theta pair {theta!r}; accepted: {', '.join(THETA_PAIRS)}")
-    splits = (split,) if isinstance(split, str) else tuple(split)
-    for s in splits:
-        if s not in SPLITS:
-            raise ValueError(f"unknown split {s!r}; accepted: {', '.join(SPLITS)}")
+    _theta_index(theta)
+    splits = tuple(dict.fromkeys(check_split_name(s) for s in ([splits] if isinstance(splits, str) else splits)))
+    if not splits:
+        raise ValueError("load_splits needs at least one split name")
     manifest = load_manifest(directory, params)
-    chosen = sorted(
-        (cid, entry)
-        for cid, entry in manifest["cases"].items()
-        if entry["theta"] == theta and entry["split"] in splits and (entry["certified"] or not certified_only)
-    )
-    if not chosen:
-        raise ValueError(
-            f"data set at {directory} has no {'certified ' if certified_only else ''}cases for "
-            f"theta={theta}, split={'+'.join(splits)}"
-        )
+    chosen: list[tuple[str, dict[str, Any]]] = []
+    for split in splits:
+        cases = _split_cases(manifest, theta, split, certified_only)
+        if not cases:
+            raise ValueError(
+                f"data set at {directory} has no {'certified ' if certified_only else ''}cases for "
+                f"theta={theta}, split={split}"
+            )
+        chosen += cases
     parts: dict[str, list[NDArray]] = {"t": [], "x": [], "costate": [], "value": [], "case": []}
     for k, (_, entry) in enumerate(chosen):
         arrays = read_case(directory, entry["file"], entry.get("sha256"))
@@ -342,4 +529,31 @@ def load_split(
         case_ids=tuple(cid for cid, _ in chosen),
         x0=np.array([e["x0"] for _, e in chosen], dtype=np.float64),
         certified=np.array([bool(e["certified"]) for _, e in chosen]),
+        t0=np.array([float(e.get("t0", 0.0)) for _, e in chosen], dtype=np.float64),
     )
+
+
+def load_split(
+    directory: str | os.PathLike,
+    theta: str,
+    split: str | Iterable[str] = "train",
+    params: GameParams = DEFAULT_PARAMS,
+    certified_only: bool = True,
+) -> TrajectoryData:
+    """Pool the trajectory points of θ pair ``theta`` and ``split`` (any split name, or several).
+
+    One split: its cases in case-id order. Several: :func:`load_splits` over those of them that
+    have matching cases, in sorted name order (train + test: the test cases, then the train cases).
+    Cases not certified as equilibria are left out unless ``certified_only=False``.
+    Raises ``ValueError`` when no case matches or a case file is damaged (the message names it).
+    """
+    _theta_index(theta)
+    splits = sorted({check_split_name(s) for s in ((split,) if isinstance(split, str) else split)})
+    manifest = load_manifest(directory, params)
+    present = [s for s in splits if _split_cases(manifest, theta, s, certified_only)]
+    if not present:
+        raise ValueError(
+            f"data set at {directory} has no {'certified ' if certified_only else ''}cases for "
+            f"theta={theta}, split={'+'.join(splits)}"
+        )
+    return load_splits(directory, theta, present, params, certified_only)

@@ -2,26 +2,30 @@
 
 ``python -m training solve --theta a_na --x0 17 18 16 18 [--json]`` solves one case.
 
-``python -m training generate [--out data/nash] [--theta a_a ...] [--split all] [--workers 2]``
-solves the data set's meshes (docs/nash.md: 4 θ pairs × (121 train + 36 test) = 628 cases) in
-parallel processes. Every finished case is written atomically (``training.dataset.write_case``)
-and the parent records it, with its SHA-256, in ``DIR/manifest.json`` right away, so a run
-killed at any moment resumes where it stopped and ends with the same bytes. Workers die with
-their parent. On resume every listed case file of the run's θ pairs and splits is verified
-(checksum, or loading it when the manifest predates checksums) and a damaged or missing one
-is solved again. One run writes a directory at a time (an exclusive lock on
-``DIR/.generate.lock``; a second run is refused with the PID of the first). A directory made
-under other game constants or other solver settings is refused.
+``python -m training generate [--out data/nash] [--theta a_a ...] [--split all] [--workers 2]
+[--backend local|ray [--address ADDR]]`` solves the data set's splits (docs/nash.md): the meshes
+"train" (121) and "test" (36), the seeded random "wide" split (200 per θ pair, start times
+t0 = k·dt in [0, 1.5] s) and any start set stored in the directory, for 4 θ pairs. The solves
+run in worker processes (``local``) or as Ray tasks (``ray``); either way this process writes
+every finished case atomically (``training.dataset.write_case``) and records it, with its
+SHA-256, in ``DIR/manifest.json`` right away, so a run killed at any moment resumes where it
+stopped and ends with the same bytes. Local workers die with their parent. On resume every
+listed case file of the run's θ pairs and splits is verified (checksum, or loading it when the
+manifest predates checksums) and a damaged or missing one is solved again. One run writes a
+directory at a time (an exclusive lock on ``DIR/.generate.lock``; a second run is refused with
+the PID of the first). A directory made under other game constants or other solver settings is
+refused, and so is a listed case whose split now gives it another start.
 
-Each case stores the returned solution resampled on t = 0, 0.01, …, T (301 points; it
-contains every decision time k·dt of the environment). Cases whose candidate is not
-certified are stored with ``certified: false`` (``load_split`` leaves them out by default);
-cases where no guess converged have no file and are listed under ``failed``.
+Each case stores the returned solution resampled on the 0.01 s grid from its start time t0 to T
+(301 points when t0 = 0; the grid contains every decision time k·dt of the environment). Cases
+whose candidate is not certified are stored with ``certified: false`` (``load_split`` leaves them
+out by default); cases where no guess converged have no file and are listed under ``failed``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import fcntl
 import json
 import os
@@ -29,7 +33,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from contextlib import contextmanager
 from pathlib import Path
@@ -40,21 +44,34 @@ import numpy as np
 from intersection_env.nash import GUESSES, NashResult, SolverSettings, solve_nash
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
 from training.dataset import (
-    SPLITS,
+    BUILTIN_SPLITS,
     case_id,
+    check_split_name,
     default_data_dir,
     file_sha256,
-    initial_states,
     jsonable,
     load_manifest,
     new_manifest,
     read_case,
+    split_starts,
+    start_step,
+    stored_start_sets,
     write_case,
     write_manifest,
 )
 from training.errors import CLIError
 
-__all__ = ["DATA_STEP", "LOCK_NAME", "DataDirBusy", "register", "run_generate", "solver_record"]
+__all__ = [
+    "BACKENDS",
+    "DATA_STEP",
+    "LOCK_NAME",
+    "DataDirBusy",
+    "register",
+    "resolve_splits",
+    "run_generate",
+    "solve_case",
+    "solver_record",
+]
 
 DATA_STEP = 0.01
 """Step of the uniform time grid the stored trajectories are resampled on [s]."""
@@ -92,13 +109,14 @@ def data_grid(params: GameParams = DEFAULT_PARAMS) -> np.ndarray:
     return np.linspace(0.0, params.horizon, _n_points(params))
 
 
-def _entry(result: NashResult, theta: str, split: str, index: int, rel: str | None) -> dict[str, Any]:
+def _entry(result: NashResult, theta: str, split: str, index: int, t0: float, rel: str | None) -> dict[str, Any]:
     s = jsonable(result.summary())  # strict JSON: a NaN value of a failed case is stored as null
     return {
         "theta": theta,
         "split": split,
         "index": index,
         "x0": s["x0"],
+        "t0": t0,
         "certified": s["certified"],
         "values": s["values"],
         "gains": s["gains"],
@@ -113,23 +131,40 @@ def _entry(result: NashResult, theta: str, split: str, index: int, rel: str | No
     }
 
 
-def _solve_case(task: tuple[str, str, str, int, list[float], str, dict, dict]) -> tuple[str, dict[str, Any]]:
-    """Worker: solve one case, write its file atomically, return (case id, manifest entry)."""
-    cid, theta, split, index, x0, out, params_dict, settings_dict = task
+Task = tuple[str, str, str, int, list[float], float, dict, dict]
+"""(case id, θ pair, split, index, x0, t0, params dict, solver settings dict): one case to solve."""
+
+
+def solve_case(task: Task) -> tuple[str, dict[str, Any], dict[str, np.ndarray] | None]:
+    """Solve one case; returns (case id, manifest entry without ``file``/``sha256``, arrays or None).
+
+    A case starting at t0 = k·dt is the equilibrium of the remaining game: the solve runs from x0
+    with horizon T − t0 (dynamics and rewards do not depend on t, so V(x, t; T) = V(x, 0; T − t)),
+    and the arrays (``write_case``'s ``t, x, costate, value``) hold the true times t0, t0 + 0.01, …, T.
+    Runs anywhere (a worker process, a Ray worker): it writes nothing; the caller writes the file.
+    """
+    cid, theta, split, index, x0, t0, params_dict, settings_dict = task
     params = GameParams.from_dict(params_dict)
     settings = SolverSettings.from_dict(settings_dict)
+    k = start_step(t0, params)
+    shifted = dataclasses.replace(params, horizon=round((params.n_steps - k) * params.dt, 12))
     cpu = time.process_time()
-    result = solve_nash(np.asarray(x0), theta_pair(theta), params, settings)
+    result = solve_nash(np.asarray(x0), theta_pair(theta), shifted, settings)
     cpu = time.process_time() - cpu
-    rel = None
+    arrays = None
     if result.sol is not None:
-        t = data_grid(params)
-        dense = result.sol(t)
-        rel = write_case(out, cid, t, dense["x"], dense["costate"], dense["value"])
-    entry = _entry(result, theta, split, index, rel) | {"cpu_seconds": cpu}
-    if rel is not None:
-        entry["sha256"] = file_sha256(Path(out) / rel)
-    return cid, entry
+        t = data_grid(params)[_data_index(t0, params) :]
+        dense = result.sol(t - t0)
+        arrays = {"t": t, "x": dense["x"], "costate": dense["costate"], "value": dense["value"]}
+    return cid, _entry(result, theta, split, index, t0, None) | {"cpu_seconds": cpu}, arrays
+
+
+def _data_index(t0: float, params: GameParams) -> int:
+    """Index of t0 on :func:`data_grid` (t0 = k·dt is a multiple of DATA_STEP)."""
+    j = round(t0 / DATA_STEP)
+    if abs(j * DATA_STEP - t0) > 1e-9:
+        raise ValueError(f"start time t0={t0} is not on the data grid (step {DATA_STEP} s)")
+    return j
 
 
 def _worker_init(parent_pid: int) -> None:
@@ -218,13 +253,40 @@ def _remove_stale_temporaries(out: Path) -> None:
         tmp.unlink(missing_ok=True)
 
 
-def _tasks(thetas: list[str], splits: list[str], limit: int | None, params: GameParams):
+def resolve_splits(split: str | Iterable[str], theta: str, out: Path) -> list[str]:
+    """Split names a run covers for θ pair ``theta``.
+
+    "all" = the built-in splits plus the start sets stored in ``out`` for ``theta``.
+    """
+    names = [split] if isinstance(split, str) else list(split)
+    if not names:
+        raise ValueError("no split given; accepted: " + ", ".join(BUILTIN_SPLITS) + ", a start-set name or all")
+    chosen: list[str] = []
+    for name in names:
+        if name == "all":
+            chosen += [*BUILTIN_SPLITS, *stored_start_sets(out, theta)]
+        else:
+            chosen.append(check_split_name(name))
+    return list(dict.fromkeys(chosen))
+
+
+def _tasks(
+    thetas: list[str], split: str | Iterable[str], limit: int | None, params: GameParams, out: Path
+) -> list[tuple[str, str, str, int, list[float], float]]:
+    """Every case of the run, (case id, θ pair, split, index, x0, t0); ``ValueError`` for a split without starts."""
+    tasks = []
     for theta in thetas:
-        for split in splits:
-            x0s = initial_states(split, params)
+        for sp in resolve_splits(split, theta, out):
+            x0s, t0s = split_starts(sp, theta, params, out)
             n = x0s.shape[0] if limit is None else min(limit, x0s.shape[0])
             for k in range(n):
-                yield case_id(theta, split, k), theta, split, k, [float(v) for v in x0s[k]]
+                start_step(t0s[k], params)
+                tasks.append((case_id(theta, sp, k), theta, sp, k, [float(v) for v in x0s[k]], float(t0s[k])))
+    return tasks
+
+
+def _same_start(entry: dict[str, Any], x0: list[float], t0: float) -> bool:
+    return entry.get("x0") == x0 and float(entry.get("t0", 0.0)) == t0
 
 
 def _open_manifest(out: Path, params: GameParams, solver: dict[str, Any]) -> dict[str, Any]:
@@ -242,15 +304,29 @@ def _open_manifest(out: Path, params: GameParams, solver: dict[str, Any]) -> dic
     return manifest
 
 
+BACKENDS = ("local", "ray")
+"""Where the solves run: ``local`` worker processes or a ``ray`` cluster (a local instance by default)."""
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise ValueError('--backend ray needs Ray, which is not installed: pip install -e ".[ray]"') from None
+    return ray
+
+
 def run_generate(
     out: str | os.PathLike | None = None,
     thetas: list[str] | None = None,
-    split: str = "all",
+    split: str | Iterable[str] = "all",
     workers: int = 2,
     limit: int | None = None,
     params: GameParams = DEFAULT_PARAMS,
     progress: bool = True,
     settings: SolverSettings | None = None,
+    backend: str = "local",
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Generate (or resume) the data set in ``out``; returns the final manifest.
 
@@ -259,9 +335,12 @@ def run_generate(
     out : path, default :func:`training.dataset.default_data_dir`
         Data directory (created if missing). Raises :class:`DataDirBusy` while another run writes it.
     thetas : θ pairs in any spelling ``parse_theta_pair`` accepts, default all four
-    split : "train", "test" or "all"
+    split : a split name, a list of them, or "all"
+        "train", "test", "wide" (:data:`training.dataset.BUILTIN_SPLITS`) or a start set stored in
+        ``out`` (:func:`training.dataset.write_starts`); "all" = the built-in splits plus every start
+        set stored for the θ pair. A named split without starts for a θ pair is a ``ValueError``.
     workers : int
-        Worker processes (≤ 1: solve in this process).
+        Worker processes (local, ≤ 1: solve in this process), or the CPUs of a local Ray instance.
     limit : int, optional
         Only the first ``limit`` cases of each θ pair and split (quick runs).
     params : GameParams
@@ -269,13 +348,26 @@ def run_generate(
         Show a tqdm progress bar.
     settings : SolverSettings, default ``SolverSettings()``
         Recorded in the manifest; a directory made with other settings is refused.
+    backend : "local" or "ray"
+        ``ray``: solves run as Ray tasks; this process writes every case file and the manifest as
+        results arrive (same bytes as ``local``, resumable the same way). With no ``address`` a local
+        Ray instance with ``num_cpus=workers`` is started and shut down at the end (an instance this
+        process already started is used as it is).
+    address : str, optional
+        Address of a running Ray cluster (``ray.init(address=...)``), e.g. ``"auto"`` or ``"ray://host:10001"``.
     """
     thetas = list(dict.fromkeys(parse_theta_pair(th)[0] for th in (thetas or THETA_PAIRS)))
-    if split not in (*SPLITS, "all"):
-        raise ValueError(f"unknown split {split!r}; accepted: train, test, all")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; accepted: {', '.join(BACKENDS)}")
+    if address is not None and backend != "ray":
+        raise ValueError("--address is a Ray cluster's address: pass it with --backend ray")
+    if backend == "ray":
+        _import_ray()  # a missing Ray is one error line before anything is touched
+    for name in [split] if isinstance(split, str) else list(split):
+        if name != "all":
+            check_split_name(name)
     if limit is not None and limit < 1:
         raise ValueError(f"--limit must be >= 1 (got {limit})")
-    splits = list(SPLITS) if split == "all" else [split]
     out = default_data_dir() if out is None else Path(out)
     settings = settings or SolverSettings()
     solver = solver_record(settings, params)
@@ -287,26 +379,35 @@ def run_generate(
         raise ValueError(f"cannot create data directory {out}: {err.strerror or err}") from None
     with _write_lock(out):
         manifest = _open_manifest(out, params, solver)
+        tasks = _tasks(thetas, split, limit, params, out)
         _remove_stale_temporaries(out)
-        return _generate_locked(out, manifest, thetas, splits, workers, limit, params, progress, settings)
+        return _generate_locked(out, manifest, tasks, workers, params, progress, settings, backend, address)
 
 
 def _generate_locked(
     out: Path,
     manifest: dict[str, Any],
-    thetas: list[str],
-    splits: list[str],
+    tasks: list[tuple[str, str, str, int, list[float], float]],
     workers: int,
-    limit: int | None,
     params: GameParams,
     progress: bool,
     settings: SolverSettings,
+    backend: str,
+    address: str | None,
 ) -> dict[str, Any]:
     """The body of :func:`run_generate`, run while holding the directory's write lock."""
     from tqdm import tqdm
 
-    todo, damaged = [], []
-    for cid, theta, sp, k, x0 in _tasks(thetas, splits, limit, params):
+    for cid, _, _, _, x0, t0 in tasks:
+        done = manifest["cases"].get(cid)
+        if done is not None and isinstance(done, dict) and not _same_start(done, x0, t0):
+            raise ValueError(
+                f"case {cid} in {out / 'manifest.json'} was solved from x0={done.get('x0')}, t0={done.get('t0', 0.0)}, "
+                f"but its split now starts it at x0={x0}, t0={t0}; refusing to mix (pass another --out)"
+            )
+    todo: list[Task] = []
+    damaged = []
+    for cid, theta, sp, k, x0, t0 in tasks:
         done = manifest["cases"].get(cid)
         if done is not None:
             problem = _check_case(out, done)
@@ -314,21 +415,23 @@ def _generate_locked(
                 continue
             damaged.append(problem)
             del manifest["cases"][cid]  # listed no longer: a reader never gets the damaged file
-        todo.append((cid, theta, sp, k, x0, str(out), params.to_dict(), settings.to_dict()))
+        todo.append((cid, theta, sp, k, x0, t0, params.to_dict(), settings.to_dict()))
     if damaged:
         print(f"re-solving {len(damaged)} damaged or missing case file(s) listed in {out / 'manifest.json'}:")
         for problem in damaged[:5]:
             print(f"  {problem}")
         if len(damaged) > 5:
             print(f"  ... and {len(damaged) - 5} more")
-    total = len(todo)
     write_manifest(out, manifest)
-    bar = tqdm(total=total, desc="Nash cases", unit="case", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=len(todo), desc="Nash cases", unit="case", disable=not progress, dynamic_ncols=True)
 
-    def record(cid: str, entry: dict[str, Any]) -> None:
-        if entry["file"] is None:
+    def record(cid: str, entry: dict[str, Any], arrays: dict[str, np.ndarray] | None) -> None:
+        """Write one finished case (file first, then its manifest entry): the parent is the only writer."""
+        if arrays is None:
             manifest["failed"][cid] = entry
         else:
+            entry["file"] = write_case(out, cid, **arrays)
+            entry["sha256"] = file_sha256(out / entry["file"])
             manifest["failed"].pop(cid, None)
             manifest["cases"][cid] = entry
         write_manifest(out, manifest)
@@ -336,34 +439,73 @@ def _generate_locked(
         bar.set_postfix(certified=sum(e["certified"] for e in manifest["cases"].values()))
 
     try:
-        if workers <= 1:
-            for task in todo:
-                record(*_solve_case(task))
+        if backend == "ray":
+            _run_ray(todo, workers, address, record)
         else:
-            # one BLAS thread per worker: the cores are the workers
-            for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-                os.environ.setdefault(var, "1")
-            import multiprocessing as mp
-
-            with ProcessPoolExecutor(
-                max_workers=workers,
-                mp_context=mp.get_context("spawn"),
-                initializer=_worker_init,
-                initargs=(os.getpid(),),
-            ) as pool:
-                pending = {pool.submit(_solve_case, task) for task in todo}
-                try:
-                    while pending:
-                        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                        for fut in finished:
-                            record(*fut.result())
-                except BaseException:
-                    for fut in pending:
-                        fut.cancel()
-                    raise
+            _run_local(todo, workers, record)
     finally:
         bar.close()
     return manifest
+
+
+def _run_local(todo: list[Task], workers: int, record) -> None:
+    """Solve ``todo`` in this process (workers ≤ 1) or in ``workers`` spawned processes that die with it."""
+    if workers <= 1:
+        for task in todo:
+            record(*solve_case(task))
+        return
+    # one BLAS thread per worker: the cores are the workers
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    import multiprocessing as mp
+
+    with ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=mp.get_context("spawn"),
+        initializer=_worker_init,
+        initargs=(os.getpid(),),
+    ) as pool:
+        pending = {pool.submit(solve_case, task) for task in todo}
+        try:
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    record(*fut.result())
+        except BaseException:
+            for fut in pending:
+                fut.cancel()
+            raise
+
+
+def _run_ray(todo: list[Task], workers: int, address: str | None, record) -> None:
+    """Solve ``todo`` as Ray tasks (one CPU each) and ``record`` each result in this process as it arrives.
+
+    Starts a local instance (``num_cpus=workers``) when none is running and no ``address`` is given,
+    else connects to ``address``; shuts down only what it started. Interrupted: pending tasks are cancelled.
+    """
+    ray = _import_ray()
+    started = not ray.is_initialized()
+    if started:
+        if address is None:
+            opts = {"num_cpus": max(int(workers), 1), "include_dashboard": False}
+        else:
+            opts = {"address": address}
+        ray.init(**opts, logging_level="ERROR", log_to_driver=False)
+    pending: list = []
+    try:
+        remote = ray.remote(num_cpus=1)(solve_case)
+        pending = [remote.remote(task) for task in todo]
+        while pending:
+            finished, pending = ray.wait(pending, num_returns=1)
+            for ref in finished:
+                record(*ray.get(ref))
+    except BaseException:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        raise
+    finally:
+        if started:
+            ray.shutdown()
 
 
 # ------------------------------------------------------------------------- CLI
@@ -401,7 +543,16 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     try:
         settings = SolverSettings(guesses=tuple(args.guesses)) if args.guesses else None
-        manifest = run_generate(args.out, args.theta, args.split, args.workers, args.limit, settings=settings)
+        manifest = run_generate(
+            args.out,
+            args.theta,
+            args.split,
+            args.workers,
+            args.limit,
+            settings=settings,
+            backend=args.backend,
+            address=args.address,
+        )
     except (ValueError, OSError, DataDirBusy) as err:
         raise CLIError(str(err)) from None
     cases = manifest["cases"]
@@ -446,8 +597,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     g.add_argument("--out", default=None, help=f"data directory (default {default_data_dir()})")
     g.add_argument("--theta", nargs="+", default=None, help=f"θ pairs (default: all four), each {_THETA_HELP}")
-    g.add_argument("--split", choices=(*SPLITS, "all"), default="all", help="which mesh (default all)")
-    g.add_argument("--workers", type=int, default=2, help="worker processes (default 2; 1 = in this process)")
+    g.add_argument(
+        "--split",
+        nargs="+",
+        default=["all"],
+        metavar="NAME",
+        help=f"splits: {', '.join(BUILTIN_SPLITS)}, a start set stored in --out, or all "
+        "(= the built-in splits and every stored start set; default)",
+    )
+    g.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        help="worker processes, or the CPUs of a local Ray instance (default 2; 1 = in this process)",
+    )
+    g.add_argument("--backend", choices=BACKENDS, default="local", help="local processes (default) or ray")
+    g.add_argument(
+        "--address",
+        default=None,
+        help="a running Ray cluster's address (with --backend ray; default: a local instance)",
+    )
     g.add_argument("--limit", type=int, default=None, help="only the first K cases per θ pair and split")
     g.add_argument(
         "--guesses",
