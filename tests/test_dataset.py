@@ -11,16 +11,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from intersection_env.params import DEFAULT_PARAMS
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
 from training.__main__ import main
 from training.dataset import (
+    WIDE_BOX,
+    WIDE_COUNT,
     file_sha256,
+    initial_states,
     load_manifest,
     load_split,
+    load_splits,
     new_manifest,
     read_case,
+    split_starts,
+    stored_start_sets,
+    wide_starts,
     write_case,
     write_manifest,
+    write_starts,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -167,3 +175,130 @@ def test_shipped_manifest_checksums_match_the_files():
     assert len(cases) == 628
     for cid, entry in cases.items():
         assert entry.get("sha256") == file_sha256(SHIPPED / entry["file"]), cid
+
+
+# ------------------------------------------------------------------ splits, start sets, t0 (issue 12)
+def test_start_sets_round_trip_and_refuse_conflicting_rewrites(tmp_path):
+    x0 = np.array([[30.0, 20.0, 28.5, 16.0], [22.0, 24.0, 25.0, 18.5]])
+    t0 = np.array([0.75, 0.25])
+    path = write_starts(tmp_path, "a_na", "round1", x0, t0)
+    assert path == tmp_path / "starts" / "a_na" / "round1.npz"
+    got_x0, got_t0 = split_starts("round1", "a_na", directory=tmp_path)
+    np.testing.assert_array_equal(got_x0, x0)
+    np.testing.assert_array_equal(got_t0, t0)
+    assert got_x0.dtype == np.float64
+    assert stored_start_sets(tmp_path, "a_na") == ["round1"] and stored_start_sets(tmp_path, "a_a") == []
+
+    before, stamp = path.read_bytes(), path.stat().st_mtime_ns
+    write_starts(tmp_path, "a_na", "round1", x0.tolist(), t0.tolist())  # the same starts again: a no-op
+    assert path.read_bytes() == before and path.stat().st_mtime_ns == stamp
+    with pytest.raises(ValueError, match=f"{path}.*other starts"):
+        write_starts(tmp_path, "a_na", "round1", x0 + 0.5, t0)
+    assert path.read_bytes() == before  # nothing overwritten
+    # another θ pair has its own start set of that name
+    write_starts(tmp_path, "na_a", "round1", x0[:1], t0[:1])
+    assert split_starts("round1", "na_a", directory=tmp_path)[0].shape == (1, 4)
+
+
+@pytest.mark.parametrize(
+    ("split", "x0", "t0", "what"),
+    [
+        ("wide", [[20.0, 18.0, 20.0, 18.0]], [0.0], "built in"),
+        ("all", [[20.0, 18.0, 20.0, 18.0]], [0.0], "bad split name"),
+        ("a/b", [[20.0, 18.0, 20.0, 18.0]], [0.0], "bad split name"),
+        ("s", [[20.0, 18.0, 20.0]], [0.0], r"\(N, 4\)"),
+        ("s", [[20.0, 18.0, 20.0, 18.0]], [0.0, 0.05], r"\(N, 4\)"),
+        ("s", [[20.0, np.nan, 20.0, 18.0]], [0.0], "non-finite"),
+        ("s", [[20.0, 18.0, 20.0, 18.0]], [0.07], "k·dt"),
+        ("s", [[20.0, 18.0, 20.0, 18.0]], [3.0], "k·dt"),
+        ("s", [[20.0, 18.0, 20.0, 18.0]], [-0.05], "k·dt"),
+    ],
+)
+def test_write_starts_rejects_bad_input(tmp_path, split, x0, t0, what):
+    with pytest.raises(ValueError, match=what):
+        write_starts(tmp_path, "a_a", split, x0, t0)
+    assert not (tmp_path / "starts").exists() or not any((tmp_path / "starts").rglob("*.npz"))
+
+
+def test_split_starts_of_the_meshes_and_of_a_missing_start_set(tmp_path):
+    for split, n in (("train", 121), ("test", 36)):
+        x0, t0 = split_starts(split, "a_a")
+        np.testing.assert_array_equal(x0, initial_states(split))
+        assert x0.shape == (n, 4) and np.array_equal(t0, np.zeros(n))
+    with pytest.raises(ValueError, match=f"no starts for theta=a_a.*{tmp_path / 'starts' / 'a_a' / 'nope.npz'}"):
+        split_starts("nope", "a_a", directory=tmp_path)
+    with pytest.raises(ValueError, match="theta pair"):
+        split_starts("train", "x_y")
+
+
+def test_wide_split_is_seeded_per_theta_pair_and_within_its_box():
+    p = DEFAULT_PARAMS
+    starts = {th: wide_starts(th) for th in THETA_PAIRS}
+    for theta, (x0, t0) in starts.items():
+        again_x0, again_t0 = split_starts("wide", theta)
+        np.testing.assert_array_equal(again_x0, x0)  # deterministic: the same numbers every call
+        np.testing.assert_array_equal(again_t0, t0)
+        assert x0.shape == (WIDE_COUNT, 4) and t0.shape == (WIDE_COUNT,)
+        k = t0 / p.dt
+        np.testing.assert_allclose(k, np.round(k), atol=1e-9)  # decision times k·dt
+        assert t0.min() == 0.0 and t0.max() == WIDE_BOX["t0_max"]
+        d, v = x0[:, [0, 2]], x0[:, [1, 3]]
+        assert v.min() >= WIDE_BOX["v_low"] and v.max() <= WIDE_BOX["v_high"]
+        assert v.min() < 13 and v.max() > 27  # the draws fill the speed range, not a corner of it
+        assert d.min() >= p.d0_low and d.max() <= p.zone_exit
+        assert np.all(d >= (p.d0_low + WIDE_BOX["slow"] * t0)[:, None] - 1e-9)
+        assert np.all(d <= (p.d0_high + WIDE_BOX["fast"] * t0)[:, None] + 1e-9)
+        assert np.abs(d[:, 0] - d[:, 1]).max() <= WIDE_BOX["max_separation"]
+        assert len({tuple(r) for r in x0}) == WIDE_COUNT
+    # each θ pair draws its own stream
+    firsts = {tuple(x0[0]) for x0, _ in starts.values()}
+    assert len(firsts) == len(THETA_PAIRS)
+    # the seed decides the starts (the visited-state test set's seed 1212 gives others)
+    assert not np.array_equal(wide_starts("a_a", seed=1212)[0], starts["a_a"][0])
+
+
+def _case_set(directory: Path, cases: dict[str, tuple[str, float, int]]) -> None:
+    """A data directory with synthetic cases {case id: (split, t0, points)}; case k is certified unless k == 99."""
+    entries = {}
+    for cid, (split, t0, m) in cases.items():
+        arrays = _arrays(m, seed=len(entries)) | {"t": np.linspace(t0, 3.0, m)}
+        rel = write_case(directory, cid, **arrays)
+        entry = {"theta": cid.split("/")[0], "split": split, "x0": arrays["x"][0].tolist(), "certified": True}
+        entry |= {"file": rel, "sha256": file_sha256(directory / rel)}
+        if t0:
+            entry["t0"] = t0
+        entries[cid] = entry
+    write_manifest(directory, new_manifest(DEFAULT_PARAMS, {}, "test") | {"cases": entries})
+
+
+def test_load_splits_concatenates_with_renumbered_cases_and_start_times(tmp_path):
+    _case_set(
+        tmp_path,
+        {
+            "a_a/test_000": ("test", 0.0, 5),
+            "a_a/test_001": ("test", 0.0, 5),
+            "a_a/round1_000": ("round1", 1.25, 3),
+            "a_a/round1_001": ("round1", 0.5, 4),
+            "na_na/round1_000": ("round1", 0.5, 4),  # another θ pair: never read for a_a
+        },
+    )
+    data = load_splits(tmp_path, "a_a", ["round1", "test"])
+    assert data.case_ids == ("a_a/round1_000", "a_a/round1_001", "a_a/test_000", "a_a/test_001")
+    assert len(data) == 3 + 4 + 5 + 5
+    np.testing.assert_array_equal(data.case, np.repeat([0, 1, 2, 3], [3, 4, 5, 5]))
+    np.testing.assert_array_equal(data.t0, [1.25, 0.5, 0.0, 0.0])  # absent t0 (old entries) = 0
+    assert data.x0.shape == (4, 4) and data.certified.all()
+    for k, cid in enumerate(data.case_ids):  # every case's points are its own file's
+        arrays = read_case(tmp_path, f"cases/{cid}.npz")
+        np.testing.assert_array_equal(data.case_points(k)["value"], arrays["value"].astype(np.float64))
+        assert data.case_points(k)["t"][0] == pytest.approx(data.t0[k])
+    # a split named twice is read once; one split alone is load_split's answer
+    assert load_splits(tmp_path, "a_a", ["test", "test"]).case_ids == ("a_a/test_000", "a_a/test_001")
+    single = load_split(tmp_path, "a_a", "round1")
+    assert single.case_ids == ("a_a/round1_000", "a_a/round1_001") and len(single) == 7
+    # load_split over several: the splits that have cases, in name order
+    assert load_split(tmp_path, "a_a", ["test", "round1", "wide"]).case_ids == data.case_ids
+    with pytest.raises(ValueError, match="theta=a_a, split=wide"):
+        load_splits(tmp_path, "a_a", ["test", "wide"])
+    with pytest.raises(ValueError, match="bad split name"):
+        load_splits(tmp_path, "a_a", ["test", "../x"])

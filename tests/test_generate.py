@@ -18,8 +18,16 @@ import pytest
 from intersection_env.nash import SolverSettings
 from intersection_env.params import GameParams
 from training.__main__ import build_parser, main
-from training.dataset import initial_states, load_manifest, load_split, new_manifest, read_case, write_manifest
-from training.generate_data import LOCK_NAME, data_grid, run_generate, solver_record
+from training.dataset import (
+    initial_states,
+    load_manifest,
+    load_split,
+    new_manifest,
+    read_case,
+    write_manifest,
+    write_starts,
+)
+from training.generate_data import LOCK_NAME, data_grid, resolve_splits, run_generate, solver_record
 
 ROOT = Path(__file__).resolve().parents[1]
 GUESSES = ("paper_1", "paper_2")  # two guesses keep the end-to-end runs short
@@ -114,8 +122,14 @@ def test_generate_refuses_other_constants_and_other_solver_settings(tmp_path, ca
 def test_generate_rejects_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="theta pair"):
         run_generate(tmp_path, ["x_y"], progress=False)
-    with pytest.raises(ValueError, match="split"):
-        run_generate(tmp_path, split="valid", progress=False)
+    with pytest.raises(ValueError, match="split 'valid' has no starts for theta=a_a"):
+        run_generate(tmp_path, split="valid", progress=False)  # neither built in nor a stored start set
+    with pytest.raises(ValueError, match="bad split name"):
+        run_generate(tmp_path, split=["test", "../x"], progress=False)
+    with pytest.raises(ValueError, match="backend"):
+        run_generate(tmp_path, backend="dask", progress=False)
+    with pytest.raises(ValueError, match="--backend ray"):
+        run_generate(tmp_path, address="auto", progress=False)
     with pytest.raises(ValueError, match="limit"):
         run_generate(tmp_path, limit=0, progress=False)
     assert not (tmp_path / "manifest.json").exists()
@@ -390,3 +404,80 @@ def test_theta_arguments_accept_names_and_numbers(tmp_path, capsys):
     assert len(err) == 1 and "theta pair must be" in err[0] and "a_na" in err[0], err
     assert main(["solve", "--theta", "x", "--x0", "20", "18", "15", "18"]) == 2
     assert "theta pair must be" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ start times and start sets (issue 12)
+SHIPPED = ROOT / "data" / "nash"
+
+
+def test_time_shifted_case_equals_the_full_horizon_equilibrium_from_t0(tmp_path, capsys):
+    """A case started at t0 = k·dt from a state on a shipped equilibrium trajectory is that equilibrium's
+    tail: same times t0 … T, same states, values and co-states (V(x, t; T) = V(x, 0; T − t)).
+
+    Tolerances: the start state is the float32 value stored in the case file (≤ 2e-6 m off the true
+    trajectory), the stored arrays are float32 (relative 6e-8), and both solves meet the BVP's relative
+    tolerance 1e-3, so values and co-states agree to 1e-3 of their scale along the trajectory and the
+    states to 1e-3 m. (Measured: values 3e-5, co-states 2e-4, states 8e-6 m.)
+    """
+    if not (SHIPPED / "manifest.json").is_file():
+        pytest.skip("no shipped data set")
+    full = read_case(SHIPPED, "cases/na_a/test_020.npz")  # d1 = 18, d2 = 17: both cars near each other
+    ks = np.array([6, 20])  # t0 = 0.3 s and 1.0 s
+    j0 = [round(k * 0.05 / 0.01) for k in ks]  # rows of t0 on the 0.01 s grid
+    out = tmp_path / "data"
+    write_starts(out, "na_a", "tail", np.array([full["x"][j] for j in j0], dtype=np.float64), ks * 0.05)
+    args = ["generate", "--out", str(out), "--theta", "na_a", "--split", "tail", "--workers", "1"]
+    assert main([*args, "--guesses", *GUESSES]) == 0
+    assert "2 cases" in capsys.readouterr().out
+
+    manifest = load_manifest(out)
+    data = load_split(out, "na_a", "tail")
+    assert data.case_ids == ("na_a/tail_000", "na_a/tail_001")
+    np.testing.assert_allclose(data.t0, ks * 0.05, rtol=0, atol=1e-12)
+    assert [manifest["cases"][c]["t0"] for c in data.case_ids] == pytest.approx(ks * 0.05)
+    for k, j in enumerate(j0):
+        case = data.case_points(k)
+        assert case["t"].shape == (301 - j,)
+        np.testing.assert_array_equal(case["t"], full["t"][j:])  # the true times t0 … T, the full case's grid
+        np.testing.assert_allclose(case["x"], full["x"][j:], rtol=0, atol=1e-3)
+        v_scale, l_scale = np.abs(full["value"][j:]).max(), np.abs(full["costate"][j:]).max()
+        np.testing.assert_allclose(case["value"], full["value"][j:], rtol=0, atol=1e-3 * v_scale)
+        np.testing.assert_allclose(case["costate"], full["costate"][j:], rtol=0, atol=1e-3 * l_scale)
+        np.testing.assert_allclose(manifest["cases"][data.case_ids[k]]["values"], full["value"][j], rtol=1e-3)
+
+
+def test_all_covers_the_built_in_splits_and_every_stored_start_set(tmp_path):
+    write_starts(tmp_path, "a_a", "round1", [[25.0, 20.0, 24.0, 19.0]], [0.5])
+    write_starts(tmp_path, "a_a", "round0", [[25.0, 20.0, 24.0, 19.0]], [0.5])
+    assert resolve_splits("all", "a_a", tmp_path) == ["train", "test", "wide", "round0", "round1"]
+    assert resolve_splits("all", "na_na", tmp_path) == ["train", "test", "wide"]  # start sets are per θ pair
+    assert resolve_splits(["round1", "test", "round1"], "a_a", tmp_path) == ["round1", "test"]
+    # a named split without starts for one of the run's θ pairs is refused before anything is written
+    with pytest.raises(ValueError, match=r"split 'round1' has no starts for theta=na_na.*round1\.npz"):
+        run_generate(tmp_path, ["a_a", "na_na"], "round1", workers=1, progress=False, settings=FAST)
+    assert not (tmp_path / "manifest.json").exists()
+
+
+def test_a_listed_case_whose_start_changed_is_refused(tmp_path, capsys):
+    """A start set deleted and written again with other starts: its listed cases are refused, not mixed."""
+    out = tmp_path / "data"
+    write_starts(out, "a_na", "s", [[16.0, 18.0, 20.0, 18.0]], [0.0])
+    args = ["generate", "--out", str(out), "--theta", "a_na", "--split", "s", "--workers", "1", "--guesses", *GUESSES]
+    assert main(args) == 0
+    before = (out / "manifest.json").read_bytes()
+    (out / "starts" / "a_na" / "s.npz").unlink()
+    write_starts(out, "a_na", "s", [[16.0, 18.0, 20.0, 18.0]], [0.05])
+    capsys.readouterr()
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "case a_na/s_000" in err[0] and "refusing to mix" in err[0], err
+    assert (out / "manifest.json").read_bytes() == before
+
+
+def test_ray_backend_without_ray_is_one_error_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    args = ["generate", "--out", str(tmp_path / "d"), "--split", "test", "--limit", "1", "--backend", "ray"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and 'pip install -e ".[ray]"' in err[0], err
+    assert not (tmp_path / "d").exists()

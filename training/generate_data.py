@@ -487,7 +487,8 @@ def _run_ray(todo: list[Task], workers: int, address: str | None, record) -> Non
     started = not ray.is_initialized()
     if started:
         if address is None:
-            opts = {"num_cpus": max(int(workers), 1), "include_dashboard": False}
+            # "local": a new instance even when a `ray start` cluster runs on this machine
+            opts = {"address": "local", "num_cpus": max(int(workers), 1), "include_dashboard": False}
         else:
             opts = {"address": address}
         ray.init(**opts, logging_level="ERROR", log_to_driver=False)
