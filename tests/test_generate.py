@@ -481,3 +481,20 @@ def test_ray_backend_without_ray_is_one_error_line(tmp_path, capsys, monkeypatch
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and 'pip install -e ".[ray]"' in err[0], err
     assert not (tmp_path / "d").exists()
+
+
+def test_generate_split_wide_from_the_command_line(tmp_path, capsys):
+    """`generate --split wide`: the case starts where the wide split says, and its file runs from t0 to T."""
+    from training.dataset import wide_starts
+
+    out = tmp_path / "data"
+    args = ["generate", "--out", str(out), "--theta", "a_na", "--split", "wide", "--limit", "1", "--workers", "1"]
+    assert main([*args, "--guesses", *GUESSES]) == 0  # certified
+    entry = load_manifest(out)["cases"]["a_na/wide_000"]
+    x0, t0 = wide_starts("a_na")
+    assert entry["x0"] == x0[0].tolist() and entry["t0"] == t0[0] and entry["split"] == "wide"
+    arrays = read_case(out, entry["file"])
+    np.testing.assert_allclose(arrays["t"][[0, -1]], [t0[0], 3.0], atol=1e-6)
+    assert arrays["t"].shape == (round((3.0 - t0[0]) / 0.01) + 1,)
+    np.testing.assert_allclose(arrays["x"][0], x0[0], rtol=1e-6)
+    np.testing.assert_allclose(arrays["value"][0], entry["values"], rtol=1e-6)

@@ -491,7 +491,10 @@ def _run_ray(todo: list[Task], workers: int, address: str | None, record) -> Non
             opts = {"address": "local", "num_cpus": max(int(workers), 1), "include_dashboard": False}
         else:
             opts = {"address": address}
-        ray.init(**opts, logging_level="ERROR", log_to_driver=False)
+        try:
+            ray.init(**opts, logging_level="ERROR", log_to_driver=False)
+        except ConnectionError as err:
+            raise ValueError(f"cannot connect to the Ray cluster at --address {address}: {err}") from None
     pending: list = []
     try:
         remote = ray.remote(num_cpus=1)(solve_case)
