@@ -30,10 +30,10 @@ import math
 import os
 import re
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -294,13 +294,19 @@ def _umask() -> int:
     return mask
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Replace ``path`` by ``data`` atomically, with the mode a plain ``open(path, "w")`` would give."""
+def _atomic_write_bytes(path: Path, data: bytes | Callable[[BinaryIO], Any]) -> None:
+    """Replace ``path`` by ``data`` atomically, with the mode a plain ``open(path, "w")`` would give.
+
+    ``data``: the bytes, or a function that writes them to the binary file object it is given.
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+            if callable(data):
+                data(fh)
+            else:
+                fh.write(data)
             fh.flush()
             os.fchmod(fh.fileno(), 0o666 & ~_umask())  # mkstemp creates 0600
             os.fsync(fh.fileno())
