@@ -28,12 +28,13 @@ from training.dataset import load_manifest, read_case
 from training.generate_data import run_generate
 
 
-def report(directory: str | os.PathLike, wall: float | None) -> int:
-    """Print the table; returns 0 when every case of the full data set is certified."""
+def report(directory: str | os.PathLike, wall: float | None, splits: tuple[str, ...] = ("train", "test")) -> int:
+    """Print the table of the cases of ``splits``; returns 0 when every one of them is certified
+    (and, for the paper's train + test, when all 628 are there)."""
     manifest = load_manifest(directory)
-    cases = list(manifest["cases"].values())
-    failed = manifest.get("failed", {})
-    print(f"data set: {directory}   ({os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f})")
+    cases = [e for e in manifest["cases"].values() if e["split"] in splits]
+    failed = {k: e for k, e in manifest.get("failed", {}).items() if e.get("split") in splits}
+    print(f"data set: {directory}, splits {', '.join(splits)}   ({os.cpu_count()} CPUs)")
     print(f"{'theta':>6} {'cases':>6} {'certified':>10} {'median s':>9} {'max s':>7} {'median cpu':>11} {'max cpu':>8}")
     for theta in THETA_PAIRS:
         sel = [e for e in cases if e["theta"] == theta]
@@ -51,13 +52,14 @@ def report(directory: str | os.PathLike, wall: float | None) -> int:
     print(f"certified: {n_cert}/{total} = {n_cert / max(total, 1):.1%}   (no solution: {len(failed)})")
     methods = {e.get("method", "?") for e in cases}
     print(f"methods: {sorted(methods)}")
-    for cid, e in sorted(manifest["cases"].items()):
+    listed = {cid: e for cid, e in manifest["cases"].items() if e["split"] in splits}
+    for cid, e in sorted(listed.items()):
         if not e["certified"]:
             print(f"  not certified: {cid} gains={e['gains']} tol={e['tolerance']}: {e['message']}")
     for cid, e in sorted(failed.items()):
         print(f"  no solution: {cid}: {e['message']}")
     damaged = []
-    for cid, e in sorted(manifest["cases"].items()):
+    for cid, e in sorted(listed.items()):
         try:
             read_case(directory, e["file"], e.get("sha256"))
         except ValueError as err:
@@ -71,7 +73,8 @@ def report(directory: str | os.PathLike, wall: float | None) -> int:
     print(f"sum of per-case wall seconds {sec_all.sum():.0f}, of CPU seconds {np.nansum(cpu_all):.0f}")
     if wall is not None:
         print(f"wall time of this run: {wall:.1f} s = {wall / 60:.2f} min (target <= 10 min)")
-    return 0 if n_cert == total == 628 and not damaged else 1
+    complete = total == 628 if set(splits) == {"train", "test"} else total > 0
+    return 0 if n_cert == total and complete and not damaged else 1
 
 
 def main() -> int:
@@ -79,15 +82,16 @@ def main() -> int:
     parser.add_argument("--out", default=None, help="generate into this directory (default: a fresh temp dir)")
     parser.add_argument("--report", default=None, help="only report on this existing data set")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--split", nargs="+", default=["train", "test"], help="splits (default train test)")
     args = parser.parse_args()
     if args.report:
-        return report(args.report, None)
+        return report(args.report, None, tuple(args.split))
     with tempfile.TemporaryDirectory(prefix="nash-bench-") as tmp:
         out = args.out or tmp
         start = time.perf_counter()
-        run_generate(out, workers=args.workers)
+        run_generate(out, split=list(args.split), workers=args.workers)
         wall = time.perf_counter() - start
-        return report(out, wall)
+        return report(out, wall, tuple(args.split))
 
 
 if __name__ == "__main__":
