@@ -14,7 +14,9 @@ Shared structure:
 - :func:`swap_state` / :data:`SWAP`: the cars' names swapped (the game is symmetric under it);
 - :func:`symmetric_tie`: a symmetric instance (θ1 = θ2, d1 = d2, v1 = v2), where the two
   mirror-image equilibria are equally valid;
-- :func:`first_to_zone`: who goes first along a trajectory, with one tie convention.
+- :func:`first_to_zone`: who goes first along a trajectory, with one tie convention;
+- :func:`free_value`: each car's value with the collision term off, an upper bound of every
+  equilibrium value (the collision term only subtracts).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ __all__ = [
     "check_reward_mode",
     "episode_return",
     "first_to_zone",
+    "free_value",
     "initial_state",
     "observation",
     "observation_scalar",
@@ -394,3 +397,34 @@ def observation(x: ArrayLike, t: ArrayLike, u_prev: ArrayLike) -> NDArray[np.flo
     own = np.concatenate([x, t[..., None], u_prev], axis=-1)
     other = np.concatenate([swap_state(x), t[..., None], u_prev[..., ::-1]], axis=-1)
     return np.stack([own, other], axis=-2).astype(np.float32)
+
+
+# ------------------------------------------------------------------ free value (the bound)
+def free_value_core(d, v, tau, params: GameParams, clip: Callable):
+    """:func:`free_value` of one car on arrays of any kind: d [m], v [m/s], τ = T − t [s], broadcast together.
+
+    ``clip(a, lo, hi)`` is the array library's clip (``np.clip``, ``torch.clamp``), so the value networks'
+    bounded architecture evaluates this very formula on torch tensors and numpy arrays.
+    """
+    err = v - params.v_ref
+    u = clip(-err / (1.0 + tau), params.u_min, params.u_max)
+    return -(u * u) * tau - (err + u * tau) ** 2 + params.progress_weight * (d + v * tau + 0.5 * u * tau * tau)
+
+
+def free_value(x: ArrayLike, t: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
+    """V_free,i(x, t): each car's value with the collision term switched off, shape (..., 2).
+
+    Alone, car i maximises −∫u² − (vᵢ(T) − v_ref)² + α·dᵢ(T). Without the α term (α = 1e-6 /m) the
+    optimum over [u_min, u_max] is the constant u = clip(−(vᵢ − v_ref)/(1 + τ)), τ = T − t (for a
+    fixed ∫u a constant minimises ∫u², and the objective is concave in it), which gives
+
+        V_free,i = −u²τ − (vᵢ − v_ref + uτ)² + α·(dᵢ + vᵢτ + uτ²/2)
+
+    (= −(vᵢ − v_ref)²/(1 + τ) + α·dᵢ(T) when the constant is not clipped; docs/value_networks.md,
+    "bound"). Letting α shape the control gains at most O(α²τ³) ≈ 1e-11, so every equilibrium value
+    satisfies Vᵢ ≤ V_free,i up to that: the collision term −b·C only subtracts. x (..., 4) [m, m/s];
+    t (...) [s] in [0, T].
+    """
+    x = np.asarray(x, dtype=np.float64)
+    tau = params.horizon - np.asarray(t, dtype=np.float64)[..., None]
+    return free_value_core(x[..., 0::2], x[..., 1::2], tau, params, np.clip)

@@ -13,6 +13,7 @@ import pytest
 from scipy.optimize import minimize
 
 from intersection_env.dynamics import car_trajectory
+from intersection_env.game import free_value
 from intersection_env.nash import SolverSettings
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, GameParams
 from training.dataset import initial_states, load_split
@@ -25,7 +26,6 @@ from training.visited import (
     _solve_item,
     _write_npz,
     build_visited,
-    free_value_bound,
     query_states,
     register,
     visited_accuracy,
@@ -98,7 +98,7 @@ def test_time_shifted_solve_matches_the_full_horizon_equilibrium():
 def _fake_solve(x0, theta, params, settings):
     """Cheap deterministic stand-in for solve_nash: depends on x0, θ and the horizon; one kind never certifies."""
     x0 = np.asarray(x0)
-    values = free_value_bound(x0, 0.0, params) - theta[0] * x0[0] / 10 - params.horizon
+    values = free_value(x0, 0.0, params) - theta[0] * x0[0] / 10 - params.horizon
     costate = np.broadcast_to(np.arange(8.0).reshape(2, 4) * params.horizon, (1, 2, 4))
     certified = bool(x0[0] < 30.0)
     return SimpleNamespace(
@@ -182,10 +182,10 @@ def _solo_optimum(d: float, v: float, t: float, params: GameParams, n: int = 40)
     [(20.0, 21.0, 0.0), (30.0, 15.0, 1.0), (25.0, 0.0, 2.5), (25.0, 30.0, 2.5), (40.0, 18.0, 3.0)],
     ids=["unclipped-fast", "unclipped-slow", "clipped-at-u_max", "clipped-at-u_min", "at-T"],
 )
-def test_free_value_bound_equals_the_numerical_solo_optimum(d, v, t):
+def test_free_value_equals_the_numerical_solo_optimum(d, v, t):
     expected = _solo_optimum(d, v, t, P) if t < P.horizon else P.progress_weight * d - (v - P.v_ref) ** 2
     x = np.array([d, v, 17.0, 18.0])
-    got = free_value_bound(x, t, P)
+    got = free_value(x, t, P)
     assert got.shape == (2,)
     assert got[0] == pytest.approx(expected, abs=1e-6)
     tau = P.horizon - t

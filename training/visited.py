@@ -58,6 +58,7 @@ from numpy.typing import ArrayLike, NDArray
 from agents.protocols import ValueSet
 from agents.q_values import action_values
 from intersection_env.dynamics import step
+from intersection_env.game import free_value
 from intersection_env.nash import SolverSettings, solve_nash
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
 from intersection_env.rewards import running_reward, terminal_reward, terminal_reward_gradient
@@ -73,7 +74,6 @@ __all__ = [
     "QueryStates",
     "VisitedConfig",
     "build_visited",
-    "free_value_bound",
     "load_visited",
     "query_states",
     "register",
@@ -168,28 +168,6 @@ class QueryStates:
     source: NDArray[np.str_]
     x0: NDArray[np.float64]
     n_candidates: int
-
-
-# ------------------------------------------------------------------ free value (the bound)
-def free_value_bound(x: ArrayLike, t: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
-    """V_free,i(x, t): each car's value with the collision term switched off, shape (..., 2).
-
-    Alone, car i maximises −∫u² − (vᵢ(T) − v_ref)² + α·dᵢ(T). Without the α term (α = 1e-6 /m) the
-    optimum over [u_min, u_max] is the constant u = clip(−(vᵢ − v_ref)/(1 + τ)), τ = T − t (for a
-    fixed ∫u a constant minimises ∫u², and the objective is concave in it), which gives
-
-        V_free,i = −u²τ − (vᵢ − v_ref + uτ)² + α·(dᵢ + vᵢτ + uτ²/2)
-
-    (= −(vᵢ − v_ref)²/(1 + τ) + α·dᵢ(T) when the constant is not clipped; docs/value_networks.md,
-    "bound"). Letting α shape the control gains at most O(α²τ³) ≈ 1e-11, so every equilibrium value
-    satisfies Vᵢ ≤ V_free,i up to that. x (..., 4) [m, m/s]; t (...) [s] in [0, T].
-    """
-    x = np.asarray(x, dtype=np.float64)
-    tau = params.horizon - np.asarray(t, dtype=np.float64)[..., None]
-    d, v = x[..., 0::2], x[..., 1::2]
-    err = v - params.v_ref
-    u = np.clip(-err / (1.0 + tau), params.u_min, params.u_max)
-    return -(u * u) * tau - (err + u * tau) ** 2 + params.progress_weight * (d + v * tau + 0.5 * u * tau * tau)
 
 
 # ------------------------------------------------------------------------ query states
@@ -596,7 +574,7 @@ def visited_accuracy(
     - ``visited_value_rel_mae``: mean|V̂ − V| / mean|V| at the rollout states, pooled over both cars;
     - ``visited_costate_rel_err``: mean‖∇ₓV̂ − λ‖ / mean‖λ‖ there (NaN without a co-state API);
     - ``visited_free_value_violations``: share of (rollout state, car) pairs with V̂ᵢ > V_free,i
-      (:func:`free_value_bound`; no equilibrium value exceeds it);
+      (:func:`intersection_env.game.free_value`; no equilibrium value exceeds it);
     - ``visited_q_agreement``: share of (state, car) pairs whose network argmax over the grid
       (:func:`agents.q_values.action_values`) equals the exact argmax, over pairs with every
       exact Q certified and exact best − second best > :data:`Q_GAP`;
@@ -635,7 +613,7 @@ def visited_accuracy(
             "visited_costate_rel_err": _rel(
                 float(np.linalg.norm(lam_hat - lam, axis=-1).sum()), float(np.linalg.norm(lam, axis=-1).sum())
             ),
-            "visited_free_value_violations": float((v_hat > free_value_bound(x, t, params)).mean()),
+            "visited_free_value_violations": float((v_hat > free_value(x, t, params)).mean()),
             "visited_q_agreement": float(agree[usable].mean()) if usable.any() else math.nan,
             "x0_value_rel_mae": _rel(
                 float(np.abs(v0_hat - d["x0_value"][ok0]).sum()), float(np.abs(d["x0_value"][ok0]).sum())
