@@ -25,9 +25,19 @@ Architecture (a gated mixture of small tanh MLPs, "experts")::
     σ(−γ(dᵢ − zone_exit))), so V̂ = V_free exactly there and the expert spends its capacity on
     the interaction alone.
 
+``ARCH_PRESETS["bounded"]`` (the default of new training runs) is bounded by construction::
+
+    V̂ᵢ(x, t) = V_free,i(x, t) − Σ_e w_e(d1, d2) · s_V,i · softplus(v_shift,i + f_e,i(z(x, t)))
+
+with V_free the clipped solo optimum of :func:`intersection_env.game.free_value` (the same formula,
+evaluated on tensors or arrays) and s_V > 0: the subtracted term is ≥ 0 in floating point, so
+V̂ᵢ ≤ V_free,i holds exactly at every state, as it does for every equilibrium value (the collision
+term only subtracts).
+
 ``ARCH_PRESETS["paper"]`` is exactly the paper's fc5-(fc16-tanh)×3-(fc2-tanh) with one gate (no
 baseline, no extra features); ``ARCH_PRESETS["default"]`` is the more accurate configuration of the
-shipped models. Variants that were measured and not kept are in docs/value_networks_ablations.md.
+shipped models (kept so that they load and give bit-identical values). Variants that were measured and
+not kept are in docs/value_networks_ablations.md and docs/value_networks.md.
 
 Weights of all experts are stacked into tensors of shape (E, fan_in, fan_out), so one
 batched matmul per layer evaluates every expert; :class:`ValueModelSet` stacks the θ pairs
@@ -48,6 +58,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import math
 import os
 import pickle
 from collections.abc import Iterable, Sequence
@@ -60,6 +71,7 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
+from intersection_env.game import free_value_core
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
 
 __all__ = [
@@ -77,6 +89,7 @@ __all__ = [
     "load_value_model",
     "load_value_models",
     "model_path",
+    "seed_model_dir",
 ]
 
 FORMAT_NAME = "intersection-value-net"
@@ -115,6 +128,9 @@ class ArchConfig:
     (zone_exit − d1)/v1 − (zone_exit − d2)/v2 [s]: who goes first flips sharply across them."""
     baseline: bool = True
     """Add the closed-form value without interaction (:func:`free_value`); the experts learn the rest."""
+    bounded: bool = False
+    """V̂ = V_free − gate·s_V·softplus(·) with the clipped solo optimum V_free of
+    :func:`intersection_env.game.free_value`: V̂ ≤ V_free by construction (replaces ``baseline``)."""
 
     def __post_init__(self) -> None:
         if self.gating not in GATINGS:
@@ -123,6 +139,8 @@ class ArchConfig:
             raise ValueError(f"ArchConfig.output must be one of {OUTPUTS} (got {self.output!r})")
         if int(self.hidden) != self.hidden or self.hidden < 1 or int(self.depth) != self.depth or self.depth < 1:
             raise ValueError(f"ArchConfig.hidden and depth must be positive integers (got {self.hidden}, {self.depth})")
+        if self.bounded and (self.baseline or self.output != "linear"):
+            raise ValueError("ArchConfig.bounded brings its own baseline: it needs baseline=False and output='linear'")
         if self.gate_sharpness is not None and not self.gate_sharpness > 0:
             raise ValueError(f"ArchConfig.gate_sharpness must be > 0 or None (got {self.gate_sharpness})")
 
@@ -147,7 +165,7 @@ class ArchConfig:
         ``conflict_features: false`` (written by earlier versions, the shipped models among them) is accepted
         and dropped; an architecture removed from the product is an error that says so.
         """
-        data = dict(data)
+        data = dict(data)  # files without "bounded" (the shipped models) are the unbounded architecture
         if data.pop("conflict_features", False) or data.get("gating") in REMOVED_GATINGS:
             raise ValueError(
                 "architecture no longer supported (a measured-only variant, see docs/value_networks_ablations.md): "
@@ -165,8 +183,10 @@ ARCH_PRESETS: dict[str, ArchConfig] = {
         gating="any", hidden=16, depth=3, output="tanh", physical_features=False, gap_features=False, baseline=False
     ),
     "default": ArchConfig(),
+    "bounded": ArchConfig(baseline=False, bounded=True),
 }
-"""Named architectures: the paper's gated fc5-(fc16-tanh)×3-(fc2-tanh), and the project default."""
+"""Named architectures: the paper's gated fc5-(fc16-tanh)×3-(fc2-tanh), the shipped models' ``default`` and
+``bounded`` (V̂ ≤ V_free by construction; the default of new training runs)."""
 
 
 @dataclass(frozen=True)
@@ -184,14 +204,19 @@ class Normalisation:
     v_scale: tuple[float, float] = (1.0, 1.0)
 
     @classmethod
-    def fit(cls, x: NDArray, t: NDArray, value: NDArray, output: str) -> Normalisation:
+    def fit(cls, x: NDArray, t: NDArray, value: NDArray, output: str, bounded: bool = False) -> Normalisation:
         """Normalisation from training data: inputs to zero mean / unit std, outputs to about [−1, 1].
 
-        For ``tanh`` outputs the value range is mapped into [−0.9, 0.9] (tanh must not saturate).
+        For ``tanh`` outputs the value range is mapped into [−0.9, 0.9] (tanh must not saturate). With
+        ``bounded``, ``value`` is the penalty V_free − V (≥ 0) that s_V·softplus(v_shift + f) fits:
+        s_V = its mean (> 0) and v_shift = softplus⁻¹(1), so an expert output 0 gives the mean penalty.
         """
         x_mean = x.mean(axis=0)
         x_scale = np.maximum(x.std(axis=0), 1e-3)
-        if output == "tanh":
+        if bounded:
+            scale = np.maximum(np.abs(value).mean(axis=0), 1e-3)
+            shift = np.full(2, math.log(math.expm1(1.0)))
+        elif output == "tanh":
             lo, hi = value.min(axis=0), value.max(axis=0)
             shift = 0.5 * (lo + hi)
             scale = np.maximum(0.5 * (hi - lo) / 0.9, 1e-3)
@@ -240,6 +265,15 @@ class _TorchOps:
     @staticmethod
     def tanh(a):
         return torch.tanh(a)
+
+    @staticmethod
+    def softplus(a):
+        # log(1 + e^a) = logaddexp(0, a), as numpy computes it (F.softplus switches to a above 20)
+        return torch.logaddexp(torch.zeros_like(a), a)
+
+    @staticmethod
+    def clip(a, lo: float, hi: float):
+        return torch.clamp(a, lo, hi)
 
     @staticmethod
     def sum(a, axis: int):
@@ -293,6 +327,14 @@ class _NumpyOps:
         return np.tanh(a)
 
     @staticmethod
+    def softplus(a):
+        return np.logaddexp(0.0, a)
+
+    @staticmethod
+    def clip(a, lo: float, hi: float):
+        return np.clip(a, lo, hi)
+
+    @staticmethod
     def sum(a, axis: int):
         return a.sum(axis=axis)
 
@@ -313,11 +355,13 @@ class _NumpyOps:
         return np.einsum("pen,penk->pnk", gates, out)
 
 
-def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops):
+def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: GameParams):
     """Values of P stacked models, written once for torch (``ops=_TorchOps``) and numpy (``_NumpyOps``).
 
     x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2). ``weights[l]`` has shape (P, E, fan_in, fan_out),
-    ``biases[l]`` (P, E, 1, fan_out); every buffer has a leading P axis.
+    ``biases[l]`` (P, E, 1, fan_out); every buffer has a leading P axis. ``params`` (shared by the P
+    models) gives the bounded architecture's V_free as Python floats, so that its numpy values are
+    :func:`intersection_env.game.free_value` to the last bit.
     """
     p = t.shape[0]
     e = arch.n_experts
@@ -355,6 +399,10 @@ def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops):
         gates = ops.stack([eta, 1.0 - eta], 1)
     else:  # "unresolved"
         gates = ((1.0 - p1) * (1.0 - p2))[:, None]
+    if arch.bounded:
+        penalty = buf["v_scale"][:, None, None, :] * ops.softplus(buf["v_shift"][:, None, None, :] + out)
+        tau = (params.horizon - t)[..., None]
+        return free_value_core(x[..., 0::2], x[..., 1::2], tau, params, ops.clip) - ops.gated_sum(gates, penalty)
     y = ops.gated_sum(gates, out)
     # the shift is gated like the experts: with "unresolved" gating the learnt part vanishes once a car has passed
     v = buf["v_shift"][:, None, :] * ops.sum(gates, 1)[..., None] + buf["v_scale"][:, None, :] * y
@@ -366,7 +414,12 @@ def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops):
 
 
 def free_value(x: ArrayLike, t: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
-    """Value of each car with the collision term switched off: −(vᵢ − v_ref)²/(1 + T − t) + α·dᵢ, (..., 2).
+    """Baseline of the ``default`` (shipped) architecture: −(vᵢ − v_ref)²/(1 + T − t) + α·dᵢ, (..., 2).
+
+    Not the bound :func:`intersection_env.game.free_value`: the control is not clipped to [u_min, u_max]
+    (so this exceeds the solo optimum where |vᵢ − v_ref|/(1 + τ) is beyond the limits) and the progress
+    term is α·dᵢ at the current position, not at dᵢ(T). It is kept, unchanged, because the shipped
+    networks were trained with it and must give bit-identical values.
 
     With C ≡ 0 car i maximises −∫u² + α dᵢ(T) − (vᵢ(T) − v_ref)² alone; the optimal acceleration
     is constant, u = −(vᵢ − v_ref)/(1 + τ) with τ = T − t, which gives −(vᵢ − v_ref)²/(1 + τ)
@@ -435,6 +488,8 @@ class ValueNetwork(nn.Module):
         self.theta = (float(theta[0]), float(theta[1]))
         self.params = params
         self.norm = norm or Normalisation()
+        if arch.bounded and not min(self.norm.v_scale) > 0:
+            raise ValueError(f"the bounded architecture needs v_scale > 0 (got {self.norm.v_scale})")
         for name, value in _buffers(self.theta, params, arch, self.norm).items():
             self.register_buffer(name, value)
         sizes = [arch.n_inputs] + [arch.hidden] * arch.depth + [2]
@@ -456,7 +511,7 @@ class ValueNetwork(nn.Module):
         buf = {k: v[None] for k, v in self.named_buffers()}
         ws = [w[None] for w in self.weights]
         bs = [b[None] for b in self.biases]
-        return _forward(ws, bs, buf, x[None], t[None], self.arch, _TorchOps)[0]
+        return _forward(ws, bs, buf, x[None], t[None], self.arch, _TorchOps, self.params)[0]
 
     def value_and_costate(self, x: torch.Tensor, t: torch.Tensor, create_graph: bool = False):
         """Values (N, 2) and co-states ∇ₓV̂ᵢ (N, 2, 4) by autograd (``create_graph`` for training)."""
@@ -758,13 +813,37 @@ class ValueModelSet:
             raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {self.theta_pairs}; got {x.shape}")
         if t.shape != x.shape[:2]:
             raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
-        return _forward(self._w_np, self._b_np, self._buf_np, x, t, self.arch, _NumpyOps)
+        return _forward(self._w_np, self._b_np, self._buf_np, x, t, self.arch, _NumpyOps, self.params)
+
+
+def seed_model_dir(seed: int) -> Path:
+    """Directory of the shipped network set of training seed ``seed``: ``agents/models`` for the default set
+    (seed 0), ``agents/models/seed<k>`` for the others. Raises ``FileNotFoundError`` naming it when absent."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer (got {seed!r})")
+    directory = MODEL_DIR if seed == 0 else MODEL_DIR / f"seed{int(seed)}"
+    if not directory.is_dir():
+        shipped = sorted(p.name for p in MODEL_DIR.glob("seed*") if p.is_dir())
+        raise FileNotFoundError(
+            f"no shipped value networks of seed {seed}: {directory} does not exist "
+            f"(shipped: seed 0 in {MODEL_DIR}{''.join(', ' + n for n in shipped)})"
+        )
+    return directory
 
 
 def load_value_models(
     names: Iterable[str] = THETA_PAIRS,
     directory: str | os.PathLike | None = None,
     params: GameParams | None = DEFAULT_PARAMS,
+    seed: int | None = None,
 ) -> ValueModelSet:
-    """The value networks of θ pairs ``names`` (default all four, shipped) as one :class:`ValueModelSet`."""
+    """The value networks of θ pairs ``names`` (default all four) as one :class:`ValueModelSet`.
+
+    From ``directory``, or the shipped set of training seed ``seed`` (:func:`seed_model_dir`; ``None`` and 0:
+    the default set in ``agents/models``); not both.
+    """
+    if seed is not None:
+        if directory is not None:
+            raise ValueError("give either directory or seed to load_value_models, not both")
+        directory = seed_model_dir(seed)
     return ValueModelSet([load_value_model(name, directory, params) for name in names])

@@ -23,7 +23,9 @@ from agents.value_net import (
     free_value,
     load_value_model,
     load_value_models,
+    seed_model_dir,
 )
+from intersection_env.game import free_value as free_value_bound
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
 from intersection_env.rewards import terminal_reward
 
@@ -54,7 +56,7 @@ def _states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return x, rng.uniform(0.0, 3.0, size=n)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default"])
+@pytest.mark.parametrize("arch", ["paper", "default", "bounded"])
 def test_gradcheck_float64(arch: str) -> None:
     net = _model(arch=arch).network.double()
     x, t = _states(4, seed=1)
@@ -63,7 +65,7 @@ def test_gradcheck_float64(arch: str) -> None:
     assert torch.autograd.gradcheck(lambda a: net(a, tt), (xt,), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default"])
+@pytest.mark.parametrize("arch", ["paper", "default", "bounded"])
 def test_costate_matches_central_differences(arch: str) -> None:
     model = _model(arch=arch)
     model.network.double()
@@ -75,7 +77,8 @@ def test_costate_matches_central_differences(arch: str) -> None:
         e = np.zeros(4)
         e[k] = h
         fd = (model(x + e, t) - model(x - e, t)) / (2 * h)
-        np.testing.assert_allclose(lam[:, :, k], fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max())
+        # + 1e-8: the finite-difference noise floor (values ~1e2, h = 1e-5) where a column is only α = 1e-6
+        np.testing.assert_allclose(lam[:, :, k], fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max() + 1e-8)
 
 
 def test_paper_gate_switches_on_physical_position() -> None:
@@ -229,7 +232,7 @@ def test_removed_architectures_are_refused_and_old_metadata_loads() -> None:
     for arch in removed:
         with pytest.raises(ValueError, match="value_networks_ablations"):
             ArchConfig.from_dict(arch)
-    assert set(ARCH_PRESETS) == {"paper", "default"}
+    assert set(ARCH_PRESETS) == {"paper", "default", "bounded"}
 
 
 def _stacked_torch_and_numpy(models: list[ValueModel], x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -241,7 +244,7 @@ def _stacked_torch_and_numpy(models: list[ValueModel], x: np.ndarray, t: np.ndar
     return by_torch, ValueModelSet(models).values(x, t)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default"])
+@pytest.mark.parametrize("arch", ["paper", "default", "bounded"])
 def test_torch_and_numpy_forward_agree_to_1e_12_in_float64(arch: str) -> None:
     """The one forward pass over two operation sets: the same numbers in float64, states on both zones' edges."""
     models = [_model(name, arch=arch, seed=20 + k) for k, name in enumerate(THETA_PAIRS)]
@@ -322,3 +325,86 @@ def test_shipped_models_load_and_agree_with_terminal_reward() -> None:
     c = terminal_reward(x)
     v = models["na_na"](x, np.full(2, DEFAULT_PARAMS.horizon))
     np.testing.assert_allclose(v, c, rtol=1e-5, atol=1e-4)
+
+
+# ------------------------------------------------------------------------ bounded architecture
+def _wild_bounded(seed: int) -> ValueModel:
+    """An untrained bounded net with large random weights and biases (outputs over a wide range)."""
+    norm = dataclasses.replace(NORM, v_shift=(0.5, -1.0), v_scale=(50.0, 20.0))
+    net = ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS["bounded"], norm, torch.Generator().manual_seed(seed))
+    model = ValueModel("a_na", net)
+    with torch.no_grad():
+        gen = torch.Generator().manual_seed(seed + 3)
+        for w in model.network.weights:
+            w.mul_(4.0)
+        for b in model.network.biases:
+            b.uniform_(-5.0, 5.0, generator=gen)
+    return model
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_bounded_never_exceeds_the_free_value_in_torch_and_numpy(seed: int) -> None:
+    """V̂ᵢ ≤ V_free,i (intersection_env.game.free_value) at random states over a box much wider than the data."""
+    model = _wild_bounded(seed)
+    rng = np.random.default_rng(seed)
+    x = rng.uniform([-20.0, -5.0, -20.0, -5.0], [120.0, 45.0, 120.0, 45.0], size=(5000, 4))
+    t = rng.uniform(0.0, DEFAULT_PARAMS.horizon, size=5000)
+    bound = free_value_bound(x, t)
+    by_numpy = ValueModelSet([model]).values(x[None], t[None])[0]
+    assert (by_numpy <= bound).all()
+    assert np.abs(by_numpy - bound).max() > 10.0  # the penalty is really there (not a trivially-zero expert)
+    model.network.double()
+    assert (model(x, t) <= bound).all()
+
+
+def test_bounded_is_the_free_value_bit_for_bit_once_a_car_has_passed() -> None:
+    """Once the gate (1 − p1)(1 − p2) is 0, the bounded net's numpy values are game.free_value exactly."""
+    model = _wild_bounded(4)
+    rng = np.random.default_rng(4)
+    x = rng.uniform([15.0, 10.0, 15.0, 10.0], [45.0, 28.0, 45.0, 28.0], size=(200, 4))
+    x[:100, 0] = 90.0  # car 1 far past the zone exit (38.75 m): σ(κ(d − exit)) rounds to 1
+    x[100:, 2] = 95.0
+    t = rng.uniform(0.0, 3.0, size=200)
+    np.testing.assert_array_equal(ValueModelSet([model]).values(x[None], t[None])[0], free_value_bound(x, t))
+
+
+def test_bounded_arch_needs_positive_scale_and_no_second_baseline() -> None:
+    with pytest.raises(ValueError, match="v_scale > 0"):
+        ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS["bounded"], dataclasses.replace(NORM, v_scale=(1.0, 0.0)))
+    with pytest.raises(ValueError, match="baseline=False"):
+        ArchConfig(bounded=True)
+
+
+def test_bounded_normalisation_maps_output_zero_to_the_mean_penalty() -> None:
+    x, t = _states(50)
+    penalty = np.abs(np.random.default_rng(0).normal(size=(50, 2))) * [30.0, 5.0]
+    norm = Normalisation.fit(x, t, penalty, "linear", bounded=True)
+    np.testing.assert_allclose(np.array(norm.v_scale) * np.log1p(np.exp(norm.v_shift)), penalty.mean(0), rtol=1e-12)
+
+
+def test_shipped_arch_files_load_unbounded() -> None:
+    """Metadata without a "bounded" key (every shipped model) is the unbounded architecture it was trained as."""
+    arch = ArchConfig.from_dict({k: v for k, v in ArchConfig().to_dict().items() if k != "bounded"})
+    assert arch == ARCH_PRESETS["default"] and not arch.bounded and arch.baseline
+
+
+# -------------------------------------------------------------------------- sets by seed
+def test_seed_sets_load_from_their_directories(tmp_path, monkeypatch) -> None:
+    import agents.value_net as vn
+
+    for k, name in enumerate(THETA_PAIRS):
+        _model(name, seed=k).save(tmp_path / f"{name}.pt")
+        _model(name, seed=50 + k).save(tmp_path / "seed2" / f"{name}.pt")
+    monkeypatch.setattr(vn, "MODEL_DIR", tmp_path)
+    x, t = _states(5)
+    assert seed_model_dir(0) == tmp_path and seed_model_dir(2) == tmp_path / "seed2"
+    default, zero, two = load_value_models(), load_value_models(seed=0), load_value_models(seed=2)
+    np.testing.assert_array_equal(default["a_na"](x, t), zero["a_na"](x, t))
+    np.testing.assert_array_equal(two["a_na"](x, t), load_value_model("a_na", tmp_path / "seed2")(x, t))
+    assert np.abs(two["a_na"](x, t) - default["a_na"](x, t)).max() > 0
+    with pytest.raises(FileNotFoundError, match=r"seed 1: .*seed1 does not exist.*seed2"):
+        load_value_models(seed=1)
+    with pytest.raises(ValueError, match="not both"):
+        load_value_models(directory=tmp_path, seed=2)
+    with pytest.raises(ValueError, match="non-negative integer"):
+        load_value_models(seed=-1)

@@ -46,8 +46,11 @@ from agents.value_net import (
     free_value,
     gate_sharpness,
 )
+from intersection_env.game import free_value as free_value_bound
 from intersection_env.game import swap_state
 from intersection_env.params import DEFAULT_PARAMS, GameParams, parse_theta_pair, theta_pair, theta_pair_name
+from intersection_env.rewards import collision_term
+from training import dataset as _dataset
 from training.dataset import TrajectoryData, default_data_dir, load_split
 from training.errors import CLIError
 from training.value_report import _cli_thetas, accuracy
@@ -57,6 +60,9 @@ __all__ = [
     "SHIPPED_SETTINGS",
     "TrainConfig",
     "TrainResult",
+    "collocation_points",
+    "hji_residual",
+    "load_training_data",
     "mirror",
     "register",
     "run_train",
@@ -86,8 +92,9 @@ class TrainConfig:
     """Directory of the Nash data set."""
     out: str = DEFAULT_OUT
     """Directory to write ``<theta>.pt`` and ``<theta>.json`` to."""
-    arch: str = "default"
-    """Architecture preset: ``paper`` or ``default`` (see agents.value_net.ARCH_PRESETS)."""
+    arch: str = "bounded"
+    """Architecture preset: ``bounded`` (V̂ ≤ V_free by construction), ``default`` (the shipped models') or
+    ``paper`` (see agents.value_net.ARCH_PRESETS)."""
     hidden: int | None = None
     """Override the preset's hidden width (None: keep the preset)."""
     costate_weight: float = 1.0
@@ -127,6 +134,13 @@ class TrainConfig:
     """Fit every this-many-th point of each trajectory (the data step is 0.01 s: neighbours are nearly the same
     point, so a stride of 2–3 loses little and makes every step faster); ``value-report`` uses every test
     point."""
+    splits: tuple[str, ...] = ("train",)
+    """Splits of the data set to train on, concatenated (:func:`load_training_data`); the mirror cases are added
+    for every one of them."""
+    hji_weight: float = 0.0
+    """W: weight of the normalised HJI residual on collocation points (:func:`hji_residual`; 0 = none)."""
+    collocation: int = 2048
+    """Number of collocation points of the HJI term (:func:`collocation_points`, drawn once, seeded)."""
     drop_resolved: bool = True
     """With ``unresolved`` gating, leave out points where the learnt part's gate
     (1 − p1)(1 − p2) is below 1e-6: there V̂ is the closed-form free value (or its shift) whatever the
@@ -146,6 +160,14 @@ class TrainConfig:
             raise ValueError("batch_size >= 0, lr > 0, costate_weight >= 0 and max_minutes > 0 are required")
         if not (math.isfinite(self.own_costate_weight) and self.own_costate_weight > 0):
             raise ValueError(f"own_costate_weight must be a finite number > 0 (got {self.own_costate_weight})")
+        if not (math.isfinite(self.hji_weight) and self.hji_weight >= 0) or self.collocation < 1:
+            raise ValueError(
+                f"hji_weight must be a finite number >= 0 and collocation >= 1 (got {self.hji_weight}, "
+                f"{self.collocation})"
+            )
+        self.splits = (self.splits,) if isinstance(self.splits, str) else tuple(self.splits)
+        if not self.splits:
+            raise ValueError("splits must name at least one split of the data set (e.g. train)")
 
     def arch_config(self) -> ArchConfig:
         """The architecture this run trains."""
@@ -212,6 +234,91 @@ def _loss(
         sq = sq * costate_weights(own_weight)
     ll = sq.sum((-1, -2)).mean() / s_l2
     return lv + c * ll, lv, ll
+
+
+# ------------------------------------------------------------------------ HJI residual
+def hji_residual(
+    value_fn,
+    x: torch.Tensor,
+    t: torch.Tensor,
+    theta,
+    params: GameParams = DEFAULT_PARAMS,
+    create_graph: bool = False,
+    collision: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Residual of the HJI equation of both cars at states x (N, 4) [m, m/s] and times t (N,) [s], (N, 2).
+
+    rᵢ = ∂Vᵢ/∂t + λᵢ[d1]·v1 + λᵢ[v1]·u1* + λᵢ[d2]·v2 + λᵢ[v2]·u2* − (uᵢ*)² − b·C(x; θ),
+    u_k* = clip(λ_k[v_k]/2, u_min, u_max), λ_k = ∇ₓV_k (autograd; ``create_graph`` to train through it),
+    for ``value_fn(x, t) -> (N, 2)`` any differentiable torch function (a :class:`ValueNetwork`). Zero where
+    the value is the game's and differentiable (docs/value_networks.md, "HJI"); across the "who goes first"
+    switch the value jumps and the equation holds on each side only. ``collision`` (N,): b·C precomputed
+    (it does not depend on the network), default from :func:`intersection_env.rewards.collision_term`.
+    """
+    if collision is None:
+        bc = params.collision_weight * collision_term(x.detach().cpu().double().numpy(), np.asarray(theta), params)
+        collision = torch.as_tensor(bc, dtype=x.dtype)
+    with torch.enable_grad():
+        x = x.detach().requires_grad_(True)
+        t = t.detach().requires_grad_(True)
+        v = value_fn(x, t)
+        grads = [
+            torch.autograd.grad(v[:, i].sum(), (x, t), create_graph=create_graph, retain_graph=True) for i in (0, 1)
+        ]
+    lam = torch.stack([g[0] for g in grads], dim=1)  # (N, 2, 4)
+    v_t = torch.stack([g[1] for g in grads], dim=1)  # (N, 2)
+    u = torch.clamp(torch.stack([lam[:, 0, 1], lam[:, 1, 3]], dim=-1) / 2.0, params.u_min, params.u_max)
+    drift = torch.stack([x[:, 1], u[:, 0], x[:, 3], u[:, 1]], dim=-1)  # ẋ = (v1, u1, v2, u2)
+    return v_t + (lam * drift[:, None, :]).sum(-1) - u * u - collision[:, None]
+
+
+COLLOCATION_SPEEDS = (15.0, 25.0)
+"""Speed range of the collocation points [m/s] (what the evaluation rollouts reach)."""
+COLLOCATION_PAST_EXIT = 5.0
+"""Collocation positions run from 15 m to this far past the zone exit [m]."""
+
+
+def collocation_points(
+    n: int, generator: torch.Generator, params: GameParams = DEFAULT_PARAMS
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """n uniform collocation points over the domain the agents look at: (x (n, 4), t (n,)), float32.
+
+    Positions in [15 m, zone exit + :data:`COLLOCATION_PAST_EXIT`], speeds in :data:`COLLOCATION_SPEEDS`,
+    t in [0, T]; drawn from ``generator`` only.
+    """
+    lo = torch.tensor([15.0, COLLOCATION_SPEEDS[0], 15.0, COLLOCATION_SPEEDS[0]])
+    hi = torch.tensor([params.zone_exit + COLLOCATION_PAST_EXIT, COLLOCATION_SPEEDS[1]] * 2)
+    x = lo + (hi - lo) * torch.rand(n, 4, generator=generator)
+    t = params.horizon * torch.rand(n, generator=generator)
+    return x, t
+
+
+class _HJITerm:
+    """The HJI loss term W · mean Σᵢ rᵢ² / s_r² on a fixed collocation set, s_r² = s_V²/T² (dimensionless)."""
+
+    def __init__(self, config: TrainConfig, params: GameParams, s_v2: float) -> None:
+        self.weight = config.hji_weight
+        self.params = params
+        self.theta = theta_pair(config.theta)
+        gen = torch.Generator().manual_seed(config.seed)
+        self.x, self.t = collocation_points(config.collocation, gen, params)
+        bc = params.collision_weight * collision_term(self.x.double().numpy(), np.asarray(self.theta), params)
+        self.collision = torch.as_tensor(bc, dtype=torch.float32)
+        self.scale = max(s_v2 / params.horizon**2, 1e-12)
+
+    def __call__(self, net: ValueNetwork, create_graph: bool = True) -> torch.Tensor:
+        r = hji_residual(net, self.x, self.t, self.theta, self.params, create_graph, self.collision)
+        return (r * r).sum(-1).mean() / self.scale
+
+
+def load_training_data(
+    directory: str, theta: str, splits: tuple[str, ...], params: GameParams, certified_only: bool = True
+) -> TrajectoryData:
+    """The points of ``splits`` of θ pair ``theta``, concatenated (``training.dataset.load_splits`` when present)."""
+    load_splits = getattr(_dataset, "load_splits", None)
+    if load_splits is not None:
+        return load_splits(directory, theta, splits, params)
+    return load_split(directory, theta, splits, params, certified_only=certified_only)
 
 
 RESOLVED_GATE = 1e-6
@@ -283,7 +390,7 @@ def train_value_model(
     torch.set_num_threads(config.threads)
     start = time.perf_counter()
     if data is None:
-        data = load_split(config.data, config.theta, "train", params, certified_only=config.certified_only)
+        data = load_training_data(config.data, config.theta, config.splits, params, config.certified_only)
     arch = config.arch_config()
     train_cases, val_cases = split_cases(len(data.case_ids), config.val_fraction, config.seed)
     train = _subset(data, train_cases, config.time_stride)
@@ -292,7 +399,7 @@ def train_value_model(
     if config.mirror and mirror_data is None and config.data:
         th = theta_pair(config.theta)
         mirror_data = mirror(
-            load_split(config.data, theta_pair_name(th[1], th[0]), "train", params, config.certified_only)
+            load_training_data(config.data, theta_pair_name(th[1], th[0]), config.splits, params, config.certified_only)
         )
     if config.mirror and mirror_data is not None:
         # a self-mirror pair (a_a, na_na) would see its validation cases' mirror images: keep those out
@@ -310,15 +417,20 @@ def train_value_model(
         train = _drop_resolved(train, params, arch)
         val = _drop_resolved(val, params, arch) if val is not None else None
     target = train["value"].numpy().astype(np.float64)
-    if arch.baseline:  # the experts fit the residual; scale their outputs to it
+    if arch.bounded:  # the experts fit the penalty V_free − V ≥ 0; scale their outputs to it
+        target = free_value_bound(train["x"].numpy(), train["t"].numpy(), params) - target
+    elif arch.baseline:  # the experts fit the residual; scale their outputs to it
         target = target - free_value(train["x"].numpy(), train["t"].numpy(), params)
-    norm = Normalisation.fit(train["x"].numpy(), train["t"].numpy(), target, arch.output)
+    norm = Normalisation.fit(train["x"].numpy(), train["t"].numpy(), target, arch.output, arch.bounded)
     gen = torch.Generator().manual_seed(config.seed)
     theta = theta_pair(config.theta)
     budget = 60.0 * config.max_minutes
     n = int(train["t"].shape[0])
     net = ValueNetwork(theta, params, arch, norm, generator=gen)
-    metrics: dict[str, Any] = _fit_values(net, train, val, scales, config, gen, start + budget, config.theta, progress)
+    hji = _HJITerm(config, params, scales[0]) if config.hji_weight > 0 else None
+    metrics: dict[str, Any] = _fit_values(
+        net, train, val, scales, config, gen, start + budget, config.theta, progress, hji
+    )
     model = ValueModel(config.theta, net)
     metrics |= {
         "train_seconds": time.perf_counter() - start,
@@ -336,9 +448,10 @@ def train_value_model(
     return TrainResult(model, metrics)
 
 
-def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress) -> dict[str, Any]:
-    """Adam (cosine lr, seeded minibatches) then full-batch L-BFGS on the value + C·co-state loss, until
-    ``config`` limits or the wall-clock ``deadline``; leaves ``net`` at its best validation state."""
+def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress, hji=None) -> dict[str, Any]:
+    """Adam (cosine lr, seeded minibatches) then full-batch L-BFGS on the value + C·co-state (+ W·HJI) loss,
+    until ``config`` limits or the wall-clock ``deadline``; leaves ``net`` at its best validation state (the
+    validation loss is the supervised one: the PDE term shapes the fit, the data decide which state is kept)."""
     s_v2, s_l2 = scales
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
     lr_min = config.lr * config.lr_final_fraction
@@ -359,6 +472,9 @@ def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress) 
             batch = train
         opt.zero_grad(set_to_none=True)
         loss, lv, ll = _loss(net, batch, s_v2, s_l2, config.costate_weight, True, config.own_costate_weight)
+        lh = hji(net) if hji is not None else None
+        if lh is not None:
+            loss = loss + hji.weight * lh
         loss.backward()
         opt.step()
         last = step % config.val_every == 0 or step == config.epochs - 1
@@ -374,6 +490,7 @@ def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress) 
                     "loss": float(loss.detach()),
                     "value_loss": float(lv.detach()),
                     "costate_loss": float(ll.detach()),
+                    **({"hji_loss": float(lh.detach())} if lh is not None else {}),
                     "val_loss": vloss,
                 }
             )
@@ -391,7 +508,7 @@ def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress) 
         net.load_state_dict(best[1])
     lbfgs_done = 0
     if config.lbfgs_steps and stop_reason != "time budget":
-        best, lbfgs_done = _polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress)
+        best, lbfgs_done = _polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress, hji)
         if lbfgs_done < config.lbfgs_steps:
             stop_reason = f"time budget after {lbfgs_done} L-BFGS iterations"
     if best[1] is not None:
@@ -406,7 +523,7 @@ def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress) 
     }
 
 
-def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress):
+def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress, hji=None):
     """Full-batch L-BFGS after Adam, in chunks of ``val_every`` iterations with a validation check each."""
     s_v2, s_l2 = scales
     c = config.costate_weight
@@ -417,6 +534,8 @@ def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, prog
     def closure():
         opt.zero_grad(set_to_none=True)
         loss = _loss(net, train, s_v2, s_l2, c, True, config.own_costate_weight)[0]
+        if hji is not None:
+            loss = loss + hji.weight * hji(net)
         loss.backward()
         return loss
 
@@ -513,7 +632,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=DEFAULT_OUT,
         help=f"output directory (default {DEFAULT_OUT}; the shipped models are in {MODEL_DIR})",
     )
-    p.add_argument("--arch", choices=tuple(ARCH_PRESETS), default="default", help="architecture preset")
+    p.add_argument(
+        "--arch",
+        choices=tuple(ARCH_PRESETS),
+        default=TrainConfig.arch,
+        help=f"architecture preset (default {TrainConfig.arch}; the shipped models are 'default')",
+    )
     p.add_argument("--hidden", type=int, help="override the preset's hidden width")
     p.add_argument("--epochs", type=int, help=f"max Adam steps (default {TrainConfig.epochs})")
     p.add_argument(
@@ -536,7 +660,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--max-minutes", dest="max_minutes", type=float, help=f"time budget (default {TrainConfig.max_minutes})"
     )
-    p.add_argument("--seed", type=int, help="seed (default 0)")
+    p.add_argument("--seed", type=int, help="seed of weights, validation split, minibatches, collocation (default 0)")
+    p.add_argument(
+        "--splits",
+        nargs="+",
+        help=f"data-set splits to train on, concatenated (default {' '.join(TrainConfig.splits)})",
+    )
+    p.add_argument(
+        "--hji-weight",
+        dest="hji_weight",
+        type=float,
+        help=f"weight W of the HJI residual on collocation points (default {TrainConfig.hji_weight}: off)",
+    )
+    p.add_argument(
+        "--collocation",
+        type=int,
+        help=f"number of HJI collocation points (default {TrainConfig.collocation})",
+    )
     p.add_argument(
         "--time-stride",
         dest="time_stride",
