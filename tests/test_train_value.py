@@ -155,7 +155,7 @@ def test_same_seed_same_weights(tiny_data) -> None:
 def test_config_rejects_bad_values() -> None:
     with pytest.raises(ValueError, match="a_a, a_na, na_a, na_na"):
         TrainConfig(theta="x")
-    with pytest.raises(ValueError, match=r"accepted: paper, default$"):
+    with pytest.raises(ValueError, match=r"accepted: paper, default, bounded$"):
         TrainConfig(arch="big")
     for spelling in ("na_a", ("na", "a"), "na,a", (5, 1), "5,1"):  # the one θ parser: names and numbers
         assert TrainConfig(theta=spelling).theta == "na_a"
@@ -480,3 +480,107 @@ def test_train_cli_theta_spellings_and_bad_theta(tmp_path, capsys) -> None:
     from training.value_report import theta_names
 
     assert theta_names(["a,na", (5, 5), "a_na"]) == ("a_na", "na_na")
+
+
+# ------------------------------------------------------------------ bounded default, HJI, splits
+def _torch_free_value(params):
+    """intersection_env.game's free value on torch tensors (the formula the bounded architecture evaluates)."""
+    from intersection_env.game import free_value_core
+
+    return lambda x, t: free_value_core(x[:, 0::2], x[:, 1::2], (params.horizon - t)[:, None], params, torch.clamp)
+
+
+def test_new_training_defaults_to_the_bounded_arch_within_ten_minutes() -> None:
+    config = TrainConfig()
+    assert config.arch == "bounded" and config.arch_config().bounded
+    assert config.max_minutes <= 10 and config.splits == ("train",) and config.hji_weight == 0.0
+
+
+def test_trained_bounded_net_never_exceeds_the_free_value(trained) -> None:
+    from intersection_env.game import free_value as free_value_bound
+
+    assert trained.model.arch.bounded
+    rng = np.random.default_rng(3)
+    x = rng.uniform([-10.0, 0.0, -10.0, 0.0], [100.0, 40.0, 100.0, 40.0], size=(20000, 4))
+    t = rng.uniform(0.0, DEFAULT_PARAMS.horizon, size=20000)
+    from agents.value_net import ValueModelSet
+
+    # the numpy float64 path (what the agents query) against the game's bound itself
+    assert (ValueModelSet([trained.model]).values(x[None], t[None])[0] <= free_value_bound(x, t)).all()
+    # the float32 torch path (training) against the same formula in float32
+    x32, t32 = torch.as_tensor(x, dtype=torch.float32), torch.as_tensor(t, dtype=torch.float32)
+    with torch.no_grad():
+        assert (trained.model.network(x32, t32) <= _torch_free_value(DEFAULT_PARAMS)(x32, t32)).all()
+
+
+def test_hji_residual_of_the_exact_free_value_is_zero_without_collision_term() -> None:
+    """With b = 0 the solo optimum is the value of the game, so it solves HJI; a perturbed value does not."""
+    from training.train_value import collocation_points, hji_residual
+
+    solo = replace(DEFAULT_PARAMS, collision_weight=0.0)
+    x, t = collocation_points(2000, torch.Generator().manual_seed(0), solo)
+    x, t = x.double(), t.double()
+    tau = solo.horizon - t
+    clipped = ((x[:, 1::2] - solo.v_ref).abs() / (1.0 + tau[:, None]) > solo.u_max).any(-1)  # u < u_min = −5
+    fv = _torch_free_value(solo)
+    r = hji_residual(fv, x, t, (1.0, 5.0), solo)
+    assert r.shape == (2000, 2) and (~clipped).sum() > 1000
+    assert r[~clipped].abs().max() < 1e-8
+    assert r.abs().max() < 1e-8  # the clipped constant control is optimal too (λ[v] is constant along the path)
+    bumped = hji_residual(lambda a, b: fv(a, b) + 0.5 * torch.sin(a[:, 0::2] / 5.0), x, t, (1.0, 5.0), solo)
+    assert bumped.abs().max() > 0.5
+
+
+def test_hji_residual_carries_minus_b_times_the_collision_term() -> None:
+    """With the collision term on, the free value's residual is exactly −b·C(x; θ) (rewards.collision_term)."""
+    from intersection_env.rewards import collision_term
+    from training.train_value import collocation_points, hji_residual
+
+    x, t = collocation_points(500, torch.Generator().manual_seed(1))
+    x, t = x.double(), t.double()
+    r = hji_residual(_torch_free_value(DEFAULT_PARAMS), x, t, (1.0, 5.0), DEFAULT_PARAMS)
+    bc = DEFAULT_PARAMS.collision_weight * collision_term(x.numpy(), np.array([1.0, 5.0]))
+    assert bc.max() > 1000.0  # the points reach into both danger zones
+    np.testing.assert_allclose(r.detach().numpy(), -np.stack([bc, bc], -1), rtol=0, atol=1e-8)
+
+
+def test_collocation_points_are_seeded_and_span_the_domain() -> None:
+    from training.train_value import collocation_points
+
+    a = collocation_points(4000, torch.Generator().manual_seed(7))
+    b = collocation_points(4000, torch.Generator().manual_seed(7))
+    c = collocation_points(4000, torch.Generator().manual_seed(8))
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]) and not torch.equal(a[0], c[0])
+    x, t = a
+    for k, (lo, hi) in enumerate([(15.0, 43.75), (15.0, 25.0)] * 2):
+        assert lo <= float(x[:, k].min()) < lo + 0.1 and hi - 0.1 < float(x[:, k].max()) <= hi
+    assert float(t.min()) < 0.01 and float(t.max()) > DEFAULT_PARAMS.horizon - 0.01
+
+
+def test_hji_term_lowers_the_residual_and_is_seeded(tiny_data) -> None:
+    """Training with W > 0 reaches a smaller collocation residual than without; the same seed gives the same net."""
+    from training.train_value import _HJITerm
+
+    cfg = _config(tiny_data, epochs=60, lbfgs_steps=0, collocation=256)
+    plain = train_value_model(cfg, progress=False).model.network
+    hji_cfg = replace(cfg, hji_weight=10.0)
+    with_hji = train_value_model(hji_cfg, progress=False)
+    term = _HJITerm(hji_cfg, DEFAULT_PARAMS, 1.0)
+    assert float(term(with_hji.model.network, False).detach()) < float(term(plain, False).detach())
+    assert "hji_loss" in with_hji.metrics["history"][-1]
+    again = train_value_model(hji_cfg, progress=False).model.network
+    for wa, wb in zip(with_hji.model.network.parameters(), again.parameters(), strict=True):
+        assert torch.equal(wa, wb)
+
+
+def test_multi_split_training_concatenates_splits(tiny_data) -> None:
+    from training.train_value import load_training_data
+
+    both = load_training_data(str(tiny_data), "a_a", ("train", "test"), DEFAULT_PARAMS)
+    train, test = load_split(tiny_data, "a_a", "train"), load_split(tiny_data, "a_a", "test")
+    assert len(both.case_ids) == len(train.case_ids) + len(test.case_ids)
+    assert len(both.t) == len(train.t) + len(test.t)
+    result = train_value_model(_config(tiny_data, splits=("train", "test"), epochs=5, lbfgs_steps=0), progress=False)
+    assert result.metrics["n_train_cases"] + result.metrics["n_val_cases"] == 38
+    with pytest.raises(ValueError, match="unknown split 'nope'"):
+        train_value_model(_config(tiny_data, splits=("train", "nope"), epochs=5), progress=False)

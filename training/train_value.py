@@ -73,9 +73,15 @@ __all__ = [
 DEFAULT_OUT = "runs/value_nets"
 """Default output directory of ``train`` (relative to the current directory; never the package's models)."""
 
-SHIPPED_SETTINGS: dict[str, Any] = {"costate_weight": 0.1, "own_costate_weight": 5.0, "lbfgs_steps": 500}
-"""How the shipped models differ from the default :class:`TrainConfig` (``python -m training train
---costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 500``): C = 0.1 halves the test value error of
+SHIPPED_SETTINGS: dict[str, Any] = {
+    "arch": "default",
+    "costate_weight": 0.1,
+    "own_costate_weight": 5.0,
+    "lbfgs_steps": 500,
+}
+"""How the shipped models differ from the default :class:`TrainConfig` (``python -m training train --arch default
+--costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 500``): they are the ``default`` (unbounded)
+architecture, made before ``bounded`` became the default of new runs; C = 0.1 halves the test value error of
 C = 1 for a few points of co-state error; weighting each car's own-velocity co-state 5× (what its control
 is made of) makes argmax-Q play follow the equilibria more closely; 500 L-BFGS iterations end inside the
 time budget (so the run stops on its iteration count, not on the clock: the same weights on any machine
