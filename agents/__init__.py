@@ -21,7 +21,7 @@ from .q_values import DEFAULT_GRID, action_values
 
 # The value networks need torch; they are imported on first use (PEP 562) so that `import agents`
 # stays light for users who bring their own ValueSet.
-_VALUE_NET_NAMES = ("ValueModel", "ValueModelSet", "load_value_model", "load_value_models")
+_VALUE_NET_NAMES = ("ValueModel", "ValueModelSet", "load_value_model", "load_value_models", "seed_model_dir")
 
 
 def __getattr__(name: str):
@@ -56,5 +56,6 @@ __all__ = [
     "marginals",
     "nonempathetic_estimate",
     "prior",
+    "seed_model_dir",
     "update_log_belief",
 ]

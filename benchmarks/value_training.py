@@ -1,17 +1,20 @@
 """Benchmark: value-network training time and test accuracy per θ pair (issue 4 targets).
 
 Trains with the settings of the shipped models (``SHIPPED_SETTINGS``: the default ``TrainConfig`` with
-C = 0.1, own-velocity co-states weighted 5× and 500 L-BFGS iterations; ``--costate-weight``,
-``--own-costate-weight``, ``--lbfgs-steps`` override) into a temporary directory,
+the ``default`` architecture, C = 0.1, own-velocity co-states weighted 5× and 500 L-BFGS iterations;
+``--arch``, ``--costate-weight``, ``--own-costate-weight``, ``--lbfgs-steps``, ``--hji-weight``, ``--seed``,
+``--splits`` override) into a temporary directory,
 two θ pairs at a time (one process per pair, 1 torch thread each, as the shipped models were
 made), and prints per θ pair the wall time, the optimiser iterations, why it stopped, and the
 test errors of docs/value_networks.md. Targets: ≤ 5 minutes per model on 2 cores; value rel. MAE ≤ 3 %, co-state
-rel. err ≤ 25 %.
+rel. err ≤ 25 %. With ``--visited DIR`` (a visited-state test set, ``python -m training visited``) it adds
+the visited-state metrics of :func:`training.visited.visited_accuracy` per θ pair.
 
     python benchmarks/value_training.py                       # all four pairs (~9 min on 2 cores)
     python benchmarks/value_training.py --theta na_na --arch paper
     python benchmarks/value_training.py --max-minutes 0.2     # a quick smoke run
     python benchmarks/value_training.py --costate-weight 1 --own-costate-weight 1 --lbfgs-steps 1500  # CLI defaults
+    python benchmarks/value_training.py --theta a_na --arch bounded --workers 1 --visited data/visited
 """
 
 from __future__ import annotations
@@ -26,19 +29,24 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.value_net import ARCH_PRESETS
+from agents.value_net import ARCH_PRESETS, ValueModelSet
 from intersection_env.params import THETA_PAIRS
 from training.dataset import default_data_dir, load_split
 from training.train_value import SHIPPED_SETTINGS, TrainConfig, run_train
 from training.value_report import TARGETS, accuracy
+from training.visited import visited_accuracy
 
 
-def _one(config: TrainConfig) -> dict:
+def _one(job: tuple[TrainConfig, str | None]) -> dict:
+    config, visited = job
     result = run_train(config, progress=False)
     test = load_split(config.data, config.theta, "test")
     acc = accuracy(result.model, test.x, test.t, test.value, test.costate)
     m = result.metrics
-    return {
+    extra = {}
+    if visited:
+        extra = visited_accuracy(ValueModelSet([result.model]), visited).get(config.theta, {})
+    return extra | {
         "theta": config.theta,
         "seconds": m["train_seconds"],
         "adam": m["steps"],
@@ -55,13 +63,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--data", default=str(default_data_dir()), help="Nash data set (default: the shipped data/nash)"
     )
-    parser.add_argument("--arch", choices=tuple(ARCH_PRESETS), default="default")
+    parser.add_argument("--arch", choices=tuple(ARCH_PRESETS), default=SHIPPED_SETTINGS["arch"])
     parser.add_argument("--max-minutes", type=float, default=TrainConfig.max_minutes)
     parser.add_argument("--costate-weight", type=float, default=SHIPPED_SETTINGS["costate_weight"], help="C")
     parser.add_argument(
         "--own-costate-weight", type=float, default=SHIPPED_SETTINGS["own_costate_weight"], help="weight of λi[vi]"
     )
     parser.add_argument("--lbfgs-steps", type=int, default=SHIPPED_SETTINGS["lbfgs_steps"])
+    parser.add_argument("--hji-weight", type=float, default=TrainConfig.hji_weight, help="W of the HJI term")
+    parser.add_argument("--seed", type=int, default=TrainConfig.seed)
+    parser.add_argument("--splits", nargs="+", default=list(TrainConfig.splits), help="training splits")
+    parser.add_argument("--visited", default=None, help="visited-state test set directory (adds its metrics)")
     parser.add_argument("--workers", type=int, default=2, help="θ pairs trained at the same time (default 2)")
     parser.add_argument("--out", default=None, help="keep the models here (default: a temporary directory)")
     args = parser.parse_args(argv)
@@ -77,13 +89,16 @@ def main(argv: list[str] | None = None) -> int:
             costate_weight=args.costate_weight,
             own_costate_weight=args.own_costate_weight,
             lbfgs_steps=args.lbfgs_steps,
+            hji_weight=args.hji_weight,
+            seed=args.seed,
+            splits=tuple(args.splits),
         )
-        configs = [replace(base, theta=theta) for theta in args.theta]
+        configs = [(replace(base, theta=theta), args.visited) for theta in args.theta]
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             rows = list(pool.map(_one, configs))
     print(
         f"value-network training, arch {args.arch}, C = {args.costate_weight:g}, own-velocity co-state weight "
-        f"{args.own_costate_weight:g}, {args.lbfgs_steps} L-BFGS "
+        f"{args.own_costate_weight:g}, {args.lbfgs_steps} L-BFGS, HJI weight {args.hji_weight:g}, seed {args.seed}, "
         f"iterations, {args.workers} at a time ({os.cpu_count()} CPUs)"
     )
     print(f"{'theta':6s} {'seconds':>8s} {'Adam':>5s} {'L-BFGS':>6s} {'value':>7s} {'co-state':>8s}  stop")
@@ -95,6 +110,14 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['theta']:6s} {r['seconds']:8.1f} {r['adam']:5d} {r['lbfgs']:6d} {100 * r['value']:6.2f}% "
             f"{100 * r['costate']:7.2f}%  {r['stop']}"
         )
+        if "visited_value_rel_mae" in r:
+            print(
+                f"{'':6s} visited: value {100 * r['visited_value_rel_mae']:.2f} %, "
+                f"co-state {100 * r['visited_costate_rel_err']:.2f} %, "
+                f"V̂ > V_free {100 * r['visited_free_value_violations']:.1f} %, "
+                f"Q agreement {100 * r['visited_q_agreement']:.1f} %, "
+                f"fresh x0 value {100 * r['x0_value_rel_mae']:.2f} %"
+            )
     print(f"targets (value <= 3 %, co-state <= 25 %, <= 300 s per model): {'met' if ok else 'missed'}")
     return 0
 
