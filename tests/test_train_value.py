@@ -584,3 +584,19 @@ def test_multi_split_training_concatenates_splits(tiny_data) -> None:
     assert result.metrics["n_train_cases"] + result.metrics["n_val_cases"] == 38
     with pytest.raises(ValueError, match="unknown split 'nope'"):
         train_value_model(_config(tiny_data, splits=("train", "nope"), epochs=5), progress=False)
+
+
+def test_cli_passes_splits_hji_and_seed_and_refuses_a_bad_split(tiny_data, tmp_path, capsys) -> None:
+    out = tmp_path / "cli"
+    argv = ["train", "--theta", "a_a", "--data", str(tiny_data), "--out", str(out), "--epochs", "3"]
+    argv += ["--lbfgs-steps", "0", "--hidden", "8", "--no-progress", "--no-mirror"]
+    assert main([*argv, "--splits", "train", "test", "--hji-weight", "0.5", "--collocation", "64", "--seed", "3"]) == 0
+    saved = json.loads((out / "a_a.json").read_text())
+    cfg = saved["train_config"]
+    assert cfg["splits"] == ["train", "test"] and cfg["hji_weight"] == 0.5 and cfg["collocation"] == 64
+    assert cfg["seed"] == 3 and cfg["arch"] == "bounded" and saved["arch"]["bounded"] is True
+    assert saved["metrics"]["n_train_cases"] + saved["metrics"]["n_val_cases"] == 38
+    assert "hji_loss" in saved["metrics"]["history"][0]
+    capsys.readouterr()
+    assert main([*argv, "--force", "--splits", "train", "bogus"]) == 2
+    assert "unknown split 'bogus'" in capsys.readouterr().err
