@@ -50,8 +50,7 @@ from intersection_env.game import free_value as free_value_bound
 from intersection_env.game import swap_state
 from intersection_env.params import DEFAULT_PARAMS, GameParams, parse_theta_pair, theta_pair, theta_pair_name
 from intersection_env.rewards import collision_term
-from training import dataset as _dataset
-from training.dataset import TrajectoryData, default_data_dir, load_split
+from training.dataset import TrajectoryData, default_data_dir, load_splits
 from training.errors import CLIError
 from training.value_report import _cli_thetas, accuracy
 
@@ -320,11 +319,8 @@ class _HJITerm:
 def load_training_data(
     directory: str, theta: str, splits: tuple[str, ...], params: GameParams, certified_only: bool = True
 ) -> TrajectoryData:
-    """The points of ``splits`` of θ pair ``theta``, concatenated (``training.dataset.load_splits`` when present)."""
-    load_splits = getattr(_dataset, "load_splits", None)
-    if load_splits is not None:
-        return load_splits(directory, theta, splits, params)
-    return load_split(directory, theta, splits, params, certified_only=certified_only)
+    """The points of ``splits`` of θ pair ``theta``, in the order given (:func:`training.dataset.load_splits`)."""
+    return load_splits(directory, theta, splits, params, certified_only=certified_only)
 
 
 RESOLVED_GATE = 1e-6
@@ -361,6 +357,7 @@ def mirror(data: TrajectoryData) -> TrajectoryData:
         case_ids=tuple(f"mirror:{c}" for c in data.case_ids),
         x0=swap(data.x0),
         certified=data.certified,
+        t0=data.t0,
     )
 
 
@@ -380,7 +377,7 @@ def train_value_model(
     params : GameParams
         Game constants; the data set must have been made under them.
     data : TrajectoryData, optional
-        Training points; default ``load_split(config.data, config.theta, "train")``.
+        Training points; default the points of ``config.splits`` (:func:`load_training_data`).
     mirror_data : TrajectoryData, optional
         Extra training cases already mirrored into this θ pair (see :func:`mirror`); default, when
         ``config.mirror``, the mirrored training split of the mirror θ pair (θ2, θ1) from ``config.data``.

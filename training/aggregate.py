@@ -1,0 +1,325 @@
+"""``aggregate``: training data where the agents look (dataset aggregation, rounds of roll out → solve → retrain).
+
+The value networks are fitted to equilibrium trajectories, but every decision and belief update
+queries them at the states the cars' own play reaches. Each round of ``python -m training
+aggregate`` closes that gap the way DAgger does for imitation:
+
+1. roll out the evaluation's interaction space (every prior, true θ*, empathy pair and complete
+   information; :func:`training.visited.query_states`) with the current networks (round 1: the
+   ``--models`` given, default the shipped ones; round r: those of round r − 1);
+2. draw ``n_states`` of the distinct states at t = k·dt in (0, t_max] before either car has left
+   the zone, leaving out every state of the visited-state test set (``--visited``: it stays a
+   test set), and store them as the start set ``agg<r>`` of all four θ pairs (the cars query
+   every θ pair, not only the true one): :func:`training.dataset.write_starts`;
+3. solve certified equilibria from them with the remaining horizon (time shift
+   V(x, t; T) = V(x, 0; T − t)): :func:`training.generate_data.run_generate`, local or Ray
+   backend; uncertified solves are recorded and never trained on;
+4. retrain the four networks on ``base_splits`` plus ``agg1 … agg<r>`` into ``out/round<r>/``;
+5. report the visited-state accuracy of the round's networks
+   (:func:`training.visited.visited_accuracy`) and append it to ``out/aggregate.json``.
+
+Every stage is resumable: a round's start set is reused when it exists (so a killed run never
+redraws it), solved cases are kept by the generator, and a round's trained models are kept.
+The final networks are those of the last round (``out/round<K>``); ship them by copying.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams
+from training.dataset import default_data_dir, jsonable
+from training.errors import CLIError
+
+__all__ = ["AggregateConfig", "draw_round_states", "register", "run_aggregate"]
+
+DEFAULT_OUT = "runs/aggregate"
+"""Default output directory (relative to the current directory; never the package's models)."""
+DEFAULT_SEED = 7
+"""Root seed of the rounds' draws; differs from the visited-state test set's 1212 and training's 0."""
+LOG_FILE = "aggregate.json"
+
+
+def _default_visited() -> str:
+    return str(default_data_dir().parent / "visited")
+
+
+@dataclass(frozen=True)
+class AggregateConfig:
+    """One aggregation run (saved in ``out/aggregate.json``)."""
+
+    rounds: int = 2
+    """Rounds of roll out → solve → retrain."""
+    n_states: int = 150
+    """Visited states drawn per round; each is solved for all four θ pairs."""
+    t_max: float = 1.5
+    """Latest query time [s] of a drawn state."""
+    seed: int = DEFAULT_SEED
+    """Root seed; round r draws with ``SeedSequence([seed, r])``."""
+    data: str = field(default_factory=lambda: str(default_data_dir()))
+    """Nash data directory: the start sets ``agg<r>`` and their cases are added to it."""
+    out: str = DEFAULT_OUT
+    """Where each round's networks go (``out/round<r>/<theta>.pt``) and the log ``aggregate.json``."""
+    models: str | None = None
+    """Networks of round 1's rollouts (None: the shipped ones)."""
+    visited: str = field(default_factory=_default_visited)
+    """Visited-state test set: its states are never drawn, and each round is measured on it (if present)."""
+    base_splits: tuple[str, ...] = ("train",)
+    """Splits every round trains on besides its aggregated ones (e.g. ``train wide``)."""
+    workers: int = 2
+    """Solver processes (local) or CPUs (a local Ray instance), and networks trained at once."""
+    backend: str = "local"
+    """``local`` or ``ray``."""
+    address: str | None = None
+    """Ray cluster address (None: a local Ray instance)."""
+    train: dict[str, Any] = field(default_factory=dict)
+    """Overrides of :class:`training.train_value.TrainConfig` fields (e.g. ``max_minutes``, ``seed``)."""
+
+    def __post_init__(self) -> None:
+        for name in ("rounds", "n_states", "workers"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"AggregateConfig.{name} must be an integer >= 1 (got {value!r})")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ValueError(f"AggregateConfig.seed must be a non-negative integer (got {self.seed!r})")
+        if self.backend not in ("local", "ray"):
+            raise ValueError(f"AggregateConfig.backend must be 'local' or 'ray' (got {self.backend!r})")
+        if not self.t_max > 0:
+            raise ValueError(f"AggregateConfig.t_max must be > 0 s (got {self.t_max!r})")
+        from training.train_value import TrainConfig
+
+        known = set(TrainConfig.__dataclass_fields__) - {"theta", "data", "out", "splits"}
+        unknown = sorted(set(self.train) - known)
+        if unknown:
+            raise ValueError(
+                f"AggregateConfig.train has unknown TrainConfig field(s) {unknown}; accepted: {sorted(known)}"
+            )
+
+
+def split_name(round_index: int) -> str:
+    """Name of round r's start set: ``agg<r>``."""
+    return f"agg{round_index}"
+
+
+def _round_seed(seed: int, round_index: int) -> int:
+    return int(np.random.SeedSequence([seed, round_index]).generate_state(1)[0])
+
+
+def _visited_states(directory: str | Path) -> NDArray[np.float64]:
+    """(N, 5) rows (k, d1, v1, d2, v2) of the visited-state test set in ``directory`` (empty if absent)."""
+    from training.visited import load_visited
+
+    rows = []
+    for theta in THETA_PAIRS:
+        if (Path(directory) / f"{theta}.npz").is_file():
+            d = load_visited(directory, theta)
+            rows.append(np.column_stack([np.rint(d["t"] / DEFAULT_PARAMS.dt), d["x"]]))
+    return np.unique(np.concatenate(rows), axis=0) if rows else np.empty((0, 5))
+
+
+def draw_round_states(
+    value_set: Any,
+    n_states: int,
+    seed: int,
+    t_max: float = 1.5,
+    exclude: NDArray[np.float64] | None = None,
+    params: GameParams = DEFAULT_PARAMS,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """States the agents reach with ``value_set``: (x (n, 4), t0 (n,)) drawn without replacement.
+
+    The candidates are :func:`training.visited.query_states`' (distinct rollout states at t = k·dt
+    in (0, t_max] before a car left the zone, in the seed's random order); rows of ``exclude``
+    (N, 5) = (k, d1, v1, d2, v2) are left out, and the first ``n_states`` of the rest are taken.
+    """
+    from training.visited import VisitedConfig, query_states
+
+    everything = VisitedConfig(n_states=10**9, n_x0=0, n_q=0, seed=seed, t_max=t_max)
+    q = query_states(everything, value_set, params)
+    rows = np.column_stack([q.k, q.x])
+    keep = np.ones(len(rows), dtype=bool)
+    if exclude is not None and len(exclude):
+        keep = ~(np.abs(rows[:, None, :] - exclude[None, :, :]) <= 1e-12).all(axis=-1).any(axis=-1)
+    rows = rows[keep][:n_states]
+    return rows[:, 1:].copy(), rows[:, 0] * params.dt
+
+
+def _load_log(out: Path) -> dict[str, Any]:
+    path = out / LOG_FILE
+    if not path.is_file():
+        return {"rounds": {}}
+    try:
+        log = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON ({err}); move it away to start a new log") from None
+    if not isinstance(log, dict) or not isinstance(log.get("rounds"), dict):
+        raise ValueError(f"{path} is not an aggregation log (no 'rounds' table)")
+    return log
+
+
+def _save_log(out: Path, log: dict[str, Any]) -> None:
+    from training.dataset import _atomic_write_bytes
+
+    _atomic_write_bytes(out / LOG_FILE, (json.dumps(jsonable(log), indent=1, allow_nan=False) + "\n").encode())
+
+
+def run_aggregate(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True) -> dict:
+    """Run (or resume) ``config.rounds`` rounds; returns the log (also written to ``out/aggregate.json``)."""
+    from agents.value_net import load_value_models
+    from training.dataset import split_starts, write_starts
+    from training.generate_data import run_generate
+    from training.train_value import TrainConfig
+    from training.visited import visited_accuracy
+
+    out = Path(config.out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"--out {out} is a file; give a directory for the rounds' networks")
+    out.mkdir(parents=True, exist_ok=True)
+    log = _load_log(out)
+    log["config"] = asdict(config)
+    exclude = _visited_states(config.visited)
+    for r in range(1, config.rounds + 1):
+        entry = log["rounds"].setdefault(str(r), {})
+        split = split_name(r)
+        round_dir = out / f"round{r}"
+        t_round = time.perf_counter()
+        # 1-2: the start set (reused when a killed run already drew it)
+        try:
+            x, t0 = split_starts(split, THETA_PAIRS[0], params, directory=config.data)
+        except (ValueError, FileNotFoundError):
+            previous = config.models if r == 1 else str(out / f"round{r - 1}")
+            value_set = load_value_models(directory=previous) if previous else load_value_models()
+            x, t0 = draw_round_states(value_set, config.n_states, _round_seed(config.seed, r), config.t_max, exclude)
+            for theta in THETA_PAIRS:
+                write_starts(config.data, theta, split, x, t0)
+        entry["states"] = len(x)
+        # 3: certified equilibria from them (resumes: solved cases are kept)
+        t_gen = time.perf_counter()
+        manifest = run_generate(
+            config.data,
+            list(THETA_PAIRS),
+            split,
+            workers=config.workers,
+            params=params,
+            progress=progress,
+            backend=config.backend,
+            address=config.address,
+        )
+        cases = [c for c in manifest["cases"].values() if c.get("split") == split]
+        entry["cases"] = len(cases)
+        entry["certified"] = int(sum(bool(c["certified"]) for c in cases))
+        entry.setdefault("generate_seconds", time.perf_counter() - t_gen)
+        # 4: retrain on the base splits and every aggregated one so far
+        splits = (*config.base_splits, *(split_name(k) for k in range(1, r + 1)))
+        todo = [
+            TrainConfig(theta=theta, data=config.data, out=str(round_dir), splits=splits, **config.train)
+            for theta in THETA_PAIRS
+            if not (round_dir / f"{theta}.pt").is_file()
+        ]
+        entry.setdefault("train_seconds", {}).update(train_networks(todo, config.workers, params, progress))
+        entry["splits"] = list(splits)
+        # 5: where the agents look
+        if Path(config.visited, "manifest.json").is_file():
+            entry["visited"] = visited_accuracy(load_value_models(directory=round_dir), config.visited)
+        entry["seconds"] = entry.get("seconds", 0.0) + (time.perf_counter() - t_round)
+        _save_log(out, log)
+        if progress:
+            _print_round(r, entry)
+    return log
+
+
+def _train_one(args: tuple[Any, GameParams, bool]) -> tuple[str, float]:
+    from training.train_value import run_train
+
+    config, params, progress = args
+    return config.theta, float(run_train(config, params, progress=progress).metrics["train_seconds"])
+
+
+def train_networks(configs: list[Any], workers: int, params: GameParams, progress: bool) -> dict[str, float]:
+    """Train every :class:`~training.train_value.TrainConfig` in ``configs``, ``workers`` at a time (one torch
+    thread each, as the trainer sets); returns the training seconds by θ pair. Each run is seeded on its own,
+    so ``workers`` changes nothing but the wall time (unless a run stops on its time budget, which depends on
+    how fast the machine is)."""
+    if workers <= 1 or len(configs) <= 1:
+        return dict(_train_one((c, params, progress)) for c in configs)
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=min(workers, len(configs)), mp_context=mp.get_context("spawn")) as pool:
+        return dict(pool.map(_train_one, [(c, params, False) for c in configs]))
+
+
+def _print_round(r: int, entry: dict[str, Any]) -> None:
+    print(f"round {r}: {entry['states']} states, {entry['certified']}/{entry['cases']} cases certified")
+    acc = entry.get("visited")
+    if not acc:
+        return
+    print("theta   visited V rel MAE  co-state  V>V_free  Q agree  x0 V rel MAE")
+    for theta, m in acc.items():
+        print(
+            f"{theta:6s}  {m['visited_value_rel_mae']:16.2%}  {m['visited_costate_rel_err']:8.2%}"
+            f"  {m['visited_free_value_violations']:8.1%}  {m['visited_q_agreement']:7.1%}"
+            f"  {m['x0_value_rel_mae']:11.2%}"
+        )
+
+
+# ----------------------------------------------------------------------------------- CLI
+def _cmd_aggregate(args: argparse.Namespace) -> int:
+    train: dict[str, Any] = {}
+    if args.max_minutes is not None:
+        train["max_minutes"] = args.max_minutes
+    if args.train_seed is not None:
+        train["seed"] = args.train_seed
+    try:
+        config = AggregateConfig(
+            rounds=args.rounds,
+            n_states=args.n_states,
+            seed=args.seed,
+            data=args.data,
+            out=args.out,
+            models=args.models,
+            visited=args.visited,
+            base_splits=tuple(args.base_splits),
+            workers=args.workers,
+            backend=args.backend,
+            address=args.address,
+            train=train,
+        )
+    except ValueError as err:
+        raise CLIError(str(err).replace("AggregateConfig.", "--").replace("_", "-")) from None
+    run_aggregate(config, progress=not args.no_progress)
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``aggregate``."""
+    p = subparsers.add_parser(
+        "aggregate",
+        help="rounds of roll out -> solve at visited states -> retrain (training data where the agents look)",
+        description=__doc__.splitlines()[0],
+    )
+    defaults = AggregateConfig()
+    p.add_argument("--rounds", type=int, default=defaults.rounds, help=f"rounds (default {defaults.rounds})")
+    p.add_argument("--n-states", type=int, default=defaults.n_states, help="visited states per round")
+    p.add_argument("--seed", type=int, default=defaults.seed, help=f"root seed (default {defaults.seed})")
+    p.add_argument("--data", default=defaults.data, help="Nash data directory (default: the shipped data/nash)")
+    p.add_argument("--out", default=defaults.out, help=f"rounds' networks and log (default {defaults.out})")
+    p.add_argument("--models", default=None, help="networks of round 1's rollouts (default: the shipped ones)")
+    p.add_argument("--visited", default=defaults.visited, help="visited-state test set (default data/visited)")
+    p.add_argument(
+        "--base-splits", nargs="+", default=list(defaults.base_splits), help="splits trained on besides agg<r>"
+    )
+    p.add_argument("--workers", type=int, default=defaults.workers, help="solver processes / Ray CPUs (default 2)")
+    p.add_argument("--backend", choices=("local", "ray"), default="local", help="solver backend (default local)")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray instance)")
+    p.add_argument("--max-minutes", type=float, default=None, help="training budget per network [min]")
+    p.add_argument("--train-seed", type=int, default=None, help="training seed (default TrainConfig's)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_aggregate)
