@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("training.train_value", "train the value network of a θ pair on the Nash data set"),
     "value-report": ("training.value_report", "accuracy of the value networks on the test split"),
     "closed-loop": ("training.value_report", "closed-loop check of the value networks against the equilibria"),
+    "aggregate": ("training.aggregate", "rounds of roll out -> solve at visited states -> retrain the value networks"),
     "visited": ("training.visited", "build the visited-state test set (certified equilibria where the agents look)"),
     "evaluate": (
         "training.evaluate",

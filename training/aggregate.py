@@ -46,6 +46,9 @@ DEFAULT_OUT = "runs/aggregate"
 DEFAULT_SEED = 7
 """Root seed of the rounds' draws; differs from the visited-state test set's 1212 and training's 0."""
 LOG_FILE = "aggregate.json"
+TRAIN_DEFAULTS: dict[str, Any] = {"costate_weight": 0.1, "own_costate_weight": 5.0, "lbfgs_steps": 500}
+"""Training settings of every round: the loss weights and L-BFGS iterations of the shipped networks
+(``training.train_value.SHIPPED_SETTINGS``, docs/value_networks.md)."""
 
 
 def _default_visited() -> str:
@@ -80,8 +83,9 @@ class AggregateConfig:
     """``local`` or ``ray``."""
     address: str | None = None
     """Ray cluster address (None: a local Ray instance)."""
-    train: dict[str, Any] = field(default_factory=dict)
-    """Overrides of :class:`training.train_value.TrainConfig` fields (e.g. ``max_minutes``, ``seed``)."""
+    train: dict[str, Any] = field(default_factory=lambda: dict(TRAIN_DEFAULTS))
+    """Fields of :class:`training.train_value.TrainConfig` (default :data:`TRAIN_DEFAULTS`; e.g. ``max_minutes``,
+    ``seed``); the architecture is TrainConfig's default (``bounded``)."""
 
     def __post_init__(self) -> None:
         for name in ("rounds", "n_states", "workers"):
@@ -272,7 +276,7 @@ def _print_round(r: int, entry: dict[str, Any]) -> None:
 
 # ----------------------------------------------------------------------------------- CLI
 def _cmd_aggregate(args: argparse.Namespace) -> int:
-    train: dict[str, Any] = {}
+    train: dict[str, Any] = dict(TRAIN_DEFAULTS)
     if args.max_minutes is not None:
         train["max_minutes"] = args.max_minutes
     if args.train_seed is not None:
