@@ -1,0 +1,68 @@
+"""Dataset aggregation: the rounds' draws, what they leave out, and resuming a round."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from analytic_values import AnalyticValueSet
+
+from training.aggregate import AggregateConfig, draw_round_states, run_aggregate, split_name
+from training.dataset import load_manifest, split_starts
+from training.visited import VisitedConfig, query_states
+
+
+def test_draws_are_seeded_distinct_rollout_states_and_leave_out_the_excluded():
+    vs = AnalyticValueSet()
+    x, t0 = draw_round_states(vs, 12, seed=5)
+    x2, t02 = draw_round_states(vs, 12, seed=5)
+    np.testing.assert_array_equal(x, x2)
+    np.testing.assert_array_equal(t0, t02)
+    assert not np.array_equal(draw_round_states(vs, 12, seed=6)[0], x)
+    # every drawn state is a distinct rollout state at t = k·dt in (0, 1.5] s, before a car left the zone
+    everything = query_states(VisitedConfig(n_states=10**9, n_x0=0, n_q=0, seed=5), vs)
+    pool = {tuple(r) for r in np.column_stack([everything.k, everything.x]).tolist()}
+    k = np.rint(t0 / vs.params.dt)
+    assert all(tuple(r) in pool for r in np.column_stack([k, x]).tolist())
+    assert len({tuple(r) for r in x.tolist()}) == len(x)
+    assert (t0 > 0).all() and (t0 <= 1.5 + 1e-12).all()
+    assert (x[:, [0, 2]] <= vs.params.zone_exit).all()
+    # excluded rows never come back; the rest of the seed's order is kept
+    exclude = np.column_stack([k[:4], x[:4]])
+    x3, _ = draw_round_states(vs, 8, seed=5, exclude=exclude)
+    assert not any((np.abs(x3 - row).max(axis=1) == 0).any() for row in x[:4])
+    np.testing.assert_array_equal(x3, x[4:12])
+
+
+@pytest.mark.parametrize(
+    ("field", "value"), [("rounds", 0), ("n_states", -1), ("workers", 0), ("backend", "dask"), ("seed", -2)]
+)
+def test_config_refuses_bad_values(field, value):
+    with pytest.raises(ValueError, match=field):
+        AggregateConfig(**{field: value})
+    with pytest.raises(ValueError, match="unknown TrainConfig"):
+        AggregateConfig(train={"no_such_field": 1})
+
+
+def test_a_round_solves_trains_and_resumes_without_redoing_anything(tmp_path: Path):
+    tiny = {"epochs": 3, "lbfgs_steps": 0, "val_fraction": 0.0, "max_minutes": 0.2}
+    cfg = AggregateConfig(
+        rounds=1, n_states=2, data=str(tmp_path / "data"), out=str(tmp_path / "out"), base_splits=(),
+        visited=str(tmp_path / "no_visited"), workers=1, train=tiny,
+    )  # fmt: skip
+    log = run_aggregate(cfg, progress=False)
+    x, t0 = split_starts(split_name(1), "a_na", directory=cfg.data)
+    assert x.shape == (2, 4) and (t0 > 0).all()
+    manifest = load_manifest(cfg.data)
+    cases = [c for c in manifest["cases"].values() if c["split"] == "agg1"]
+    assert len(cases) == 8 and log["rounds"]["1"]["certified"] == sum(c["certified"] for c in cases)
+    assert {c["theta"] for c in cases} == {"a_a", "a_na", "na_a", "na_na"}
+    for c in cases:  # each case starts where its start set says, with the remaining horizon
+        assert any(np.allclose(c["x0"], row) for row in x)
+    models = sorted(p.name for p in (tmp_path / "out" / "round1").glob("*.pt"))
+    assert models == ["a_a.pt", "a_na.pt", "na_a.pt", "na_na.pt"]
+    stamps = {p: p.stat().st_mtime_ns for p in (tmp_path / "out" / "round1").glob("*.pt")}
+    manifest_bytes = (tmp_path / "data" / "manifest.json").read_bytes()
+    run_aggregate(cfg, progress=False)  # resume: same start set, nothing solved or trained again
+    np.testing.assert_array_equal(split_starts(split_name(1), "a_na", directory=cfg.data)[0], x)
+    assert (tmp_path / "data" / "manifest.json").read_bytes() == manifest_bytes
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
