@@ -165,3 +165,12 @@ def test_empathy_alone_says_not_tested(tmp_path, capsys):
     assert "H1: " in out and "not tested (needs e_e and ne_ne with a wrong-belief prior" in out
     assert "H2: " in out and "not tested (needs e_e and ne_ne with a right-belief prior" in out
     assert "NOT supported" not in out
+
+
+def test_evaluate_seed_names_a_shipped_network_set(capsys, tmp_path):
+    assert main(["evaluate", "--seed", "99", "--no-plots", "--out", str(tmp_path / "e")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--seed" in err[0] and "seed99" in err[0]
+    assert main(["evaluate", "--seed", "1", "--models", str(tmp_path), "--out", str(tmp_path / "e")]) == 2
+    assert "give one of them" in capsys.readouterr().err
+    assert not (tmp_path / "e").exists()

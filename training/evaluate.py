@@ -396,7 +396,17 @@ def _prior_name(value: str) -> str:
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
     """The :class:`EvalConfig` of the command line's flags; bad values are a one-line CLIError naming the flag."""
-    kwargs: dict[str, Any] = {"models": args.models, "plots": not args.no_plots}
+    models = args.models
+    if args.seed is not None:
+        if models is not None:
+            raise CLIError("--seed and --models both name the value networks; give one of them")
+        from agents.value_net import seed_model_dir
+
+        try:
+            models = None if args.seed == 0 else str(seed_model_dir(args.seed))
+        except (ValueError, FileNotFoundError) as err:
+            raise CLIError(f"--seed: {err}") from None
+    kwargs: dict[str, Any] = {"models": models, "plots": not args.no_plots}
     if args.thetas:
         kwargs["thetas"] = _names("--theta", args.thetas, _theta_name)
     if args.priors:
@@ -468,6 +478,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--epsilon", metavar="EPS", help="belief mixing weight in [0, 1] (default 0.05)")
     p.add_argument("--models", help="directory of value networks <pair>.pt (default: the shipped ones)")
+    p.add_argument(
+        "--seed", type=int, default=None, help="the shipped network set of this training seed (0: the default set)"
+    )
     p.add_argument("--no-plots", action="store_true", help="skip pictures and report.md")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_evaluate)
