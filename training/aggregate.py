@@ -251,13 +251,13 @@ def train_networks(configs: list[Any], workers: int, params: GameParams, progres
     thread each, as the trainer sets); returns the training seconds by θ pair. Each run is seeded on its own,
     so ``workers`` changes nothing but the wall time (unless a run stops on its time budget, which depends on
     how fast the machine is)."""
-    if workers <= 1 or len(configs) <= 1:
-        return dict(_train_one((c, params, progress)) for c in configs)
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+    from training.generate_data import run_pool
 
-    with ProcessPoolExecutor(max_workers=min(workers, len(configs)), mp_context=mp.get_context("spawn")) as pool:
-        return dict(pool.map(_train_one, [(c, params, False) for c in configs]))
+    seconds: dict[str, float] = {}
+    parallel = workers > 1 and len(configs) > 1
+    tasks = [(c, params, progress and not parallel) for c in configs]
+    run_pool(_train_one, tasks, min(workers, len(configs)), seconds.__setitem__)
+    return seconds
 
 
 def _print_round(r: int, entry: dict[str, Any]) -> None:

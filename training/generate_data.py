@@ -450,9 +450,18 @@ def _generate_locked(
 
 def _run_local(todo: list[Task], workers: int, record) -> None:
     """Solve ``todo`` in this process (workers ≤ 1) or in ``workers`` spawned processes that die with it."""
+    run_pool(solve_case, todo, workers, record)
+
+
+def run_pool(fn, tasks: list, workers: int, record) -> None:
+    """``record(*fn(task))`` for every task as results arrive: in this process (workers ≤ 1) or in
+    ``workers`` spawned processes (one BLAS thread each) that exit when this process dies.
+
+    ``fn`` must be importable (a module-level function) and return a tuple; ``record`` runs here.
+    """
     if workers <= 1:
-        for task in todo:
-            record(*solve_case(task))
+        for task in tasks:
+            record(*fn(task))
         return
     # one BLAS thread per worker: the cores are the workers
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -465,7 +474,7 @@ def _run_local(todo: list[Task], workers: int, record) -> None:
         initializer=_worker_init,
         initargs=(os.getpid(),),
     ) as pool:
-        pending = {pool.submit(solve_case, task) for task in todo}
+        pending = {pool.submit(fn, task) for task in tasks}
         try:
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)

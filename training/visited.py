@@ -46,7 +46,6 @@ import math
 import os
 import time
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -64,6 +63,7 @@ from intersection_env.rewards import running_reward, terminal_reward, terminal_r
 from training.dataset import _atomic_write_bytes, _npz_bytes, initial_states
 from training.errors import CLIError
 from training.evaluate import EvalConfig, build_scenarios
+from training.generate_data import run_pool
 
 __all__ = [
     "DEFAULT_OUT",
@@ -393,25 +393,7 @@ def build_visited(
 
     t0 = time.perf_counter()
     try:
-        if workers <= 1:
-            for task in todo:
-                done(*_solve_item(task))
-        else:
-            for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-                os.environ.setdefault(var, "1")  # one BLAS thread per worker: the cores are the workers
-            import multiprocessing as mp
-
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-                pending = {pool.submit(_solve_item, task) for task in todo}
-                try:
-                    while pending:
-                        finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                        for fut in finished:
-                            done(*fut.result())
-                except BaseException:
-                    for fut in pending:
-                        fut.cancel()
-                    raise
+        run_pool(_solve_item, todo, workers, done)
     finally:
         bar.close()
     solve_wall = time.perf_counter() - t0
