@@ -431,44 +431,6 @@ def test_own_costate_weight_scales_only_the_control_components() -> None:
         TrainConfig(own_costate_weight=0.0)
 
 
-def test_point_weights_scale_each_point_s_errors_by_hand() -> None:
-    """With per-point weights w the loss is mean(w·‖V̂ − V‖²)/s_V² + C·mean(w·‖∇V̂ − λ‖²)/s_λ², by hand in numpy."""
-    from agents.value_net import ARCH_PRESETS, Normalisation, ValueNetwork
-    from training.train_value import _loss
-
-    rng = np.random.default_rng(4)
-    n = 40
-    batch = {
-        "x": torch.tensor(rng.uniform([15.0, 15.0, 15.0, 15.0], [30.0, 21.0, 30.0, 21.0], size=(n, 4))),
-        "t": torch.tensor(rng.uniform(0.0, 3.0, n)),
-        "value": torch.tensor(rng.normal(-20.0, 5.0, (n, 2))),
-        "costate": torch.tensor(rng.normal(0.0, 3.0, (n, 2, 4))),
-    }
-    w = rng.uniform(0.1, 3.0, n)
-    net = ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS["bounded"], Normalisation()).double()
-    total, lv, ll = (float(a.detach()) for a in _loss(net, {**batch, "w": torch.tensor(w)}, 400.0, 5000.0, 0.1, False))
-    v, lam = (a.detach().numpy() for a in net.value_and_costate(batch["x"], batch["t"]))
-    ev = ((v - batch["value"].numpy()) ** 2).sum(-1)
-    el = ((lam - batch["costate"].numpy()) ** 2).sum((-1, -2))
-    assert lv == pytest.approx((w * ev).mean() / 400.0, rel=1e-12)
-    assert ll == pytest.approx((w * el).mean() / 5000.0, rel=1e-12)
-    assert total == pytest.approx(lv + 0.1 * ll, rel=1e-12)
-
-
-def test_relative_loss_weights_follow_the_values(tmp_path) -> None:
-    """relative_loss: the recorded scales are the w-weighted means, with w ∝ 1/(mean_i V_i² + median|V|²), mean 1."""
-    from training.dataset import load_split
-
-    data = load_split(REPO_DATA, "na_na", "train")
-    cfg = TrainConfig(theta="na_na", out=str(tmp_path), epochs=1, lbfgs_steps=0, val_fraction=0.0, mirror=False,
-                      relative_loss=True, drop_resolved=False)  # fmt: skip
-    metrics = train_value_model(cfg, data=data, progress=False).metrics
-    v = data.value.astype(np.float32).astype(np.float64)
-    w = 1.0 / ((v**2).mean(-1) + np.median(np.abs(v)) ** 2)
-    w /= w.mean()
-    assert metrics["loss_scales"]["s_v2"] == pytest.approx(((v**2).sum(-1) * w).mean(), rel=1e-4)
-
-
 def _train_parser_defaults(argv: list[str]):
     import argparse
 

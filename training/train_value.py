@@ -142,11 +142,6 @@ class TrainConfig:
     splits: tuple[str, ...] = ("train",)
     """Splits of the data set to train on, concatenated (:func:`load_training_data`); the mirror cases are added
     for every one of them."""
-    relative_loss: bool = False
-    """Weight each point's squared errors by 1/(mean_i V_i² + V_m²) (V_m the median |V| of the training points),
-    normalised to mean 1: the fit then follows relative errors, what the accuracy metrics measure, instead of
-    the few points with both cars inside their zones whose values reach −3000 (the wide and aggregated splits
-    have them). False: every point weighs the same (the shipped networks' loss)."""
     hji_weight: float = 0.0
     """W: weight of the normalised HJI residual on collocation points (:func:`hji_residual`; 0 = none)."""
     collocation: int = 2048
@@ -238,16 +233,11 @@ def _loss(
     own_weight: float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     v, lam = net.value_and_costate(batch["x"], batch["t"], create_graph=create_graph)
-    w = batch.get("w")  # per-point weights (relative_loss), mean 1 over the training points
-    ev = ((v - batch["value"]) ** 2).sum(-1)
+    lv = ((v - batch["value"]) ** 2).sum(-1).mean() / s_v2
     sq = (lam - batch["costate"]) ** 2
     if own_weight != 1.0:
         sq = sq * costate_weights(own_weight)
-    el = sq.sum((-1, -2))
-    if w is not None:
-        ev, el = ev * w, el * w
-    lv = ev.mean() / s_v2
-    ll = el.mean() / s_l2
+    ll = sq.sum((-1, -2)).mean() / s_l2
     return lv + c * ll, lv, ll
 
 
@@ -422,16 +412,8 @@ def train_value_model(
         extra = _subset(mirror_data, keep, config.time_stride)
         train = {k: torch.cat([train[k], extra[k]]) for k in train}
         n_mirror = len(keep)
-    if config.relative_loss:
-        floor2 = float(train["value"].abs().median()) ** 2
-        scale = 1.0 / ((train["value"] ** 2).mean(-1) + floor2)
-        mean_w = float(scale.mean())
-        train["w"] = scale / mean_w
-        if val is not None:
-            val["w"] = 1.0 / ((val["value"] ** 2).mean(-1) + floor2) / mean_w
-    w = train.get("w", torch.ones(train["t"].shape[0]))
-    s_v2 = float(((train["value"] ** 2).sum(-1) * w).mean())
-    s_l2 = float(((train["costate"] ** 2).sum((-1, -2)) * w).mean())
+    s_v2 = float((train["value"] ** 2).sum(-1).mean())
+    s_l2 = float((train["costate"] ** 2).sum((-1, -2)).mean())
     scales = (max(s_v2, 1e-12), max(s_l2, 1e-12))
     train_full, val_full = train, val
     if config.drop_resolved and arch.gating == "unresolved":
@@ -674,13 +656,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         dest="own_costate_weight",
         type=float,
         help="extra weight of λ1[v1], λ2[v2] (what the controls are made of) in the co-state error (default 1)",
-    )
-    p.add_argument(
-        "--relative-loss",
-        dest="relative_loss",
-        action="store_const",
-        const=True,
-        help="weight each point by 1/(V² + median|V|²): fit relative errors (default: every point the same)",
     )
     p.add_argument(
         "--batch-size", dest="batch_size", type=int, help=f"Adam minibatch (default {TrainConfig.batch_size})"
