@@ -204,17 +204,21 @@ class Normalisation:
     v_scale: tuple[float, float] = (1.0, 1.0)
 
     @classmethod
-    def fit(cls, x: NDArray, t: NDArray, value: NDArray, output: str, bounded: bool = False) -> Normalisation:
+    def fit(
+        cls, x: NDArray, t: NDArray, value: NDArray, output: str, bounded: bool = False, weights: NDArray | None = None
+    ) -> Normalisation:
         """Normalisation from training data: inputs to zero mean / unit std, outputs to about [−1, 1].
 
         For ``tanh`` outputs the value range is mapped into [−0.9, 0.9] (tanh must not saturate). With
         ``bounded``, ``value`` is the penalty V_free − V (≥ 0) that s_V·softplus(v_shift + f) fits:
-        s_V = its mean (> 0) and v_shift = softplus⁻¹(1), so an expert output 0 gives the mean penalty.
+        s_V = its mean (> 0; with ``weights`` (N,), the weighted mean) and v_shift = softplus⁻¹(1), so an
+        expert output 0 gives the mean penalty.
         """
         x_mean = x.mean(axis=0)
         x_scale = np.maximum(x.std(axis=0), 1e-3)
         if bounded:
-            scale = np.maximum(np.abs(value).mean(axis=0), 1e-3)
+            w = np.ones(len(value)) if weights is None else np.asarray(weights, dtype=np.float64)
+            scale = np.maximum((w[:, None] * np.abs(value)).sum(axis=0) / w.sum(), 1e-3)
             shift = np.full(2, math.log(math.expm1(1.0)))
         elif output == "tanh":
             lo, hi = value.min(axis=0), value.max(axis=0)

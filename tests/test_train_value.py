@@ -431,6 +431,48 @@ def test_own_costate_weight_scales_only_the_control_components() -> None:
         TrainConfig(own_costate_weight=0.0)
 
 
+def test_point_weights_scale_each_point_s_errors_by_hand() -> None:
+    """With per-point weights w the loss is mean(w·‖V̂ − V‖²)/s_V² + C·mean(w·‖∇V̂ − λ‖²)/s_λ², by hand in numpy."""
+    from agents.value_net import ARCH_PRESETS, Normalisation, ValueNetwork
+    from training.train_value import _loss
+
+    rng = np.random.default_rng(4)
+    n = 40
+    batch = {
+        "x": torch.tensor(rng.uniform([15.0, 15.0, 15.0, 15.0], [30.0, 21.0, 30.0, 21.0], size=(n, 4))),
+        "t": torch.tensor(rng.uniform(0.0, 3.0, n)),
+        "value": torch.tensor(rng.normal(-20.0, 5.0, (n, 2))),
+        "costate": torch.tensor(rng.normal(0.0, 3.0, (n, 2, 4))),
+    }
+    w = rng.uniform(0.1, 3.0, n)
+    net = ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS["bounded"], Normalisation()).double()
+    total, lv, ll = (float(a.detach()) for a in _loss(net, {**batch, "w": torch.tensor(w)}, 400.0, 5000.0, 0.1, False))
+    v, lam = (a.detach().numpy() for a in net.value_and_costate(batch["x"], batch["t"]))
+    ev = ((v - batch["value"].numpy()) ** 2).sum(-1)
+    el = ((lam - batch["costate"].numpy()) ** 2).sum((-1, -2))
+    assert lv == pytest.approx((w * ev).mean() / 400.0, rel=1e-12)
+    assert ll == pytest.approx((w * el).mean() / 5000.0, rel=1e-12)
+    assert total == pytest.approx(lv + 0.1 * ll, rel=1e-12)
+
+
+@pytest.mark.parametrize("power", [0.5, 1.0])
+def test_case_balance_weights_each_case_by_its_value_scale(tmp_path, power) -> None:
+    """case_balance p: the recorded scale s_V² is the w-weighted mean of ΣV², w ∝ (m_c + median m)^-p by case."""
+    from training.dataset import load_split
+
+    data = load_split(REPO_DATA, "na_na", "train")
+    cfg = TrainConfig(theta="na_na", out=str(tmp_path), epochs=1, lbfgs_steps=0, val_fraction=0.0, mirror=False,
+                      case_balance=power, drop_resolved=False)  # fmt: skip
+    metrics = train_value_model(cfg, data=data, progress=False).metrics
+    v2 = (data.value.astype(np.float32).astype(np.float64) ** 2).sum(-1)
+    m_case = np.array([v2[data.case == c].mean() for c in range(len(data.case_ids))])
+    w = (m_case[data.case] + np.median(m_case[data.case])) ** -power
+    w /= w.mean()
+    assert metrics["loss_scales"]["s_v2"] == pytest.approx((v2 * w).mean(), rel=1e-4)
+    plain = train_value_model(TrainConfig(**{**cfg.__dict__, "case_balance": 0.0}), data=data, progress=False)
+    assert plain.metrics["loss_scales"]["s_v2"] == pytest.approx(v2.mean(), rel=1e-4)
+
+
 def _train_parser_defaults(argv: list[str]):
     import argparse
 

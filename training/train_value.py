@@ -142,6 +142,11 @@ class TrainConfig:
     splits: tuple[str, ...] = ("train",)
     """Splits of the data set to train on, concatenated (:func:`load_training_data`); the mirror cases are added
     for every one of them."""
+    case_balance: float = 0.0
+    """p: weight every point by (m_c + m̃)^−p, m_c the mean ΣV² of its case and m̃ the median over the cases,
+    normalised to mean 1. p = 1 makes each trajectory count by its relative error, so the t = 0 grid's cases
+    (|V| ~ 6) are not drowned by the wide and aggregated starts (|V| ~ 60, up to 3000 with both cars in the
+    zone); 0 (default) weighs every point the same (the shipped networks' loss)."""
     hji_weight: float = 0.0
     """W: weight of the normalised HJI residual on collocation points (:func:`hji_residual`; 0 = none)."""
     collocation: int = 2048
@@ -208,11 +213,15 @@ def _subset(data: TrajectoryData, cases: np.ndarray, stride: int = 1) -> dict[st
         starts = np.flatnonzero(np.r_[True, data.case[1:] != data.case[:-1]])  # cases are contiguous
         within = np.arange(len(data.case)) - np.repeat(starts, np.diff(np.r_[starts, len(data.case)]))
         mask &= within % stride == 0
+    # each case's mean squared value (its scale), for balance_cases
+    counts = np.bincount(data.case, minlength=len(data.case_ids)).astype(np.float64)
+    case_v2 = np.bincount(data.case, weights=(data.value.astype(np.float64) ** 2).sum(-1)) / np.maximum(counts, 1)
     return {
         "x": torch.as_tensor(data.x[mask], dtype=torch.float32),
         "t": torch.as_tensor(data.t[mask], dtype=torch.float32),
         "value": torch.as_tensor(data.value[mask], dtype=torch.float32),
         "costate": torch.as_tensor(data.costate[mask], dtype=torch.float32),
+        "case_v2": torch.as_tensor(case_v2[data.case[mask]], dtype=torch.float64),
     }
 
 
@@ -233,11 +242,16 @@ def _loss(
     own_weight: float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     v, lam = net.value_and_costate(batch["x"], batch["t"], create_graph=create_graph)
-    lv = ((v - batch["value"]) ** 2).sum(-1).mean() / s_v2
+    w = batch.get("w")  # per-point weights (case_balance), mean 1 over the training points
+    ev = ((v - batch["value"]) ** 2).sum(-1)
     sq = (lam - batch["costate"]) ** 2
     if own_weight != 1.0:
         sq = sq * costate_weights(own_weight)
-    ll = sq.sum((-1, -2)).mean() / s_l2
+    el = sq.sum((-1, -2))
+    if w is not None:
+        ev, el = ev * w, el * w
+    lv = ev.mean() / s_v2
+    ll = el.mean() / s_l2
     return lv + c * ll, lv, ll
 
 
@@ -412,8 +426,19 @@ def train_value_model(
         extra = _subset(mirror_data, keep, config.time_stride)
         train = {k: torch.cat([train[k], extra[k]]) for k in train}
         n_mirror = len(keep)
-    s_v2 = float((train["value"] ** 2).sum(-1).mean())
-    s_l2 = float((train["costate"] ** 2).sum((-1, -2)).mean())
+    case_v2 = train.pop("case_v2")
+    if val is not None:
+        val_case_v2 = val.pop("case_v2")
+    if config.case_balance > 0:  # cases weigh by their own value scale
+        floor = float(case_v2.median())
+        inv = (case_v2 + floor) ** -config.case_balance
+        mean_inv = float(inv.mean())
+        train["w"] = (inv / mean_inv).float()
+        if val is not None:
+            val["w"] = ((val_case_v2 + floor) ** -config.case_balance / mean_inv).float()
+    w = train.get("w", torch.ones(train["t"].shape[0]))
+    s_v2 = float(((train["value"] ** 2).sum(-1) * w).mean())
+    s_l2 = float(((train["costate"] ** 2).sum((-1, -2)) * w).mean())
     scales = (max(s_v2, 1e-12), max(s_l2, 1e-12))
     train_full, val_full = train, val
     if config.drop_resolved and arch.gating == "unresolved":
@@ -424,7 +449,8 @@ def train_value_model(
         target = free_value_bound(train["x"].numpy(), train["t"].numpy(), params) - target
     elif arch.baseline:  # the experts fit the residual; scale their outputs to it
         target = target - free_value(train["x"].numpy(), train["t"].numpy(), params)
-    norm = Normalisation.fit(train["x"].numpy(), train["t"].numpy(), target, arch.output, arch.bounded)
+    weights = train["w"].numpy() if "w" in train else None
+    norm = Normalisation.fit(train["x"].numpy(), train["t"].numpy(), target, arch.output, arch.bounded, weights)
     gen = torch.Generator().manual_seed(config.seed)
     theta = theta_pair(config.theta)
     budget = 60.0 * config.max_minutes
@@ -656,6 +682,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         dest="own_costate_weight",
         type=float,
         help="extra weight of λ1[v1], λ2[v2] (what the controls are made of) in the co-state error (default 1)",
+    )
+    p.add_argument(
+        "--case-balance",
+        dest="case_balance",
+        type=float,
+        help="p: weight each case's points by (its mean V² + the median)^-p (default 0: every point the same)",
     )
     p.add_argument(
         "--batch-size", dest="batch_size", type=int, help=f"Adam minibatch (default {TrainConfig.batch_size})"
