@@ -172,7 +172,7 @@ def test_shipped_manifest_checksums_match_the_files():
     if not (SHIPPED / "manifest.json").is_file():
         pytest.skip("no shipped data set")
     cases = load_manifest(SHIPPED)["cases"]
-    assert len(cases) == 628
+    assert sum(e["split"] in ("train", "test") for e in cases.values()) == 628  # the paper's grids, all four pairs
     for cid, entry in cases.items():
         assert entry.get("sha256") == file_sha256(SHIPPED / entry["file"]), cid
 

@@ -46,9 +46,15 @@ DEFAULT_OUT = "runs/aggregate"
 DEFAULT_SEED = 7
 """Root seed of the rounds' draws; differs from the visited-state test set's 1212 and training's 0."""
 LOG_FILE = "aggregate.json"
-TRAIN_DEFAULTS: dict[str, Any] = {"costate_weight": 0.1, "own_costate_weight": 5.0, "lbfgs_steps": 500}
-"""Training settings of every round: the loss weights and L-BFGS iterations of the shipped networks
-(``training.train_value.SHIPPED_SETTINGS``, docs/value_networks.md)."""
+TRAIN_DEFAULTS: dict[str, Any] = {
+    "costate_weight": 0.1,
+    "own_costate_weight": 5.0,
+    "lbfgs_steps": 1500,
+    "max_minutes": 8.0,
+    "case_balance": 0.5,
+}
+"""Training settings of every round: those of the shipped networks (``training.train_value.SHIPPED_SETTINGS``
+without its splits, which the rounds set; docs/value_networks.md)."""
 
 
 def _default_visited() -> str:

@@ -56,6 +56,7 @@ from training.value_report import _cli_thetas, accuracy
 
 __all__ = [
     "DEFAULT_OUT",
+    "SHIPPED_OVERRIDES",
     "SHIPPED_SETTINGS",
     "TrainConfig",
     "TrainResult",
@@ -73,18 +74,26 @@ DEFAULT_OUT = "runs/value_nets"
 """Default output directory of ``train`` (relative to the current directory; never the package's models)."""
 
 SHIPPED_SETTINGS: dict[str, Any] = {
-    "arch": "default",
+    "splits": ("train", "wide", "agg1", "agg2"),
     "costate_weight": 0.1,
     "own_costate_weight": 5.0,
-    "lbfgs_steps": 500,
+    "lbfgs_steps": 1500,
+    "max_minutes": 8.0,
+    "case_balance": 0.5,
 }
-"""How the shipped models differ from the default :class:`TrainConfig` (``python -m training train --arch default
---costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 500``): they are the ``default`` (unbounded)
-architecture, made before ``bounded`` became the default of new runs; C = 0.1 halves the test value error of
+"""How the shipped networks differ from the default :class:`TrainConfig` (``python -m training train --splits
+train wide agg1 agg2 --costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 1500 --max-minutes 8
+--case-balance 0.5``, the ``bounded`` architecture, seeds 0, 1, 2): the t = 0 grid, the wide split and two
+aggregation rounds (states the agents reach, docs/value_networks.md); C = 0.1 halves the test value error of
 C = 1 for a few points of co-state error; weighting each car's own-velocity co-state 5× (what its control
-is made of) makes argmax-Q play follow the equilibria more closely; 500 L-BFGS iterations end inside the
-time budget (so the run stops on its iteration count, not on the clock: the same weights on any machine
-at least as fast as ours)."""
+is made of) makes argmax-Q play follow the equilibria more closely; case balance 0.5 keeps the t = 0 grid's
+small values from being drowned by the aggregated ones (a_a uses 0.25: :data:`SHIPPED_OVERRIDES`). The runs
+stop on the 8-minute clock, so retraining on another machine gives other weights of the same quality."""
+
+SHIPPED_OVERRIDES: dict[str, dict[str, Any]] = {"a_a": {"case_balance": 0.25}}
+"""Per θ pair departures from :data:`SHIPPED_SETTINGS`: with case balance 0.5, a_a's Adam phase stalled
+(validation loss ~0.9, then NaN in L-BFGS) in both runs tried (learning rates 0.01 and 0.003); 0.25 trains
+(test value 9.1 %, visited 2.8 %; 0 gives 15.8 % / 3.0 %)."""
 
 
 @dataclass
