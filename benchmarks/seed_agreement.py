@@ -11,6 +11,8 @@ across the seeds: the share of x0 where every seed gives the same sign (ties cou
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import sys
 from pathlib import Path
 
@@ -44,7 +46,8 @@ def main() -> int:
     results = {}
     for seed in args.seeds:
         out = Path(args.out) / f"seed{seed}"
-        code = cli(["evaluate", "--seed", str(seed), "--no-plots", "--no-progress", "--out", str(out)])
+        with contextlib.redirect_stdout(io.StringIO()):  # each run's own summary; the table below compares them
+            code = cli(["evaluate", "--seed", str(seed), "--no-plots", "--no-progress", "--out", str(out)])
         if code:
             return code
         results[seed] = EvalResult.load(out)
