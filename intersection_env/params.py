@@ -9,7 +9,7 @@ refused when loaded under different constants.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 __all__ = [
@@ -141,6 +141,14 @@ class GameParams:
             if not (isinstance(b, (int, float)) and math.isclose(a, float(b), rel_tol=1e-12, abs_tol=0.0)):
                 out[k] = (a, b)
         return out
+
+    def remaining(self, steps_left: int) -> GameParams:
+        """The game that is left with ``steps_left`` decision steps to go: horizon ``steps_left``·dt [s].
+
+        Dynamics and rewards do not depend on t, so V(x, t; T) = V(x, 0; T − t): the equilibrium from a
+        state at t = k·dt is a solve of ``remaining(n_steps − k)`` from that state.
+        """
+        return replace(self, horizon=round(steps_left * self.dt, 12))
 
     def game_mismatch(self, other: dict[str, Any] | GameParams) -> dict[str, tuple[float, float]]:
         """:meth:`mismatch` of the continuous-time game only (leaves out :data:`DECISION_FIELDS`).

@@ -25,7 +25,6 @@ out by default); cases where no guess converged have no file and are listed unde
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import fcntl
 import json
 import os
@@ -147,7 +146,7 @@ def solve_case(task: Task) -> tuple[str, dict[str, Any], dict[str, np.ndarray] |
     params = GameParams.from_dict(params_dict)
     settings = SolverSettings.from_dict(settings_dict)
     k = start_step(t0, params)
-    shifted = dataclasses.replace(params, horizon=round((params.n_steps - k) * params.dt, 12))
+    shifted = params.remaining(params.n_steps - k)
     cpu = time.process_time()
     result = solve_nash(np.asarray(x0), theta_pair(theta), shifted, settings)
     cpu = time.process_time() - cpu

@@ -149,21 +149,22 @@ def value_report(
     ``visited``: the visited-state test set (default ``data/visited``; skipped when it has no
     ``manifest.json``), whose metrics fill :attr:`ValueReport.visited`.
     """
-    from agents.value_net import load_value_model, load_value_models
+    from agents.value_net import ValueModelSet, load_value_model
     from training.dataset import load_split
 
     data = default_data_dir() if data is None else data
     visited = default_visited_dir() if visited is None else Path(visited)
     at_visited: dict[str, dict[str, float]] = {}
     names = theta_names(thetas)
+    loaded = {theta: load_value_model(theta, models, params) for theta in names}
     if (visited / "manifest.json").is_file():
         from training.visited import visited_accuracy
 
-        at_visited = visited_accuracy(load_value_models(names, models, params), visited, params)
+        at_visited = visited_accuracy(ValueModelSet(list(loaded.values())), visited, params)
 
     out = {}
     for theta in names:
-        model = load_value_model(theta, models, params)
+        model = loaded[theta]
         test = load_split(data, theta, "test", params)
         acc = accuracy(model, test.x, test.t, test.value, test.costate)
         # Diagnostic beside the metric: with θ1 = θ2 and d1 = d2 the game is symmetric and the two mirror-image

@@ -39,7 +39,6 @@ run resumes without re-solving what is done and ends with the same files.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import hashlib
 import json
 import math
@@ -260,7 +259,7 @@ def _solve_item(task: tuple) -> tuple[str, dict[str, Any]]:
             "seconds": 0.0,
             "cpu_seconds": 0.0,
         }
-    shifted = dataclasses.replace(params, horizon=round(steps * params.dt, 12))
+    shifted = params.remaining(steps)
     cpu = time.process_time()
     settings = SolverSettings.from_dict(settings_dict)
     result = (solver or solve_nash)(x, theta_pair(theta), params=shifted, settings=settings)
