@@ -546,9 +546,11 @@ def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress, 
         net.load_state_dict(best[1])
     lbfgs_done = 0
     if config.lbfgs_steps and stop_reason != "time budget":
-        best, lbfgs_done = _polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress, hji)
-        if lbfgs_done < config.lbfgs_steps:
-            stop_reason = f"time budget after {lbfgs_done} L-BFGS iterations"
+        best, lbfgs_done, lbfgs_stop = _polish_lbfgs(
+            net, train, val, scales, config, best, deadline, history, progress, hji
+        )
+        if lbfgs_stop is not None:
+            stop_reason = lbfgs_stop
     if best[1] is not None:
         net.load_state_dict(best[1])
     return {
@@ -561,13 +563,25 @@ def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress, 
     }
 
 
+LBFGS_RESTARTS = 3
+"""How often L-BFGS restarts from the best state, with its step halved, after a non-finite loss."""
+
+
 def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress, hji=None):
-    """Full-batch L-BFGS after Adam, in chunks of ``val_every`` iterations with a validation check each."""
+    """Full-batch L-BFGS after Adam, in chunks of ``val_every`` iterations with a validation check each.
+
+    A chunk that ends on a non-finite loss (the strong-Wolfe search can step into an overflow of the
+    collision term's scale) is undone: the net goes back to the best state so far and L-BFGS starts
+    afresh with half the step, at most :data:`LBFGS_RESTARTS` times. Returns ``(best, iterations, reason)``,
+    ``reason`` None when the iterations ran out as configured.
+    """
     s_v2, s_l2 = scales
     c = config.costate_weight
-    opt = torch.optim.LBFGS(
-        net.parameters(), lr=1.0, max_iter=config.val_every, history_size=50, line_search_fn="strong_wolfe"
-    )
+
+    def new_optimiser(lr: float) -> torch.optim.LBFGS:
+        return torch.optim.LBFGS(
+            net.parameters(), lr=lr, max_iter=config.val_every, history_size=50, line_search_fn="strong_wolfe"
+        )
 
     def closure():
         opt.zero_grad(set_to_none=True)
@@ -577,14 +591,29 @@ def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, prog
         loss.backward()
         return loss
 
+    lr, restarts, reason = 1.0, 0, None
+    opt = new_optimiser(lr)
     done = 0
     bar = tqdm(total=config.lbfgs_steps, desc=f"L-BFGS {config.theta}", disable=not progress, file=sys.stderr)
-    while done < config.lbfgs_steps and time.perf_counter() < deadline:
+    while done < config.lbfgs_steps:
+        if time.perf_counter() >= deadline:
+            reason = f"time budget after {done} L-BFGS iterations"
+            break
         loss = float(opt.step(closure).detach())
         done += config.val_every
         bar.update(config.val_every)
-        if not math.isfinite(loss):
-            break
+        finite = math.isfinite(loss) and all(bool(torch.isfinite(p).all()) for p in net.parameters())
+        if not finite:
+            if best[1] is not None:
+                net.load_state_dict(best[1])
+            if restarts == LBFGS_RESTARTS:
+                reason = f"L-BFGS non-finite loss after {done} iterations ({restarts} restarts)"
+                break
+            restarts += 1
+            lr *= 0.5
+            opt = new_optimiser(lr)
+            history.append({"step": -done, "loss": None, "val_loss": None, "lbfgs_restart_lr": lr})
+            continue
         if val is not None:
             vloss = float(_loss(net, val, s_v2, s_l2, c, False, config.own_costate_weight)[0].detach())
         else:
@@ -594,7 +623,7 @@ def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, prog
         if vloss < best[0]:
             best = (vloss, {k: v.detach().clone() for k, v in net.state_dict().items()}, -done)
     bar.close()
-    return best, done
+    return best, done, reason
 
 
 def _accuracy_tensors(model: ValueModel, batch: dict[str, torch.Tensor]) -> dict[str, float]:
