@@ -687,3 +687,32 @@ def test_lbfgs_recovers_from_a_non_finite_loss_and_names_the_stop(
         assert restarts == [0.5, 0.25, 0.125]
         assert m["stop_reason"] == f"L-BFGS non-finite loss after {4 * 25} iterations (3 restarts)"
         assert m["best_step"] == 0  # Adam's state is what is left
+
+
+def test_split_weights_scale_each_split_s_points_by_hand(tmp_path) -> None:
+    """split_weights {"train": 4}: the t = 0 grid's points weigh 4x the wide ones (normalised to mean 1), so the
+    recorded scale s_V² is that weighted mean of ΣV²; bad weights are refused by name."""
+    from training.dataset import load_splits
+    from training.train_value import case_split
+
+    data = load_splits(REPO_DATA, "na_na", ("train", "wide"))
+    cfg = TrainConfig(theta="na_na", out=str(tmp_path), epochs=1, lbfgs_steps=0, val_fraction=0.0, mirror=False,
+                      splits=("train", "wide"), split_weights={"train": 4.0}, drop_resolved=False)  # fmt: skip
+    metrics = train_value_model(cfg, data=data, progress=False).metrics
+    v2 = (data.value.astype(np.float32).astype(np.float64) ** 2).sum(-1)
+    is_train = np.array([cid.split("/")[1].startswith("train_") for cid in data.case_ids])[data.case]
+    w = np.where(is_train, 4.0, 1.0)
+    assert 0 < is_train.mean() < 1
+    assert metrics["loss_scales"]["s_v2"] == pytest.approx((v2 * w).sum() / w.sum(), rel=1e-4)
+    assert case_split("mirror:a_na/agg1_012") == "agg1" and case_split("na_na/train_000") == "train"
+    for bad in ({"train": 0.0}, {"train": math.inf}, {"": 2.0}):
+        with pytest.raises(ValueError, match="split_weights"):
+            TrainConfig(split_weights=bad)
+
+
+def test_train_cli_split_weight_flag(capsys) -> None:
+    args = _train_parser_defaults(["train", "--split-weight", "train=10", "agg1=0.5"])
+    assert dict(args.split_weights) == {"train": 10.0, "agg1": 0.5}
+    with pytest.raises(SystemExit):
+        _train_parser_defaults(["train", "--split-weight", "train"])
+    assert "SPLIT=W" in capsys.readouterr().err

@@ -156,6 +156,10 @@ class TrainConfig:
     normalised to mean 1. p = 1 makes each trajectory count by its relative error, so the t = 0 grid's cases
     (|V| ~ 6) are not drowned by the wide and aggregated starts (|V| ~ 60, up to 3000 with both cars in the
     zone); 0 (default) weighs every point the same (the shipped networks' loss)."""
+    split_weights: dict[str, float] = field(default_factory=dict)
+    """Extra weight of every point of a split's cases, by split name (``{"train": 10}``: the t = 0 grid's
+    trajectories count ten times; 1 for splits not named), on top of ``case_balance``; weights are normalised to
+    mean 1 over the training points, and validation points are weighted alike."""
     hji_weight: float = 0.0
     """W: weight of the normalised HJI residual on collocation points (:func:`hji_residual`; 0 = none)."""
     collocation: int = 2048
@@ -187,6 +191,7 @@ class TrainConfig:
         self.splits = (self.splits,) if isinstance(self.splits, str) else tuple(self.splits)
         if not self.splits:
             raise ValueError("splits must name at least one split of the data set (e.g. train)")
+        self.split_weights = _split_weights(self.split_weights)
 
     def arch_config(self) -> ArchConfig:
         """The architecture this run trains."""
@@ -215,8 +220,31 @@ def split_cases(n_cases: int, val_fraction: float, seed: int) -> tuple[np.ndarra
     return np.sort(order[n_val:]), np.sort(order[:n_val])
 
 
-def _subset(data: TrajectoryData, cases: np.ndarray, stride: int = 1) -> dict[str, torch.Tensor]:
-    """Points of ``cases`` as float32 tensors; with ``stride`` > 1 only every stride-th point of each case."""
+def _split_weights(value: Any) -> dict[str, float]:
+    """Validate ``TrainConfig.split_weights``: split name → finite weight > 0."""
+    items = dict(value).items() if value else ()
+    out = {}
+    for name, w in items:
+        w = float(w)
+        if not isinstance(name, str) or not name or not (math.isfinite(w) and w > 0):
+            raise ValueError(f"split_weights must map split names to finite weights > 0 (got {name!r}: {w})")
+        out[name] = w
+    return out
+
+
+def case_split(case_id: str) -> str:
+    """The split a case belongs to, from its id (``a_na/train_007`` → ``train``)."""
+    return case_id.rsplit("/", 1)[-1].rsplit("_", 1)[0]
+
+
+def _subset(
+    data: TrajectoryData, cases: np.ndarray, stride: int = 1, split_weights: dict[str, float] | None = None
+) -> dict[str, torch.Tensor]:
+    """Points of ``cases`` as float32 tensors; with ``stride`` > 1 only every stride-th point of each case.
+
+    ``case_v2`` (float64) is each point's case scale (its mean ΣV²); ``split_w`` the weight of its case's split
+    (``split_weights``, 1 for splits not named).
+    """
     mask = np.isin(data.case, cases)
     if stride > 1:
         starts = np.flatnonzero(np.r_[True, data.case[1:] != data.case[:-1]])  # cases are contiguous
@@ -225,12 +253,15 @@ def _subset(data: TrajectoryData, cases: np.ndarray, stride: int = 1) -> dict[st
     # each case's mean squared value (its scale), for balance_cases
     counts = np.bincount(data.case, minlength=len(data.case_ids)).astype(np.float64)
     case_v2 = np.bincount(data.case, weights=(data.value.astype(np.float64) ** 2).sum(-1)) / np.maximum(counts, 1)
+    weights = split_weights or {}
+    by_case = np.array([float(weights.get(case_split(c), 1.0)) for c in data.case_ids])
     return {
         "x": torch.as_tensor(data.x[mask], dtype=torch.float32),
         "t": torch.as_tensor(data.t[mask], dtype=torch.float32),
         "value": torch.as_tensor(data.value[mask], dtype=torch.float32),
         "costate": torch.as_tensor(data.costate[mask], dtype=torch.float32),
         "case_v2": torch.as_tensor(case_v2[data.case[mask]], dtype=torch.float64),
+        "split_w": torch.as_tensor(by_case[data.case[mask]], dtype=torch.float64),
     }
 
 
@@ -419,8 +450,8 @@ def train_value_model(
         data = load_training_data(config.data, config.theta, config.splits, params, config.certified_only)
     arch = config.arch_config()
     train_cases, val_cases = split_cases(len(data.case_ids), config.val_fraction, config.seed)
-    train = _subset(data, train_cases, config.time_stride)
-    val = _subset(data, val_cases, config.time_stride) if len(val_cases) else None
+    train = _subset(data, train_cases, config.time_stride, config.split_weights)
+    val = _subset(data, val_cases, config.time_stride, config.split_weights) if len(val_cases) else None
     n_mirror = 0
     if config.mirror and mirror_data is None and config.data:
         th = theta_pair(config.theta)
@@ -432,19 +463,19 @@ def train_value_model(
         keep = np.arange(len(mirror_data.case_ids))
         if theta_pair(config.theta)[0] == theta_pair(config.theta)[1]:
             keep = train_cases
-        extra = _subset(mirror_data, keep, config.time_stride)
+        extra = _subset(mirror_data, keep, config.time_stride, config.split_weights)
         train = {k: torch.cat([train[k], extra[k]]) for k in train}
         n_mirror = len(keep)
-    case_v2 = train.pop("case_v2")
+    case_v2, split_w = train.pop("case_v2"), train.pop("split_w")
     if val is not None:
-        val_case_v2 = val.pop("case_v2")
-    if config.case_balance > 0:  # cases weigh by their own value scale
+        val_case_v2, val_split_w = val.pop("case_v2"), val.pop("split_w")
+    if config.case_balance > 0 or config.split_weights:  # cases weigh by their own value scale and their split
         floor = float(case_v2.median())
-        inv = (case_v2 + floor) ** -config.case_balance
+        inv = (case_v2 + floor) ** -config.case_balance * split_w
         mean_inv = float(inv.mean())
         train["w"] = (inv / mean_inv).float()
         if val is not None:
-            val["w"] = ((val_case_v2 + floor) ** -config.case_balance / mean_inv).float()
+            val["w"] = ((val_case_v2 + floor) ** -config.case_balance * val_split_w / mean_inv).float()
     w = train.get("w", torch.ones(train["t"].shape[0]))
     s_v2 = float(((train["value"] ** 2).sum(-1) * w).mean())
     s_l2 = float(((train["costate"] ** 2).sum((-1, -2)) * w).mean())
@@ -646,6 +677,17 @@ def run_train(
 
 
 # ------------------------------------------------------------------------ command line
+def _split_weight_arg(text: str) -> tuple[str, float]:
+    name, sep, weight = text.partition("=")
+    try:
+        value = float(weight)
+    except ValueError:
+        value = math.nan
+    if not sep or not name or not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected SPLIT=W with W a number > 0, e.g. train=10 (got {text!r})")
+    return name, value
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     thetas = _cli_thetas(args.theta)
     out = Path(args.out)
@@ -726,6 +768,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         dest="case_balance",
         type=float,
         help="p: weight each case's points by (its mean V² + the median)^-p (default 0: every point the same)",
+    )
+    p.add_argument(
+        "--split-weight",
+        dest="split_weights",
+        type=_split_weight_arg,
+        nargs="+",
+        metavar="SPLIT=W",
+        help="extra weight of a split's cases, e.g. train=10 (default 1 for every split)",
     )
     p.add_argument(
         "--batch-size", dest="batch_size", type=int, help=f"Adam minibatch (default {TrainConfig.batch_size})"
