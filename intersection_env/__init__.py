@@ -20,6 +20,7 @@ from .rewards import (
     terminal_reward_gradient,
 )
 from .single_agent import SingleCarEnv
+from .vector import VectorIntersectionEnv
 
 __all__ = [
     "DEFAULT_PARAMS",
@@ -30,6 +31,7 @@ __all__ = [
     "GameParams",
     "IntersectionParallelEnv",
     "SingleCarEnv",
+    "VectorIntersectionEnv",
     "car_distance",
     "collision_gradient",
     "collision_hessian",

@@ -48,6 +48,7 @@ __all__ = [
     "running_reward",
     "step",
     "step_reward",
+    "step_rows",
     "step_scalar",
     "swap_state",
     "symmetric_tie",
@@ -185,23 +186,20 @@ _NEGLIGIBLE = 1e-30
 """Below this bound on C² over a step the integrated collision term is 0 (error < 1e-15·b·dt)."""
 
 
-def _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, sig: Callable = sigmoid):
-    """−b·∫₀^dt C(d1(s), d2(s)) ds with d(s) = d + v·s + u·s²/2 [reward], composite Gauss–Legendre.
-
-    64 nodes over the step (8 panels of dt/8 = 6.25 ms, about one sigmoid edge at 18 m/s each);
-    benchmarks/reward_modes.py measures the error against scipy's adaptive quadrature. A step that
-    stays far from a zone is 0 without quadrature: each car is within r = |v|·dt + |u|·dt²/2 of its
-    start, so g(d(s)) ≤ min(σ_in(d + r), σ_out(d − r)) ≤ √(σ_in(d + r)·σ_out(d − r)), and the
-    product of both cars' four sigmoids bounds C² (Python floats skip the quadrature; arrays get 0 there).
-    """
+def _collision_bound(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, sig: Callable):
+    """An upper bound of C² over the step (the product of both cars' outer sigmoids, see below)."""
     dt = params.dt
     consts = _zone_constants(params)
     bound = 1.0
     for d, v, u, th in ((d1, v1, u1, th1), (d2, v2, u2, th2)):
         r = abs(v) * dt + abs(u) * (0.5 * dt * dt)
         bound = bound * _zone_parts(d + r, th, consts, sig)[0] * _zone_parts(d - r, th, consts, sig)[1]
-    if sig is _sigmoid_float and bound < _NEGLIGIBLE:
-        return 0.0
+    return bound
+
+
+def _collision_quadrature(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams):
+    """−b·∫₀^dt C ds by the 64-node rule: a float-like (...) for inputs (...); one dot product per (..., 1) row."""
+    dt = params.dt
     s = dt * _GL_FRAC  # (Q,)
 
     def path(d, v, u):
@@ -211,20 +209,59 @@ def _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, 
     th1 = np.asarray(th1, dtype=np.float64)[..., None]
     th2 = np.asarray(th2, dtype=np.float64)[..., None]
     c = _collision_core(path(d1, v1, u1), path(d2, v2, u2), th1, th2, params)
-    integral = -params.collision_weight * dt * (c @ _GL_WEIGHT)
+    return -params.collision_weight * dt * (c @ _GL_WEIGHT)
+
+
+def _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, sig: Callable = sigmoid):
+    """−b·∫₀^dt C(d1(s), d2(s)) ds with d(s) = d + v·s + u·s²/2 [reward], composite Gauss–Legendre.
+
+    64 nodes over the step (8 panels of dt/8 = 6.25 ms, about one sigmoid edge at 18 m/s each);
+    benchmarks/reward_modes.py measures the error against scipy's adaptive quadrature. A step that
+    stays far from a zone is 0 without quadrature: each car is within r = |v|·dt + |u|·dt²/2 of its
+    start, so g(d(s)) ≤ min(σ_in(d + r), σ_out(d − r)) ≤ √(σ_in(d + r)·σ_out(d − r)), and the
+    product of both cars' four sigmoids bounds C² (Python floats skip the quadrature; arrays get 0 there).
+    """
+    bound = _collision_bound(d1, v1, d2, v2, u1, u2, th1, th2, params, sig)
+    if sig is _sigmoid_float and bound < _NEGLIGIBLE:
+        return 0.0
+    integral = _collision_quadrature(d1, v1, d2, v2, u1, u2, th1, th2, params)
     if sig is _sigmoid_float:
         return float(integral)
     return np.where(bound < _NEGLIGIBLE, 0.0, integral)
 
 
-def _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, last, reward_mode: str, sig: Callable):
+def _integrated_collision_rows(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams):
+    """:func:`_integrated_collision` of 1-D arrays (N,), row for row what the scalar path computes.
+
+    The quadrature runs only on the rows the bound does not rule out, each row's 64 nodes summed by
+    its own dot product (inputs shaped (M, 1), so ``c @ w`` is one dot per row as on the scalar
+    path, not a matrix-vector product with another summation order): bit-identical to
+    :func:`step_scalar`, and cheap where the cars are far from the zones.
+    """
+    bound = _collision_bound(d1, v1, d2, v2, u1, u2, th1, th2, params, sigmoid)
+    out = np.zeros(np.shape(bound))
+    rows = np.flatnonzero(~(bound < _NEGLIGIBLE))
+    if rows.size:
+        args = [
+            np.broadcast_to(a, out.shape)[rows, None] if np.ndim(a) else a for a in (d1, v1, d2, v2, u1, u2, th1, th2)
+        ]
+        out[rows] = _collision_quadrature(*args, params)[:, 0]
+    return out
+
+
+def _step_core(
+    d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, last, reward_mode: str, sig: Callable, rows: bool = False
+):
     """THE episode rule, on floats or arrays: r_k = dt·f(x_k, u_k) (or ∫ f over the step), plus c(x_K) on the last.
 
     Returns a :class:`StepOutcome` of floats/tuples (scalar path) or of per-car components (arrays).
+    ``rows``: 1-D arrays whose integrated collision term is computed row by row as on the scalar path.
     """
     dt = params.dt
     if reward_mode == "sampled":  # −dt·b·C(x_k): the collision term at the step's start, held over the step
         collision = dt * (-params.collision_weight * _collision_core(d1, d2, th1, th2, params, sig))
+    elif rows:
+        collision = _integrated_collision_rows(d1, v1, d2, v2, u1, u2, th1, th2, params)
     else:
         collision = _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params, sig)
     # effort dt·(−u²) (rewards' −u·u inline: this is the env's per-step path); u is held, so exact in both modes
@@ -267,6 +304,30 @@ def step_scalar(
     d1, v1, d2, v2 = x
     th1, th2 = theta
     return _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params, bool(last), reward_mode, _sigmoid_float)
+
+
+def step_rows(
+    d1: NDArray[np.float64],
+    v1: NDArray[np.float64],
+    d2: NDArray[np.float64],
+    v2: NDArray[np.float64],
+    u1: NDArray[np.float64],
+    u2: NDArray[np.float64],
+    theta: tuple[float, float],
+    params: GameParams = DEFAULT_PARAMS,
+    last: bool | NDArray[np.bool_] = False,
+    reward_mode: str = "sampled",
+) -> StepOutcome:
+    """:func:`step` of N games given as 1-D float64 arrays (N,), each row bit-identical to :func:`step_scalar`.
+
+    The vectorised env's path: no stacking, fields are per-car tuples of (N,) arrays like the scalar
+    path's tuples of floats (``next_state`` = (d1, v1, d2, v2), ``effort``/``terminal``/``reward`` =
+    (car 1, car 2), ``collision`` (N,)). ``theta`` is 2 Python floats; ``last`` a bool or (N,) bools;
+    ``reward_mode`` must be valid (not checked here). Sigmoids are ``expit``, equal to the scalar
+    kernel's 1/(1 + e^−z) bit for bit; the integrated term sums each row by its own dot product.
+    """
+    th1, th2 = theta
+    return _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params, last, reward_mode, sigmoid, rows=True)
 
 
 def step(
@@ -387,16 +448,20 @@ def observation(x: ArrayLike, t: ArrayLike, u_prev: ArrayLike) -> NDArray[np.flo
     """Both cars' observations, ego first, float32 (..., 2, 7): (own d, own v, other d, other v, t, own u†, other u†).
 
     x (..., 4) [m, m/s], t (...) [s], u_prev (..., 2) previous applied accelerations [m/s²]; row 1 is
-    car 2's view (:func:`swap_state` of the state, the accelerations swapped).
+    car 2's view (:func:`swap_state` of the state, the accelerations swapped). Each entry is its
+    float64 input rounded to float32 once.
     """
     x = _as_state(x)
     u_prev = np.asarray(u_prev, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
     shape = np.broadcast_shapes(x.shape[:-1], t.shape, u_prev.shape[:-1])
-    x, u_prev, t = np.broadcast_to(x, (*shape, 4)), np.broadcast_to(u_prev, (*shape, 2)), np.broadcast_to(t, shape)
-    own = np.concatenate([x, t[..., None], u_prev], axis=-1)
-    other = np.concatenate([swap_state(x), t[..., None], u_prev[..., ::-1]], axis=-1)
-    return np.stack([own, other], axis=-2).astype(np.float32)
+    out = np.empty((*shape, 2, 7), dtype=np.float32)
+    out[..., 0, 0:4] = x
+    out[..., 1, 0:4] = x[..., list(SWAP)]
+    out[..., :, 4] = t[..., None]
+    out[..., 0, 5:7] = u_prev
+    out[..., 1, 5:7] = u_prev[..., ::-1]
+    return out
 
 
 # ------------------------------------------------------------------ free value (the bound)

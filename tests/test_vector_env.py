@@ -1,0 +1,201 @@
+"""The vectorised env equals N PettingZoo envs step for step, bit for bit; auto-reset, seeding, errors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from intersection_env import parallel_env
+from intersection_env.params import AGENTS, DEFAULT_ACTION_GRID
+from intersection_env.vector import INFO_KEYS, VectorIntersectionEnv, _hypot, game_seed
+
+SHARED = ("reward_collision", "collision", "distance")  # (N,) infos; the others are (N, 2), one column per car
+
+
+def _same_bits(a, b) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def _pz_action(a, action_type):
+    return np.array([a], dtype=np.float32) if action_type == "continuous" else int(a)
+
+
+def _assert_game_equals(vec_obs, vec_infos, i, pz_obs, pz_infos):
+    """Game i of the vector env's observations/infos equals a PettingZoo env's, bit for bit."""
+    for j, agent in enumerate(AGENTS):
+        assert _same_bits(vec_obs[i, j], pz_obs[agent])
+        for key in INFO_KEYS:
+            value = vec_infos[key][i] if key in SHARED else vec_infos[key][i, j]
+            assert _same_bits(np.float64(value), np.float64(pz_infos[agent][key])), (key, i, j)
+
+
+@pytest.mark.parametrize("reward_mode", ["sampled", "integrated"])
+@pytest.mark.parametrize("action_type", ["continuous", "discrete"])
+def test_equals_n_pettingzoo_envs_step_for_step(reward_mode, action_type):
+    n, seed, steps = 4, 11, 2 * 60 + 7  # two auto-resets
+    vec = VectorIntersectionEnv(n, theta="a_na", reward_mode=reward_mode, action_type=action_type, seed=seed)
+    envs = [parallel_env(theta="a_na", reward_mode=reward_mode, action_type=action_type) for _ in range(n)]
+    obs, infos = vec.reset()
+    for i, env in enumerate(envs):
+        _assert_game_equals(obs, infos, i, *env.reset(seed=game_seed(seed, i)))
+    rng = np.random.default_rng(0)
+    collided = 0.0
+    for _ in range(steps):
+        if action_type == "continuous":  # float32 like a policy's output, partly outside [-5, 10] (clipped)
+            actions = rng.uniform(-8.0, 13.0, size=(n, 2)).astype(np.float32)
+        else:
+            actions = rng.integers(0, len(DEFAULT_ACTION_GRID), size=(n, 2))
+        obs, rewards, terminated, truncated, infos = vec.step(actions)
+        for i, env in enumerate(envs):
+            pz = env.step({a: _pz_action(actions[i, j], action_type) for j, a in enumerate(AGENTS)})
+            pz_obs, pz_rew, pz_term, pz_trunc, pz_infos = pz
+            assert terminated[i] == pz_term["car_1"] == pz_term["car_2"]
+            assert truncated[i] == pz_trunc["car_1"] == pz_trunc["car_2"]
+            assert infos["_final_observation"][i] == terminated[i]
+            for j, agent in enumerate(AGENTS):
+                assert _same_bits(rewards[i, j], np.float64(pz_rew[agent]))
+            if terminated[i]:  # same-step autoreset: the last observation in infos, the new episode's in obs
+                _assert_game_equals(infos["final_observation"], infos, i, pz_obs, pz_infos)
+                reset_obs, _ = env.reset()  # no seed: the env's generator continues, as the game's does
+                for j, agent in enumerate(AGENTS):
+                    assert _same_bits(obs[i, j], reset_obs[agent])
+            else:
+                _assert_game_equals(obs, infos, i, pz_obs, pz_infos)
+            assert _same_bits(vec.global_state()[i], env.state())
+        collided = min(collided, infos["reward_collision"].min())
+    assert collided < -1.0  # the games went through the zone: the collision term was exercised
+
+
+def test_staggered_games_reset_alone():
+    """Games at different steps of their episodes: each one that ends is reset alone, the others go on."""
+    n, seed = 3, 5
+    vec = VectorIntersectionEnv(n, seed=seed)
+    vec.reset()
+    envs = [parallel_env() for _ in range(n)]
+    for i, env in enumerate(envs):
+        env.reset(seed=game_seed(seed, i))
+    offsets = np.array([59, 30, 0])  # steps already taken (the state is the same: time does not enter dynamics)
+    vec._k[:] = offsets
+    for env, k in zip(envs, offsets, strict=True):
+        env._k = int(k)
+    rng = np.random.default_rng(1)
+    for step in range(35):
+        actions = rng.uniform(-5.0, 10.0, size=(n, 2))
+        obs, rewards, terminated, _, infos = vec.step(actions)
+        expected = (offsets + step + 1) % 60 == 0
+        np.testing.assert_array_equal(terminated, expected)
+        for i, env in enumerate(envs):
+            pz_obs, pz_rew, _, _, pz_infos = env.step({a: float(actions[i, j]) for j, a in enumerate(AGENTS)})
+            assert _same_bits(rewards[i], np.array([pz_rew[a] for a in AGENTS]))
+            if terminated[i]:
+                _assert_game_equals(infos["final_observation"], infos, i, pz_obs, pz_infos)
+                reset_obs, _ = env.reset()
+                assert _same_bits(obs[i, 0], reset_obs["car_1"])
+            else:
+                _assert_game_equals(obs, infos, i, pz_obs, pz_infos)
+    np.testing.assert_array_equal(vec.step_count, (offsets + 35) % 60)
+
+
+def test_hypot_is_math_hypot_bit_for_bit():
+    rng = np.random.default_rng(2)
+    a = np.concatenate([np.abs(rng.normal(0.0, 20.0, 20000)), np.zeros(3), [1e-9, 3.0, 4.0]])
+    b = np.concatenate([np.abs(rng.normal(0.0, 20.0, 20000)), [0.0, 2.5, 0.0], [7.0, 4.0, 3.0]])
+    expected = np.array([math.hypot(x, y) for x, y in zip(a.tolist(), b.tolist(), strict=True)])
+    assert _same_bits(_hypot(a, b), expected)
+
+
+def test_seeding_per_game_and_reproducible():
+    obs_a, _ = VectorIntersectionEnv(3, seed=7).reset()
+    obs_b, _ = VectorIntersectionEnv(5).reset(seed=7)
+    assert _same_bits(obs_a, obs_b[:3])  # game i's seed depends on (seed, i) only, not on N
+    assert not np.array_equal(obs_b[0], obs_b[1])  # the games draw different initial states
+    assert not np.array_equal(VectorIntersectionEnv(3).reset(seed=8)[0], obs_a)
+    vec = VectorIntersectionEnv(2, seed=7)
+    first = vec.reset()[0]
+    second = vec.reset()[0]  # no seed: the generators continue, like env.reset() without a seed
+    env = parallel_env()
+    assert _same_bits(first[1, 0], env.reset(seed=game_seed(7, 1))[0]["car_1"])
+    assert _same_bits(second[1, 0], env.reset()[0]["car_1"])
+    assert _same_bits(vec.reset(seed=7)[0], first)
+
+
+def test_initial_states_given():
+    x0 = np.array([[16.0, 18.0, 17.5, 18.0], [19.0, 17.0, 15.0, 18.5]])
+    vec = VectorIntersectionEnv(2, x0=x0, seed=0)
+    obs, _ = vec.reset()
+    np.testing.assert_array_equal(vec.state, x0)
+    np.testing.assert_array_equal(obs[:, 0, :4], x0.astype(np.float32))
+    np.testing.assert_array_equal(obs[:, 1, :4], x0[:, [2, 3, 0, 1]].astype(np.float32))
+    for _ in range(60):
+        obs, _, terminated, _, _ = vec.step(np.zeros((2, 2)))
+    assert terminated.all()
+    np.testing.assert_array_equal(vec.state, x0)  # the auto-reset starts from x0 again
+    np.testing.assert_array_equal(vec.time, 0.0)
+    vec.reset(x0=[20.0, 18.0, 20.0, 18.0])  # this episode only
+    np.testing.assert_array_equal(vec.state, [[20.0, 18.0, 20.0, 18.0]] * 2)
+    vec.step(np.zeros((2, 2)))
+    np.testing.assert_allclose(vec.time, 0.05)
+
+
+def test_interface():
+    vec = VectorIntersectionEnv(3, theta=(1, 5), action_type="discrete")
+    assert (vec.num_envs, vec.num_agents, vec.agents, vec.observation_dim) == (3, 2, AGENTS, 7)
+    np.testing.assert_array_equal(vec.theta, [1.0, 5.0])
+    np.testing.assert_array_equal(vec.action_grid, DEFAULT_ACTION_GRID)
+    obs, infos = vec.reset(seed=0)
+    assert obs.shape == (3, 2, 7) and obs.dtype == np.float32
+    assert vec.state.shape == (3, 4) and vec.state.dtype == np.float64
+    out = vec.step(np.zeros((3, 2), dtype=np.int64))
+    assert [a.shape for a in out[:4]] == [(3, 2, 7), (3, 2), (3,), (3,)]
+    assert out[1].dtype == np.float64 and out[2].dtype == bool and out[3].dtype == bool
+    assert set(INFO_KEYS) <= set(out[4]) and set(INFO_KEYS) <= set(infos)
+    assert VectorIntersectionEnv(1).action_grid is None
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"num_envs": 0}, "num_envs must be an integer >= 1"),
+        ({"num_envs": 2.0}, "num_envs must be an integer >= 1"),
+        ({"num_envs": 2, "theta": "b_na"}, "theta must be"),
+        ({"num_envs": 2, "theta": (1, -5)}, "theta must be"),
+        ({"num_envs": 2, "reward_mode": "exact"}, "reward_mode must be one of"),
+        ({"num_envs": 2, "action_type": "box"}, "action_type must be one of"),
+        ({"num_envs": 2, "x0": [1.0, 2.0, 3.0]}, "x0 must be"),
+        ({"num_envs": 2, "x0": [2000.0, 18.0, 15.0, 18.0]}, "x0 must be"),
+        ({"num_envs": 2, "seed": -1}, "seed must be"),
+        ({"num_envs": 2, "params": {"dt": 0.1}}, "params must be a GameParams"),
+    ],
+)
+def test_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        VectorIntersectionEnv(**kwargs)
+
+
+def test_bad_actions_leave_the_games_unchanged():
+    vec = VectorIntersectionEnv(2, seed=0)
+    with pytest.raises(RuntimeError, match="reset"):
+        vec.step(np.zeros((2, 2)))
+    vec.reset()
+    before = vec.state
+    for bad, match in [
+        (np.zeros((3, 2)), r"shape \(2, 2\).*got shape \(3, 2\)"),
+        (np.zeros(2), "got shape"),
+        (np.array([[0.0, np.nan], [0.0, 0.0]]), "finite.*game 0, car 2"),
+        (np.array([["a", "b"], ["c", "d"]]), "got dtype"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            vec.step(bad)
+    np.testing.assert_array_equal(vec.state, before)
+    np.testing.assert_array_equal(vec.step_count, 0)
+    disc = VectorIntersectionEnv(2, action_type="discrete", seed=0)
+    disc.reset()
+    with pytest.raises(ValueError, match=r"indices in \[0, 4\].*got 5 at game 1, car 1"):
+        disc.step(np.array([[0, 0], [5, 0]]))
+    with pytest.raises(ValueError, match=r"integer array.*got dtype float64"):
+        disc.step(np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="seed must be"):
+        vec.reset(seed=1.5)
