@@ -44,6 +44,7 @@ __all__ = [
     "free_value",
     "initial_state",
     "observation",
+    "observation_from_state",
     "observation_scalar",
     "running_reward",
     "step",
@@ -444,24 +445,37 @@ def observation_scalar(
     )
 
 
+_OBS_INDEX = np.array([D1, V1, D2, V2, 4, 5, 6, *SWAP, 4, 6, 5])
+"""Entries of the global state (d1, v1, d2, v2, t, u1†, u2†) in car 1's then car 2's observation."""
+_OBS_INDEX.setflags(write=False)
+
+
+def observation_from_state(g: ArrayLike) -> NDArray[np.float32]:
+    """:func:`observation` of global states g (..., 7) = (d1, v1, d2, v2, t, u1†, u2†) (the env's ``state()``).
+
+    Returns float32 (..., 2, 7), each entry its float64 value rounded to float32 once.
+    """
+    g = np.asarray(g)
+    if g.ndim == 0 or g.shape[-1] != 7:
+        raise ValueError(f"global state must have shape (..., 7) as (d1, v1, d2, v2, t, u1, u2); got shape {g.shape}")
+    return g.astype(np.float32)[..., _OBS_INDEX].reshape(*g.shape[:-1], 2, 7)
+
+
 def observation(x: ArrayLike, t: ArrayLike, u_prev: ArrayLike) -> NDArray[np.float32]:
     """Both cars' observations, ego first, float32 (..., 2, 7): (own d, own v, other d, other v, t, own u†, other u†).
 
     x (..., 4) [m, m/s], t (...) [s], u_prev (..., 2) previous applied accelerations [m/s²]; row 1 is
-    car 2's view (:func:`swap_state` of the state, the accelerations swapped). Each entry is its
-    float64 input rounded to float32 once.
+    car 2's view (:func:`swap_state` of the state, the accelerations swapped).
     """
     x = _as_state(x)
     u_prev = np.asarray(u_prev, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
     shape = np.broadcast_shapes(x.shape[:-1], t.shape, u_prev.shape[:-1])
-    out = np.empty((*shape, 2, 7), dtype=np.float32)
-    out[..., 0, 0:4] = x
-    out[..., 1, 0:4] = x[..., list(SWAP)]
-    out[..., :, 4] = t[..., None]
-    out[..., 0, 5:7] = u_prev
-    out[..., 1, 5:7] = u_prev[..., ::-1]
-    return out
+    g = np.empty((*shape, 7))
+    g[..., 0:4] = x
+    g[..., 4] = t
+    g[..., 5:7] = u_prev
+    return observation_from_state(g)
 
 
 # ------------------------------------------------------------------ free value (the bound)

@@ -25,7 +25,7 @@ from gymnasium.utils import seeding
 from numpy.typing import ArrayLike, NDArray
 
 from .environment import IntersectionParallelEnv, _check_theta
-from .game import check_reward_mode, initial_state, observation, step_rows
+from .game import check_reward_mode, initial_state, observation_from_state, step_rows
 from .params import ACTION_TYPES, AGENTS, DEFAULT_PARAMS, GameParams
 from .rewards import _both_inside, _gap
 
@@ -57,45 +57,42 @@ def game_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence(seed, spawn_key=(index,)).generate_state(1, np.uint64)[0])
 
 
-def _two_product(a: NDArray[np.float64], b: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """(a·b rounded, its exact rounding error) by Dekker's splitting (no overflow/underflow for |a|, |b| < 1)."""
-    p = a * b
-    c = 134217729.0 * a  # 2^27 + 1
-    a_hi = c - (c - a)
-    a_lo = a - a_hi
-    c = 134217729.0 * b
-    b_hi = c - (c - b)
-    b_lo = b - b_hi
-    return p, ((a_hi * b_hi - p) + a_hi * b_lo + a_lo * b_hi) + a_lo * b_lo
+def _two_square(x: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(x² rounded, its exact rounding error): Dekker's splitting, exact for |x| < 1 (no overflow or underflow)."""
+    p = x * x
+    c = 134217729.0 * x  # 2^27 + 1
+    hi = c - (c - x)
+    lo = x - hi
+    return p, ((hi * hi - p) + 2.0 * hi * lo) + lo * lo
 
 
 def _hypot(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
     """√(a² + b²) of non-negative finite arrays, rounded as CPython's ``math.hypot`` rounds it.
 
     The PettingZoo env's distance is ``math.hypot`` of the two gaps (:func:`rewards.car_distance_scalar`);
-    ``np.hypot`` (libm) differs from it in the last bit for about 0.6 % of inputs. This is CPython's
-    algorithm (scale by a power of two, exact squares and sums, one differential correction), so the
-    distance info is bit-identical; tests/test_vector_env.py checks it against ``math.hypot``.
+    ``np.hypot`` (libm) differs from it in the last bit for about 0.6 % of inputs. These are the steps of
+    CPython's algorithm for two numbers (scale by a power of two, exact squares and sums, one
+    differential correction), so the distance info is bit-identical; tests/test_vector_env.py checks
+    it against ``math.hypot``. Not for subnormal inputs or ratios beyond 1e150 (gaps are neither).
     """
     top = np.maximum(a, b)
     scale = np.ldexp(1.0, -np.frexp(top)[1])
-    csum = np.ones_like(top)
-    frac1 = np.zeros_like(top)
-    frac2 = np.zeros_like(top)
-    for x in (a * scale, b * scale):
-        hi, lo = _two_product(x, x)
-        total = csum + hi
-        frac2 += (csum - total) + hi
-        csum = total
-        frac1 += lo
-    with np.errstate(invalid="ignore", divide="ignore"):
-        h = np.sqrt(csum - 1.0 + (frac1 + frac2))
-        hi, lo = _two_product(-h, h)
-        total = csum + hi
-        frac2 += (csum - total) + hi
-        frac1 += lo
-        h = h + (total - 1.0 + (frac1 + frac2)) / (2.0 * h)
-        return np.where(top == 0.0, 0.0, h / scale)
+    sq_a, err_a = _two_square(a * scale)
+    sq_b, err_b = _two_square(b * scale)
+    s1 = 1.0 + sq_a
+    s2 = s1 + sq_b
+    frac1 = (0.0 + err_a) + err_b
+    frac2 = (0.0 + ((1.0 - s1) + sq_a)) + ((s1 - s2) + sq_b)
+    with np.errstate(invalid="ignore", divide="ignore"):  # top = 0: 0/0 below, replaced by 0
+        h = np.sqrt(s2 - 1.0 + (frac1 + frac2))
+        sq_h, err_h = _two_square(h)
+        s3 = s2 - sq_h
+        frac2 += (s2 - s3) - sq_h
+        frac1 -= err_h
+        h += (s3 - 1.0 + (frac1 + frac2)) / (2.0 * h)
+        h /= scale
+    h[top == 0.0] = 0.0
+    return h
 
 
 class VectorIntersectionEnv:
@@ -174,20 +171,19 @@ class VectorIntersectionEnv:
         self._rngs: list[np.random.Generator] | None = None
         self._buffer: NDArray[np.float64] | None = None  # (K, N, 4) initial states drawn ahead
         self._buffer_pos = np.zeros(self.num_envs, dtype=np.int64)
-        self._x: NDArray[np.float64] | None = None  # (N, 4)
-        self._k = np.zeros(self.num_envs, dtype=np.int64)
-        self._u_prev = np.zeros((self.num_envs, 2))
+        self._g: NDArray[np.float64] | None = None  # (7, N) global states (d1, v1, d2, v2, t, u1_prev, u2_prev)
+        self._k = np.zeros(self.num_envs, dtype=np.int64)  # steps taken in each game's episode
 
     # ------------------------------------------------------------------ state
     @property
     def state(self) -> NDArray[np.float64]:
         """(N, 4) float64 joint states (d1, v1, d2, v2) [m, m/s] (a copy)."""
-        return self._require_reset().copy()
+        return self._require_reset()[:4].T.copy()
 
     @property
     def time(self) -> NDArray[np.float64]:
         """(N,) t = T·k/K [s] of each game's current step (exactly T at an episode's end, as the env)."""
-        return self.params.horizon * (self._k / self._n_steps)
+        return self._require_reset()[4].copy()
 
     @property
     def step_count(self) -> NDArray[np.int64]:
@@ -196,8 +192,7 @@ class VectorIntersectionEnv:
 
     def global_state(self) -> NDArray[np.float64]:
         """(N, 7) float64: the PettingZoo env's ``state()`` of each game, (d1, v1, d2, v2, t, u1_prev, u2_prev)."""
-        x = self._require_reset()
-        return np.concatenate([x, self.time[:, None], self._u_prev], axis=1)
+        return self._require_reset().T.copy()
 
     # ------------------------------------------------------------------ API
     def reset(
@@ -217,22 +212,20 @@ class VectorIntersectionEnv:
             self._seed_games(seed)
         elif self._rngs is None:
             self._seed_games(self._seed if self._seed is not None else int(np.random.SeedSequence().entropy))
-        every = np.arange(self.num_envs)
-        self._x = np.empty((self.num_envs, 4))
-        self._x[:] = self._initial_states(every) if x0 is None else x0
-        self._k[:] = 0
-        self._u_prev[:] = 0.0
-        d1, d2 = self._x[:, 0], self._x[:, 2]
-        zeros = np.zeros((self.num_envs, 2))
+        n = self.num_envs
+        self._g = self._fresh(np.arange(n)) if x0 is None else np.zeros((7, n))
+        if x0 is not None:
+            self._g[:4] = np.broadcast_to(x0, (n, 4)).T
+        self._k = np.zeros(n, dtype=np.int64)
         infos = {
-            "applied_action": zeros,
-            "reward_effort": zeros.copy(),
-            "reward_collision": np.zeros(self.num_envs),
-            "reward_terminal": zeros.copy(),
-            **self._contact_infos(d1, d2),
-            "_final_observation": np.zeros(self.num_envs, dtype=bool),
+            "applied_action": np.zeros((n, 2)),
+            "reward_effort": np.zeros((n, 2)),
+            "reward_collision": np.zeros(n),
+            "reward_terminal": np.zeros((n, 2)),
+            **self._contact_infos(self._g[0], self._g[2]),
+            "_final_observation": np.zeros(n, dtype=bool),
         }
-        return observation(self._x, self.time, self._u_prev), infos
+        return observation_from_state(self._g.T), infos
 
     def step(
         self, actions: ArrayLike
@@ -246,47 +239,45 @@ class VectorIntersectionEnv:
         (:data:`INFO_KEYS` of the step, plus ``_final_observation`` (N,) and, when a game ended,
         ``final_observation`` (N, 2, 7) whose rows are valid where ``_final_observation``).
         """
-        x = self._require_reset()
-        u1, u2 = self._parse_actions(actions)
+        g = self._require_reset()
+        u = self._parse_actions(actions)  # (N, 2) float64, a new array
         # --- validated: from here on nothing can fail
-        p = self.params
+        p, n = self.params, self.num_envs
         k = self._k + 1
         ended = k >= self._n_steps
         last = bool(ended[0]) if ended.all() or not ended.any() else ended
         (nd1, nv1, nd2, nv2), (e1, e2), collision, (t1, t2), (r1, r2) = step_rows(
-            x[:, 0], x[:, 1], x[:, 2], x[:, 3], u1, u2, self._theta, p, last, self.reward_mode
+            g[0], g[1], g[2], g[3], u[:, 0], u[:, 1], self._theta, p, last, self.reward_mode
         )
-        n = self.num_envs
-        x = np.stack((nd1, nv1, nd2, nv2), axis=1)
-        u = np.stack((u1, u2), axis=1)
-        rewards = np.stack((r1, r2), axis=1)
-        terminal = np.empty((n, 2))
+        new = np.empty((7, n))  # component-major: the core's inputs are contiguous rows
+        new[0], new[1], new[2], new[3] = nd1, nv1, nd2, nv2
+        new[4] = p.horizon * (k / self._n_steps)  # as the env: exactly T at the end
+        new[5:7] = u.T
+        rewards, effort, terminal = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
+        rewards[:, 0], rewards[:, 1] = r1, r2
+        effort[:, 0], effort[:, 1] = e1, e2
         terminal[:, 0], terminal[:, 1] = t1, t2
         infos = {
             "applied_action": u,
-            "reward_effort": np.stack((e1, e2), axis=1),
+            "reward_effort": effort,
             "reward_collision": collision,
             "reward_terminal": terminal,
             **self._contact_infos(nd1, nd2),
             "_final_observation": ended,
         }
-        self._x, self._k, self._u_prev = x, k, u
-        obs = observation(x, p.horizon * (k / self._n_steps), u)
-        if last is not False:
+        obs = observation_from_state(new.T)
+        self._g, self._k = new, k
+        if last is not False:  # same-step autoreset of the games that ended
             infos["final_observation"] = obs
             games = np.flatnonzero(ended)
             if games.size == n:  # every game ends at T together (episodes have one length): no copies
-                self._x, self._k, self._u_prev = self._initial_states(games), np.zeros(n, np.int64), np.zeros((n, 2))
-                obs = observation(self._x, 0.0, self._u_prev)
+                self._g, self._k = self._fresh(games), np.zeros(n, dtype=np.int64)
+                obs = observation_from_state(self._g.T)
             else:
-                self._x = x.copy()
-                self._x[games] = self._initial_states(games)
-                self._k = k.copy()
+                self._g, self._k, obs = new.copy(), k.copy(), obs.copy()
+                self._g[:, games] = self._fresh(games)
                 self._k[games] = 0
-                self._u_prev = u.copy()
-                self._u_prev[games] = 0.0
-                obs = obs.copy()
-                obs[games] = observation(self._x[games], 0.0, self._u_prev[games])
+                obs[games] = observation_from_state(self._g[:, games].T)
         return obs, rewards, ended, np.zeros(n, dtype=bool), infos
 
     # --------------------------------------------------------------- helpers
@@ -302,10 +293,16 @@ class VectorIntersectionEnv:
         self._buffer = None
         self._buffer_pos[:] = 0
 
+    def _fresh(self, games: NDArray[np.int64]) -> NDArray[np.float64]:
+        """(7, M) global states of ``games`` at the start of their next episode (t = 0, no previous actions)."""
+        out = np.zeros((7, games.size))
+        out[:4] = self._initial_states(games).T
+        return out
+
     def _initial_states(self, games: NDArray[np.int64]) -> NDArray[np.float64]:
         """(M, 4) the next episode's initial states of ``games``: the constructor's x0, else each game's next draw."""
         if self._x0 is not None:
-            return np.array(np.broadcast_to(self._x0, (self.num_envs, 4))[games])
+            return np.broadcast_to(self._x0, (self.num_envs, 4))[games]
         k_ahead = _BUFFER_EPISODES
         if self._buffer is None:
             self._buffer = np.empty((k_ahead, self.num_envs, 4))
@@ -318,7 +315,32 @@ class VectorIntersectionEnv:
         self._buffer_pos[games] = pos + 1
         return self._buffer[pos, games]
 
-    def _parse_actions(self, actions: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def _parse_actions(self, actions: Any) -> NDArray[np.float64]:
+        """(N, 2) float64 accelerations to apply (a new array), or a ValueError saying what is accepted."""
+        a = np.asarray(actions)
+        if a.shape == (self.num_envs, 2, 1):
+            a = a[..., 0]
+        if self.action_grid is None:
+            if a.shape != (self.num_envs, 2):
+                self._refuse(f"got shape {a.shape}")
+            if a.dtype.kind not in "iuf":
+                self._refuse(f"got dtype {a.dtype}")
+            a = a.astype(np.float64, copy=False)
+            if not np.isfinite(a).all():
+                bad = np.argwhere(~np.isfinite(a))[0]
+                self._refuse(f"got {a[tuple(bad)]} at game {bad[0]}, car {bad[1] + 1}")
+            return np.clip(a, self.params.u_min, self.params.u_max)
+        if a.shape != (self.num_envs, 2):
+            self._refuse(f"got shape {a.shape}")
+        if a.dtype.kind not in "iu":
+            self._refuse(f"got dtype {a.dtype}")
+        bad_index = (a < 0) | (a >= len(self.action_grid))
+        if bad_index.any():
+            bad = np.argwhere(bad_index)[0]
+            self._refuse(f"got {a[tuple(bad)]} at game {bad[0]}, car {bad[1] + 1}")
+        return self.action_grid[a]
+
+    def _refuse(self, what: str) -> None:
         n = self.num_envs
         if self.action_grid is None:
             accepted = f"a float array of shape ({n}, 2): finite accelerations [m/s²] of (car_1, car_2) per game"
@@ -327,30 +349,7 @@ class VectorIntersectionEnv:
                 f"an integer array of shape ({n}, 2): indices in [0, {len(self.action_grid) - 1}] into action_grid "
                 f"{tuple(self.action_grid.tolist())} of (car_1, car_2) per game"
             )
-        try:
-            a = np.asarray(actions)
-        except Exception:
-            raise ValueError(f"actions must be {accepted}; got {type(actions).__name__}") from None
-        if a.shape == (n, 2, 1):
-            a = a[..., 0]
-        if a.shape != (n, 2):
-            raise ValueError(f"actions must be {accepted}; got shape {a.shape}")
-        if self.action_grid is None:
-            if a.dtype.kind not in "iuf":
-                raise ValueError(f"actions must be {accepted}; got dtype {a.dtype}")
-            a = a.astype(np.float64, copy=False)
-            if not np.isfinite(a).all():
-                bad = np.argwhere(~np.isfinite(a))[0]
-                raise ValueError(f"actions must be {accepted}; got {a[tuple(bad)]} at game {bad[0]}, car {bad[1] + 1}")
-            a = np.clip(a, self.params.u_min, self.params.u_max)
-            return a[:, 0], a[:, 1]
-        if a.dtype.kind not in "iu":
-            raise ValueError(f"actions must be {accepted}; got dtype {a.dtype}")
-        if a.size and (a.min() < 0 or a.max() >= len(self.action_grid)):
-            bad = np.argwhere((a < 0) | (a >= len(self.action_grid)))[0]
-            raise ValueError(f"actions must be {accepted}; got {a[tuple(bad)]} at game {bad[0]}, car {bad[1] + 1}")
-        u = self.action_grid[a]
-        return u[:, 0], u[:, 1]
+        raise ValueError(f"actions must be {accepted}; {what}")
 
     def _check_x0(self, x0: ArrayLike, what: str) -> NDArray[np.float64]:
         d_b, v_b = self._x0_bounds
@@ -378,9 +377,9 @@ class VectorIntersectionEnv:
         return None if seed is None else int(seed)
 
     def _require_reset(self) -> NDArray[np.float64]:
-        if self._x is None:
+        if self._g is None:
             raise RuntimeError("call reset() before step() or reading the state")
-        return self._x
+        return self._g
 
     def __repr__(self) -> str:
         return (
