@@ -275,10 +275,14 @@ class VectorIntersectionEnv:
                 obs = observation_from_state(self._g.T)
             else:
                 self._g, self._k, obs = new.copy(), k.copy(), obs.copy()
-                self._g[:, games] = self._fresh(games)
-                self._k[games] = 0
-                obs[games] = observation_from_state(self._g[:, games].T)
+                obs[games] = self._reset_games(games)
         return obs, rewards, ended, np.zeros(n, dtype=bool), infos
+
+    def _reset_games(self, games: NDArray[np.int64]) -> NDArray[np.float32]:
+        """Start the next episode of ``games`` (indices, in place; the others go on); their observations (M, 2, 7)."""
+        self._g[:, games] = self._fresh(games)
+        self._k[games] = 0
+        return observation_from_state(self._g[:, games].T)
 
     # --------------------------------------------------------------- helpers
     def _contact_infos(self, d1: NDArray[np.float64], d2: NDArray[np.float64]) -> dict[str, NDArray[np.float64]]:
