@@ -5,7 +5,10 @@ for the env): :func:`initial_state`, :func:`transition`, :func:`step` (transitio
 reward: THE episode rule r_k = dt·f(x_k, u_k) for k = 0..K−1, plus c(x_K) on the last step),
 :func:`running_reward`, :func:`terminal_reward`, :func:`observation` and :func:`episode_return`
 of a control sequence. The env, the rollout engine, the agents' action values and the
-equilibrium replay all call it. Two reward modes (:data:`REWARD_MODES`, docs/game.md): "sampled"
+equilibrium replay all call it. Three paths run the same formula code: Python floats
+(:func:`step_scalar`, the PettingZoo env), broadcast arrays (:func:`step`) and 1-D arrays of N games
+(:func:`step_rows`, the vectorised env), the last bit-identical row for row to the scalar path.
+Two reward modes (:data:`REWARD_MODES`, docs/game.md): "sampled"
 (the paper's left-point dt·f(x_k, u_k), the default) and "integrated" (∫ f over the step under the
 step's constant accelerations: effort exactly, the collision term by composite Gauss–Legendre).
 

@@ -199,3 +199,28 @@ def test_bad_actions_leave_the_games_unchanged():
         disc.step(np.zeros((2, 2)))
     with pytest.raises(ValueError, match="seed must be"):
         vec.reset(seed=1.5)
+
+
+@pytest.mark.parametrize("reward_mode", ["sampled", "integrated"])
+def test_step_rows_is_step_scalar_row_for_row(reward_mode):
+    """game.step_rows on N states (many in and near the zones) equals game.step_scalar of each, bit for bit."""
+    from intersection_env import game
+
+    rng = np.random.default_rng(3)
+    n = 400
+    x = np.column_stack([rng.uniform(25, 45, n), rng.uniform(0, 30, n), rng.uniform(25, 45, n), rng.uniform(0, 30, n)])
+    u = rng.uniform(-5.0, 10.0, size=(n, 2))
+    last = rng.random(n) < 0.5
+    theta = (1.0, 5.0)
+    rows = game.step_rows(*x.T, u[:, 0], u[:, 1], theta, last=last, reward_mode=reward_mode)
+    for i in range(n):
+        ref = game.step_scalar(tuple(x[i].tolist()), *u[i].tolist(), theta, last=bool(last[i]), reward_mode=reward_mode)
+        assert _same_bits(np.array([a[i] for a in rows.next_state]), np.array(ref.next_state))
+        assert _same_bits(np.array([a[i] for a in rows.reward]), np.array(ref.reward))
+        assert _same_bits(rows.collision[i], np.float64(ref.collision))
+    assert (rows.collision < -1.0).sum() > 50  # the collision term was large on many rows
+    g = np.column_stack([x, rng.uniform(0, 3, n), u])
+    obs = game.observation_from_state(g)
+    for i in range(0, n, 37):
+        ref = game.observation_scalar(tuple(x[i].tolist()), float(g[i, 4]), tuple(u[i].tolist()))
+        assert _same_bits(obs[i, 0], ref[0]) and _same_bits(obs[i, 1], ref[1])
