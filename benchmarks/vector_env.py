@@ -1,6 +1,6 @@
 """Game steps per second of the native vectorised env against the plain PettingZoo loop, in one run.
 
-    python benchmarks/vector_env.py                    # ~40 s
+    python benchmarks/vector_env.py                    # ~45 s
     python benchmarks/vector_env.py --seconds 1 --sizes 1 64 4096
 
 Rows:
@@ -9,6 +9,9 @@ Rows:
 - ``VectorIntersectionEnv N``: ``step`` of N games over (N, 2) actions drawn beforehand, same-step
   auto-reset included; a step of N games counts N game steps.
   ``integrated`` rows: ``reward_mode="integrated"`` (the 64-node quadrature where a car is near a zone).
+- ``SB3 VecEnv adapter`` / ``TorchRL adapter``: the same N = 4096 games through
+  ``intersection_env.adapters`` (SB3: ``step`` of 2N cars with its per-car info dicts; TorchRL:
+  ``step_and_maybe_reset`` with tensordicts), when the library is installed.
 
 Rates divide by this process's CPU time ("what one core delivers" when other jobs share the
 machine), with numpy's BLAS/OpenMP threads set to 1 and the process pinned to one core when the
@@ -62,11 +65,48 @@ def time_vector(n: int, seconds: float, reward_mode: str = "sampled", action_typ
     return steps * n / (time.process_time() - cpu0)
 
 
+def time_adapter(kind: str, n: int, seconds: float) -> float | None:
+    """Game steps per CPU second through the SB3 VecEnv or the TorchRL env at N games; None without the library."""
+    from intersection_env import adapters
+
+    try:
+        env = adapters.sb3_vec_env(n, seed=0) if kind == "sb3" else adapters.torchrl_env(n, seed=0)
+    except ImportError:
+        return None
+    rng = np.random.default_rng(0)
+    if kind == "sb3":
+        env.reset()
+        actions = rng.uniform(-5.0, 10.0, size=(8, 2 * n, 1)).astype(np.float32)
+
+        def one(i):
+            env.step(actions[i % 8])
+
+    else:
+        import torch
+
+        td = env.reset()
+        actions = torch.as_tensor(rng.uniform(-5.0, 10.0, size=(8, n, 2, 1)).astype(np.float32))
+
+        def one(i):
+            nonlocal td
+            td.set(("car", "action"), actions[i % 8])
+            _, td = env.step_and_maybe_reset(td)
+
+    steps, i = 0, 0
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    while time.perf_counter() - wall0 < seconds or steps < 2 * 60:
+        one(i)
+        steps += 1
+        i += 1
+    return steps * n / (time.process_time() - cpu0)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=3.0, help="duration of each measurement [s]")
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 4096, 16384], help="numbers of games N")
     parser.add_argument("--no-integrated", action="store_true", help="skip the integrated reward mode rows")
+    parser.add_argument("--no-adapters", action="store_true", help="skip the SB3 and TorchRL adapter rows")
     parser.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU core")
     args = parser.parse_args(argv)
     if args.seconds <= 0 or any(n < 1 for n in args.sizes):
@@ -96,6 +136,11 @@ def main(argv: list[str] | None = None) -> int:
             time_vector(TARGET_N, args.seconds, "sampled", "discrete"),
         )
     )
+    if not args.no_adapters:
+        for kind, label in (("sb3", "SB3 VecEnv adapter"), ("torchrl", "TorchRL adapter")):
+            rate = time_adapter(kind, TARGET_N, args.seconds)
+            if rate is not None:
+                rows.append((label, "sampled", TARGET_N, rate))
     print(
         f"python {platform.python_version()}, numpy {np.__version__}, {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} cores, pinned: {pinned}, load average {os.getloadavg()[0]:.1f}"
