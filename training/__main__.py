@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "closed-loop": ("training.value_report", "closed-loop check of the value networks against the equilibria"),
     "aggregate": ("training.aggregate", "rounds of roll out -> solve at visited states -> retrain the value networks"),
     "visited": ("training.visited", "build the visited-state test set (certified equilibria where the agents look)"),
+    "study": ("training.study", "H1/H2/H3, policy claims and closed loop over a dense space, per seed, with intervals"),
     "evaluate": (
         "training.evaluate",
         "the paper's evaluation: sweep the interaction space, test H1/H2, write tables, report and pictures",

@@ -11,6 +11,12 @@ env: ``r_k = dt·f(x_k, u_k; θ*)`` for k = 0..K−1, plus ``c(x_K)`` on the las
 the rewards and values the decisions and the evaluation use), and alongside it the same episode
 with "integrated" rewards (∫ f over each step; ``values_integrated``, docs/game.md).
 
+Other decision steps: ``params=GameParams(dt=ΔT)`` (any ΔT that divides T) lets the cars decide and
+update their belief every ΔT, with Q = ΔT·f + V̂(x⁺, t + ΔT) (the networks are continuous-time
+values). The sampled reward is then ΔT·f(x_k, u_k), the collision term sampled once per ΔT, so it is
+not comparable across ΔT; the integrated reward is (steps longer than ``max_integration_step`` are
+integrated in pieces), which is why the ΔT study (docs/study.md) compares integrated values.
+
 What the agents *see* is what the env's observations carry: by default the states and
 previous actions that enter Q and the likelihoods are rounded to float32, as the env's
 float32 observation rounds them, so a sweep here is the env stepped with the policy objects,
@@ -23,7 +29,8 @@ value that float32 represents exactly (the default grid does).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -35,7 +42,7 @@ from agents.policies import default_value_set, planning_estimate
 from agents.protocols import ValueSet
 from agents.q_values import DEFAULT_GRID, action_values, check_grid, greedy_action_index, pair_order, resolve_params
 from intersection_env import game
-from intersection_env.params import THETA_PAIRS, THETA_VALUES, GameParams
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, THETA_VALUES, GameParams
 from intersection_env.rewards import car_distance, physical_collision
 
 __all__ = ["RolloutBatch", "Scenario", "run_scenarios"]
@@ -123,6 +130,26 @@ class RolloutBatch:
         return self.values_integrated.sum(axis=-1)
 
 
+def _integrated_step_reward(
+    x: NDArray[np.float64],
+    u: NDArray[np.float64],
+    theta: NDArray[np.float64],
+    params: GameParams,
+    last: bool,
+    sub_params: GameParams,
+    n_sub: int,
+) -> NDArray[np.float64]:
+    """(S, 2) ∫ f over one decision step of ``params.dt`` (plus c(x⁺) if ``last``), in ``n_sub`` pieces of
+    ``sub_params.dt`` under the same held accelerations (one piece: the core's call itself)."""
+    if n_sub == 1:
+        return game.step_reward(x, u, theta, params, last, "integrated")
+    total = np.zeros_like(x[:, :2])
+    for j in range(n_sub):
+        total += game.step_reward(x, u, theta, sub_params, last and j == n_sub - 1, "integrated")
+        x = game.transition(x, u, sub_params)
+    return total
+
+
 def run_scenarios(
     scenarios: list[Scenario],
     value_set: ValueSet | None = None,
@@ -132,6 +159,7 @@ def run_scenarios(
     progress: bool = False,
     observation_dtype: type = np.float32,
     dedupe: bool = True,
+    max_integration_step: float = DEFAULT_PARAMS.dt,
 ) -> RolloutBatch:
     """Run every scenario to T, all in lock step.
 
@@ -157,6 +185,12 @@ def run_scenarios(
     dedupe : bool
         Evaluate Q once per distinct (state, previous actions) of a step and share it between the
         scenarios in that state (same result: Q is a function of (x, t, u†) alone).
+    max_integration_step : float
+        Longest piece [s] the "integrated" reward integrates in one go (default the env's 0.05 s). A
+        decision step dt longer than it is split into m = ceil(dt / max_integration_step) equal sub-steps
+        with the same held accelerations, each integrated by the core and summed (the integral is split,
+        not approximated: the core's quadrature panels stay as short as at the env's step). At dt ≤ it
+        (every default run) the step is one piece, exactly as before. The sampled rewards are never split.
 
     Returns
     -------
@@ -182,6 +216,10 @@ def run_scenarios(
         return a.astype(seen).astype(np.float64)
 
     n, n_steps, dt = len(scenarios), params.n_steps, params.dt
+    if not (isinstance(max_integration_step, (int, float)) and max_integration_step > 0):
+        raise ValueError(f"max_integration_step must be a positive number of seconds (got {max_integration_step!r})")
+    n_sub = max(1, math.ceil(dt / max_integration_step - 1e-9))
+    sub_params = params if n_sub == 1 else replace(params, horizon=dt, dt=dt / n_sub)
 
     x = np.array([s.x0 for s in scenarios])
     log_p0 = np.stack([s.log_p0 for s in scenarios])
@@ -233,7 +271,7 @@ def run_scenarios(
         last = k == n_steps - 1
         outcome = game.step(x, u, theta_star, params, last)
         rewards[:, k] = outcome.reward
-        rewards_integrated[:, k] = game.step_reward(x, u, theta_star, params, last, "integrated")
+        rewards_integrated[:, k] = _integrated_step_reward(x, u, theta_star, params, last, sub_params, n_sub)
         x = outcome.next_state
         if update_beliefs:
             log_p = update_log_belief(log_p, log_p0, q, idx, epsilon)

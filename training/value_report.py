@@ -39,6 +39,7 @@ __all__ = [
     "ValueReport",
     "accuracy",
     "closed_loop_report",
+    "closed_loop_reports",
     "register",
     "theta_names",
     "value_report",
@@ -249,15 +250,18 @@ class ClosedLoopReport:
         return asdict(self)
 
 
-def _replay_social(data: Any, k: int, theta: tuple[float, float], params: GameParams) -> float:
-    """Social value the env pays the equilibrium of case ``k`` (:func:`~intersection_env.nash.replay_return`);
-    NaN if the case's trajectory does not span the horizon (test data sets may hold partial trajectories)."""
+def _replay_social(
+    data: Any, k: int, theta: tuple[float, float], params: GameParams, reward_mode: str = "sampled"
+) -> float:
+    """Social value the env pays the equilibrium of case ``k`` (:func:`~intersection_env.nash.replay_return`)
+    under ``reward_mode``; NaN if the case's trajectory does not span the horizon (test data sets may hold
+    partial trajectories)."""
     from intersection_env.nash import replay_return
 
     p = data.case_points(k)
     if p["t"][0] > 1e-6 or p["t"][-1] < params.horizon - 1e-6:
         return math.nan
-    returns, _ = replay_return(p["t"], p["costate"], p["x"][0], theta, params)
+    returns, _ = replay_return(p["t"], p["costate"], p["x"][0], theta, params, reward_mode=reward_mode)
     return float(returns.sum())
 
 
@@ -273,6 +277,7 @@ def closed_loop_report(
     params: GameParams = DEFAULT_PARAMS,
     tolerance: float = 0.05,
     grid: tuple[float, ...] = DEFAULT_GRID,
+    reward_mode: str = "sampled",
 ) -> dict[str, ClosedLoopReport]:
     """Closed-loop argmax-Q play vs the BVP equilibria of the test split (the paper's Fig. 4e,f).
 
@@ -281,16 +286,34 @@ def closed_loop_report(
     same car reaches the physical zone start R/2 − W/2 first (the manifest's ``first``; both by
     :func:`~intersection_env.game.first_to_zone`, the solver's rule). The cars decide every
     ``params.dt`` (a finer step than the env's separates the networks' error from the env's
-    discretisation: the networks are continuous-time values).
+    discretisation: the networks are continuous-time values). ``reward_mode`` is how the closed loop
+    and the replay are paid (docs/game.md): "sampled" (the env's default) or "integrated".
 
     Beside it (``*_env``, ``replay_*``): the equilibrium's own controls replayed with the same step and
     rewards (:func:`~intersection_env.nash.replay_return`). Its gap to V1 + V2 is the discretisation
     floor: the env sums the collision term at the step starts only, and its sigmoid edges (~6 ms) are
     far shorter than 0.05 s, so even the exact equilibrium is paid a few per cent more or less.
     """
+    return closed_loop_reports(data, models, thetas, params, tolerance, grid, (reward_mode,))[reward_mode]
+
+
+def closed_loop_reports(
+    data: str | Path | None = None,
+    models: str | Path | None = None,
+    thetas: Iterable[Any] = THETA_PAIRS,
+    params: GameParams = DEFAULT_PARAMS,
+    tolerance: float = 0.05,
+    grid: tuple[float, ...] = DEFAULT_GRID,
+    reward_modes: tuple[str, ...] = ("sampled", "integrated"),
+) -> dict[str, dict[str, ClosedLoopReport]]:
+    """:func:`closed_loop_report` under each of ``reward_modes`` from one closed-loop run per θ pair:
+    {reward mode: {θ pair: report}} (the engine pays every episode both ways)."""
     from agents.value_net import load_value_models
+    from intersection_env.game import check_reward_mode
     from training.dataset import load_manifest, load_split
 
+    for mode in reward_modes:
+        check_reward_mode(mode)
     data = default_data_dir() if data is None else data
     from training.rollout import Scenario, run_scenarios
 
@@ -298,62 +321,79 @@ def closed_loop_report(
     manifest = load_manifest(data, params)
     value_set = load_value_models(thetas, models, params)
     times = np.arange(params.n_steps + 1) * params.dt
-    out: dict[str, ClosedLoopReport] = {}
+    out: dict[str, dict[str, ClosedLoopReport]] = {mode: {} for mode in reward_modes}
     for theta in thetas:
         test = load_split(data, theta, "test", params)
         first0 = test.case == np.arange(len(test.case_ids))[:, None]
         bvp_social = np.array([test.value[m][np.argmin(test.t[m])].sum() for m in first0], dtype=np.float64)
         th = theta_pair(theta)
-        replay_social = np.array([_replay_social(test, k, th, params) for k in range(len(test.case_ids))])
         bvp_first = np.array([int(manifest["cases"][cid]["first"]) for cid in test.case_ids])
         th1, th2 = theta.split("_")
         scenarios = [Scenario(tuple(x0), theta=(th1, th2), empathy=("complete", "complete")) for x0 in test.x0]
         # the cars see exact states: this checks the networks, not the env's float32 observations
         batch = run_scenarios(scenarios, value_set, grid, params=params, observation_dtype=np.float64)
-        states, ret = batch.states, batch.values
-        cl_first = first_to_zone(times, states, params)
-        gap = (ret.sum(-1) - bvp_social) / np.abs(bvp_social)
-        gap_env = (ret.sum(-1) - replay_social) / np.abs(replay_social)
-        floor = (replay_social - bvp_social) / np.abs(bvp_social)
-        same = cl_first == bvp_first
-        close = np.abs(gap) <= tolerance
-        close_env = np.abs(gap_env) <= tolerance
-        replayed = np.isfinite(replay_social)
+        cl_first = first_to_zone(times, batch.states, params)
         # symmetric ties: both mirror equilibria are equally valid, see value_report
         tie = symmetric_tie(test.x0, th)
-        out[theta] = ClosedLoopReport(
-            n_cases=len(test.case_ids),
-            same_first=float(same.mean()),
-            within_tolerance=float(close.mean()),
-            both=float((same & close).mean()),
-            mean_abs_gap=float(np.abs(gap).mean()),
-            median_abs_gap=float(np.median(np.abs(gap))),
-            max_abs_gap=float(np.abs(gap).max()),
-            median_abs_diff=float(np.median(np.abs(ret.sum(-1) - bvp_social))),
-            within_tolerance_env=_nan_mean(close_env, replayed),
-            both_env=_nan_mean(same & close_env, replayed),
-            median_abs_gap_env=float(np.median(np.abs(gap_env[replayed]))) if replayed.any() else math.nan,
-            replay_within_tolerance=_nan_mean(np.abs(floor) <= tolerance, replayed),
-            replay_median_abs_gap=float(np.median(np.abs(floor[replayed]))) if replayed.any() else math.nan,
-            n_tie_cases=int(tie.sum()),
-            both_excl_ties=float((same & close)[~tie].mean()) if (~tie).any() else float("nan"),
-            cases=[
-                ClosedLoopCase(
-                    case=cid,
-                    x0=[float(v) for v in test.x0[k]],
-                    bvp_social_value=float(bvp_social[k]),
-                    closed_loop_social_value=float(ret[k].sum()),
-                    rel_gap=float(gap[k]),
-                    replay_social_value=float(replay_social[k]),
-                    rel_gap_env=float(gap_env[k]),
-                    bvp_first=int(bvp_first[k]),
-                    closed_loop_first=int(cl_first[k]),
-                    symmetric_tie=bool(tie[k]),
-                )
-                for k, cid in enumerate(test.case_ids)
-            ],
-        )
+        for mode in reward_modes:
+            ret = batch.values if mode == "sampled" else batch.values_integrated
+            replay_social = np.array([_replay_social(test, k, th, params, mode) for k in range(len(test.case_ids))])
+            out[mode][theta] = _closed_loop_summary(
+                test, bvp_social, bvp_first, ret, replay_social, cl_first, tie, tolerance
+            )
     return out
+
+
+def _closed_loop_summary(
+    test: Any,
+    bvp_social: NDArray,
+    bvp_first: NDArray,
+    ret: NDArray,
+    replay_social: NDArray,
+    cl_first: NDArray,
+    tie: NDArray,
+    tolerance: float,
+) -> ClosedLoopReport:
+    """The :class:`ClosedLoopReport` of one θ pair and reward mode from the closed loop's returns ``ret`` (S, 2)."""
+    gap = (ret.sum(-1) - bvp_social) / np.abs(bvp_social)
+    gap_env = (ret.sum(-1) - replay_social) / np.abs(replay_social)
+    floor = (replay_social - bvp_social) / np.abs(bvp_social)
+    same = cl_first == bvp_first
+    close = np.abs(gap) <= tolerance
+    close_env = np.abs(gap_env) <= tolerance
+    replayed = np.isfinite(replay_social)
+    return ClosedLoopReport(
+        n_cases=len(test.case_ids),
+        same_first=float(same.mean()),
+        within_tolerance=float(close.mean()),
+        both=float((same & close).mean()),
+        mean_abs_gap=float(np.abs(gap).mean()),
+        median_abs_gap=float(np.median(np.abs(gap))),
+        max_abs_gap=float(np.abs(gap).max()),
+        median_abs_diff=float(np.median(np.abs(ret.sum(-1) - bvp_social))),
+        within_tolerance_env=_nan_mean(close_env, replayed),
+        both_env=_nan_mean(same & close_env, replayed),
+        median_abs_gap_env=float(np.median(np.abs(gap_env[replayed]))) if replayed.any() else math.nan,
+        replay_within_tolerance=_nan_mean(np.abs(floor) <= tolerance, replayed),
+        replay_median_abs_gap=float(np.median(np.abs(floor[replayed]))) if replayed.any() else math.nan,
+        n_tie_cases=int(tie.sum()),
+        both_excl_ties=float((same & close)[~tie].mean()) if (~tie).any() else float("nan"),
+        cases=[
+            ClosedLoopCase(
+                case=cid,
+                x0=[float(v) for v in test.x0[k]],
+                bvp_social_value=float(bvp_social[k]),
+                closed_loop_social_value=float(ret[k].sum()),
+                rel_gap=float(gap[k]),
+                replay_social_value=float(replay_social[k]),
+                rel_gap_env=float(gap_env[k]),
+                bvp_first=int(bvp_first[k]),
+                closed_loop_first=int(cl_first[k]),
+                symmetric_tie=bool(tie[k]),
+            )
+            for k, cid in enumerate(test.case_ids)
+        ],
+    )
 
 
 def _strict_json(obj: Any) -> Any:
@@ -433,7 +473,9 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
     try:
         grid = tuple(args.grid) if args.grid else DEFAULT_GRID
         params = DEFAULT_PARAMS if args.dt is None else replace(DEFAULT_PARAMS, dt=args.dt)
-        report = closed_loop_report(args.data, args.models, thetas, params, tolerance=args.tolerance, grid=grid)
+        report = closed_loop_report(
+            args.data, args.models, thetas, params, tolerance=args.tolerance, grid=grid, reward_mode=args.reward
+        )
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from None
     if args.json:
@@ -446,8 +488,8 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
         grid = f"{len(values)} values {min(values):g}…{max(values):g}"
     dt = DEFAULT_PARAMS.dt if args.dt is None else args.dt
     print(
-        f"Closed loop (both cars argmax Q every {dt:g} s, true θ, grid {grid}) vs BVP equilibria, "
-        f"test split of {args.data}"
+        f"Closed loop (both cars argmax Q every {dt:g} s, true θ, grid {grid}, {args.reward} rewards) vs BVP "
+        f"equilibria, test split of {args.data}"
     )
     print(
         f"{'theta':7s} {'cases':>5s} {'same first':>10s} {f'|gap|<={tol:g}%':>11s} {'both':>6s} "
@@ -504,6 +546,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             type=float,
             help="decision step [s] of the closed loop (default the env's 0.05; must divide T = 3 s): a finer step "
             "separates the networks' error from the env's discretisation",
+        )
+        p.add_argument(
+            "--reward",
+            choices=("sampled", "integrated"),
+            default="sampled",
+            help="how the closed loop and the replay are paid (docs/game.md; default sampled, the env's)",
         )
         p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair (NaN as null)")
         p.set_defaults(func=_cmd_closed_loop)
