@@ -228,3 +228,53 @@ def test_engine_equals_env_with_the_shipped_models():
         np.testing.assert_allclose(ep["rewards"].sum(axis=0), batch.values[s_i], rtol=1e-12, atol=1e-9)
         np.testing.assert_array_equal(ep["states"], batch.states[s_i], err_msg=f"scenario {s_i}")
         np.testing.assert_allclose(ep["beliefs"][:, 0], batch.beliefs[s_i, :-1], rtol=0, atol=1e-5)
+
+
+def _integrated_by_hand(states, actions, theta, dt, n_sub=20001):
+    """∫ f over each held step of length dt by a fine trapezoid along the quadratic paths, plus c(x_K)."""
+    p = DEFAULT_PARAMS
+    sub = np.linspace(0.0, dt, n_sub)
+    total = np.zeros(2)
+    for x, u in zip(states[:-1], actions, strict=True):
+        d1 = x[0] + x[1] * sub + 0.5 * u[0] * sub**2
+        d2 = x[2] + x[3] * sub + 0.5 * u[1] * sub**2
+        g = [
+            (1 / (1 + np.exp(-p.sigmoid_sharpness * (d - p.crossing + th * p.car_width / 2))))
+            * (1 / (1 + np.exp(p.sigmoid_sharpness * (d - p.zone_exit))))
+            for d, th in ((d1, theta[0]), (d2, theta[1]))
+        ]
+        total += -dt * u**2 - p.collision_weight * np.trapezoid(g[0] * g[1], sub)
+    x_end = states[-1]
+    return total + p.progress_weight * x_end[[0, 2]] - (x_end[[1, 3]] - p.v_ref) ** 2
+
+
+def test_long_decision_steps_integrate_the_reward_in_pieces():
+    """At ΔT = 1 s the integrated value is ∫ f along the held accelerations (a fine trapezoid by hand), which
+    one Gauss–Legendre piece per 1 s step misses; the sampled value pays ΔT·f at the decision instants."""
+    from dataclasses import replace
+
+    params = replace(DEFAULT_PARAMS, dt=1.0)
+    scen = SCENARIOS[:4]
+    pieces = run_scenarios(scen, AnalyticValueSet(), params=params)
+    whole = run_scenarios(scen, AnalyticValueSet(), params=params, max_integration_step=1.0)
+    assert pieces.states.shape == (4, 4, 4)
+    assert np.all(pieces.states[..., [1, 3]] > 0)  # no car stops: the by-hand quadratic paths hold
+    np.testing.assert_array_equal(pieces.states, whole.states)  # the decisions never see the integrated reward
+    errors_pieces, errors_whole = [], []
+    for s_i, s in enumerate(scen):
+        theta = np.array([THETA_VALUES[t] for t in s.theta])
+        by_hand = _integrated_by_hand(pieces.states[s_i], pieces.actions[s_i], theta, 1.0, 80001)
+        np.testing.assert_allclose(pieces.values_integrated[s_i], by_hand, rtol=0, atol=0.05)
+        errors_pieces.append(np.abs(pieces.values_integrated[s_i] - by_hand).max())
+        errors_whole.append(np.abs(whole.values_integrated[s_i] - by_hand).max())
+        # sampled: ΔT·f(x_k, u_k) at the decision instants (the env's rule at this step)
+        np.testing.assert_allclose(pieces.values[s_i], pieces.rewards[s_i].sum(axis=0), rtol=1e-14)
+    assert max(errors_whole) > 10 * max(max(errors_pieces), 1e-3)  # one piece per 1 s is really too coarse
+
+
+def test_the_default_step_is_one_piece_bit_for_bit(batch):
+    one_piece = run_scenarios(SCENARIOS, AnalyticValueSet(), max_integration_step=10.0)
+    np.testing.assert_array_equal(one_piece.values_integrated, batch.values_integrated)
+    np.testing.assert_array_equal(one_piece.values, batch.values)
+    with pytest.raises(ValueError, match="max_integration_step"):
+        run_scenarios(SCENARIOS[:1], AnalyticValueSet(), max_integration_step=0.0)

@@ -70,8 +70,9 @@ class StudyConfig:
     """Decision step [s] of H1 / H2 / policies (the env's)."""
     h3_dts: tuple[float, ...] = (0.01, 0.25, 1.0)
     """Further decision / belief-update intervals ΔT [s] of H3 (run for the wrong-belief settings)."""
-    h3_speeds: tuple[float, ...] | None = None
-    """Initial speeds of the H3 runs (None: ``speeds``); H3 at ``dt`` uses the same subset of x0."""
+    h3_speeds: tuple[float, ...] | None = (18.0,)
+    """Initial speeds of the H3 runs (None: ``speeds``); H3 at ``dt`` uses the same subset of x0. Default the
+    paper's 18 m/s: ΔT = 0.01 s has 300 steps, and all three speeds would triple the study's longest runs."""
     lam: tuple[str, str] = ("ln", "ln")
     epsilon: float = 0.05
     action_grid: tuple[float, ...] = DEFAULT_ACTION_GRID
