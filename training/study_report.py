@@ -264,6 +264,8 @@ def policy_plot(result: dict[str, Any], config: Any) -> Figure:
 
 # ----------------------------------------------------------------------------- text
 def _p(p: float) -> str:
+    if p == 0.0:
+        return "< 1e-300"  # below the smallest double scipy returns
     return f"{p:.2g}" if p >= 1e-4 else f"{p:.1e}"
 
 
