@@ -247,3 +247,30 @@ def test_quick_config_is_a_subset_of_the_full_one():
     assert set(q.seeds) <= set(f.seeds) and set(q.d_values) <= set(f.d_values) and set(q.speeds) <= set(f.speeds)
     assert len(f.x0()) == 21 * 21 * 3 and {15.0, 16.0, 17.0, 18.0, 19.0, 20.0} <= set(f.d_values)
     assert replace(q, workers=1).workers == 1
+
+
+# ----------------------------------------------------------------------------- the closed loop in both reward modes
+def test_closed_loop_reports_pay_the_same_episodes_both_ways():
+    """One closed-loop run scored both ways: the sampled report is closed_loop_report's, the integrated one pays the
+    engine's integrated values, and its replay is the equilibrium replayed with integrated rewards."""
+    from intersection_env.nash import replay_return
+    from intersection_env.params import DEFAULT_PARAMS, theta_pair
+    from training.dataset import default_data_dir, load_split
+    from training.value_report import closed_loop_report, closed_loop_reports
+
+    both = closed_loop_reports(thetas=("na_a",))
+    assert both["sampled"]["na_a"].to_dict() == closed_loop_report(thetas=("na_a",))["na_a"].to_dict()
+    integ = both["integrated"]["na_a"]
+    test = load_split(default_data_dir(), "na_a", "test")
+    k = 5
+    p = test.case_points(k)
+    ret, _ = replay_return(
+        p["t"], p["costate"], p["x"][0], theta_pair("na_a"), DEFAULT_PARAMS, reward_mode="integrated"
+    )
+    assert integ.cases[k].replay_social_value == pytest.approx(ret.sum(), rel=1e-12)
+    assert integ.cases[k].closed_loop_first == both["sampled"]["na_a"].cases[k].closed_loop_first
+    gaps = [c.closed_loop_social_value - s.closed_loop_social_value
+            for c, s in zip(integ.cases, both["sampled"]["na_a"].cases, strict=True)]  # fmt: skip
+    assert max(abs(g) for g in gaps) > 1e-3  # the two modes really pay differently
+    with pytest.raises(ValueError, match="reward"):
+        closed_loop_reports(thetas=("na_a",), reward_modes=("trapezoid",))

@@ -326,12 +326,20 @@ def summary_text(result: dict[str, Any], config: Any) -> str:
 
 def report_markdown(result: dict[str, Any], config: Any, timing: dict[str, float]) -> str:
     """The study's report (markdown): every table the study computes, with the pictures."""
+    from training.study import StudyConfig
+
     n_x0 = len(config.x0())
+    if config == StudyConfig(workers=config.workers):
+        which = f"`{STUDY_WRITTEN_BY}` (the full study)"
+    elif config == StudyConfig.quick(workers=config.workers):
+        which = f"`{STUDY_WRITTEN_BY} --quick`"
+    else:
+        which = f"`{STUDY_WRITTEN_BY}` with a custom configuration"
     out = [
         "# When shall I be empathetic? The study",
         "",
-        f"Written by `{STUDY_WRITTEN_BY}`{' --quick' if len(config.seeds) < 3 else ''}; every number is in "
-        "`study.json`, the exact run in `config.json`; docs/study.md explains the method.",
+        f"Written by {which}; every number is in `study.json`, the exact run in `config.json`; docs/study.md "
+        "explains the method.",
         "",
         f"- x0: d1, d2 ∈ {{{config.d_values[0]:g}, …, {config.d_values[-1]:g}}} ({len(config.d_values)} values), both "
         f"cars at {', '.join(f'{v:g}' for v in config.speeds)} m/s: {n_x0} x0 per setting; network seeds "
@@ -448,6 +456,14 @@ def report_markdown(result: dict[str, Any], config: Any, timing: dict[str, float
             f"({r['n_tie_cases']} ties) | {100 * r['median_abs_gap']:.2f} % | "
             f"{100 * r['replay_within_tolerance']:.1f} % |"
         )
+    out += ["", "## Collisions", "", "Share of episodes with a physical collision, mean over the seeds:", ""]
+    out += ["| ΔT [s] | θ* | prior | (e,e) | (ne,ne) |", "| --- | --- | --- | --- | --- |"]
+    rates: dict[tuple, list[float]] = {}
+    for r in result["collisions"]:
+        rates.setdefault((r["dt"], r["theta"], r["prior"], r["empathy"]), []).append(r["collision_rate"])
+    for dt, theta, prior in sorted({k[:3] for k in rates}):
+        e, ne = (np.mean(rates.get((dt, theta, prior, emp), [np.nan])) for emp in ("e_e", "ne_ne"))
+        out.append(f"| {dt:g} | {theta} | {prior} | {100 * e:.1f} % | {100 * ne:.1f} % |")
     out += ["", "## Sampled vs integrated social value", ""]
     out += ["| ΔT [s] | episodes | over 5 % apart | median \\|difference\\| | mean sampled | mean integrated |"]
     out += ["| --- | --- | --- | --- | --- | --- |"]
