@@ -44,6 +44,7 @@ __all__ = [
     "previous_run_files",
     "remove_stale_files",
     "strict_json",
+    "write_text_atomic",
 ]
 
 CONFIG_FILE = "config.json"
@@ -181,7 +182,8 @@ def strict_json(obj: Any) -> str:
     return json.dumps(_nan_to_none(obj), indent=1, allow_nan=False)
 
 
-def _write_text_atomic(path: Path, text: str) -> None:
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a hidden temporary file and a rename (never a half-written file)."""
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)
     tmp.replace(path)
@@ -239,10 +241,10 @@ class EvalResult:
             )
         tmp.replace(out / "trajectories.npz")
         summary = {**self.summary, "seconds": self.seconds, "episodes": len(self.rows)}
-        _write_text_atomic(out / "summary.json", strict_json(summary))
+        write_text_atomic(out / "summary.json", strict_json(summary))
         files = sorted({"episodes.csv", "trajectories.npz", "summary.json", CONFIG_FILE, *extra_files})
         config = {**asdict(self.config), "game_params": b.params.to_dict(), "written_by": WRITTEN_BY, "files": files}
-        _write_text_atomic(out / CONFIG_FILE, strict_json(config))
+        write_text_atomic(out / CONFIG_FILE, strict_json(config))
         return files
 
     @classmethod
@@ -283,32 +285,38 @@ class EvalResult:
         return cls(config, batch, rows, summary, seconds, files=list(meta.get("files", [])))
 
 
-def previous_run_files(out: str | Path, force: bool = False) -> list[str]:
+def previous_run_files(
+    out: str | Path, force: bool = False, written_by: str = WRITTEN_BY, kind: str = "evaluation"
+) -> list[str]:
     """Check that ``out`` may receive a run; return the files an earlier run wrote there.
 
     Accepted: a path that does not exist, an empty directory, or a directory whose
-    ``config.json`` was written by a run (its file list is returned). A non-empty directory
+    ``config.json`` was written by a run of ``written_by`` (its file list is returned). A non-empty directory
     without such a file is refused unless ``force`` (then nothing in it is ever removed).
     A path that is a file is refused. Raises ``NotADirectoryError`` / ``FileExistsError``.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise NotADirectoryError(f"--out {out} is a file, not a directory; give a new or an evaluation directory")
+        raise NotADirectoryError(f"--out {out} is a file, not a directory; give a new or {_article(kind)} directory")
     if not out.exists() or not any(out.iterdir()):
         return []
     try:
         meta = json.loads((out / CONFIG_FILE).read_text())
-        if not isinstance(meta, dict) or meta.get("written_by") != WRITTEN_BY:
+        if not isinstance(meta, dict) or meta.get("written_by") != written_by:
             raise ValueError("no marker")
         files = [str(f) for f in meta.get("files", [])]
     except (OSError, ValueError):
         if force:
             return []
         raise FileExistsError(
-            f"--out {out} is a non-empty directory that `{WRITTEN_BY}` did not write (no {CONFIG_FILE} with "
+            f"--out {out} is a non-empty directory that `{written_by}` did not write (no {CONFIG_FILE} with "
             "its file list); choose another directory or pass --force to write into it (nothing is removed)"
         ) from None
     return [f for f in files if f == Path(f).name and not f.startswith(".")]
+
+
+def _article(word: str) -> str:
+    return f"an {word}" if word[:1] in "aeiou" else f"a {word}"
 
 
 def remove_stale_files(out: str | Path, previous: Iterable[str], current: Iterable[str]) -> list[str]:

@@ -9,7 +9,6 @@ rerun into the same directory removes the files of the previous study there that
 
 from __future__ import annotations
 
-import json
 import platform
 import time
 from pathlib import Path
@@ -18,7 +17,7 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from training.results import CONFIG_FILE, remove_stale_files, strict_json
+from training.results import CONFIG_FILE, previous_run_files, remove_stale_files, strict_json, write_text_atomic
 
 __all__ = ["FIGURE_FILES", "REPORT_FILE", "STUDY_WRITTEN_BY", "previous_study_files", "summary_text", "write_study"]
 
@@ -35,32 +34,7 @@ def previous_study_files(out: str | Path | None, force: bool = False) -> list[st
     Accepted: a missing path, an empty directory, or one whose ``config.json`` a study wrote. A file is a
     ``NotADirectoryError``; a non-empty directory without the marker a ``FileExistsError`` unless ``force``.
     """
-    if out is None:
-        return []
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise NotADirectoryError(f"--out {out} is a file, not a directory; give a new or a study directory")
-    if not out.exists() or not any(out.iterdir()):
-        return []
-    try:
-        meta = json.loads((out / CONFIG_FILE).read_text())
-        if not isinstance(meta, dict) or meta.get("written_by") != STUDY_WRITTEN_BY:
-            raise ValueError("no marker")
-        files = [str(f) for f in meta.get("files", [])]
-    except (OSError, ValueError):
-        if force:
-            return []
-        raise FileExistsError(
-            f"--out {out} is a non-empty directory that `{STUDY_WRITTEN_BY}` did not write (no {CONFIG_FILE} "
-            "with its file list); choose another directory or pass --force to write into it (nothing is removed)"
-        ) from None
-    return [f for f in files if f == Path(f).name and not f.startswith(".")]
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    return [] if out is None else previous_run_files(out, force, STUDY_WRITTEN_BY, "study")
 
 
 def _atomic_figure(fig: Figure, path: Path, dpi: int = 90) -> str:
@@ -101,10 +75,10 @@ def write_study(
         _atomic_figure(h3_plot(result, config), out / "h3_delta_T.png"),
         _atomic_figure(policy_plot(result, config), out / "correct_policy.png"),
     ]
-    _atomic_text(out / "study.json", strict_json(result))
+    write_text_atomic(out / "study.json", strict_json(result))
     files.append("study.json")
     timing = {**timing, "until_report": time.perf_counter() - t0}
-    _atomic_text(out / REPORT_FILE, report_markdown(result, config, timing))
+    write_text_atomic(out / REPORT_FILE, report_markdown(result, config, timing))
     files.append(REPORT_FILE)
     files = sorted({*files, CONFIG_FILE})
     from intersection_env.params import DEFAULT_PARAMS
@@ -118,7 +92,7 @@ def write_study(
         "seconds": {**timing, "total": time.perf_counter() - t0},
         "files": files,
     }
-    _atomic_text(out / CONFIG_FILE, strict_json(meta))
+    write_text_atomic(out / CONFIG_FILE, strict_json(meta))
     remove_stale_files(out, previous, files)
     return files
 
