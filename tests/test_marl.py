@@ -363,3 +363,83 @@ def test_shared_policy_example_runs_and_reports(capsys):
         words = line.split()
         assert words[words.index("car_1") + 1] == words[words.index("car_2") + 1]
     assert "timesteps/s" in out
+
+
+# ------------------------------------------------------------------------ the learned-policy route
+def _random_marl_policy(action_type: str = "continuous", seed: int = 0, theta: str = "a_na"):
+    from agents.marl_policy import MARLPolicy, PolicyConfig, PolicyNet
+
+    torch.manual_seed(seed)
+    config = PolicyConfig(theta=theta, action_type=action_type)
+    net = PolicyNet(config)
+    with torch.no_grad():  # away from the near-zero initial last layer, so actions differ between inputs
+        for p in net.parameters():
+            p.normal_(0.0, 0.5)
+    return MARLPolicy(net, config)
+
+
+def test_marl_policy_features_are_the_documented_normalisation():
+    from agents.marl_policy import features
+
+    obs = np.array([[15.0, 18.0, 55.0, 23.0, 3.0, -5.0, 10.0]], dtype=np.float32)
+    f = features(obs, 1.0, 5.0).numpy()
+    # (d - 40)/20, (v - 18)/5, t: (t - 1.5)/1.5, u/5, θ: (θ - 3)/2
+    np.testing.assert_allclose(f, [[-1.25, 0.0, 0.75, 1.0, 1.0, -1.0, 2.0, -1.0, 1.0]], rtol=1e-6)
+
+
+@pytest.mark.parametrize("action_type", ["continuous", "discrete"])
+def test_marl_policy_save_load_round_trip_gives_identical_actions(tmp_path, action_type):
+    from agents.marl_policy import MARLPolicy
+
+    policy = _random_marl_policy(action_type)
+    policy.save(tmp_path / "p")
+    loaded = MARLPolicy.load(tmp_path / "p", agent="car_2")
+    obs = np.random.default_rng(0).uniform([15, 10, 15, 10, 0, -5, -5], [70, 25, 70, 25, 3, 10, 10], (50, 2, 7))
+    both = np.array([0, 1])
+    np.testing.assert_array_equal(policy.accelerations(obs, both), loaded.accelerations(obs, both))
+    assert loaded.config == policy.config and loaded.agent == "car_2"
+    # the actions are not all the same, so the equality is not vacuous
+    assert np.unique(policy.accelerations(obs, both)).size >= 4
+    with pytest.raises(FileNotFoundError, match="not a saved MARL policy"):
+        MARLPolicy.load(tmp_path / "missing")
+    with pytest.raises(ValueError, match="other game constants"):
+        MARLPolicy.load(tmp_path / "p", params=intersection_env.GameParams(collision_weight=1.0))
+
+
+def test_marl_policy_car_2_sees_its_own_theta_first():
+    """Car 2 of a_na is non-aggressive: its input is (obs, θ = 5, other θ = 1), car 1's (obs, 1, 5)."""
+    from agents.marl_policy import features
+
+    policy = _random_marl_policy("continuous")
+    obs = np.array([18.0, 18.0, 17.0, 18.0, 0.0, 0.0, 0.0], dtype=np.float32)
+    car2 = policy.for_agent("car_2")
+    with torch.no_grad():
+        want1 = float(policy.net(features(obs, 1.0, 5.0))[0]) * 5.0
+        want2 = float(policy.net(features(obs, 5.0, 1.0))[0]) * 5.0
+    assert policy.act(obs)[0] == pytest.approx(np.clip(want1, -5, 10), abs=1e-6)
+    assert car2.act(obs)[0] == pytest.approx(np.clip(want2, -5, 10), abs=1e-6)
+    assert want1 != pytest.approx(want2)
+    a = policy.act(obs)
+    assert isinstance(a, np.ndarray) and a.dtype == np.float32 and a.shape == (1,)
+    assert isinstance(_random_marl_policy("discrete").act(obs), int)
+    with pytest.raises(ValueError, match="7 finite floats"):
+        policy.act(obs[:6])
+
+
+@pytest.mark.parametrize("action_type", ["continuous", "discrete"])
+def test_marl_policy_drives_single_car_view_like_the_plain_loop(action_type):
+    policy = _random_marl_policy(action_type)
+    opponent = policy.for_agent("car_2")
+    view = SingleCarEnv(opponent, learner="car_1", theta=(1, 5), action_type=action_type)
+    obs, _ = view.reset(options={"initial_state": (17.0, 18.0, 18.0, 18.0)})
+    plain = intersection_env.parallel_env(theta=(1, 5), action_type=action_type)
+    want, _ = plain.reset(options={"initial_state": (17.0, 18.0, 18.0, 18.0)})
+    total = 0.0
+    for _ in range(N_STEPS):
+        np.testing.assert_array_equal(obs, want["car_1"])
+        act = policy.act(obs)
+        obs, reward, terminated, _, info = view.step(act)
+        want, rewards, *_ = plain.step({"car_1": act, "car_2": opponent.act(want["car_2"])})
+        assert reward == rewards["car_1"] and info["opponent_reward"] == rewards["car_2"]
+        total += reward
+    assert terminated and np.isfinite(total)

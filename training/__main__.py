@@ -34,6 +34,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "training.evaluate",
         "the paper's evaluation: sweep the interaction space, test H1/H2, write tables, report and pictures",
     ),
+    "marl": ("training.marl", "train a shared driving policy by multi-agent PPO (IPPO / MAPPO) on the vector env"),
+    "marl-report": ("training.marl_report", "learned MARL policies against the certified equilibria (the yardstick)"),
 }
 """{command: (module that registers it, one-line help)}."""
 

@@ -1,0 +1,250 @@
+"""A policy learned by multi-agent PPO (``python -m training marl``), as a policy object for one car.
+
+The learned network is shared by both cars (IPPO and MAPPO both train one actor; docs/marl.md): it
+reads a car's own ego-first observation (the env's 7 floats, docs/game.md) plus the two θ of the
+game, known to both cars (complete information), and returns that car's acceleration.
+
+:class:`MARLPolicy` is what :mod:`agents.policies`'s game-theoretic policies are to the evaluation:
+``act(obs)`` on the 7-float observation returns ``np.array([u], float32)`` (continuous) or the grid
+index (discrete), ``reset()`` starts an episode (the policy is memoryless: nothing to reset), so it
+drives a car of the PettingZoo env, a :class:`intersection_env.single_agent.SingleCarEnv` opponent or
+either seat of the evaluation. :meth:`MARLPolicy.act_batch` decides for many games at once
+(observations (..., 7) or both cars' (..., 2, 7)), the path of the trainer and ``marl-report``.
+
+A trained policy is a directory: ``policy.pt`` (the actor's torch state dict) and ``policy.json``
+(everything needed to rebuild it: architecture, θ pair, action type and grid, the observation
+normalisation, the game constants, and how it was trained). :meth:`MARLPolicy.save` /
+:meth:`MARLPolicy.load` round-trip it exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+from torch import nn
+
+from intersection_env.params import (
+    ACTION_TYPES,
+    AGENTS,
+    DEFAULT_ACTION_GRID,
+    DEFAULT_PARAMS,
+    GameParams,
+    parse_theta_pair,
+)
+
+__all__ = [
+    "FORMAT_NAME",
+    "MARL_POLICY_DIR",
+    "OBS_CENTER",
+    "OBS_SCALE",
+    "MARLPolicy",
+    "PolicyConfig",
+    "PolicyNet",
+    "features",
+    "shipped_policy_dirs",
+]
+
+FORMAT_NAME = "intersection-marl-policy"
+FORMAT_VERSION = 1
+MARL_POLICY_DIR = Path(__file__).resolve().parent / "marl_policies"
+"""The shipped learned policies, one directory ``<algo>_<theta>`` each."""
+
+OBS_CENTER: tuple[float, ...] = (40.0, 18.0, 40.0, 18.0, 1.5, 0.0, 0.0)
+"""Centre of each observation entry (own d, own v, other d, other v, t, own u†, other u†) [m, m/s, s, m/s²]."""
+OBS_SCALE: tuple[float, ...] = (20.0, 5.0, 20.0, 5.0, 1.5, 5.0, 5.0)
+"""Scale of each entry: positions run 15 → ~70 m, speeds stay near 18 m/s, t ∈ [0, 3] s, u ∈ [−5, 10] m/s²."""
+THETA_CENTER, THETA_SCALE = 3.0, 2.0
+"""θ ∈ {1, 5} enters the network as (θ − 3)/2 ∈ {−1, +1}."""
+N_FEATURES = len(OBS_CENTER) + 2
+
+
+def features(obs: ArrayLike, own_theta: ArrayLike, other_theta: ArrayLike) -> torch.Tensor:
+    """Network input of observations (..., 7): normalised entries and the two θ, float32 (..., 9).
+
+    ``own_theta`` / ``other_theta`` broadcast against obs[..., 0] (θ of the observing car and of the other).
+    """
+    x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+    if x.shape[-1:] != (len(OBS_CENTER),):
+        raise ValueError(f"observations must have shape (..., 7); got {tuple(x.shape)}")
+    center = torch.tensor(OBS_CENTER, dtype=torch.float32)
+    scale = torch.tensor(OBS_SCALE, dtype=torch.float32)
+    own = torch.as_tensor(np.array(np.broadcast_to(np.asarray(own_theta, dtype=np.float32), x.shape[:-1])))
+    other = torch.as_tensor(np.array(np.broadcast_to(np.asarray(other_theta, dtype=np.float32), x.shape[:-1])))
+    th = (torch.stack([own, other], dim=-1) - THETA_CENTER) / THETA_SCALE
+    return torch.cat([(x - center) / scale, th], dim=-1)
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Everything :class:`PolicyNet` and :class:`MARLPolicy` are rebuilt from (``policy.json``)."""
+
+    theta: str = "na_na"
+    """θ pair the policy was trained for (car 1 first)."""
+    action_type: str = "continuous"
+    action_grid: tuple[float, ...] = DEFAULT_ACTION_GRID
+    """Accelerations [m/s²] of the discrete actions (used when ``action_type="discrete"``)."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer widths of the actor (tanh)."""
+    action_scale: float = 5.0
+    """Continuous: u = action_scale · a [m/s²] for the network's output a (a = 0 coasts); clipped to [u_min, u_max]."""
+    params: dict[str, float] = field(default_factory=DEFAULT_PARAMS.to_dict)
+    """Game constants (GameParams.to_dict()) the policy was trained under."""
+    algo: str = "ippo"
+    training: dict[str, Any] = field(default_factory=dict)
+    """How the policy was trained (command-line settings, steps, seconds); informative only."""
+
+    def __post_init__(self) -> None:
+        name, _ = parse_theta_pair(self.theta)
+        object.__setattr__(self, "theta", name)
+        if self.action_type not in ACTION_TYPES:
+            raise ValueError(f"unknown action_type {self.action_type!r}; accepted: {', '.join(ACTION_TYPES)}")
+        object.__setattr__(self, "action_grid", tuple(float(u) for u in self.action_grid))
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"hidden must be one or more positive layer widths; got {self.hidden}")
+        GameParams.from_dict(self.params)  # validates
+
+    @property
+    def game_params(self) -> GameParams:
+        return GameParams.from_dict(self.params)
+
+    @property
+    def n_outputs(self) -> int:
+        """1 (the mean action) for continuous actions, the grid size (logits) for discrete ones."""
+        return 1 if self.action_type == "continuous" else len(self.action_grid)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["action_grid"], d["hidden"] = list(self.action_grid), list(self.hidden)
+        return d
+
+
+class PolicyNet(nn.Module):
+    """The shared actor: features (..., 9) → mean action (..., 1) and log std (1,), or logits (..., A)."""
+
+    def __init__(self, config: PolicyConfig) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = N_FEATURES
+        for h in config.hidden:
+            layers += [nn.Linear(width, h), nn.Tanh()]
+            width = h
+        out = nn.Linear(width, config.n_outputs)
+        with torch.no_grad():  # small last layer: the initial policy is close to coasting / uniform
+            out.weight.mul_(0.01)
+            out.bias.zero_()
+        self.body = nn.Sequential(*layers, out)
+        self.log_std = nn.Parameter(torch.full((1,), math.log(0.5))) if config.action_type == "continuous" else None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body(x)
+
+
+class MARLPolicy:
+    """One car driven by a learned shared actor (see the module docstring).
+
+    Parameters
+    ----------
+    net : PolicyNet
+        The actor (shared, read-only: :meth:`for_agent` copies share it).
+    config : PolicyConfig
+    agent : {"car_1", "car_2"}
+        The car this object drives in :meth:`act` (its own θ and the other's are taken from ``config.theta``).
+    """
+
+    def __init__(self, net: PolicyNet, config: PolicyConfig, agent: str = "car_1") -> None:
+        if agent not in AGENTS:
+            raise ValueError(f"unknown agent {agent!r}; accepted: {', '.join(AGENTS)}")
+        self.net, self.config, self.agent = net.eval(), config, agent
+        self.index = AGENTS.index(agent)
+        self.params = config.game_params
+        self.theta = parse_theta_pair(config.theta)[1]
+        self.grid = np.asarray(config.action_grid, dtype=np.float64)
+        self.action_type = config.action_type
+
+    def for_agent(self, agent: str) -> MARLPolicy:
+        """The same learned actor driving ``agent``."""
+        return MARLPolicy(self.net, self.config, agent)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Start an episode (nothing to do: the policy is a function of the current observation)."""
+
+    # ------------------------------------------------------------------ acting
+    def accelerations(self, obs: ArrayLike, car: ArrayLike | None = None) -> NDArray[np.float64]:
+        """Deterministic accelerations [m/s²] for observations (..., 7) of cars ``car`` (0/1, broadcast).
+
+        ``car`` defaults to this object's car; for both cars' observations (..., 2, 7) pass ``car=[0, 1]``.
+        Continuous: clip(action_scale · mean); discrete: the grid value of the largest logit (ties: first).
+        """
+        obs = np.asarray(obs, dtype=np.float32)
+        car = np.asarray(self.index if car is None else car, dtype=np.intp)
+        theta = np.asarray(self.theta, dtype=np.float32)
+        with torch.no_grad():
+            out = self.net(features(obs, theta[car], theta[1 - car])).numpy().astype(np.float64)
+        if self.action_type == "continuous":
+            p = self.params
+            return np.clip(self.config.action_scale * out[..., 0], p.u_min, p.u_max)
+        return self.grid[np.argmax(out, axis=-1)]
+
+    def act_batch(self, obs: ArrayLike, car: ArrayLike | None = None) -> NDArray:
+        """Env actions for observations (..., 7): float32 (..., 1) accelerations, or int grid indices (...)."""
+        u = self.accelerations(obs, car)
+        if self.action_type == "continuous":
+            return u.astype(np.float32)[..., None]
+        return np.abs(u[..., None] - self.grid).argmin(axis=-1)
+
+    def act(self, observation: ArrayLike) -> NDArray[np.float32] | int:
+        """This car's action for its 7-float observation: ``np.array([u], float32)`` or the grid index."""
+        obs = np.asarray(observation, dtype=np.float32).reshape(-1)
+        if obs.shape != (7,) or not np.isfinite(obs).all():
+            raise ValueError(f"{self.agent}: observation must be 7 finite floats; got {np.asarray(observation)!r}")
+        a = self.act_batch(obs)
+        return a if self.action_type == "continuous" else int(a)
+
+    def __call__(self, observation: ArrayLike) -> NDArray[np.float32] | int:
+        return self.act(observation)
+
+    # ------------------------------------------------------------- persistence
+    def save(self, directory: str | Path) -> Path:
+        """Write ``policy.pt`` and ``policy.json`` into ``directory`` (created); returns it."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        torch.save(self.net.state_dict(), directory / "policy.pt")
+        meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "config": self.config.to_dict()}
+        (directory / "policy.json").write_text(json.dumps(meta, indent=1) + "\n")
+        return directory
+
+    @classmethod
+    def load(cls, directory: str | Path, agent: str = "car_1", params: GameParams | None = None) -> MARLPolicy:
+        """The policy saved in ``directory`` driving ``agent``; refused under other game constants than ``params``."""
+        directory = Path(directory)
+        meta_path = directory / "policy.json"
+        if not meta_path.is_file() or not (directory / "policy.pt").is_file():
+            raise FileNotFoundError(f"{directory} is not a saved MARL policy (needs policy.json and policy.pt)")
+        meta = json.loads(meta_path.read_text())
+        if meta.get("format") != FORMAT_NAME or meta.get("format_version") != FORMAT_VERSION:
+            raise ValueError(f"{meta_path}: not a {FORMAT_NAME} v{FORMAT_VERSION} file")
+        config = PolicyConfig(**meta["config"])
+        if params is not None:
+            diff = params.mismatch(config.params)
+            if diff:
+                raise ValueError(f"{directory} was trained under other game constants ({diff}); refusing to use it")
+        net = PolicyNet(config)
+        net.load_state_dict(torch.load(directory / "policy.pt", map_location="cpu", weights_only=True))
+        return cls(net, config, agent)
+
+    def __repr__(self) -> str:
+        return f"MARLPolicy({self.config.algo}, theta={self.config.theta!r}, agent={self.agent!r})"
+
+
+def shipped_policy_dirs(root: str | Path = MARL_POLICY_DIR) -> list[Path]:
+    """Directories of saved policies under ``root`` (sorted; empty when there are none)."""
+    root = Path(root)
+    return sorted(p.parent for p in root.glob("*/policy.json")) if root.is_dir() else []

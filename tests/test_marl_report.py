@@ -1,0 +1,99 @@
+"""The MARL yardstick (training/marl_report.py) against independent expectations.
+
+The equilibria come from the shipped data set (data/nash); the best-response gains are checked
+against a closed form (no collision term) and against the certificate's claim that an equilibrium
+has none; the row's numbers against a hand computation on a made-up reference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from intersection_env import DEFAULT_PARAMS
+from intersection_env.game import episode_return, free_value
+from intersection_env.params import GameParams
+from training.marl_report import br_gains, equilibrium_reference, row_metrics
+
+N = DEFAULT_PARAMS.n_steps
+
+
+@pytest.fixture(scope="module")
+def ref_a_na():
+    return equilibrium_reference("a_na")
+
+
+def test_reference_is_the_test_split_replayed_close_to_the_bvp_values(ref_a_na):
+    ref = ref_a_na
+    # the test mesh d1, d2 in {15..20} at 18 m/s, no tie in an asymmetric θ pair
+    assert ref["x0"].shape == (36, 4) and not ref["tie"].any()
+    assert sorted({tuple(x) for x in ref["x0"][:, ::2]}) == [(a, b) for a in range(15, 21) for b in range(15, 21)]
+    # the replay's returns are its states and controls scored by the game core (an independent path)
+    again = episode_return(ref["x0"], ref["actions"], np.array([1.0, 5.0]))
+    np.testing.assert_allclose(again.returns, ref["returns"], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(again.states, ref["states"], rtol=0, atol=1e-9)
+    # what the env pays the equilibrium is near the solver's values: the sampled collision term's floor (median 5.6 %)
+    rel = np.abs(ref["returns"].sum(-1) - ref["bvp_values"].sum(-1)) / np.abs(ref["bvp_values"].sum(-1))
+    assert np.median(rel) < 0.1
+
+
+def test_ties_are_the_symmetric_x0_of_symmetric_theta_pairs():
+    ref = equilibrium_reference("na_na")
+    assert ref["tie"].sum() == 6
+    np.testing.assert_array_equal(ref["tie"], ref["x0"][:, 0] == ref["x0"][:, 2])
+
+
+def test_replayed_equilibrium_row_agrees_with_the_solver(ref_a_na):
+    row = row_metrics("eq", ref_a_na, ref_a_na["returns"], ref_a_na["states"], None, (1.0, 5.0))
+    assert row.n == 36 and row.collisions == 0.0
+    # who goes first in the replayed states is the solver's recorded `first` at every x0
+    assert row.same_first == 1.0
+    assert row.social_gap == 0.0 and row.car_rel == (0.0, 0.0)
+
+
+def test_row_numbers_by_hand():
+    """Three x0 (one a tie, left out): gaps, shares and per-car values computed by hand."""
+    x0 = np.array([[15.0, 18.0, 20.0, 18.0], [20.0, 18.0, 15.0, 18.0], [17.0, 18.0, 17.0, 18.0]])
+    t = np.arange(N + 1) * DEFAULT_PARAMS.dt
+    coast = x0[:, None, :] + np.stack([18 * t, 0 * t, 18 * t, 0 * t], -1)[None]  # both coast
+    ref = {
+        "x0": x0,
+        "returns": np.array([[-4.0, -6.0], [-2.0, -8.0], [-1.0, -1.0]]),
+        "states": coast,
+        "first": np.array([2, 2, 1]),  # case 1: car 1 (at 20 m) is first when coasting, not car 2
+        "tie": np.array([False, False, True]),
+    }
+    # coasting: car 2 first at x0 0 (d2 = 20), car 1 first at x0 1: one of the two non-tie x0 agree
+    row = row_metrics("hand", ref, np.array([[-5.0, -7.0], [-3.0, -9.0], [0.0, 0.0]]), coast, None, (5.0, 5.0))
+    assert row.n == 2
+    assert row.same_first == 0.5
+    assert row.collisions == 0.0  # 5 m apart at the same speed: never both inside the 4.5 m zone
+    # equilibrium social values -10, -10 (mean -10); learned -12, -12: 20 % of it lost
+    assert row.social_gap == pytest.approx(0.2)
+    assert row.car_rel == pytest.approx(((-4.0 - -3.0) / 3.0, (-8.0 - -7.0) / 7.0))
+    assert row.median_abs_rel_gap == pytest.approx(0.2)
+
+
+def test_best_response_gain_of_braking_without_collision_term_is_the_closed_form():
+    """b = 0: the best response is the free optimum, coasting at v_ref; braking throughout loses 300 by hand."""
+    params = GameParams(collision_weight=0.0)
+    x0 = np.array([[16.0, 18.0, 19.0, 18.0]])
+    brake = np.full((1, N, 2), params.u_min)
+    gains = br_gains(x0, brake, (5.0, 5.0), params)
+    # J(brake) = -T·25 - (18 - 5·3 - 18)² + α·d(T); J(best) = V_free = α·(d0 + 18·3)
+    d_brake = x0[0, ::2] + 18 * 3 - 0.5 * 5 * 9
+    j_brake = -3 * 25.0 - (18 - 15 - 18) ** 2 + params.progress_weight * d_brake
+    expected = free_value(x0[0], 0.0, params) - j_brake
+    np.testing.assert_allclose(gains[0], expected, rtol=1e-6)
+    # and coasting at v_ref is already the best response: no gain
+    np.testing.assert_allclose(br_gains(x0, np.zeros((1, N, 2)), (5.0, 5.0), params), 0.0, atol=1e-6)
+
+
+def test_best_response_gain_of_the_equilibrium_is_small_and_of_a_colliding_pair_large(ref_a_na):
+    idx = [2, 14, 27]
+    eq = br_gains(ref_a_na["x0"][idx], ref_a_na["actions"][idx], (1.0, 5.0))
+    # the replayed equilibrium (controls averaged over each 0.05 s step) is a near-equilibrium: ≪ its values
+    assert (eq >= 0).all() and eq.max() < 0.1
+    # both cars coasting from close x0 drive through each other: either car gains hundreds by yielding
+    bad = br_gains(ref_a_na["x0"][idx], np.zeros((3, N, 2)), (1.0, 5.0))
+    assert (bad > 50).all()
