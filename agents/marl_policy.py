@@ -60,13 +60,18 @@ OBS_CENTER: tuple[float, ...] = (40.0, 18.0, 40.0, 18.0, 1.5, 0.0, 0.0)
 """Centre of each observation entry (own d, own v, other d, other v, t, own u†, other u†) [m, m/s, s, m/s²]."""
 OBS_SCALE: tuple[float, ...] = (20.0, 5.0, 20.0, 5.0, 1.5, 5.0, 5.0)
 """Scale of each entry: positions run 15 → ~70 m, speeds stay near 18 m/s, t ∈ [0, 3] s, u ∈ [−5, 10] m/s²."""
+GAP_SCALE = 5.0
+"""The gap own d − other d enters as a feature of its own, divided by 5 m: who goes first hinges on
+metres of gap, a 20th of the positions' normalised range, which a small network resolves slowly."""
 THETA_CENTER, THETA_SCALE = 3.0, 2.0
 """θ ∈ {1, 5} enters the network as (θ − 3)/2 ∈ {−1, +1}."""
-N_FEATURES = len(OBS_CENTER) + 2
+N_FEATURES = len(OBS_CENTER) + 3
 
 
 def features(obs: ArrayLike, own_theta: ArrayLike, other_theta: ArrayLike) -> torch.Tensor:
-    """Network input of observations (..., 7): normalised entries and the two θ, float32 (..., 9).
+    """Network input of observations (..., 7), float32 (..., 10): the normalised entries, the gap and the two θ.
+
+    (obs − OBS_CENTER)/OBS_SCALE, (own d − other d)/GAP_SCALE, (own θ − 3)/2, (other θ − 3)/2.
 
     ``own_theta`` / ``other_theta`` broadcast against obs[..., 0] (θ of the observing car and of the other).
     """
@@ -78,7 +83,8 @@ def features(obs: ArrayLike, own_theta: ArrayLike, other_theta: ArrayLike) -> to
     own = torch.as_tensor(np.array(np.broadcast_to(np.asarray(own_theta, dtype=np.float32), x.shape[:-1])))
     other = torch.as_tensor(np.array(np.broadcast_to(np.asarray(other_theta, dtype=np.float32), x.shape[:-1])))
     th = (torch.stack([own, other], dim=-1) - THETA_CENTER) / THETA_SCALE
-    return torch.cat([(x - center) / scale, th], dim=-1)
+    gap = (x[..., 0:1] - x[..., 2:3]) / GAP_SCALE
+    return torch.cat([(x - center) / scale, gap, th], dim=-1)
 
 
 @dataclass(frozen=True)
@@ -127,7 +133,7 @@ class PolicyConfig:
 
 
 class PolicyNet(nn.Module):
-    """The shared actor: features (..., 9) → mean action (..., 1) and log std (1,), or logits (..., A)."""
+    """The shared actor: features (..., 10) → mean action (..., 1) and log std (1,), or logits (..., A)."""
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()

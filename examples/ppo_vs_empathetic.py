@@ -20,6 +20,12 @@ game-theoretic learner: the learner's car driven by the same kind of policy as t
 its own θ and the same prior), i.e. the paper's pairing. Discrete actions over the paper's grid
 (−5, 0, 3, 7, 10) m/s² are the default: PPO learns them much faster here than a Gaussian policy on
 [−5, 10] (``--action-type continuous``).
+
+A second reference row is the shipped multi-agent policy of the θ pair (``agents/marl_policies/ippo_<θ>``,
+trained by ``python -m training marl`` on the vector env, docs/marl.md) in the learner's seat: a
+:class:`agents.marl_policy.MARLPolicy` is a policy object with ``act(obs)``, so it drives a
+``SingleCarEnv`` seat as it is (with discrete actions its acceleration is rounded to the nearest grid
+value). It was trained against itself, with θ known to both; here it meets a car that estimates θ.
 """
 
 from __future__ import annotations
@@ -53,6 +59,15 @@ def evaluate(env, act) -> dict[str, float]:
             done = terminated or truncated
     mean = returns.mean(axis=0)
     return {"learner": mean[0], "opponent": mean[1], "social": mean.sum(), "collisions": collided.mean()}
+
+
+def shipped_marl_policy(learner: str, learner_theta: str, opponent_theta: str):
+    """The shipped IPPO policy of the θ pair driving ``learner``, or None when it is not there."""
+    from agents.marl_policy import MARL_POLICY_DIR, MARLPolicy
+
+    pair = f"{learner_theta}_{opponent_theta}" if learner == "car_1" else f"{opponent_theta}_{learner_theta}"
+    path = MARL_POLICY_DIR / f"ippo_{pair}"
+    return MARLPolicy.load(path, agent=learner) if (path / "policy.json").is_file() else None
 
 
 def report(label: str, result: dict[str, float]) -> None:
@@ -110,6 +125,15 @@ def main(argv: list[str] | None = None) -> int:
         action_type=args.action_type,
     )
     report(f"reference: {args.opponent} car", evaluate(env, game_theoretic.act))
+    shipped = shipped_marl_policy(args.learner, args.learner_theta, args.opponent_theta)
+    if shipped is not None:
+        grid = np.asarray(game_theoretic.grid)
+
+        def marl_act(obs):
+            u = shipped.act(obs)
+            return int(np.abs(grid - u[0]).argmin()) if args.action_type == "discrete" else u
+
+        report(f"reference: {shipped.config.algo} (learned)", evaluate(env, marl_act))
 
     # Rewards span 1e-3 (effort) to 500 per step (collision): normalise observations and returns for PPO.
     vec = VecNormalize(DummyVecEnv([lambda: env]))

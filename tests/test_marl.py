@@ -345,8 +345,7 @@ def test_ppo_learns_against_an_empathetic_opponent_with_the_shipped_networks():
 
 
 def test_shared_policy_example_runs_and_reports(capsys):
-    pytest.importorskip("supersuit")
-    pytest.importorskip("stable_baselines3")
+    pytest.importorskip("torchrl")
     import importlib.util
     from pathlib import Path
 
@@ -354,15 +353,14 @@ def test_shared_policy_example_runs_and_reports(capsys):
     spec = importlib.util.spec_from_file_location("ppo_shared_example", path)
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
-    assert example.main(["--timesteps", "480", "--copies", "2", "--seed", "0"]) == 0
+    assert example.main(["--theta", "a_na", "--steps", "2400", "--num-envs", "20", "--seed", "0"]) == 0
     out = capsys.readouterr().out
-    lines = {line.split()[0]: line for line in out.splitlines() if line.split()[0] in ("before", "after")}
-    assert set(lines) == {"before", "after"}
-    # the 36-state grid is symmetric in (d1, d2) and the policy is shared: both cars' mean returns agree
-    for line in lines.values():
-        words = line.split()
-        assert words[words.index("car_1") + 1] == words[words.index("car_2") + 1]
-    assert "timesteps/s" in out
+    assert "trained 2,400 game steps" in out
+    rows = [line for line in out.splitlines() if line.startswith("| ") and not line.startswith("| ---")]
+    # header, the replayed equilibrium (0 gap by definition) and the learned policy, on the 36 test x0 of a_na
+    assert rows[1].startswith("| equilibrium (replayed) | 0.0 % | 100.0 % | +0.0 %")
+    assert rows[2].startswith("| run |")
+    assert "36 test x0 without ties" in out
 
 
 # ------------------------------------------------------------------------ the learned-policy route
@@ -383,8 +381,8 @@ def test_marl_policy_features_are_the_documented_normalisation():
 
     obs = np.array([[15.0, 18.0, 55.0, 23.0, 3.0, -5.0, 10.0]], dtype=np.float32)
     f = features(obs, 1.0, 5.0).numpy()
-    # (d - 40)/20, (v - 18)/5, t: (t - 1.5)/1.5, u/5, θ: (θ - 3)/2
-    np.testing.assert_allclose(f, [[-1.25, 0.0, 0.75, 1.0, 1.0, -1.0, 2.0, -1.0, 1.0]], rtol=1e-6)
+    # (d - 40)/20, (v - 18)/5, t: (t - 1.5)/1.5, u/5, the gap (15 - 55)/5, θ: (θ - 3)/2
+    np.testing.assert_allclose(f, [[-1.25, 0.0, 0.75, 1.0, 1.0, -1.0, 2.0, -8.0, -1.0, 1.0]], rtol=1e-6)
 
 
 @pytest.mark.parametrize("action_type", ["continuous", "discrete"])
@@ -443,3 +441,67 @@ def test_marl_policy_drives_single_car_view_like_the_plain_loop(action_type):
         assert reward == rewards["car_1"] and info["opponent_reward"] == rewards["car_2"]
         total += reward
     assert terminated and np.isfinite(total)
+
+
+def _tiny_settings(**kw):
+    from training.marl import TrainSettings
+
+    base = dict(theta="a_na", steps=2 * 20 * N_STEPS, num_envs=20, epochs=1, minibatch=600, eval_every=1)
+    return TrainSettings(**{**base, **kw})
+
+
+@pytest.mark.parametrize("algo", ["ippo", "mappo"])
+def test_seeded_marl_training_is_reproducible_and_saves_a_loadable_policy(tmp_path, algo):
+    import json
+
+    from agents.marl_policy import MARLPolicy
+    from training.marl import train
+
+    a = train(_tiny_settings(algo=algo), tmp_path / "a", progress=False)
+    b = train(_tiny_settings(algo=algo), tmp_path / "b", progress=False)
+    c = train(_tiny_settings(algo=algo, seed=1), tmp_path / "c", progress=False)
+    for (name, p), q in zip(a.net.state_dict().items(), b.net.state_dict().values(), strict=True):
+        assert torch.equal(p, q), name
+    assert any(
+        not torch.equal(p, q) for p, q in zip(a.net.state_dict().values(), c.net.state_dict().values(), strict=True)
+    )
+    # training moved the actor away from its initialisation
+    from agents.marl_policy import PolicyNet
+
+    torch.manual_seed(0)
+    init = PolicyNet(a.config)
+    assert any(
+        not torch.equal(p, q) for p, q in zip(a.net.state_dict().values(), init.state_dict().values(), strict=True)
+    )
+    loaded = MARLPolicy.load(tmp_path / "a")
+    obs = np.random.default_rng(1).uniform(15, 25, (30, 2, 7))
+    np.testing.assert_array_equal(loaded.accelerations(obs, [0, 1]), a.accelerations(obs, [0, 1]))
+    hist = json.loads((tmp_path / "a" / "history.json").read_text())
+    assert hist["steps"] == [20 * N_STEPS, 40 * N_STEPS] and len(hist["eval"]) == 2
+    assert (tmp_path / "a" / "learning_curve.png").stat().st_size > 1000
+
+
+def test_marl_training_resumes_to_the_uninterrupted_run(tmp_path):
+    from training.marl import train
+
+    whole = train(_tiny_settings(steps=3 * 20 * N_STEPS), tmp_path / "whole", progress=False)
+    train(_tiny_settings(steps=3 * 20 * N_STEPS), tmp_path / "part", progress=False, stop_after=1)
+    resumed = train(_tiny_settings(steps=3 * 20 * N_STEPS), tmp_path / "part", progress=False, resume=True)
+    for p, q in zip(whole.net.state_dict().values(), resumed.net.state_dict().values(), strict=True):
+        assert torch.equal(p, q)
+
+
+def test_marl_command_refuses_to_overwrite_a_run_and_bad_flags(tmp_path, capsys):
+    from training.__main__ import main
+
+    out = tmp_path / "run"
+    args = ["marl", "--theta", "a,na", "--steps", "1200", "--num-envs", "20", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    before = (out / "policy.pt").read_bytes()
+    assert main(args) == 2
+    assert "--force" in capsys.readouterr().err
+    assert (out / "policy.pt").read_bytes() == before  # untouched
+    assert main([*args, "--force"]) == 0
+    assert main(["marl", "--theta", "x_y", "--out", str(tmp_path / "bad")]) == 2
+    assert "theta pair" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()

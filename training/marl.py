@@ -80,8 +80,12 @@ class TrainSettings:
     max_grad_norm: float = 0.5
     hidden: tuple[int, ...] = (64, 64)
     init_std: float = 1.0
-    """Initial standard deviation of the Gaussian policy, in units of action_scale (1.0: 5 m/s²)."""
+    """Standard deviation of the Gaussian policy at the start, in units of action_scale (1.0: 5 m/s²)."""
+    final_std: float | None = None
+    """None (default): the std is a learned parameter; a number: it decays log-linearly to this and is not learned."""
     reward_scale: float = REWARD_SCALE
+    advantage_norm: str = "game"
+    """How advantages are normalised: per game (default) or over the whole batch (:func:`_normalise_advantage`)."""
     eval_every: int = 5
     """Iterations between deterministic evaluations on the test-split x0 (learning curve)."""
 
@@ -96,8 +100,10 @@ class TrainSettings:
         for name_ in ("steps", "num_envs", "epochs", "minibatch", "eval_every"):
             if int(getattr(self, name_)) < 1:
                 raise ValueError(f"{name_} must be >= 1 (got {getattr(self, name_)!r})")
-        if not (self.reward_scale > 0 and self.lr > 0):
-            raise ValueError("reward_scale and lr must be > 0")
+        if self.advantage_norm not in ADVANTAGE_NORMS:
+            raise ValueError(f"unknown advantage_norm {self.advantage_norm!r}; accepted: {', '.join(ADVANTAGE_NORMS)}")
+        if not (self.reward_scale > 0 and self.lr > 0 and self.init_std > 0 and (self.final_std or 1) > 0):
+            raise ValueError("reward_scale, lr, init_std and final_std must be > 0")
 
     @property
     def iterations(self) -> int:
@@ -189,9 +195,19 @@ def _build(settings: TrainSettings, config: PolicyConfig) -> tuple[PolicyNet, An
     return net, actor, critic, loss
 
 
+def _set_std(net: PolicyNet, settings: TrainSettings, it: int) -> None:
+    """The Gaussian's std of iteration ``it``: init_std → final_std, log-linearly over the run."""
+    if net.log_std is None or settings.final_std is None:
+        return
+    frac = it / max(1, settings.iterations - 1)
+    log_std = (1 - frac) * math.log(settings.init_std) + frac * math.log(settings.final_std)
+    with torch.no_grad():
+        net.log_std.fill_(log_std)
+
+
 # ------------------------------------------------------------------------ rollouts
 def _features(obs: np.ndarray, theta: tuple[float, float]) -> torch.Tensor:
-    """Features (..., 2, 9) of both cars' observations (..., 2, 7) (row 0 car 1: own θ1, other θ2)."""
+    """Features (..., 2, 10) of both cars' observations (..., 2, 7) (row 0 car 1: own θ1, other θ2)."""
     th = np.asarray(theta, dtype=np.float32)
     return features(obs, th, th[::-1])
 
@@ -279,6 +295,24 @@ def _final_state(infos: dict, x: np.ndarray, u: np.ndarray, params: GameParams) 
 
 
 # ------------------------------------------------------------------------ training
+ADVANTAGE_NORMS = ("game", "batch")
+
+
+def _normalise_advantage(adv: torch.Tensor, how: str) -> torch.Tensor:
+    """Advantages (games, steps, 2, 1) scaled to zero mean and unit std per game ("game") or over the batch.
+
+    Per game (why): a near-tie x0 where the stochastic policy sometimes collides has advantages of
+    ±10 (scaled reward), a clear x0 of ±0.01; normalised over the batch, the clear x0 — most of the
+    test x0 — get almost no gradient and the policy never refines its effort there. Scaling each
+    game's advantages by its own std weights the x0 equally; every positive per-state weight keeps
+    a policy that is best at every state a stationary point, so the target does not change.
+    """
+    if how == "batch":
+        return (adv - adv.mean()) / (adv.std() + 1e-8)
+    dims = tuple(range(1, adv.ndim))
+    return (adv - adv.mean(dim=dims, keepdim=True)) / (adv.std(dim=dims, keepdim=True) + 1e-6)
+
+
 def train(
     settings: TrainSettings,
     out: str | Path,
@@ -286,8 +320,12 @@ def train(
     resume: bool = False,
     progress: bool = True,
     params: GameParams = DEFAULT_PARAMS,
+    stop_after: int | None = None,
 ) -> MARLPolicy:
     """Train a shared policy with ``settings`` and save it (and its learning curve) to ``out``.
+
+    ``stop_after``: end this call after that many iterations (the checkpoint is kept, ``resume=True``
+    continues the run to the same result as an uninterrupted one).
 
     Raises ``FileExistsError`` when ``out`` holds a run and neither ``force`` (start over) nor
     ``resume`` (continue its checkpoint; the settings must match) is given.
@@ -313,7 +351,9 @@ def train(
     )
     torch.manual_seed(settings.seed)
     net, actor, _, loss = _build(settings, config)
-    optim = torch.optim.Adam(loss.parameters(), lr=settings.lr)
+    fixed = {net.log_std.data_ptr()} if net.log_std is not None and settings.final_std is not None else set()
+    trained = [p for p in loss.parameters() if p.data_ptr() not in fixed]  # the std is scheduled, not learned
+    optim = torch.optim.Adam(trained, lr=settings.lr)
     gen = torch.Generator().manual_seed(settings.seed)
     history: dict[str, list] = {"steps": [], "train_social": [], "train_collision": [], "eval": []}
     start_it, seconds = 0, 0.0
@@ -332,7 +372,8 @@ def train(
     policy = MARLPolicy(net, config)
     test_x0 = initial_states("test", params)
     per_iter = settings.num_envs * params.n_steps
-    iterations = range(start_it, settings.iterations)
+    end_it = settings.iterations if stop_after is None else min(settings.iterations, start_it + stop_after)
+    iterations = range(start_it, end_it)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -344,12 +385,14 @@ def train(
         t0 = time.process_time()
         for group in optim.param_groups:
             group["lr"] = settings.lr * (1.0 - it / settings.iterations)
+        _set_std(net, settings, it)
         net.train()
         data, stats = _collect(env, actor, settings, settings.seed * 1_000_003 + it, theta, config.action_scale)
         with torch.no_grad():
             loss.value_estimator(
                 data, params=loss.critic_network_params, target_params=loss.target_critic_network_params
             )
+            data["advantage"] = _normalise_advantage(data["advantage"], settings.advantage_norm)
         flat = data.reshape(-1)
         # samples are (game, step) pairs holding both cars; a minibatch of M car-steps is M/2 of them
         per_batch = max(1, settings.minibatch // 2)
@@ -361,7 +404,7 @@ def train(
                 total = ld["loss_objective"] + ld["loss_critic"] + ld.get("loss_entropy", torch.zeros(()))
                 optim.zero_grad()
                 total.backward()
-                torch.nn.utils.clip_grad_norm_(loss.parameters(), settings.max_grad_norm)
+                torch.nn.utils.clip_grad_norm_(trained, settings.max_grad_norm)
                 optim.step()
         net.eval()
         seconds += time.process_time() - t0
