@@ -97,3 +97,59 @@ def test_best_response_gain_of_the_equilibrium_is_small_and_of_a_colliding_pair_
     # both cars coasting from close x0 drive through each other: either car gains hundreds by yielding
     bad = br_gains(ref_a_na["x0"][idx], np.zeros((3, N, 2)), (1.0, 5.0))
     assert (bad > 50).all()
+
+
+def _saved_random_policy(path, theta="a_na"):
+    import torch
+
+    from agents.marl_policy import MARLPolicy, PolicyConfig, PolicyNet
+
+    torch.manual_seed(3)
+    config = PolicyConfig(theta=theta)
+    net = PolicyNet(config)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.normal_(0.0, 0.3)
+    return MARLPolicy(net, config).save(path)
+
+
+def test_learned_row_equals_the_pettingzoo_env_driven_by_the_policy_objects(tmp_path, ref_a_na):
+    """The report's vector-env evaluation against a second implementation: the PettingZoo env, one x0 at a time."""
+    import intersection_env
+    from agents.marl_policy import MARLPolicy
+    from training.marl_report import marl_report
+
+    path = _saved_random_policy(tmp_path / "p")
+    report = marl_report([path], ["a_na"], best_response="none", baselines=False, cross_play=False)["a_na"]
+    assert [r.name for r in report.rows] == ["equilibrium (replayed)", "p"]
+    row = report.rows[1]
+    cars = [MARLPolicy.load(path, agent=a) for a in ("car_1", "car_2")]
+    env = intersection_env.parallel_env(theta=(1, 5))
+    returns = np.zeros((36, 2))
+    for k, x0 in enumerate(ref_a_na["x0"]):
+        obs, _ = env.reset(options={"initial_state": tuple(x0)})
+        while env.agents:
+            obs, rew, *_ = env.step({c.agent: c.act(obs[c.agent]) for c in cars})
+            returns[k] += [rew["car_1"], rew["car_2"]]
+    # equal up to float32 rounding: a batched matmul of the network rounds differently from a single row's
+    assert row.social_value == pytest.approx(returns.sum(-1).mean(), rel=1e-6)
+    eq = ref_a_na["returns"]
+    want = (eq.sum(-1).mean() - returns.sum(-1).mean()) / abs(eq.sum(-1).mean())
+    assert row.social_gap == pytest.approx(want, rel=1e-6)
+
+
+def test_marl_report_command_prints_json_and_refuses_bad_input(tmp_path, capsys):
+    import json
+
+    from training.__main__ import main
+
+    path = _saved_random_policy(tmp_path / "p")
+    args = ["marl-report", "--runs", str(path), "--theta", "a,na", "--best-response", "none", "--no-baselines"]
+    assert main([*args, "--no-cross-play", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert list(out) == ["a_na"] and out["a_na"]["n_cases"] == 36 and out["a_na"]["n_ties"] == 0
+    assert [r["name"] for r in out["a_na"]["rows"]] == ["equilibrium (replayed)", "p"]
+    assert main(["marl-report", "--runs", str(tmp_path / "nothing")]) == 2
+    assert "not a saved MARL policy" in capsys.readouterr().err
+    assert main(["marl-report", "--theta", "b_b"]) == 2
+    assert "theta pair" in capsys.readouterr().err

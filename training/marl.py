@@ -263,10 +263,14 @@ def evaluate_policy(policy: MARLPolicy, x0: np.ndarray, params: GameParams = DEF
     Returns ``states`` (K, 61, 4), ``actions`` (K, 60, 2) applied accelerations [m/s²],
     ``returns`` (K, 2) (sampled rewards, the env's) and ``collision`` (K,) physical overlap at any step.
     """
+    from intersection_env.game import transition
     from intersection_env.vector import VectorIntersectionEnv
 
     x0 = np.asarray(x0, dtype=np.float64)
-    env = VectorIntersectionEnv(len(x0), theta=policy.config.theta, action_type="continuous", params=params, x0=x0)
+    grid = policy.grid if policy.action_type == "discrete" else None
+    env = VectorIntersectionEnv(
+        len(x0), theta=policy.config.theta, action_type=policy.action_type, params=params, x0=x0, action_grid=grid
+    )
     obs, _ = env.reset(x0=x0)
     k_steps = params.n_steps
     states = np.empty((len(x0), k_steps + 1, 4))
@@ -274,24 +278,18 @@ def evaluate_policy(policy: MARLPolicy, x0: np.ndarray, params: GameParams = DEF
     returns = np.zeros((len(x0), 2))
     states[:, 0] = env.state
     for k in range(k_steps):
-        u = policy.accelerations(obs, car=np.array([0, 1]))
-        obs, reward, _, _, infos = env.step(u)
-        actions[:, k] = u
+        # the policy's own env actions (float32 accelerations or grid indices), as act(obs) gives them to an env
+        before = env.state
+        obs, reward, _, _, infos = env.step(policy.act_batch(obs, car=np.array([0, 1])))
+        actions[:, k] = infos["applied_action"]
         returns += reward
-        states[:, k + 1] = env.state if k < k_steps - 1 else _final_state(infos, states[:, k], u, params)
+        states[:, k + 1] = env.state if k < k_steps - 1 else transition(before, actions[:, k], params)
     return {
         "states": states,
         "actions": actions,
         "returns": returns,
         "collision": physical_collision(states, params).any(axis=1),
     }
-
-
-def _final_state(infos: dict, x: np.ndarray, u: np.ndarray, params: GameParams) -> np.ndarray:
-    """The state after the last step (the env has auto-reset): the exact transition of the previous state."""
-    from intersection_env.game import transition
-
-    return transition(x, u, params)
 
 
 # ------------------------------------------------------------------------ training
