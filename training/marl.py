@@ -32,6 +32,7 @@ without ``--force``.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import time
@@ -86,7 +87,10 @@ class TrainSettings:
     reward_scale: float = REWARD_SCALE
     advantage_norm: str = "game"
     """How advantages are normalised: per game (default) or over the whole batch (:func:`_normalise_advantage`)."""
-    eval_every: int = 5
+    eval_every: int = 2
+    """Iterations between deterministic evaluations: train-mesh x0 (the selection), test x0 (the curve)."""
+    select: bool = True
+    """Save the iterate with the best mean social value on the train-mesh x0 (validation), not the last one."""
     """Iterations between deterministic evaluations on the test-split x0 (learning curve)."""
 
     def __post_init__(self) -> None:
@@ -328,6 +332,7 @@ def train(
     Raises ``FileExistsError`` when ``out`` holds a run and neither ``force`` (start over) nor
     ``resume`` (continue its checkpoint; the settings must match) is given.
     """
+    from intersection_env.game import symmetric_tie
     from intersection_env.vector import VectorIntersectionEnv
     from training.dataset import initial_states
 
@@ -355,6 +360,7 @@ def train(
     gen = torch.Generator().manual_seed(settings.seed)
     history: dict[str, list] = {"steps": [], "train_social": [], "train_collision": [], "eval": []}
     start_it, seconds = 0, 0.0
+    best: dict[str, Any] = {"val_social": -math.inf, "iteration": 0, "state": None}
     if resume:
         ckpt = torch.load(ckpt_path, weights_only=False)
         if ckpt["settings"] != asdict(settings):
@@ -364,11 +370,14 @@ def train(
         torch.set_rng_state(ckpt["torch_rng"])
         gen.set_state(ckpt["gen_rng"])
         history, start_it, seconds = ckpt["history"], ckpt["iteration"], ckpt["seconds"]
+        best = ckpt["best"]
     env = VectorIntersectionEnv(
         settings.num_envs, theta=settings.theta, action_type=settings.action_type, params=params
     )
     policy = MARLPolicy(net, config)
     test_x0 = initial_states("test", params)
+    test_x0 = test_x0[~symmetric_tie(test_x0, theta)]  # a shared deterministic policy cannot break a tie
+    val_x0 = initial_states("train", params)  # 121 x0 off the test mesh (d1 - d2 is never 0 there)
     per_iter = settings.num_envs * params.n_steps
     end_it = settings.iterations if stop_after is None else min(settings.iterations, start_it + stop_after)
     iterations = range(start_it, end_it)
@@ -411,13 +420,17 @@ def train(
         history["train_collision"].append(float(stats["collided"].mean()))
         if (it + 1) % settings.eval_every == 0 or it + 1 == settings.iterations:
             ev = evaluate_policy(policy, test_x0, params)
+            val = float(evaluate_policy(policy, val_x0, params)["returns"].sum(-1).mean())
             history["eval"].append(
                 {
                     "steps": (it + 1) * per_iter,
                     "social": float(ev["returns"].sum(-1).mean()),
                     "collision": float(ev["collision"].mean()),
+                    "val_social": val,
                 }
             )
+            if val > best["val_social"]:
+                best = {"val_social": val, "iteration": it + 1, "state": copy.deepcopy(net.state_dict())}
         torch.save(
             {
                 "settings": asdict(settings),
@@ -428,6 +441,7 @@ def train(
                 "history": history,
                 "iteration": it + 1,
                 "seconds": seconds,
+                "best": best,
             },
             ckpt_path,
         )
@@ -436,20 +450,23 @@ def train(
             bar.set_postfix(social=f"{history['train_social'][-1]:.1f}", coll=f"{history['train_collision'][-1]:.2f}")
     if bar is not None:
         bar.close()
-    final = MARLPolicy(
-        net,
-        PolicyConfig(**{**config.to_dict(), "training": {**asdict(settings), "cpu_seconds": round(seconds, 1)}}),
-    )
+    if settings.select and best["state"] is not None:
+        net.load_state_dict(best["state"])
+    chosen = best["iteration"] if settings.select and best["state"] is not None else end_it
+    info = {**asdict(settings), "cpu_seconds": round(seconds, 1), "saved_iteration": chosen}
+    final = MARLPolicy(net, PolicyConfig(**{**config.to_dict(), "training": info}))
     final.save(out)
     (out / "history.json").write_text(
-        json.dumps({"settings": asdict(settings), "cpu_seconds": seconds, **history}) + "\n"
+        json.dumps({"settings": asdict(settings), "cpu_seconds": seconds, "saved_iteration": chosen, **history}) + "\n"
     )
-    plot_history(history, out / "learning_curve.png", f"{settings.algo} {settings.theta} (seed {settings.seed})")
+    title = f"{settings.algo} {settings.theta} (seed {settings.seed})"
+    plot_history(history, out / "learning_curve.png", title, chosen * per_iter)
     return final
 
 
-def plot_history(history: dict, path: str | Path, title: str) -> None:
-    """Learning curve: social value and collision rate of the training episodes and of the test-x0 evaluations."""
+def plot_history(history: dict, path: str | Path, title: str, selected: int | None = None) -> None:
+    """Learning curve: social value and collision rate of the training episodes and of the deterministic
+    evaluations (test x0 without ties; train-mesh x0, the selection); ``selected``: game steps of the saved iterate."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -461,8 +478,14 @@ def plot_history(history: dict, path: str | Path, title: str) -> None:
     ax2.plot(steps, 100 * np.asarray(history["train_collision"]), label="training episodes", lw=1)
     if history["eval"]:
         es = np.asarray([e["steps"] for e in history["eval"]]) / 1e6
-        ax1.plot(es, [e["social"] for e in history["eval"]], "o-", ms=3, label="test x0 (deterministic)")
-        ax2.plot(es, [100 * e["collision"] for e in history["eval"]], "o-", ms=3, label="test x0 (deterministic)")
+        ax1.plot(es, [e["social"] for e in history["eval"]], "o-", ms=3, label="test x0 without ties (deterministic)")
+        ax2.plot(es, [100 * e["collision"] for e in history["eval"]], "o-", ms=3, label="test x0 without ties")
+        ax1.plot(
+            es, [e.get("val_social", np.nan) for e in history["eval"]], "-", lw=1, label="train-mesh x0 (selection)"
+        )
+    if selected:
+        for ax in (ax1, ax2):
+            ax.axvline(selected / 1e6, color="grey", ls=":", lw=1)
     ax1.set_yscale("symlog", linthresh=10)
     ax1.set(xlabel="game steps [M]", ylabel="mean social value v1 + v2", title=title)
     ax2.set(xlabel="game steps [M]", ylabel="collisions [%]", ylim=(-2, 102))
