@@ -153,3 +153,21 @@ def test_marl_report_command_prints_json_and_refuses_bad_input(tmp_path, capsys)
     assert "not a saved MARL policy" in capsys.readouterr().err
     assert main(["marl-report", "--theta", "b_b"]) == 2
     assert "theta pair" in capsys.readouterr().err
+
+
+def test_shipped_policies_are_small_named_after_their_run_and_drive_both_cars():
+    from agents.marl_policy import MARLPolicy, shipped_policy_dirs
+
+    dirs = shipped_policy_dirs()
+    if not dirs:
+        pytest.skip("no shipped MARL policies")
+    names = {d.name for d in dirs}
+    assert {f"ippo_{t}" for t in ("a_a", "a_na", "na_a", "na_na")} <= names
+    obs = np.array([[18.0, 18.0, 17.0, 18.0, 0.0, 0.0, 0.0]] * 2, dtype=np.float32)
+    for d in dirs:
+        assert sum(f.stat().st_size for f in d.iterdir()) < 200_000
+        policy = MARLPolicy.load(d)
+        algo, theta = d.name.split("_", 1)
+        assert (policy.config.algo, policy.config.theta) == (algo, theta)
+        u = policy.accelerations(obs[None], [0, 1])[0]
+        assert np.all((u >= -5) & (u <= 10))
