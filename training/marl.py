@@ -22,6 +22,10 @@ O(0.01–1) differences between good episodes; advantages are normalised per min
 enter as (entry − centre)/scale with fixed constants (:data:`agents.marl_policy.OBS_CENTER`,
 ``OBS_SCALE``): no running statistics, so a saved policy is a pure function of the observation.
 
+Selection: every ``eval_every`` iterations the deterministic policy plays the 121 x0 of the data set's
+train mesh (never the test x0); the iterate with the best mean social value there is the one saved
+(the deterministic policy's quality wanders while PPO improves the stochastic one).
+
 Output directory: ``policy.pt`` + ``policy.json`` (the policy object, :class:`agents.marl_policy.MARLPolicy`),
 ``history.json`` (the learning curve's numbers), ``learning_curve.png`` and ``checkpoint.pt`` (actor,
 critic, optimiser and RNG state after the last finished iteration: ``--resume`` continues from it and
