@@ -345,8 +345,7 @@ def test_ppo_learns_against_an_empathetic_opponent_with_the_shipped_networks():
 
 
 def test_shared_policy_example_runs_and_reports(capsys):
-    pytest.importorskip("supersuit")
-    pytest.importorskip("stable_baselines3")
+    pytest.importorskip("torchrl")
     import importlib.util
     from pathlib import Path
 
@@ -354,12 +353,155 @@ def test_shared_policy_example_runs_and_reports(capsys):
     spec = importlib.util.spec_from_file_location("ppo_shared_example", path)
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
-    assert example.main(["--timesteps", "480", "--copies", "2", "--seed", "0"]) == 0
+    assert example.main(["--theta", "a_na", "--steps", "2400", "--num-envs", "20", "--seed", "0"]) == 0
     out = capsys.readouterr().out
-    lines = {line.split()[0]: line for line in out.splitlines() if line.split()[0] in ("before", "after")}
-    assert set(lines) == {"before", "after"}
-    # the 36-state grid is symmetric in (d1, d2) and the policy is shared: both cars' mean returns agree
-    for line in lines.values():
-        words = line.split()
-        assert words[words.index("car_1") + 1] == words[words.index("car_2") + 1]
-    assert "timesteps/s" in out
+    assert "trained 2,400 game steps" in out
+    rows = [line for line in out.splitlines() if line.startswith("| ") and not line.startswith("| ---")]
+    # header, the replayed equilibrium (0 gap by definition) and the learned policy, on the 36 test x0 of a_na
+    assert rows[1].startswith("| equilibrium (replayed) | 0.0 % | 100.0 % | +0.0 %")
+    assert rows[2].startswith("| run |")
+    assert "36 test x0 without ties" in out
+
+
+# ------------------------------------------------------------------------ the learned-policy route
+def _random_marl_policy(action_type: str = "continuous", seed: int = 0, theta: str = "a_na"):
+    from agents.marl_policy import MARLPolicy, PolicyConfig, PolicyNet
+
+    torch.manual_seed(seed)
+    config = PolicyConfig(theta=theta, action_type=action_type)
+    net = PolicyNet(config)
+    with torch.no_grad():  # away from the near-zero initial last layer, so actions differ between inputs
+        for p in net.parameters():
+            p.normal_(0.0, 0.5)
+    return MARLPolicy(net, config)
+
+
+def test_marl_policy_features_are_the_documented_normalisation():
+    from agents.marl_policy import features
+
+    obs = np.array([[15.0, 18.0, 55.0, 23.0, 3.0, -5.0, 10.0]], dtype=np.float32)
+    f = features(obs, 1.0, 5.0).numpy()
+    # (d - 40)/20, (v - 18)/5, t: (t - 1.5)/1.5, u/5, the gap (15 - 55)/5, θ: (θ - 3)/2
+    np.testing.assert_allclose(f, [[-1.25, 0.0, 0.75, 1.0, 1.0, -1.0, 2.0, -8.0, -1.0, 1.0]], rtol=1e-6)
+
+
+@pytest.mark.parametrize("action_type", ["continuous", "discrete"])
+def test_marl_policy_save_load_round_trip_gives_identical_actions(tmp_path, action_type):
+    from agents.marl_policy import MARLPolicy
+
+    policy = _random_marl_policy(action_type)
+    policy.save(tmp_path / "p")
+    loaded = MARLPolicy.load(tmp_path / "p", agent="car_2")
+    obs = np.random.default_rng(0).uniform([15, 10, 15, 10, 0, -5, -5], [70, 25, 70, 25, 3, 10, 10], (50, 2, 7))
+    both = np.array([0, 1])
+    np.testing.assert_array_equal(policy.accelerations(obs, both), loaded.accelerations(obs, both))
+    assert loaded.config == policy.config and loaded.agent == "car_2"
+    # the actions are not all the same, so the equality is not vacuous
+    assert np.unique(policy.accelerations(obs, both)).size >= 4
+    with pytest.raises(FileNotFoundError, match="not a saved MARL policy"):
+        MARLPolicy.load(tmp_path / "missing")
+    with pytest.raises(ValueError, match="other game constants"):
+        MARLPolicy.load(tmp_path / "p", params=intersection_env.GameParams(collision_weight=1.0))
+
+
+def test_marl_policy_car_2_sees_its_own_theta_first():
+    """Car 2 of a_na is non-aggressive: its input is (obs, θ = 5, other θ = 1), car 1's (obs, 1, 5)."""
+    from agents.marl_policy import features
+
+    policy = _random_marl_policy("continuous")
+    obs = np.array([18.0, 18.0, 17.0, 18.0, 0.0, 0.0, 0.0], dtype=np.float32)
+    car2 = policy.for_agent("car_2")
+    with torch.no_grad():
+        want1 = float(policy.net(features(obs, 1.0, 5.0))[0]) * 5.0
+        want2 = float(policy.net(features(obs, 5.0, 1.0))[0]) * 5.0
+    assert policy.act(obs)[0] == pytest.approx(np.clip(want1, -5, 10), abs=1e-6)
+    assert car2.act(obs)[0] == pytest.approx(np.clip(want2, -5, 10), abs=1e-6)
+    assert want1 != pytest.approx(want2)
+    a = policy.act(obs)
+    assert isinstance(a, np.ndarray) and a.dtype == np.float32 and a.shape == (1,)
+    assert isinstance(_random_marl_policy("discrete").act(obs), int)
+    with pytest.raises(ValueError, match="7 finite floats"):
+        policy.act(obs[:6])
+
+
+@pytest.mark.parametrize("action_type", ["continuous", "discrete"])
+def test_marl_policy_drives_single_car_view_like_the_plain_loop(action_type):
+    policy = _random_marl_policy(action_type)
+    opponent = policy.for_agent("car_2")
+    view = SingleCarEnv(opponent, learner="car_1", theta=(1, 5), action_type=action_type)
+    obs, _ = view.reset(options={"initial_state": (17.0, 18.0, 18.0, 18.0)})
+    plain = intersection_env.parallel_env(theta=(1, 5), action_type=action_type)
+    want, _ = plain.reset(options={"initial_state": (17.0, 18.0, 18.0, 18.0)})
+    total = 0.0
+    for _ in range(N_STEPS):
+        np.testing.assert_array_equal(obs, want["car_1"])
+        act = policy.act(obs)
+        obs, reward, terminated, _, info = view.step(act)
+        want, rewards, *_ = plain.step({"car_1": act, "car_2": opponent.act(want["car_2"])})
+        assert reward == rewards["car_1"] and info["opponent_reward"] == rewards["car_2"]
+        total += reward
+    assert terminated and np.isfinite(total)
+
+
+def _tiny_settings(**kw):
+    from training.marl import TrainSettings
+
+    base = dict(theta="a_na", steps=2 * 20 * N_STEPS, num_envs=20, epochs=1, minibatch=600, eval_every=1)
+    return TrainSettings(**{**base, **kw})
+
+
+@pytest.mark.parametrize("algo", ["ippo", "mappo"])
+def test_seeded_marl_training_is_reproducible_and_saves_a_loadable_policy(tmp_path, algo):
+    import json
+
+    from agents.marl_policy import MARLPolicy
+    from training.marl import train
+
+    a = train(_tiny_settings(algo=algo), tmp_path / "a", progress=False)
+    b = train(_tiny_settings(algo=algo), tmp_path / "b", progress=False)
+    c = train(_tiny_settings(algo=algo, seed=1), tmp_path / "c", progress=False)
+    for (name, p), q in zip(a.net.state_dict().items(), b.net.state_dict().values(), strict=True):
+        assert torch.equal(p, q), name
+    assert any(
+        not torch.equal(p, q) for p, q in zip(a.net.state_dict().values(), c.net.state_dict().values(), strict=True)
+    )
+    # training moved the actor away from its initialisation
+    from agents.marl_policy import PolicyNet
+
+    torch.manual_seed(0)
+    init = PolicyNet(a.config)
+    assert any(
+        not torch.equal(p, q) for p, q in zip(a.net.state_dict().values(), init.state_dict().values(), strict=True)
+    )
+    loaded = MARLPolicy.load(tmp_path / "a")
+    obs = np.random.default_rng(1).uniform(15, 25, (30, 2, 7))
+    np.testing.assert_array_equal(loaded.accelerations(obs, [0, 1]), a.accelerations(obs, [0, 1]))
+    hist = json.loads((tmp_path / "a" / "history.json").read_text())
+    assert hist["steps"] == [20 * N_STEPS, 40 * N_STEPS] and len(hist["eval"]) == 2
+    assert (tmp_path / "a" / "learning_curve.png").stat().st_size > 1000
+
+
+def test_marl_training_resumes_to_the_uninterrupted_run(tmp_path):
+    from training.marl import train
+
+    whole = train(_tiny_settings(steps=3 * 20 * N_STEPS), tmp_path / "whole", progress=False)
+    train(_tiny_settings(steps=3 * 20 * N_STEPS), tmp_path / "part", progress=False, stop_after=1)
+    resumed = train(_tiny_settings(steps=3 * 20 * N_STEPS), tmp_path / "part", progress=False, resume=True)
+    for p, q in zip(whole.net.state_dict().values(), resumed.net.state_dict().values(), strict=True):
+        assert torch.equal(p, q)
+
+
+def test_marl_command_refuses_to_overwrite_a_run_and_bad_flags(tmp_path, capsys):
+    from training.__main__ import main
+
+    out = tmp_path / "run"
+    args = ["marl", "--theta", "a,na", "--steps", "1200", "--num-envs", "20", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    before = (out / "policy.pt").read_bytes()
+    assert main(args) == 2
+    assert "--force" in capsys.readouterr().err
+    assert (out / "policy.pt").read_bytes() == before  # untouched
+    assert main([*args, "--force"]) == 0
+    assert main(["marl", "--theta", "x_y", "--out", str(tmp_path / "bad")]) == 2
+    assert "theta pair" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
