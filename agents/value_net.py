@@ -247,6 +247,10 @@ class Normalisation:
 
 
 # ------------------------------------------------------------------ forward pass
+SOFTPLUS_FLOOR = -50.0
+"""Lowest input of the torch softplus (see ``_TorchOps.softplus``)."""
+
+
 class _TorchOps:
     """The array operations of :func:`_forward` on torch tensors (autograd, float32 or float64)."""
 
@@ -272,8 +276,10 @@ class _TorchOps:
 
     @staticmethod
     def softplus(a):
-        # log(1 + e^a) = logaddexp(0, a), as numpy computes it (F.softplus switches to a above 20)
-        return torch.logaddexp(torch.zeros_like(a), a)
+        # log(1 + e^a) = logaddexp(0, a), as numpy computes it (F.softplus switches to a above 20). Inputs below
+        # SOFTPLUS_FLOOR are raised to it: logaddexp's second derivative is NaN in float32 below about −88 (e^a
+        # underflows), which the co-state loss differentiates through; softplus(−50) = 2e-22, so values do not move
+        return torch.logaddexp(torch.zeros_like(a), torch.clamp(a, min=SOFTPLUS_FLOOR))
 
     @staticmethod
     def clip(a, lo: float, hi: float):

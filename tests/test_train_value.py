@@ -655,12 +655,9 @@ def test_cli_passes_splits_hji_and_seed_and_refuses_a_bad_split(tiny_data, tmp_p
     assert "split=bogus" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize(("poisoned_calls", "lbfgs_steps"), [(3, 50), (10_000, 100)])
-def test_lbfgs_recovers_from_a_non_finite_loss_and_names_the_stop(
-    tiny_data, monkeypatch, poisoned_calls, lbfgs_steps
-) -> None:
-    """A chunk of L-BFGS that ends on NaN is undone (back to the best state, half the step); if the loss stays
-    non-finite the run stops with that reason, never mislabelled "time budget", and the kept net is finite."""
+def test_lbfgs_line_search_steps_over_a_non_finite_loss(tiny_data, monkeypatch) -> None:
+    """Trial points whose loss is not finite are reported to the line search as a huge loss without slope: the
+    run goes on with finite weights, and L-BFGS still improves on Adam's state."""
     import training.train_value as tv
 
     real, calls = tv._loss, {"n": 0}
@@ -669,20 +666,42 @@ def test_lbfgs_recovers_from_a_non_finite_loss_and_names_the_stop(
         out = real(net, batch, s_v2, s_l2, c, create_graph, *rest)
         if create_graph:  # training calls (Adam's and L-BFGS's closure); validation passes False
             calls["n"] += 1
-            if 1 < calls["n"] <= 1 + poisoned_calls:  # call 1 is the one Adam step
+            if calls["n"] in (3, 4, 7):  # call 1 is the one Adam step; 2 is L-BFGS's first evaluation
                 return (out[0] * math.nan, *out[1:])
         return out
 
     monkeypatch.setattr(tv, "_loss", poisoned)
+    m = train_value_model(_config(tiny_data, epochs=1, lbfgs_steps=50), progress=False).metrics
+    assert calls["n"] > 7 and m["stop_reason"] == "epochs" and m["lbfgs_steps"] == 50
+    assert not [h for h in m["history"] if "lbfgs_restart_lr" in h]
+    assert m["best_step"] < 0  # a state found by L-BFGS was kept
+
+
+@pytest.mark.parametrize(("corrupted_chunks", "lbfgs_steps"), [(1, 50), (10_000, 100)])
+def test_lbfgs_restarts_from_the_best_state_when_the_weights_go_non_finite(
+    tiny_data, monkeypatch, corrupted_chunks, lbfgs_steps
+) -> None:
+    """A chunk of L-BFGS that leaves non-finite weights is undone (back to the best state, half the step); if it
+    keeps happening the run stops with that reason, never mislabelled "time budget", and the kept net is finite."""
+    real_step, chunks = torch.optim.LBFGS.step, {"n": 0}
+
+    def corrupting_step(self, closure):
+        loss = real_step(self, closure)
+        chunks["n"] += 1
+        if chunks["n"] <= corrupted_chunks:
+            with torch.no_grad():
+                self.param_groups[0]["params"][0].fill_(math.nan)
+        return loss
+
+    monkeypatch.setattr(torch.optim.LBFGS, "step", corrupting_step)
     result = train_value_model(_config(tiny_data, epochs=1, lbfgs_steps=lbfgs_steps), progress=False)
     m = result.metrics
     restarts = [h["lbfgs_restart_lr"] for h in m["history"] if "lbfgs_restart_lr" in h]
     params = torch.cat([p.detach().flatten() for p in result.model.network.parameters()])
     assert torch.isfinite(params).all()
     assert m["lbfgs_steps"] == lbfgs_steps  # an undone chunk counts: the work stays bounded
-    if poisoned_calls < 25:  # the first chunk hits NaN; after the restart the configured iterations finish
-        assert restarts == [0.5] and m["stop_reason"] == "epochs"
-        assert m["best_step"] < 0  # a state found by L-BFGS after the restart was kept
+    if corrupted_chunks == 1:  # after the restart the configured iterations finish
+        assert restarts == [0.5] and m["stop_reason"] == "epochs" and m["best_step"] < 0
     else:
         assert restarts == [0.5, 0.25, 0.125]
         assert m["stop_reason"] == f"L-BFGS non-finite loss after {4 * 25} iterations (3 restarts)"

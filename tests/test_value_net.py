@@ -408,3 +408,22 @@ def test_seed_sets_load_from_their_directories(tmp_path, monkeypatch) -> None:
         load_value_models(directory=tmp_path, seed=2)
     with pytest.raises(ValueError, match="non-negative integer"):
         load_value_models(seed=-1)
+
+
+def test_torch_softplus_is_twice_differentiable_without_nan_and_matches_numpy() -> None:
+    """The co-state loss differentiates the bounded architecture's softplus twice: torch's logaddexp gives NaN
+    there below about −88 in float32; the floor keeps the values (numpy's logaddexp) and the slopes σ(a), σ'(a)."""
+    from agents.value_net import SOFTPLUS_FLOOR, _TorchOps
+
+    a = torch.tensor([-300.0, -90.0, -60.0, -20.0, -1.0, 0.0, 1.0, 20.0, 90.0], requires_grad=True)
+    y = _TorchOps.softplus(a)
+    (g,) = torch.autograd.grad(y.sum(), a, create_graph=True)
+    (gg,) = torch.autograd.grad(g.sum(), a)
+    assert torch.isfinite(gg).all()
+    a64 = a.detach().double().numpy()
+    np.testing.assert_allclose(y.detach().numpy(), np.logaddexp(0.0, a64), rtol=1e-6, atol=1e-20)
+    sig = 1.0 / (1.0 + np.exp(-a64))
+    above = a64 > SOFTPLUS_FLOOR  # below the floor the slopes are 0 instead of < 2e-22
+    np.testing.assert_allclose(g.detach().numpy()[above], sig[above], rtol=1e-5, atol=1e-30)
+    np.testing.assert_allclose(gg.numpy()[above], (sig * (1 - sig))[above], rtol=1e-4, atol=1e-30)
+    assert (g.detach().numpy()[~above] == 0).all() and (gg.numpy()[~above] == 0).all()

@@ -77,18 +77,23 @@ SHIPPED_SETTINGS: dict[str, Any] = {
     "splits": ("train", "wide", "agg1", "agg2"),
     "costate_weight": 0.1,
     "own_costate_weight": 5.0,
-    "lbfgs_steps": 1500,
+    "lbfgs_steps": 3000,
     "max_minutes": 8.0,
     "case_balance": 0.5,
+    "split_weights": {"train": 10.0},
+    "time_stride": 3,
 }
 """How the shipped networks differ from the default :class:`TrainConfig` (``python -m training train --splits
-train wide agg1 agg2 --costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 1500 --max-minutes 8
---case-balance 0.5``, the ``bounded`` architecture, seeds 0, 1, 2): the t = 0 grid, the wide split and two
-aggregation rounds (states the agents reach, docs/value_networks.md); C = 0.1 halves the test value error of
-C = 1 for a few points of co-state error; weighting each car's own-velocity co-state 5× (what its control
-is made of) makes argmax-Q play follow the equilibria more closely; case balance 0.5 keeps the t = 0 grid's
-small values from being drowned by the aggregated ones (a_a uses 0.25: :data:`SHIPPED_OVERRIDES`). The runs
-stop on the 8-minute clock, so retraining on another machine gives other weights of the same quality."""
+train wide agg1 agg2 --costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 3000 --max-minutes 8
+--case-balance 0.5 --split-weight train=10 --time-stride 3``, the ``bounded`` architecture, seeds 0, 1, 2): the
+t = 0 grid, the wide split and two aggregation rounds (states the agents reach, docs/value_networks.md); C = 0.1
+halves the test value error of C = 1 for a few points of co-state error; weighting each car's own-velocity
+co-state 5× (what its control is made of) makes argmax-Q play follow the equilibria more closely; case balance
+0.5 keeps the t = 0 grid's small values from being drowned by the aggregated ones (a_a uses 0.25:
+:data:`SHIPPED_OVERRIDES`), and the t = 0 grid's cases weigh 10× on top (without it the networks fit their own
+training grid to only 8–9 %); every third point of each trajectory (0.03 s apart) makes each L-BFGS iteration
+3× cheaper. The runs stop on the 8-minute clock, so retraining on another machine gives other weights of the
+same quality."""
 
 SHIPPED_OVERRIDES: dict[str, dict[str, Any]] = {"a_a": {"case_balance": 0.25}}
 """Per θ pair departures from :data:`SHIPPED_SETTINGS`: with case balance 0.5, a_a's Adam phase stalled
@@ -544,8 +549,10 @@ def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress, 
         lh = hji(net) if hji is not None else None
         if lh is not None:
             loss = loss + hji.weight * lh
-        loss.backward()
-        opt.step()
+        if torch.isfinite(loss):  # a minibatch whose loss or gradient is not finite is skipped, never applied
+            loss.backward()
+            if _finite_grads(net):
+                opt.step()
         last = step % config.val_every == 0 or step == config.epochs - 1
         if last:
             if val is not None:
@@ -596,6 +603,12 @@ def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress, 
 
 LBFGS_RESTARTS = 3
 """How often L-BFGS restarts from the best state, with its step halved, after a non-finite loss."""
+LBFGS_OVERFLOW_LOSS = 1e30
+"""What the L-BFGS closure reports for a trial point whose loss is not finite."""
+
+
+def _finite_grads(net: torch.nn.Module) -> bool:
+    return all(bool(torch.isfinite(p.grad).all()) for p in net.parameters() if p.grad is not None)
 
 
 def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress, hji=None):
@@ -619,8 +632,14 @@ def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, prog
         loss = _loss(net, train, s_v2, s_l2, c, True, config.own_costate_weight)[0]
         if hji is not None:
             loss = loss + hji.weight * hji(net)
-        loss.backward()
-        return loss
+        if torch.isfinite(loss):
+            loss.backward()
+            if _finite_grads(net):
+                return loss
+        # a trial point of the line search whose loss or gradient is not finite: a huge loss with no slope makes
+        # the strong-Wolfe search shrink the step (its sufficient-decrease test fails) instead of taking NaN
+        opt.zero_grad(set_to_none=True)
+        return loss.new_tensor(LBFGS_OVERFLOW_LOSS)
 
     lr, restarts, reason = 1.0, 0, None
     opt = new_optimiser(lr)
