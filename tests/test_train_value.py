@@ -216,18 +216,22 @@ def _real_test_split_present() -> bool:
 # Bounds asserted on the shipped models as they stand (value-report: test split 1.9-9.1 % values, 5.7-17.5 %
 # co-states; visited states 0.7-2.8 % values, Q argmax agreement 90-97 %). The test-split value target (3 %) is
 # met by na_na only since the networks were trained on the states the agents reach (docs/value_networks.md).
-SHIPPED_VALUE_MAE_BOUND = 0.10
+SHIPPED_VALUE_MAE_BOUND = 0.07  # measured 1.1-6.0 % over the three shipped seeds (docs/value_networks.md)
 COSTATE_TARGET = 0.25
 SHIPPED_VISITED_VALUE_BOUND = 0.05
 SHIPPED_Q_AGREEMENT_BOUND = 0.85
+SHIPPED_X0_VALUE_BOUND = 0.11  # fresh random x0 at t = 0: measured 3.7-9.9 %
 
 
 @pytest.mark.skipif(
     not _real_test_split_present(),
     reason="data/nash has no test split (regenerate: `python -m training generate`), or no shipped models",
 )
-def test_shipped_models_accuracy_on_test_split() -> None:
-    report = value_report(REPO_DATA)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_shipped_models_accuracy_on_test_split(seed) -> None:
+    from agents.value_net import seed_model_dir
+
+    report = value_report(REPO_DATA, models=seed_model_dir(seed))
     assert set(report) == set(THETA_PAIRS)
     for theta, r in report.items():
         assert r.value_rel_mae <= SHIPPED_VALUE_MAE_BOUND, (theta, r)
@@ -236,17 +240,21 @@ def test_shipped_models_accuracy_on_test_split() -> None:
         assert r.visited["visited_value_rel_mae"] <= SHIPPED_VISITED_VALUE_BOUND, (theta, r.visited)
         assert r.visited["visited_free_value_violations"] == 0.0, (theta, r.visited)
         assert r.visited["visited_q_agreement"] >= SHIPPED_Q_AGREEMENT_BOUND, (theta, r.visited)
+        assert r.visited["x0_value_rel_mae"] <= SHIPPED_X0_VALUE_BOUND, (theta, r.visited)
 
 
-def test_shipped_models_were_trained_with_the_documented_settings() -> None:
-    """Every shipped file's saved TrainConfig is the default one with SHIPPED_SETTINGS (what the README says)."""
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_shipped_models_were_trained_with_the_documented_settings(seed) -> None:
+    """Every shipped file's saved TrainConfig is the default one with SHIPPED_SETTINGS (what the docs say)."""
     from dataclasses import asdict
 
+    from agents.value_net import seed_model_dir
     from training.train_value import SHIPPED_OVERRIDES, SHIPPED_SETTINGS
 
     for theta in THETA_PAIRS:
-        saved = load_value_model(theta).metadata["train_config"]
-        expected = asdict(TrainConfig(theta=theta, **{**SHIPPED_SETTINGS, **SHIPPED_OVERRIDES.get(theta, {})}))
+        saved = load_value_model(theta, directory=seed_model_dir(seed)).metadata["train_config"]
+        settings = {**SHIPPED_SETTINGS, **SHIPPED_OVERRIDES.get(theta, {}), "seed": seed}
+        expected = asdict(TrainConfig(theta=theta, **settings))
         default = asdict(TrainConfig(theta=theta))  # fields added after a model was made had their default then
         saved = {**default, **saved}
         saved = {k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()}  # JSON lists
