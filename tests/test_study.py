@@ -3,6 +3,7 @@ synthetic outcomes with known answers, the engine runs against `evaluate`, and t
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -192,6 +193,12 @@ def test_the_study_writes_its_directory(tiny_run):
     assert sorted(p.name for p in out.iterdir()) == meta["files"]  # no temporary file left behind
     assert set(FIGURE_FILES) <= set(meta["files"])
     assert meta["config"]["seeds"] == [0] and meta["x0"]["n"] == 4
+    import hashlib
+
+    from agents.value_net import MODEL_DIR
+
+    shipped = hashlib.sha256((Path(MODEL_DIR) / "na_a.pt").read_bytes()).hexdigest()
+    assert meta["networks_sha256"]["0"]["na_a"] == shipped  # the run names the networks that made its numbers
     assert timing["episodes"] == 4 * 2 * 4 + 2 * 2 * 4  # 4 settings × 2 empathy × 4 x0, H3: 2 × 2 × 4 at 1 s
     saved = json.loads((out / "study.json").read_text())
     assert saved["h1_h2"][0]["mean_difference"] == pytest.approx(result["h1_h2"][0]["mean_difference"])

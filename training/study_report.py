@@ -58,8 +58,30 @@ def _versions() -> dict[str, str]:
             ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=False, cwd=Path(__file__).parent
         )
         out["git_commit"] = rev.stdout.strip() or "unknown"
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            check=False,
+            cwd=Path(__file__).parent,
+        )
+        out["git_dirty"] = bool(dirty.stdout.strip()) if dirty.returncode == 0 else "unknown"
     except OSError:
         out["git_commit"] = "unknown"
+    return out
+
+
+def network_hashes(seeds: Any) -> dict[str, dict[str, str]]:
+    """sha256 of every value-network file the study read, by seed and θ pair (which networks made the numbers)."""
+    import hashlib
+
+    from agents.value_net import seed_model_dir
+    from intersection_env.params import THETA_PAIRS
+
+    out: dict[str, dict[str, str]] = {}
+    for seed in seeds:
+        directory = seed_model_dir(int(seed))
+        out[str(seed)] = {th: hashlib.sha256((directory / f"{th}.pt").read_bytes()).hexdigest() for th in THETA_PAIRS}
     return out
 
 
@@ -89,6 +111,7 @@ def write_study(
         "x0": {"n": len(config.x0()), "d_values": list(config.d_values), "speeds": list(config.speeds)},
         "game_params": DEFAULT_PARAMS.to_dict(),
         "versions": _versions(),
+        "networks_sha256": network_hashes(sorted({*config.seeds, *config.closed_loop_seeds})),
         "seconds": {**timing, "total": time.perf_counter() - t0},
         "files": files,
     }
