@@ -155,6 +155,23 @@ def measure(seconds: float, with_mpe: bool) -> list[Row]:
     return rows
 
 
+def pin_to_one_core(enabled: bool = True) -> str:
+    """Pin this process to its lowest allowed CPU core (where the OS allows it); returns what was done."""
+    if not enabled or not hasattr(os, "sched_setaffinity"):
+        return "no"
+    core = min(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {core})
+    return f"core {core}"
+
+
+def print_table(header: tuple[str, ...], widths: tuple[int, ...], rows: list[tuple[str, ...]]) -> None:
+    """Print a left-aligned ``|`` table: the header, a rule, then one line per row of cells."""
+    print(" | ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)))
+    print("-|-".join("-" * w for w in widths))
+    for cells in rows:
+        print(" | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=4.0, help="duration of each parallel-loop measurement [s]")
@@ -163,11 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.seconds <= 0:
         parser.error("--seconds must be > 0")
-    pinned = "no"
-    if not args.no_pin and hasattr(os, "sched_setaffinity"):
-        core = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {core})
-        pinned = f"core {core}"
+    pinned = pin_to_one_core(not args.no_pin)
     rows = measure(args.seconds, with_mpe=not args.no_mpe)
     print(
         f"python {platform.python_version()}, numpy {np.__version__}, {platform.processor() or platform.machine()}, "
@@ -175,11 +188,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     header = ("env", "loop", "steps/s (wall)", "steps/s (CPU)", "µs/step (CPU)")
     widths = (22, 42, 15, 14, 13)
-    print(" | ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)))
-    print("-|-".join("-" * w for w in widths))
-    for env_name, loop, wall, cpu in rows:
-        cells = (env_name, loop, f"{wall:,.0f}", f"{cpu:,.0f}", f"{1e6 / cpu:.1f}")
-        print(" | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)))
+    print_table(
+        header,
+        widths,
+        [(env_name, loop, f"{wall:,.0f}", f"{cpu:,.0f}", f"{1e6 / cpu:.1f}") for env_name, loop, wall, cpu in rows],
+    )
     worst = min(  # the target is the default (sampled) env's
         cpu for name, loop, _, cpu in rows if name == "intersection" and "parallel" in loop and "integrated" not in loop
     )

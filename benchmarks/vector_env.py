@@ -34,7 +34,12 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
-from benchmarks.env_throughput import intersection_actions, time_parallel_loop  # noqa: E402
+from benchmarks.env_throughput import (  # noqa: E402
+    intersection_actions,
+    pin_to_one_core,
+    print_table,
+    time_parallel_loop,
+)
 from intersection_env import parallel_env  # noqa: E402
 from intersection_env.vector import VectorIntersectionEnv  # noqa: E402
 
@@ -111,11 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.seconds <= 0 or any(n < 1 for n in args.sizes):
         parser.error("--seconds must be > 0 and every --sizes entry >= 1")
-    pinned = "no"
-    if not args.no_pin and hasattr(os, "sched_setaffinity"):
-        core = min(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {core})
-        pinned = f"core {core}"
+    pinned = pin_to_one_core(not args.no_pin)
     _, loop = time_parallel_loop(parallel_env, intersection_actions("continuous", 600), args.seconds)
     rows = [("PettingZoo loop", "sampled", 1, loop)]
     for n in args.sizes:
@@ -147,15 +148,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     header = ("env", "reward mode", "N", "game steps/s (CPU)", "x PettingZoo loop")
     widths = (22, 18, 6, 19, 17)
-    print(" | ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)))
-    print("-|-".join("-" * w for w in widths))
     base = {"sampled": loop}
     if not args.no_integrated:
         base["integrated"] = loop_int
-    for name, mode, n, rate in rows:
-        ratio = rate / base[mode.split(",")[0]]
-        cells = (name, mode, str(n), f"{rate:,.0f}", f"{ratio:,.1f}")
-        print(" | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)))
+    print_table(
+        header,
+        widths,
+        [
+            (name, mode, str(n), f"{rate:,.0f}", f"{rate / base[mode.split(',')[0]]:,.1f}")
+            for name, mode, n, rate in rows
+        ],
+    )
     at_target = [
         rate for name, mode, n, rate in rows if name != "PettingZoo loop" and mode == "sampled" and n == TARGET_N
     ]
