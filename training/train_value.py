@@ -476,11 +476,14 @@ def train_value_model(
         val_case_v2, val_split_w = val.pop("case_v2"), val.pop("split_w")
     if config.case_balance > 0 or config.split_weights:  # cases weigh by their own value scale and their split
         floor = float(case_v2.median())
-        inv = (case_v2 + floor) ** -config.case_balance * split_w
-        mean_inv = float(inv.mean())
-        train["w"] = (inv / mean_inv).float()
+
+        def raw_weight(v2: torch.Tensor, sw: torch.Tensor) -> torch.Tensor:
+            return (v2 + floor) ** -config.case_balance * sw
+
+        mean_inv = float(raw_weight(case_v2, split_w).mean())  # validation is weighted on the training scale
+        train["w"] = (raw_weight(case_v2, split_w) / mean_inv).float()
         if val is not None:
-            val["w"] = ((val_case_v2 + floor) ** -config.case_balance * val_split_w / mean_inv).float()
+            val["w"] = (raw_weight(val_case_v2, val_split_w) / mean_inv).float()
     w = train.get("w", torch.ones(train["t"].shape[0]))
     s_v2 = float(((train["value"] ** 2).sum(-1) * w).mean())
     s_l2 = float(((train["costate"] ** 2).sum((-1, -2)) * w).mean())
@@ -602,7 +605,7 @@ def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress, 
 
 
 LBFGS_RESTARTS = 3
-"""How often L-BFGS restarts from the best state, with its step halved, after a non-finite loss."""
+"""How often L-BFGS restarts from the best state, with its step halved, after a chunk ends non-finite."""
 LBFGS_OVERFLOW_LOSS = 1e30
 """What the L-BFGS closure reports for a trial point whose loss is not finite."""
 
@@ -614,10 +617,11 @@ def _finite_grads(net: torch.nn.Module) -> bool:
 def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress, hji=None):
     """Full-batch L-BFGS after Adam, in chunks of ``val_every`` iterations with a validation check each.
 
-    A chunk that ends on a non-finite loss (the strong-Wolfe search can step into an overflow of the
-    collision term's scale) is undone: the net goes back to the best state so far and L-BFGS starts
-    afresh with half the step, at most :data:`LBFGS_RESTARTS` times. Returns ``(best, iterations, reason)``,
-    ``reason`` None when the iterations ran out as configured.
+    A trial point whose loss or gradient is not finite is reported to the line search as
+    :data:`LBFGS_OVERFLOW_LOSS` without slope, so the search shrinks the step. A chunk that still ends with
+    a non-finite loss or non-finite weights is undone: the net goes back to the best state so far and L-BFGS
+    starts afresh with half the step, at most :data:`LBFGS_RESTARTS` times. Returns ``(best, iterations,
+    reason)``, ``reason`` None when the iterations ran out as configured.
     """
     s_v2, s_l2 = scales
     c = config.costate_weight
@@ -697,14 +701,14 @@ def run_train(
 
 # ------------------------------------------------------------------------ command line
 def _split_weight_arg(text: str) -> tuple[str, float]:
+    """``SPLIT=W`` → (name, W); which weights are accepted is :class:`TrainConfig`'s to say."""
     name, sep, weight = text.partition("=")
     try:
-        value = float(weight)
+        if sep and name:
+            return name, float(weight)
     except ValueError:
-        value = math.nan
-    if not sep or not name or not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected SPLIT=W with W a number > 0, e.g. train=10 (got {text!r})")
-    return name, value
+        pass
+    raise argparse.ArgumentTypeError(f"expected SPLIT=W with W a number, e.g. train=10 (got {text!r})")
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
