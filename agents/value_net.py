@@ -34,6 +34,16 @@ evaluated on tensors or arrays) and s_V > 0: the subtracted term is ≥ 0 in flo
 V̂ᵢ ≤ V_free,i holds exactly at every state, as it does for every equilibrium value (the collision
 term only subtracts).
 
+``ARCH_PRESETS["branched"]`` is ``bounded`` with two penalty heads, one per equilibrium branch (b = 1: car 1
+reaches the zone first, b = 2: car 2 first), and the data set's own rule for choosing between equilibria
+(the larger V1 + V2, i.e. the smaller social penalty S_b = Σᵢ s_V,i · softplus(·)), applied softly::
+
+    P = w · P^(1) + (1 − w) · P^(2),  w = σ((S_2 − S_1) / branch_width),  V̂ = V_free − gate · P
+
+Each branch is smooth; V̂ jumps where the branches' social values cross, as the equilibrium value does at
+the "who goes first" switch. Training fits each point's own branch (read from its trajectory) and a hinge
+keeps the other branch's S larger there (``training.train_value``).
+
 ``ARCH_PRESETS["paper"]`` is exactly the paper's fc5-(fc16-tanh)×3-(fc2-tanh) with one gate (no
 baseline, no extra features); ``ARCH_PRESETS["default"]`` is the more accurate configuration of the
 shipped models (kept so that they load and give bit-identical values). Variants that were measured and
@@ -131,6 +141,14 @@ class ArchConfig:
     bounded: bool = False
     """V̂ = V_free − gate·s_V·softplus(·) with the clipped solo optimum V_free of
     :func:`intersection_env.game.free_value`: V̂ ≤ V_free by construction (replaces ``baseline``)."""
+    branches: bool = False
+    """(With ``bounded``) two penalty heads, one per equilibrium branch ("car 1 reaches the zone first", "car 2
+    first"), and V̂ takes the branch with the smaller social penalty Σᵢ(V_free,i − V̂ᵢ), i.e. the larger V̂1 + V̂2:
+    the data set's own rule for choosing between equilibria. Each branch is smooth; the value jumps where they
+    cross, as the equilibrium value does at the "who goes first" switch."""
+    branch_width: float = 0.05
+    """Width of the soft switch between the branches, in value units of the social penalty difference:
+    w = σ((S_2 − S_1)/width) weighs branch 1."""
 
     def __post_init__(self) -> None:
         if self.gating not in GATINGS:
@@ -141,6 +159,10 @@ class ArchConfig:
             raise ValueError(f"ArchConfig.hidden and depth must be positive integers (got {self.hidden}, {self.depth})")
         if self.bounded and (self.baseline or self.output != "linear"):
             raise ValueError("ArchConfig.bounded brings its own baseline: it needs baseline=False and output='linear'")
+        if self.branches and not self.bounded:
+            raise ValueError("ArchConfig.branches needs bounded=True (the branches are compared by their penalties)")
+        if not (math.isfinite(self.branch_width) and self.branch_width > 0):
+            raise ValueError(f"ArchConfig.branch_width must be a finite number > 0 (got {self.branch_width})")
         if self.gate_sharpness is not None and not self.gate_sharpness > 0:
             raise ValueError(f"ArchConfig.gate_sharpness must be > 0 or None (got {self.gate_sharpness})")
 
@@ -148,6 +170,11 @@ class ArchConfig:
     def n_experts(self) -> int:
         """Number of expert MLPs (1 or 2)."""
         return {"any": 2, "unresolved": 1}[self.gating]
+
+    @property
+    def n_outputs(self) -> int:
+        """Outputs of each expert: 2 (one per car), 4 with ``branches`` (branch-major: branch 1's two cars first)."""
+        return 4 if self.branches else 2
 
     @property
     def n_inputs(self) -> int:
@@ -184,9 +211,11 @@ ARCH_PRESETS: dict[str, ArchConfig] = {
     ),
     "default": ArchConfig(),
     "bounded": ArchConfig(baseline=False, bounded=True),
+    "branched": ArchConfig(baseline=False, bounded=True, branches=True),
 }
-"""Named architectures: the paper's gated fc5-(fc16-tanh)×3-(fc2-tanh), the shipped models' ``default`` and
-``bounded`` (V̂ ≤ V_free by construction; the default of new training runs)."""
+"""Named architectures: the paper's gated fc5-(fc16-tanh)×3-(fc2-tanh), the earlier models' ``default``,
+``bounded`` (V̂ ≤ V_free by construction; the default of new training runs) and ``branched`` (bounded, one head
+per equilibrium branch, the max V1 + V2 selection between them)."""
 
 
 @dataclass(frozen=True)
@@ -365,10 +394,12 @@ class _NumpyOps:
         return np.einsum("pen,penk->pnk", gates, out)
 
 
-def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: GameParams):
+def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: GameParams, heads: bool = False):
     """Values of P stacked models, written once for torch (``ops=_TorchOps``) and numpy (``_NumpyOps``).
 
-    x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2). ``weights[l]`` has shape (P, E, fan_in, fan_out),
+    x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2). With ``heads`` (``branches`` architectures only) the
+    values of both branches (P, N, branch, 2) and their ungated social penalties (P, N, branch) instead.
+    ``weights[l]`` has shape (P, E, fan_in, fan_out),
     ``biases[l]`` (P, E, 1, fan_out); every buffer has a leading P axis. ``params`` (shared by the P
     models) gives the bounded architecture's V_free as Python floats, so that its numpy values are
     :func:`intersection_env.game.free_value` to the last bit.
@@ -410,9 +441,21 @@ def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: GamePara
     else:  # "unresolved"
         gates = ((1.0 - p1) * (1.0 - p2))[:, None]
     if arch.bounded:
-        penalty = buf["v_scale"][:, None, None, :] * ops.softplus(buf["v_shift"][:, None, None, :] + out)
         tau = (params.horizon - t)[..., None]
-        return free_value_core(x[..., 0::2], x[..., 1::2], tau, params, ops.clip) - ops.gated_sum(gates, penalty)
+        v_free = free_value_core(x[..., 0::2], x[..., 1::2], tau, params, ops.clip)
+        if arch.branches:
+            # (P, E, N, branch, car): each branch's penalty, ≥ 0 like the single head's
+            out = out.reshape((*tuple(out.shape[:-1]), 2, 2))
+            scale, shift = buf["v_scale"][:, None, None, None, :], buf["v_shift"][:, None, None, None, :]
+            penalty = scale * ops.softplus(shift + out)
+            social = ops.sum(penalty, -1)  # (P, E, N, branch)
+            if heads:
+                return v_free[:, :, None, :] - ops.sum(gates[..., None, None] * penalty, 1), ops.sum(social, 1)
+            w = ops.sigmoid((social[..., 1] - social[..., 0]) / arch.branch_width)[..., None]
+            penalty = w * penalty[..., 0, :] + (1.0 - w) * penalty[..., 1, :]
+        else:
+            penalty = buf["v_scale"][:, None, None, :] * ops.softplus(buf["v_shift"][:, None, None, :] + out)
+        return v_free - ops.gated_sum(gates, penalty)
     y = ops.gated_sum(gates, out)
     # the shift is gated like the experts: with "unresolved" gating the learnt part vanishes once a car has passed
     v = buf["v_shift"][:, None, :] * ops.sum(gates, 1)[..., None] + buf["v_scale"][:, None, :] * y
@@ -502,7 +545,7 @@ class ValueNetwork(nn.Module):
             raise ValueError(f"the bounded architecture needs v_scale > 0 (got {self.norm.v_scale})")
         for name, value in _buffers(self.theta, params, arch, self.norm).items():
             self.register_buffer(name, value)
-        sizes = [arch.n_inputs] + [arch.hidden] * arch.depth + [2]
+        sizes = [arch.n_inputs] + [arch.hidden] * arch.depth + [arch.n_outputs]
         e = arch.n_experts
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -522,6 +565,20 @@ class ValueNetwork(nn.Module):
         ws = [w[None] for w in self.weights]
         bs = [b[None] for b in self.biases]
         return _forward(ws, bs, buf, x[None], t[None], self.arch, _TorchOps, self.params)[0]
+
+    def branch_values(self, x: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both branches of a ``branches`` network: values (N, branch, 2) and social penalties (N, branch).
+
+        Branch 0 is "car 1 reaches the zone first", branch 1 "car 2 first"; :meth:`forward` takes the one with
+        the smaller social penalty (softly, ``arch.branch_width``).
+        """
+        if not self.arch.branches:
+            raise ValueError("branch_values needs an architecture with branches=True (e.g. the 'branched' preset)")
+        buf = {k: v[None] for k, v in self.named_buffers()}
+        ws = [w[None] for w in self.weights]
+        bs = [b[None] for b in self.biases]
+        v, social = _forward(ws, bs, buf, x[None], t[None], self.arch, _TorchOps, self.params, heads=True)
+        return v[0], social[0]
 
     def value_and_costate(self, x: torch.Tensor, t: torch.Tensor, create_graph: bool = False):
         """Values (N, 2) and co-states ∇ₓV̂ᵢ (N, 2, 4) by autograd (``create_graph`` for training)."""

@@ -155,7 +155,7 @@ def test_same_seed_same_weights(tiny_data) -> None:
 def test_config_rejects_bad_values() -> None:
     with pytest.raises(ValueError, match="a_a, a_na, na_a, na_na"):
         TrainConfig(theta="x")
-    with pytest.raises(ValueError, match=r"accepted: paper, default, bounded$"):
+    with pytest.raises(ValueError, match=r"accepted: paper, default, bounded, branched$"):
         TrainConfig(arch="big")
     for spelling in ("na_a", ("na", "a"), "na,a", (5, 1), "5,1"):  # the one θ parser: names and numbers
         assert TrainConfig(theta=spelling).theta == "na_a"
@@ -197,7 +197,8 @@ def test_cli_train_and_report(tiny_data, tmp_path, capsys) -> None:
         accuracy(model, test.x, test.t, test.value, test.costate)["value_rel_mae"]
     )
     visited = {"visited_value_rel_mae", "visited_costate_rel_err", "visited_free_value_violations"}
-    visited |= {"visited_q_agreement", "x0_value_rel_mae", "n_states", "n_x0", "n_q_triples"}
+    visited |= {"visited_q_agreement", "visited_q_regret_mean", "visited_q_regret_max"}
+    visited |= {"x0_value_rel_mae", "n_states", "n_x0", "n_q_triples"}
     assert set(report["a_a"]) == {"value_rel_mae", "costate_rel_err"} | visited  # the shipped data/visited is read
     # a missing model is a clear error, not a traceback
     assert main(["value-report", "--data", str(tiny_data), "--models", str(tmp_path / "none"), "--theta", "a_a"]) == 2
@@ -743,3 +744,75 @@ def test_train_cli_split_weight_flag(capsys) -> None:
     with pytest.raises(SystemExit):
         _train_parser_defaults(["train", "--split-weight", "train"])
     assert "SPLIT=W" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------ two equilibrium branches
+def _two_branch_penalty(x: np.ndarray) -> np.ndarray:
+    """Penalties V_free − V (M, 2) that jump at d1 = d2: the car ahead goes first and pays 1, the other 15 ∓ 2Δ.
+
+    Branch "car 1 first" (1, 15 − 2Δ) and "car 2 first" (15 + 2Δ, 1), Δ = d1 − d2: social penalties 16 ∓ 2Δ, so
+    the smaller one (the max V1 + V2 rule) is car 1 first exactly when car 1 is ahead.
+    """
+    delta = x[:, 0] - x[:, 2]
+    first1 = np.column_stack([np.ones_like(delta), 15.0 - 2.0 * delta])
+    first2 = np.column_stack([15.0 + 2.0 * delta, np.ones_like(delta)])
+    return np.where((delta > 0)[:, None], first1, first2)
+
+
+def _write_two_branch_dataset(directory: Path) -> None:
+    from intersection_env.game import free_value as free_value_bound
+
+    manifest = new_manifest(DEFAULT_PARAMS, {"kind": "two-branch test data"}, "test")
+    t = np.linspace(0.0, 0.5, 21)  # d ≤ 30 m: short of both zones, the gate is 1
+    starts = {
+        "train": [(18.0 + dl, v, 18.0, v) for dl in (-3.0, -2.0, -1.0, -0.5, 0.5, 1.0, 2.0, 3.0) for v in (16.0, 20.0)],
+        "test": [(18.0 + dl, 18.0, 18.0, 18.0) for dl in (-0.75, -0.25, 0.25, 0.75)],
+    }
+    for split, x0s in starts.items():
+        for k, (d1, v1, d2, v2) in enumerate(x0s):
+            x = np.column_stack([d1 + v1 * t, np.full_like(t, v1), d2 + v2 * t, np.full_like(t, v2)])
+            value = free_value_bound(x, t) - _two_branch_penalty(x)
+            cid = case_id("a_a", split, k)
+            rel = write_case(directory, cid, t, x, np.zeros((len(t), 2, 4)), value)
+            manifest["cases"][cid] = {
+                "theta": "a_a",
+                "split": split,
+                "certified": True,
+                "file": rel,
+                "x0": [d1, v1, d2, v2],
+            }
+    write_manifest(directory, manifest)
+
+
+def test_case_branches_read_who_reaches_the_zone_first_and_mirror_swaps_them(tmp_path) -> None:
+    from training.train_value import case_branches
+
+    _write_two_branch_dataset(tmp_path)
+    data = load_split(tmp_path, "a_a", "train")
+    ahead = np.array([data.x0[k, 0] > data.x0[k, 2] for k in range(len(data.case_ids))])
+    np.testing.assert_array_equal(case_branches(data), np.where(ahead, 0, 1))  # equal speeds: the car ahead
+    np.testing.assert_array_equal(case_branches(mirror(data)), np.where(ahead, 1, 0))
+
+
+@pytest.mark.skipif(not (REPO_DATA / "manifest.json").is_file(), reason="no data set in data/nash")
+def test_case_branches_agree_with_the_solver_s_first_car_on_the_data_set() -> None:
+    from training.train_value import case_branches
+
+    manifest = json.loads((REPO_DATA / "manifest.json").read_text())
+    data = load_split(REPO_DATA, "a_na", "test")
+    solver = np.array([manifest["cases"][c]["first"] - 1 for c in data.case_ids])
+    np.testing.assert_array_equal(case_branches(data), solver)
+
+
+def test_branched_net_learns_a_value_that_jumps_where_the_first_car_changes(tmp_path) -> None:
+    """Two smooth branches and the max V1 + V2 selection fit a value that jumps by 14 at d1 = d2: on unseen starts
+    0.25 and 0.75 m either side of the jump each test point takes its own branch, and the values are close."""
+    _write_two_branch_dataset(tmp_path)
+    test = load_split(tmp_path, "a_a", "test")
+    cfg = _config(tmp_path, arch="branched", costate_weight=0.0, epochs=300, lbfgs_steps=200, val_fraction=0.0)
+    model = train_value_model(cfg, progress=False).model
+    with torch.no_grad():
+        _, social = model.network.branch_values(torch.tensor(test.x), torch.tensor(test.t))
+    chosen = np.where(social[:, 0].numpy() < social[:, 1].numpy(), 0, 1)
+    np.testing.assert_array_equal(chosen, np.where(test.x[:, 0] > test.x[:, 2], 0, 1))
+    assert accuracy(model, test.x, test.t, test.value, test.costate)["value_rel_mae"] < 0.04

@@ -56,7 +56,7 @@ def _states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return x, rng.uniform(0.0, 3.0, size=n)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default", "bounded"])
+@pytest.mark.parametrize("arch", ["paper", "default", "bounded", "branched"])
 def test_gradcheck_float64(arch: str) -> None:
     net = _model(arch=arch).network.double()
     x, t = _states(4, seed=1)
@@ -65,7 +65,7 @@ def test_gradcheck_float64(arch: str) -> None:
     assert torch.autograd.gradcheck(lambda a: net(a, tt), (xt,), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default", "bounded"])
+@pytest.mark.parametrize("arch", ["paper", "default", "bounded", "branched"])
 def test_costate_matches_central_differences(arch: str) -> None:
     model = _model(arch=arch)
     model.network.double()
@@ -232,7 +232,7 @@ def test_removed_architectures_are_refused_and_old_metadata_loads() -> None:
     for arch in removed:
         with pytest.raises(ValueError, match="value_networks_ablations"):
             ArchConfig.from_dict(arch)
-    assert set(ARCH_PRESETS) == {"paper", "default", "bounded"}
+    assert set(ARCH_PRESETS) == {"paper", "default", "bounded", "branched"}
 
 
 def _stacked_torch_and_numpy(models: list[ValueModel], x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -244,7 +244,7 @@ def _stacked_torch_and_numpy(models: list[ValueModel], x: np.ndarray, t: np.ndar
     return by_torch, ValueModelSet(models).values(x, t)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default", "bounded"])
+@pytest.mark.parametrize("arch", ["paper", "default", "bounded", "branched"])
 def test_torch_and_numpy_forward_agree_to_1e_12_in_float64(arch: str) -> None:
     """The one forward pass over two operation sets: the same numbers in float64, states on both zones' edges."""
     models = [_model(name, arch=arch, seed=20 + k) for k, name in enumerate(THETA_PAIRS)]
@@ -328,10 +328,10 @@ def test_shipped_models_load_and_agree_with_terminal_reward() -> None:
 
 
 # ------------------------------------------------------------------------ bounded architecture
-def _wild_bounded(seed: int) -> ValueModel:
+def _wild_bounded(seed: int, arch: str = "bounded") -> ValueModel:
     """An untrained bounded net with large random weights and biases (outputs over a wide range)."""
     norm = dataclasses.replace(NORM, v_shift=(0.5, -1.0), v_scale=(50.0, 20.0))
-    net = ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS["bounded"], norm, torch.Generator().manual_seed(seed))
+    net = ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS[arch], norm, torch.Generator().manual_seed(seed))
     model = ValueModel("a_na", net)
     with torch.no_grad():
         gen = torch.Generator().manual_seed(seed + 3)
@@ -342,10 +342,10 @@ def _wild_bounded(seed: int) -> ValueModel:
     return model
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_bounded_never_exceeds_the_free_value_in_torch_and_numpy(seed: int) -> None:
+@pytest.mark.parametrize(("seed", "arch"), [(0, "bounded"), (1, "bounded"), (2, "bounded"), (3, "branched")])
+def test_bounded_never_exceeds_the_free_value_in_torch_and_numpy(seed: int, arch: str) -> None:
     """V̂ᵢ ≤ V_free,i (intersection_env.game.free_value) at random states over a box much wider than the data."""
-    model = _wild_bounded(seed)
+    model = _wild_bounded(seed, arch)
     rng = np.random.default_rng(seed)
     x = rng.uniform([-20.0, -5.0, -20.0, -5.0], [120.0, 45.0, 120.0, 45.0], size=(5000, 4))
     t = rng.uniform(0.0, DEFAULT_PARAMS.horizon, size=5000)
@@ -366,6 +366,39 @@ def test_bounded_is_the_free_value_bit_for_bit_once_a_car_has_passed() -> None:
     x[100:, 2] = 95.0
     t = rng.uniform(0.0, 3.0, size=200)
     np.testing.assert_array_equal(ValueModelSet([model]).values(x[None], t[None])[0], free_value_bound(x, t))
+
+
+def test_branched_net_takes_the_branch_with_the_smaller_social_penalty() -> None:
+    """Away from the switch the value is the branch whose Σᵢ penalty is smaller (the max V1 + V2 rule), computed
+    here by hand from both heads; within the switch it lies between the two branches."""
+    model = _wild_bounded(5, "branched")
+    model.network.double()
+    x, t = _states(4000, seed=5)
+    with torch.no_grad():
+        heads, social = model.network.branch_values(torch.tensor(x), torch.tensor(t))
+    heads, social = heads.numpy(), social.numpy()
+    assert heads.shape == (4000, 2, 2) and social.shape == (4000, 2)
+    gap = social[:, 1] - social[:, 0]
+    width = ARCH_PRESETS["branched"].branch_width
+    far = np.abs(gap) > 40 * width  # σ(40) = 1 − 4e-18
+    assert far.mean() > 0.5 and (gap[far] > 0).any() and (gap[far] < 0).any()  # both branches are chosen somewhere
+    by_hand = np.where((gap > 0)[:, None], heads[:, 0], heads[:, 1])
+    v = model(x, t)
+    np.testing.assert_allclose(v[far], by_hand[far], rtol=1e-12, atol=1e-9)
+    lo, hi = heads.min(axis=1), heads.max(axis=1)
+    assert (v >= lo - 1e-9).all() and (v <= hi + 1e-9).all()
+    with pytest.raises(ValueError, match="branches=True"):
+        _model(arch="bounded").network.branch_values(torch.tensor(x), torch.tensor(t))
+
+
+def test_branches_need_the_bounded_arch_and_a_positive_width() -> None:
+    with pytest.raises(ValueError, match="bounded=True"):
+        ArchConfig(branches=True)
+    with pytest.raises(ValueError, match="branch_width"):
+        ArchConfig(baseline=False, bounded=True, branches=True, branch_width=0.0)
+    # files written before the field existed are single-headed
+    arch = ArchConfig.from_dict({k: v for k, v in ARCH_PRESETS["bounded"].to_dict().items() if "branch" not in k})
+    assert arch == ARCH_PRESETS["bounded"] and arch.n_outputs == 2
 
 
 def test_bounded_arch_needs_positive_scale_and_no_second_baseline() -> None:

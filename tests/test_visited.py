@@ -272,6 +272,8 @@ def test_visited_accuracy_against_a_hand_computation(tmp_path):
     # usable triples: row 0 both cars; network argmax is u = 10 for car 1 (−u² + 20u) and u = 0 for car 2
     assert a["n_q_triples"] == 2
     assert a["visited_q_agreement"] == pytest.approx(0.5)
+    # car 2 of row 0 plays u = 0 (exact Q 1) where u = 3 is worth 5: it loses 4; car 1 loses nothing
+    assert (a["visited_q_regret_mean"], a["visited_q_regret_max"]) == pytest.approx((2.0, 4.0))
     # x0: V̂ = (−10, 6.5) against (−8, 6.5)
     assert a["x0_value_rel_mae"] == pytest.approx(2.0 / 14.5)
     assert (a["n_states"], a["n_x0"]) == (2, 1)

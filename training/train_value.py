@@ -20,6 +20,10 @@ already passed are left out of the fit (``drop_resolved``): the default network 
 free value there whatever its weights, so they only cost time (about two thirds of every trajectory).
 C = 1 is the default (the paper's); the shipped models use C = 0.1 and weight the own-velocity co-states
 5× (:data:`SHIPPED_SETTINGS`).
+
+With the ``branched`` architecture each point fits the head of its own equilibrium branch (who reaches the
+zone first on its trajectory, :func:`case_branches`), and a squared hinge, relu(S_own − S_other + margin)²
+on the two heads' social penalties (scaled like the value term), makes that head the one the network selects.
 """
 
 from __future__ import annotations
@@ -46,8 +50,8 @@ from agents.value_net import (
     free_value,
     gate_sharpness,
 )
+from intersection_env.game import first_to_zone, swap_state
 from intersection_env.game import free_value as free_value_bound
-from intersection_env.game import swap_state
 from intersection_env.params import DEFAULT_PARAMS, GameParams, parse_theta_pair, theta_pair, theta_pair_name
 from intersection_env.rewards import collision_term
 from training.dataset import TrajectoryData, default_data_dir, load_splits
@@ -60,6 +64,7 @@ __all__ = [
     "SHIPPED_SETTINGS",
     "TrainConfig",
     "TrainResult",
+    "case_branches",
     "collocation_points",
     "hji_residual",
     "load_training_data",
@@ -74,6 +79,7 @@ DEFAULT_OUT = "runs/value_nets"
 """Default output directory of ``train`` (relative to the current directory; never the package's models)."""
 
 SHIPPED_SETTINGS: dict[str, Any] = {
+    "arch": "branched",
     "splits": ("train", "wide", "agg1", "agg2"),
     "costate_weight": 0.1,
     "own_costate_weight": 5.0,
@@ -83,9 +89,10 @@ SHIPPED_SETTINGS: dict[str, Any] = {
     "split_weights": {"train": 10.0},
     "time_stride": 3,
 }
-"""How the shipped networks differ from the default :class:`TrainConfig` (``python -m training train --splits
-train wide agg1 agg2 --costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 3000 --max-minutes 8
---case-balance 0.5 --split-weight train=10 --time-stride 3``, the ``bounded`` architecture, seeds 0, 1, 2): the
+"""How the shipped networks differ from the default :class:`TrainConfig` (``python -m training train --arch
+branched --splits train wide agg1 agg2 --costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 3000
+--max-minutes 8 --case-balance 0.5 --split-weight train=10 --time-stride 3``, seeds 0, 1, 2): the ``branched``
+architecture (one head per equilibrium branch, so the value can jump where the first car changes), the
 t = 0 grid, the wide split and two aggregation rounds (states the agents reach, docs/value_networks.md); C = 0.1
 halves the test value error of C = 1 for a few points of co-state error; weighting each car's own-velocity
 co-state 5× (what its control is made of) makes argmax-Q play follow the equilibria more closely; case balance
@@ -112,8 +119,9 @@ class TrainConfig:
     out: str = DEFAULT_OUT
     """Directory to write ``<theta>.pt`` and ``<theta>.json`` to."""
     arch: str = "bounded"
-    """Architecture preset: ``bounded`` (V̂ ≤ V_free by construction), ``default`` (the shipped models') or
-    ``paper`` (see agents.value_net.ARCH_PRESETS)."""
+    """Architecture preset: ``bounded`` (V̂ ≤ V_free by construction), ``branched`` (bounded, one head per
+    equilibrium branch: the shipped models'), ``default`` (the earlier shipped models') or ``paper`` (see
+    agents.value_net.ARCH_PRESETS)."""
     hidden: int | None = None
     """Override the preset's hidden width (None: keep the preset)."""
     costate_weight: float = 1.0
@@ -260,6 +268,7 @@ def _subset(
     case_v2 = np.bincount(data.case, weights=(data.value.astype(np.float64) ** 2).sum(-1)) / np.maximum(counts, 1)
     weights = split_weights or {}
     by_case = np.array([float(weights.get(case_split(c), 1.0)) for c in data.case_ids])
+    branch = case_branches(data)
     return {
         "x": torch.as_tensor(data.x[mask], dtype=torch.float32),
         "t": torch.as_tensor(data.t[mask], dtype=torch.float32),
@@ -267,7 +276,22 @@ def _subset(
         "costate": torch.as_tensor(data.costate[mask], dtype=torch.float32),
         "case_v2": torch.as_tensor(case_v2[data.case[mask]], dtype=torch.float64),
         "split_w": torch.as_tensor(by_case[data.case[mask]], dtype=torch.float64),
+        "branch": torch.as_tensor(branch[data.case[mask]], dtype=torch.int64),
     }
+
+
+def case_branches(data: TrajectoryData, params: GameParams = DEFAULT_PARAMS) -> np.ndarray:
+    """The equilibrium branch of every case, (K,) int64: 0 when car 1 reaches the zone first, 1 when car 2 does.
+
+    Read from the case's own trajectory (:func:`~intersection_env.game.first_to_zone`), so mirrored cases get the
+    swapped branch.
+    """
+    out = np.zeros(len(data.case_ids), dtype=np.int64)
+    for k in range(len(data.case_ids)):
+        pts = data.case_points(k)
+        if len(pts["t"]):
+            out[k] = int(first_to_zone(pts["t"], pts["x"], params)) - 1
+    return out
 
 
 def costate_weights(own: float) -> torch.Tensor:
@@ -286,8 +310,12 @@ def _loss(
     create_graph: bool,
     own_weight: float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    v, lam = net.value_and_costate(batch["x"], batch["t"], create_graph=create_graph)
     w = batch.get("w")  # per-point weights (case_balance), mean 1 over the training points
+    hinge = None
+    if net.arch.branches:
+        v, lam, hinge = _branch_fit(net, batch, create_graph)
+    else:
+        v, lam = net.value_and_costate(batch["x"], batch["t"], create_graph=create_graph)
     ev = ((v - batch["value"]) ** 2).sum(-1)
     sq = (lam - batch["costate"]) ** 2
     if own_weight != 1.0:
@@ -297,7 +325,31 @@ def _loss(
         ev, el = ev * w, el * w
     lv = ev.mean() / s_v2
     ll = el.mean() / s_l2
-    return lv + c * ll, lv, ll
+    if hinge is None:
+        return lv + c * ll, lv, ll
+    lb = (hinge * w if w is not None else hinge).mean() / s_v2
+    return lv + c * ll + lb, lv, ll
+
+
+BRANCH_MARGIN = 10.0
+"""The other branch's social penalty must exceed the data's branch by this many ``branch_width``s (w ≥ 0.99995)."""
+
+
+def _branch_fit(net: ValueNetwork, batch: dict[str, torch.Tensor], create_graph: bool):
+    """Values (N, 2) and co-states (N, 2, 4) of each point's own branch (``batch["branch"]``), and the squared hinge
+    (N,) that makes that branch the one the network selects: relu(S_own − S_other + margin)², S the social penalty."""
+    idx = batch["branch"]
+    rows = torch.arange(idx.shape[0])
+    with torch.enable_grad():
+        x = batch["x"].detach().requires_grad_(True)
+        vb, social = net.branch_values(x, batch["t"])
+        v = vb[rows, idx]
+        grads = [
+            torch.autograd.grad(v[:, i].sum(), x, create_graph=create_graph, retain_graph=True)[0] for i in range(2)
+        ]
+    margin = BRANCH_MARGIN * net.arch.branch_width
+    hinge = torch.relu(social[rows, idx] - social[rows, 1 - idx] + margin) ** 2
+    return v, torch.stack(grads, dim=1), hinge
 
 
 # ------------------------------------------------------------------------ HJI residual
@@ -474,6 +526,10 @@ def train_value_model(
     case_v2, split_w = train.pop("case_v2"), train.pop("split_w")
     if val is not None:
         val_case_v2, val_split_w = val.pop("case_v2"), val.pop("split_w")
+    if not arch.branches:
+        train.pop("branch")
+        if val is not None:
+            val.pop("branch")
     if config.case_balance > 0 or config.split_weights:  # cases weigh by their own value scale and their split
         floor = float(case_v2.median())
 
@@ -768,7 +824,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--arch",
         choices=tuple(ARCH_PRESETS),
         default=TrainConfig.arch,
-        help=f"architecture preset (default {TrainConfig.arch}; the shipped models are 'default')",
+        help=f"architecture preset (default {TrainConfig.arch}; the shipped models are 'branched')",
     )
     p.add_argument("--hidden", type=int, help="override the preset's hidden width")
     p.add_argument("--epochs", type=int, help=f"max Adam steps (default {TrainConfig.epochs})")

@@ -449,7 +449,7 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
         print("of evaluation rollouts (t in (0, 1.5] s) and at fresh random x0 (t = 0)")
         print(
             f"{'theta':7s} {'states':>6s} {'value rel MAE':>14s} {'co-state rel err':>17s} {'V > V_free':>10s} "
-            f"{'Q argmax agree':>15s} {'x0 value rel MAE':>17s}"
+            f"{'Q argmax agree':>15s} {'Q regret mean/max':>17s} {'x0 value rel MAE':>17s}"
         )
         for theta, r in report.items():
             m = r.visited
@@ -459,12 +459,13 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
                 f"{theta:7s} {m['n_states']:6d} {100 * m['visited_value_rel_mae']:13.2f}% "
                 f"{100 * m['visited_costate_rel_err']:16.2f}% {100 * m['visited_free_value_violations']:9.1f}% "
                 f"{100 * m['visited_q_agreement']:10.1f}% ({m['n_q_triples']:2d}) "
+                f"{m.get('visited_q_regret_mean', math.nan):10.2f} / {m.get('visited_q_regret_max', math.nan):5.2f} "
                 f"{100 * m['x0_value_rel_mae']:16.2f}%"
             )
         print(
             "targets: visited value <= 5 %, Q agreement >= 95 % (triples whose exact best and second Q differ > 0.1),"
         )
-        print("random x0 <= 3 %")
+        print("random x0 <= 3 %; Q regret: exact Q lost by the network's choice on those triples")
     return 0
 
 

@@ -548,6 +548,8 @@ def visited_accuracy(
     - ``visited_q_agreement``: share of (state, car) pairs whose network argmax over the grid
       (:func:`agents.q_values.action_values`) equals the exact argmax, over pairs with every
       exact Q certified and exact best − second best > :data:`Q_GAP`;
+    - ``visited_q_regret_mean`` / ``visited_q_regret_max``: exact Q lost by the network's choice,
+      Q(exact argmax) − Q(network argmax), over the same pairs (0 where they agree);
     - ``x0_value_rel_mae``: value relative MAE at the fresh initial states (t = 0);
     - counts ``n_states``, ``n_x0``, ``n_q_triples``.
     """
@@ -573,9 +575,12 @@ def visited_accuracy(
         usable &= (srt[..., -1] - srt[..., -2]) > Q_GAP
         if rows.size:
             q_hat = action_values(value_set, x[rows], t[rows], d["prev_u"][rows], d["grid"], params)[:, p]
-            agree = np.argmax(q_hat, axis=-1) == np.argmax(exact, axis=-1)
+            chosen = np.argmax(q_hat, axis=-1)
+            agree = chosen == np.argmax(exact, axis=-1)
+            regret = exact.max(axis=-1) - np.take_along_axis(exact, chosen[..., None], axis=-1)[..., 0]
         else:
             agree = np.zeros((0, 2), dtype=bool)
+            regret = np.zeros((0, 2))
         out[theta] = {
             "visited_value_rel_mae": _rel(
                 float(np.abs(v_hat[ok] - d["value"][ok]).sum()), float(np.abs(d["value"][ok]).sum())
@@ -585,6 +590,8 @@ def visited_accuracy(
             ),
             "visited_free_value_violations": float((v_hat > free_value(x, t, params)).mean()),
             "visited_q_agreement": float(agree[usable].mean()) if usable.any() else math.nan,
+            "visited_q_regret_mean": float(regret[usable].mean()) if usable.any() else math.nan,
+            "visited_q_regret_max": float(regret[usable].max()) if usable.any() else math.nan,
             "x0_value_rel_mae": _rel(
                 float(np.abs(v0_hat - d["x0_value"][ok0]).sum()), float(np.abs(d["x0_value"][ok0]).sum())
             ),
