@@ -214,14 +214,15 @@ def _real_test_split_present() -> bool:
     return all((theta, "test") in have for theta in THETA_PAIRS) and (MODEL_DIR / "a_a.pt").is_file()
 
 
-# Bounds asserted on the shipped models as they stand (value-report: test split 1.9-9.1 % values, 5.7-17.5 %
-# co-states; visited states 0.7-2.8 % values, Q argmax agreement 90-97 %). The test-split value target (3 %) is
-# met by na_na only since the networks were trained on the states the agents reach (docs/value_networks.md).
-SHIPPED_VALUE_MAE_BOUND = 0.07  # measured 1.1-6.0 % over the three shipped seeds (docs/value_networks.md)
+# Bounds asserted on the shipped models as they stand (value-report over the three seeds: test split 1.0-6.2 %
+# values, 4.5-17.1 % co-states; visited states 0.7-2.9 % values, Q argmax agreement 86.7-96.7 %). The test-split
+# value target (3 %) is met by na_na only since the networks were trained on the states the agents reach
+# (docs/value_networks.md).
+SHIPPED_VALUE_MAE_BOUND = 0.07
 COSTATE_TARGET = 0.25
 SHIPPED_VISITED_VALUE_BOUND = 0.05
 SHIPPED_Q_AGREEMENT_BOUND = 0.85
-SHIPPED_X0_VALUE_BOUND = 0.11  # fresh random x0 at t = 0: measured 3.7-9.9 %
+SHIPPED_X0_VALUE_BOUND = 0.10  # fresh random x0 at t = 0: measured 1.4-9.2 % (na_na 1.4-1.7 %)
 
 
 @pytest.mark.skipif(
@@ -242,6 +243,8 @@ def test_shipped_models_accuracy_on_test_split(seed) -> None:
         assert r.visited["visited_free_value_violations"] == 0.0, (theta, r.visited)
         assert r.visited["visited_q_agreement"] >= SHIPPED_Q_AGREEMENT_BOUND, (theta, r.visited)
         assert r.visited["x0_value_rel_mae"] <= SHIPPED_X0_VALUE_BOUND, (theta, r.visited)
+        if theta == "na_na":  # the 3 % fresh-x0 target, met where the value has no "who goes first" jump to blur
+            assert r.value_rel_mae <= 0.03 and r.visited["x0_value_rel_mae"] <= 0.03, (theta, r)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
