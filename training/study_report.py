@@ -88,7 +88,11 @@ def network_hashes(seeds: Any) -> dict[str, dict[str, str]]:
 def write_study(
     out: str | Path, config: Any, result: dict[str, Any], timing: dict[str, float], previous: list[str], t0: float
 ) -> list[str]:
-    """Write pictures, report.md, study.json and (last) config.json into ``out``; returns the file names."""
+    """Write pictures, report.md, study.json and (last) config.json into ``out``; returns the file names.
+
+    The git state is read before anything is written, so a study writing into a tracked directory (docs/study)
+    does not count its own new files as a dirty tree."""
+    versions = _versions()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = [
@@ -110,7 +114,7 @@ def write_study(
         "config": config.to_dict(),
         "x0": {"n": len(config.x0()), "d_values": list(config.d_values), "speeds": list(config.speeds)},
         "game_params": DEFAULT_PARAMS.to_dict(),
-        "versions": _versions(),
+        "versions": versions,
         "networks_sha256": network_hashes(sorted({*config.seeds, *config.closed_loop_seeds})),
         "seconds": {**timing, "total": time.perf_counter() - t0},
         "files": files,
