@@ -53,8 +53,9 @@ TRAIN_DEFAULTS: dict[str, Any] = {
     "max_minutes": 8.0,
     "case_balance": 0.5,
 }
-"""Training settings of every round: those of the shipped networks (``training.train_value.SHIPPED_SETTINGS``
-without its splits, which the rounds set; docs/value_networks.md)."""
+"""Training settings of every round: those the shipped rounds agg1 and agg2 were made with (round 2's states come
+from round 1's networks, so these stay fixed for the data set to regenerate). The shipped networks were then
+retrained on all rounds with ``training.train_value.SHIPPED_SETTINGS`` (docs/value_networks.md)."""
 
 
 def _default_visited() -> str:
@@ -91,7 +92,7 @@ class AggregateConfig:
     """Ray cluster address (None: a local Ray instance)."""
     train: dict[str, Any] = field(default_factory=lambda: dict(TRAIN_DEFAULTS))
     """Fields of :class:`training.train_value.TrainConfig` (default :data:`TRAIN_DEFAULTS`; e.g. ``max_minutes``,
-    ``seed``); the architecture is TrainConfig's default (``bounded``)."""
+    ``seed``); the architecture is TrainConfig's default (``bounded``), as when the shipped rounds were made."""
 
     def __post_init__(self) -> None:
         for name in ("rounds", "n_states", "workers"):
