@@ -234,7 +234,7 @@ def _torchrl_class() -> type:
                 again = np.flatnonzero(mask.cpu().numpy() & ~self._ended)
                 if again.size:
                     self._obs = self._obs.copy()
-                    self._obs[again] = self.vec._reset_games(again)
+                    self._obs[again] = self.vec.reset_games(again)
             self._ended = np.zeros(self.vec.num_envs, dtype=bool)
             return self._out(self._obs.astype(np.float32, copy=False))
 

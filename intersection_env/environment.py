@@ -38,6 +38,7 @@ __all__ = [
     "RESET_OPTIONS",
     "REWARD_MODES",
     "IntersectionParallelEnv",
+    "check_theta",
     "env",
     "parallel_env",
     "raw_env",
@@ -80,8 +81,10 @@ def _finite_vector(value: Any, length: int, what: str, accepted: str) -> tuple[f
     return tuple(arr.tolist())
 
 
-def _check_theta(value: Any, what: str) -> tuple[float, float]:
-    """(θ1, θ2) as floats: 2 positive finite numbers, or a named pair such as "a_na" / ("a", "na")."""
+def check_theta(value: Any, what: str) -> tuple[float, float]:
+    """(θ1, θ2) as floats: 2 positive finite numbers, or a named pair such as "a_na" / ("a", "na").
+
+    Anything else is a ``ValueError`` naming ``what`` and what is accepted (shared by the vector env)."""
     accepted = (
         "2 positive finite numbers (θ1, θ2), e.g. (1, 5), or a named pair such as 'a_na' or ('a', 'na'); "
         "1 = aggressive (a), 5 = non-aggressive (na)"
@@ -208,7 +211,7 @@ class IntersectionParallelEnv(ParallelEnv):
                     raise ValueError(f"{name} must be a number of seconds or None; got {value!r}")
                 overrides[name] = float(value)
         params = dataclasses.replace(params, **overrides) if overrides else params  # GameParams validates
-        self._default_theta = _check_theta(theta, "theta")
+        self._default_theta = check_theta(theta, "theta")
         if action_type not in ACTION_TYPES:
             raise ValueError(f"action_type must be one of {ACTION_TYPES}; got {action_type!r}")
         if action_type == "continuous" and action_grid is not None:
@@ -505,7 +508,7 @@ class IntersectionParallelEnv(ParallelEnv):
             if max(abs(d1), abs(d2)) > d_b or max(abs(v1), abs(v2)) > v_b:
                 raise ValueError(f"options['initial_state'] must be {accepted}; got {_fmt(initial_state)}")
         if options.get("theta") is not None:
-            theta = _check_theta(options["theta"], "options['theta']")
+            theta = check_theta(options["theta"], "options['theta']")
         return initial_state, theta
 
     def _observations(self) -> dict[str, NDArray[np.float32]]:

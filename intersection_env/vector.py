@@ -24,7 +24,7 @@ import numpy as np
 from gymnasium.utils import seeding
 from numpy.typing import ArrayLike, NDArray
 
-from .environment import IntersectionParallelEnv, _check_theta
+from .environment import IntersectionParallelEnv, check_theta
 from .game import check_reward_mode, initial_state, observation_from_state, step_rows
 from .params import ACTION_TYPES, AGENTS, DEFAULT_PARAMS, GameParams
 from .rewards import _both_inside, _gap
@@ -148,7 +148,7 @@ class VectorIntersectionEnv:
         if action_type not in ACTION_TYPES:
             raise ValueError(f"action_type must be one of {ACTION_TYPES}; got {action_type!r}")
         check_reward_mode(reward_mode)
-        theta_pair = _check_theta(theta, "theta")
+        theta_pair = check_theta(theta, "theta")
         # the PettingZoo env validates the rest and owns the spaces: one home for both
         template = IntersectionParallelEnv(
             params, theta=theta_pair, action_type=action_type, action_grid=action_grid, reward_mode=reward_mode
@@ -278,8 +278,23 @@ class VectorIntersectionEnv:
                 obs[games] = self._reset_games(games)
         return obs, rewards, ended, np.zeros(n, dtype=bool), infos
 
+    def reset_games(self, games: ArrayLike) -> NDArray[np.float32]:
+        """Start the next episode of ``games`` only (M game indices; the others go on); their observations (M, 2, 7).
+
+        Each game draws its next initial state from its own generator, as a reset of that game alone would
+        (for partial resets, e.g. TorchRL's ``_reset`` mask). Needs a :meth:`reset` first; indices outside
+        [0, num_envs) are a ``ValueError``.
+        """
+        if self._g is None:
+            raise RuntimeError("call reset() before reset_games()")
+        idx = np.asarray(games)
+        if idx.ndim != 1 or (idx.size and not np.issubdtype(idx.dtype, np.integer)):
+            raise ValueError(f"games must be a 1-D array of game indices (integers); got {games!r}")
+        if idx.size and (idx.min() < 0 or idx.max() >= self.num_envs):
+            raise ValueError(f"game indices must be in [0, {self.num_envs}); got {idx.min()}…{idx.max()}")
+        return self._reset_games(idx.astype(np.int64))
+
     def _reset_games(self, games: NDArray[np.int64]) -> NDArray[np.float32]:
-        """Start the next episode of ``games`` (indices, in place; the others go on); their observations (M, 2, 7)."""
         self._g[:, games] = self._fresh(games)
         self._k[games] = 0
         return observation_from_state(self._g[:, games].T)

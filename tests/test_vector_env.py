@@ -99,6 +99,35 @@ def test_staggered_games_reset_alone():
     np.testing.assert_array_equal(vec.step_count, (offsets + 35) % 60)
 
 
+def test_reset_games_restarts_only_the_named_games_as_their_own_envs_would():
+    """reset_games([1, 3]): those two games draw their next episode from their own generator (what a reset of a
+    lone PettingZoo env of that seed gives second), the others keep their state and step count."""
+    n, seed = 4, 9
+    vec = VectorIntersectionEnv(n, seed=seed)
+    vec.reset()
+    obs, *_ = vec.step(np.zeros((n, 2)))
+    obs = vec.reset_games(np.array([1, 3]))
+    assert obs.shape == (2, 2, 7)
+    np.testing.assert_array_equal(vec.step_count, [1, 0, 1, 0])
+    for row, i in enumerate((1, 3)):
+        env = parallel_env()
+        env.reset(seed=game_seed(seed, i))
+        assert _same_bits(obs[row, 0], env.reset()[0]["car_1"])
+    kept, *_ = vec.step(np.zeros((n, 2)))
+    np.testing.assert_array_equal(vec.step_count, [2, 1, 2, 1])
+    twin = VectorIntersectionEnv(n, seed=seed)  # the same games without the partial reset
+    twin.reset()
+    twin.step(np.zeros((n, 2)))
+    assert _same_bits(kept[[0, 2]], twin.step(np.zeros((n, 2)))[0][[0, 2]])
+    assert vec.reset_games(np.array([], dtype=np.int64)).shape == (0, 2, 7)
+    for bad, match in (([4], r"\[0, 4\)"), ([-1], r"\[0, 4\)"), ([0.5], "integers"), ([[0]], "1-D")):
+        with pytest.raises(ValueError, match=match):
+            vec.reset_games(np.array(bad))
+    np.testing.assert_array_equal(vec.step_count, [2, 1, 2, 1])  # a refused call changes nothing
+    with pytest.raises(RuntimeError, match="reset"):
+        VectorIntersectionEnv(2).reset_games(np.array([0]))
+
+
 def test_hypot_is_math_hypot_bit_for_bit():
     rng = np.random.default_rng(2)
     a = np.concatenate([np.abs(rng.normal(0.0, 20.0, 20000)), np.zeros(3), [1e-9, 3.0, 4.0]])
