@@ -716,7 +716,8 @@ def test_lbfgs_restarts_from_the_best_state_when_the_weights_go_non_finite(
         assert restarts == [0.5] and m["stop_reason"] == "epochs" and m["best_step"] < 0
     else:
         assert restarts == [0.5, 0.25, 0.125]
-        assert m["stop_reason"] == f"L-BFGS non-finite loss after {4 * 25} iterations (3 restarts)"
+        # the chunk's loss was finite, its end point's weights were not: the reason says which
+        assert m["stop_reason"] == f"L-BFGS non-finite weights after {4 * 25} iterations (3 restarts)"
         assert m["best_step"] == 0  # Adam's state is what is left
 
 

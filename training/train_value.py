@@ -712,12 +712,13 @@ def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, prog
         loss = float(opt.step(closure).detach())
         done += config.val_every
         bar.update(config.val_every)
-        finite = math.isfinite(loss) and all(bool(torch.isfinite(p).all()) for p in net.parameters())
-        if not finite:
+        weights_ok = all(bool(torch.isfinite(p).all()) for p in net.parameters())
+        if not (math.isfinite(loss) and weights_ok):
             if best[1] is not None:
                 net.load_state_dict(best[1])
             if restarts == LBFGS_RESTARTS:
-                reason = f"L-BFGS non-finite loss after {done} iterations ({restarts} restarts)"
+                what = "weights" if math.isfinite(loss) else "loss"
+                reason = f"L-BFGS non-finite {what} after {done} iterations ({restarts} restarts)"
                 break
             restarts += 1
             lr *= 0.5
