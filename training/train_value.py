@@ -251,12 +251,16 @@ def case_split(case_id: str) -> str:
 
 
 def _subset(
-    data: TrajectoryData, cases: np.ndarray, stride: int = 1, split_weights: dict[str, float] | None = None
+    data: TrajectoryData,
+    cases: np.ndarray,
+    stride: int = 1,
+    split_weights: dict[str, float] | None = None,
+    params: GameParams = DEFAULT_PARAMS,
 ) -> dict[str, torch.Tensor]:
     """Points of ``cases`` as float32 tensors; with ``stride`` > 1 only every stride-th point of each case.
 
     ``case_v2`` (float64) is each point's case scale (its mean ΣV²); ``split_w`` the weight of its case's split
-    (``split_weights``, 1 for splits not named).
+    (``split_weights``, 1 for splits not named); ``branch`` its case's equilibrium branch (:func:`case_branches`).
     """
     mask = np.isin(data.case, cases)
     if stride > 1:
@@ -268,7 +272,7 @@ def _subset(
     case_v2 = np.bincount(data.case, weights=(data.value.astype(np.float64) ** 2).sum(-1)) / np.maximum(counts, 1)
     weights = split_weights or {}
     by_case = np.array([float(weights.get(case_split(c), 1.0)) for c in data.case_ids])
-    branch = case_branches(data)
+    branch = case_branches(data, params)
     return {
         "x": torch.as_tensor(data.x[mask], dtype=torch.float32),
         "t": torch.as_tensor(data.t[mask], dtype=torch.float32),
@@ -507,8 +511,8 @@ def train_value_model(
         data = load_training_data(config.data, config.theta, config.splits, params, config.certified_only)
     arch = config.arch_config()
     train_cases, val_cases = split_cases(len(data.case_ids), config.val_fraction, config.seed)
-    train = _subset(data, train_cases, config.time_stride, config.split_weights)
-    val = _subset(data, val_cases, config.time_stride, config.split_weights) if len(val_cases) else None
+    train = _subset(data, train_cases, config.time_stride, config.split_weights, params)
+    val = _subset(data, val_cases, config.time_stride, config.split_weights, params) if len(val_cases) else None
     n_mirror = 0
     if config.mirror and mirror_data is None and config.data:
         th = theta_pair(config.theta)
@@ -520,7 +524,7 @@ def train_value_model(
         keep = np.arange(len(mirror_data.case_ids))
         if theta_pair(config.theta)[0] == theta_pair(config.theta)[1]:
             keep = train_cases
-        extra = _subset(mirror_data, keep, config.time_stride, config.split_weights)
+        extra = _subset(mirror_data, keep, config.time_stride, config.split_weights, params)
         train = {k: torch.cat([train[k], extra[k]]) for k in train}
         n_mirror = len(keep)
     case_v2, split_w = train.pop("case_v2"), train.pop("split_w")
