@@ -559,12 +559,17 @@ class ValueNetwork(nn.Module):
         """The constant tensors (normalisation, zone positions, gate sharpness)."""
         return dict(self.named_buffers())
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """Values (V̂1, V̂2) of shape (N, 2) at states x (N, 4) [m, m/s] and times t (N,) [s]."""
+    def _run(self, x: torch.Tensor, t: torch.Tensor, heads: bool = False):
+        """:func:`_forward` of this one network (a P = 1 stack), without the leading axis."""
         buf = {k: v[None] for k, v in self.named_buffers()}
         ws = [w[None] for w in self.weights]
         bs = [b[None] for b in self.biases]
-        return _forward(ws, bs, buf, x[None], t[None], self.arch, _TorchOps, self.params)[0]
+        out = _forward(ws, bs, buf, x[None], t[None], self.arch, _TorchOps, self.params, heads=heads)
+        return tuple(o[0] for o in out) if heads else out[0]
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Values (V̂1, V̂2) of shape (N, 2) at states x (N, 4) [m, m/s] and times t (N,) [s]."""
+        return self._run(x, t)
 
     def branch_values(self, x: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Both branches of a ``branches`` network: values (N, branch, 2) and social penalties (N, branch).
@@ -574,21 +579,31 @@ class ValueNetwork(nn.Module):
         """
         if not self.arch.branches:
             raise ValueError("branch_values needs an architecture with branches=True (e.g. the 'branched' preset)")
-        buf = {k: v[None] for k, v in self.named_buffers()}
-        ws = [w[None] for w in self.weights]
-        bs = [b[None] for b in self.biases]
-        v, social = _forward(ws, bs, buf, x[None], t[None], self.arch, _TorchOps, self.params, heads=True)
-        return v[0], social[0]
+        return self._run(x, t, heads=True)
 
     def value_and_costate(self, x: torch.Tensor, t: torch.Tensor, create_graph: bool = False):
         """Values (N, 2) and co-states ∇ₓV̂ᵢ (N, 2, 4) by autograd (``create_graph`` for training)."""
         with torch.enable_grad():
             x = x.detach().requires_grad_(True)
             v = self.forward(x, t)
-            rows = [
-                torch.autograd.grad(v[:, i].sum(), x, create_graph=create_graph, retain_graph=True)[0] for i in range(2)
-            ]
-        return v, torch.stack(rows, dim=1)
+            return v, _costates(v, x, create_graph)
+
+    def branch_value_and_costate(
+        self, x: torch.Tensor, t: torch.Tensor, branch: torch.Tensor, create_graph: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Values (N, 2) and co-states (N, 2, 4) of the head ``branch`` (N,) int (0 / 1) of each point, and both
+        heads' social penalties (N, branch) (:meth:`branch_values`; ``create_graph`` for training)."""
+        with torch.enable_grad():
+            x = x.detach().requires_grad_(True)
+            heads, social = self.branch_values(x, t)
+            v = heads[torch.arange(branch.shape[0]), branch]
+            return v, _costates(v, x, create_graph), social
+
+
+def _costates(v: torch.Tensor, x: torch.Tensor, create_graph: bool) -> torch.Tensor:
+    """∇ₓ of each car's value, (N, 2, 4), from values v (N, 2) computed from x (N, 4) with gradients on."""
+    rows = [torch.autograd.grad(v[:, i].sum(), x, create_graph=create_graph, retain_graph=True)[0] for i in range(2)]
+    return torch.stack(rows, dim=1)
 
 
 # --------------------------------------------------------------------- persistence

@@ -250,21 +250,27 @@ def case_split(case_id: str) -> str:
     return case_id.rsplit("/", 1)[-1].rsplit("_", 1)[0]
 
 
+def _case_runs(case: np.ndarray) -> np.ndarray:
+    """Start index of each case's run of points (the points of a case are contiguous), (K,)."""
+    return np.flatnonzero(np.r_[True, case[1:] != case[:-1]])
+
+
 def _subset(
     data: TrajectoryData,
     cases: np.ndarray,
     stride: int = 1,
     split_weights: dict[str, float] | None = None,
-    params: GameParams = DEFAULT_PARAMS,
+    branches: np.ndarray | None = None,
 ) -> dict[str, torch.Tensor]:
     """Points of ``cases`` as float32 tensors; with ``stride`` > 1 only every stride-th point of each case.
 
     ``case_v2`` (float64) is each point's case scale (its mean ΣV²); ``split_w`` the weight of its case's split
-    (``split_weights``, 1 for splits not named); ``branch`` its case's equilibrium branch (:func:`case_branches`).
+    (``split_weights``, 1 for splits not named); with ``branches`` (per case, :func:`case_branches`) ``branch``
+    its case's equilibrium branch.
     """
     mask = np.isin(data.case, cases)
     if stride > 1:
-        starts = np.flatnonzero(np.r_[True, data.case[1:] != data.case[:-1]])  # cases are contiguous
+        starts = _case_runs(data.case)
         within = np.arange(len(data.case)) - np.repeat(starts, np.diff(np.r_[starts, len(data.case)]))
         mask &= within % stride == 0
     # each case's mean squared value (its scale), for balance_cases
@@ -272,16 +278,17 @@ def _subset(
     case_v2 = np.bincount(data.case, weights=(data.value.astype(np.float64) ** 2).sum(-1)) / np.maximum(counts, 1)
     weights = split_weights or {}
     by_case = np.array([float(weights.get(case_split(c), 1.0)) for c in data.case_ids])
-    branch = case_branches(data, params)
-    return {
+    out = {
         "x": torch.as_tensor(data.x[mask], dtype=torch.float32),
         "t": torch.as_tensor(data.t[mask], dtype=torch.float32),
         "value": torch.as_tensor(data.value[mask], dtype=torch.float32),
         "costate": torch.as_tensor(data.costate[mask], dtype=torch.float32),
         "case_v2": torch.as_tensor(case_v2[data.case[mask]], dtype=torch.float64),
         "split_w": torch.as_tensor(by_case[data.case[mask]], dtype=torch.float64),
-        "branch": torch.as_tensor(branch[data.case[mask]], dtype=torch.int64),
     }
+    if branches is not None:
+        out["branch"] = torch.as_tensor(branches[data.case[mask]], dtype=torch.int64)
+    return out
 
 
 def case_branches(data: TrajectoryData, params: GameParams = DEFAULT_PARAMS) -> np.ndarray:
@@ -291,10 +298,11 @@ def case_branches(data: TrajectoryData, params: GameParams = DEFAULT_PARAMS) -> 
     swapped branch.
     """
     out = np.zeros(len(data.case_ids), dtype=np.int64)
-    for k in range(len(data.case_ids)):
-        pts = data.case_points(k)
-        if len(pts["t"]):
-            out[k] = int(first_to_zone(pts["t"], pts["x"], params)) - 1
+    starts = _case_runs(data.case)
+    for lo, hi in zip(starts, np.r_[starts[1:], len(data.case)], strict=True):
+        order = np.argsort(data.t[lo:hi], kind="stable")
+        t, x = data.t[lo:hi][order].astype(np.float64), data.x[lo:hi][order].astype(np.float64)
+        out[data.case[lo]] = int(first_to_zone(t, x, params)) - 1
     return out
 
 
@@ -343,17 +351,10 @@ def _branch_fit(net: ValueNetwork, batch: dict[str, torch.Tensor], create_graph:
     """Values (N, 2) and co-states (N, 2, 4) of each point's own branch (``batch["branch"]``), and the squared hinge
     (N,) that makes that branch the one the network selects: relu(S_own − S_other + margin)², S the social penalty."""
     idx = batch["branch"]
+    v, lam, social = net.branch_value_and_costate(batch["x"], batch["t"], idx, create_graph)
     rows = torch.arange(idx.shape[0])
-    with torch.enable_grad():
-        x = batch["x"].detach().requires_grad_(True)
-        vb, social = net.branch_values(x, batch["t"])
-        v = vb[rows, idx]
-        grads = [
-            torch.autograd.grad(v[:, i].sum(), x, create_graph=create_graph, retain_graph=True)[0] for i in range(2)
-        ]
-    margin = BRANCH_MARGIN * net.arch.branch_width
-    hinge = torch.relu(social[rows, idx] - social[rows, 1 - idx] + margin) ** 2
-    return v, torch.stack(grads, dim=1), hinge
+    hinge = torch.relu(social[rows, idx] - social[rows, 1 - idx] + BRANCH_MARGIN * net.arch.branch_width) ** 2
+    return v, lam, hinge
 
 
 # ------------------------------------------------------------------------ HJI residual
@@ -511,8 +512,9 @@ def train_value_model(
         data = load_training_data(config.data, config.theta, config.splits, params, config.certified_only)
     arch = config.arch_config()
     train_cases, val_cases = split_cases(len(data.case_ids), config.val_fraction, config.seed)
-    train = _subset(data, train_cases, config.time_stride, config.split_weights, params)
-    val = _subset(data, val_cases, config.time_stride, config.split_weights, params) if len(val_cases) else None
+    branches = case_branches(data, params) if arch.branches else None
+    train = _subset(data, train_cases, config.time_stride, config.split_weights, branches)
+    val = _subset(data, val_cases, config.time_stride, config.split_weights, branches) if len(val_cases) else None
     n_mirror = 0
     if config.mirror and mirror_data is None and config.data:
         th = theta_pair(config.theta)
@@ -524,16 +526,13 @@ def train_value_model(
         keep = np.arange(len(mirror_data.case_ids))
         if theta_pair(config.theta)[0] == theta_pair(config.theta)[1]:
             keep = train_cases
-        extra = _subset(mirror_data, keep, config.time_stride, config.split_weights, params)
+        mirror_branches = case_branches(mirror_data, params) if arch.branches else None
+        extra = _subset(mirror_data, keep, config.time_stride, config.split_weights, mirror_branches)
         train = {k: torch.cat([train[k], extra[k]]) for k in train}
         n_mirror = len(keep)
     case_v2, split_w = train.pop("case_v2"), train.pop("split_w")
     if val is not None:
         val_case_v2, val_split_w = val.pop("case_v2"), val.pop("split_w")
-    if not arch.branches:
-        train.pop("branch")
-        if val is not None:
-            val.pop("branch")
     if config.case_balance > 0 or config.split_weights:  # cases weigh by their own value scale and their split
         floor = float(case_v2.median())
 

@@ -459,7 +459,7 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
                 f"{theta:7s} {m['n_states']:6d} {100 * m['visited_value_rel_mae']:13.2f}% "
                 f"{100 * m['visited_costate_rel_err']:16.2f}% {100 * m['visited_free_value_violations']:9.1f}% "
                 f"{100 * m['visited_q_agreement']:10.1f}% ({m['n_q_triples']:2d}) "
-                f"{m.get('visited_q_regret_mean', math.nan):10.2f} / {m.get('visited_q_regret_max', math.nan):5.2f} "
+                f"{m['visited_q_regret_mean']:10.2f} / {m['visited_q_regret_max']:5.2f} "
                 f"{100 * m['x0_value_rel_mae']:16.2f}%"
             )
         print(
