@@ -72,7 +72,7 @@ import math
 import os
 import pickle
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -81,7 +81,7 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
-from intersection_env.game import free_value_core
+from intersection_env.game import SWAP, free_value_core
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
 
 __all__ = [
@@ -149,6 +149,11 @@ class ArchConfig:
     branch_width: float = 0.05
     """Width of the soft switch between the branches, in value units of the social penalty difference:
     w = σ((S_2 − S_1)/width) weighs branch 1."""
+    mirror: bool = False
+    """(With ``branches``, for a θ pair with θ1 = θ2) exact swap symmetry: branch 2 ("car 2 first") is branch 1 at
+    the swapped state with the cars swapped, so V̂(swap x) = swap V̂(x) by construction and every training case also
+    teaches its mirror image; at an exactly symmetric state (d1 = d2, v1 = v2) V̂ is branch 1, the data set's
+    "car 1 first" convention for symmetric instances (``SolverSettings.symmetric_tie``)."""
 
     def __post_init__(self) -> None:
         if self.gating not in GATINGS:
@@ -161,6 +166,8 @@ class ArchConfig:
             raise ValueError("ArchConfig.bounded brings its own baseline: it needs baseline=False and output='linear'")
         if self.branches and not self.bounded:
             raise ValueError("ArchConfig.branches needs bounded=True (the branches are compared by their penalties)")
+        if self.mirror and not self.branches:
+            raise ValueError("ArchConfig.mirror needs branches=True (branch 2 is branch 1 of the swapped state)")
         if not (math.isfinite(self.branch_width) and self.branch_width > 0):
             raise ValueError(f"ArchConfig.branch_width must be a finite number > 0 (got {self.branch_width})")
         if self.gate_sharpness is not None and not self.gate_sharpness > 0:
@@ -212,10 +219,12 @@ ARCH_PRESETS: dict[str, ArchConfig] = {
     "default": ArchConfig(),
     "bounded": ArchConfig(baseline=False, bounded=True),
     "branched": ArchConfig(baseline=False, bounded=True, branches=True),
+    "branched_mirror": ArchConfig(baseline=False, bounded=True, branches=True, mirror=True),
 }
 """Named architectures: the paper's gated fc5-(fc16-tanh)×3-(fc2-tanh), the earlier models' ``default``,
 ``bounded`` (V̂ ≤ V_free by construction; the default of new training runs) and ``branched`` (bounded, one head
-per equilibrium branch, the max V1 + V2 selection between them)."""
+per equilibrium branch, the max V1 + V2 selection between them) and ``branched_mirror`` (``branched`` with exact swap
+symmetry, for θ pairs with θ1 = θ2)."""
 
 
 @dataclass(frozen=True)
@@ -296,6 +305,18 @@ class _TorchOps:
         return torch.cat(arrays, dim=-1)
 
     @staticmethod
+    def concat_rows(arrays):
+        return torch.cat(arrays, dim=1)
+
+    @staticmethod
+    def flip_last(a):
+        return a.flip(-1)
+
+    @staticmethod
+    def where(cond, a, b):
+        return torch.where(cond, a, b)
+
+    @staticmethod
     def at_least(a, lo: float):
         return a.clamp(min=lo)
 
@@ -358,6 +379,18 @@ class _NumpyOps:
         return np.concatenate(arrays, axis=-1)
 
     @staticmethod
+    def concat_rows(arrays):
+        return np.concatenate(arrays, axis=1)
+
+    @staticmethod
+    def flip_last(a):
+        return a[..., ::-1]
+
+    @staticmethod
+    def where(cond, a, b):
+        return np.where(cond, a, b)
+
+    @staticmethod
     def at_least(a, lo: float):
         return np.maximum(a, lo)
 
@@ -406,10 +439,15 @@ def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: GamePara
     """
     p = t.shape[0]
     e = arch.n_experts
-    d1, d2 = x[..., 0], x[..., 2]
+    n = x.shape[1]
+    mirror = arch.branches and arch.mirror
+    xin, tin = x, t
+    if mirror:  # the swapped states too: a mirror model's branch 2 is its branch 1 there (rows n: of the MLP)
+        xin, tin = ops.concat_rows([x, x[..., list(SWAP)]]), ops.concat_rows([t, t])
+    d1, d2 = xin[..., 0], xin[..., 2]
     parts = [
-        (x - buf["x_mean"][:, None, :]) / buf["x_scale"][:, None, :],
-        ((t - buf["t_mean"]) / buf["t_scale"])[..., None],
+        (xin - buf["x_mean"][:, None, :]) / buf["x_scale"][:, None, :],
+        ((tin - buf["t_mean"]) / buf["t_scale"])[..., None],
     ]
     gam = buf["gamma"]
     exit_ = buf["zone_exit"]
@@ -423,7 +461,7 @@ def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: GamePara
         ]
         parts.append(ops.stack(zone, -1))
     if arch.gap_features:
-        v1, v2 = ops.at_least(x[..., 1], 1.0), ops.at_least(x[..., 3], 1.0)  # a stopped car: finite, large time
+        v1, v2 = ops.at_least(xin[..., 1], 1.0), ops.at_least(xin[..., 3], 1.0)  # a stopped car: finite, large time
         parts.append(ops.stack([d1 - d2, (exit_ - d1) / v1 - (exit_ - d2) / v2], -1))
     h = ops.experts_in(ops.concat(parts), e)
     n_layers = len(weights)
@@ -431,7 +469,8 @@ def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: GamePara
         h = ops.affine(h, w, b)
         if k < n_layers - 1 or arch.output == "tanh":
             h = ops.tanh(h)
-    out = ops.experts_out(h, p, e)  # (P, E, N, 2)
+    out = ops.experts_out(h, p, e)  # (P, E, N, 2) (2N rows for mirror models)
+    d1, d2 = x[..., 0], x[..., 2]
     kappa = buf["kappa"]
     p1 = ops.sigmoid(kappa * (d1 - exit_))
     p2 = ops.sigmoid(kappa * (d2 - exit_))
@@ -448,10 +487,17 @@ def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: GamePara
             out = out.reshape((*tuple(out.shape[:-1]), 2, 2))
             scale, shift = buf["v_scale"][:, None, None, None, :], buf["v_shift"][:, None, None, None, :]
             penalty = scale * ops.softplus(shift + out)
+            if mirror:  # branch 2 at x = branch 1 at swap(x), cars swapped (where the model's θ1 = θ2)
+                on = buf["mirror_on"][:, :, None, None]  # (P, 1, 1, 1)
+                own, swapped = penalty[:, :, :n], ops.flip_last(penalty[:, :, n:, 0, :])
+                penalty = ops.stack([own[..., 0, :], on * swapped + (1.0 - on) * own[..., 1, :]], -2)
             social = ops.sum(penalty, -1)  # (P, E, N, branch)
             if heads:
                 return v_free[:, :, None, :] - ops.sum(gates[..., None, None] * penalty, 1), ops.sum(social, 1)
             w = ops.sigmoid((social[..., 1] - social[..., 0]) / arch.branch_width)[..., None]
+            if mirror:  # an exactly symmetric state takes branch 1, the data set's convention
+                tie = (x[..., 0] == x[..., 2]) & (x[..., 1] == x[..., 3]) & (buf["mirror_on"] > 0)
+                w = ops.where(tie[:, None, :, None], 1.0, w)
             penalty = w * penalty[..., 0, :] + (1.0 - w) * penalty[..., 1, :]
         else:
             penalty = buf["v_scale"][:, None, None, :] * ops.softplus(buf["v_shift"][:, None, None, :] + out)
@@ -511,6 +557,13 @@ def _buffers(theta: tuple[float, float], params: GameParams, arch: ArchConfig, n
     }
 
 
+def _mirror_on(theta: tuple[float, float], arch: ArchConfig) -> torch.Tensor:
+    """1 for a ``mirror`` model (θ1 = θ2 required), else 0: the per-model switch of the swap symmetry, (1,)."""
+    if arch.mirror and theta[0] != theta[1]:
+        raise ValueError(f"ArchConfig.mirror needs a θ pair with θ1 = θ2 (a swap-symmetric game); got {theta}")
+    return torch.tensor([float(arch.mirror)], dtype=torch.float32)
+
+
 class ValueNetwork(nn.Module):
     """Torch module of one θ pair's value network: ``forward(x (N, 4), t (N,)) -> (N, 2)``.
 
@@ -545,6 +598,8 @@ class ValueNetwork(nn.Module):
             raise ValueError(f"the bounded architecture needs v_scale > 0 (got {self.norm.v_scale})")
         for name, value in _buffers(self.theta, params, arch, self.norm).items():
             self.register_buffer(name, value)
+        # not saved (files without it stay loadable, their digests unchanged): it follows from arch and θ
+        self.register_buffer("mirror_on", _mirror_on(self.theta, arch), persistent=False)
         sizes = [arch.n_inputs] + [arch.hidden] * arch.depth + [arch.n_outputs]
         e = arch.n_experts
         self.weights = nn.ParameterList()
@@ -819,7 +874,8 @@ def load_value_model(
 class ValueModelSet:
     """Value networks of several θ pairs evaluated in one batched call (implements ``ValueSet``).
 
-    All models must share one architecture; their weights are stacked once into arrays of
+    All models must share one architecture (up to ``mirror``, which each model switches for itself); their weights
+    are stacked once into arrays of
     shape (P, E, fan_in, fan_out), so :meth:`values` runs one matmul per layer for every θ
     pair and expert together.
 
@@ -836,15 +892,17 @@ class ValueModelSet:
         names = [m.theta_pair for m in models]
         if len(set(names)) != len(names):
             raise ValueError(f"duplicate theta pairs in ValueModelSet: {names}")
-        arch = models[0].arch
+        # ``mirror`` may differ between the models: each network's own mirror_on buffer switches it
+        shared = {k: v for k, v in models[0].arch.to_dict().items() if k != "mirror"}
         for m in models[1:]:
-            if m.arch != arch:
+            if {k: v for k, v in m.arch.to_dict().items() if k != "mirror"} != shared:
                 raise ValueError(
-                    f"models of one ValueModelSet must share an architecture ({models[0].theta_pair}: {arch}, "
-                    f"{m.theta_pair}: {m.arch})"
+                    f"models of one ValueModelSet must share an architecture ({models[0].theta_pair}: "
+                    f"{models[0].arch}, {m.theta_pair}: {m.arch})"
                 )
             if m.params.game_mismatch(models[0].params):
                 raise ValueError(f"models {models[0].theta_pair} and {m.theta_pair} were trained under other constants")
+        arch = replace(models[0].arch, mirror=any(m.arch.mirror for m in models))
         self.models = {m.theta_pair: m for m in models}
         self.theta_pairs: tuple[str, ...] = tuple(names)
         self.params: GameParams = models[0].params

@@ -155,8 +155,10 @@ def test_same_seed_same_weights(tiny_data) -> None:
 def test_config_rejects_bad_values() -> None:
     with pytest.raises(ValueError, match="a_a, a_na, na_a, na_na"):
         TrainConfig(theta="x")
-    with pytest.raises(ValueError, match=r"accepted: paper, default, bounded, branched$"):
+    with pytest.raises(ValueError, match=r"accepted: paper, default, bounded, branched, branched_mirror$"):
         TrainConfig(arch="big")
+    with pytest.raises(ValueError, match=r"needs a θ pair with θ1 = θ2 \(a_a, na_na\); got a_na"):
+        TrainConfig(theta="a_na", arch="branched_mirror")
     for spelling in ("na_a", ("na", "a"), "na,a", (5, 1), "5,1"):  # the one θ parser: names and numbers
         assert TrainConfig(theta=spelling).theta == "na_a"
     with pytest.raises(ValueError, match="val_fraction"):
@@ -808,13 +810,22 @@ def test_case_branches_agree_with_the_solver_s_first_car_on_the_data_set() -> No
     np.testing.assert_array_equal(case_branches(data), solver)
 
 
-def test_branched_net_learns_a_value_that_jumps_where_the_first_car_changes(tmp_path) -> None:
+@pytest.mark.parametrize("arch", ["branched", "branched_mirror"])
+def test_branched_net_learns_a_value_that_jumps_where_the_first_car_changes(tmp_path, arch: str) -> None:
     """Two smooth branches and the max V1 + V2 selection fit a value that jumps by 14 at d1 = d2: on unseen starts
-    0.25 and 0.75 m either side of the jump each test point takes its own branch, and the values are close."""
+    0.25 and 0.75 m either side of the jump each test point takes its own branch, and the values are close. The
+    mirror net learns both sides from the cases alone (no mirrored copies are added)."""
     _write_two_branch_dataset(tmp_path)
     test = load_split(tmp_path, "a_a", "test")
-    cfg = _config(tmp_path, arch="branched", costate_weight=0.0, epochs=300, lbfgs_steps=200, val_fraction=0.0)
-    model = train_value_model(cfg, progress=False).model
+    from agents.value_net import ARCH_PRESETS
+
+    mirror_net = ARCH_PRESETS[arch].mirror  # asked to add mirrored cases, which it must not need
+    cfg = _config(
+        tmp_path, arch=arch, costate_weight=0.0, epochs=300, lbfgs_steps=200, val_fraction=0.0, mirror=mirror_net
+    )
+    result = train_value_model(cfg, progress=False)
+    model = result.model
+    assert result.metrics["n_mirror_cases"] == 0
     with torch.no_grad():
         _, social = model.network.branch_values(torch.tensor(test.x), torch.tensor(test.t))
     chosen = np.where(social[:, 0].numpy() < social[:, 1].numpy(), 0, 1)

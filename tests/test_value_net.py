@@ -56,18 +56,25 @@ def _states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return x, rng.uniform(0.0, 3.0, size=n)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default", "bounded", "branched"])
+ARCHS = ["paper", "default", "bounded", "branched", "branched_mirror"]
+
+
+def _theta_for(arch: str) -> str:
+    return "a_a" if ARCH_PRESETS[arch].mirror else "a_na"  # a mirror net needs θ1 = θ2
+
+
+@pytest.mark.parametrize("arch", ARCHS)
 def test_gradcheck_float64(arch: str) -> None:
-    net = _model(arch=arch).network.double()
+    net = _model(_theta_for(arch), arch=arch).network.double()
     x, t = _states(4, seed=1)
     xt = torch.tensor(x, requires_grad=True)
     tt = torch.tensor(t)
     assert torch.autograd.gradcheck(lambda a: net(a, tt), (xt,), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default", "bounded", "branched"])
+@pytest.mark.parametrize("arch", ARCHS)
 def test_costate_matches_central_differences(arch: str) -> None:
-    model = _model(arch=arch)
+    model = _model(_theta_for(arch), arch=arch)
     model.network.double()
     x, t = _states(40, seed=2)
     lam = model.costate(x, t)
@@ -232,7 +239,7 @@ def test_removed_architectures_are_refused_and_old_metadata_loads() -> None:
     for arch in removed:
         with pytest.raises(ValueError, match="value_networks_ablations"):
             ArchConfig.from_dict(arch)
-    assert set(ARCH_PRESETS) == {"paper", "default", "bounded", "branched"}
+    assert set(ARCH_PRESETS) == {"paper", "default", "bounded", "branched", "branched_mirror"}
 
 
 def _stacked_torch_and_numpy(models: list[ValueModel], x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -328,11 +335,13 @@ def test_shipped_models_load_and_agree_with_terminal_reward() -> None:
 
 
 # ------------------------------------------------------------------------ bounded architecture
-def _wild_bounded(seed: int, arch: str = "bounded") -> ValueModel:
+def _wild_bounded(seed: int, arch: str = "bounded", theta: str | None = None) -> ValueModel:
     """An untrained bounded net with large random weights and biases (outputs over a wide range)."""
     norm = dataclasses.replace(NORM, v_shift=(0.5, -1.0), v_scale=(50.0, 20.0))
-    net = ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS[arch], norm, torch.Generator().manual_seed(seed))
-    model = ValueModel("a_na", net)
+    theta = theta or _theta_for(arch)
+    gen = torch.Generator().manual_seed(seed)
+    net = ValueNetwork(theta_pair(theta), DEFAULT_PARAMS, ARCH_PRESETS[arch], norm, gen)
+    model = ValueModel(theta, net)
     with torch.no_grad():
         gen = torch.Generator().manual_seed(seed + 3)
         for w in model.network.weights:
@@ -342,7 +351,9 @@ def _wild_bounded(seed: int, arch: str = "bounded") -> ValueModel:
     return model
 
 
-@pytest.mark.parametrize(("seed", "arch"), [(0, "bounded"), (1, "bounded"), (2, "bounded"), (3, "branched")])
+@pytest.mark.parametrize(
+    ("seed", "arch"), [(0, "bounded"), (1, "bounded"), (2, "bounded"), (3, "branched"), (6, "branched_mirror")]
+)
 def test_bounded_never_exceeds_the_free_value_in_torch_and_numpy(seed: int, arch: str) -> None:
     """V̂ᵢ ≤ V_free,i (intersection_env.game.free_value) at random states over a box much wider than the data."""
     model = _wild_bounded(seed, arch)
@@ -389,6 +400,50 @@ def test_branched_net_takes_the_branch_with_the_smaller_social_penalty() -> None
     assert (v >= lo - 1e-9).all() and (v <= hi + 1e-9).all()
     with pytest.raises(ValueError, match="branches=True"):
         _model(arch="bounded").network.branch_values(torch.tensor(x), torch.tensor(t))
+
+
+def test_mirror_net_is_exactly_swap_symmetric_and_takes_branch_1_at_symmetric_states() -> None:
+    """A mirror net (θ1 = θ2) satisfies V̂(Px) = P V̂(x) and ∇V̂(Px) = the swapped co-states, in numpy and torch;
+    its branch 2 is branch 1 at the swapped state; at d1 = d2, v1 = v2 it is branch 1 (car 1 first), not a blend."""
+    model = _wild_bounded(7, "branched_mirror")
+    x, t = _states(3000, seed=7)
+    sx = x[:, [2, 3, 0, 1]]
+    by_numpy = ValueModelSet([model]).values(np.stack([x, sx]).reshape(1, -1, 4), np.r_[t, t][None])[0]
+    np.testing.assert_allclose(by_numpy[3000:], by_numpy[:3000, ::-1], rtol=1e-12, atol=1e-9)
+    assert np.abs(by_numpy[:, 0] - by_numpy[:, 1]).max() > 10.0  # not trivially symmetric in the cars
+    model.network.double()
+    np.testing.assert_allclose(model(sx, t), model(x, t)[:, ::-1], rtol=1e-12, atol=1e-9)
+    lam, lam_s = model.costate(x, t), model.costate(sx, t)
+    np.testing.assert_allclose(lam_s, lam[:, ::-1][:, :, [2, 3, 0, 1]], rtol=1e-9, atol=1e-7)
+    with torch.no_grad():
+        heads, _ = model.network.branch_values(torch.tensor(x), torch.tensor(t))
+        heads_s, _ = model.network.branch_values(torch.tensor(sx), torch.tensor(t))
+    np.testing.assert_allclose(heads[:, 1].numpy(), heads_s[:, 0].numpy()[:, ::-1], rtol=1e-12, atol=1e-9)
+    tie = x.copy()
+    tie[:, 2:] = tie[:, :2]
+    with torch.no_grad():
+        tie_heads, tie_social = model.network.branch_values(torch.tensor(tie), torch.tensor(t))
+    np.testing.assert_allclose(tie_social[:, 0].numpy(), tie_social[:, 1].numpy(), rtol=1e-12)
+    np.testing.assert_allclose(model(tie, t), tie_heads[:, 0].numpy(), rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(ValueModelSet([model]).values(tie[None], t[None])[0], tie_heads[:, 0].numpy(), rtol=1e-9)
+
+
+def test_mirror_needs_branches_and_a_symmetric_theta_pair_and_mixes_with_other_models_in_a_set() -> None:
+    with pytest.raises(ValueError, match="mirror needs branches=True"):
+        ArchConfig(baseline=False, bounded=True, mirror=True)
+    with pytest.raises(ValueError, match="θ1 = θ2"):
+        ValueNetwork(theta_pair("a_na"), DEFAULT_PARAMS, ARCH_PRESETS["branched_mirror"], NORM)
+    # mirror models (a_a, na_na) and plain branched ones (a_na, na_a) in one set: each gives what it gives alone
+    models = [
+        _wild_bounded(8 + k, "branched_mirror" if th in ("a_a", "na_na") else "branched", th)
+        for k, th in enumerate(THETA_PAIRS)
+    ]
+    x, t = _states(500, seed=9)
+    vs = ValueModelSet(models).values(np.stack([x] * 4), np.stack([t] * 4))
+    for p, m in enumerate(models):
+        np.testing.assert_allclose(vs[p], ValueModelSet([m]).values(x[None], t[None])[0], rtol=1e-12, atol=1e-9)
+    with pytest.raises(ValueError, match="share an architecture"):
+        ValueModelSet([models[0], _wild_bounded(3, "bounded")])
 
 
 def test_branches_need_the_bounded_arch_and_a_positive_width() -> None:

@@ -187,6 +187,11 @@ class TrainConfig:
         self.theta = parse_theta_pair(self.theta)[0]
         if self.arch not in ARCH_PRESETS:
             raise ValueError(f"unknown arch {self.arch!r}; accepted: {', '.join(ARCH_PRESETS)}")
+        th = theta_pair(self.theta)
+        if ARCH_PRESETS[self.arch].mirror and th[0] != th[1]:
+            raise ValueError(
+                f"arch {self.arch!r} is swap-symmetric and needs a θ pair with θ1 = θ2 (a_a, na_na); got {self.theta}"
+            )
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1) (got {self.val_fraction})")
         for name in ("epochs", "val_every", "patience", "threads", "time_stride"):
@@ -516,12 +521,14 @@ def train_value_model(
     train = _subset(data, train_cases, config.time_stride, config.split_weights, branches)
     val = _subset(data, val_cases, config.time_stride, config.split_weights, branches) if len(val_cases) else None
     n_mirror = 0
-    if config.mirror and mirror_data is None and config.data:
+    # a mirror-symmetric network learns each case's mirror image from the case itself
+    use_mirror = config.mirror and not arch.mirror
+    if use_mirror and mirror_data is None and config.data:
         th = theta_pair(config.theta)
         mirror_data = mirror(
             load_training_data(config.data, theta_pair_name(th[1], th[0]), config.splits, params, config.certified_only)
         )
-    if config.mirror and mirror_data is not None:
+    if use_mirror and mirror_data is not None:
         # a self-mirror pair (a_a, na_na) would see its validation cases' mirror images: keep those out
         keep = np.arange(len(mirror_data.case_ids))
         if theta_pair(config.theta)[0] == theta_pair(config.theta)[1]:
