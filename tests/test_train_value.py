@@ -498,6 +498,31 @@ def test_case_balance_weights_each_case_by_its_value_scale(tmp_path, power) -> N
     assert plain.metrics["loss_scales"]["s_v2"] == pytest.approx(v2.mean(), rel=1e-4)
 
 
+def test_split_balance_weighs_each_split_by_its_mean_square_value(tmp_path) -> None:
+    """split_balance q: every point of split s weighs w_s·(m_s)^-q, m_s the split's mean ΣV² (by hand, two splits
+    of the shipped data set), normalised to mean 1; s_V² is the weighted mean of ΣV²."""
+    from training.dataset import load_splits
+    from training.train_value import balanced_split_weights
+
+    data = load_splits(REPO_DATA, "a_na", ["train", "test"])
+    names = np.array([c.rsplit("/", 1)[-1].rsplit("_", 1)[0] for c in data.case_ids])[data.case]
+    v2 = (data.value.astype(np.float32).astype(np.float64) ** 2).sum(-1)
+    m = {s: v2[names == s].mean() for s in ("train", "test")}
+    assert m["test"] != pytest.approx(m["train"], rel=0.05)  # two different scales
+    every = np.arange(len(data.case_ids))
+    got = balanced_split_weights(data, every, {"train": 3.0}, 1.0)
+    low = min(m.values())
+    assert got == pytest.approx({"train": 3.0 * low / m["train"], "test": low / m["test"]}, rel=1e-9)
+    assert balanced_split_weights(data, every, {"train": 3.0}, 0.0) == {"train": 3.0}
+    cfg = TrainConfig(theta="a_na", out=str(tmp_path), epochs=1, lbfgs_steps=0, val_fraction=0.0, mirror=False,
+                      split_balance=1.0, split_weights={"train": 3.0}, drop_resolved=False)  # fmt: skip
+    metrics = train_value_model(cfg, data=data, progress=False).metrics
+    w = np.where(names == "train", 3.0 / m["train"], 1.0 / m["test"])
+    assert metrics["loss_scales"]["s_v2"] == pytest.approx((v2 * w).mean() / w.mean(), rel=1e-4)
+    with pytest.raises(ValueError, match="split_balance must be a finite number >= 0"):
+        TrainConfig(split_balance=-1.0)
+
+
 def _train_parser_defaults(argv: list[str]):
     import argparse
 

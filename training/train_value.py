@@ -64,6 +64,7 @@ __all__ = [
     "SHIPPED_SETTINGS",
     "TrainConfig",
     "TrainResult",
+    "balanced_split_weights",
     "case_branches",
     "collocation_points",
     "hji_residual",
@@ -173,6 +174,12 @@ class TrainConfig:
     """Extra weight of every point of a split's cases, by split name (``{"train": 10}``: the t = 0 grid's
     trajectories count ten times; 1 for splits not named), on top of ``case_balance``; weights are normalised to
     mean 1 over the training points, and validation points are weighted alike."""
+    split_balance: float = 0.0
+    """q: weight every point of a split by (m_s)^−q on top of ``split_weights``, m_s the mean ΣV² over the
+    split's training points. q = 1 makes each split count by its own relative error: the t = 0 grid (mean V²
+    ~ 10²) and the wide and aggregated starts (~10⁵, where the visited states' large values are) then weigh
+    alike, while within a split every point weighs the same (what a pooled error over a set of states asks
+    for); 0 (default): no split factor."""
     hji_weight: float = 0.0
     """W: weight of the normalised HJI residual on collocation points (:func:`hji_residual`; 0 = none)."""
     collocation: int = 2048
@@ -192,6 +199,9 @@ class TrainConfig:
             raise ValueError(
                 f"arch {self.arch!r} is swap-symmetric and needs a θ pair with θ1 = θ2 (a_a, na_na); got {self.theta}"
             )
+        for name in ("case_balance", "split_balance"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0 (got {getattr(self, name)})")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"val_fraction must be in [0, 1) (got {self.val_fraction})")
         for name in ("epochs", "val_every", "patience", "threads", "time_stride"):
@@ -294,6 +304,24 @@ def _subset(
     if branches is not None:
         out["branch"] = torch.as_tensor(branches[data.case[mask]], dtype=torch.int64)
     return out
+
+
+def balanced_split_weights(
+    data: TrajectoryData, cases: np.ndarray, split_weights: dict[str, float], power: float
+) -> dict[str, float]:
+    """``split_weights`` (split name → weight) times (m_s)^−power for every split of ``cases``, m_s the mean ΣV²
+    over the split's points of those cases (:attr:`TrainConfig.split_balance`); unchanged when ``power`` is 0.
+
+    The factors are divided by the largest one (the split with the smallest m_s keeps its weight).
+    """
+    if power == 0:
+        return dict(split_weights)
+    names = np.array([case_split(c) for c in data.case_ids])
+    v2 = (data.value.astype(np.float64) ** 2).sum(-1)
+    in_cases = np.isin(data.case, cases)
+    scale = {s: float(v2[in_cases & (names[data.case] == s)].mean()) for s in sorted(set(names[cases]))}
+    low = min(scale.values())
+    return {s: float(split_weights.get(s, 1.0)) * (m / low) ** -power for s, m in scale.items()}
 
 
 def case_branches(data: TrajectoryData, params: GameParams = DEFAULT_PARAMS) -> np.ndarray:
@@ -518,8 +546,9 @@ def train_value_model(
     arch = config.arch_config()
     train_cases, val_cases = split_cases(len(data.case_ids), config.val_fraction, config.seed)
     branches = case_branches(data, params) if arch.branches else None
-    train = _subset(data, train_cases, config.time_stride, config.split_weights, branches)
-    val = _subset(data, val_cases, config.time_stride, config.split_weights, branches) if len(val_cases) else None
+    split_weights = balanced_split_weights(data, train_cases, config.split_weights, config.split_balance)
+    train = _subset(data, train_cases, config.time_stride, split_weights, branches)
+    val = _subset(data, val_cases, config.time_stride, split_weights, branches) if len(val_cases) else None
     n_mirror = 0
     # a mirror-symmetric network learns each case's mirror image from the case itself
     use_mirror = config.mirror and not arch.mirror
@@ -534,13 +563,13 @@ def train_value_model(
         if theta_pair(config.theta)[0] == theta_pair(config.theta)[1]:
             keep = train_cases
         mirror_branches = case_branches(mirror_data, params) if arch.branches else None
-        extra = _subset(mirror_data, keep, config.time_stride, config.split_weights, mirror_branches)
+        extra = _subset(mirror_data, keep, config.time_stride, split_weights, mirror_branches)
         train = {k: torch.cat([train[k], extra[k]]) for k in train}
         n_mirror = len(keep)
     case_v2, split_w = train.pop("case_v2"), train.pop("split_w")
     if val is not None:
         val_case_v2, val_split_w = val.pop("case_v2"), val.pop("split_w")
-    if config.case_balance > 0 or config.split_weights:  # cases weigh by their own value scale and their split
+    if config.case_balance > 0 or split_weights:  # cases weigh by their own value scale and their split
         floor = float(case_v2.median())
 
         def raw_weight(v2: torch.Tensor, sw: torch.Tensor) -> torch.Tensor:
@@ -858,6 +887,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         dest="case_balance",
         type=float,
         help="p: weight each case's points by (its mean V² + the median)^-p (default 0: every point the same)",
+    )
+    p.add_argument(
+        "--split-balance",
+        dest="split_balance",
+        type=float,
+        help="q: weight each split's points by (its mean V²)^-q, on top of --split-weight (default 0: none)",
     )
     p.add_argument(
         "--split-weight",
