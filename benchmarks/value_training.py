@@ -1,9 +1,10 @@
 """Benchmark: value-network training time and test accuracy per θ pair.
 
 Trains with the settings of the shipped models (``SHIPPED_SETTINGS`` and the per-pair ``SHIPPED_OVERRIDES`` of
-``training.train_value``: the ``branched`` architecture, the splits train wide agg1 agg2, C = 0.1, own-velocity
-co-states weighted 5×, case balance 0.5, the t = 0 grid ×10, every third point, 3000 L-BFGS iterations on an
-8-minute clock; ``--arch``, ``--max-minutes``, ``--costate-weight``, ``--own-costate-weight``, ``--lbfgs-steps``,
+``training.train_value``: the ``branched`` architecture, ``branched_mirror`` for a_a and na_na, the splits train
+wide agg1 agg2, C = 0.1, own-velocity co-states weighted 5×, case balance 0.5, the t = 0 grid ×10, every third
+point, 3000 L-BFGS iterations on an 8-minute clock; ``--arch``,
+``--max-minutes``, ``--costate-weight``, ``--own-costate-weight``, ``--lbfgs-steps``,
 ``--hji-weight``, ``--seed``, ``--splits`` override) into a temporary directory, two θ pairs at a time (one
 process per pair, 1 torch thread each, as the shipped models were made), and prints per θ pair the wall time,
 the optimiser iterations, why it stopped, and the test errors of docs/value_networks.md. Targets: ≤ 10 minutes
@@ -62,7 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--data", default=str(default_data_dir()), help="Nash data set (default: the shipped data/nash)"
     )
-    parser.add_argument("--arch", choices=tuple(ARCH_PRESETS), default=SHIPPED_SETTINGS["arch"])
+    parser.add_argument(
+        "--arch", choices=tuple(ARCH_PRESETS), default=None, help="default: the shipped one of each θ pair"
+    )
     parser.add_argument("--max-minutes", type=float, default=SHIPPED_SETTINGS["max_minutes"])
     parser.add_argument("--costate-weight", type=float, default=SHIPPED_SETTINGS["costate_weight"], help="C")
     parser.add_argument(
@@ -83,7 +86,6 @@ def main(argv: list[str] | None = None) -> int:
         chosen = {
             "data": args.data,
             "out": out,
-            "arch": args.arch,
             "max_minutes": args.max_minutes,
             "costate_weight": args.costate_weight,
             "own_costate_weight": args.own_costate_weight,
@@ -92,6 +94,8 @@ def main(argv: list[str] | None = None) -> int:
             "seed": args.seed,
             "splits": tuple(args.splits),
         }
+        if args.arch is not None:
+            chosen["arch"] = args.arch
         configs = [
             (
                 TrainConfig(theta=theta, **{**SHIPPED_SETTINGS, **SHIPPED_OVERRIDES.get(theta, {}), **chosen}),
@@ -102,9 +106,9 @@ def main(argv: list[str] | None = None) -> int:
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             rows = list(pool.map(_one, configs))
     print(
-        f"value-network training, arch {args.arch}, C = {args.costate_weight:g}, own-velocity co-state weight "
-        f"{args.own_costate_weight:g}, {args.lbfgs_steps} L-BFGS, HJI weight {args.hji_weight:g}, seed {args.seed}, "
-        f"iterations, {args.workers} at a time ({os.cpu_count()} CPUs)"
+        f"value-network training, arch {args.arch or 'shipped'}, C = {args.costate_weight:g}, own-velocity co-state "
+        f"weight {args.own_costate_weight:g}, {args.lbfgs_steps} L-BFGS, HJI weight {args.hji_weight:g}, "
+        f"seed {args.seed}, iterations, {args.workers} at a time ({os.cpu_count()} CPUs)"
     )
     print(f"{'theta':6s} {'seconds':>8s} {'Adam':>5s} {'L-BFGS':>6s} {'value':>7s} {'co-state':>8s}  stop")
     ok = True

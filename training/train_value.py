@@ -92,21 +92,23 @@ SHIPPED_SETTINGS: dict[str, Any] = {
 }
 """How the shipped networks differ from the default :class:`TrainConfig` (``python -m training train --arch
 branched --splits train wide agg1 agg2 --costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 3000
---max-minutes 8 --case-balance 0.5 --split-weight train=10 --time-stride 3``, seeds 0, 1, 2): the ``branched``
-architecture (one head per equilibrium branch, so the value can jump where the first car changes), the
-t = 0 grid, the wide split and two aggregation rounds (states the agents reach, docs/value_networks.md); C = 0.1
-halves the test value error of C = 1 for a few points of co-state error; weighting each car's own-velocity
-co-state 5× (what its control is made of) makes argmax-Q play follow the equilibria more closely; case balance
-0.5 keeps the t = 0 grid's small values from being drowned by the aggregated ones (a_a uses 0.25:
-:data:`SHIPPED_OVERRIDES`), and the t = 0 grid's cases weigh 10× on top (without it the networks fit their own
-training grid to only 8–9 %); every third point of each trajectory (0.03 s apart) makes each L-BFGS iteration
-3× cheaper. The runs stop on the 8-minute clock, so retraining on another machine gives other weights of the
-same quality."""
+--max-minutes 8 --case-balance 0.5 --split-weight train=10 --time-stride 3``, seeds 0, 1, 2; a_a and na_na use
+``--arch branched_mirror``, :data:`SHIPPED_OVERRIDES`): the ``branched`` architecture (one head per equilibrium
+branch, so the value can jump where the first car changes), the t = 0 grid, the wide split and two aggregation
+rounds (states the agents reach, docs/value_networks.md); C = 0.1 halves the test value error of C = 1 for a few
+points of co-state error; weighting each car's own-velocity co-state 5× (what its control is made of) makes
+argmax-Q play follow the equilibria more closely; case balance 0.5 keeps the t = 0 grid's small values from being
+drowned by the aggregated ones, and the t = 0 grid's cases weigh 10× on top (without it the networks fit their
+own training grid to only 8–9 %); every third point of each trajectory (0.03 s apart) makes each L-BFGS
+iteration 3× cheaper. The runs stop on the 8-minute clock, so retraining on another machine gives other weights
+of the same quality."""
 
-SHIPPED_OVERRIDES: dict[str, dict[str, Any]] = {"a_a": {"case_balance": 0.25}}
-"""Per θ pair departures from :data:`SHIPPED_SETTINGS`: with case balance 0.5, a_a's Adam phase stalled
-(validation loss ~0.9, then NaN in L-BFGS) in both runs tried (learning rates 0.01 and 0.003); 0.25 trains
-(test value 9.1 %, visited 2.8 %; 0 gives 15.8 % / 3.0 %)."""
+SHIPPED_OVERRIDES: dict[str, dict[str, Any]] = {theta: {"arch": "branched_mirror"} for theta in ("a_a", "na_na")}
+"""Per θ pair departures from :data:`SHIPPED_SETTINGS`: the pairs with θ1 = θ2 use the swap-symmetric
+``branched_mirror`` architecture (test value a_a 2.8–3.0 % against 5.8–6.2 % with ``branched``, fresh x0
+3.9–4.8 % against 7.0–9.2 %). ``--split-balance 1`` instead of the case balance and the 10× t = 0 grid gives the
+mixed pairs better t = 0 values and worse decisions at the visited states, so they keep this recipe
+(docs/value_networks.md)."""
 
 
 @dataclass
@@ -864,7 +866,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--arch",
         choices=tuple(ARCH_PRESETS),
         default=TrainConfig.arch,
-        help=f"architecture preset (default {TrainConfig.arch}; the shipped models are 'branched')",
+        help=f"architecture preset (default {TrainConfig.arch}; the shipped models: 'branched', for a_a and na_na "
+        "'branched_mirror')",
     )
     p.add_argument("--hidden", type=int, help="override the preset's hidden width")
     p.add_argument("--epochs", type=int, help=f"max Adam steps (default {TrainConfig.epochs})")
