@@ -917,6 +917,19 @@ class ValueModelSet:
             self._b_np = [np.stack([n.biases[k].double().numpy() for n in nets]) for k in range(len(nets[0].biases))]
             buffers = [n.buffer_dict() for n in nets]
             self._buf_np = {k: np.stack([b[k].double().numpy() for b in buffers]) for k in buffers[0]}
+        # mirror models evaluate their MLP at the swapped states too; the others need not: one stack per kind
+        on = np.array([bool(m.arch.mirror) for m in models])
+        self._groups = [
+            (
+                np.flatnonzero(on == flag),
+                replace(arch, mirror=flag),
+                [w[on == flag] for w in self._w_np],
+                [b[on == flag] for b in self._b_np],
+                {k: v[on == flag] for k, v in self._buf_np.items()},
+            )
+            for flag in (False, True)
+            if (on == flag).any()
+        ]
 
     def __getitem__(self, name: str) -> ValueModel:
         """The single model of θ pair ``name``."""
@@ -953,7 +966,12 @@ class ValueModelSet:
             raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {self.theta_pairs}; got {x.shape}")
         if t.shape != x.shape[:2]:
             raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
-        return _forward(self._w_np, self._b_np, self._buf_np, x, t, self.arch, _NumpyOps, self.params)
+        if len(self._groups) == 1:
+            return _forward(self._w_np, self._b_np, self._buf_np, x, t, self.arch, _NumpyOps, self.params)
+        out = np.empty((*x.shape[:2], 2))
+        for idx, arch, w, b, buf in self._groups:
+            out[idx] = _forward(w, b, buf, x[idx], t[idx], arch, _NumpyOps, self.params)
+        return out
 
 
 def seed_model_dir(seed: int) -> Path:

@@ -82,6 +82,7 @@ def main() -> None:
                     torch.from_numpy(t).float(),
                     models.arch,
                     _TorchOps,
+                    models.params,
                 )
 
         nw, nc = _time(numpy_call, reps)

@@ -216,15 +216,15 @@ def _real_test_split_present() -> bool:
     return all((theta, "test") in have for theta in THETA_PAIRS) and (MODEL_DIR / "a_a.pt").is_file()
 
 
-# Bounds asserted on the shipped models as they stand (value-report over the three seeds: test split 1.0-6.2 %
-# values, 4.5-17.1 % co-states; visited states 0.7-2.9 % values, Q argmax agreement 86.7-96.7 %). The test-split
-# value target (3 %) is met by na_na only since the networks were trained on the states the agents reach
-# (docs/value_networks.md).
-SHIPPED_VALUE_MAE_BOUND = 0.07
+# Bounds asserted on the shipped models as they stand (value-report over the three seeds: test split 0.7-4.1 %
+# values, 3.2-10.7 % co-states; visited states 0.4-2.9 % values, Q argmax agreement 86.2-96.9 %; fresh x0
+# 0.9-5.5 %). The test-split value target (3 %) is met by na_na and a_a (swap-symmetric networks; a_a seed 1:
+# 3.04 %), not by the mixed pairs (docs/value_networks.md).
+SHIPPED_VALUE_MAE_BOUND = 0.05
 COSTATE_TARGET = 0.25
 SHIPPED_VISITED_VALUE_BOUND = 0.05
 SHIPPED_Q_AGREEMENT_BOUND = 0.85
-SHIPPED_X0_VALUE_BOUND = 0.10  # fresh random x0 at t = 0: measured 1.4-9.2 % (na_na 1.4-1.7 %)
+SHIPPED_X0_VALUE_BOUND = 0.07  # fresh random x0 at t = 0: measured 0.9-5.5 % (na_na 0.9-1.2 %, a_a 3.9-4.8 %)
 
 
 @pytest.mark.skipif(
@@ -247,6 +247,8 @@ def test_shipped_models_accuracy_on_test_split(seed) -> None:
         assert r.visited["x0_value_rel_mae"] <= SHIPPED_X0_VALUE_BOUND, (theta, r.visited)
         if theta == "na_na":  # the 3 % fresh-x0 target, met where the value has no "who goes first" jump to blur
             assert r.value_rel_mae <= 0.03 and r.visited["x0_value_rel_mae"] <= 0.03, (theta, r)
+        if theta == "a_a":  # swap-symmetric: the test split at the 3 % target (3.04 % in seed 1), x0 halved
+            assert r.value_rel_mae <= 0.035 and r.visited["x0_value_rel_mae"] <= 0.06, (theta, r)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
