@@ -874,10 +874,9 @@ def load_value_model(
 class ValueModelSet:
     """Value networks of several θ pairs evaluated in one batched call (implements ``ValueSet``).
 
-    All models must share one architecture (up to ``mirror``, which each model switches for itself); their weights
-    are stacked once into arrays of
-    shape (P, E, fan_in, fan_out), so :meth:`values` runs one matmul per layer for every θ
-    pair and expert together.
+    All models must share one architecture up to ``mirror`` (swap-symmetric models, whose MLP also runs at the
+    swapped states, form a second stack); the weights of each stack are stacked once into arrays of shape
+    (P, E, fan_in, fan_out), so :meth:`values` runs one matmul per layer and stack for every θ pair and expert.
 
     Parameters
     ----------
