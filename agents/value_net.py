@@ -487,16 +487,14 @@ def _forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: GamePara
             out = out.reshape((*tuple(out.shape[:-1]), 2, 2))
             scale, shift = buf["v_scale"][:, None, None, None, :], buf["v_shift"][:, None, None, None, :]
             penalty = scale * ops.softplus(shift + out)
-            if mirror:  # branch 2 at x = branch 1 at swap(x), cars swapped (where the model's θ1 = θ2)
-                on = buf["mirror_on"][:, :, None, None]  # (P, 1, 1, 1)
-                own, swapped = penalty[:, :, :n], ops.flip_last(penalty[:, :, n:, 0, :])
-                penalty = ops.stack([own[..., 0, :], on * swapped + (1.0 - on) * own[..., 1, :]], -2)
+            if mirror:  # branch 2 at x = branch 1 at swap(x), cars swapped (the rows n: of the MLP)
+                penalty = ops.stack([penalty[:, :, :n, 0, :], ops.flip_last(penalty[:, :, n:, 0, :])], -2)
             social = ops.sum(penalty, -1)  # (P, E, N, branch)
             if heads:
                 return v_free[:, :, None, :] - ops.sum(gates[..., None, None] * penalty, 1), ops.sum(social, 1)
             w = ops.sigmoid((social[..., 1] - social[..., 0]) / arch.branch_width)[..., None]
             if mirror:  # an exactly symmetric state takes branch 1, the data set's convention
-                tie = (x[..., 0] == x[..., 2]) & (x[..., 1] == x[..., 3]) & (buf["mirror_on"] > 0)
+                tie = (x[..., 0] == x[..., 2]) & (x[..., 1] == x[..., 3])
                 w = ops.where(tie[:, None, :, None], 1.0, w)
             penalty = w * penalty[..., 0, :] + (1.0 - w) * penalty[..., 1, :]
         else:
@@ -557,13 +555,6 @@ def _buffers(theta: tuple[float, float], params: GameParams, arch: ArchConfig, n
     }
 
 
-def _mirror_on(theta: tuple[float, float], arch: ArchConfig) -> torch.Tensor:
-    """1 for a ``mirror`` model (θ1 = θ2 required), else 0: the per-model switch of the swap symmetry, (1,)."""
-    if arch.mirror and theta[0] != theta[1]:
-        raise ValueError(f"ArchConfig.mirror needs a θ pair with θ1 = θ2 (a swap-symmetric game); got {theta}")
-    return torch.tensor([float(arch.mirror)], dtype=torch.float32)
-
-
 class ValueNetwork(nn.Module):
     """Torch module of one θ pair's value network: ``forward(x (N, 4), t (N,)) -> (N, 2)``.
 
@@ -596,10 +587,10 @@ class ValueNetwork(nn.Module):
         self.norm = norm or Normalisation()
         if arch.bounded and not min(self.norm.v_scale) > 0:
             raise ValueError(f"the bounded architecture needs v_scale > 0 (got {self.norm.v_scale})")
+        if arch.mirror and self.theta[0] != self.theta[1]:
+            raise ValueError(f"ArchConfig.mirror needs a θ pair with θ1 = θ2 (a swap-symmetric game); got {self.theta}")
         for name, value in _buffers(self.theta, params, arch, self.norm).items():
             self.register_buffer(name, value)
-        # not saved (files without it stay loadable, their digests unchanged): it follows from arch and θ
-        self.register_buffer("mirror_on", _mirror_on(self.theta, arch), persistent=False)
         sizes = [arch.n_inputs] + [arch.hidden] * arch.depth + [arch.n_outputs]
         e = arch.n_experts
         self.weights = nn.ParameterList()
@@ -891,7 +882,8 @@ class ValueModelSet:
         names = [m.theta_pair for m in models]
         if len(set(names)) != len(names):
             raise ValueError(f"duplicate theta pairs in ValueModelSet: {names}")
-        # ``mirror`` may differ between the models: each network's own mirror_on buffer switches it
+        # ``mirror`` may differ between the models: the swap-symmetric ones (whose MLP also runs at the swapped
+        # states) and the others are stacked apart
         shared = {k: v for k, v in models[0].arch.to_dict().items() if k != "mirror"}
         for m in models[1:]:
             if {k: v for k, v in m.arch.to_dict().items() if k != "mirror"} != shared:
@@ -901,34 +893,27 @@ class ValueModelSet:
                 )
             if m.params.game_mismatch(models[0].params):
                 raise ValueError(f"models {models[0].theta_pair} and {m.theta_pair} were trained under other constants")
-        arch = replace(models[0].arch, mirror=any(m.arch.mirror for m in models))
         self.models = {m.theta_pair: m for m in models}
         self.theta_pairs: tuple[str, ...] = tuple(names)
         self.params: GameParams = models[0].params
-        self.arch = arch
-        nets = [m.network for m in models]
+        self.arch = replace(models[0].arch, mirror=any(m.arch.mirror for m in models))  # mirror: any model is
         # float64 numpy for every batch size: a state's value must not depend on what else is in the batch
         # (the policy objects ask for ~40 rows, the sweep engine for thousands; float32 kernels of different
         # shapes round differently and the belief amplifies λ·Q differences of 1e-4), and float64 costs
         # well under a millisecond per decision.
-        with torch.no_grad():
-            self._w_np = [np.stack([n.weights[k].double().numpy() for n in nets]) for k in range(len(nets[0].weights))]
-            self._b_np = [np.stack([n.biases[k].double().numpy() for n in nets]) for k in range(len(nets[0].biases))]
-            buffers = [n.buffer_dict() for n in nets]
-            self._buf_np = {k: np.stack([b[k].double().numpy() for b in buffers]) for k in buffers[0]}
-        # mirror models evaluate their MLP at the swapped states too; the others need not: one stack per kind
-        on = np.array([bool(m.arch.mirror) for m in models])
-        self._groups = [
-            (
-                np.flatnonzero(on == flag),
-                replace(arch, mirror=flag),
-                [w[on == flag] for w in self._w_np],
-                [b[on == flag] for b in self._b_np],
-                {k: v[on == flag] for k, v in self._buf_np.items()},
-            )
-            for flag in (False, True)
-            if (on == flag).any()
-        ]
+        # per kind: (model indices, arch, weights (P_k, E, in, out), biases, buffers), numpy float64
+        self._stacks = []
+        for flag in (False, True):
+            idx = [k for k, m in enumerate(models) if m.arch.mirror == flag]
+            if not idx:
+                continue
+            nets = [models[k].network for k in idx]
+            with torch.no_grad():
+                w = [np.stack([n.weights[k].double().numpy() for n in nets]) for k in range(len(nets[0].weights))]
+                b = [np.stack([n.biases[k].double().numpy() for n in nets]) for k in range(len(nets[0].biases))]
+                buffers = [n.buffer_dict() for n in nets]
+                buf = {k: np.stack([bb[k].double().numpy() for bb in buffers]) for k in buffers[0]}
+            self._stacks.append((np.array(idx), replace(self.arch, mirror=flag), w, b, buf))
 
     def __getitem__(self, name: str) -> ValueModel:
         """The single model of θ pair ``name``."""
@@ -965,10 +950,11 @@ class ValueModelSet:
             raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {self.theta_pairs}; got {x.shape}")
         if t.shape != x.shape[:2]:
             raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
-        if len(self._groups) == 1:
-            return _forward(self._w_np, self._b_np, self._buf_np, x, t, self.arch, _NumpyOps, self.params)
+        if len(self._stacks) == 1:
+            _, arch, w, b, buf = self._stacks[0]
+            return _forward(w, b, buf, x, t, arch, _NumpyOps, self.params)
         out = np.empty((*x.shape[:2], 2))
-        for idx, arch, w, b, buf in self._groups:
+        for idx, arch, w, b, buf in self._stacks:
             out[idx] = _forward(w, b, buf, x[idx], t[idx], arch, _NumpyOps, self.params)
         return out
 

@@ -59,10 +59,17 @@ def main() -> None:
     print(
         f"{'N per pair':>10s} {'values wall':>11s} {'values cpu':>10s} {'torch wall':>11s} {'torch cpu':>10s} [us/call]"
     )
-    # float32 torch copies of the stacked weights, for the reference torch forward
-    w32 = [torch.from_numpy(w).float() for w in models._w_np]
-    b32 = [torch.from_numpy(b).float() for b in models._b_np]
-    buf32 = {k: torch.from_numpy(v).float() for k, v in models._buf_np.items()}
+    # float32 torch copies of the stacked weights (one stack per kind, as values() runs them), for the torch forward
+    stacks = [
+        (
+            idx,
+            arch,
+            [torch.from_numpy(a).float() for a in w],
+            [torch.from_numpy(a).float() for a in b],
+            {k: torch.from_numpy(v).float() for k, v in buf.items()},
+        )
+        for idx, arch, w, b, buf in models._stacks
+    ]
     rng = np.random.default_rng(0)
     for n in (1, 10, 40, 200, 1000, 10000):
         x = rng.uniform([15.0, 10.0, 15.0, 10.0], [80.0, 25.0, 80.0, 25.0], size=(len(models), n, 4))
@@ -74,16 +81,9 @@ def main() -> None:
 
         def torch_call(x=x, t=t) -> None:
             with torch.inference_mode():
-                _forward(
-                    w32,
-                    b32,
-                    buf32,
-                    torch.from_numpy(x).float(),
-                    torch.from_numpy(t).float(),
-                    models.arch,
-                    _TorchOps,
-                    models.params,
-                )
+                for idx, arch, w32, b32, buf32 in stacks:
+                    xs, ts = torch.from_numpy(x[idx]).float(), torch.from_numpy(t[idx]).float()
+                    _forward(w32, b32, buf32, xs, ts, arch, _TorchOps, models.params)
 
         nw, nc = _time(numpy_call, reps)
         tw, tc = _time(torch_call, reps)
