@@ -82,7 +82,14 @@ from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
 from intersection_env.game import SWAP, free_value_core
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
+from intersection_env.params import (
+    DEFAULT_PARAMS,
+    THETA_PAIRS,
+    GameParams,
+    parse_theta_pair,
+    theta_pair,
+    theta_pair_name,
+)
 
 __all__ = [
     "ARCH_PRESETS",
@@ -100,6 +107,7 @@ __all__ = [
     "load_value_models",
     "model_path",
     "seed_model_dir",
+    "swap_twin",
 ]
 
 FORMAT_NAME = "intersection-value-net"
@@ -154,6 +162,11 @@ class ArchConfig:
     the swapped state with the cars swapped, so V̂(swap x) = swap V̂(x) by construction and every training case also
     teaches its mirror image; at an exactly symmetric state (d1 = d2, v1 = v2) V̂ is branch 1, the data set's
     "car 1 first" convention for symmetric instances (``SolverSettings.symmetric_tie``)."""
+    swapped: bool = False
+    """(For a θ pair with θ1 ≠ θ2) the network of the mirror pair (θ2, θ1) read with the cars swapped:
+    V̂(x) = swap V̂'(swap x), so the two pairs' networks agree exactly, as their equilibria do (swapping the cars maps
+    the game of (θ1, θ2) onto that of (θ2, θ1)). Its weights, normalisation and zone buffers are those of the (θ2, θ1)
+    network (:func:`swap_twin`)."""
 
     def __post_init__(self) -> None:
         if self.gating not in GATINGS:
@@ -168,6 +181,8 @@ class ArchConfig:
             raise ValueError("ArchConfig.branches needs bounded=True (the branches are compared by their penalties)")
         if self.mirror and not self.branches:
             raise ValueError("ArchConfig.mirror needs branches=True (branch 2 is branch 1 of the swapped state)")
+        if self.mirror and self.swapped:
+            raise ValueError("ArchConfig.mirror and swapped exclude each other (mirror: θ1 = θ2, swapped: θ1 ≠ θ2)")
         if not (math.isfinite(self.branch_width) and self.branch_width > 0):
             raise ValueError(f"ArchConfig.branch_width must be a finite number > 0 (got {self.branch_width})")
         if self.gate_sharpness is not None and not self.gate_sharpness > 0:
@@ -589,7 +604,11 @@ class ValueNetwork(nn.Module):
             raise ValueError(f"the bounded architecture needs v_scale > 0 (got {self.norm.v_scale})")
         if arch.mirror and self.theta[0] != self.theta[1]:
             raise ValueError(f"ArchConfig.mirror needs a θ pair with θ1 = θ2 (a swap-symmetric game); got {self.theta}")
-        for name, value in _buffers(self.theta, params, arch, self.norm).items():
+        if arch.swapped and self.theta[0] == self.theta[1]:
+            raise ValueError(f"ArchConfig.swapped needs a θ pair with θ1 ≠ θ2 (another pair's twin); got {self.theta}")
+        # a swapped network computes in its twin's coordinates: the zone buffers are those of (θ2, θ1)
+        own = self.theta[::-1] if arch.swapped else self.theta
+        for name, value in _buffers(own, params, arch, self.norm).items():
             self.register_buffer(name, value)
         sizes = [arch.n_inputs] + [arch.hidden] * arch.depth + [arch.n_outputs]
         e = arch.n_experts
@@ -610,8 +629,14 @@ class ValueNetwork(nn.Module):
         buf = {k: v[None] for k, v in self.named_buffers()}
         ws = [w[None] for w in self.weights]
         bs = [b[None] for b in self.biases]
+        if self.arch.swapped:  # the twin's network at the swapped state, its cars (and branches) swapped back
+            x = x[..., list(SWAP)]
         out = _forward(ws, bs, buf, x[None], t[None], self.arch, _TorchOps, self.params, heads=heads)
-        return tuple(o[0] for o in out) if heads else out[0]
+        if not self.arch.swapped:
+            return tuple(o[0] for o in out) if heads else out[0]
+        if heads:
+            return out[0][0].flip(-1).flip(-2), out[1][0].flip(-1)
+        return out[0].flip(-1)
 
     def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Values (V̂1, V̂2) of shape (N, 2) at states x (N, 4) [m, m/s] and times t (N,) [s]."""
@@ -834,6 +859,25 @@ class ValueModel:
         return cls(theta_name, network, meta)
 
 
+def swap_twin(model: ValueModel) -> ValueModel:
+    """The model of the mirror θ pair (θ2, θ1): the same weights read with the cars swapped.
+
+    V̂_twin(x, t) = swap V̂(swap x, t) exactly, as the equilibria of the two pairs are each other's mirror images
+    (``ArchConfig.swapped``; the twin of a twin is the model itself). Its metadata keep the training run's config
+    and metrics and name the model it was made from (``swap_of``). Raises ``ValueError`` for θ1 = θ2.
+    """
+    th = model.network.theta
+    if th[0] == th[1]:
+        raise ValueError(f"{model.theta_pair} has θ1 = θ2: its mirror pair is itself (use the branched_mirror arch)")
+    arch = replace(model.arch, swapped=not model.arch.swapped)
+    net = ValueNetwork(th[::-1], model.params, arch, model.network.norm)
+    net.load_state_dict(model.network.state_dict(), strict=True)
+    meta = {k: model.metadata[k] for k in ("train_config", "metrics") if k in model.metadata}
+    if not arch.swapped:  # back to the network as trained
+        return ValueModel(theta_pair_name(th[1], th[0]), net, meta)
+    return ValueModel(theta_pair_name(th[1], th[0]), net, meta | {"swap_of": model.theta_pair})
+
+
 def load_value_model(
     theta: Any, directory: str | os.PathLike | None = None, params: GameParams | None = DEFAULT_PARAMS
 ) -> ValueModel:
@@ -866,7 +910,8 @@ class ValueModelSet:
     """Value networks of several θ pairs evaluated in one batched call (implements ``ValueSet``).
 
     All models must share one architecture up to ``mirror`` (swap-symmetric models, whose MLP also runs at the
-    swapped states, form a second stack); the weights of each stack are stacked once into arrays of shape
+    swapped states, form a second stack) and ``swapped`` (a twin's rows are swapped in and out); the weights of
+    each stack are stacked once into arrays of shape
     (P, E, fan_in, fan_out), so :meth:`values` runs one matmul per layer and stack for every θ pair and expert.
 
     Parameters
@@ -884,9 +929,10 @@ class ValueModelSet:
             raise ValueError(f"duplicate theta pairs in ValueModelSet: {names}")
         # ``mirror`` may differ between the models: the swap-symmetric ones (whose MLP also runs at the swapped
         # states) and the others are stacked apart
-        shared = {k: v for k, v in models[0].arch.to_dict().items() if k != "mirror"}
+        kinds = ("mirror", "swapped")
+        shared = {k: v for k, v in models[0].arch.to_dict().items() if k not in kinds}
         for m in models[1:]:
-            if {k: v for k, v in m.arch.to_dict().items() if k != "mirror"} != shared:
+            if {k: v for k, v in m.arch.to_dict().items() if k not in kinds} != shared:
                 raise ValueError(
                     f"models of one ValueModelSet must share an architecture ({models[0].theta_pair}: "
                     f"{models[0].arch}, {m.theta_pair}: {m.arch})"
@@ -896,7 +942,9 @@ class ValueModelSet:
         self.models = {m.theta_pair: m for m in models}
         self.theta_pairs: tuple[str, ...] = tuple(names)
         self.params: GameParams = models[0].params
-        self.arch = replace(models[0].arch, mirror=any(m.arch.mirror for m in models))  # mirror: any model is
+        self.arch = replace(models[0].arch, mirror=any(m.arch.mirror for m in models), swapped=False)
+        # the twins (``swapped``) are evaluated at the swapped states, their outputs swapped back
+        self._swapped = np.array([m.arch.swapped for m in models])
         # float64 numpy for every batch size: a state's value must not depend on what else is in the batch
         # (the policy objects ask for ~40 rows, the sweep engine for thousands; float32 kernels of different
         # shapes round differently and the belief amplifies λ·Q differences of 1e-4), and float64 costs
@@ -950,12 +998,18 @@ class ValueModelSet:
             raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {self.theta_pairs}; got {x.shape}")
         if t.shape != x.shape[:2]:
             raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
+        swapped = self._swapped.any()
+        if swapped:
+            x = np.where(self._swapped[:, None, None], x[..., list(SWAP)], x)
         if len(self._stacks) == 1:
             _, arch, w, b, buf = self._stacks[0]
-            return _forward(w, b, buf, x, t, arch, _NumpyOps, self.params)
-        out = np.empty((*x.shape[:2], 2))
-        for idx, arch, w, b, buf in self._stacks:
-            out[idx] = _forward(w, b, buf, x[idx], t[idx], arch, _NumpyOps, self.params)
+            out = _forward(w, b, buf, x, t, arch, _NumpyOps, self.params)
+        else:
+            out = np.empty((*x.shape[:2], 2))
+            for idx, arch, w, b, buf in self._stacks:
+                out[idx] = _forward(w, b, buf, x[idx], t[idx], arch, _NumpyOps, self.params)
+        if swapped:
+            out = np.where(self._swapped[:, None, None], out[..., ::-1], out)
         return out
 
 

@@ -3,19 +3,18 @@
 Trains with the settings of the shipped models (``SHIPPED_SETTINGS`` and the per-pair ``SHIPPED_OVERRIDES`` of
 ``training.train_value``: the ``branched`` architecture, ``branched_mirror`` for a_a and na_na, the splits train
 wide agg1 agg2, C = 0.1, own-velocity co-states weighted 5×, case balance 0.5, the t = 0 grid ×10, every third
-point, 3000 L-BFGS iterations on an 8-minute clock; ``--arch``,
-``--max-minutes``, ``--costate-weight``, ``--own-costate-weight``, ``--lbfgs-steps``,
-``--hji-weight``, ``--seed``, ``--splits`` override) into a temporary directory, two θ pairs at a time (one
-process per pair, 1 torch thread each, as the shipped models were made), and prints per θ pair the wall time,
-the optimiser iterations, why it stopped, and the test errors of docs/value_networks.md. Targets: ≤ 10 minutes
-per model on 2 cores; value rel. MAE ≤ 3 %, co-state rel. err ≤ 25 %. With ``--visited DIR`` (a visited-state
-test set, ``python -m training visited``) it adds the visited-state metrics of
-:func:`training.visited.visited_accuracy` per θ pair.
+point, L-BFGS on a 9.5-minute clock with 2 torch threads, one run at a time; a_na's run also writes na_a, its swap
+twin; ``--arch``, ``--max-minutes``, ``--costate-weight``, ``--own-costate-weight``, ``--lbfgs-steps``,
+``--hji-weight``, ``--seed``, ``--splits``, ``--threads``, ``--workers`` override) into a temporary directory, and
+prints per θ pair the wall time, the optimiser iterations, why it stopped, and the test errors of
+docs/value_networks.md. Targets: ≤ 10 minutes per model on 2 cores; value rel. MAE ≤ 3 %, co-state rel. err
+≤ 25 %. With ``--visited DIR`` (a visited-state test set, ``python -m training visited``) it adds the
+visited-state metrics of :func:`training.visited.visited_accuracy` per θ pair.
 
-    python benchmarks/value_training.py                       # all four pairs (~17 min on 2 cores)
+    python benchmarks/value_training.py                       # all four pairs: three runs (~30 min on 2 cores)
     python benchmarks/value_training.py --theta na_na --arch paper
     python benchmarks/value_training.py --max-minutes 0.2     # a quick smoke run
-    python benchmarks/value_training.py --theta a_na --arch bounded --workers 1 --visited data/visited
+    python benchmarks/value_training.py --theta a_na --arch bounded --visited data/visited
 """
 
 from __future__ import annotations
@@ -29,32 +28,40 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.value_net import ARCH_PRESETS, ValueModelSet
+from agents.value_net import ARCH_PRESETS, ValueModelSet, swap_twin
 from intersection_env.params import THETA_PAIRS
 from training.dataset import default_data_dir, load_split
-from training.train_value import SHIPPED_OVERRIDES, SHIPPED_SETTINGS, TrainConfig, run_train
+from training.train_value import SHIPPED_OVERRIDES, SHIPPED_SETTINGS, SHIPPED_TWINS, TrainConfig, run_train
 from training.value_report import TARGETS, accuracy
 from training.visited import visited_accuracy
 
 
-def _one(job: tuple[TrainConfig, str | None]) -> dict:
+def _one(job: tuple[TrainConfig, str | None]) -> list[dict]:
+    """Train one run; one row per model it writes (a run with ``swap_twin`` writes two)."""
     config, visited = job
     result = run_train(config, progress=False)
-    test = load_split(config.data, config.theta, "test")
-    acc = accuracy(result.model, test.x, test.t, test.value, test.costate)
     m = result.metrics
-    extra = {}
-    if visited:
-        extra = visited_accuracy(ValueModelSet([result.model]), visited).get(config.theta, {})
-    return extra | {
-        "theta": config.theta,
-        "seconds": m["train_seconds"],
-        "adam": m["steps"],
-        "lbfgs": m["lbfgs_steps"],
-        "stop": m["stop_reason"],
-        "value": acc["value_rel_mae"],
-        "costate": acc["costate_rel_err"],
-    }
+    models = [result.model] + ([swap_twin(result.model)] if config.swap_twin else [])
+    rows = []
+    for model in models:
+        test = load_split(config.data, model.theta_pair, "test")
+        acc = accuracy(model, test.x, test.t, test.value, test.costate)
+        extra = {}
+        if visited:
+            extra = visited_accuracy(ValueModelSet([model]), visited).get(model.theta_pair, {})
+        rows.append(
+            extra
+            | {
+                "theta": model.theta_pair,
+                "seconds": m["train_seconds"],
+                "adam": m["steps"],
+                "lbfgs": m["lbfgs_steps"],
+                "stop": m["stop_reason"] + (f" (swap twin of {config.theta})" if model is not result.model else ""),
+                "value": acc["value_rel_mae"],
+                "costate": acc["costate_rel_err"],
+            }
+        )
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,7 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=TrainConfig.seed)
     parser.add_argument("--splits", nargs="+", default=list(SHIPPED_SETTINGS["splits"]), help="training splits")
     parser.add_argument("--visited", default=None, help="visited-state test set directory (adds its metrics)")
-    parser.add_argument("--workers", type=int, default=2, help="θ pairs trained at the same time (default 2)")
+    parser.add_argument(
+        "--workers", type=int, default=1, help="runs at the same time (default 1: each run uses 2 torch threads)"
+    )
+    parser.add_argument("--threads", type=int, default=SHIPPED_SETTINGS["threads"], help="torch threads per run")
     parser.add_argument("--out", default=None, help="keep the models here (default: a temporary directory)")
     args = parser.parse_args(argv)
     if args.workers < 1:
@@ -93,18 +103,20 @@ def main(argv: list[str] | None = None) -> int:
             "hji_weight": args.hji_weight,
             "seed": args.seed,
             "splits": tuple(args.splits),
+            "threads": args.threads,
         }
         if args.arch is not None:
             chosen["arch"] = args.arch
+        trained = dict.fromkeys(SHIPPED_TWINS.get(theta, theta) for theta in args.theta)  # a twin comes with its run
         configs = [
             (
                 TrainConfig(theta=theta, **{**SHIPPED_SETTINGS, **SHIPPED_OVERRIDES.get(theta, {}), **chosen}),
                 args.visited,
             )
-            for theta in args.theta
+            for theta in trained
         ]
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
-            rows = list(pool.map(_one, configs))
+            rows = [row for run in pool.map(_one, configs) for row in run if row["theta"] in args.theta]
     print(
         f"value-network training, arch {args.arch or 'shipped'}, C = {args.costate_weight:g}, own-velocity co-state "
         f"weight {args.own_costate_weight:g}, {args.lbfgs_steps} L-BFGS, HJI weight {args.hji_weight:g}, "

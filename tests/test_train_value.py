@@ -216,15 +216,15 @@ def _real_test_split_present() -> bool:
     return all((theta, "test") in have for theta in THETA_PAIRS) and (MODEL_DIR / "a_a.pt").is_file()
 
 
-# Bounds asserted on the shipped models as they stand (value-report over the three seeds: test split 0.7-4.1 %
-# values, 3.2-10.7 % co-states; visited states 0.4-2.9 % values, Q argmax agreement 86.2-96.9 %; fresh x0
-# 0.9-5.5 %). The test-split value target (3 %) is met by na_na and a_a (swap-symmetric networks; a_a seed 1:
-# 3.04 %), not by the mixed pairs (docs/value_networks.md).
-SHIPPED_VALUE_MAE_BOUND = 0.05
+# Bounds asserted on the shipped models as they stand (value-report over the three seeds: test split 0.5-3.2 %
+# values, 2.4-10.0 % co-states; visited states 0.4-2.7 % values, Q argmax agreement 86.2-96.7 %; fresh x0
+# 1.0-4.6 %). The test-split value target (3 %) is met by na_na and a_a, not by the mixed pairs (3.0-3.2 %,
+# docs/value_networks.md).
+SHIPPED_VALUE_MAE_BOUND = 0.04
 COSTATE_TARGET = 0.25
 SHIPPED_VISITED_VALUE_BOUND = 0.05
 SHIPPED_Q_AGREEMENT_BOUND = 0.85
-SHIPPED_X0_VALUE_BOUND = 0.07  # fresh random x0 at t = 0: measured 0.9-5.5 % (na_na 0.9-1.2 %, a_a 3.9-4.8 %)
+SHIPPED_X0_VALUE_BOUND = 0.055  # fresh random x0 at t = 0: measured 1.0-4.6 % (na_na 1.0-1.1 %, a_a 3.7-4.3 %)
 
 
 @pytest.mark.skipif(
@@ -247,8 +247,8 @@ def test_shipped_models_accuracy_on_test_split(seed) -> None:
         assert r.visited["x0_value_rel_mae"] <= SHIPPED_X0_VALUE_BOUND, (theta, r.visited)
         if theta == "na_na":  # the 3 % fresh-x0 target, met where the value has no "who goes first" jump to blur
             assert r.value_rel_mae <= 0.03 and r.visited["x0_value_rel_mae"] <= 0.03, (theta, r)
-        if theta == "a_a":  # swap-symmetric: the test split at the 3 % target (3.04 % in seed 1), x0 halved
-            assert r.value_rel_mae <= 0.035 and r.visited["x0_value_rel_mae"] <= 0.06, (theta, r)
+        if theta == "a_a":  # swap-symmetric: the test split at the 3 % target (2.7-2.9 %), x0 3.7-4.3 %
+            assert r.value_rel_mae <= 0.03 and r.visited["x0_value_rel_mae"] <= 0.05, (theta, r)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -257,12 +257,16 @@ def test_shipped_models_were_trained_with_the_documented_settings(seed) -> None:
     from dataclasses import asdict
 
     from agents.value_net import seed_model_dir
-    from training.train_value import SHIPPED_OVERRIDES, SHIPPED_SETTINGS
+    from training.train_value import SHIPPED_OVERRIDES, SHIPPED_SETTINGS, SHIPPED_TWINS
 
     for theta in THETA_PAIRS:
-        saved = load_value_model(theta, directory=seed_model_dir(seed)).metadata["train_config"]
-        settings = {**SHIPPED_SETTINGS, **SHIPPED_OVERRIDES.get(theta, {}), "seed": seed}
-        expected = asdict(TrainConfig(theta=theta, **settings))
+        model = load_value_model(theta, directory=seed_model_dir(seed))
+        saved = model.metadata["train_config"]
+        trained = SHIPPED_TWINS.get(theta, theta)  # a twin carries the config of the run that made it
+        assert model.metadata.get("swap_of") == (trained if theta in SHIPPED_TWINS else None), theta
+        assert model.arch.swapped == (theta in SHIPPED_TWINS), theta
+        settings = {**SHIPPED_SETTINGS, **SHIPPED_OVERRIDES.get(trained, {}), "seed": seed}
+        expected = asdict(TrainConfig(theta=trained, **settings))
         default = asdict(TrainConfig(theta=theta))  # fields added after a model was made had their default then
         saved = {**default, **saved}
         saved = {k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()}  # JSON lists
@@ -563,6 +567,32 @@ def test_train_refuses_to_replace_an_existing_model_before_training(tiny_data, t
     a_before = (out / "a_a.pt").read_bytes()
     assert main(["train", "--theta", "a_a", *quick, "--no-mirror", "--no-progress", "--force"]) == 0
     assert (out / "a_a.pt").read_bytes() != a_before
+
+
+def test_swap_twin_run_writes_the_mirror_pair_beside_it(tmp_path, capsys) -> None:
+    """One a_na run with swap_twin writes a_na.pt and na_a.pt, na_a being a_na read with the cars swapped; an
+    existing twin is kept unless forced, before any training; a_a has no twin."""
+    from agents.value_net import load_value_model
+    from training.train_value import run_train
+
+    data = tmp_path / "nash"
+    write_tiny_dataset(data, theta="a_na")
+    out = tmp_path / "models"
+    run_train(_config(data, theta="a_na", out=str(out), swap_twin=True, epochs=5, lbfgs_steps=0))
+    a_na, na_a = load_value_model("a_na", out), load_value_model("na_a", out)
+    assert na_a.metadata["swap_of"] == "a_na" and na_a.metadata["train_config"]["theta"] == "a_na"
+    x = np.array([[17.0, 18.0, 21.0, 17.5], [30.0, 12.0, 25.0, 20.0]])
+    t = np.array([0.2, 0.7])
+    np.testing.assert_allclose(na_a(x, t), a_na(x[:, [2, 3, 0, 1]], t)[:, ::-1], rtol=1e-6)
+    (out / "a_na.pt").unlink()
+    twin_before = (out / "na_a.pt").read_bytes()
+    with pytest.raises(FileExistsError, match=r"na_a\.pt"):
+        run_train(_config(data, theta="a_na", out=str(out), swap_twin=True, epochs=5, lbfgs_steps=0))
+    assert not (out / "a_na.pt").exists() and (out / "na_a.pt").read_bytes() == twin_before
+    with pytest.raises(ValueError, match="swap_twin needs a θ pair with θ1 ≠ θ2"):
+        TrainConfig(theta="a_a", swap_twin=True)
+    assert main(["train", "--theta", "na_na", "--swap-twin", "--out", str(out)]) == 2
+    assert "--swap-twin is for the mixed θ pairs" in capsys.readouterr().err
 
 
 def test_train_cli_theta_spellings_and_bad_theta(tmp_path, capsys) -> None:

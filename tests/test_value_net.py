@@ -24,6 +24,7 @@ from agents.value_net import (
     load_value_model,
     load_value_models,
     seed_model_dir,
+    swap_twin,
 )
 from intersection_env.game import free_value as free_value_bound
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
@@ -444,6 +445,53 @@ def test_mirror_needs_branches_and_a_symmetric_theta_pair_and_mixes_with_other_m
         np.testing.assert_allclose(vs[p], ValueModelSet([m]).values(x[None], t[None])[0], rtol=1e-12, atol=1e-9)
     with pytest.raises(ValueError, match="share an architecture"):
         ValueModelSet([models[0], _wild_bounded(3, "bounded")])
+
+
+def test_swap_twin_is_the_mirror_pair_read_with_the_cars_swapped(tmp_path) -> None:
+    """swap_twin(a_na) is an na_a model with V̂'(x) = swap V̂(swap x) — values, co-states and both heads, in float64
+    numpy (alone and in a set with other kinds) and torch; it saves and loads as such, and its twin is the model."""
+    model = _wild_bounded(11, "branched", "a_na")
+    twin = swap_twin(model)
+    assert twin.theta_pair == "na_a" and twin.arch.swapped and twin.metadata["swap_of"] == "a_na"
+    assert twin.network.theta == theta_pair("na_a")
+    x, t = _states(2000, seed=11)
+    sx = x[:, [2, 3, 0, 1]]
+    alone = ValueModelSet([model]).values(sx[None], t[None])[0][:, ::-1]
+    np.testing.assert_allclose(ValueModelSet([twin]).values(x[None], t[None])[0], alone, rtol=1e-12, atol=1e-9)
+    assert np.abs(alone - ValueModelSet([model]).values(x[None], t[None])[0]).max() > 10.0  # the swap matters
+    others = [_wild_bounded(12, "branched_mirror", "a_a"), model, twin, _wild_bounded(13, "branched_mirror", "na_na")]
+    vs = ValueModelSet(others).values(np.stack([x] * 4), np.stack([t] * 4))
+    for p, m in enumerate(others):
+        np.testing.assert_allclose(vs[p], ValueModelSet([m]).values(x[None], t[None])[0], rtol=1e-12, atol=1e-9)
+    model.network.double()
+    twin.network.double()
+    np.testing.assert_allclose(twin(x, t), model(sx, t)[:, ::-1], rtol=1e-12, atol=1e-9)
+    lam = model.costate(sx, t)[:, ::-1][:, :, [2, 3, 0, 1]]  # car i of the twin is car 3 − i, its d1 is d2 …
+    np.testing.assert_allclose(twin.costate(x, t), lam, rtol=1e-9, atol=1e-7)
+    with torch.no_grad():
+        heads, social = twin.network.branch_values(torch.tensor(x), torch.tensor(t))
+        heads_m, social_m = model.network.branch_values(torch.tensor(sx), torch.tensor(t))
+    # the twin's "car 1 first" branch is the model's "car 2 first" one
+    np.testing.assert_allclose(heads.numpy(), heads_m.numpy()[:, ::-1, ::-1], rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(social.numpy(), social_m.numpy()[:, ::-1], rtol=1e-12, atol=1e-9)
+    twin.network.float()
+    twin.save(tmp_path / "na_a.pt")
+    loaded = load_value_model("na_a", tmp_path)
+    assert loaded.arch.swapped and loaded.metadata["swap_of"] == "a_na"
+    np.testing.assert_array_equal(loaded(x, t), twin(x, t))
+    back = swap_twin(twin)
+    assert back.theta_pair == "a_na" and not back.arch.swapped and "swap_of" not in back.metadata
+    model.network.float()
+    np.testing.assert_array_equal(back(x, t), model(x, t))
+
+
+def test_swap_twin_needs_a_mixed_pair() -> None:
+    with pytest.raises(ValueError, match="its mirror pair is itself"):
+        swap_twin(_wild_bounded(1, "branched_mirror", "a_a"))
+    with pytest.raises(ValueError, match="θ1 ≠ θ2"):
+        ValueNetwork(theta_pair("na_na"), DEFAULT_PARAMS, dataclasses.replace(ARCH_PRESETS["branched"], swapped=True))
+    with pytest.raises(ValueError, match="exclude each other"):
+        dataclasses.replace(ARCH_PRESETS["branched_mirror"], swapped=True)
 
 
 def test_branches_need_the_bounded_arch_and_a_positive_width() -> None:

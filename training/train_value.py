@@ -49,6 +49,7 @@ from agents.value_net import (
     ValueNetwork,
     free_value,
     gate_sharpness,
+    swap_twin,
 )
 from intersection_env.game import first_to_zone, swap_state
 from intersection_env.game import free_value as free_value_bound
@@ -62,6 +63,7 @@ __all__ = [
     "DEFAULT_OUT",
     "SHIPPED_OVERRIDES",
     "SHIPPED_SETTINGS",
+    "SHIPPED_TWINS",
     "TrainConfig",
     "TrainResult",
     "balanced_split_weights",
@@ -74,6 +76,7 @@ __all__ = [
     "run_train",
     "split_cases",
     "train_value_model",
+    "twin_theta",
 ]
 
 DEFAULT_OUT = "runs/value_nets"
@@ -84,31 +87,40 @@ SHIPPED_SETTINGS: dict[str, Any] = {
     "splits": ("train", "wide", "agg1", "agg2"),
     "costate_weight": 0.1,
     "own_costate_weight": 5.0,
-    "lbfgs_steps": 3000,
-    "max_minutes": 8.0,
+    "lbfgs_steps": 9000,
+    "max_minutes": 9.5,
+    "threads": 2,
     "case_balance": 0.5,
     "split_weights": {"train": 10.0},
     "time_stride": 3,
 }
 """How the shipped networks differ from the default :class:`TrainConfig` (``python -m training train --arch
-branched --splits train wide agg1 agg2 --costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 3000
---max-minutes 8 --case-balance 0.5 --split-weight train=10 --time-stride 3``, seeds 0, 1, 2; a_a and na_na use
-``--arch branched_mirror``, :data:`SHIPPED_OVERRIDES`): the ``branched`` architecture (one head per equilibrium
-branch, so the value can jump where the first car changes), the t = 0 grid, the wide split and two aggregation
-rounds (states the agents reach, docs/value_networks.md); C = 0.1 halves the test value error of C = 1 for a few
-points of co-state error; weighting each car's own-velocity co-state 5× (what its control is made of) makes
-argmax-Q play follow the equilibria more closely; case balance 0.5 keeps the t = 0 grid's small values from being
-drowned by the aggregated ones, and the t = 0 grid's cases weigh 10× on top (without it the networks fit their
-own training grid to only 8–9 %); every third point of each trajectory (0.03 s apart) makes each L-BFGS
-iteration 3× cheaper. The runs stop on the 8-minute clock, so retraining on another machine gives other weights
-of the same quality."""
+branched --splits train wide agg1 agg2 --costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 9000
+--max-minutes 9.5 --threads 2 --case-balance 0.5 --split-weight train=10 --time-stride 3``, seeds 0, 1, 2; a_a and
+na_na use ``--arch branched_mirror``, a_na ``--swap-twin``, :data:`SHIPPED_OVERRIDES`): the ``branched``
+architecture (one head per equilibrium branch, so the value can jump where the first car changes), the t = 0 grid,
+the wide split and two aggregation rounds (states the agents reach, docs/value_networks.md); C = 0.1 halves the test
+value error of C = 1 for a few points of co-state error; weighting each car's own-velocity co-state 5× (what its
+control is made of) makes argmax-Q play follow the equilibria more closely; case balance 0.5 keeps the t = 0 grid's
+small values from being drowned by the aggregated ones, and the t = 0 grid's cases weigh 10× on top (without it the
+networks fit their own training grid to only 8–9 %); every third point of each trajectory (0.03 s apart) makes each
+L-BFGS iteration 3× cheaper. One run at a time on 2 threads, stopped by its 9.5-minute clock (the networks are
+still improving there: compute is what they are short of), so retraining on another machine gives other weights of
+the same quality when it is as fast, better ones when it is faster."""
 
-SHIPPED_OVERRIDES: dict[str, dict[str, Any]] = {theta: {"arch": "branched_mirror"} for theta in ("a_a", "na_na")}
+SHIPPED_OVERRIDES: dict[str, dict[str, Any]] = {
+    "a_a": {"arch": "branched_mirror"},
+    "na_na": {"arch": "branched_mirror"},
+    "a_na": {"swap_twin": True},
+}
 """Per θ pair departures from :data:`SHIPPED_SETTINGS`: the pairs with θ1 = θ2 use the swap-symmetric
 ``branched_mirror`` architecture (test value a_a 2.8–3.0 % against 5.8–6.2 % with ``branched``, fresh x0
-3.9–4.8 % against 7.0–9.2 %). ``--split-balance 1`` instead of the case balance and the 10× t = 0 grid gives the
-mixed pairs better t = 0 values and worse decisions at the visited states, so they keep this recipe
-(docs/value_networks.md)."""
+3.9–4.8 % against 7.0–9.2 %); a_na's run also writes na_a as its swap twin (:data:`SHIPPED_TWINS`).
+``--split-balance 1`` instead of the case balance and the 10× t = 0 grid gives the mixed pairs better t = 0 values
+and worse decisions at the visited states, so they keep this recipe (docs/value_networks.md)."""
+
+SHIPPED_TWINS: dict[str, str] = {"na_a": "a_na"}
+"""Shipped models that are another pair's network read with the cars swapped (``swap_twin``), by the pair trained."""
 
 
 @dataclass
@@ -154,7 +166,8 @@ class TrainConfig:
     seed: int = 0
     """Seed of the weight initialisation, validation split and minibatch order."""
     threads: int = 1
-    """torch CPU threads (1 is fastest for these small networks, and robust on a shared machine)."""
+    """torch CPU threads: 1 when runs share the machine (aggregation rounds, benchmarks run side by side); the
+    shipped runs use 2 on 2 idle cores, one at a time (one full L-BFGS evaluation 1.7× faster)."""
     certified_only: bool = True
     """Train only on cases certified as equilibria."""
     mirror: bool = True
@@ -182,6 +195,11 @@ class TrainConfig:
     ~ 10²) and the wide and aggregated starts (~10⁵, where the visited states' large values are) then weigh
     alike, while within a split every point weighs the same (what a pooled error over a set of states asks
     for); 0 (default): no split factor."""
+    swap_twin: bool = False
+    """(θ1 ≠ θ2) also write the model of the mirror pair (θ2, θ1): the same network read with the cars swapped
+    (:func:`agents.value_net.swap_twin`). Swapping the cars maps one pair's game onto the other's, so with
+    ``mirror`` both pairs' networks would be fitted to the same points; one run then serves both, and they agree
+    exactly (V̂_(θ2,θ1)(x) = swap V̂_(θ1,θ2)(swap x))."""
     hji_weight: float = 0.0
     """W: weight of the normalised HJI residual on collocation points (:func:`hji_residual`; 0 = none)."""
     collocation: int = 2048
@@ -197,6 +215,8 @@ class TrainConfig:
         if self.arch not in ARCH_PRESETS:
             raise ValueError(f"unknown arch {self.arch!r}; accepted: {', '.join(ARCH_PRESETS)}")
         th = theta_pair(self.theta)
+        if self.swap_twin and th[0] == th[1]:
+            raise ValueError(f"swap_twin needs a θ pair with θ1 ≠ θ2 (a_na, na_a); {self.theta} is its own mirror pair")
         if ARCH_PRESETS[self.arch].mirror and th[0] != th[1]:
             raise ValueError(
                 f"arch {self.arch!r} is swap-symmetric and needs a θ pair with θ1 = θ2 (a_a, na_na); got {self.theta}"
@@ -785,16 +805,27 @@ def _accuracy_tensors(model: ValueModel, batch: dict[str, torch.Tensor]) -> dict
 def run_train(
     config: TrainConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True, force: bool = False
 ) -> TrainResult:
-    """Train and save ``<config.out>/<theta>.pt`` (+ ``.json`` with config and metrics).
+    """Train and save ``<config.out>/<theta>.pt`` (+ ``.json`` with config and metrics), and with
+    ``config.swap_twin`` the mirror pair's ``<twin>.pt`` beside it (:func:`twin_theta`).
 
-    An existing ``<theta>.pt`` is replaced only with ``force``; otherwise ``FileExistsError`` before training.
+    An existing file is replaced only with ``force``; otherwise ``FileExistsError`` before training.
     """
-    path = Path(config.out) / f"{config.theta}.pt"
-    if path.exists() and not force:
-        raise FileExistsError(f"{path} already holds a model of {config.theta}; pass force=True to replace it")
+    names = [config.theta] + ([twin_theta(config.theta)] if config.swap_twin else [])
+    paths = [Path(config.out) / f"{name}.pt" for name in names]
+    for name, path in zip(names, paths, strict=True):
+        if path.exists() and not force:
+            raise FileExistsError(f"{path} already holds a model of {name}; pass force=True to replace it")
     result = train_value_model(config, params, progress=progress)
-    result.model.save(path)
+    result.model.save(paths[0])
+    if config.swap_twin:
+        swap_twin(result.model).save(paths[1])
     return result
+
+
+def twin_theta(theta: str) -> str:
+    """The mirror θ pair (θ2, θ1) of ``theta`` (``"a_na"`` → ``"na_a"``)."""
+    th = theta_pair(theta)
+    return theta_pair_name(th[1], th[0])
 
 
 # ------------------------------------------------------------------------ command line
@@ -814,15 +845,22 @@ def _cmd_train(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out {out} is a file; give a directory for the <theta>.pt models")
+    twins = bool(args.swap_twin)
+    if twins and any(theta_pair(th)[0] == theta_pair(th)[1] for th in thetas):
+        raise CLIError("--swap-twin is for the mixed θ pairs (a_na, na_a); a_a and na_na are their own mirror pairs")
     todo = []
     for theta in thetas:  # every refusal before any training
-        path = out / f"{theta}.pt"
-        if path.exists() and args.skip_existing:
-            print(f"{theta}: {path} exists, skipped (--skip-existing)")
-        elif path.exists() and not args.force:
+        if twins and twin_theta(theta) in todo:
+            continue  # one run writes both
+        paths = [out / f"{name}.pt" for name in ([theta, twin_theta(theta)] if twins else [theta])]
+        there = [p for p in paths if p.exists()]
+        if there and args.skip_existing and len(there) == len(paths):
+            print(f"{theta}: {', '.join(map(str, there))} exist(s), skipped (--skip-existing)")
+        elif there and not args.force:
             raise CLIError(
-                f"{path} already holds a model of {theta}; pass --force to replace it, --skip-existing to keep it, "
-                "or another --out"
+                f"{there[0]} already holds a model; pass --force to replace it"
+                + ("" if twins else ", --skip-existing to keep it")
+                + ", or another --out"
             )
         else:
             todo.append(theta)
@@ -838,10 +876,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
             raise CLIError(str(exc)) from None
         m = result.metrics
         val = m.get("val", m["train"])
+        twin = f" and {Path(config.out) / (twin_theta(theta) + '.pt')} (its swap twin)" if twins else ""
         print(
             f"{theta}: {m['train_seconds']:.0f} s, {m['steps']} steps ({m['stop_reason']}), validation "
             f"value rel MAE {100 * val['value_rel_mae']:.2f} %, co-state rel err "
-            f"{100 * val['costate_rel_err']:.2f} % -> {Path(config.out) / (theta + '.pt')}"
+            f"{100 * val['costate_rel_err']:.2f} % -> {Path(config.out) / (theta + '.pt')}{twin}"
         )
     return 0
 
@@ -913,6 +952,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, help="seed of weights, validation split, minibatches, collocation (default 0)")
     p.add_argument(
+        "--threads", type=int, help=f"torch CPU threads of the run (default {TrainConfig.threads}; shipped: 2, alone)"
+    )
+    p.add_argument(
         "--splits",
         nargs="+",
         help=f"data-set splits to train on, concatenated (default {' '.join(TrainConfig.splits)})",
@@ -943,6 +985,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--no-mirror", dest="mirror", action="store_false", default=None, help="no car-swapped cases of the mirror pair"
+    )
+    p.add_argument(
+        "--swap-twin",
+        dest="swap_twin",
+        action="store_true",
+        default=None,
+        help="(a_na, na_a) train one network and write the mirror pair's model as it with the cars swapped",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     existing = p.add_mutually_exclusive_group()
