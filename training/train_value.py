@@ -114,10 +114,11 @@ SHIPPED_OVERRIDES: dict[str, dict[str, Any]] = {
     "a_na": {"swap_twin": True},
 }
 """Per θ pair departures from :data:`SHIPPED_SETTINGS`: the pairs with θ1 = θ2 use the swap-symmetric
-``branched_mirror`` architecture (test value a_a 2.8–3.0 % against 5.8–6.2 % with ``branched``, fresh x0
-3.9–4.8 % against 7.0–9.2 %); a_na's run also writes na_a as its swap twin (:data:`SHIPPED_TWINS`).
-``--split-balance 1`` instead of the case balance and the 10× t = 0 grid gives the mixed pairs better t = 0 values
-and worse decisions at the visited states, so they keep this recipe (docs/value_networks.md)."""
+``branched_mirror`` architecture (with the 8-minute recipe before: test value a_a 2.8–3.0 % against 5.8–6.2 % with
+``branched``, fresh x0 3.9–4.8 % against 7.0–9.2 %); a_na's run also writes na_a as its swap twin
+(:data:`SHIPPED_TWINS`). ``--split-balance 1`` instead of the case balance and the 10× t = 0 grid gives the mixed
+pairs better t = 0 values and worse decisions at the visited states, so they keep this recipe
+(docs/value_networks.md)."""
 
 SHIPPED_TWINS: dict[str, str] = {"na_a": "a_na"}
 """Shipped models that are another pair's network read with the cars swapped (``swap_twin``), by the pair trained."""
