@@ -263,7 +263,9 @@ def test_workers_die_with_their_parent(tmp_path):
     """SIGKILL on a 2-worker run's parent: its workers (and the resource tracker) end within seconds
     and write no further case."""
     out = tmp_path / "data"
-    proc = subprocess.Popen(_runner(out, 2, "a_a", 4), env=_env(), stderr=subprocess.DEVNULL)
+    # all 36 test cases: a run of 4 could finish before the kill on a quiet machine (the parent is killed ~1 s
+    # after its workers start, so the test takes no longer)
+    proc = subprocess.Popen(_runner(out, 2, "a_a", 36), env=_env(), stderr=subprocess.DEVNULL)
     kids: list[int] = []
     try:
         deadline = time.monotonic() + 60
