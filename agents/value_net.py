@@ -86,9 +86,9 @@ from intersection_env.params import (
     DEFAULT_PARAMS,
     THETA_PAIRS,
     GameParams,
+    mirror_theta_pair,
     parse_theta_pair,
     theta_pair,
-    theta_pair_name,
 )
 
 __all__ = [
@@ -873,9 +873,9 @@ def swap_twin(model: ValueModel) -> ValueModel:
     net = ValueNetwork(th[::-1], model.params, arch, model.network.norm)
     net.load_state_dict(model.network.state_dict(), strict=True)
     meta = {k: model.metadata[k] for k in ("train_config", "metrics") if k in model.metadata}
-    if not arch.swapped:  # back to the network as trained
-        return ValueModel(theta_pair_name(th[1], th[0]), net, meta)
-    return ValueModel(theta_pair_name(th[1], th[0]), net, meta | {"swap_of": model.theta_pair})
+    if arch.swapped:  # (the twin of a twin is the network as trained)
+        meta["swap_of"] = model.theta_pair
+    return ValueModel(mirror_theta_pair(model.theta_pair), net, meta)
 
 
 def load_value_model(

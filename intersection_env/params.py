@@ -22,6 +22,7 @@ __all__ = [
     "THETA_PAIRS",
     "THETA_VALUES",
     "GameParams",
+    "mirror_theta_pair",
     "parse_theta_pair",
     "theta_pair",
     "theta_pair_name",
@@ -190,6 +191,12 @@ def theta_pair_name(theta1: float, theta2: float) -> str:
         return f"{names[float(theta1)]}_{names[float(theta2)]}"
     except KeyError:
         raise ValueError(f"theta pair ({theta1}, {theta2}) has no name; named values are {THETA_VALUES}") from None
+
+
+def mirror_theta_pair(name: str) -> str:
+    """The θ pair with the cars swapped, (θ2, θ1), by name (``"a_na"`` → ``"na_a"``, ``"a_a"`` → ``"a_a"``)."""
+    theta1, theta2 = theta_pair(name)
+    return theta_pair_name(theta2, theta1)
 
 
 AGENTS: tuple[str, str] = ("car_1", "car_2")

@@ -5,7 +5,7 @@ import pytest
 
 from agents.hypotheses import EMPATHY_PAIRS, empathy_pair
 from intersection_env.game import first_to_zone, swap_state, symmetric_tie
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, parse_theta_pair, theta_pair
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, mirror_theta_pair, parse_theta_pair, theta_pair
 
 
 def test_swap_state_is_the_named_permutation_and_its_own_inverse():
@@ -14,6 +14,13 @@ def test_swap_state_is_the_named_permutation_and_its_own_inverse():
     np.testing.assert_array_equal(swap_state(swap_state(x)), x)
     with pytest.raises(ValueError, match=r"\(\.\.\., 4\)"):
         swap_state(np.zeros(3))
+
+
+def test_mirror_theta_pair_swaps_the_cars_thetas():
+    assert [mirror_theta_pair(n) for n in THETA_PAIRS] == ["a_a", "na_a", "a_na", "na_na"]
+    assert all(theta_pair(mirror_theta_pair(n)) == theta_pair(n)[::-1] for n in THETA_PAIRS)
+    with pytest.raises(ValueError, match="unknown theta pair"):
+        mirror_theta_pair("b_b")
 
 
 def test_symmetric_tie_needs_equal_theta_positions_and_speeds():

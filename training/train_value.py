@@ -53,7 +53,7 @@ from agents.value_net import (
 )
 from intersection_env.game import first_to_zone, swap_state
 from intersection_env.game import free_value as free_value_bound
-from intersection_env.params import DEFAULT_PARAMS, GameParams, parse_theta_pair, theta_pair, theta_pair_name
+from intersection_env.params import DEFAULT_PARAMS, GameParams, mirror_theta_pair, parse_theta_pair, theta_pair
 from intersection_env.rewards import collision_term
 from training.dataset import TrajectoryData, default_data_dir, load_splits
 from training.errors import CLIError
@@ -76,7 +76,6 @@ __all__ = [
     "run_train",
     "split_cases",
     "train_value_model",
-    "twin_theta",
 ]
 
 DEFAULT_OUT = "runs/value_nets"
@@ -576,9 +575,10 @@ def train_value_model(
     # a mirror-symmetric network learns each case's mirror image from the case itself
     use_mirror = config.mirror and not arch.mirror
     if use_mirror and mirror_data is None and config.data:
-        th = theta_pair(config.theta)
         mirror_data = mirror(
-            load_training_data(config.data, theta_pair_name(th[1], th[0]), config.splits, params, config.certified_only)
+            load_training_data(
+                config.data, mirror_theta_pair(config.theta), config.splits, params, config.certified_only
+            )
         )
     if use_mirror and mirror_data is not None:
         # a self-mirror pair (a_a, na_na) would see its validation cases' mirror images: keep those out
@@ -807,11 +807,11 @@ def run_train(
     config: TrainConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True, force: bool = False
 ) -> TrainResult:
     """Train and save ``<config.out>/<theta>.pt`` (+ ``.json`` with config and metrics), and with
-    ``config.swap_twin`` the mirror pair's ``<twin>.pt`` beside it (:func:`twin_theta`).
+    ``config.swap_twin`` the mirror pair's ``<twin>.pt`` beside it (:func:`~intersection_env.params.mirror_theta_pair`).
 
     An existing file is replaced only with ``force``; otherwise ``FileExistsError`` before training.
     """
-    names = [config.theta] + ([twin_theta(config.theta)] if config.swap_twin else [])
+    names = [config.theta] + ([mirror_theta_pair(config.theta)] if config.swap_twin else [])
     paths = [Path(config.out) / f"{name}.pt" for name in names]
     for name, path in zip(names, paths, strict=True):
         if path.exists() and not force:
@@ -821,12 +821,6 @@ def run_train(
     if config.swap_twin:
         swap_twin(result.model).save(paths[1])
     return result
-
-
-def twin_theta(theta: str) -> str:
-    """The mirror θ pair (θ2, θ1) of ``theta`` (``"a_na"`` → ``"na_a"``)."""
-    th = theta_pair(theta)
-    return theta_pair_name(th[1], th[0])
 
 
 # ------------------------------------------------------------------------ command line
@@ -847,13 +841,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out {out} is a file; give a directory for the <theta>.pt models")
     twins = bool(args.swap_twin)
-    if twins and any(theta_pair(th)[0] == theta_pair(th)[1] for th in thetas):
+    if twins and any(mirror_theta_pair(th) == th for th in thetas):
         raise CLIError("--swap-twin is for the mixed θ pairs (a_na, na_a); a_a and na_na are their own mirror pairs")
     todo = []
     for theta in thetas:  # every refusal before any training
-        if twins and twin_theta(theta) in todo:
+        if twins and mirror_theta_pair(theta) in todo:
             continue  # one run writes both
-        paths = [out / f"{name}.pt" for name in ([theta, twin_theta(theta)] if twins else [theta])]
+        paths = [out / f"{name}.pt" for name in ([theta, mirror_theta_pair(theta)] if twins else [theta])]
         there = [p for p in paths if p.exists()]
         if there and args.skip_existing and len(there) == len(paths):
             print(f"{theta}: {', '.join(map(str, there))} exist(s), skipped (--skip-existing)")
@@ -877,7 +871,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
             raise CLIError(str(exc)) from None
         m = result.metrics
         val = m.get("val", m["train"])
-        twin = f" and {Path(config.out) / (twin_theta(theta) + '.pt')} (its swap twin)" if twins else ""
+        twin = f" and {Path(config.out) / (mirror_theta_pair(theta) + '.pt')} (its swap twin)" if twins else ""
         print(
             f"{theta}: {m['train_seconds']:.0f} s, {m['steps']} steps ({m['stop_reason']}), validation "
             f"value rel MAE {100 * val['value_rel_mae']:.2f} %, co-state rel err "
