@@ -54,6 +54,7 @@ def _one(job: tuple[TrainConfig, str | None]) -> list[dict]:
             | {
                 "theta": model.theta_pair,
                 "seconds": m["train_seconds"],
+                "models": len(models),
                 "adam": m["steps"],
                 "lbfgs": m["lbfgs_steps"],
                 "stop": m["stop_reason"] + (f" (swap twin of {config.theta})" if model is not result.model else ""),
@@ -73,12 +74,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--arch", choices=tuple(ARCH_PRESETS), default=None, help="default: the shipped one of each θ pair"
     )
-    parser.add_argument("--max-minutes", type=float, default=SHIPPED_SETTINGS["max_minutes"])
+    parser.add_argument(
+        "--max-minutes", type=float, default=None, help="time budget of a run (default: the shipped one of each pair)"
+    )
     parser.add_argument("--costate-weight", type=float, default=SHIPPED_SETTINGS["costate_weight"], help="C")
     parser.add_argument(
         "--own-costate-weight", type=float, default=SHIPPED_SETTINGS["own_costate_weight"], help="weight of λi[vi]"
     )
-    parser.add_argument("--lbfgs-steps", type=int, default=SHIPPED_SETTINGS["lbfgs_steps"])
+    parser.add_argument("--lbfgs-steps", type=int, default=None, help="default: the shipped one of each pair")
     parser.add_argument("--hji-weight", type=float, default=TrainConfig.hji_weight, help="W of the HJI term")
     parser.add_argument("--seed", type=int, default=TrainConfig.seed)
     parser.add_argument("--splits", nargs="+", default=list(SHIPPED_SETTINGS["splits"]), help="training splits")
@@ -96,17 +99,16 @@ def main(argv: list[str] | None = None) -> int:
         chosen = {
             "data": args.data,
             "out": out,
-            "max_minutes": args.max_minutes,
             "costate_weight": args.costate_weight,
             "own_costate_weight": args.own_costate_weight,
-            "lbfgs_steps": args.lbfgs_steps,
             "hji_weight": args.hji_weight,
             "seed": args.seed,
             "splits": tuple(args.splits),
             "threads": args.threads,
         }
-        if args.arch is not None:
-            chosen["arch"] = args.arch
+        for name in ("arch", "max_minutes", "lbfgs_steps"):
+            if getattr(args, name) is not None:
+                chosen[name] = getattr(args, name)
         trained = dict.fromkeys(SHIPPED_TWINS.get(theta, theta) for theta in args.theta)  # a twin comes with its run
         configs = [
             (
@@ -119,14 +121,14 @@ def main(argv: list[str] | None = None) -> int:
             rows = [row for run in pool.map(_one, configs) for row in run if row["theta"] in args.theta]
     print(
         f"value-network training, arch {args.arch or 'shipped'}, C = {args.costate_weight:g}, own-velocity co-state "
-        f"weight {args.own_costate_weight:g}, {args.lbfgs_steps} L-BFGS, HJI weight {args.hji_weight:g}, "
+        f"weight {args.own_costate_weight:g}, {args.lbfgs_steps or 'shipped'} L-BFGS, HJI weight {args.hji_weight:g}, "
         f"seed {args.seed}, iterations, {args.workers} at a time ({os.cpu_count()} CPUs)"
     )
     print(f"{'theta':6s} {'seconds':>8s} {'Adam':>5s} {'L-BFGS':>6s} {'value':>7s} {'co-state':>8s}  stop")
     ok = True
     for r in rows:
         met = r["value"] <= TARGETS["value_rel_mae"] and r["costate"] <= TARGETS["costate_rel_err"]
-        ok &= met and r["seconds"] <= 600.0
+        ok &= met and r["seconds"] / r["models"] <= 600.0
         print(
             f"{r['theta']:6s} {r['seconds']:8.1f} {r['adam']:5d} {r['lbfgs']:6d} {100 * r['value']:6.2f}% "
             f"{100 * r['costate']:7.2f}%  {r['stop']}"

@@ -66,3 +66,36 @@ def test_a_round_solves_trains_and_resumes_without_redoing_anything(tmp_path: Pa
     np.testing.assert_array_equal(split_starts(split_name(1), "a_na", directory=cfg.data)[0], x)
     assert (tmp_path / "data" / "manifest.json").read_bytes() == manifest_bytes
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+
+
+def test_a_round_with_swap_twins_trains_each_mirror_pair_once_and_mends_a_missing_twin(tmp_path: Path):
+    """With swap_twin in the train settings a round trains a_a, a_na (writing na_a) and na_na; a twin missing
+    beside its network is written from it, V̂_na_a(x) = swap V̂_a_na(swap x), without training."""
+    import torch
+
+    from agents.value_net import ARCH_PRESETS, Normalisation, ValueModel, ValueNetwork, load_value_model
+    from intersection_env.params import DEFAULT_PARAMS, theta_pair
+    from training.aggregate import round_trainings
+
+    cfg = AggregateConfig(data=str(tmp_path / "data"), out=str(tmp_path / "out"), train={"swap_twin": True})
+    round_dir = tmp_path / "out" / "round1"
+    todo = round_trainings(cfg, round_dir, ("train", "agg1"))
+    assert [(c.theta, c.swap_twin) for c in todo] == [("a_a", False), ("a_na", True), ("na_na", False)]
+    assert all(c.splits == ("train", "agg1") and c.out == str(round_dir) for c in todo)
+    assert [c.theta for c in round_trainings(AggregateConfig(), round_dir, ("train",))] == [
+        "a_a", "a_na", "na_a", "na_na"
+    ]  # fmt: skip
+
+    norm = Normalisation((25.0, 18.0, 25.0, 18.0), (8.0, 4.0, 8.0, 4.0), 1.5, 0.9, (-200.0, -150.0), (120.0, 80.0))
+    net = ValueNetwork(
+        theta_pair("a_na"), DEFAULT_PARAMS, ARCH_PRESETS["branched"], norm, torch.Generator().manual_seed(3)
+    )
+    ValueModel("a_na", net, {"note": "test"}).save(round_dir / "a_na.pt")
+    todo = round_trainings(cfg, round_dir, ("train",))
+    assert [c.theta for c in todo] == ["a_a", "na_na"] and (round_dir / "na_a.pt").is_file()
+    x = np.array([[18.0, 17.0, 16.5, 19.0], [30.0, 20.0, 33.0, 15.0]])
+    t = np.array([0.3, 1.1])
+    v = load_value_model("a_na", round_dir, params=None)(x[:, [2, 3, 0, 1]], t)
+    w = load_value_model("na_a", round_dir, params=None)(x, t)
+    np.testing.assert_allclose(w, v[:, ::-1], rtol=1e-6, atol=1e-6)
+    assert not np.allclose(w, v)  # the swap matters at these states

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, mirror_theta_pair
 from training.dataset import default_data_dir, jsonable
 from training.errors import CLIError
 
@@ -186,7 +186,6 @@ def run_aggregate(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, 
     from agents.value_net import load_value_models
     from training.dataset import split_starts, write_starts
     from training.generate_data import run_generate
-    from training.train_value import TrainConfig
     from training.visited import visited_accuracy
 
     out = Path(config.out)
@@ -229,11 +228,7 @@ def run_aggregate(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, 
         entry.setdefault("generate_seconds", time.perf_counter() - t_gen)
         # 4: retrain on the base splits and every aggregated one so far
         splits = (*config.base_splits, *(split_name(k) for k in range(1, r + 1)))
-        todo = [
-            TrainConfig(theta=theta, data=config.data, out=str(round_dir), splits=splits, **config.train)
-            for theta in THETA_PAIRS
-            if not (round_dir / f"{theta}.pt").is_file()
-        ]
+        todo = round_trainings(config, round_dir, splits)
         entry.setdefault("train_seconds", {}).update(train_networks(todo, config.workers, params, progress))
         entry["splits"] = list(splits)
         # 5: where the agents look
@@ -244,6 +239,34 @@ def run_aggregate(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, 
         if progress:
             _print_round(r, entry)
     return log
+
+
+def round_trainings(config: AggregateConfig, round_dir: Path, splits: tuple[str, ...]) -> list[Any]:
+    """The :class:`~training.train_value.TrainConfig` of every network a round still has to train.
+
+    With ``swap_twin`` in ``config.train`` the run of the first pair of each mirror pair (a_na) also writes the
+    other (na_a) as its swap twin, so that one is not trained; a twin missing beside its trained network (a run
+    stopped between the two files) is written from it; a_a and na_na train without the flag.
+    """
+    from agents.value_net import load_value_model, swap_twin
+    from training.train_value import TrainConfig
+
+    todo: list[Any] = []
+    for theta in THETA_PAIRS:
+        if (round_dir / f"{theta}.pt").is_file():
+            continue
+        train = dict(config.train)
+        mirror = mirror_theta_pair(theta)
+        if train.get("swap_twin"):
+            if mirror == theta:
+                train["swap_twin"] = False
+            elif any(c.theta == mirror for c in todo):
+                continue  # that run writes this pair as its twin
+            elif (round_dir / f"{mirror}.pt").is_file():
+                swap_twin(load_value_model(mirror, directory=round_dir, params=None)).save(round_dir / f"{theta}.pt")
+                continue
+        todo.append(TrainConfig(theta=theta, data=config.data, out=str(round_dir), splits=splits, **train))
+    return todo
 
 
 def _train_one(args: tuple[Any, GameParams, bool]) -> tuple[str, float]:

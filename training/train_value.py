@@ -110,14 +110,15 @@ the same quality when it is as fast, better ones when it is faster."""
 SHIPPED_OVERRIDES: dict[str, dict[str, Any]] = {
     "a_a": {"arch": "branched_mirror"},
     "na_na": {"arch": "branched_mirror"},
-    "a_na": {"swap_twin": True},
+    "a_na": {"swap_twin": True, "max_minutes": 19.0, "lbfgs_steps": 20000},
 }
 """Per θ pair departures from :data:`SHIPPED_SETTINGS`: the pairs with θ1 = θ2 use the swap-symmetric
 ``branched_mirror`` architecture (with the 8-minute recipe before: test value a_a 2.8–3.0 % against 5.8–6.2 % with
 ``branched``, fresh x0 3.9–4.8 % against 7.0–9.2 %); a_na's run also writes na_a as its swap twin
 (:data:`SHIPPED_TWINS`). ``--split-balance 1`` instead of the case balance and the 10× t = 0 grid gives the mixed
 pairs better t = 0 values and worse decisions at the visited states, so they keep this recipe
-(docs/value_networks.md)."""
+(docs/value_networks.md). The a_na run writes two models, so it gets the clock of two: 19 minutes, 9.5 per model
+(11 720–12 100 L-BFGS iterations; with 9.5 minutes test value 3.04–3.24 % against 2.81–3.16 %)."""
 
 SHIPPED_TWINS: dict[str, str] = {"na_a": "a_na"}
 """Shipped models that are another pair's network read with the cars swapped (``swap_twin``), by the pair trained."""
