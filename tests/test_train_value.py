@@ -891,3 +891,21 @@ def test_branched_net_learns_a_value_that_jumps_where_the_first_car_changes(tmp_
     chosen = np.where(social[:, 0].numpy() < social[:, 1].numpy(), 0, 1)
     np.testing.assert_array_equal(chosen, np.where(test.x[:, 0] > test.x[:, 2], 0, 1))
     assert accuracy(model, test.x, test.t, test.value, test.costate)["value_rel_mae"] < 0.04
+
+
+def test_weight_decay_adds_lambda_times_the_squared_weight_matrices_and_refuses_bad_values() -> None:
+    from training.train_value import weight_penalty
+
+    net = load_value_model("a_na").network
+    by_hand = sum(float(np.sum(v.numpy().astype(np.float64) ** 2)) for k, v in net.state_dict().items()
+                  if k.startswith("weights."))  # fmt: skip
+    assert by_hand > 0 and any(k.startswith("biases.") for k in net.state_dict())  # biases are left out
+    np.testing.assert_allclose(float(weight_penalty(net, 3e-8)), 3e-8 * by_hand, rtol=1e-5)
+    assert weight_penalty(net, 0.0) == 0.0
+    penalty = weight_penalty(net, 1.0)
+    penalty.backward()  # its gradient is 2 λ w on every weight matrix
+    for w in net.weights:
+        np.testing.assert_allclose(w.grad.numpy(), 2.0 * w.detach().numpy(), rtol=1e-6)
+    for bad in (-1e-6, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="weight_decay"):
+            TrainConfig(theta="a_na", weight_decay=bad)

@@ -203,6 +203,9 @@ class TrainConfig:
     exactly (V̂_(θ2,θ1)(x) = swap V̂_(θ1,θ2)(swap x))."""
     hji_weight: float = 0.0
     """W: weight of the normalised HJI residual on collocation points (:func:`hji_residual`; 0 = none)."""
+    weight_decay: float = 0.0
+    """λ: adds λ·Σ w² over the network's weight matrices (not its biases) to the training loss (0 = none); the
+    validation loss that picks the kept state is the supervised one."""
     collocation: int = 2048
     """Number of collocation points of the HJI term (:func:`collocation_points`, drawn once, seeded)."""
     drop_resolved: bool = True
@@ -234,6 +237,8 @@ class TrainConfig:
             raise ValueError("batch_size >= 0, lr > 0, costate_weight >= 0 and max_minutes > 0 are required")
         if not (math.isfinite(self.own_costate_weight) and self.own_costate_weight > 0):
             raise ValueError(f"own_costate_weight must be a finite number > 0 (got {self.own_costate_weight})")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"weight_decay must be a finite number >= 0 (got {self.weight_decay})")
         if not (math.isfinite(self.hji_weight) and self.hji_weight >= 0) or self.collocation < 1:
             raise ValueError(
                 f"hji_weight must be a finite number >= 0 and collocation >= 1 (got {self.hji_weight}, "
@@ -367,6 +372,13 @@ def costate_weights(own: float) -> torch.Tensor:
     w = torch.ones(2, 4)
     w[0, 1] = w[1, 3] = own
     return w
+
+
+def weight_penalty(net: ValueNetwork, weight_decay: float) -> torch.Tensor | float:
+    """weight_decay · Σ w² over ``net``'s weight matrices (biases are free); 0.0 when weight_decay is 0."""
+    if not weight_decay:
+        return 0.0
+    return weight_decay * sum((w * w).sum() for w in net.weights)
 
 
 def _loss(
@@ -668,6 +680,7 @@ def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress, 
             batch = train
         opt.zero_grad(set_to_none=True)
         loss, lv, ll = _loss(net, batch, s_v2, s_l2, config.costate_weight, True, config.own_costate_weight)
+        loss = loss + weight_penalty(net, config.weight_decay)
         lh = hji(net) if hji is not None else None
         if lh is not None:
             loss = loss + hji.weight * lh
@@ -753,6 +766,7 @@ def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, prog
     def closure():
         opt.zero_grad(set_to_none=True)
         loss = _loss(net, train, s_v2, s_l2, c, True, config.own_costate_weight)[0]
+        loss = loss + weight_penalty(net, config.weight_decay)
         if hji is not None:
             loss = loss + hji.weight * hji(net)
         if torch.isfinite(loss):
@@ -954,6 +968,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--splits",
         nargs="+",
         help=f"data-set splits to train on, concatenated (default {' '.join(TrainConfig.splits)})",
+    )
+    p.add_argument(
+        "--weight-decay",
+        dest="weight_decay",
+        type=float,
+        help=f"λ of λ·Σ w² over the weight matrices (default {TrainConfig.weight_decay}: off)",
     )
     p.add_argument(
         "--hji-weight",
