@@ -248,12 +248,12 @@ def round_trainings(config: AggregateConfig, round_dir: Path, splits: tuple[str,
     other (na_a) as its swap twin, so that one is not trained; a twin missing beside its trained network (a run
     stopped between the two files) is written from it; a_a and na_na train without the flag.
     """
-    from agents.value_net import load_value_model, swap_twin
+    from agents.value_net import load_value_model, model_path, swap_twin
     from training.train_value import TrainConfig
 
     todo: list[Any] = []
     for theta in THETA_PAIRS:
-        if (round_dir / f"{theta}.pt").is_file():
+        if model_path(theta, round_dir).is_file():
             continue
         train = dict(config.train)
         mirror = mirror_theta_pair(theta)
@@ -262,8 +262,8 @@ def round_trainings(config: AggregateConfig, round_dir: Path, splits: tuple[str,
                 train["swap_twin"] = False
             elif any(c.theta == mirror for c in todo):
                 continue  # that run writes this pair as its twin
-            elif (round_dir / f"{mirror}.pt").is_file():
-                swap_twin(load_value_model(mirror, directory=round_dir, params=None)).save(round_dir / f"{theta}.pt")
+            elif model_path(mirror, round_dir).is_file():
+                swap_twin(load_value_model(mirror, directory=round_dir, params=None)).save(model_path(theta, round_dir))
                 continue
         todo.append(TrainConfig(theta=theta, data=config.data, out=str(round_dir), splits=splits, **train))
     return todo

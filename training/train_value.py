@@ -49,6 +49,7 @@ from agents.value_net import (
     ValueNetwork,
     free_value,
     gate_sharpness,
+    model_path,
     swap_twin,
 )
 from intersection_env.game import first_to_zone, swap_state
@@ -818,6 +819,13 @@ def _accuracy_tensors(model: ValueModel, batch: dict[str, torch.Tensor]) -> dict
     return accuracy(model, batch["x"].numpy(), batch["t"].numpy(), batch["value"].numpy(), batch["costate"].numpy())
 
 
+def run_model_paths(theta: str, out: str | Path, twin: bool) -> list[Path]:
+    """The model files a training run of θ pair ``theta`` writes into ``out``: ``<theta>.pt``, and with ``twin``
+    (``TrainConfig.swap_twin``) its mirror pair's after it (:func:`agents.value_net.model_path`)."""
+    names = [theta] + ([mirror_theta_pair(theta)] if twin else [])
+    return [model_path(name, out) for name in names]
+
+
 def run_train(
     config: TrainConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True, force: bool = False
 ) -> TrainResult:
@@ -826,11 +834,10 @@ def run_train(
 
     An existing file is replaced only with ``force``; otherwise ``FileExistsError`` before training.
     """
-    names = [config.theta] + ([mirror_theta_pair(config.theta)] if config.swap_twin else [])
-    paths = [Path(config.out) / f"{name}.pt" for name in names]
-    for name, path in zip(names, paths, strict=True):
+    paths = run_model_paths(config.theta, config.out, config.swap_twin)
+    for path in paths:
         if path.exists() and not force:
-            raise FileExistsError(f"{path} already holds a model of {name}; pass force=True to replace it")
+            raise FileExistsError(f"{path} already holds a model of {path.stem}; pass force=True to replace it")
     result = train_value_model(config, params, progress=progress)
     result.model.save(paths[0])
     if config.swap_twin:
@@ -862,7 +869,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     for theta in thetas:  # every refusal before any training
         if twins and mirror_theta_pair(theta) in todo:
             continue  # one run writes both
-        paths = [out / f"{name}.pt" for name in ([theta, mirror_theta_pair(theta)] if twins else [theta])]
+        paths = run_model_paths(theta, out, twins)
         there = [p for p in paths if p.exists()]
         if there and args.skip_existing and len(there) == len(paths):
             print(f"{theta}: {', '.join(map(str, there))} exist(s), skipped (--skip-existing)")
@@ -886,11 +893,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
             raise CLIError(str(exc)) from None
         m = result.metrics
         val = m.get("val", m["train"])
-        twin = f" and {Path(config.out) / (mirror_theta_pair(theta) + '.pt')} (its swap twin)" if twins else ""
+        paths = run_model_paths(theta, config.out, twins)
+        twin = f" and {paths[1]} (its swap twin)" if twins else ""
         print(
             f"{theta}: {m['train_seconds']:.0f} s, {m['steps']} steps ({m['stop_reason']}), validation "
             f"value rel MAE {100 * val['value_rel_mae']:.2f} %, co-state rel err "
-            f"{100 * val['costate_rel_err']:.2f} % -> {Path(config.out) / (theta + '.pt')}{twin}"
+            f"{100 * val['costate_rel_err']:.2f} % -> {paths[0]}{twin}"
         )
     return 0
 
