@@ -22,8 +22,10 @@ from training.dataset import (
     load_split,
     load_splits,
     new_manifest,
+    other_order_starts,
     read_case,
     split_starts,
+    split_starts_ordered,
     stored_start_sets,
     wide_starts,
     write_case,
@@ -218,6 +220,54 @@ def test_write_starts_rejects_bad_input(tmp_path, split, x0, t0, what):
     with pytest.raises(ValueError, match=what):
         write_starts(tmp_path, "a_a", split, x0, t0)
     assert not (tmp_path / "starts").exists() or not any((tmp_path / "starts").rglob("*.npz"))
+
+
+def test_start_orders_round_trip_and_default_to_the_game_selection(tmp_path):
+    x0 = np.array([[18.1, 18.0, 18.0, 18.0], [18.0, 18.0, 18.4, 18.0]])
+    write_starts(tmp_path, "a_a", "o", x0, [0.0, 0.0], first=[2, 1])
+    got = split_starts_ordered("o", "a_a", directory=tmp_path)
+    np.testing.assert_array_equal(got[0], x0)
+    np.testing.assert_array_equal(got[2], [2, 1])
+    # all zeros is the same file as no orders; a start set without orders reads as zeros; built-ins are zeros
+    a = write_starts(tmp_path, "a_a", "z", x0, [0.0, 0.0], first=[0, 0]).read_bytes()
+    b = write_starts(tmp_path / "other", "a_a", "z", x0, [0.0, 0.0]).read_bytes()
+    assert a == b
+    np.testing.assert_array_equal(split_starts_ordered("z", "a_a", directory=tmp_path)[2], [0, 0])
+    np.testing.assert_array_equal(split_starts_ordered("train", "a_a")[2], np.zeros(121))
+    for bad in ([3, 1], [1], [-1, 0]):
+        with pytest.raises(ValueError, match=r"first must be \(N,\)"):
+            write_starts(tmp_path, "a_a", "bad", x0, [0.0, 0.0], first=bad)
+    assert not (tmp_path / "starts" / "a_a" / "bad.npz").exists()
+
+
+def test_other_order_starts_are_the_cases_next_to_a_case_of_the_other_order(tmp_path):
+    """By hand on a manifest of six cases: (a) and (b) are 0.5 apart with other orders, (c) is 0.5 from (b) with
+    (b)'s order and 1.0 from (a), (d) is (b)'s state at another start time, (e) a symmetric tie 0.5 from (a),
+    (f) an other-order case itself (never a start of this kind)."""
+    manifest = new_manifest(DEFAULT_PARAMS, {}, "test")
+
+    def entry(k, x0, first, t0=0.0, **extra):
+        e = {"theta": "a_a", "split": "s", "x0": x0, "t0": t0, "first": first, "certified": True}
+        manifest["cases"][f"a_a/s_00{k}"] = e | extra
+
+    entry(0, [18.5, 18.0, 18.0, 18.0], 1)  # (a)
+    entry(1, [18.5, 18.0, 18.0, 18.5], 2)  # (b)
+    entry(2, [18.5, 18.0, 18.0, 19.0], 2)  # (c)
+    entry(3, [18.5, 18.0, 18.0, 18.5], 1, t0=0.5)  # (d)
+    entry(4, [18.0, 18.0, 18.0, 18.0], 1)  # (e)
+    entry(5, [18.5, 18.0, 18.0, 19.0], 1, order=1)  # (f): next to (c), ignored
+    write_manifest(tmp_path, manifest)
+    x0, t0, first = other_order_starts(tmp_path, "a_a", "s", radius=0.6)
+    np.testing.assert_array_equal(x0, [[18.5, 18.0, 18.0, 18.0], [18.5, 18.0, 18.0, 18.5]])
+    np.testing.assert_array_equal(first, [2, 1])
+    np.testing.assert_array_equal(t0, [0.0, 0.0])
+    x0, _, first = other_order_starts(tmp_path, "a_a", "s", radius=1.0)  # (c) is 1.0 from (a)
+    np.testing.assert_array_equal(x0[2], [18.5, 18.0, 18.0, 19.0])
+    assert first.tolist() == [2, 1, 1]
+    with pytest.raises(ValueError, match="no certified cases of theta=a_a, split=t"):
+        other_order_starts(tmp_path, "a_a", "t")
+    with pytest.raises(ValueError, match="radius"):
+        other_order_starts(tmp_path, "a_a", "s", radius=0.0)
 
 
 def test_split_starts_of_the_meshes_and_of_a_missing_start_set(tmp_path):

@@ -500,3 +500,53 @@ def test_generate_split_wide_from_the_command_line(tmp_path, capsys):
     assert arrays["t"].shape == (round((3.0 - t0[0]) / 0.01) + 1,)
     np.testing.assert_allclose(arrays["x"][0], x0[0], rtol=1e-6)
     np.testing.assert_allclose(arrays["value"][0], entry["values"], rtol=1e-6)
+
+
+def test_other_order_solves_the_equilibria_the_game_does_not_select_near_the_switch(tmp_path, capsys):
+    """`generate --other-order s`: the cases of s within the radius of the other order are solved again with the
+    other car first; each is certified, has that car first and a V1 + V2 no larger than the game's selection
+    (the largest certified one) from the same x0; a far case does not qualify."""
+    from training.train_value import mirror
+
+    out = tmp_path / "data"
+    # a_a near its diagonal: car 1 ahead by 0.1 m goes first, car 2 ahead by 0.4 m goes first; 4 m ahead: far
+    x0 = [[15.1, 18.0, 15.0, 18.0], [15.0, 18.0, 15.4, 18.0], [15.0, 18.0, 19.0, 18.0]]
+    write_starts(out, "a_a", "s", x0, [0.0, 0.0, 0.0])
+    args = ["generate", "--out", str(out), "--theta", "a_a", "--split", "s", "--workers", "1", "--guesses", *GUESSES]
+    assert main([*args, "--other-order", "s", "--switch-radius", "1.0"]) == 0
+    assert "a_a 2" in capsys.readouterr().out
+    cases = load_manifest(out)["cases"]
+    best = [cases[f"a_a/s_00{k}"] for k in range(3)]
+    assert [e["first"] for e in best[:2]] == [1, 2] and "order" not in best[0]
+    for k in range(2):
+        alt = cases[f"a_a/s_other_00{k}"]
+        assert alt["x0"] == x0[k] and alt["certified"]
+        assert alt["order"] == alt["first"] == 3 - best[k]["first"]
+        assert sum(alt["values"]) <= sum(best[k]["values"]) + 1e-9
+    assert "a_a/s_other_002" not in cases
+    data = load_split(out, "a_a", "s_other")
+    np.testing.assert_array_equal(data.order, [2, 1])
+    np.testing.assert_array_equal(mirror(data).order, [1, 2])  # car 2 first becomes car 1 first
+    np.testing.assert_array_equal(load_split(out, "a_a", "s").order, [0, 0, 0])
+    # the other-order start set is a stored start set like any other: `--split all` resumes it, solving nothing
+    before = (out / "manifest.json").read_bytes()
+    assert (
+        main(
+            [
+                "generate",
+                "--out",
+                str(out),
+                "--theta",
+                "a_a",
+                "--split",
+                "s",
+                "s_other",
+                "--workers",
+                "1",
+                "--guesses",
+                *GUESSES,
+            ]
+        )
+        == 0
+    )
+    assert (out / "manifest.json").read_bytes() == before

@@ -328,3 +328,22 @@ def test_integrated_replay_pays_the_equilibrium_its_value_at_the_env_step():
     assert abs(integrated.sum() - v0) < 0.01 * abs(v0) < abs(sampled.sum() - v0)
     with pytest.raises(ValueError, match="reward_mode"):
         replay_return(p["t"], p["costate"], p["x"][0], theta, reward_mode="left_point")
+
+
+def test_first_asks_for_the_equilibrium_of_one_order():
+    """a_a with car 1 ahead by 0.1 m: the game selects car 1 first; `first=2` returns the other certified
+    equilibrium (car 2 first on its own trajectory), whose V1 + V2 is smaller; `first=1` is the selection."""
+    from intersection_env.game import first_to_zone
+
+    x0, theta = np.array([15.1, 18.0, 15.0, 18.0]), theta_pair("a_a")
+    best = solve_nash(x0, theta)
+    other = solve_nash(x0, theta, first=2)
+    same = solve_nash(x0, theta, first=1)
+    assert best.certified and other.certified and same.certified
+    assert best.first == 1 and other.first == 2
+    assert int(first_to_zone(other.t, other.x)) == 2
+    assert other.values.sum() < best.values.sum() - 1.0
+    np.testing.assert_allclose(same.values, best.values)
+    assert any(c.get("other_order") for c in other.candidates)
+    with pytest.raises(ValueError, match="first must be 1, 2 or None"):
+        solve_nash(x0, theta, first=3)

@@ -909,3 +909,36 @@ def test_weight_decay_adds_lambda_times_the_squared_weight_matrices_and_refuses_
     for bad in (-1e-6, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="weight_decay"):
             TrainConfig(theta="a_na", weight_decay=bad)
+
+
+def test_other_order_points_fit_their_branch_but_do_not_ask_to_be_selected(tmp_path) -> None:
+    """The branch hinge relu(S_own − S_other + margin)² (by hand from the heads' social penalties) applies to the
+    game's selected equilibria only; a point solved for the other order keeps its value and co-state terms, and
+    the training-point accuracy compares the network with the selected points alone."""
+    from agents.value_net import ARCH_PRESETS, Normalisation, ValueModel, ValueNetwork
+    from training.train_value import BRANCH_MARGIN, _accuracy_tensors, _branch_fit, _subset, case_branches
+
+    _write_two_branch_dataset(tmp_path)
+    data = load_split(tmp_path, "a_a", "train")
+    data = replace(data, order=np.where(np.arange(len(data.case_ids)) % 2 == 1, 3 - (case_branches(data) + 1), 0))
+    batch = _subset(data, np.arange(len(data.case_ids)), 1, None, case_branches(data))
+    sel = batch["selected"].numpy()
+    np.testing.assert_array_equal(sel, (data.order == 0)[data.case])
+    assert sel.any() and not sel.all()
+    net = ValueNetwork((1.0, 1.0), DEFAULT_PARAMS, ARCH_PRESETS["branched"], Normalisation()).double()
+    batch = {k: (v.double() if v.is_floating_point() else v) for k, v in batch.items()}
+    _, _, hinge = _branch_fit(net, batch, create_graph=False)
+    with torch.no_grad():
+        _, social = net.branch_values(batch["x"], batch["t"])
+    rows, own = torch.arange(len(sel)), batch["branch"]
+    by_hand = torch.relu(social[rows, own] - social[rows, 1 - own] + BRANCH_MARGIN * net.arch.branch_width) ** 2
+    np.testing.assert_allclose(hinge.detach().numpy(), np.where(sel, by_hand.numpy(), 0.0), rtol=1e-12)
+    assert by_hand[~batch["selected"]].max() > 0  # the mask, not the hinge, zeroes them
+    model = ValueModel("a_a", net.float())
+    only = {k: v[batch["selected"]] for k, v in batch.items()}
+    got = _accuracy_tensors(model, {k: (v.float() if v.is_floating_point() else v) for k, v in batch.items()})
+    assert got["n_points"] == int(sel.sum())
+    want = accuracy(
+        model, only["x"].float().numpy(), only["t"].float().numpy(), only["value"].numpy(), only["costate"].numpy()
+    )
+    assert got["value_rel_mae"] == pytest.approx(want["value_rel_mae"], rel=1e-6)

@@ -59,8 +59,10 @@ __all__ = [
     "load_split",
     "load_splits",
     "new_manifest",
+    "other_order_starts",
     "read_case",
     "split_starts",
+    "split_starts_ordered",
     "start_step",
     "stored_start_sets",
     "wide_starts",
@@ -75,6 +77,11 @@ SPLITS = ("train", "test")
 """The paper's meshes of initial states (t0 = 0, v = v0)."""
 BUILTIN_SPLITS = (*SPLITS, "wide")
 """Splits defined in code; any other split name is a start set stored in the data directory."""
+ORDERS = (0, 1, 2)
+"""Orders a start can be solved for: 0 the game's selection (the largest certified V1 + V2), 1 / 2 only
+equilibria in which that car reaches the zone first."""
+OTHER_ORDER_SUFFIX = "_other"
+"""Name of a split's other-order start set: ``<split>_other`` (:func:`other_order_starts`)."""
 _SPLIT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
 CASE_ARRAYS = ("t", "x", "costate", "value")
 
@@ -211,12 +218,16 @@ def write_starts(
     x0: ArrayLike,
     t0: ArrayLike,
     params: GameParams = DEFAULT_PARAMS,
+    first: ArrayLike | None = None,
 ) -> Path:
     """Store start set ``split`` of θ pair ``theta``: x0 (N, 4) [m, m/s], t0 (N,) [s]; returns its file.
 
-    Written atomically to ``DIR/starts/<theta>/<split>.npz`` (float64). Writing the same contents
-    again is a no-op; different contents for an existing start set are a ``ValueError`` naming the
-    file (its cases may already be solved: a start set never changes). Built-in split names are refused.
+    ``first`` (N,) in {0, 1, 2}: the order each start is solved for (1 / 2: only equilibria in which
+    that car reaches the zone first, :func:`intersection_env.nash.solve_nash`'s ``first``; 0: the game's
+    selection, the default for every start). Written atomically to ``DIR/starts/<theta>/<split>.npz``.
+    Writing the same contents again is a no-op; different contents for an existing start set are a
+    ``ValueError`` naming the file (its cases may already be solved: a start set never changes).
+    Built-in split names are refused.
     """
     if check_split_name(split) in BUILTIN_SPLITS:
         raise ValueError(f"split {split!r} is built in; a stored start set needs another name")
@@ -228,8 +239,15 @@ def write_starts(
         raise ValueError(f"start set {split!r}: x0 has non-finite entries")
     for t in t0:
         start_step(t, params)
+    arrays = {"x0": x0, "t0": t0}
+    if first is not None:
+        order = np.asarray(first).reshape(-1)
+        if order.shape != t0.shape or not np.isin(order, ORDERS).all():
+            raise ValueError(f"start set {split!r}: first must be (N,) = {t0.shape} with entries in {ORDERS}")
+        if order.any():  # all zeros: the same file as without orders
+            arrays["first"] = order.astype(np.int64)
     path = _starts_path(directory, theta, split)
-    data = _npz_bytes({"x0": x0, "t0": t0})
+    data = _npz_bytes(arrays)
     if path.exists():
         if path.read_bytes() == data:
             return path
@@ -239,6 +257,40 @@ def write_starts(
         )
     _atomic_write_bytes(path, data)
     return path
+
+
+def other_order_starts(
+    directory: str | os.PathLike,
+    theta: str,
+    split: str = "train",
+    radius: float = 1.0,
+    params: GameParams = DEFAULT_PARAMS,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """Starts of the other order near the "who goes first" switch: x0 (N, 4), t0 (N,), first (N,).
+
+    For every certified case of ``split`` in the data set at ``directory`` that has a certified case of the
+    same split and start time with the other car first within ``radius`` (Euclidean, in the state's units
+    [m, m/s]), its x0 and t0 with ``first`` = the other car. Solved, these are the equilibria the game does
+    not select there (a smaller V1 + V2), which let a network with one head per order fit each head on
+    both sides of the switch. Symmetric ties (θ1 = θ2, x0 its own mirror image) are left out: their other
+    order is their mirror image. N may be 0.
+    """
+    from intersection_env.game import symmetric_tie
+    from intersection_env.params import theta_pair
+
+    if not (math.isfinite(radius) and radius > 0):
+        raise ValueError(f"radius must be a finite number > 0 [m, m/s] (got {radius!r})")
+    cases = [e for _, e in _split_cases(load_manifest(directory, params), theta, check_split_name(split), True)]
+    cases = [e for e in cases if int(e.get("order", 0)) == 0 and e.get("first") in (1, 2)]
+    if not cases:
+        raise ValueError(f"data set at {directory} has no certified cases of theta={theta}, split={split}")
+    x0 = np.array([e["x0"] for e in cases], dtype=np.float64)
+    t0 = np.array([float(e.get("t0", 0.0)) for e in cases])
+    first = np.array([int(e["first"]) for e in cases])
+    dist = np.linalg.norm(x0[:, None, :] - x0[None, :, :], axis=-1)
+    near = ((dist <= radius) & (first[:, None] != first[None, :]) & (t0[:, None] == t0[None, :])).any(axis=1)
+    near &= ~np.asarray(symmetric_tie(x0, theta_pair(theta)), dtype=bool)
+    return x0[near], t0[near], (3 - first[near]).astype(np.int64)
 
 
 def stored_start_sets(directory: str | os.PathLike, theta: str) -> list[str]:
@@ -259,13 +311,23 @@ def split_starts(
     any other name: the start set stored in ``directory`` (default :func:`default_data_dir`).
     ``ValueError`` naming the file when that start set does not exist or is damaged.
     """
+    x0, t0, _ = split_starts_ordered(split, theta, params, directory)
+    return x0, t0
+
+
+def split_starts_ordered(
+    split: str, theta: str, params: GameParams = DEFAULT_PARAMS, directory: str | os.PathLike | None = None
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+    """:func:`split_starts` and the order each start is solved for, (N,) in {0, 1, 2} (0: the game's selection;
+    see :func:`write_starts`)."""
     check_split_name(split)
     _theta_index(theta)
     if split in SPLITS:
         x0 = initial_states(split, params)
-        return x0, np.zeros(x0.shape[0])
+        return x0, np.zeros(x0.shape[0]), np.zeros(x0.shape[0], dtype=np.int64)
     if split == "wide":
-        return wide_starts(theta, params)
+        x0, t0 = wide_starts(theta, params)
+        return x0, t0, np.zeros(x0.shape[0], dtype=np.int64)
     path = _starts_path(default_data_dir() if directory is None else directory, theta, split)
     if not path.is_file():
         raise ValueError(
@@ -275,11 +337,12 @@ def split_starts(
     try:
         with np.load(path, allow_pickle=False) as data:
             x0, t0 = np.asarray(data["x0"], dtype=np.float64), np.asarray(data["t0"], dtype=np.float64)
+            first = np.asarray(data["first"], dtype=np.int64) if "first" in data else np.zeros(len(t0), np.int64)
     except Exception as err:
         raise ValueError(f"start set file {path} is damaged: {type(err).__name__}: {err}") from None
-    if x0.ndim != 2 or x0.shape[1] != 4 or t0.shape != (x0.shape[0],):
-        raise ValueError(f"start set file {path} is damaged: x0 {x0.shape}, t0 {t0.shape}")
-    return x0, t0
+    if x0.ndim != 2 or x0.shape[1] != 4 or t0.shape != (x0.shape[0],) or first.shape != t0.shape:
+        raise ValueError(f"start set file {path} is damaged: x0 {x0.shape}, t0 {t0.shape}, first {first.shape}")
+    return x0, t0, first
 
 
 def case_id(theta: str, split: str, index: int) -> str:
@@ -463,10 +526,14 @@ class TrajectoryData:
     x0: NDArray[np.float64]
     certified: NDArray[np.bool_]
     t0: NDArray[np.float64] | None = field(default=None)
+    order: NDArray[np.int64] | None = field(default=None)
+    """(K,) the order each case was solved for: 0 the game's selection (default), 1 / 2 "that car first"."""
 
     def __post_init__(self) -> None:
         if self.t0 is None:
             object.__setattr__(self, "t0", np.zeros(np.shape(self.x0)[0]))
+        if self.order is None:
+            object.__setattr__(self, "order", np.zeros(np.shape(self.x0)[0], dtype=np.int64))
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -536,6 +603,7 @@ def load_splits(
         x0=np.array([e["x0"] for _, e in chosen], dtype=np.float64),
         certified=np.array([bool(e["certified"]) for _, e in chosen]),
         t0=np.array([float(e.get("t0", 0.0)) for _, e in chosen], dtype=np.float64),
+        order=np.array([int(e.get("order", 0)) for _, e in chosen], dtype=np.int64),
     )
 
 

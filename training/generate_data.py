@@ -16,6 +16,10 @@ directory at a time (an exclusive lock on ``DIR/.generate.lock``; a second run i
 the PID of the first). A directory made under other game constants or other solver settings is
 refused, and so is a listed case whose split now gives it another start.
 
+``--other-order SPLIT [--switch-radius R]`` then also solves SPLIT's cases near the "who goes
+first" switch with the other car first (:func:`write_other_order_starts`, start set
+``SPLIT_other``): the equilibria the game does not select there, for networks with one head per order.
+
 Each case stores the returned solution resampled on the 0.01 s grid from its start time t0 to T
 (301 points when t0 = 0; the grid contains every decision time k·dt of the environment). Cases
 whose candidate is not certified are stored with ``certified: false`` (``load_split`` leaves them
@@ -44,6 +48,7 @@ from intersection_env.nash import GUESSES, NashResult, SolverSettings, solve_nas
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
 from training.dataset import (
     BUILTIN_SPLITS,
+    OTHER_ORDER_SUFFIX,
     case_id,
     check_split_name,
     default_data_dir,
@@ -51,12 +56,14 @@ from training.dataset import (
     jsonable,
     load_manifest,
     new_manifest,
+    other_order_starts,
     read_case,
-    split_starts,
+    split_starts_ordered,
     start_step,
     stored_start_sets,
     write_case,
     write_manifest,
+    write_starts,
 )
 from training.errors import CLIError
 
@@ -70,6 +77,7 @@ __all__ = [
     "run_generate",
     "solve_case",
     "solver_record",
+    "write_other_order_starts",
 ]
 
 DATA_STEP = 0.01
@@ -130,8 +138,9 @@ def _entry(result: NashResult, theta: str, split: str, index: int, t0: float, re
     }
 
 
-Task = tuple[str, str, str, int, list[float], float, dict, dict]
-"""(case id, θ pair, split, index, x0, t0, params dict, solver settings dict): one case to solve."""
+Task = tuple[str, str, str, int, list[float], float, int, dict, dict]
+"""(case id, θ pair, split, index, x0, t0, order, params dict, solver settings dict): one case to solve (order 0:
+the game's selection, 1 / 2: only equilibria with that car first, :data:`training.dataset.ORDERS`)."""
 
 
 def solve_case(task: Task) -> tuple[str, dict[str, Any], dict[str, np.ndarray] | None]:
@@ -142,20 +151,23 @@ def solve_case(task: Task) -> tuple[str, dict[str, Any], dict[str, np.ndarray] |
     and the arrays (``write_case``'s ``t, x, costate, value``) hold the true times t0, t0 + 0.01, …, T.
     Runs anywhere (a worker process, a Ray worker): it writes nothing; the caller writes the file.
     """
-    cid, theta, split, index, x0, t0, params_dict, settings_dict = task
+    cid, theta, split, index, x0, t0, order, params_dict, settings_dict = task
     params = GameParams.from_dict(params_dict)
     settings = SolverSettings.from_dict(settings_dict)
     k = start_step(t0, params)
     shifted = params.remaining(params.n_steps - k)
     cpu = time.process_time()
-    result = solve_nash(np.asarray(x0), theta_pair(theta), shifted, settings)
+    result = solve_nash(np.asarray(x0), theta_pair(theta), shifted, settings, first=order or None)
     cpu = time.process_time() - cpu
     arrays = None
     if result.sol is not None:
         t = data_grid(params)[_data_index(t0, params) :]
         dense = result.sol(t - t0)
         arrays = {"t": t, "x": dense["x"], "costate": dense["costate"], "value": dense["value"]}
-    return cid, _entry(result, theta, split, index, t0, None) | {"cpu_seconds": cpu}, arrays
+    entry = _entry(result, theta, split, index, t0, None) | {"cpu_seconds": cpu}
+    if order:
+        entry["order"] = order  # not the game's selection: the equilibrium with car `order` first
+    return cid, entry, arrays
 
 
 def _data_index(t0: float, params: GameParams) -> int:
@@ -271,21 +283,23 @@ def resolve_splits(split: str | Iterable[str], theta: str, out: Path) -> list[st
 
 def _tasks(
     thetas: list[str], split: str | Iterable[str], limit: int | None, params: GameParams, out: Path
-) -> list[tuple[str, str, str, int, list[float], float]]:
-    """Every case of the run, (case id, θ pair, split, index, x0, t0); ``ValueError`` for a split without starts."""
+) -> list[tuple[str, str, str, int, list[float], float, int]]:
+    """Every case of the run, (case id, θ pair, split, index, x0, t0, order); ``ValueError`` for a split without
+    starts."""
     tasks = []
     for theta in thetas:
         for sp in resolve_splits(split, theta, out):
-            x0s, t0s = split_starts(sp, theta, params, out)
+            x0s, t0s, orders = split_starts_ordered(sp, theta, params, out)
             n = x0s.shape[0] if limit is None else min(limit, x0s.shape[0])
             for k in range(n):
                 start_step(t0s[k], params)
-                tasks.append((case_id(theta, sp, k), theta, sp, k, [float(v) for v in x0s[k]], float(t0s[k])))
+                x0 = [float(v) for v in x0s[k]]
+                tasks.append((case_id(theta, sp, k), theta, sp, k, x0, float(t0s[k]), int(orders[k])))
     return tasks
 
 
-def _same_start(entry: dict[str, Any], x0: list[float], t0: float) -> bool:
-    return entry.get("x0") == x0 and float(entry.get("t0", 0.0)) == t0
+def _same_start(entry: dict[str, Any], x0: list[float], t0: float, order: int) -> bool:
+    return entry.get("x0") == x0 and float(entry.get("t0", 0.0)) == t0 and int(entry.get("order", 0)) == order
 
 
 def _open_manifest(out: Path, params: GameParams, solver: dict[str, Any]) -> dict[str, Any]:
@@ -383,10 +397,30 @@ def run_generate(
         return _generate_locked(out, manifest, tasks, workers, params, progress, settings, backend, address)
 
 
+def write_other_order_starts(
+    out: str | os.PathLike | None,
+    thetas: list[str] | None,
+    split: str = "train",
+    radius: float = 1.0,
+    params: GameParams = DEFAULT_PARAMS,
+) -> dict[str, int]:
+    """Store the start set ``<split>_other`` of every θ pair (:func:`training.dataset.other_order_starts`: the
+    solved cases of ``split`` within ``radius`` of the other order, to be solved with the other car first);
+    returns θ pair → its number of starts (θ pairs with none get no start set). ``split`` must be solved."""
+    out = default_data_dir() if out is None else Path(out)
+    counts = {}
+    for theta in dict.fromkeys(parse_theta_pair(th)[0] for th in (thetas or THETA_PAIRS)):
+        x0, t0, first = other_order_starts(out, theta, split, radius, params)
+        if len(t0):
+            write_starts(out, theta, split + OTHER_ORDER_SUFFIX, x0, t0, params, first=first)
+        counts[theta] = len(t0)
+    return counts
+
+
 def _generate_locked(
     out: Path,
     manifest: dict[str, Any],
-    tasks: list[tuple[str, str, str, int, list[float], float]],
+    tasks: list[tuple[str, str, str, int, list[float], float, int]],
     workers: int,
     params: GameParams,
     progress: bool,
@@ -397,16 +431,17 @@ def _generate_locked(
     """The body of :func:`run_generate`, run while holding the directory's write lock."""
     from tqdm import tqdm
 
-    for cid, _, _, _, x0, t0 in tasks:
+    for cid, _, _, _, x0, t0, order in tasks:
         done = manifest["cases"].get(cid)
-        if done is not None and isinstance(done, dict) and not _same_start(done, x0, t0):
+        if done is not None and isinstance(done, dict) and not _same_start(done, x0, t0, order):
             raise ValueError(
                 f"case {cid} in {out / 'manifest.json'} was solved from x0={done.get('x0')}, t0={done.get('t0', 0.0)}, "
-                f"but its split now starts it at x0={x0}, t0={t0}; refusing to mix (pass another --out)"
+                f"order {done.get('order', 0)}, but its split now starts it at x0={x0}, t0={t0}, order {order}; "
+                "refusing to mix (pass another --out)"
             )
     todo: list[Task] = []
     damaged = []
-    for cid, theta, sp, k, x0, t0 in tasks:
+    for cid, theta, sp, k, x0, t0, order in tasks:
         done = manifest["cases"].get(cid)
         if done is not None:
             problem = _check_case(out, done)
@@ -414,7 +449,7 @@ def _generate_locked(
                 continue
             damaged.append(problem)
             del manifest["cases"][cid]  # listed no longer: a reader never gets the damaged file
-        todo.append((cid, theta, sp, k, x0, t0, params.to_dict(), settings.to_dict()))
+        todo.append((cid, theta, sp, k, x0, t0, order, params.to_dict(), settings.to_dict()))
     if damaged:
         print(f"re-solving {len(damaged)} damaged or missing case file(s) listed in {out / 'manifest.json'}:")
         for problem in damaged[:5]:
@@ -565,6 +600,23 @@ def _cmd_generate(args: argparse.Namespace) -> int:
             backend=args.backend,
             address=args.address,
         )
+        if args.other_order:
+            counts = write_other_order_starts(args.out, args.theta, args.other_order, args.switch_radius)
+            print(
+                f"other-order starts ({args.other_order}{OTHER_ORDER_SUFFIX}, within {args.switch_radius} of the "
+                "switch): " + ", ".join(f"{th} {n}" for th, n in counts.items())
+            )
+            if any(counts.values()):
+                manifest = run_generate(
+                    args.out,
+                    [th for th, n in counts.items() if n],
+                    args.other_order + OTHER_ORDER_SUFFIX,
+                    args.workers,
+                    args.limit,
+                    settings=settings,
+                    backend=args.backend,
+                    address=args.address,
+                )
     except (ValueError, OSError, DataDirBusy) as err:
         raise CLIError(str(err)) from None
     cases = manifest["cases"]
@@ -630,6 +682,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="a running Ray cluster's address (with --backend ray; default: a local instance)",
     )
     g.add_argument("--limit", type=int, default=None, help="only the first K cases per θ pair and split")
+    g.add_argument(
+        "--other-order",
+        default=None,
+        metavar="SPLIT",
+        help=f"then also solve SPLIT's cases near the 'who goes first' switch with the other car first (start set "
+        f"SPLIT{OTHER_ORDER_SUFFIX}; docs/nash.md)",
+    )
+    g.add_argument(
+        "--switch-radius",
+        type=float,
+        default=1.0,
+        metavar="R",
+        help="with --other-order: a case qualifies when a case of the other order lies within R [m, m/s] (default 1)",
+    )
     g.add_argument(
         "--guesses",
         nargs="+",

@@ -310,7 +310,8 @@ def _subset(
 
     ``case_v2`` (float64) is each point's case scale (its mean ΣV²); ``split_w`` the weight of its case's split
     (``split_weights``, 1 for splits not named); with ``branches`` (per case, :func:`case_branches`) ``branch``
-    its case's equilibrium branch.
+    its case's equilibrium branch and ``selected`` whether that equilibrium is the game's selection (a case solved
+    for the other order, :attr:`~training.dataset.TrajectoryData.order`, fits its branch but is not selected).
     """
     mask = np.isin(data.case, cases)
     if stride > 1:
@@ -332,6 +333,7 @@ def _subset(
     }
     if branches is not None:
         out["branch"] = torch.as_tensor(branches[data.case[mask]], dtype=torch.int64)
+        out["selected"] = torch.as_tensor(data.order[data.case[mask]] == 0)
     return out
 
 
@@ -418,11 +420,14 @@ BRANCH_MARGIN = 10.0
 
 def _branch_fit(net: ValueNetwork, batch: dict[str, torch.Tensor], create_graph: bool):
     """Values (N, 2) and co-states (N, 2, 4) of each point's own branch (``batch["branch"]``), and the squared hinge
-    (N,) that makes that branch the one the network selects: relu(S_own − S_other + margin)², S the social penalty."""
+    (N,) that makes that branch the one the network selects: relu(S_own − S_other + margin)², S the social penalty
+    (0 at points of equilibria the game does not select, ``batch["selected"]``)."""
     idx = batch["branch"]
     v, lam, social = net.branch_value_and_costate(batch["x"], batch["t"], idx, create_graph)
     rows = torch.arange(idx.shape[0])
     hinge = torch.relu(social[rows, idx] - social[rows, 1 - idx] + BRANCH_MARGIN * net.arch.branch_width) ** 2
+    if "selected" in batch:
+        hinge = hinge * batch["selected"]
     return v, lam, hinge
 
 
@@ -543,6 +548,7 @@ def mirror(data: TrajectoryData) -> TrajectoryData:
         x0=swap(data.x0),
         certified=data.certified,
         t0=data.t0,
+        order=np.where(data.order > 0, 3 - data.order, 0),
     )
 
 
@@ -816,6 +822,8 @@ def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, prog
 
 
 def _accuracy_tensors(model: ValueModel, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    if "selected" in batch:  # the network's value is the selected equilibrium's: compare it with those only
+        batch = {k: v[batch["selected"]] for k, v in batch.items()}
     return accuracy(model, batch["x"].numpy(), batch["t"].numpy(), batch["value"].numpy(), batch["costate"].numpy())
 
 

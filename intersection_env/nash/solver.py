@@ -407,6 +407,7 @@ def solve_nash(
     theta: tuple[float, float] | Sequence[float],
     params: GameParams = DEFAULT_PARAMS,
     settings: SolverSettings | None = None,
+    first: int | None = None,
 ) -> NashResult:
     """Certified complete-information open-loop Nash equilibrium from ``x0``.
 
@@ -418,6 +419,10 @@ def solve_nash(
         Aggressiveness of car 1 and car 2 (e.g. ``theta_pair("a_na")``).
     params : GameParams
     settings : SolverSettings
+    first : 1, 2 or None
+        Only equilibria in which car ``first`` reaches the physical zone start first
+        (:func:`~intersection_env.game.first_to_zone`); None: any order (the game's selection,
+        the largest certified V1 + V2).
 
     Returns
     -------
@@ -432,6 +437,8 @@ def solve_nash(
     theta = tuple(float(v) for v in theta)
     if len(theta) != 2 or not all(np.isfinite(theta)) or min(theta) <= 0:
         raise ValueError(f"theta must be two positive numbers (θ1, θ2); got {theta!r}")
+    if first not in (None, 1, 2):
+        raise ValueError(f"first must be 1, 2 or None (any order); got {first!r}")
     prob = NashBVP(x0, theta, params)
 
     distinct: list[_Candidate] = []
@@ -455,6 +462,8 @@ def solve_nash(
         dup = next((c for c in distinct if np.allclose(c.values, cand.values, rtol=1e-4, atol=1e-3)), None)
         if dup is not None:
             entry["duplicate_of"] = dup.guess
+        elif first is not None and int(first_to_zone(cand.fine_t, cand.fine["x"], params)) != first:
+            entry["other_order"] = True  # not an equilibrium of the order asked for
         else:
             distinct.append(cand)
         candidates.append(entry)
@@ -482,6 +491,9 @@ def solve_nash(
         message = f"{len(distinct)} distinct BVP candidate(s) converged but none is certified as an equilibrium"
     else:
         status, message = 2, "no initial guess converged"
+        n_other = sum(bool(c.get("other_order")) for c in candidates)
+        if first is not None:
+            message += f" to an equilibrium with car {first} first ({n_other} converged with the other car first)"
         gains = tol = np.full(2, np.nan)
 
     if chosen is None:
@@ -506,7 +518,7 @@ def solve_nash(
             theta=theta,
         )
     arrays = chosen(chosen.res.x)
-    first = int(first_to_zone(chosen.fine_t, chosen.fine["x"], params))
+    order = int(first_to_zone(chosen.fine_t, chosen.fine["x"], params))
     result = NashResult(
         status=status,
         message=message,
@@ -516,7 +528,7 @@ def solve_nash(
         guess=chosen.guess,
         seconds=time.perf_counter() - start,
         t=chosen.res.x.copy(),
-        first=first,
+        first=order,
         sol=chosen,
         candidates=candidates,
         certificate=cert,
@@ -524,7 +536,7 @@ def solve_nash(
         theta=theta,
         **arrays,
     )
-    if bool(symmetric_tie(x0, theta)) and first == 2 and settings.symmetric_tie == "car_1_first":
+    if bool(symmetric_tie(x0, theta)) and order == 2 and settings.symmetric_tie == "car_1_first" and first is None:
         result = swap_cars(result)
         result.message += "; symmetric instance: returned as the mirror image with car 1 first"
     return result
