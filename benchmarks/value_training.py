@@ -2,7 +2,8 @@
 
 Trains with the settings of the shipped models (``SHIPPED_SETTINGS`` and the per-pair ``SHIPPED_OVERRIDES`` of
 ``training.train_value``: the ``branched`` architecture, ``branched_mirror`` for a_a and na_na, the splits train
-wide agg1 agg2, C = 0.1, own-velocity co-states weighted 5×, case balance 0.5, the t = 0 grid ×10, every third
+wide agg1 agg2 train_other, C = 0.1, own-velocity co-states weighted 5×, case balance 0.5, the t = 0 grid and its
+other-order cases ×10, every third
 point, L-BFGS on a 9.5-minute clock with 2 torch threads, one run at a time; a_na's run also writes na_a, its swap
 twin; ``--arch``, ``--max-minutes``, ``--costate-weight``, ``--own-costate-weight``, ``--lbfgs-steps``,
 ``--hji-weight``, ``--seed``, ``--splits``, ``--threads``, ``--workers`` override) into a temporary directory, and

@@ -84,22 +84,24 @@ DEFAULT_OUT = "runs/value_nets"
 
 SHIPPED_SETTINGS: dict[str, Any] = {
     "arch": "branched",
-    "splits": ("train", "wide", "agg1", "agg2"),
+    "splits": ("train", "wide", "agg1", "agg2", "train_other"),
     "costate_weight": 0.1,
     "own_costate_weight": 5.0,
     "lbfgs_steps": 9000,
     "max_minutes": 9.5,
     "threads": 2,
     "case_balance": 0.5,
-    "split_weights": {"train": 10.0},
+    "split_weights": {"train": 10.0, "train_other": 10.0},
     "time_stride": 3,
 }
 """How the shipped networks differ from the default :class:`TrainConfig` (``python -m training train --arch
-branched --splits train wide agg1 agg2 --costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 9000
---max-minutes 9.5 --threads 2 --case-balance 0.5 --split-weight train=10 --time-stride 3``, seeds 0, 1, 2; a_a and
-na_na use ``--arch branched_mirror``, a_na ``--swap-twin``, :data:`SHIPPED_OVERRIDES`): the ``branched``
-architecture (one head per equilibrium branch, so the value can jump where the first car changes), the t = 0 grid,
-the wide split and two aggregation rounds (states the agents reach, docs/value_networks.md); C = 0.1 halves the test
+branched --splits train wide agg1 agg2 train_other --costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 9000
+--max-minutes 9.5 --threads 2 --case-balance 0.5 --split-weight train=10 train_other=10 --time-stride 3``, seeds 0,
+1, 2; a_a and na_na use ``--arch branched_mirror``, a_na ``--swap-twin``, :data:`SHIPPED_OVERRIDES`): the
+``branched`` architecture (one head per equilibrium branch, so the value can jump where the first car changes), the
+t = 0 grid, the wide split, two aggregation rounds (states the agents reach, docs/value_networks.md) and the t = 0
+grid's other-order equilibria next to the "who goes first" switch (``generate --other-order train``: each head is
+fitted on both sides of the switch instead of extrapolating across it; weighted like the grid); C = 0.1 halves the test
 value error of C = 1 for a few points of co-state error; weighting each car's own-velocity co-state 5× (what its
 control is made of) makes argmax-Q play follow the equilibria more closely; case balance 0.5 keeps the t = 0 grid's
 small values from being drowned by the aggregated ones, and the t = 0 grid's cases weigh 10× on top (without it the
@@ -110,7 +112,7 @@ the same quality when it is as fast, better ones when it is faster."""
 
 SHIPPED_OVERRIDES: dict[str, dict[str, Any]] = {
     "a_a": {"arch": "branched_mirror"},
-    "na_na": {"arch": "branched_mirror"},
+    "na_na": {"arch": "branched_mirror", "splits": ("train", "wide", "agg1", "agg2"), "split_weights": {"train": 10.0}},
     "a_na": {"swap_twin": True, "max_minutes": 19.0, "lbfgs_steps": 20000},
 }
 """Per θ pair departures from :data:`SHIPPED_SETTINGS`: the pairs with θ1 = θ2 use the swap-symmetric
@@ -119,7 +121,9 @@ SHIPPED_OVERRIDES: dict[str, dict[str, Any]] = {
 (:data:`SHIPPED_TWINS`). ``--split-balance 1`` instead of the case balance and the 10× t = 0 grid gives the mixed
 pairs better t = 0 values and worse decisions at the visited states, so they keep this recipe
 (docs/value_networks.md). The a_na run writes two models, so it gets the clock of two: 19 minutes, 9.5 per model
-(11 720–12 100 L-BFGS iterations; with 9.5 minutes test value 3.04–3.24 % against 2.81–3.16 %)."""
+(11 720–12 100 L-BFGS iterations; with 9.5 minutes test value 3.04–3.24 % against 2.81–3.16 %). na_na keeps its
+networks trained without ``train_other`` (its errors were the smallest already: test value 0.49–0.64 %, fresh x0
+1.0 %); it was not retrained with them."""
 
 SHIPPED_TWINS: dict[str, str] = {"na_a": "a_na"}
 """Shipped models that are another pair's network read with the cars swapped (``swap_twin``), by the pair trained."""
