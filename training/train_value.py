@@ -122,8 +122,8 @@ SHIPPED_OVERRIDES: dict[str, dict[str, Any]] = {
 pairs better t = 0 values and worse decisions at the visited states, so they keep this recipe
 (docs/value_networks.md). The a_na run writes two models, so it gets the clock of two: 19 minutes, 9.5 per model
 (11 720–12 100 L-BFGS iterations; with 9.5 minutes test value 3.04–3.24 % against 2.81–3.16 %). na_na keeps its
-networks trained without ``train_other`` (its errors were the smallest already: test value 0.49–0.64 %, fresh x0
-1.0 %); it was not retrained with them."""
+networks trained without ``train_other``: with them (seed 0, measured) its test value 0.49 -> 0.50 %, fresh x0 1.04 ->
+1.18 %, finer-set Q agreement 97.6 -> 95.2 %, i.e. no gain where its errors were the smallest already."""
 
 SHIPPED_TWINS: dict[str, str] = {"na_a": "a_na"}
 """Shipped models that are another pair's network read with the cars swapped (``swap_twin``), by the pair trained."""
