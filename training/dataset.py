@@ -38,7 +38,8 @@ from typing import Any, BinaryIO
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams
+from intersection_env.game import symmetric_tie
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
 
 __all__ = [
     "BUILTIN_SPLITS",
@@ -275,9 +276,6 @@ def other_order_starts(
     both sides of the switch. Symmetric ties (θ1 = θ2, x0 its own mirror image) are left out: their other
     order is their mirror image. N may be 0.
     """
-    from intersection_env.game import symmetric_tie
-    from intersection_env.params import theta_pair
-
     if not (math.isfinite(radius) and radius > 0):
         raise ValueError(f"radius must be a finite number > 0 [m, m/s] (got {radius!r})")
     cases = [e for _, e in _split_cases(load_manifest(directory, params), theta, check_split_name(split), True)]

@@ -491,8 +491,8 @@ def solve_nash(
         message = f"{len(distinct)} distinct BVP candidate(s) converged but none is certified as an equilibrium"
     else:
         status, message = 2, "no initial guess converged"
-        n_other = sum(bool(c.get("other_order")) for c in candidates)
         if first is not None:
+            n_other = sum(bool(c.get("other_order")) for c in candidates)
             message += f" to an equilibrium with car {first} first ({n_other} converged with the other car first)"
         gains = tol = np.full(2, np.nan)
 
