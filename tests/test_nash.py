@@ -18,6 +18,7 @@ from intersection_env.nash import (
     replay_return,
     solve_nash,
     swap_cars,
+    value_gradient,
 )
 from intersection_env.params import DEFAULT_PARAMS, GameParams, theta_pair
 from intersection_env.rewards import collision_term, running_reward, terminal_reward, terminal_reward_gradient
@@ -347,3 +348,30 @@ def test_first_asks_for_the_equilibrium_of_one_order():
     assert any(c.get("other_order") for c in other.candidates)
     with pytest.raises(ValueError, match="first must be 1, 2 or None"):
         solve_nash(x0, theta, first=3)
+
+
+def test_value_gradient_is_the_slope_of_certified_values_and_not_the_costate_where_the_cars_interact():
+    """∇ₓV_i from :func:`value_gradient` equals central differences of independently solved, certified
+    equilibria at x0 ± h·e_v (both cars' speeds); the own-speed co-state λ_i[v_i] is far from it (the other car's
+    plan reacts), and once the interaction is over (t = T) the gradient is the co-state, ∇c_i(x(T))."""
+    theta, params = theta_pair("a_a"), DEFAULT_PARAMS.remaining(48)  # a state 0.6 s into an evaluation rollout
+    x0 = np.array([26.91, 15.25, 29.45, 19.85])
+    res = solve_nash(x0, theta, params, FAST)
+    assert res.certified
+    grad, value = value_gradient(x0, theta, res.t, res.x, res.costate, np.array([0.0, params.horizon]), params)
+    np.testing.assert_allclose(value[0], res.values, rtol=1e-4)  # the same equilibrium, re-solved
+    h = 0.05
+    for k in (V1, V2):
+        e = np.zeros(4)
+        e[k] = h
+        plus, minus = solve_nash(x0 + e, theta, params, FAST), solve_nash(x0 - e, theta, params, FAST)
+        assert plus.certified and minus.certified and plus.first == minus.first == res.first
+        slope = (plus.values - minus.values) / (2 * h)
+        np.testing.assert_allclose(grad[0, :, k], slope, rtol=0.02, atol=0.02)
+    for i, own in ((0, V1), (1, V2)):
+        assert abs(grad[0, i, own] - res.costate[0, i, own]) > 0.2 * abs(res.costate[0, i, own])
+    np.testing.assert_allclose(grad[1], terminal_reward_gradient(res.x[-1], params), atol=1e-3)
+    with pytest.raises(ValueError, match="t must increase from 0 to the horizon"):
+        value_gradient(x0, theta, res.t[::-1], res.x, res.costate, params=params)
+    with pytest.raises(ValueError, match="delta"):
+        value_gradient(x0, theta, res.t, res.x, res.costate, params=params, delta=0.0)

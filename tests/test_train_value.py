@@ -201,7 +201,8 @@ def test_cli_train_and_report(tiny_data, tmp_path, capsys) -> None:
     visited = {"visited_value_rel_mae", "visited_costate_rel_err", "visited_free_value_violations"}
     visited |= {"visited_q_agreement", "visited_q_regret_mean", "visited_q_regret_max"}
     visited |= {"x0_value_rel_mae", "n_states", "n_x0", "n_q_triples"}
-    assert set(report["a_a"]) == {"value_rel_mae", "costate_rel_err"} | visited  # the shipped data/visited is read
+    assert set(report["a_a"]) == {"value_rel_mae", "costate_rel_err", "gradient_rel_err"} | visited  # data/visited read
+    assert report["a_a"]["gradient_rel_err"] is None  # the tiny data set has no value-gradient files
     # a missing model is a clear error, not a traceback
     assert main(["value-report", "--data", str(tiny_data), "--models", str(tmp_path / "none"), "--theta", "a_a"]) == 2
     assert "train it with" in capsys.readouterr().err
@@ -223,6 +224,7 @@ def _real_test_split_present() -> bool:
 SHIPPED_VALUE_MAE_BOUND = 0.04
 MIXED_VALUE_MAE_BOUND = 0.035
 COSTATE_TARGET = 0.25
+LAMBDA_BOUND = 0.35
 SHIPPED_VISITED_VALUE_BOUND = 0.05
 SHIPPED_Q_AGREEMENT_BOUND = 0.85
 SHIPPED_X0_VALUE_BOUND = 0.055  # fresh random x0 at t = 0: measured 1.0-4.3 % (na_na 1.0-1.1 %, a_a 3.7-4.3 %)
@@ -240,7 +242,10 @@ def test_shipped_models_accuracy_on_test_split(seed) -> None:
     assert set(report) == set(THETA_PAIRS)
     for theta, r in report.items():
         assert r.value_rel_mae <= SHIPPED_VALUE_MAE_BOUND, (theta, r)
-        assert r.costate_rel_err <= COSTATE_TARGET, (theta, r)
+        # the networks fit the value gradients: their error there is the target; λ differs from ∇V by up to
+        # 30 % on a_a's test split (docs/nash.md), and the gradient files of the test split are committed
+        assert r.gradient_rel_err is not None and r.gradient_rel_err <= COSTATE_TARGET, (theta, r)
+        assert r.costate_rel_err <= LAMBDA_BOUND, (theta, r)
         assert r.visited is not None, "data/visited is shipped: value-report must measure there"
         assert r.visited["visited_value_rel_mae"] <= SHIPPED_VISITED_VALUE_BOUND, (theta, r.visited)
         assert r.visited["visited_free_value_violations"] == 0.0, (theta, r.visited)

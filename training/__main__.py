@@ -25,6 +25,7 @@ from training.errors import CLIError
 COMMANDS: dict[str, tuple[str, str]] = {
     "solve": ("training.generate_data", "solve one Nash equilibrium (BVP) from an initial state and print it"),
     "generate": ("training.generate_data", "generate the Nash data set (certified equilibria) of the θ pairs"),
+    "gradients": ("training.value_gradients", "value-gradient targets (∇ₓV, not the co-states) of the equilibria"),
     "train": ("training.train_value", "train the value network of a θ pair on the Nash data set"),
     "value-report": ("training.value_report", "accuracy of the value networks on the test split"),
     "closed-loop": ("training.value_report", "closed-loop check of the value networks against the equilibria"),

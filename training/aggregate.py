@@ -228,6 +228,10 @@ def run_aggregate(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, 
         entry.setdefault("generate_seconds", time.perf_counter() - t_gen)
         # 4: retrain on the base splits and every aggregated one so far
         splits = (*config.base_splits, *(split_name(k) for k in range(1, r + 1)))
+        if config.train.get("value_gradient"):  # the gradient targets of the new round's cases (and any missing)
+            from training.value_gradients import build_gradients
+
+            build_gradients(config.data, THETA_PAIRS, splits, config.workers, params, progress)
         todo = round_trainings(config, round_dir, splits)
         entry.setdefault("train_seconds", {}).update(train_networks(todo, config.workers, params, progress))
         entry["splits"] = list(splits)
@@ -311,6 +315,8 @@ def _cmd_aggregate(args: argparse.Namespace) -> int:
         train["max_minutes"] = args.max_minutes
     if args.train_seed is not None:
         train["seed"] = args.train_seed
+    if args.value_gradient:
+        train["value_gradient"] = True
     try:
         config = AggregateConfig(
             rounds=args.rounds,
@@ -355,5 +361,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray instance)")
     p.add_argument("--max-minutes", type=float, default=None, help="training budget per network [min]")
     p.add_argument("--train-seed", type=int, default=None, help="training seed (default TrainConfig's)")
+    p.add_argument(
+        "--value-gradient",
+        action="store_true",
+        help="fit the networks' gradients to the value gradients ∇ₓV (computed for each round's cases), not λ",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_aggregate)

@@ -32,7 +32,7 @@ import argparse
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -95,20 +95,22 @@ SHIPPED_SETTINGS: dict[str, Any] = {
     "time_stride": 3,
 }
 """How the shipped networks differ from the default :class:`TrainConfig` (``python -m training train --arch
-branched --splits train wide agg1 agg2 train_other --costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 9000
---max-minutes 9.5 --threads 2 --case-balance 0.5 --split-weight train=10 train_other=10 --time-stride 3``, seeds 0,
-1, 2; a_a and na_na use ``--arch branched_mirror``, a_na ``--swap-twin``, :data:`SHIPPED_OVERRIDES`): the
-``branched`` architecture (one head per equilibrium branch, so the value can jump where the first car changes), the
-t = 0 grid, the wide split, two aggregation rounds (states the agents reach, docs/value_networks.md) and the t = 0
-grid's other-order equilibria next to the "who goes first" switch (``generate --other-order train``: each head is
-fitted on both sides of the switch instead of extrapolating across it; weighted like the grid); C = 0.1 halves the test
-value error of C = 1 for a few points of co-state error; weighting each car's own-velocity co-state 5× (what its
-control is made of) makes argmax-Q play follow the equilibria more closely; case balance 0.5 keeps the t = 0 grid's
-small values from being drowned by the aggregated ones, and the t = 0 grid's cases weigh 10× on top (without it the
-networks fit their own training grid to only 8–9 %); every third point of each trajectory (0.03 s apart) makes each
-L-BFGS iteration 3× cheaper. One run at a time on 2 threads, stopped by its 9.5-minute clock (the networks are
-still improving there: compute is what they are short of), so retraining on another machine gives other weights of
-the same quality when it is as fast, better ones when it is faster."""
+branched --splits train wide agg1 agg2 train_other --value-gradient --costate-weight 0.1 --own-costate-weight 5
+--lbfgs-steps 9000 --max-minutes 9.5 --threads 2 --case-balance 0.5 --split-weight train=10 train_other=10
+--time-stride 3``, seeds 0, 1, 2; a_a and na_na use ``--arch branched_mirror``, a_na ``--swap-twin``,
+:data:`SHIPPED_OVERRIDES`): the ``branched`` architecture (one head per equilibrium branch, so the value can jump
+where the first car changes), the t = 0 grid, the wide split, two aggregation rounds (states the agents reach,
+docs/value_networks.md) and the t = 0 grid's other-order equilibria next to the "who goes first" switch (``generate
+--other-order train``: each head is fitted on both sides of the switch instead of extrapolating across it; weighted
+like the grid). The gradients are fitted to the equilibria's value gradients ∇ₓV (``python -m training
+gradients``), not their co-states: where the cars interact the other car's plan reacts to the state, so λ ≠ ∇ₓV,
+and decisions compare values at neighbouring states; with these targets the value and gradient data agree, and
+every error fell severalfold. C = 0.1, and each car's own-speed entry weighted 5× (what a one-step decision hinges
+on); case balance 0.5 keeps the t = 0 grid's small values from being drowned by the aggregated ones, and the t = 0
+grid's cases weigh 10× on top; every third point of each trajectory (0.03 s apart) makes each L-BFGS iteration 3×
+cheaper. One run at a time on 2 threads, stopped by its 9.5-minute clock (the networks are still improving there:
+compute is what they are short of), so retraining on another machine gives other weights of the same quality when
+it is as fast, better ones when it is faster."""
 
 SHIPPED_OVERRIDES: dict[str, dict[str, Any]] = {
     "a_a": {"arch": "branched_mirror"},
@@ -151,6 +153,10 @@ class TrainConfig:
     own_costate_weight: float = 1.0
     """Extra weight of each car's own-velocity co-state λ1[v1], λ2[v2] in the co-state error (1 = the paper's
     plain ‖∇ₓV̂ − λ‖²): the controls are made of exactly these, u_i = λ_i[v_i]/2, so argmax-Q play hinges on them."""
+    value_gradient: bool = False
+    """Fit ∇ₓV̂ to the equilibria's value gradients ∇ₓV (``python -m training gradients``) instead of their
+    co-states λ: in this game they differ where the cars interact (the other car's plan reacts to the state),
+    and decisions compare values at neighbouring states, i.e. use ∇ₓV (docs/value_networks.md)."""
     lr: float = 0.01
     """Adam learning rate at the start."""
     lr_final_fraction: float = 0.01
@@ -511,10 +517,22 @@ class _HJITerm:
 
 
 def load_training_data(
-    directory: str, theta: str, splits: tuple[str, ...], params: GameParams, certified_only: bool = True
+    directory: str,
+    theta: str,
+    splits: tuple[str, ...],
+    params: GameParams,
+    certified_only: bool = True,
+    value_gradient: bool = False,
 ) -> TrajectoryData:
-    """The points of ``splits`` of θ pair ``theta``, in the order given (:func:`training.dataset.load_splits`)."""
-    return load_splits(directory, theta, splits, params, certified_only=certified_only)
+    """The points of ``splits`` of θ pair ``theta``, in the order given (:func:`training.dataset.load_splits`);
+    with ``value_gradient`` their ``costate`` holds the value gradients ∇ₓV
+    (:func:`training.value_gradients.load_gradients`) instead of the co-states."""
+    data = load_splits(directory, theta, splits, params, certified_only=certified_only)
+    if value_gradient:
+        from training.value_gradients import load_gradients
+
+        data = replace(data, costate=load_gradients(directory, data))
+    return data
 
 
 RESOLVED_GATE = 1e-6
@@ -588,7 +606,9 @@ def train_value_model(
     torch.set_num_threads(config.threads)
     start = time.perf_counter()
     if data is None:
-        data = load_training_data(config.data, config.theta, config.splits, params, config.certified_only)
+        data = load_training_data(
+            config.data, config.theta, config.splits, params, config.certified_only, config.value_gradient
+        )
     arch = config.arch_config()
     train_cases, val_cases = split_cases(len(data.case_ids), config.val_fraction, config.seed)
     branches = case_branches(data, params) if arch.branches else None
@@ -601,7 +621,12 @@ def train_value_model(
     if use_mirror and mirror_data is None and config.data:
         mirror_data = mirror(
             load_training_data(
-                config.data, mirror_theta_pair(config.theta), config.splits, params, config.certified_only
+                config.data,
+                mirror_theta_pair(config.theta),
+                config.splits,
+                params,
+                config.certified_only,
+                config.value_gradient,
             )
         )
     if use_mirror and mirror_data is not None:
@@ -953,6 +978,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         dest="own_costate_weight",
         type=float,
         help="extra weight of λ1[v1], λ2[v2] (what the controls are made of) in the co-state error (default 1)",
+    )
+    p.add_argument(
+        "--value-gradient",
+        dest="value_gradient",
+        action="store_true",
+        default=None,
+        help="fit the gradients to the equilibria's value gradients (`python -m training gradients`), not λ",
     )
     p.add_argument(
         "--case-balance",

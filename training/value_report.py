@@ -121,6 +121,9 @@ class ValueReport:
     """``value_rel_mae`` without the tie cases (None when there are none, or nothing else)."""
     costate_rel_err_excl_ties: float | None = None
     """``costate_rel_err`` without the tie cases."""
+    gradient_rel_err: float | None = None
+    """mean‖∇ₓV̂ − ∇ₓV‖ / mean‖∇ₓV‖ against the test split's value gradients (``python -m training gradients``;
+    they differ from the co-states λ where the cars interact, docs/nash.md); None without gradient files."""
     visited: dict[str, float] | None = None
     """Accuracy where the agents look (:func:`training.visited.visited_accuracy`: ``visited_value_rel_mae``,
     ``visited_costate_rel_err``, ``visited_free_value_violations``, ``visited_q_agreement``,
@@ -128,8 +131,10 @@ class ValueReport:
 
     @property
     def meets_targets(self) -> bool:
-        """Both errors within :data:`TARGETS`."""
-        return self.value_rel_mae <= TARGETS["value_rel_mae"] and self.costate_rel_err <= TARGETS["costate_rel_err"]
+        """Both errors within :data:`TARGETS`; the gradient error is the value gradient's when it is known (the
+        networks' gradient is ∇ₓV̂, and ∇ₓV is what it estimates), else the co-states'."""
+        grad = self.costate_rel_err if self.gradient_rel_err is None else self.gradient_rel_err
+        return self.value_rel_mae <= TARGETS["value_rel_mae"] and grad <= TARGETS["costate_rel_err"]
 
 
 def default_visited_dir() -> Path:
@@ -152,6 +157,7 @@ def value_report(
     """
     from agents.value_net import ValueModelSet, load_value_model
     from training.dataset import load_split
+    from training.value_gradients import load_gradients
 
     data = default_data_dir() if data is None else data
     visited = default_visited_dir() if visited is None else Path(visited)
@@ -172,6 +178,10 @@ def value_report(
         # equilibria (car 1 first / car 2 first) have the same social value. The data set holds the car-1-first
         # one by convention (SolverSettings.symmetric_tie), but the training grid has no such x0
         # (d1 − d2 = 0.1 + 0.5k): these test trajectories sit on the edge of each branch's data.
+        try:
+            grad = accuracy(model, test.x, test.t, test.value, load_gradients(data, test))["costate_rel_err"]
+        except ValueError:  # no value-gradient files (`python -m training gradients` makes them)
+            grad = None
         tie_case = symmetric_tie(test.x0, theta_pair(theta))
         keep = ~tie_case[test.case]
         excl: dict[str, float] = {}
@@ -188,6 +198,7 @@ def value_report(
             n_points=acc["n_points"],
             n_cases=len(test.case_ids),
             n_tie_cases=int(tie_case.sum()),
+            gradient_rel_err=grad,
             visited=at_visited.get(theta),
             **excl,
         )
@@ -414,7 +425,7 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from None
     if args.json:
-        keys = ("value_rel_mae", "costate_rel_err")
+        keys = ("value_rel_mae", "costate_rel_err", "gradient_rel_err")
         table = {k: {m: getattr(r, m) for m in keys} | (r.visited or {}) for k, r in report.items()}
         print(json.dumps(_strict_json(table), indent=1, allow_nan=False))
         return 0
@@ -423,8 +434,8 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
         "and all points)"
     )
     print(
-        f"{'theta':7s} {'cases':>5s} {'points':>7s} {'value rel MAE':>14s} {'co-state rel err':>17s}  target   "
-        "| without symmetric-tie x0 (θ1 = θ2, d1 = d2): ties, value, co-state"
+        f"{'theta':7s} {'cases':>5s} {'points':>7s} {'value rel MAE':>14s} {'co-state rel err':>17s} "
+        f"{'∇V rel err':>11s}  target   | without symmetric-tie x0 (θ1 = θ2, d1 = d2): ties, value, co-state"
     )
     for theta, r in report.items():
         extra = "| -"
@@ -435,13 +446,16 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
             )
         print(
             f"{theta:7s} {r.n_cases:5d} {r.n_points:7d} {100 * r.value_rel_mae:13.2f}% "
-            f"{100 * r.costate_rel_err:16.2f}%  {'met   ' if r.meets_targets else 'MISSED'}   {extra}"
+            f"{100 * r.costate_rel_err:16.2f}% "
+            f"{'-' if r.gradient_rel_err is None else f'{100 * r.gradient_rel_err:.2f}%':>11s}  "
+            f"{'met   ' if r.meets_targets else 'MISSED'}   {extra}"
         )
     print(
         f"paper: value rel MAE {100 * PAPER_NUMBERS['value_rel_mae_na']:.2f} % (non-aggressive), "
         f"{100 * PAPER_NUMBERS['value_rel_mae_a']:.2f} % (aggressive); co-state rel err "
         f"{100 * PAPER_NUMBERS['costate_rel_err_hardest']:.2f} % (hardest case). "
-        f"Targets: <= {100 * TARGETS['value_rel_mae']:.0f} % / <= {100 * TARGETS['costate_rel_err']:.0f} %."
+        f"Targets: <= {100 * TARGETS['value_rel_mae']:.0f} % / <= {100 * TARGETS['costate_rel_err']:.0f} % (the "
+        "gradient against ∇V when `python -m training gradients` has been run, else against λ)."
     )
     if any(r.visited for r in report.values()):
         print()

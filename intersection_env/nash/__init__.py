@@ -2,12 +2,14 @@
 
 - :mod:`.bvp`: the Pontryagin boundary-value problem with analytic Jacobians;
 - :mod:`.certificate`: best responses by direct transcription (the certificate);
-- :mod:`.solver`: :func:`solve_nash`, guesses, staged meshes, selection, :class:`NashResult`.
+- :mod:`.solver`: :func:`solve_nash`, guesses, staged meshes, selection, :class:`NashResult`;
+- :mod:`.gradient`: :func:`value_gradient`, ∇ₓV of an equilibrium (not its co-state: the other car reacts).
 """
 
 from ..game import first_to_zone  # re-exported: "who goes first" has its home in intersection_env.game
 from .bvp import NashBVP, full_solution
 from .certificate import CertificateResult, CertificateSettings, best_response, certify, grid_objective
+from .gradient import value_gradient
 from .solver import (
     GUESSES,
     SYMMETRIC_TIES,
@@ -36,4 +38,5 @@ __all__ = [
     "replay_return",
     "solve_nash",
     "swap_cars",
+    "value_gradient",
 ]
