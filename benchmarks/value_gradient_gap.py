@@ -1,12 +1,15 @@
 """How far Pontryagin's co-states are from the value gradients in the Nash data set, per θ pair.
 
     python -m training gradients            # once: the value-gradient files (about 5 minutes)
-    python benchmarks/value_gradient_gap.py [--data DIR]
+    python benchmarks/value_gradient_gap.py [--data DIR] [--visited DIR]
 
 Prints, pooled over every certified case of every split, Σ‖∇ₓV − λ‖ / Σ‖∇ₓV‖ over all points and over
 the points before either car has left the zone, the same for the own-speed entries ∂V_i/∂v_i against
 λ_i[v_i] (what a one-step decision hinges on), and the median ratio λ_i[v_i] / ∂V_i/∂v_i at the cases'
-starts (docs/nash.md, "The value gradient is not the co-state").
+starts (docs/nash.md, "The value gradient is not the co-state"). Then, on a visited-state set (certified solves
+only, no network), the share of Q triples (exact best − second best > 0.1) whose exact argmax-Q grid action
+differs from the argmax of the co-state linearisation r_i + λ_i·(x⁺ − x): the decisions an open-loop equilibrium
+player (best response to the other's plan held fixed) and an exact one-step Q player make differently.
 """
 
 from __future__ import annotations
@@ -19,9 +22,23 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from agents.q_values import action_values
+from intersection_env import game
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
 from training.dataset import default_data_dir, load_manifest, load_splits
 from training.value_gradients import load_gradients
+from training.visited import DEFAULT_OUT as VISITED_DIR
+from training.visited import Q_GAP, load_visited
+
+
+class _Zero:
+    """V̂ ≡ 0: action_values then returns the step rewards r_i alone."""
+
+    theta_pairs = THETA_PAIRS
+    params = DEFAULT_PARAMS
+
+    def values(self, x, t):
+        return np.zeros((*np.shape(t), 2))
 
 
 def _rel(a: np.ndarray, b: np.ndarray) -> float:
@@ -32,6 +49,7 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default=str(default_data_dir()), help="data set (default data/nash)")
+    parser.add_argument("--visited", default=str(VISITED_DIR), help="visited-state set (default data/visited)")
     args = parser.parse_args()
     manifest = load_manifest(args.data)
     p = DEFAULT_PARAMS
@@ -50,6 +68,21 @@ def main() -> int:
             f"{100 * _rel(own_l[before], own_g[before]):.1f} % | {100 * _rel(own_l[start], own_g[start]):.1f} % | "
             f"{ratio:.2f}"
         )
+    print(f"\nexact argmax Q vs argmax of r + λ·(x⁺ − x), visited-state set {args.visited}:")
+    for p_idx, theta in enumerate(THETA_PAIRS):
+        v = load_visited(args.visited, theta)
+        rows, exact, grid = v["q_rows"], v["q"], v["grid"]
+        x, t, prev = v["x"][rows], v["t"][rows], v["prev_u"][rows]
+        r = action_values(_Zero(), x, t, prev, grid)[:, p_idx]  # (K, 2, A)
+        u = np.empty((len(rows), 2, grid.size, 2))
+        u[:, 0, :, 0], u[:, 0, :, 1] = grid, prev[:, 1, None]
+        u[:, 1, :, 0], u[:, 1, :, 1] = prev[:, 0, None], grid
+        dx = game.transition(x[:, None, None, :], u, p) - x[:, None, None, :]
+        lin = r + np.einsum("kiaj,kij->kia", dx, v["costate"][rows])
+        srt = np.sort(exact, axis=-1)
+        usable = v["q_certified"].all(axis=-1) & ((srt[..., -1] - srt[..., -2]) > Q_GAP)
+        differ = (lin.argmax(-1) != exact.argmax(-1))[usable]
+        print(f"{theta}: {100 * differ.mean():.1f} % of {usable.sum()} triples")
     return 0
 
 

@@ -217,17 +217,16 @@ def _real_test_split_present() -> bool:
     return all((theta, "test") in have for theta in THETA_PAIRS) and (MODEL_DIR / "a_a.pt").is_file()
 
 
-# Bounds asserted on the shipped models as they stand (value-report over the three seeds: test split 0.5-3.2 %
-# values, 2.4-10.0 % co-states; visited states 0.4-2.7 % values, Q argmax agreement 86.2-96.7 %; fresh x0
-# 1.0-4.3 %). The test-split value target (3 %) is met by na_na and a_a, by the mixed pairs in seeds 0 and 1
-# (2.81 %) and not in seed 2 (3.16 %, docs/value_networks.md).
-SHIPPED_VALUE_MAE_BOUND = 0.04
-MIXED_VALUE_MAE_BOUND = 0.035
+# Bounds asserted on the shipped models as they stand (value-report over the three seeds, networks fitted to the
+# value gradients: test split 0.1–0.7 % values, 0.5–2.5 % gradients against ∇V (co-states λ: up to 30 %, they are
+# not ∇V here); visited states 0.1–0.4 % values, Q argmax agreement 93.3–100.0 %; fresh x0 0.1–1.0 %;
+# docs/value_networks.md).
+SHIPPED_VALUE_MAE_BOUND = 0.015
 COSTATE_TARGET = 0.25
 LAMBDA_BOUND = 0.35
-SHIPPED_VISITED_VALUE_BOUND = 0.05
-SHIPPED_Q_AGREEMENT_BOUND = 0.85
-SHIPPED_X0_VALUE_BOUND = 0.055  # fresh random x0 at t = 0: measured 1.0-4.3 % (na_na 1.0-1.1 %, a_a 3.7-4.3 %)
+SHIPPED_VISITED_VALUE_BOUND = 0.02
+SHIPPED_Q_AGREEMENT_BOUND = 0.9
+SHIPPED_X0_VALUE_BOUND = 0.02
 
 
 @pytest.mark.skipif(
@@ -251,12 +250,6 @@ def test_shipped_models_accuracy_on_test_split(seed) -> None:
         assert r.visited["visited_free_value_violations"] == 0.0, (theta, r.visited)
         assert r.visited["visited_q_agreement"] >= SHIPPED_Q_AGREEMENT_BOUND, (theta, r.visited)
         assert r.visited["x0_value_rel_mae"] <= SHIPPED_X0_VALUE_BOUND, (theta, r.visited)
-        if theta == "na_na":  # the 3 % fresh-x0 target, met where the value has no "who goes first" jump to blur
-            assert r.value_rel_mae <= 0.03 and r.visited["x0_value_rel_mae"] <= 0.03, (theta, r)
-        if theta == "a_a":  # swap-symmetric: the test split at the 3 % target (2.7-2.9 %), x0 3.7-4.3 %
-            assert r.value_rel_mae <= 0.03 and r.visited["x0_value_rel_mae"] <= 0.05, (theta, r)
-        if theta in ("a_na", "na_a"):  # one 19-minute run for both: test 2.8-3.2 %, x0 3.0-4.1 %
-            assert r.value_rel_mae <= MIXED_VALUE_MAE_BOUND and r.visited["x0_value_rel_mae"] <= 0.045, (theta, r)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

@@ -93,6 +93,7 @@ SHIPPED_SETTINGS: dict[str, Any] = {
     "case_balance": 0.5,
     "split_weights": {"train": 10.0, "train_other": 10.0},
     "time_stride": 3,
+    "value_gradient": True,
 }
 """How the shipped networks differ from the default :class:`TrainConfig` (``python -m training train --arch
 branched --splits train wide agg1 agg2 train_other --value-gradient --costate-weight 0.1 --own-costate-weight 5
