@@ -23,12 +23,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.q_values import action_values
-from intersection_env import game
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
 from training.dataset import default_data_dir, load_manifest, load_splits
 from training.value_gradients import load_gradients
 from training.visited import DEFAULT_OUT as VISITED_DIR
-from training.visited import Q_GAP, load_visited
+from training.visited import Q_GAP, _q_successors, load_visited
 
 
 class _Zero:
@@ -74,10 +73,8 @@ def main() -> int:
         rows, exact, grid = v["q_rows"], v["q"], v["grid"]
         x, t, prev = v["x"][rows], v["t"][rows], v["prev_u"][rows]
         r = action_values(_Zero(), x, t, prev, grid)[:, p_idx]  # (K, 2, A)
-        u = np.empty((len(rows), 2, grid.size, 2))
-        u[:, 0, :, 0], u[:, 0, :, 1] = grid, prev[:, 1, None]
-        u[:, 1, :, 0], u[:, 1, :, 1] = prev[:, 0, None], grid
-        dx = game.transition(x[:, None, None, :], u, p) - x[:, None, None, :]
+        x_next = np.stack([_q_successors(xk, uk, grid, p.dt)[1] for xk, uk in zip(x, prev, strict=True)])
+        dx = x_next - x[:, None, None, :]  # (K, 2, A, 4): the successors the exact Q was solved at
         lin = r + np.einsum("kiaj,kij->kia", dx, v["costate"][rows])
         srt = np.sort(exact, axis=-1)
         usable = v["q_certified"].all(axis=-1) & ((srt[..., -1] - srt[..., -2]) > Q_GAP)

@@ -34,6 +34,7 @@ from .dataset import (
     default_data_dir,
     load_manifest,
     read_case,
+    start_step,
 )
 
 __all__ = ["GRADIENT_DIR", "VALUE_TOLERANCE", "build_gradients", "gradient_path", "load_gradients", "register"]
@@ -55,9 +56,7 @@ def _read(path: Path) -> dict[str, NDArray] | None:
     try:
         with np.load(io.BytesIO(path.read_bytes()), allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
-    except (OSError, ValueError, KeyError, EOFError):
-        return None
-    except Exception:  # a damaged zip member: recompute
+    except Exception:  # missing, unreadable or a damaged zip member: recompute
         return None
 
 
@@ -68,7 +67,7 @@ def _gradient_task(task: tuple) -> tuple[str, dict[str, NDArray]]:
     arrays = read_case(directory, entry["file"], entry.get("sha256"))
     t = arrays["t"].astype(np.float64)
     t0 = float(entry.get("t0", 0.0))
-    shifted = params.remaining(round((params.horizon - t0) / params.dt))
+    shifted = params.remaining(params.n_steps - start_step(t0, params))
     x = arrays["x"].astype(np.float64)
     grad, value = value_gradient(
         x[0], theta_pair(entry["theta"]), t - t0, x, arrays["costate"].astype(np.float64), params=shifted
@@ -118,7 +117,6 @@ def build_gradients(
             continue
         todo.append((cid, str(directory), entry, params.to_dict()))
     counts = {"done": 0, "kept": kept, "failed": 0}
-    (directory / GRADIENT_DIR).mkdir(exist_ok=True)
     bar = tqdm(total=len(todo), desc="value gradients", unit="case", disable=not progress or not todo)
 
     def record(cid: str, arrays: dict[str, NDArray]) -> None:

@@ -80,25 +80,30 @@ def accuracy(
     value: NDArray,
     costate: NDArray,
     chunk: int = 65536,
+    gradient: NDArray | None = None,
 ) -> dict[str, float]:
     """Test errors of ``model`` on points (x (M, 4), t (M,)) with targets value (M, 2), costate (M, 2, 4).
 
     ``model(x, t) -> (M, 2)`` and ``model.costate(x, t) -> (M, 2, 4)`` (a ``ValueModel``). Returns
     ``value_rel_mae`` = mean|V̂ − V| / mean|V| and ``costate_rel_err`` = mean‖∇V̂ − λ‖ / mean‖λ‖, both
-    pooled over both players and all points, and ``n_points`` = M.
+    pooled over both players and all points, and ``n_points`` = M; with ``gradient`` (M, 2, 4), a second
+    target for ∇V̂ (the value gradients), also ``gradient_rel_err`` = mean‖∇V̂ − ∇V‖ / mean‖∇V‖ from the same
+    ∇V̂.
     """
-    v_err = lam_err = 0.0
+    targets = {"costate_rel_err": costate} | ({} if gradient is None else {"gradient_rel_err": gradient})
+    v_err = 0.0
+    err = dict.fromkeys(targets, 0.0)
     for s in range(0, len(t), chunk):
         sl = slice(s, s + chunk)
         v_err += float(np.abs(model(x[sl], t[sl]) - value[sl]).sum())
-        lam_err += float(np.linalg.norm(model.costate(x[sl], t[sl]) - costate[sl], axis=-1).sum())
+        lam_hat = model.costate(x[sl], t[sl])
+        for name, target in targets.items():
+            err[name] += float(np.linalg.norm(lam_hat - target[sl], axis=-1).sum())
     v_norm = float(np.abs(value).astype(np.float64).sum())
-    lam_norm = float(np.linalg.norm(costate.astype(np.float64), axis=-1).sum())
-    return {
-        "value_rel_mae": v_err / max(v_norm, 1e-300),
-        "costate_rel_err": lam_err / max(lam_norm, 1e-300),
-        "n_points": len(t),
-    }
+    out = {"value_rel_mae": v_err / max(v_norm, 1e-300)}
+    for name, target in targets.items():
+        out[name] = err[name] / max(float(np.linalg.norm(target.astype(np.float64), axis=-1).sum()), 1e-300)
+    return out | {"n_points": len(t)}
 
 
 @dataclass(frozen=True)
@@ -173,15 +178,15 @@ def value_report(
     for theta in names:
         model = loaded[theta]
         test = load_split(data, theta, "test", params)
-        acc = accuracy(model, test.x, test.t, test.value, test.costate)
+        try:
+            gradient = load_gradients(data, test)
+        except ValueError:  # no value-gradient files (`python -m training gradients` makes them)
+            gradient = None
+        acc = accuracy(model, test.x, test.t, test.value, test.costate, gradient=gradient)
         # Diagnostic beside the metric: with θ1 = θ2 and d1 = d2 the game is symmetric and the two mirror-image
         # equilibria (car 1 first / car 2 first) have the same social value. The data set holds the car-1-first
         # one by convention (SolverSettings.symmetric_tie), but the training grid has no such x0
         # (d1 − d2 = 0.1 + 0.5k): these test trajectories sit on the edge of each branch's data.
-        try:
-            grad = accuracy(model, test.x, test.t, test.value, load_gradients(data, test))["costate_rel_err"]
-        except ValueError:  # no value-gradient files (`python -m training gradients` makes them)
-            grad = None
         tie_case = symmetric_tie(test.x0, theta_pair(theta))
         keep = ~tie_case[test.case]
         excl: dict[str, float] = {}
@@ -198,7 +203,7 @@ def value_report(
             n_points=acc["n_points"],
             n_cases=len(test.case_ids),
             n_tie_cases=int(tie_case.sum()),
-            gradient_rel_err=grad,
+            gradient_rel_err=acc.get("gradient_rel_err"),
             visited=at_visited.get(theta),
             **excl,
         )

@@ -21,11 +21,10 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.integrate import solve_bvp
 
 from ..params import DEFAULT_PARAMS, GameParams
 from .bvp import N_BVP, NashBVP, full_solution
-from .solver import SolverSettings, _dense_mesh, _solve_guess, _zone_events
+from .solver import SolverSettings, _bvp_stage, _dense_mesh, _solve_guess, _zone_events
 
 __all__ = ["DEFAULT_DELTA", "value_gradient"]
 
@@ -118,17 +117,7 @@ def value_gradient(
 
     def solve(start: NDArray) -> tuple[NDArray, NDArray] | None:
         prob = NashBVP(start, theta, params)
-        res = solve_bvp(
-            prob.fun,
-            prob.bc,
-            base.x,
-            base.y,
-            fun_jac=prob.fun_jac,
-            bc_jac=prob.bc_jac,
-            tol=settings.tol,
-            bc_tol=settings.bc_tol,
-            max_nodes=_MAX_NODES,
-        )
+        res = _bvp_stage(prob, base.x, base.y, settings, _MAX_NODES)  # warm start: a Newton step or two
         return sample(prob, res) if res.status == 0 else None
 
     centre = sample(NashBVP(x0, theta, params), base)

@@ -347,21 +347,26 @@ def _zone_events(t: NDArray, x: NDArray, theta: tuple[float, float], params: Gam
 
 
 # --------------------------------------------------------------------------- solve
+def _bvp_stage(prob: NashBVP, mesh: NDArray, y: NDArray, settings: SolverSettings, max_nodes: int):
+    """One ``solve_bvp`` run of ``prob`` from (mesh, y) with the settings' tolerances and analytic Jacobians."""
+    return solve_bvp(
+        prob.fun,
+        prob.bc,
+        mesh,
+        y,
+        fun_jac=prob.fun_jac,
+        bc_jac=prob.bc_jac,
+        tol=settings.tol,
+        bc_tol=settings.bc_tol,
+        max_nodes=max_nodes,
+    )
+
+
 def _solve_guess(prob: NashBVP, mesh: NDArray, y: NDArray, settings: SolverSettings):
     """Staged solve_bvp from one guess; returns the converged scipy result or None, and stages used."""
     params = prob.params
     for stage in range(settings.max_stages):
-        res = solve_bvp(
-            prob.fun,
-            prob.bc,
-            mesh,
-            y,
-            fun_jac=prob.fun_jac,
-            bc_jac=prob.bc_jac,
-            tol=settings.tol,
-            bc_tol=settings.bc_tol,
-            max_nodes=settings.stage_nodes,
-        )
+        res = _bvp_stage(prob, mesh, y, settings, settings.stage_nodes)
         if res.status == 0:
             return res, stage + 1
         if res.status == 2:  # singular Jacobian: this guess is hopeless
