@@ -1,5 +1,6 @@
 """Dataset aggregation: the rounds' draws, what they leave out, and resuming a round."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -99,3 +100,26 @@ def test_a_round_with_swap_twins_trains_each_mirror_pair_once_and_mends_a_missin
     w = load_value_model("na_a", round_dir, params=None)(x, t)
     np.testing.assert_allclose(w, v[:, ::-1], rtol=1e-6, atol=1e-6)
     assert not np.allclose(w, v)  # the swap matters at these states
+
+
+def test_a_value_gradient_round_builds_the_new_cases_gradients_and_trains_on_them(tmp_path: Path):
+    """``aggregate --value-gradient``: every certified case of the new round gets its ∇ₓV file (keyed by the
+    case bytes) before the round's networks train on those targets; a rerun recomputes nothing."""
+    from training.value_gradients import build_gradients, gradient_path
+
+    tiny = {"epochs": 2, "lbfgs_steps": 0, "val_fraction": 0.0, "max_minutes": 0.2, "value_gradient": True}
+    cfg = AggregateConfig(
+        rounds=1, n_states=1, data=str(tmp_path / "data"), out=str(tmp_path / "out"), base_splits=(),
+        visited=str(tmp_path / "no_visited"), workers=1, train=tiny,
+    )  # fmt: skip
+    run_aggregate(cfg, progress=False)
+    manifest = load_manifest(cfg.data)
+    certified = {cid: c for cid, c in manifest["cases"].items() if c["split"] == "agg1" and c["certified"]}
+    assert certified
+    for cid, c in certified.items():
+        with np.load(gradient_path(cfg.data, cid)) as g:
+            assert str(g["case_sha256"]) == c["sha256"]
+            assert g["gradient"].shape[1:] == (2, 4)
+    saved = json.loads((tmp_path / "out" / "round1" / "a_a.json").read_text())
+    assert saved["train_config"]["value_gradient"] is True
+    assert build_gradients(cfg.data, splits=["agg1"], workers=1, progress=False)["done"] == 0

@@ -115,7 +115,12 @@ it is as fast, better ones when it is faster."""
 
 SHIPPED_OVERRIDES: dict[str, dict[str, Any]] = {
     "a_a": {"arch": "branched_mirror"},
-    "na_na": {"arch": "branched_mirror", "splits": ("train", "wide", "agg1", "agg2"), "split_weights": {"train": 10.0}},
+    "na_na": {
+        "arch": "branched_mirror",
+        "splits": ("train", "wide", "agg1", "agg2"),
+        "split_weights": {"train": 10.0},
+        "costate_weight": 1.0,
+    },
     "a_na": {"swap_twin": True, "max_minutes": 19.0, "lbfgs_steps": 20000},
 }
 """Per θ pair departures from :data:`SHIPPED_SETTINGS`: the pairs with θ1 = θ2 use the swap-symmetric
@@ -126,7 +131,10 @@ pairs better t = 0 values and worse decisions at the visited states, so they kee
 (docs/value_networks.md). The a_na run writes two models, so it gets the clock of two: 19 minutes, 9.5 per model
 (11 720–12 100 L-BFGS iterations; with 9.5 minutes test value 3.04–3.24 % against 2.81–3.16 %). na_na keeps its
 networks trained without ``train_other``: with them (seed 0, measured) its test value 0.49 -> 0.50 %, fresh x0 1.04 ->
-1.18 %, finer-set Q agreement 97.6 -> 95.2 %, i.e. no gain where its errors were the smallest already."""
+1.18 %, finer-set Q agreement 97.6 -> 95.2 %, i.e. no gain where its errors were the smallest already. na_na fits
+the gradients with C = 1 instead of 0.1 (value-gradient targets agree with the values, so a larger weight no longer
+pulls them apart): decisions at the visited states as good or better in every seed; a_a lost with it (seed 0,
+docs/value_networks.md)."""
 
 SHIPPED_TWINS: dict[str, str] = {"na_a": "a_na"}
 """Shipped models that are another pair's network read with the cars swapped (``swap_twin``), by the pair trained."""
