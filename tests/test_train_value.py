@@ -593,7 +593,7 @@ def test_swap_twin_run_writes_the_mirror_pair_beside_it(tmp_path, capsys) -> Non
     with pytest.raises(ValueError, match="swap_twin needs a θ pair with θ1 ≠ θ2"):
         TrainConfig(theta="a_a", swap_twin=True)
     assert main(["train", "--theta", "na_na", "--swap-twin", "--out", str(out)]) == 2
-    assert "--swap-twin is for the mixed θ pairs" in capsys.readouterr().err
+    assert "swap_twin needs a θ pair with θ1 ≠ θ2" in capsys.readouterr().err
 
 
 def test_train_cli_theta_spellings_and_bad_theta(tmp_path, capsys) -> None:

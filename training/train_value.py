@@ -909,16 +909,21 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out {out} is a file; give a directory for the <theta>.pt models")
     twins = bool(args.swap_twin)
-    if twins and any(mirror_theta_pair(th) == th for th in thetas):
-        raise CLIError("--swap-twin is for the mixed θ pairs (a_na, na_a); a_a and na_na are their own mirror pairs")
-    todo = []
+    todo: list[TrainConfig] = []
     for theta in thetas:  # every refusal before any training
-        if twins and mirror_theta_pair(theta) in todo:
+        if twins and mirror_theta_pair(theta) in [c.theta for c in todo]:
             continue  # one run writes both
-        paths = run_model_paths(theta, out, twins)
+        overrides = {
+            f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name, None) is not None
+        }
+        try:
+            config = TrainConfig(**{**overrides, "theta": theta})
+        except ValueError as exc:
+            raise CLIError(str(exc)) from None
+        paths = run_model_paths(config.theta, out, twins)
         there = [p for p in paths if p.exists()]
         if there and args.skip_existing and len(there) == len(paths):
-            print(f"{theta}: {', '.join(map(str, there))} exist(s), skipped (--skip-existing)")
+            print(f"{config.theta}: {', '.join(map(str, there))} exist(s), skipped (--skip-existing)")
         elif there and not args.force:
             raise CLIError(
                 f"{there[0]} already holds a model; pass --force to replace it"
@@ -926,14 +931,10 @@ def _cmd_train(args: argparse.Namespace) -> int:
                 + ", or another --out"
             )
         else:
-            todo.append(theta)
-    for theta in todo:
-        overrides = {
-            f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name, None) is not None
-        }
-        overrides["theta"] = theta
+            todo.append(config)
+    for config in todo:
+        theta = config.theta
         try:
-            config = TrainConfig(**overrides)
             result = run_train(config, progress=not args.no_progress, force=True)
         except (ValueError, FileNotFoundError) as exc:
             raise CLIError(str(exc)) from None

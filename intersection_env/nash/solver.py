@@ -389,6 +389,8 @@ class _Candidate:
         self.fine_t = np.linspace(0.0, prob.params.horizon, n_fine)
         self.fine = full_solution(prob, self.fine_t, res.sol(self.fine_t))
         self.values = self.fine["value"][0].copy()
+        self.first = int(first_to_zone(self.fine_t, self.fine["x"], prob.params))
+        """Who reaches the zone first on the dense trajectory (1 or 2)."""
 
     def control(self, t: NDArray) -> NDArray:
         return self.prob.controls(self.res.sol(t))
@@ -467,7 +469,7 @@ def solve_nash(
         dup = next((c for c in distinct if np.allclose(c.values, cand.values, rtol=1e-4, atol=1e-3)), None)
         if dup is not None:
             entry["duplicate_of"] = dup.guess
-        elif first is not None and int(first_to_zone(cand.fine_t, cand.fine["x"], params)) != first:
+        elif first is not None and cand.first != first:
             entry["other_order"] = True  # not an equilibrium of the order asked for
         else:
             distinct.append(cand)
@@ -523,7 +525,6 @@ def solve_nash(
             theta=theta,
         )
     arrays = chosen(chosen.res.x)
-    order = int(first_to_zone(chosen.fine_t, chosen.fine["x"], params))
     result = NashResult(
         status=status,
         message=message,
@@ -533,7 +534,7 @@ def solve_nash(
         guess=chosen.guess,
         seconds=time.perf_counter() - start,
         t=chosen.res.x.copy(),
-        first=order,
+        first=chosen.first,
         sol=chosen,
         candidates=candidates,
         certificate=cert,
@@ -541,7 +542,8 @@ def solve_nash(
         theta=theta,
         **arrays,
     )
-    if bool(symmetric_tie(x0, theta)) and order == 2 and settings.symmetric_tie == "car_1_first" and first is None:
+    car_2_first_tie = bool(symmetric_tie(x0, theta)) and chosen.first == 2
+    if car_2_first_tie and settings.symmetric_tie == "car_1_first" and first is None:
         result = swap_cars(result)
         result.message += "; symmetric instance: returned as the mirror image with car 1 first"
     return result
