@@ -909,13 +909,11 @@ def _cmd_train(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out {out} is a file; give a directory for the <theta>.pt models")
     twins = bool(args.swap_twin)
+    overrides = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name, None) is not None}
     todo: list[TrainConfig] = []
     for theta in thetas:  # every refusal before any training
         if twins and mirror_theta_pair(theta) in [c.theta for c in todo]:
             continue  # one run writes both
-        overrides = {
-            f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name, None) is not None
-        }
         try:
             config = TrainConfig(**{**overrides, "theta": theta})
         except ValueError as exc:
@@ -933,17 +931,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
         else:
             todo.append(config)
     for config in todo:
-        theta = config.theta
         try:
             result = run_train(config, progress=not args.no_progress, force=True)
         except (ValueError, FileNotFoundError) as exc:
             raise CLIError(str(exc)) from None
         m = result.metrics
         val = m.get("val", m["train"])
-        paths = run_model_paths(theta, config.out, twins)
+        paths = run_model_paths(config.theta, config.out, twins)
         twin = f" and {paths[1]} (its swap twin)" if twins else ""
         print(
-            f"{theta}: {m['train_seconds']:.0f} s, {m['steps']} steps ({m['stop_reason']}), validation "
+            f"{config.theta}: {m['train_seconds']:.0f} s, {m['steps']} steps ({m['stop_reason']}), validation "
             f"value rel MAE {100 * val['value_rel_mae']:.2f} %, co-state rel err "
             f"{100 * val['costate_rel_err']:.2f} % -> {paths[0]}{twin}"
         )
