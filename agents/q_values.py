@@ -24,6 +24,7 @@ from .protocols import ValueSet
 __all__ = [
     "DEFAULT_GRID",
     "action_values",
+    "candidate_actions",
     "check_grid",
     "greedy_action_index",
     "pair_order",
@@ -87,6 +88,19 @@ def pair_order(value_set: ValueSet, needed: Iterable[str] = THETA_PAIRS) -> NDAr
     return np.array([names.index(p) if p in names else -1 for p in THETA_PAIRS], dtype=np.intp)
 
 
+def candidate_actions(prev_u: ArrayLike, grid: ArrayLike) -> NDArray[np.float64]:
+    """The joint actions a one-step decision compares: ``u[..., i, a]`` = (u1, u2) [m/s²] with car i playing
+    ``grid[a]`` and the other car its previous action; ``prev_u`` (..., 2), ``grid`` (A,) -> (..., 2, A, 2)."""
+    prev_u = np.asarray(prev_u, dtype=np.float64)
+    grid = np.asarray(grid, dtype=np.float64)
+    u = np.empty((*prev_u.shape[:-1], 2, grid.size, 2))
+    u[..., 0, :, 0] = grid
+    u[..., 0, :, 1] = prev_u[..., 1, None]
+    u[..., 1, :, 0] = prev_u[..., 0, None]
+    u[..., 1, :, 1] = grid
+    return u
+
+
 def action_values(
     value_set: ValueSet,
     x: ArrayLike,
@@ -144,12 +158,7 @@ def action_values(
     theta = _theta_array(names)  # (P, 2)
     n_pairs = theta.shape[0]
 
-    # joint candidate actions u[n, i, a] = (u1, u2): car i varies, the other keeps its previous action
-    u = np.empty((n, 2, n_act, 2))
-    u[:, 0, :, 0] = grid
-    u[:, 0, :, 1] = prev_u[:, 1, None]
-    u[:, 1, :, 0] = prev_u[:, 0, None]
-    u[:, 1, :, 1] = grid
+    u = candidate_actions(prev_u, grid)  # (N, 2, A, 2): car i varies, the other keeps its previous action
     x_next = game.transition(x[:, None, None, :], u, params)  # (N, 2, A, 4)
 
     last = t + dt >= horizon - _TIME_TOL

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from analytic_values import AnalyticValueSet
 
-from agents.q_values import DEFAULT_GRID, action_values, check_grid, greedy_action_index, pair_order
+from agents.q_values import DEFAULT_GRID, action_values, candidate_actions, check_grid, greedy_action_index, pair_order
 from intersection_env.dynamics import step
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
 from intersection_env.rewards import running_reward, terminal_reward
@@ -196,3 +196,17 @@ def test_greedy_choice_breaks_ties_by_grid_order():
     q[1, 0, 1] = [2, 9, 9, 1, 0]
     q[1, 3, 1] = [9, 0, 0, 0, 0]  # not the planning pair: must be ignored
     np.testing.assert_array_equal(greedy_action_index(q, np.array([[1, 2], [3, 0]])), [[1, 0], [4, 1]])
+
+
+def test_candidate_actions_pair_each_grid_action_with_the_other_cars_previous_one():
+    """u[..., i, a] = (grid[a], prev u2) for car 1 and (prev u1, grid[a]) for car 2, by hand, for one state and a
+    batch of two."""
+    grid = np.array([-5.0, 0.0, 10.0])
+    u = candidate_actions([3.0, -2.0], grid)
+    assert u.shape == (2, 3, 2)
+    np.testing.assert_array_equal(u[0], [[-5.0, -2.0], [0.0, -2.0], [10.0, -2.0]])
+    np.testing.assert_array_equal(u[1], [[3.0, -5.0], [3.0, 0.0], [3.0, 10.0]])
+    batch = candidate_actions([[3.0, -2.0], [7.0, 0.0]], grid)
+    assert batch.shape == (2, 2, 3, 2)
+    np.testing.assert_array_equal(batch[0], u)
+    np.testing.assert_array_equal(batch[1, 1], [[7.0, -5.0], [7.0, 0.0], [7.0, 10.0]])

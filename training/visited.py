@@ -53,7 +53,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from agents.protocols import ValueSet
-from agents.q_values import action_values
+from agents.q_values import action_values, candidate_actions
 from intersection_env.dynamics import step
 from intersection_env.game import free_value
 from intersection_env.nash import SolverSettings, solve_nash
@@ -229,9 +229,7 @@ def query_states(
 
 def _q_successors(x: NDArray, prev_u: NDArray, grid: NDArray, dt: float) -> tuple[NDArray, NDArray]:
     """Joint actions u (2, A, 2) and next states x⁺ (2, A, 4): car i plays grid[a], the other its previous action."""
-    u = np.empty((2, grid.size, 2))
-    u[0, :, 0], u[0, :, 1] = grid, prev_u[1]
-    u[1, :, 0], u[1, :, 1] = prev_u[0], grid
+    u = candidate_actions(prev_u, grid)
     return u, step(np.broadcast_to(x, (2, grid.size, 4)), u, dt)
 
 
