@@ -252,6 +252,30 @@ def test_shipped_models_accuracy_on_test_split(seed) -> None:
         assert r.visited["x0_value_rel_mae"] <= SHIPPED_X0_VALUE_BOUND, (theta, r.visited)
 
 
+@pytest.mark.skipif(
+    not _real_test_split_present(),
+    reason="data/nash has no test split (regenerate: `python -m training generate`), or no shipped models",
+)
+def test_value_report_gives_the_exact_gradients_distance_from_the_costates() -> None:
+    """``gradient_costate_gap`` is mean‖∇V − λ‖ / mean‖λ‖ of the targets (by hand), and the network's λ error lies
+    within the triangle inequality's band around it: |err_λ − gap| ≤ err_∇V · mean‖∇V‖ / mean‖λ‖."""
+    from training.value_gradients import load_gradients
+
+    report = value_report(REPO_DATA, thetas=("a_a", "na_na"))
+    for theta, r in report.items():
+        test = load_split(REPO_DATA, theta, "test")
+        grad = load_gradients(REPO_DATA, test).astype(np.float64)
+        lam = test.costate.astype(np.float64)
+        lam_norm = np.linalg.norm(lam, axis=-1).sum()
+        pairs = zip(grad.reshape(-1, 4), lam.reshape(-1, 4), strict=True)
+        gap = sum(np.sqrt(((g - c) ** 2).sum()) for g, c in pairs) / lam_norm
+        assert r.gradient_costate_gap == pytest.approx(gap, rel=1e-9)
+        band = r.gradient_rel_err * np.linalg.norm(grad, axis=-1).sum() / lam_norm
+        assert abs(r.costate_rel_err - r.gradient_costate_gap) <= band * (1 + 1e-6), (theta, r)
+    # a_a: the exact value gradients alone are further than the 25 % λ target from the co-states (docs)
+    assert report["a_a"].gradient_costate_gap > COSTATE_TARGET
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_shipped_models_were_trained_with_the_documented_settings(seed) -> None:
     """Every shipped file's saved TrainConfig is the default one with SHIPPED_SETTINGS (what the docs say)."""

@@ -129,6 +129,10 @@ class ValueReport:
     gradient_rel_err: float | None = None
     """mean‖∇ₓV̂ − ∇ₓV‖ / mean‖∇ₓV‖ against the test split's value gradients (``python -m training gradients``;
     they differ from the co-states λ where the cars interact, docs/nash.md); None without gradient files."""
+    gradient_costate_gap: float | None = None
+    """mean‖∇ₓV − λ‖ / mean‖λ‖ of the exact targets themselves: the co-state error of a network whose gradients
+    were exactly ∇ₓV (one that fits ∇ₓV to ``gradient_rel_err`` is within that much of it, by the triangle
+    inequality); None without gradient files."""
     visited: dict[str, float] | None = None
     """Accuracy where the agents look (:func:`training.visited.visited_accuracy`: ``visited_value_rel_mae``,
     ``visited_costate_rel_err``, ``visited_free_value_violations``, ``visited_q_agreement``,
@@ -183,6 +187,10 @@ def value_report(
         except ValueError:  # no value-gradient files (`python -m training gradients` makes them)
             gradient = None
         acc = accuracy(model, test.x, test.t, test.value, test.costate, gradient=gradient)
+        gap = None
+        if gradient is not None:
+            lam = test.costate.astype(np.float64)
+            gap = float(np.linalg.norm(gradient - lam, axis=-1).sum() / max(np.linalg.norm(lam, axis=-1).sum(), 1e-300))
         # Diagnostic beside the metric: with θ1 = θ2 and d1 = d2 the game is symmetric and the two mirror-image
         # equilibria (car 1 first / car 2 first) have the same social value. The data set holds the car-1-first
         # one by convention (SolverSettings.symmetric_tie), but the training grid has no such x0
@@ -204,6 +212,7 @@ def value_report(
             n_cases=len(test.case_ids),
             n_tie_cases=int(tie_case.sum()),
             gradient_rel_err=acc.get("gradient_rel_err"),
+            gradient_costate_gap=gap,
             visited=at_visited.get(theta),
             **excl,
         )
@@ -430,7 +439,7 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from None
     if args.json:
-        keys = ("value_rel_mae", "costate_rel_err", "gradient_rel_err")
+        keys = ("value_rel_mae", "costate_rel_err", "gradient_rel_err", "gradient_costate_gap")
         table = {k: {m: getattr(r, m) for m in keys} | (r.visited or {}) for k, r in report.items()}
         print(json.dumps(_strict_json(table), indent=1, allow_nan=False))
         return 0
@@ -440,7 +449,8 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
     )
     print(
         f"{'theta':7s} {'cases':>5s} {'points':>7s} {'value rel MAE':>14s} {'co-state rel err':>17s} "
-        f"{'∇V rel err':>11s}  target   | without symmetric-tie x0 (θ1 = θ2, d1 = d2): ties, value, co-state"
+        f"{'∇V rel err':>11s} {'(∇V vs λ)':>10s}  target   "
+        "| without symmetric-tie x0 (θ1 = θ2, d1 = d2): ties, value, co-state"
     )
     for theta, r in report.items():
         extra = "| -"
@@ -452,7 +462,8 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
         print(
             f"{theta:7s} {r.n_cases:5d} {r.n_points:7d} {100 * r.value_rel_mae:13.2f}% "
             f"{100 * r.costate_rel_err:16.2f}% "
-            f"{'-' if r.gradient_rel_err is None else f'{100 * r.gradient_rel_err:.2f}%':>11s}  "
+            f"{'-' if r.gradient_rel_err is None else f'{100 * r.gradient_rel_err:.2f}%':>11s} "
+            f"{'-' if r.gradient_costate_gap is None else f'{100 * r.gradient_costate_gap:.1f}%':>10s}  "
             f"{'met   ' if r.meets_targets else 'MISSED'}   {extra}"
         )
     print(
@@ -460,7 +471,8 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
         f"{100 * PAPER_NUMBERS['value_rel_mae_a']:.2f} % (aggressive); co-state rel err "
         f"{100 * PAPER_NUMBERS['costate_rel_err_hardest']:.2f} % (hardest case). "
         f"Targets: <= {100 * TARGETS['value_rel_mae']:.0f} % / <= {100 * TARGETS['costate_rel_err']:.0f} % (the "
-        "gradient against ∇V when `python -m training gradients` has been run, else against λ)."
+        "gradient against ∇V when `python -m training gradients` has been run, else against λ). (∇V vs λ): the exact "
+        "value gradients' own distance from the co-states, the co-state error of a network with exact ∇V."
     )
     if any(r.visited for r in report.values()):
         print()
