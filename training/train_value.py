@@ -433,6 +433,17 @@ def _loss(
     return lv + c * ll + lb, lv, ll
 
 
+def _objective(net, batch, scales, config, hji=None):
+    """What both optimisers minimise on ``batch``: the supervised loss (:func:`_loss`, with graph), the weight
+    penalty and W·HJI; returns (total, value loss, co-state loss, HJI loss or None)."""
+    loss, lv, ll = _loss(net, batch, scales[0], scales[1], config.costate_weight, True, config.own_costate_weight)
+    loss = loss + weight_penalty(net, config.weight_decay)
+    lh = hji(net) if hji is not None else None
+    if lh is not None:
+        loss = loss + hji.weight * lh
+    return loss, lv, ll, lh
+
+
 BRANCH_MARGIN = 10.0
 """The other branch's social penalty must exceed the data's branch by this many ``branch_width``s (w ≥ 0.99995)."""
 
@@ -724,11 +735,7 @@ def _fit_values(net, train, val, scales, config, gen, deadline, desc, progress, 
         else:
             batch = train
         opt.zero_grad(set_to_none=True)
-        loss, lv, ll = _loss(net, batch, s_v2, s_l2, config.costate_weight, True, config.own_costate_weight)
-        loss = loss + weight_penalty(net, config.weight_decay)
-        lh = hji(net) if hji is not None else None
-        if lh is not None:
-            loss = loss + hji.weight * lh
+        loss, lv, ll, lh = _objective(net, batch, scales, config, hji)
         if torch.isfinite(loss):  # a minibatch whose loss or gradient is not finite is skipped, never applied
             loss.backward()
             if _finite_grads(net):
@@ -810,10 +817,7 @@ def _polish_lbfgs(net, train, val, scales, config, best, deadline, history, prog
 
     def closure():
         opt.zero_grad(set_to_none=True)
-        loss = _loss(net, train, s_v2, s_l2, c, True, config.own_costate_weight)[0]
-        loss = loss + weight_penalty(net, config.weight_decay)
-        if hji is not None:
-            loss = loss + hji.weight * hji(net)
+        loss = _objective(net, train, scales, config, hji)[0]
         if torch.isfinite(loss):
             loss.backward()
             if _finite_grads(net):
