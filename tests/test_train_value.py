@@ -201,8 +201,11 @@ def test_cli_train_and_report(tiny_data, tmp_path, capsys) -> None:
     visited = {"visited_value_rel_mae", "visited_costate_rel_err", "visited_free_value_violations"}
     visited |= {"visited_q_agreement", "visited_q_regret_mean", "visited_q_regret_max"}
     visited |= {"x0_value_rel_mae", "n_states", "n_x0", "n_q_triples"}
-    assert set(report["a_a"]) == {"value_rel_mae", "costate_rel_err", "gradient_rel_err"} | visited  # data/visited read
-    assert report["a_a"]["gradient_rel_err"] is None  # the tiny data set has no value-gradient files
+    visited |= {"visited_q_agreement_by_set", "n_q_triples_by_set"}  # the shipped sets, pooled
+    test_keys = {"value_rel_mae", "costate_rel_err", "gradient_rel_err", "gradient_costate_gap"}
+    assert set(report["a_a"]) == test_keys | visited
+    # the tiny data set has no value-gradient files
+    assert report["a_a"]["gradient_rel_err"] is None and report["a_a"]["gradient_costate_gap"] is None
     # a missing model is a clear error, not a traceback
     assert main(["value-report", "--data", str(tiny_data), "--models", str(tmp_path / "none"), "--theta", "a_a"]) == 2
     assert "train it with" in capsys.readouterr().err
@@ -219,13 +222,13 @@ def _real_test_split_present() -> bool:
 
 # Bounds asserted on the shipped models as they stand (value-report over the three seeds, networks fitted to the
 # value gradients: test split 0.1–0.7 % values, 0.5–2.5 % gradients against ∇V (co-states λ: up to 30 %, they are
-# not ∇V here); visited states 0.1–0.4 % values, Q argmax agreement 93.3–100.0 %; fresh x0 0.1–1.0 %;
-# docs/value_networks.md).
+# not ∇V here); at the visited states of the two shipped sets, pooled: values 0.1–1.0 %, Q argmax agreement
+# 96.5–100 % (the target is 95 %); fresh x0 0.1–0.9 %; docs/value_networks.md).
 SHIPPED_VALUE_MAE_BOUND = 0.015
 COSTATE_TARGET = 0.25
 LAMBDA_BOUND = 0.35
 SHIPPED_VISITED_VALUE_BOUND = 0.02
-SHIPPED_Q_AGREEMENT_BOUND = 0.9
+SHIPPED_Q_AGREEMENT_BOUND = 0.95
 SHIPPED_X0_VALUE_BOUND = 0.02
 
 
@@ -246,6 +249,9 @@ def test_shipped_models_accuracy_on_test_split(seed) -> None:
         assert r.gradient_rel_err is not None and r.gradient_rel_err <= COSTATE_TARGET, (theta, r)
         assert r.costate_rel_err <= LAMBDA_BOUND, (theta, r)
         assert r.visited is not None, "data/visited is shipped: value-report must measure there"
+        # both shipped sets are pooled; their triples add up
+        assert set(r.visited["n_q_triples_by_set"]) == {"visited", "visited_1313", "visited_1414"}, r.visited
+        assert sum(r.visited["n_q_triples_by_set"].values()) == r.visited["n_q_triples"]
         assert r.visited["visited_value_rel_mae"] <= SHIPPED_VISITED_VALUE_BOUND, (theta, r.visited)
         assert r.visited["visited_free_value_violations"] == 0.0, (theta, r.visited)
         assert r.visited["visited_q_agreement"] >= SHIPPED_Q_AGREEMENT_BOUND, (theta, r.visited)

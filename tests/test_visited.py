@@ -222,7 +222,8 @@ class _LinearSet:
         return self.model(x, t)
 
 
-def test_visited_accuracy_against_a_hand_computation(tmp_path):
+def _hand_set() -> dict[str, np.ndarray]:
+    """Three rollout states (one uncertified), two with exact Q, two fresh x0 (one uncertified)."""
     nan = math.nan
     x = np.array([[20.0, 18.0, 25.0, 18.0], [22.0, 18.5, 27.0, 18.0], [21.0, 18.0, 40.0, 18.0]])
     value = np.array([[-9.0, 2.0], [-1.0, 1.0], [100.0, 100.0]])  # row 2 not certified: not ground truth
@@ -239,28 +240,29 @@ def test_visited_accuracy_against_a_hand_computation(tmp_path):
     )
     q_cert = np.ones((2, 2, 5), dtype=bool)
     q_cert[1, 1, 3] = False
-    _write_npz(
-        tmp_path / "a_na.npz",
-        {
-            "theta": np.array([1.0, 5.0]),
-            "grid": np.array(DEFAULT_ACTION_GRID),
-            "x": x,
-            "t": np.full(3, 0.5),
-            "k": np.full(3, 10),
-            "prev_u": np.zeros((3, 2)),
-            "source": np.array(["s"] * 3),
-            "value": value,
-            "costate": lam,
-            "certified": np.array([True, True, False]),
-            "x0": np.array([[16.0, 18.0, 17.0, 18.0], [15.5, 18.0, 19.5, 18.0]]),
-            "x0_value": np.array([[-8.0, 6.5], [nan, nan]]),
-            "x0_costate": np.zeros((2, 2, 4)),
-            "x0_certified": np.array([True, False]),
-            "q_rows": np.array([0, 1]),
-            "q": q,
-            "q_certified": q_cert,
-        },
-    )
+    return {
+        "theta": np.array([1.0, 5.0]),
+        "grid": np.array(DEFAULT_ACTION_GRID),
+        "x": x,
+        "t": np.full(3, 0.5),
+        "k": np.full(3, 10),
+        "prev_u": np.zeros((3, 2)),
+        "source": np.array(["s"] * 3),
+        "value": value,
+        "costate": lam,
+        "certified": np.array([True, True, False]),
+        "x0": np.array([[16.0, 18.0, 17.0, 18.0], [15.5, 18.0, 19.5, 18.0]]),
+        "x0_value": np.array([[-8.0, 6.5], [nan, nan]]),
+        "x0_costate": np.zeros((2, 2, 4)),
+        "x0_certified": np.array([True, False]),
+        "q_rows": np.array([0, 1]),
+        "q": q,
+        "q_certified": q_cert,
+    }
+
+
+def test_visited_accuracy_against_a_hand_computation(tmp_path):
+    _write_npz(tmp_path / "a_na.npz", _hand_set())
     acc = visited_accuracy(_LinearSet(), tmp_path)
     assert set(acc) == {"a_na"}
     a = acc["a_na"]
@@ -277,6 +279,35 @@ def test_visited_accuracy_against_a_hand_computation(tmp_path):
     # x0: V̂ = (−10, 6.5) against (−8, 6.5)
     assert a["x0_value_rel_mae"] == pytest.approx(2.0 / 14.5)
     assert (a["n_states"], a["n_x0"]) == (2, 1)
+
+
+def test_pooled_visited_sets_count_every_state_and_triple_once(tmp_path):
+    """Two sets pooled: the errors are sums over both sets' states (by hand), the Q triples of both count, and the
+    second set's exact-Q rows are re-indexed into the pooled states."""
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    _write_npz(tmp_path / "a" / "a_na.npz", _hand_set())
+    # set b: the first state only, its car 2 now best at u = 0 (the network's choice), x0 as in a
+    b = _hand_set()
+    for key in ("x", "t", "k", "prev_u", "source", "value", "costate", "certified"):
+        b[key] = b[key][:1]
+    b["q_rows"], b["q"], b["q_certified"] = np.array([0]), b["q"][:1].copy(), b["q_certified"][:1]
+    b["q"][0, 1] = [1, 5, 0, 2, 3]  # grid (−5, 0, 3, 7, 10): u = 0 best
+    _write_npz(tmp_path / "b" / "a_na.npz", b)
+    pooled = visited_accuracy(_LinearSet(), [tmp_path / "a", tmp_path / "b"])["a_na"]
+    # values: a's errors 3 over 13 (the hand computation above), b's state 0 again: 1 + 0.5 over 9 + 2
+    assert pooled["visited_value_rel_mae"] == pytest.approx(4.5 / 24.0)
+    # triples: a's two (one agrees, car 2 loses 4), b's two (both agree)
+    assert pooled["n_q_triples"] == 4
+    assert pooled["visited_q_agreement"] == pytest.approx(0.75)
+    assert (pooled["visited_q_regret_mean"], pooled["visited_q_regret_max"]) == pytest.approx((1.0, 4.0))
+    assert (pooled["n_states"], pooled["n_x0"]) == (3, 2)
+    assert pooled["x0_value_rel_mae"] == pytest.approx(4.0 / 29.0)
+    # sets of different action grids are not pooled
+    b["grid"] = b["grid"] + 1.0
+    _write_npz(tmp_path / "b" / "a_na.npz", b)
+    with pytest.raises(ValueError, match="differ in grid"):
+        visited_accuracy(_LinearSet(), [tmp_path / "a", tmp_path / "b"])
 
 
 # ------------------------------------------------------------------------------------ CLI

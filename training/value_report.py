@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -147,8 +148,19 @@ class ValueReport:
 
 
 def default_visited_dir() -> Path:
-    """The visited-state test set's directory, ``data/visited`` in the repository."""
+    """The first visited-state test set's directory, ``data/visited`` in the repository."""
     return default_data_dir().parent / "visited"
+
+
+SHIPPED_VISITED = ("visited", "visited_1313", "visited_1414")
+"""The visited-state test sets in ``data/`` that ``value-report`` pools by default (seeds 1212, 1313, 1414: 16, 48
+and 32 states with exact Q; docs/value_networks.md)."""
+
+
+def default_visited_dirs() -> list[Path]:
+    """The shipped visited-state test sets that exist (:data:`SHIPPED_VISITED`, under ``data/``)."""
+    root = default_data_dir().parent
+    return [root / name for name in SHIPPED_VISITED if (root / name / "manifest.json").is_file()]
 
 
 def value_report(
@@ -156,27 +168,42 @@ def value_report(
     models: str | Path | None = None,
     thetas: Iterable[Any] = THETA_PAIRS,
     params: GameParams = DEFAULT_PARAMS,
-    visited: str | Path | None = None,
+    visited: str | Path | Sequence[str | Path] | None = None,
 ) -> dict[str, ValueReport]:
     """Test-split errors of the models in ``models`` (default: shipped), keyed by θ-pair name.
 
     ``thetas``: θ pairs in any spelling :func:`~intersection_env.params.parse_theta_pair` accepts.
-    ``visited``: the visited-state test set (default ``data/visited``; skipped when it has no
-    ``manifest.json``), whose metrics fill :attr:`ValueReport.visited`.
+    ``visited``: one visited-state test set or several, pooled (default: the shipped ones,
+    :func:`default_visited_dirs`; a directory without ``manifest.json`` is skipped), whose metrics fill
+    :attr:`ValueReport.visited`; with several, also ``visited_q_agreement_by_set`` and
+    ``n_q_triples_by_set`` (keyed by directory name).
     """
     from agents.value_net import ValueModelSet, load_value_model
     from training.dataset import load_split
     from training.value_gradients import load_gradients
 
     data = default_data_dir() if data is None else data
-    visited = default_visited_dir() if visited is None else Path(visited)
-    at_visited: dict[str, dict[str, float]] = {}
+    if visited is None:
+        dirs = default_visited_dirs()
+    else:
+        dirs = [Path(visited)] if isinstance(visited, (str, os.PathLike)) else [Path(v) for v in visited]
+    dirs = [d for d in dirs if (d / "manifest.json").is_file()]
+    at_visited: dict[str, dict[str, Any]] = {}
     names = theta_names(thetas)
     loaded = {theta: load_value_model(theta, models, params) for theta in names}
-    if (visited / "manifest.json").is_file():
+    if dirs:
         from training.visited import visited_accuracy
 
-        at_visited = visited_accuracy(ValueModelSet(list(loaded.values())), visited, params)
+        value_set = ValueModelSet(list(loaded.values()))
+        at_visited = visited_accuracy(value_set, dirs, params)
+        if len(dirs) > 1:
+            unique = len({d.name for d in dirs}) == len(dirs)
+            for d in dirs:
+                key = d.name if unique else str(d)
+                for theta, m in visited_accuracy(value_set, d, params).items():
+                    pooled = at_visited[theta]
+                    pooled.setdefault("visited_q_agreement_by_set", {})[key] = m["visited_q_agreement"]
+                    pooled.setdefault("n_q_triples_by_set", {})[key] = m["n_q_triples"]
 
     out = {}
     for theta in names:
@@ -421,6 +448,14 @@ def _closed_loop_summary(
     )
 
 
+def _by_set(m: dict[str, Any]) -> str:
+    """The per-set Q agreement of a pooled visited-state report, e.g. "  93.3 % (30) / 97.6 % (85)"."""
+    if "n_q_triples_by_set" not in m:
+        return ""
+    agree, n = m["visited_q_agreement_by_set"], m["n_q_triples_by_set"]
+    return "  " + " / ".join(f"{100 * agree[k]:.1f}% ({n[k]})" for k in n)
+
+
 def _strict_json(obj: Any) -> Any:
     """``obj`` with every non-finite float replaced by None (JSON has no NaN)."""
     if isinstance(obj, float):
@@ -476,11 +511,16 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
     )
     if any(r.visited for r in report.values()):
         print()
-        print("Where the agents look (visited-state test set; docs/value_networks.md): certified equilibria at states")
-        print("of evaluation rollouts (t in (0, 1.5] s) and at fresh random x0 (t = 0)")
+        sets = next((m.get("n_q_triples_by_set") for m in (r.visited for r in report.values()) if m), None)
+        pooled = f", pooled: {', '.join(sets)}" if sets else ""
+        print(
+            f"Where the agents look (visited-state test set{pooled}; docs/value_networks.md): certified equilibria at"
+        )
+        print("states of evaluation rollouts (t in (0, 1.5] s) and at fresh random x0 (t = 0)")
         print(
             f"{'theta':7s} {'states':>6s} {'value rel MAE':>14s} {'co-state rel err':>17s} {'V > V_free':>10s} "
             f"{'Q argmax agree':>15s} {'Q regret mean/max':>17s} {'x0 value rel MAE':>17s}"
+            + ("  Q agree by set" if sets else "")
         )
         for theta, r in report.items():
             m = r.visited
@@ -491,7 +531,7 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
                 f"{100 * m['visited_costate_rel_err']:16.2f}% {100 * m['visited_free_value_violations']:9.1f}% "
                 f"{100 * m['visited_q_agreement']:10.1f}% ({m['n_q_triples']:2d}) "
                 f"{m['visited_q_regret_mean']:10.2f} / {m['visited_q_regret_max']:5.2f} "
-                f"{100 * m['x0_value_rel_mae']:16.2f}%"
+                f"{100 * m['x0_value_rel_mae']:16.2f}%" + _by_set(m)
             )
         print(
             "targets: visited value <= 5 %, Q agreement >= 95 % (triples whose exact best and second Q differ > 0.1),"
@@ -557,7 +597,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         p.add_argument("--models", default=None, help="model directory (default: the shipped agents/models)")
         p.add_argument("--theta", action="append", help=theta_help)
         p.add_argument(
-            "--visited", default=None, help="visited-state test set (default: data/visited; skipped when absent)"
+            "--visited",
+            nargs="+",
+            default=None,
+            metavar="DIR",
+            help="visited-state test set(s), pooled (default: the shipped data/visited, data/visited_1313 and "
+            "data/visited_1414; a directory without a manifest is skipped)",
         )
         p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair")
         p.set_defaults(func=_cmd_value_report)

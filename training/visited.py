@@ -44,7 +44,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -73,6 +73,7 @@ __all__ = [
     "VisitedConfig",
     "build_visited",
     "load_visited",
+    "load_visited_sets",
     "query_states",
     "register",
     "solve_plan",
@@ -510,6 +511,35 @@ def load_visited(data_dir: str | os.PathLike, theta: str) -> dict[str, NDArray]:
         return {k: data[k] for k in data.files}
 
 
+def load_visited_sets(data_dirs: Sequence[str | os.PathLike], theta: str) -> dict[str, NDArray]:
+    """The arrays of :func:`load_visited` of several visited-state sets, concatenated (``q_rows`` re-indexed
+    into the concatenated ``x``): one pooled test set. The sets must share θ and the action grid; a mismatch
+    is a ``ValueError`` naming both sets."""
+    if isinstance(data_dirs, (str, os.PathLike)):
+        data_dirs = [data_dirs]
+    if not data_dirs:
+        raise ValueError("no visited-state set given")
+    sets = [load_visited(d, theta) for d in data_dirs]
+    first = sets[0]
+    for d, other in zip(data_dirs[1:], sets[1:], strict=True):
+        for key in ("theta", "grid"):
+            if other[key].shape != first[key].shape or not np.allclose(other[key], first[key]):
+                raise ValueError(
+                    f"visited-state sets {data_dirs[0]} and {d} differ in {key} for {theta}: "
+                    f"{first[key].tolist()} against {other[key].tolist()}; pool only sets of the same grid"
+                )
+    if len(sets) == 1:
+        return first
+    offsets = np.cumsum([0] + [len(d["x"]) for d in sets[:-1]])
+    out = {key: first[key] for key in ("theta", "grid")}
+    for key in first:
+        if key in out:
+            continue
+        parts = [d[key] + off if key == "q_rows" else d[key] for d, off in zip(sets, offsets, strict=True)]
+        out[key] = np.concatenate(parts)
+    return out
+
+
 # ------------------------------------------------------------------------------ accuracy
 def _costates(value_set: ValueSet, theta: str, x: NDArray, t: NDArray) -> NDArray[np.float64]:
     """∇ₓV̂ of θ pair ``theta`` (N, 2, 4) by the value model's autograd API; NaN if the set has none."""
@@ -533,9 +563,12 @@ def _rel(err: float, norm: float) -> float:
 
 
 def visited_accuracy(
-    value_set: ValueSet, data_dir: str | os.PathLike = DEFAULT_OUT, params: GameParams | None = None
+    value_set: ValueSet,
+    data_dir: str | os.PathLike | Sequence[str | os.PathLike] = DEFAULT_OUT,
+    params: GameParams | None = None,
 ) -> dict[str, dict[str, float]]:
-    """Errors of ``value_set`` on the visited-state test set in ``data_dir``, keyed by θ pair.
+    """Errors of ``value_set`` on the visited-state test set in ``data_dir``, keyed by θ pair; with several
+    directories, on their pooled states and triples (:func:`load_visited_sets`).
 
     Per θ pair (only certified solves are ground truth):
 
@@ -553,11 +586,12 @@ def visited_accuracy(
     """
     params = params or value_set.params
     names = tuple(value_set.theta_pairs)
+    dirs = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
     out: dict[str, dict[str, float]] = {}
     for theta in THETA_PAIRS:
-        if theta not in names or not (Path(data_dir) / f"{theta}.npz").is_file():
+        if theta not in names or not all((Path(d) / f"{theta}.npz").is_file() for d in dirs):
             continue
-        d = load_visited(data_dir, theta)
+        d = load_visited_sets(dirs, theta)
         p = names.index(theta)
         x, t, ok = d["x"], d["t"], d["certified"]
         v_hat = _pair_values(value_set, p, x, t)
