@@ -206,6 +206,9 @@ def test_cli_train_and_report(tiny_data, tmp_path, capsys) -> None:
     assert set(report["a_a"]) == test_keys | visited
     # the tiny data set has no value-gradient files
     assert report["a_a"]["gradient_rel_err"] is None and report["a_a"]["gradient_costate_gap"] is None
+    # a named visited-state set that does not exist is a clear error, not a silently empty table
+    assert main(["value-report", "--data", str(tiny_data), "--models", str(out), "--visited", str(tmp_path)]) == 2
+    assert "no visited-state test set at" in capsys.readouterr().err
     # a missing model is a clear error, not a traceback
     assert main(["value-report", "--data", str(tiny_data), "--models", str(tmp_path / "none"), "--theta", "a_a"]) == 2
     assert "train it with" in capsys.readouterr().err

@@ -147,11 +147,6 @@ class ValueReport:
         return self.value_rel_mae <= TARGETS["value_rel_mae"] and grad <= TARGETS["costate_rel_err"]
 
 
-def default_visited_dir() -> Path:
-    """The first visited-state test set's directory, ``data/visited`` in the repository."""
-    return default_data_dir().parent / "visited"
-
-
 SHIPPED_VISITED = ("visited", "visited_1313", "visited_1414")
 """The visited-state test sets in ``data/`` that ``value-report`` pools by default (seeds 1212, 1313, 1414: 16, 48
 and 32 states with exact Q; docs/value_networks.md)."""
@@ -173,8 +168,9 @@ def value_report(
     """Test-split errors of the models in ``models`` (default: shipped), keyed by θ-pair name.
 
     ``thetas``: θ pairs in any spelling :func:`~intersection_env.params.parse_theta_pair` accepts.
-    ``visited``: one visited-state test set or several, pooled (default: the shipped ones,
-    :func:`default_visited_dirs`; a directory without ``manifest.json`` is skipped), whose metrics fill
+    ``visited``: one visited-state test set or several, pooled (default: the shipped ones that exist,
+    :func:`default_visited_dirs`; a named directory without ``manifest.json`` is a ``FileNotFoundError``), whose
+    metrics fill
     :attr:`ValueReport.visited`; with several, also ``visited_q_agreement_by_set`` and
     ``n_q_triples_by_set`` (keyed by directory name).
     """
@@ -187,7 +183,12 @@ def value_report(
         dirs = default_visited_dirs()
     else:
         dirs = [Path(visited)] if isinstance(visited, (str, os.PathLike)) else [Path(v) for v in visited]
-    dirs = [d for d in dirs if (d / "manifest.json").is_file()]
+        for d in dirs:
+            if not (d / "manifest.json").is_file():
+                raise FileNotFoundError(
+                    f"no visited-state test set at {d} (no manifest.json); build one with "
+                    f"`python -m training visited --out {d}`, or leave --visited out for the shipped sets"
+                )
     at_visited: dict[str, dict[str, Any]] = {}
     names = theta_names(thetas)
     loaded = {theta: load_value_model(theta, models, params) for theta in names}
@@ -602,7 +603,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             default=None,
             metavar="DIR",
             help="visited-state test set(s), pooled (default: the shipped data/visited, data/visited_1313 and "
-            "data/visited_1414; a directory without a manifest is skipped)",
+            "data/visited_1414)",
         )
         p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair")
         p.set_defaults(func=_cmd_value_report)
