@@ -973,3 +973,14 @@ def test_other_order_points_fit_their_branch_but_do_not_ask_to_be_selected(tmp_p
         model, only["x"].float().numpy(), only["t"].float().numpy(), only["value"].numpy(), only["costate"].numpy()
     )
     assert got["value_rel_mae"] == pytest.approx(want["value_rel_mae"], rel=1e-6)
+
+
+def test_visited_targets_verdict_at_its_edges() -> None:
+    """value ≤ 5 %, Q ≥ 95 %, x0 ≤ 3 %: met at the edges, missed just past any one of them or on a NaN."""
+    from training.value_report import meets_visited_targets
+
+    edge = {"visited_value_rel_mae": 0.05, "visited_q_agreement": 0.95, "x0_value_rel_mae": 0.03}
+    assert meets_visited_targets(edge)
+    for key, bad in (("visited_value_rel_mae", 0.0501), ("visited_q_agreement", 0.9499), ("x0_value_rel_mae", 0.031)):
+        assert not meets_visited_targets(edge | {key: bad}), key
+        assert not meets_visited_targets(edge | {key: math.nan}), key

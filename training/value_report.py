@@ -54,6 +54,20 @@ PAPER_NUMBERS = {
 """The paper's reported test errors (non-aggressive / aggressive values, hardest co-states)."""
 
 TARGETS = {"value_rel_mae": 0.03, "costate_rel_err": 0.25}
+VISITED_TARGETS = {"visited_value_rel_mae": 0.05, "visited_q_agreement": 0.95, "x0_value_rel_mae": 0.03}
+"""Targets where the agents look: value error ≤ 5 %, Q argmax agreement ≥ 95 %, fresh-x0 value error ≤ 3 %."""
+
+
+def meets_visited_targets(m: dict[str, Any]) -> bool:
+    """Whether the visited-state metrics ``m`` (:func:`training.visited.visited_accuracy`) meet
+    :data:`VISITED_TARGETS` (a NaN metric, e.g. no usable Q triple, does not)."""
+    return (
+        m["visited_value_rel_mae"] <= VISITED_TARGETS["visited_value_rel_mae"]
+        and m["visited_q_agreement"] >= VISITED_TARGETS["visited_q_agreement"]
+        and m["x0_value_rel_mae"] <= VISITED_TARGETS["x0_value_rel_mae"]
+    )
+
+
 """The project's accuracy targets per θ pair."""
 
 
@@ -520,7 +534,7 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
         print("states of evaluation rollouts (t in (0, 1.5] s) and at fresh random x0 (t = 0)")
         print(
             f"{'theta':7s} {'states':>6s} {'value rel MAE':>14s} {'co-state rel err':>17s} {'V > V_free':>10s} "
-            f"{'Q argmax agree':>15s} {'Q regret mean/max':>17s} {'x0 value rel MAE':>17s}"
+            f"{'Q argmax agree':>15s} {'Q regret mean/max':>17s} {'x0 value rel MAE':>17s}  target"
             + ("  Q agree by set" if sets else "")
         )
         for theta, r in report.items():
@@ -532,7 +546,8 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
                 f"{100 * m['visited_costate_rel_err']:16.2f}% {100 * m['visited_free_value_violations']:9.1f}% "
                 f"{100 * m['visited_q_agreement']:10.1f}% ({m['n_q_triples']:2d}) "
                 f"{m['visited_q_regret_mean']:10.2f} / {m['visited_q_regret_max']:5.2f} "
-                f"{100 * m['x0_value_rel_mae']:16.2f}%" + _by_set(m)
+                f"{100 * m['x0_value_rel_mae']:16.2f}%  {'met   ' if meets_visited_targets(m) else 'MISSED'}"
+                + _by_set(m)
             )
         print(
             "targets: visited value <= 5 %, Q agreement >= 95 % (triples whose exact best and second Q differ > 0.1),"
