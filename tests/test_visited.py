@@ -303,6 +303,13 @@ def test_pooled_visited_sets_count_every_state_and_triple_once(tmp_path):
     assert (pooled["visited_q_regret_mean"], pooled["visited_q_regret_max"]) == pytest.approx((1.0, 4.0))
     assert (pooled["n_states"], pooled["n_x0"]) == (3, 2)
     assert pooled["x0_value_rel_mae"] == pytest.approx(4.0 / 29.0)
+    # each set's Q agreement beside, as each set alone gives it: a 1 of 2, b 2 of 2
+    assert pooled["n_q_triples_by_set"] == {"a": 2, "b": 2}
+    assert pooled["visited_q_agreement_by_set"] == {"a": 0.5, "b": 1.0}
+    for name in ("a", "b"):
+        alone = visited_accuracy(_LinearSet(), tmp_path / name)["a_na"]
+        assert "n_q_triples_by_set" not in alone
+        assert pooled["visited_q_agreement_by_set"][name] == alone["visited_q_agreement"]
     # sets of different action grids are not pooled
     b["grid"] = b["grid"] + 1.0
     _write_npz(tmp_path / "b" / "a_na.npz", b)

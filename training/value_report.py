@@ -209,16 +209,7 @@ def value_report(
     if dirs:
         from training.visited import visited_accuracy
 
-        value_set = ValueModelSet(list(loaded.values()))
-        at_visited = visited_accuracy(value_set, dirs, params)
-        if len(dirs) > 1:
-            unique = len({d.name for d in dirs}) == len(dirs)
-            for d in dirs:
-                key = d.name if unique else str(d)
-                for theta, m in visited_accuracy(value_set, d, params).items():
-                    pooled = at_visited[theta]
-                    pooled.setdefault("visited_q_agreement_by_set", {})[key] = m["visited_q_agreement"]
-                    pooled.setdefault("n_q_triples_by_set", {})[key] = m["n_q_triples"]
+        at_visited = visited_accuracy(ValueModelSet(list(loaded.values())), dirs, params)
 
     out = {}
     for theta in names:

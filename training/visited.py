@@ -513,8 +513,9 @@ def load_visited(data_dir: str | os.PathLike, theta: str) -> dict[str, NDArray]:
 
 def load_visited_sets(data_dirs: Sequence[str | os.PathLike], theta: str) -> dict[str, NDArray]:
     """The arrays of :func:`load_visited` of several visited-state sets, concatenated (``q_rows`` re-indexed
-    into the concatenated ``x``): one pooled test set. The sets must share θ and the action grid; a mismatch
-    is a ``ValueError`` naming both sets."""
+    into the concatenated ``x``): one pooled test set, plus ``q_set`` (K,), the position in ``data_dirs`` of
+    the set each exact-Q row came from. The sets must share θ and the action grid; a mismatch is a
+    ``ValueError`` naming both sets."""
     if isinstance(data_dirs, (str, os.PathLike)):
         data_dirs = [data_dirs]
     if not data_dirs:
@@ -528,8 +529,6 @@ def load_visited_sets(data_dirs: Sequence[str | os.PathLike], theta: str) -> dic
                     f"visited-state sets {data_dirs[0]} and {d} differ in {key} for {theta}: "
                     f"{first[key].tolist()} against {other[key].tolist()}; pool only sets of the same grid"
                 )
-    if len(sets) == 1:
-        return first
     offsets = np.cumsum([0] + [len(d["x"]) for d in sets[:-1]])
     out = {key: first[key] for key in ("theta", "grid")}
     for key in first:
@@ -537,6 +536,7 @@ def load_visited_sets(data_dirs: Sequence[str | os.PathLike], theta: str) -> dic
             continue
         parts = [d[key] + off if key == "q_rows" else d[key] for d, off in zip(sets, offsets, strict=True)]
         out[key] = np.concatenate(parts)
+    out["q_set"] = np.concatenate([np.full(len(d["q_rows"]), k) for k, d in enumerate(sets)])
     return out
 
 
@@ -568,7 +568,9 @@ def visited_accuracy(
     params: GameParams | None = None,
 ) -> dict[str, dict[str, float]]:
     """Errors of ``value_set`` on the visited-state test set in ``data_dir``, keyed by θ pair; with several
-    directories, on their pooled states and triples (:func:`load_visited_sets`).
+    directories, on their pooled states and triples (:func:`load_visited_sets`), and each set's Q agreement
+    beside (``visited_q_agreement_by_set``, ``n_q_triples_by_set``, keyed by directory name, or by path when
+    two names coincide).
 
     Per θ pair (only certified solves are ground truth):
 
@@ -587,7 +589,9 @@ def visited_accuracy(
     params = params or value_set.params
     names = tuple(value_set.theta_pairs)
     dirs = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
-    out: dict[str, dict[str, float]] = {}
+    unique = len({Path(d).name for d in dirs}) == len(dirs)
+    set_names = [Path(d).name if unique else str(d) for d in dirs]
+    out: dict[str, dict[str, Any]] = {}
     for theta in THETA_PAIRS:
         if theta not in names or not all((Path(d) / f"{theta}.npz").is_file() for d in dirs):
             continue
@@ -631,6 +635,12 @@ def visited_accuracy(
             "n_x0": int(ok0.sum()),
             "n_q_triples": int(usable.sum()),
         }
+        if len(dirs) > 1:
+            in_set = [usable & (d["q_set"] == k)[:, None] for k in range(len(dirs))]
+            out[theta]["visited_q_agreement_by_set"] = {
+                name: float(agree[m].mean()) if m.any() else math.nan for name, m in zip(set_names, in_set, strict=True)
+            }
+            out[theta]["n_q_triples_by_set"] = {name: int(m.sum()) for name, m in zip(set_names, in_set, strict=True)}
     return out
 
 
