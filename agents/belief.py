@@ -1,7 +1,7 @@
 """The common belief over both cars' β and the estimates drawn from it (docs/agents.md, paper Sec. III-A).
 
 Pure, batched functions (any leading shape ``...``) used by both the policy objects
-(:mod:`agents.policies`) and the batched rollout engine (:mod:`training.rollout`), so
+(:mod:`agents.policies`) and the batched rollout engine (:mod:`agents.rollout`), so
 there is one implementation. A belief is kept in log space as a table ``log_p`` of shape
 (..., 4, 4): rows car 1's β, columns car 2's β, order :data:`agents.hypotheses.BETAS`.
 

@@ -42,7 +42,7 @@ reaches the zone first, b = 2: car 2 first), and the data set's own rule for cho
 
 Each branch is smooth; V̂ jumps where the branches' social values cross, as the equilibrium value does at
 the "who goes first" switch. Training fits each point's own branch (read from its trajectory) and a hinge
-keeps the other branch's S larger there (``training.train_value``).
+keeps the other branch's S larger there (``training.value_nets.train``).
 
 ``ARCH_PRESETS["paper"]`` is exactly the paper's fc5-(fc16-tanh)×3-(fc2-tanh) with one gate (no
 baseline, no extra features); ``ARCH_PRESETS["default"]`` is the more accurate configuration of the

@@ -24,8 +24,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from intersection_env.params import THETA_PAIRS
-from training.dataset import load_manifest, read_case
-from training.generate_data import run_generate
+from training.dataset.format import load_manifest, read_case
+from training.dataset.generate import run_generate
 
 
 def report(directory: str | os.PathLike, wall: float | None, splits: tuple[str, ...] = ("train", "test")) -> int:

@@ -88,7 +88,7 @@ def time_policy(vs, episodes: int) -> tuple[list[float], float]:
 
 def time_sweep(vs) -> tuple[int, float]:
     """(episodes, seconds) of the default interaction space in the batched engine."""
-    from training.rollout import Scenario, run_scenarios
+    from agents.rollout import Scenario, run_scenarios
 
     scenarios = [
         Scenario((float(d1), 18.0, float(d2), 18.0), prior, (th, th), empathy=emp)

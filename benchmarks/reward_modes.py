@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))  # run from a checkout without installing
 from intersection_env import DEFAULT_PARAMS, game, rewards  # noqa: E402
 from intersection_env.nash import replay_return  # noqa: E402
 from intersection_env.params import THETA_PAIRS, theta_pair  # noqa: E402
-from training.dataset import load_split  # noqa: E402
+from training.dataset.format import load_split  # noqa: E402
 
 
 def reference_collision(x, u, theta, params=DEFAULT_PARAMS) -> float:

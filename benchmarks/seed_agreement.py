@@ -21,8 +21,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from training.__main__ import main as cli
-from training.evaluate import REWARD_MODES
-from training.results import EvalResult
+from training.evaluation.evaluate import REWARD_MODES
+from training.evaluation.store import EvalResult
 
 
 def _differences(result: EvalResult, theta: str, prior: str, column: str, tol: float) -> dict:

@@ -24,10 +24,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.q_values import action_values
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
-from training.dataset import default_data_dir, load_manifest, load_splits
-from training.value_gradients import load_gradients
-from training.visited import DEFAULT_OUT as VISITED_DIR
-from training.visited import Q_GAP, _q_successors, load_visited
+from training.dataset.format import default_data_dir, load_manifest, load_splits
+from training.dataset.gradients import load_gradients
+from training.dataset.visited import DEFAULT_OUT as VISITED_DIR
+from training.dataset.visited import Q_GAP, _q_successors, load_visited
 
 
 class _Zero:

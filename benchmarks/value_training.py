@@ -1,7 +1,7 @@
 """Benchmark: value-network training time and test accuracy per θ pair.
 
 Trains with the settings of the shipped models (``SHIPPED_SETTINGS`` and the per-pair ``SHIPPED_OVERRIDES`` of
-``training.train_value``: the ``branched`` architecture, ``branched_mirror`` for a_a and na_na, the splits train
+``training.value_nets.train``: the ``branched`` architecture, ``branched_mirror`` for a_a and na_na, the splits train
 wide agg1 agg2 train_other, C = 0.1, own-velocity co-states weighted 5×, case balance 0.5, the t = 0 grid and its
 other-order cases ×10, every third
 point, L-BFGS on a 9.5-minute clock with 2 torch threads, one run at a time; a_na's run also writes na_a, its swap
@@ -10,7 +10,7 @@ twin; ``--arch``, ``--max-minutes``, ``--costate-weight``, ``--own-costate-weigh
 prints per θ pair the wall time, the optimiser iterations, why it stopped, and the test errors of
 docs/value_networks.md. Targets: ≤ 10 minutes per model on 2 cores; value rel. MAE ≤ 3 %, co-state rel. err
 ≤ 25 %. With ``--visited DIR`` (a visited-state test set, ``python -m training visited``) it adds the
-visited-state metrics of :func:`training.visited.visited_accuracy` per θ pair.
+visited-state metrics of :func:`training.dataset.visited.visited_accuracy` per θ pair.
 
     python benchmarks/value_training.py                       # all four pairs: three runs (~30 min on 2 cores)
     python benchmarks/value_training.py --theta na_na --arch paper
@@ -31,10 +31,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.value_net import ARCH_PRESETS, ValueModelSet, swap_twin
 from intersection_env.params import THETA_PAIRS
-from training.dataset import default_data_dir, load_split
-from training.train_value import SHIPPED_OVERRIDES, SHIPPED_SETTINGS, SHIPPED_TWINS, TrainConfig, run_train
-from training.value_report import TARGETS, accuracy
-from training.visited import visited_accuracy
+from training.dataset.format import default_data_dir, load_split
+from training.dataset.visited import visited_accuracy
+from training.value_nets.report import TARGETS, accuracy
+from training.value_nets.train import SHIPPED_OVERRIDES, SHIPPED_SETTINGS, SHIPPED_TWINS, TrainConfig, run_train
 
 
 def _one(job: tuple[TrainConfig, str | None]) -> list[dict]:

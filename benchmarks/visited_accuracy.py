@@ -3,7 +3,7 @@
     python benchmarks/visited_accuracy.py [--out results/visited_bench] [--n-states 12] [--n-x0 8] [--n-q 3]
                                           [--workers 1] [--models DIR] [--load] [--estimate-full]
 
-Builds (or, with ``--load``, only reads) a visited-state test set (:mod:`training.visited`) in
+Builds (or, with ``--load``, only reads) a visited-state test set (:mod:`training.dataset.visited`) in
 ``--out`` and prints, per θ pair, the visited-state value relative MAE, co-state relative error,
 share of free-value violations, Q argmax agreement with exact Q and the random-x0 value relative
 MAE of the networks in ``--models`` (default the shipped ones). Then the build time and the CPU time
@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from agents.value_net import load_value_models
 from intersection_env.params import DEFAULT_PARAMS
-from training.visited import VisitedConfig, build_visited, query_states, solve_plan, visited_accuracy
+from training.dataset.visited import VisitedConfig, build_visited, query_states, solve_plan, visited_accuracy
 
 COLUMNS = (
     ("visited_value_rel_mae", "V rel MAE", True),

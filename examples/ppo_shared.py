@@ -5,7 +5,7 @@ Usage::
     pip install -e ".[marl]"
     python examples/ppo_shared.py [--theta a_na] [--algo ippo|mappo] [--steps 300000] [--seed 0] [--out DIR]
 
-The recipe of ``python -m training marl`` (training/marl.py; docs/marl.md): PPO through TorchRL on
+The recipe of ``python -m training marl`` (training/marl/train.py; docs/marl.md): PPO through TorchRL on
 :class:`intersection_env.vector.VectorIntersectionEnv`, one actor shared by both cars (each reads its
 own ego-first observation and both θ), a per-car critic (IPPO) or a global-state critic (MAPPO),
 rewards divided by 100 for the critic, advantages normalised per game. The trained policy is then
@@ -41,8 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         import torch
 
-        from training.marl import TrainSettings, train
-        from training.marl_report import format_report, marl_report
+        from training.marl.train import TrainSettings, train
+        from training.marl.yardstick import format_report, marl_report
     except ImportError as err:
         print(f'this example needs the MARL extras ({err}): pip install -e ".[marl]"')
         return 1

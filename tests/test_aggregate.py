@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from analytic_values import AnalyticValueSet
 
-from training.aggregate import AggregateConfig, draw_round_states, run_aggregate, split_name
-from training.dataset import load_manifest, split_starts
-from training.visited import VisitedConfig, query_states
+from training.dataset.aggregate import AggregateConfig, draw_round_states, run_aggregate, split_name
+from training.dataset.format import load_manifest, split_starts
+from training.dataset.visited import VisitedConfig, query_states
 
 
 def test_draws_are_seeded_distinct_rollout_states_and_leave_out_the_excluded():
@@ -76,7 +76,7 @@ def test_a_round_with_swap_twins_trains_each_mirror_pair_once_and_mends_a_missin
 
     from agents.value_net import ARCH_PRESETS, Normalisation, ValueModel, ValueNetwork, load_value_model
     from intersection_env.params import DEFAULT_PARAMS, theta_pair
-    from training.aggregate import round_trainings
+    from training.dataset.aggregate import round_trainings
 
     cfg = AggregateConfig(data=str(tmp_path / "data"), out=str(tmp_path / "out"), train={"swap_twin": True})
     round_dir = tmp_path / "out" / "round1"
@@ -105,7 +105,7 @@ def test_a_round_with_swap_twins_trains_each_mirror_pair_once_and_mends_a_missin
 def test_a_value_gradient_round_builds_the_new_cases_gradients_and_trains_on_them(tmp_path: Path):
     """``aggregate --value-gradient``: every certified case of the new round gets its ∇ₓV file (keyed by the
     case bytes) before the round's networks train on those targets; a rerun recomputes nothing."""
-    from training.value_gradients import build_gradients, gradient_path
+    from training.dataset.gradients import build_gradients, gradient_path
 
     tiny = {"epochs": 2, "lbfgs_steps": 0, "val_fraction": 0.0, "max_minutes": 0.2, "value_gradient": True}
     cfg = AggregateConfig(

@@ -11,7 +11,15 @@ import training.__main__ as cli
 from training.__main__ import COMMANDS, command_module, main
 
 ROOT = Path(__file__).resolve().parent.parent
-HEAVY = ("torch", "numpy", "scipy", "matplotlib", "training.evaluate", "training.train_value", "training.generate_data")
+HEAVY = (
+    "torch",
+    "numpy",
+    "scipy",
+    "matplotlib",
+    "training.evaluation.evaluate",
+    "training.value_nets.train",
+    "training.dataset.generate",
+)
 
 
 def test_top_level_help_imports_no_command_module():
@@ -94,7 +102,7 @@ def test_traceback_switch_and_bugs_stay_visible(monkeypatch):
 @pytest.fixture
 def no_sweep(monkeypatch):
     """Fail the test if the evaluation gets as far as a sweep."""
-    import training.evaluate as ev
+    import training.evaluation.evaluate as ev
 
     def refuse(*args, **kwargs):
         raise AssertionError("the sweep started")
@@ -145,7 +153,7 @@ def test_bad_evaluate_input_is_one_line_before_any_sweep(tmp_path, capsys, no_sw
 def test_numbers_and_names_both_accepted_for_theta(tmp_path):
     import argparse
 
-    from training.evaluate import config_from_args, register
+    from training.evaluation.evaluate import config_from_args, register
 
     sub = argparse.ArgumentParser().add_subparsers()
     register(sub)

@@ -13,7 +13,7 @@ import pytest
 
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
 from training.__main__ import main
-from training.dataset import (
+from training.dataset.format import (
     WIDE_BOX,
     WIDE_COUNT,
     file_sha256,
@@ -161,9 +161,9 @@ def test_manifest_is_strict_json(tmp_path):
 
 
 def test_default_data_dir_does_not_depend_on_the_working_directory(tmp_path):
-    from training.dataset import default_data_dir
+    from training.dataset.format import default_data_dir
 
-    code = "from training.dataset import default_data_dir; print(default_data_dir())"
+    code = "from training.dataset.format import default_data_dir; print(default_data_dir())"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     shown = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert Path(shown.stdout.strip()) == SHIPPED == default_data_dir()

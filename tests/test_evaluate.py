@@ -14,10 +14,10 @@ import pytest
 from analytic_values import AnalyticValueSet
 
 from intersection_env.params import DEFAULT_PARAMS
-from training.evaluate import EvalConfig, build_scenarios, evaluate, paired_comparison, summarise
-from training.results import EvalResult, strict_json
+from training.evaluation.evaluate import EvalConfig, build_scenarios, evaluate, paired_comparison, summarise
+from training.evaluation.store import EvalResult, strict_json
 
-TRAINING = Path(__file__).resolve().parent.parent / "training"
+EVALUATION = Path(__file__).resolve().parent.parent / "training" / "evaluation"
 
 
 def test_paired_comparison_by_hand():
@@ -151,7 +151,7 @@ SMALL = {"d_values": (15.0, 18.0), "empathy": ("e_e", "ne_ne")}
 def fast_figures(monkeypatch):
     """evaluation_figures that writes two small placeholder pictures under their real names (the real
     pictures are drawn in test_outputs_agree_with_the_engine)."""
-    from training import plots
+    from training.evaluation import figures as plots
 
     def figures(result, out, value_set=None, data_dir=None):
         paths = {name: Path(out) / f"{name}.png" for name in plots.FIGURES[:2]}
@@ -208,7 +208,7 @@ def test_out_that_is_a_file_or_foreign_directory_is_refused_before_work(tmp_path
 
 
 def test_hypotheses_without_their_comparison_are_not_tested(tmp_path, capsys, fast_figures):
-    from training.evaluate import _print_summary
+    from training.evaluation.evaluate import _print_summary
 
     res = evaluate(
         EvalConfig(d_values=(15.0,), empathy=("e_e",)), out=tmp_path, value_set=AnalyticValueSet(), progress=False
@@ -269,14 +269,22 @@ def test_result_round_trips_through_its_files(tmp_path):
         s.x0 for s in res.batch.scenarios
     ]
     # the pictures redraw from the loaded result alone
-    from training import plots
+    from training.evaluation import figures as plots
 
     assert plots.plot_interactions(tmp_path / "again.png", back).stat().st_size > 10_000
 
 
-@pytest.mark.parametrize("module", ["training.results", "training.evaluate", "training.plots", "training.report"])
+@pytest.mark.parametrize(
+    "module",
+    [
+        "training.evaluation.store",
+        "training.evaluation.evaluate",
+        "training.evaluation.figures",
+        "training.evaluation.report",
+    ],
+)
 def test_each_module_imports_alone(module):
-    subprocess.run([sys.executable, "-c", f"import {module}"], check=True, cwd=TRAINING.parent)
+    subprocess.run([sys.executable, "-c", f"import {module}"], check=True, cwd=EVALUATION.parent.parent)
 
 
 def _imports(path: Path) -> set[str]:
@@ -291,7 +299,7 @@ def _imports(path: Path) -> set[str]:
 
 
 def test_no_import_circle_between_evaluate_plots_report():
-    for reader in ("plots", "report", "results"):
-        imported = _imports(TRAINING / f"{reader}.py")
-        others = {f"training.{m}" for m in ("evaluate", "plots", "report") if m != reader}
-        assert not imported & others, f"training/{reader}.py imports {imported & others}"
+    for reader in ("figures", "report", "store"):
+        imported = _imports(EVALUATION / f"{reader}.py")
+        others = {f"training.evaluation.{m}" for m in ("evaluate", "figures", "report") if m != reader}
+        assert not imported & others, f"training/evaluation/{reader}.py imports {imported & others}"

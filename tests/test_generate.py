@@ -18,7 +18,7 @@ import pytest
 from intersection_env.nash import SolverSettings
 from intersection_env.params import GameParams
 from training.__main__ import build_parser, main
-from training.dataset import (
+from training.dataset.format import (
     initial_states,
     load_manifest,
     load_split,
@@ -27,7 +27,7 @@ from training.dataset import (
     write_manifest,
     write_starts,
 )
-from training.generate_data import LOCK_NAME, data_grid, resolve_splits, run_generate, solver_record
+from training.dataset.generate import LOCK_NAME, data_grid, resolve_splits, run_generate, solver_record
 
 ROOT = Path(__file__).resolve().parents[1]
 GUESSES = ("paper_1", "paper_2")  # two guesses keep the end-to-end runs short
@@ -156,7 +156,7 @@ def _runner(out: Path, workers: int, theta: str = "a_na", limit: int = 3) -> lis
     """A `generate` run in a subprocess without the CLI's other subcommands (no torch import: fast start)."""
     code = (
         "import sys; from intersection_env.nash import SolverSettings; "
-        "from training.generate_data import run_generate; "
+        "from training.dataset.generate import run_generate; "
         f"run_generate(sys.argv[1], [{theta!r}], 'test', workers={workers}, limit={limit}, progress=False, "
         f"settings=SolverSettings(guesses={GUESSES!r}))"
     )
@@ -365,7 +365,7 @@ def test_generate_onto_a_file_or_a_read_only_directory_is_one_error_line(tmp_pat
 @pytest.fixture
 def unsolved(monkeypatch) -> dict:
     """``solve`` answered by a stand-in whose result has NaN / inf entries (as when no guess converges)."""
-    import training.generate_data as gd
+    import training.dataset.generate as gd
 
     seen: dict = {}
 
@@ -487,7 +487,7 @@ def test_ray_backend_without_ray_is_one_error_line(tmp_path, capsys, monkeypatch
 
 def test_generate_split_wide_from_the_command_line(tmp_path, capsys):
     """`generate --split wide`: the case starts where the wide split says, and its file runs from t0 to T."""
-    from training.dataset import wide_starts
+    from training.dataset.format import wide_starts
 
     out = tmp_path / "data"
     args = ["generate", "--out", str(out), "--theta", "a_na", "--split", "wide", "--limit", "1", "--workers", "1"]
@@ -506,7 +506,7 @@ def test_other_order_solves_the_equilibria_the_game_does_not_select_near_the_swi
     """`generate --other-order s`: the cases of s within the radius of the other order are solved again with the
     other car first; each is certified, has that car first and a V1 + V2 no larger than the game's selection
     (the largest certified one) from the same x0; a far case does not qualify."""
-    from training.train_value import mirror
+    from training.value_nets.train import mirror
 
     out = tmp_path / "data"
     # a_a near its diagonal: car 1 ahead by 0.1 m goes first, car 2 ahead by 0.4 m goes first; 4 m ahead: far

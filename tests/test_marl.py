@@ -444,7 +444,7 @@ def test_marl_policy_drives_single_car_view_like_the_plain_loop(action_type):
 
 
 def _tiny_settings(**kw):
-    from training.marl import TrainSettings
+    from training.marl.train import TrainSettings
 
     base = dict(theta="a_na", steps=2 * 20 * N_STEPS, num_envs=20, epochs=1, minibatch=600, eval_every=1)
     return TrainSettings(**{**base, **kw})
@@ -455,7 +455,7 @@ def test_seeded_marl_training_is_reproducible_and_saves_a_loadable_policy(tmp_pa
     import json
 
     from agents.marl_policy import MARLPolicy
-    from training.marl import train
+    from training.marl.train import train
 
     a = train(_tiny_settings(algo=algo), tmp_path / "a", progress=False)
     b = train(_tiny_settings(algo=algo), tmp_path / "b", progress=False)
@@ -482,7 +482,7 @@ def test_seeded_marl_training_is_reproducible_and_saves_a_loadable_policy(tmp_pa
 
 
 def test_marl_training_resumes_to_the_uninterrupted_run(tmp_path):
-    from training.marl import train
+    from training.marl.train import train
 
     whole = train(_tiny_settings(steps=3 * 20 * N_STEPS), tmp_path / "whole", progress=False)
     train(_tiny_settings(steps=3 * 20 * N_STEPS), tmp_path / "part", progress=False, stop_after=1)

@@ -1,4 +1,4 @@
-"""The MARL yardstick (training/marl_report.py) against independent expectations.
+"""The MARL yardstick (training/marl/yardstick.py) against independent expectations.
 
 The equilibria come from the shipped data set (data/nash); the best-response gains are checked
 against a closed form (no collision term) and against the certificate's claim that an equilibrium
@@ -13,7 +13,7 @@ import pytest
 from intersection_env import DEFAULT_PARAMS
 from intersection_env.game import episode_return, free_value
 from intersection_env.params import GameParams
-from training.marl_report import br_gains, equilibrium_reference, row_metrics
+from training.marl.yardstick import br_gains, equilibrium_reference, row_metrics
 
 N = DEFAULT_PARAMS.n_steps
 
@@ -117,7 +117,7 @@ def test_learned_row_equals_the_pettingzoo_env_driven_by_the_policy_objects(tmp_
     """The report's vector-env evaluation against a second implementation: the PettingZoo env, one x0 at a time."""
     import intersection_env
     from agents.marl_policy import MARLPolicy
-    from training.marl_report import marl_report
+    from training.marl.yardstick import marl_report
 
     path = _saved_random_policy(tmp_path / "p")
     report = marl_report([path], ["a_na"], best_response="none", baselines=False, cross_play=False)["a_na"]

@@ -285,7 +285,7 @@ def test_bad_input_is_refused_with_a_clear_message():
 def _data_case(theta: str, index: int) -> dict[str, np.ndarray]:
     from pathlib import Path
 
-    from training.dataset import load_split
+    from training.dataset.format import load_split
 
     return load_split(Path(__file__).resolve().parents[1] / "data" / "nash", theta, "test").case_points(index)
 

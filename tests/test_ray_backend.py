@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 
 from intersection_env.nash import SolverSettings
-from training.dataset import load_manifest, write_starts
-from training.generate_data import run_generate
+from training.dataset.format import load_manifest, write_starts
+from training.dataset.generate import run_generate
 
 ray = pytest.importorskip("ray")
 
@@ -88,7 +88,7 @@ def test_killed_ray_run_resumes_to_identical_bytes(tmp_path, local_ray, referenc
     _starts(out)
     code = (  # _generate(sys.argv[1], "ray"), without importing this test module
         "import sys; from intersection_env.nash import SolverSettings; "
-        "from training.generate_data import run_generate; "
+        "from training.dataset.generate import run_generate; "
         f"s = SolverSettings(guesses={GUESSES!r}); "
         "run_generate(sys.argv[1], ['a_na'], 'test', workers=2, limit=1, progress=False, settings=s, backend='ray'); "
         "run_generate(sys.argv[1], ['a_na'], 'mini', workers=2, progress=False, settings=s, backend='ray')"

@@ -10,10 +10,10 @@ from analytic_values import AnalyticValueSet
 from agents.hypotheses import prior
 from agents.policies import CompleteInformationPolicy, EmpatheticPolicy, NonEmpatheticPolicy
 from agents.q_values import DEFAULT_GRID
+from agents.rollout import Scenario, run_scenarios
 from intersection_env import environment as env_module
 from intersection_env.params import AGENTS, DEFAULT_PARAMS, THETA_PAIRS, THETA_VALUES
 from intersection_env.rewards import car_distance, physical_collision
-from training.rollout import Scenario, run_scenarios
 
 P = DEFAULT_PARAMS
 POLICY = {"e": EmpatheticPolicy, "ne": NonEmpatheticPolicy, "complete": CompleteInformationPolicy}

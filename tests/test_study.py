@@ -1,4 +1,4 @@
-"""The study (training/study.py, training/stats.py, training/study_report.py): statistics by hand, the analysis on
+"""The study (training/evaluation: study, stats, study_report): statistics by hand, the analysis on
 synthetic outcomes with known answers, the engine runs against `evaluate`, and the output directory's rules."""
 
 import json
@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from training.evaluate import evaluate
-from training.results import EvalConfig
-from training.stats import bootstrap_mean_ci, holm, paired_stats
-from training.study import WRONG, StudyConfig, _run_task, analyse, study
-from training.study_report import FIGURE_FILES, STUDY_WRITTEN_BY, previous_study_files, write_study
+from training.evaluation.evaluate import evaluate
+from training.evaluation.stats import bootstrap_mean_ci, holm, paired_stats
+from training.evaluation.store import EvalConfig
+from training.evaluation.study import WRONG, StudyConfig, _run_task, analyse, study
+from training.evaluation.study_report import FIGURE_FILES, STUDY_WRITTEN_BY, previous_study_files, write_study
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -262,8 +262,8 @@ def test_closed_loop_reports_pay_the_same_episodes_both_ways():
     engine's integrated values, and its replay is the equilibrium replayed with integrated rewards."""
     from intersection_env.nash import replay_return
     from intersection_env.params import DEFAULT_PARAMS, theta_pair
-    from training.dataset import default_data_dir, load_split
-    from training.value_report import closed_loop_report, closed_loop_reports
+    from training.dataset.format import default_data_dir, load_split
+    from training.value_nets.report import closed_loop_report, closed_loop_reports
 
     both = closed_loop_reports(thetas=("na_a",))
     assert both["sampled"]["na_a"].to_dict() == closed_loop_report(thetas=("na_a",))["na_a"].to_dict()

@@ -14,9 +14,9 @@ import torch
 from agents.value_net import MODEL_DIR, load_value_model
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
 from training.__main__ import main
-from training.dataset import case_id, load_split, new_manifest, write_case, write_manifest
-from training.train_value import DEFAULT_OUT, TrainConfig, mirror, split_cases, train_value_model
-from training.value_report import accuracy, closed_loop_report, value_report
+from training.dataset.format import case_id, load_split, new_manifest, write_case, write_manifest
+from training.value_nets.report import accuracy, closed_loop_report, value_report
+from training.value_nets.train import DEFAULT_OUT, TrainConfig, mirror, split_cases, train_value_model
 
 REPO_DATA = Path(__file__).resolve().parents[1] / "data" / "nash"
 
@@ -268,7 +268,7 @@ def test_shipped_models_accuracy_on_test_split(seed) -> None:
 def test_value_report_gives_the_exact_gradients_distance_from_the_costates() -> None:
     """``gradient_costate_gap`` is mean‖∇V − λ‖ / mean‖λ‖ of the targets (by hand), and the network's λ error lies
     within the triangle inequality's band around it: |err_λ − gap| ≤ err_∇V · mean‖∇V‖ / mean‖λ‖."""
-    from training.value_gradients import load_gradients
+    from training.dataset.gradients import load_gradients
 
     report = value_report(REPO_DATA, thetas=("a_a", "na_na"))
     for theta, r in report.items():
@@ -291,7 +291,7 @@ def test_shipped_models_were_trained_with_the_documented_settings(seed) -> None:
     from dataclasses import asdict
 
     from agents.value_net import seed_model_dir
-    from training.train_value import SHIPPED_OVERRIDES, SHIPPED_SETTINGS, SHIPPED_TWINS
+    from training.value_nets.train import SHIPPED_OVERRIDES, SHIPPED_SETTINGS, SHIPPED_TWINS
 
     for theta in THETA_PAIRS:
         model = load_value_model(theta, directory=seed_model_dir(seed))
@@ -320,8 +320,8 @@ class ZeroValues:
 
 def test_complete_information_rollout_needs_only_the_true_pair_against_hand_computation() -> None:
     """The engine plays complete information with a one-pair value set (the closed-loop check's use)."""
+    from agents.rollout import Scenario, run_scenarios
     from intersection_env.rewards import collision_term, terminal_reward
-    from training.rollout import Scenario, run_scenarios
 
     x0 = np.array([[20.0, 18.0, 15.0, 18.0], [15.0, 17.0, 19.0, 18.5]])
     scenarios = [Scenario(tuple(x), theta=("a", "na"), empathy=("complete", "complete")) for x in x0]
@@ -429,7 +429,7 @@ def test_mirror_cases_join_training_only(tiny_data) -> None:
 def test_dropping_resolved_points_leaves_the_gradient_unchanged() -> None:
     """Where the learnt part is gated off the loss does not depend on the weights: same gradient without them."""
     from agents.value_net import ARCH_PRESETS, Normalisation, ValueNetwork
-    from training.train_value import _drop_resolved, _loss
+    from training.value_nets.train import _drop_resolved, _loss
 
     rng = np.random.default_rng(0)
     n = 400
@@ -459,7 +459,7 @@ def test_dropping_resolved_points_leaves_the_gradient_unchanged() -> None:
 
 
 def test_time_stride_keeps_every_nth_point_of_each_case(tiny_data) -> None:
-    from training.train_value import _subset
+    from training.value_nets.train import _subset
 
     data = load_split(tiny_data, "a_a", "train")
     cases = np.array([0, 3, 5])
@@ -473,7 +473,7 @@ def test_time_stride_keeps_every_nth_point_of_each_case(tiny_data) -> None:
 def test_own_costate_weight_scales_only_the_control_components() -> None:
     """Loss with own weight W = the plain loss + (W − 1)·C·mean Σᵢ (∂V̂ᵢ/∂vᵢ − λᵢ[vᵢ])² / s_λ², by hand in numpy."""
     from agents.value_net import ARCH_PRESETS, Normalisation, ValueNetwork
-    from training.train_value import _loss
+    from training.value_nets.train import _loss
 
     rng = np.random.default_rng(3)
     n = 50
@@ -499,7 +499,7 @@ def test_own_costate_weight_scales_only_the_control_components() -> None:
 def test_point_weights_scale_each_point_s_errors_by_hand() -> None:
     """With per-point weights w the loss is mean(w·‖V̂ − V‖²)/s_V² + C·mean(w·‖∇V̂ − λ‖²)/s_λ², by hand in numpy."""
     from agents.value_net import ARCH_PRESETS, Normalisation, ValueNetwork
-    from training.train_value import _loss
+    from training.value_nets.train import _loss
 
     rng = np.random.default_rng(4)
     n = 40
@@ -523,7 +523,7 @@ def test_point_weights_scale_each_point_s_errors_by_hand() -> None:
 @pytest.mark.parametrize("power", [0.5, 1.0])
 def test_case_balance_weights_each_case_by_its_value_scale(tmp_path, power) -> None:
     """case_balance p: the recorded scale s_V² is the w-weighted mean of ΣV², w ∝ (m_c + median m)^-p by case."""
-    from training.dataset import load_split
+    from training.dataset.format import load_split
 
     data = load_split(REPO_DATA, "na_na", "train")
     cfg = TrainConfig(theta="na_na", out=str(tmp_path), epochs=1, lbfgs_steps=0, val_fraction=0.0, mirror=False,
@@ -541,8 +541,8 @@ def test_case_balance_weights_each_case_by_its_value_scale(tmp_path, power) -> N
 def test_split_balance_weighs_each_split_by_its_mean_square_value(tmp_path) -> None:
     """split_balance q: every point of split s weighs w_s·(m_s)^-q, m_s the split's mean ΣV² (by hand, two splits
     of the shipped data set), normalised to mean 1; s_V² is the weighted mean of ΣV²."""
-    from training.dataset import load_splits
-    from training.train_value import balanced_split_weights
+    from training.dataset.format import load_splits
+    from training.value_nets.train import balanced_split_weights
 
     data = load_splits(REPO_DATA, "a_na", ["train", "test"])
     names = np.array([c.rsplit("/", 1)[-1].rsplit("_", 1)[0] for c in data.case_ids])[data.case]
@@ -566,7 +566,7 @@ def test_split_balance_weighs_each_split_by_its_mean_square_value(tmp_path) -> N
 def _train_parser_defaults(argv: list[str]):
     import argparse
 
-    from training.train_value import register
+    from training.value_nets.train import register
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers(dest="command"))
@@ -593,7 +593,7 @@ def test_train_refuses_to_replace_an_existing_model_before_training(tiny_data, t
     assert err.count("\n") == 0 and str(out / "na_na.pt") in err and "--force" in err
     assert (out / "na_na.pt").read_bytes() == before and not (out / "a_a.pt").exists()  # nothing trained
     with pytest.raises(FileExistsError, match=r"na_na\.pt"):
-        from training.train_value import run_train
+        from training.value_nets.train import run_train
 
         run_train(_config(tiny_data, theta="na_na", out=str(out)))
     # --force replaces it (a_a data stand in for na_na here: only the file handling is under test)
@@ -607,7 +607,7 @@ def test_swap_twin_run_writes_the_mirror_pair_beside_it(tmp_path, capsys) -> Non
     """One a_na run with swap_twin writes a_na.pt and na_a.pt, na_a being a_na read with the cars swapped; an
     existing twin is kept unless forced, before any training; a_a has no twin."""
     from agents.value_net import load_value_model
-    from training.train_value import run_train
+    from training.value_nets.train import run_train
 
     data = tmp_path / "nash"
     write_tiny_dataset(data, theta="a_na")
@@ -635,7 +635,7 @@ def test_train_cli_theta_spellings_and_bad_theta(tmp_path, capsys) -> None:
     assert err.startswith("error: --theta") and "a_a, a_na, na_a, na_na" in err and "\n" not in err
     assert main(["value-report", "--theta", "7,7", "--models", str(tmp_path)]) == 2
     assert "--theta" in capsys.readouterr().err
-    from training.value_report import theta_names
+    from training.value_nets.report import theta_names
 
     assert theta_names(["a,na", (5, 5), "a_na"]) == ("a_na", "na_na")
 
@@ -673,7 +673,7 @@ def test_trained_bounded_net_never_exceeds_the_free_value(trained) -> None:
 
 def test_hji_residual_of_the_exact_free_value_is_zero_without_collision_term() -> None:
     """With b = 0 the solo optimum is the value of the game, so it solves HJI; a perturbed value does not."""
-    from training.train_value import collocation_points, hji_residual
+    from training.value_nets.train import collocation_points, hji_residual
 
     solo = replace(DEFAULT_PARAMS, collision_weight=0.0)
     x, t = collocation_points(2000, torch.Generator().manual_seed(0), solo)
@@ -692,7 +692,7 @@ def test_hji_residual_of_the_exact_free_value_is_zero_without_collision_term() -
 def test_hji_residual_carries_minus_b_times_the_collision_term() -> None:
     """With the collision term on, the free value's residual is exactly −b·C(x; θ) (rewards.collision_term)."""
     from intersection_env.rewards import collision_term
-    from training.train_value import collocation_points, hji_residual
+    from training.value_nets.train import collocation_points, hji_residual
 
     x, t = collocation_points(500, torch.Generator().manual_seed(1))
     x, t = x.double(), t.double()
@@ -703,7 +703,7 @@ def test_hji_residual_carries_minus_b_times_the_collision_term() -> None:
 
 
 def test_collocation_points_are_seeded_and_span_the_domain() -> None:
-    from training.train_value import collocation_points
+    from training.value_nets.train import collocation_points
 
     a = collocation_points(4000, torch.Generator().manual_seed(7))
     b = collocation_points(4000, torch.Generator().manual_seed(7))
@@ -717,7 +717,7 @@ def test_collocation_points_are_seeded_and_span_the_domain() -> None:
 
 def test_hji_term_lowers_the_residual_and_is_seeded(tiny_data) -> None:
     """Training with W > 0 reaches a smaller collocation residual than without; the same seed gives the same net."""
-    from training.train_value import _HJITerm
+    from training.value_nets.train import _HJITerm
 
     cfg = _config(tiny_data, epochs=60, lbfgs_steps=0, collocation=256)
     plain = train_value_model(cfg, progress=False).model.network
@@ -732,7 +732,7 @@ def test_hji_term_lowers_the_residual_and_is_seeded(tiny_data) -> None:
 
 
 def test_multi_split_training_concatenates_splits(tiny_data) -> None:
-    from training.train_value import load_training_data
+    from training.value_nets.train import load_training_data
 
     both = load_training_data(str(tiny_data), "a_a", ("train", "test"), DEFAULT_PARAMS)
     train, test = load_split(tiny_data, "a_a", "train"), load_split(tiny_data, "a_a", "test")
@@ -763,7 +763,7 @@ def test_cli_passes_splits_hji_and_seed_and_refuses_a_bad_split(tiny_data, tmp_p
 def test_lbfgs_line_search_steps_over_a_non_finite_loss(tiny_data, monkeypatch) -> None:
     """Trial points whose loss is not finite are reported to the line search as a huge loss without slope: the
     run goes on with finite weights, and L-BFGS still improves on Adam's state."""
-    import training.train_value as tv
+    import training.value_nets.train as tv
 
     real, calls = tv._loss, {"n": 0}
 
@@ -817,8 +817,8 @@ def test_lbfgs_restarts_from_the_best_state_when_the_weights_go_non_finite(
 def test_split_weights_scale_each_split_s_points_by_hand(tmp_path) -> None:
     """split_weights {"train": 4}: the t = 0 grid's points weigh 4x the wide ones (normalised to mean 1), so the
     recorded scale s_V² is that weighted mean of ΣV²; bad weights are refused by name."""
-    from training.dataset import load_splits
-    from training.train_value import case_split
+    from training.dataset.format import load_splits
+    from training.value_nets.train import case_split
 
     data = load_splits(REPO_DATA, "na_na", ("train", "wide"))
     cfg = TrainConfig(theta="na_na", out=str(tmp_path), epochs=1, lbfgs_steps=0, val_fraction=0.0, mirror=False,
@@ -882,7 +882,7 @@ def _write_two_branch_dataset(directory: Path) -> None:
 
 
 def test_case_branches_read_who_reaches_the_zone_first_and_mirror_swaps_them(tmp_path) -> None:
-    from training.train_value import case_branches
+    from training.value_nets.train import case_branches
 
     _write_two_branch_dataset(tmp_path)
     data = load_split(tmp_path, "a_a", "train")
@@ -893,7 +893,7 @@ def test_case_branches_read_who_reaches_the_zone_first_and_mirror_swaps_them(tmp
 
 @pytest.mark.skipif(not (REPO_DATA / "manifest.json").is_file(), reason="no data set in data/nash")
 def test_case_branches_agree_with_the_solver_s_first_car_on_the_data_set() -> None:
-    from training.train_value import case_branches
+    from training.value_nets.train import case_branches
 
     manifest = json.loads((REPO_DATA / "manifest.json").read_text())
     data = load_split(REPO_DATA, "a_na", "test")
@@ -925,7 +925,7 @@ def test_branched_net_learns_a_value_that_jumps_where_the_first_car_changes(tmp_
 
 
 def test_weight_decay_adds_lambda_times_the_squared_weight_matrices_and_refuses_bad_values() -> None:
-    from training.train_value import weight_penalty
+    from training.value_nets.train import weight_penalty
 
     net = load_value_model("a_na").network
     by_hand = sum(float(np.sum(v.numpy().astype(np.float64) ** 2)) for k, v in net.state_dict().items()
@@ -947,7 +947,7 @@ def test_other_order_points_fit_their_branch_but_do_not_ask_to_be_selected(tmp_p
     game's selected equilibria only; a point solved for the other order keeps its value and co-state terms, and
     the training-point accuracy compares the network with the selected points alone."""
     from agents.value_net import ARCH_PRESETS, Normalisation, ValueModel, ValueNetwork
-    from training.train_value import BRANCH_MARGIN, _accuracy_tensors, _branch_fit, _subset, case_branches
+    from training.value_nets.train import BRANCH_MARGIN, _accuracy_tensors, _branch_fit, _subset, case_branches
 
     _write_two_branch_dataset(tmp_path)
     data = load_split(tmp_path, "a_a", "train")
@@ -977,7 +977,7 @@ def test_other_order_points_fit_their_branch_but_do_not_ask_to_be_selected(tmp_p
 
 def test_visited_targets_verdict_at_its_edges() -> None:
     """value ≤ 5 %, Q ≥ 95 %, x0 ≤ 3 %: met at the edges, missed just past any one of them or on a NaN."""
-    from training.value_report import meets_visited_targets
+    from training.value_nets.report import meets_visited_targets
 
     edge = {"visited_value_rel_mae": 0.05, "visited_q_agreement": 0.95, "x0_value_rel_mae": 0.03}
     assert meets_visited_targets(edge)

@@ -1,4 +1,4 @@
-"""The visited-state test set (training/visited.py): sampling, time shift, resume, free value, accuracy."""
+"""The visited-state test set (training/dataset/visited.py): sampling, time shift, resume, free value, accuracy."""
 
 from __future__ import annotations
 
@@ -12,15 +12,13 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
+from agents.rollout import run_scenarios
 from intersection_env.dynamics import car_trajectory
 from intersection_env.game import free_value
 from intersection_env.nash import SolverSettings
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, GameParams
-from training.dataset import initial_states, load_split
-from training.errors import CLIError
-from training.evaluate import EvalConfig, build_scenarios
-from training.rollout import run_scenarios
-from training.visited import (
+from training.dataset.format import initial_states, load_split
+from training.dataset.visited import (
     VisitedConfig,
     _on_data_grid,
     _solve_item,
@@ -30,6 +28,8 @@ from training.visited import (
     register,
     visited_accuracy,
 )
+from training.errors import CLIError
+from training.evaluation.evaluate import EvalConfig, build_scenarios
 
 ROOT = Path(__file__).resolve().parents[1]
 P = DEFAULT_PARAMS

@@ -23,21 +23,36 @@ from types import ModuleType
 from training.errors import CLIError
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "solve": ("training.generate_data", "solve one Nash equilibrium (BVP) from an initial state and print it"),
-    "generate": ("training.generate_data", "generate the Nash data set (certified equilibria) of the θ pairs"),
-    "gradients": ("training.value_gradients", "value-gradient targets (∇ₓV, not the co-states) of the equilibria"),
-    "train": ("training.train_value", "train the value network of a θ pair on the Nash data set"),
-    "value-report": ("training.value_report", "accuracy of the value networks on the test split"),
-    "closed-loop": ("training.value_report", "closed-loop check of the value networks against the equilibria"),
-    "aggregate": ("training.aggregate", "rounds of roll out -> solve at visited states -> retrain the value networks"),
-    "visited": ("training.visited", "build the visited-state test set (certified equilibria where the agents look)"),
-    "study": ("training.study", "H1/H2/H3, policy claims and closed loop over a dense space, per seed, with intervals"),
+    "solve": ("training.dataset.generate", "solve one Nash equilibrium (BVP) from an initial state and print it"),
+    "generate": ("training.dataset.generate", "generate the Nash data set (certified equilibria) of the θ pairs"),
+    "gradients": ("training.dataset.gradients", "value-gradient targets (∇ₓV, not the co-states) of the equilibria"),
+    "train": ("training.value_nets.train", "train the value network of a θ pair on the Nash data set"),
+    "value-report": ("training.value_nets.report", "accuracy of the value networks on the test split"),
+    "closed-loop": ("training.value_nets.report", "closed-loop check of the value networks against the equilibria"),
+    "aggregate": (
+        "training.dataset.aggregate",
+        "rounds of roll out -> solve at visited states -> retrain the value networks",
+    ),
+    "visited": (
+        "training.dataset.visited",
+        "build the visited-state test set (certified equilibria where the agents look)",
+    ),
+    "study": (
+        "training.evaluation.study",
+        "H1/H2/H3, policy claims and closed loop over a dense space, per seed, with intervals",
+    ),
     "evaluate": (
-        "training.evaluate",
+        "training.evaluation.evaluate",
         "the paper's evaluation: sweep the interaction space, test H1/H2, write tables, report and pictures",
     ),
-    "marl": ("training.marl", "train a shared driving policy by multi-agent PPO (IPPO / MAPPO) on the vector env"),
-    "marl-report": ("training.marl_report", "learned MARL policies against the certified equilibria (the yardstick)"),
+    "marl": (
+        "training.marl.train",
+        "train a shared driving policy by multi-agent PPO (IPPO / MAPPO) on the vector env",
+    ),
+    "marl-report": (
+        "training.marl.yardstick",
+        "learned MARL policies against the certified equilibria (the yardstick)",
+    ),
 }
 """{command: (module that registers it, one-line help)}."""
 

@@ -1,7 +1,7 @@
 """Pictures of the evaluation (docs/evaluation.md; paper figure numbers in brackets).
 
 Every function writes one PNG and returns its path. They read only a
-:class:`training.results.EvalResult` (its arrays) and the Nash data set, so they can be
+:class:`training.evaluation.store.EvalResult` (its arrays) and the Nash data set, so they can be
 re-run from saved outputs (``EvalResult.load(out)``). Figures are built with
 ``matplotlib.figure.Figure`` (no pyplot state, no backend change for the caller).
 """
@@ -21,8 +21,8 @@ from numpy.typing import NDArray
 
 from intersection_env.params import DEFAULT_PARAMS, GameParams, theta_pair
 from intersection_env.rewards import collision_term
-from training.dataset import default_data_dir
-from training.results import EvalResult
+from training.dataset.format import default_data_dir
+from training.evaluation.store import EvalResult
 
 __all__ = [
     "FIGURE_FILES",
@@ -99,7 +99,7 @@ def plot_collision_term(path: Path, params: GameParams = DEFAULT_PARAMS) -> Path
 def _dataset(data_dir: Path | None, theta: str, params: GameParams) -> Any:
     if data_dir is None or not (Path(data_dir) / "manifest.json").is_file():
         return None
-    from training.dataset import load_split
+    from training.dataset.format import load_split
 
     try:
         return load_split(data_dir, theta, "test", params)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from training.results import EvalResult
+from training.evaluation.store import EvalResult
 
 __all__ = ["REPORT_FILE", "write_report"]
 

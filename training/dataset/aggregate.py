@@ -5,18 +5,18 @@ queries them at the states the cars' own play reaches. Each round of ``python -m
 aggregate`` closes that gap the way DAgger does for imitation:
 
 1. roll out the evaluation's interaction space (every prior, true θ*, empathy pair and complete
-   information; :func:`training.visited.query_states`) with the current networks (round 1: the
+   information; :func:`training.dataset.visited.query_states`) with the current networks (round 1: the
    ``--models`` given, default the shipped ones; round r: those of round r − 1);
 2. draw ``n_states`` of the distinct states at t = k·dt in (0, t_max] before either car has left
    the zone, leaving out every state of the visited-state test set (``--visited``: it stays a
    test set), and store them as the start set ``agg<r>`` of all four θ pairs (the cars query
-   every θ pair, not only the true one): :func:`training.dataset.write_starts`;
+   every θ pair, not only the true one): :func:`training.dataset.format.write_starts`;
 3. solve certified equilibria from them with the remaining horizon (time shift
-   V(x, t; T) = V(x, 0; T − t)): :func:`training.generate_data.run_generate`, local or Ray
+   V(x, t; T) = V(x, 0; T − t)): :func:`training.dataset.generate.run_generate`, local or Ray
    backend; uncertified solves are recorded and never trained on;
 4. retrain the four networks on ``base_splits`` plus ``agg1 … agg<r>`` into ``out/round<r>/``;
 5. report the visited-state accuracy of the round's networks
-   (:func:`training.visited.visited_accuracy`) and append it to ``out/aggregate.json``.
+   (:func:`training.dataset.visited.visited_accuracy`) and append it to ``out/aggregate.json``.
 
 Every stage is resumable: a round's start set is reused when it exists (so a killed run never
 redraws it), solved cases are kept by the generator, and a round's trained models are kept.
@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, mirror_theta_pair
-from training.dataset import default_data_dir, jsonable
+from training.dataset.format import default_data_dir, jsonable
 from training.errors import CLIError
 
 __all__ = ["AggregateConfig", "draw_round_states", "register", "run_aggregate"]
@@ -55,7 +55,7 @@ TRAIN_DEFAULTS: dict[str, Any] = {
 }
 """Training settings of every round: those the shipped rounds agg1 and agg2 were made with (round 2's states come
 from round 1's networks, so these stay fixed for the data set to regenerate). The shipped networks were then
-retrained on all rounds with ``training.train_value.SHIPPED_SETTINGS`` (docs/value_networks.md)."""
+retrained on all rounds with ``training.value_nets.train.SHIPPED_SETTINGS`` (docs/value_networks.md)."""
 
 
 def _default_visited() -> str:
@@ -91,7 +91,7 @@ class AggregateConfig:
     address: str | None = None
     """Ray cluster address (None: a local Ray instance)."""
     train: dict[str, Any] = field(default_factory=lambda: dict(TRAIN_DEFAULTS))
-    """Fields of :class:`training.train_value.TrainConfig` (default :data:`TRAIN_DEFAULTS`; e.g. ``max_minutes``,
+    """Fields of :class:`training.value_nets.train.TrainConfig` (default :data:`TRAIN_DEFAULTS`; e.g. ``max_minutes``,
     ``seed``); the architecture is TrainConfig's default (``bounded``), as when the shipped rounds were made."""
 
     def __post_init__(self) -> None:
@@ -105,7 +105,7 @@ class AggregateConfig:
             raise ValueError(f"AggregateConfig.backend must be 'local' or 'ray' (got {self.backend!r})")
         if not self.t_max > 0:
             raise ValueError(f"AggregateConfig.t_max must be > 0 s (got {self.t_max!r})")
-        from training.train_value import TrainConfig
+        from training.value_nets.train import TrainConfig
 
         known = set(TrainConfig.__dataclass_fields__) - {"theta", "data", "out", "splits"}
         unknown = sorted(set(self.train) - known)
@@ -126,7 +126,7 @@ def _round_seed(seed: int, round_index: int) -> int:
 
 def _visited_states(directory: str | Path) -> NDArray[np.float64]:
     """(N, 5) rows (k, d1, v1, d2, v2) of the visited-state test set in ``directory`` (empty if absent)."""
-    from training.visited import load_visited
+    from training.dataset.visited import load_visited
 
     rows = []
     for theta in THETA_PAIRS:
@@ -146,11 +146,11 @@ def draw_round_states(
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """States the agents reach with ``value_set``: (x (n, 4), t0 (n,)) drawn without replacement.
 
-    The candidates are :func:`training.visited.query_states`' (distinct rollout states at t = k·dt
+    The candidates are :func:`training.dataset.visited.query_states`' (distinct rollout states at t = k·dt
     in (0, t_max] before a car left the zone, in the seed's random order); rows of ``exclude``
     (N, 5) = (k, d1, v1, d2, v2) are left out, and the first ``n_states`` of the rest are taken.
     """
-    from training.visited import VisitedConfig, query_states
+    from training.dataset.visited import VisitedConfig, query_states
 
     everything = VisitedConfig(n_states=10**9, n_x0=0, n_q=0, seed=seed, t_max=t_max)
     q = query_states(everything, value_set, params)
@@ -176,7 +176,7 @@ def _load_log(out: Path) -> dict[str, Any]:
 
 
 def _save_log(out: Path, log: dict[str, Any]) -> None:
-    from training.dataset import _atomic_write_bytes
+    from training.dataset.format import _atomic_write_bytes
 
     _atomic_write_bytes(out / LOG_FILE, (json.dumps(jsonable(log), indent=1, allow_nan=False) + "\n").encode())
 
@@ -184,9 +184,9 @@ def _save_log(out: Path, log: dict[str, Any]) -> None:
 def run_aggregate(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True) -> dict:
     """Run (or resume) ``config.rounds`` rounds; returns the log (also written to ``out/aggregate.json``)."""
     from agents.value_net import load_value_models
-    from training.dataset import split_starts, write_starts
-    from training.generate_data import run_generate
-    from training.visited import visited_accuracy
+    from training.dataset.format import split_starts, write_starts
+    from training.dataset.generate import run_generate
+    from training.dataset.visited import visited_accuracy
 
     out = Path(config.out)
     if out.exists() and not out.is_dir():
@@ -229,7 +229,7 @@ def run_aggregate(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, 
         # 4: retrain on the base splits and every aggregated one so far
         splits = (*config.base_splits, *(split_name(k) for k in range(1, r + 1)))
         if config.train.get("value_gradient"):  # the gradient targets of the new round's cases (and any missing)
-            from training.value_gradients import build_gradients
+            from training.dataset.gradients import build_gradients
 
             build_gradients(config.data, THETA_PAIRS, splits, config.workers, params, progress)
         todo = round_trainings(config, round_dir, splits)
@@ -246,14 +246,14 @@ def run_aggregate(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, 
 
 
 def round_trainings(config: AggregateConfig, round_dir: Path, splits: tuple[str, ...]) -> list[Any]:
-    """The :class:`~training.train_value.TrainConfig` of every network a round still has to train.
+    """The :class:`~training.value_nets.train.TrainConfig` of every network a round still has to train.
 
     With ``swap_twin`` in ``config.train`` the run of the first pair of each mirror pair (a_na) also writes the
     other (na_a) as its swap twin, so that one is not trained; a twin missing beside its trained network (a run
     stopped between the two files) is written from it; a_a and na_na train without the flag.
     """
     from agents.value_net import load_value_model, model_path, swap_twin
-    from training.train_value import TrainConfig
+    from training.value_nets.train import TrainConfig
 
     todo: list[Any] = []
     for theta in THETA_PAIRS:
@@ -274,18 +274,18 @@ def round_trainings(config: AggregateConfig, round_dir: Path, splits: tuple[str,
 
 
 def _train_one(args: tuple[Any, GameParams, bool]) -> tuple[str, float]:
-    from training.train_value import run_train
+    from training.value_nets.train import run_train
 
     config, params, progress = args
     return config.theta, float(run_train(config, params, progress=progress).metrics["train_seconds"])
 
 
 def train_networks(configs: list[Any], workers: int, params: GameParams, progress: bool) -> dict[str, float]:
-    """Train every :class:`~training.train_value.TrainConfig` in ``configs``, ``workers`` at a time (one torch
+    """Train every :class:`~training.value_nets.train.TrainConfig` in ``configs``, ``workers`` at a time (one torch
     thread each, as the trainer sets); returns the training seconds by θ pair. Each run is seeded on its own,
     so ``workers`` changes nothing but the wall time (unless a run stops on its time budget, which depends on
     how fast the machine is)."""
-    from training.generate_data import run_pool
+    from training.dataset.generate import run_pool
 
     seconds: dict[str, float] = {}
     parallel = workers > 1 and len(configs) > 1

@@ -3,7 +3,7 @@
 The unit of every comparison is the initial state x0: two settings are compared on the same x0, so
 the paired difference a(x0) − b(x0) is the datum. :func:`paired_stats` adds a percentile bootstrap
 interval of the mean difference (resampling x0 with an explicit ``numpy.random.Generator``) to
-:func:`training.evaluate.paired_comparison` (wins / losses / ties, Wilcoxon signed-rank and sign
+:func:`training.evaluation.evaluate.paired_comparison` (wins / losses / ties, Wilcoxon signed-rank and sign
 test, the one home of those). :func:`holm` is the Holm step-down correction over a family of tests.
 """
 
@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from training.evaluate import paired_comparison
+from training.evaluation.evaluate import paired_comparison
 
 __all__ = ["bootstrap_mean_ci", "holm", "paired_stats"]
 
@@ -43,7 +43,7 @@ def paired_stats(
     n_boot: int = 2000,
     tie_tolerance: float = 1e-6,
 ) -> dict[str, Any]:
-    """:func:`training.evaluate.paired_comparison` of a against b (N,) plus ``ci_low`` / ``ci_high``,
+    """:func:`training.evaluation.evaluate.paired_comparison` of a against b (N,) plus ``ci_low`` / ``ci_high``,
     the bootstrap 95 % interval of the mean difference a − b over the N paired x0."""
     comp = paired_comparison(a, b, tie_tolerance)
     lo, hi = bootstrap_mean_ci(np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64), rng, n_boot)

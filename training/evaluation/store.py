@@ -1,7 +1,7 @@
 """What an evaluation run is and what it leaves behind: :class:`EvalConfig`, :class:`EvalResult` and its files.
 
-:mod:`training.evaluate` computes an :class:`EvalResult`; :mod:`training.plots` and
-:mod:`training.report` only read one. None of the three imports another through this
+:mod:`training.evaluation.evaluate` computes an :class:`EvalResult`; :mod:`training.evaluation.figures` and
+:mod:`training.evaluation.report` only read one. None of the three imports another through this
 module, so there is no import circle, and ``EvalResult.load(out)`` rebuilds a result from
 the directory ``EvalResult.save`` wrote, so pictures and report can be redrawn without
 re-running the sweep. The evaluation itself is described in docs/evaluation.md.
@@ -31,8 +31,8 @@ import numpy as np
 
 from agents.hypotheses import EMPATHY_PAIRS, PRIOR_NAMES, empathy_pair
 from agents.q_values import check_grid
+from agents.rollout import RolloutBatch, Scenario
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, GameParams, parse_theta_pair
-from training.rollout import RolloutBatch, Scenario
 
 __all__ = [
     "CONFIG_FILE",
@@ -191,14 +191,14 @@ def write_text_atomic(path: Path, text: str) -> None:
 
 @dataclass
 class EvalResult:
-    """Outputs of :func:`training.evaluate.evaluate`: the run's settings, every episode and the verdicts."""
+    """Outputs of :func:`training.evaluation.evaluate.evaluate`: the run's settings, every episode and the verdicts."""
 
     config: EvalConfig
     batch: RolloutBatch
     rows: list[dict[str, Any]]
     """One dict per episode with the columns :data:`CSV_COLUMNS` (order of ``batch``)."""
     summary: dict[str, Any]
-    """Hypotheses, comparisons and per-setting means (see :func:`training.evaluate.summarise`)."""
+    """Hypotheses, comparisons and per-setting means (see :func:`training.evaluation.evaluate.summarise`)."""
     seconds: dict[str, float] = field(default_factory=dict)
     files: list[str] = field(default_factory=list)
     """Names of the files the run wrote into its directory (empty when not saved)."""

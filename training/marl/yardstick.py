@@ -1,6 +1,6 @@
 """``python -m training marl-report``: learned policies measured against the certified equilibria (docs/marl.md).
 
-Per θ pair, on the test split's initial states (training/dataset.py ``load_split(..., "test")``, the
+Per θ pair, on the test split's initial states (training/dataset/format.py ``load_split(..., "test")``, the
 certified equilibria of data/nash) without the symmetric ties (θ1 = θ2 and d1 = d2:
 :func:`intersection_env.game.symmetric_tie`, where both mirror equilibria are equally valid):
 
@@ -9,7 +9,7 @@ certified equilibria of data/nash) without the symmetric ties (θ1 = θ2 and d1 
   complete information: θ is known to both cars;
 - **rows**: the replay itself (its gaps are 0 by construction: the sanity row), the game-theoretic
   agents of :mod:`agents.policies` (complete-information, empathetic and non-empathetic pairs, by the
-  batched engine :mod:`training.rollout`), each learned policy on both cars, and cross play: the
+  batched engine :mod:`agents.rollout`), each learned policy on both cars, and cross play: the
   learned policy in one seat against an empathetic / non-empathetic car in the other, both ways.
 
 Columns (all over the x0 without ties):
@@ -107,7 +107,7 @@ def equilibrium_reference(theta: str, data: str | Path | None = None, params: Ga
     """
     from intersection_env.game import symmetric_tie
     from intersection_env.nash import replay_return
-    from training.dataset import default_data_dir, load_manifest, load_split
+    from training.dataset.format import default_data_dir, load_manifest, load_split
 
     data = default_data_dir() if data is None else Path(data)
     name, th = parse_theta_pair(theta)
@@ -254,7 +254,7 @@ def marl_report(
         raise ValueError(f"unknown best_response {best_response!r}; accepted: {', '.join(BR_ROWS)}")
     br_main, br_all = best_response != "none", best_response == "all"
     from agents.marl_policy import MARLPolicy, shipped_policy_dirs
-    from training.marl import evaluate_policy
+    from training.marl.train import evaluate_policy
 
     run_dirs = shipped_policy_dirs() if runs is None else [Path(r) for r in runs]
     policies = [(d.name, MARLPolicy.load(d, params=params)) for d in run_dirs]
@@ -271,7 +271,7 @@ def marl_report(
             )
         )
         if baselines:
-            from training.rollout import Scenario, run_scenarios
+            from agents.rollout import Scenario, run_scenarios
 
             pairs = {
                 "complete-information": ("complete", "complete"),

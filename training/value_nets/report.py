@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 from agents.q_values import DEFAULT_GRID
 from intersection_env.game import first_to_zone, symmetric_tie
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
-from training.dataset import default_data_dir
+from training.dataset.format import default_data_dir
 from training.errors import CLIError
 
 __all__ = [
@@ -59,7 +59,7 @@ VISITED_TARGETS = {"visited_value_rel_mae": 0.05, "visited_q_agreement": 0.95, "
 
 
 def meets_visited_targets(m: dict[str, Any]) -> bool:
-    """Whether the visited-state metrics ``m`` (:func:`training.visited.visited_accuracy`) meet
+    """Whether the visited-state metrics ``m`` (:func:`training.dataset.visited.visited_accuracy`) meet
     :data:`VISITED_TARGETS` (a NaN metric, e.g. no usable Q triple, does not)."""
     return (
         m["visited_value_rel_mae"] <= VISITED_TARGETS["visited_value_rel_mae"]
@@ -149,7 +149,7 @@ class ValueReport:
     were exactly ∇ₓV (one that fits ∇ₓV to ``gradient_rel_err`` is within that much of it, by the triangle
     inequality); None without gradient files."""
     visited: dict[str, float] | None = None
-    """Accuracy where the agents look (:func:`training.visited.visited_accuracy`: ``visited_value_rel_mae``,
+    """Accuracy where the agents look (:func:`training.dataset.visited.visited_accuracy`: ``visited_value_rel_mae``,
     ``visited_costate_rel_err``, ``visited_free_value_violations``, ``visited_q_agreement``,
     ``x0_value_rel_mae`` and counts); None without a visited-state test set."""
 
@@ -189,8 +189,8 @@ def value_report(
     ``n_q_triples_by_set`` (keyed by directory name).
     """
     from agents.value_net import ValueModelSet, load_value_model
-    from training.dataset import load_split
-    from training.value_gradients import load_gradients
+    from training.dataset.format import load_split
+    from training.dataset.gradients import load_gradients
 
     data = default_data_dir() if data is None else data
     if visited is None:
@@ -207,7 +207,7 @@ def value_report(
     names = theta_names(thetas)
     loaded = {theta: load_value_model(theta, models, params) for theta in names}
     if dirs:
-        from training.visited import visited_accuracy
+        from training.dataset.visited import visited_accuracy
 
         at_visited = visited_accuracy(ValueModelSet(list(loaded.values())), dirs, params)
 
@@ -368,12 +368,12 @@ def closed_loop_reports(
     {reward mode: {θ pair: report}} (the engine pays every episode both ways)."""
     from agents.value_net import load_value_models
     from intersection_env.game import check_reward_mode
-    from training.dataset import load_manifest, load_split
+    from training.dataset.format import load_manifest, load_split
 
     for mode in reward_modes:
         check_reward_mode(mode)
     data = default_data_dir() if data is None else data
-    from training.rollout import Scenario, run_scenarios
+    from agents.rollout import Scenario, run_scenarios
 
     thetas = theta_names(thetas)
     manifest = load_manifest(data, params)

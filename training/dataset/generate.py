@@ -7,7 +7,7 @@
 "train" (121) and "test" (36), the seeded random "wide" split (200 per θ pair, start times
 t0 = k·dt in [0, 1.5] s) and any start set stored in the directory, for 4 θ pairs. The solves
 run in worker processes (``local``) or as Ray tasks (``ray``); either way this process writes
-every finished case atomically (``training.dataset.write_case``) and records it, with its
+every finished case atomically (``training.dataset.format.write_case``) and records it, with its
 SHA-256, in ``DIR/manifest.json`` right away, so a run killed at any moment resumes where it
 stopped and ends with the same bytes. Local workers die with their parent. On resume every
 listed case file of the run's θ pairs and splits is verified (checksum, or loading it when the
@@ -46,7 +46,7 @@ import numpy as np
 
 from intersection_env.nash import GUESSES, NashResult, SolverSettings, solve_nash
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
-from training.dataset import (
+from training.dataset.format import (
     BUILTIN_SPLITS,
     OTHER_ORDER_SUFFIX,
     case_id,
@@ -140,7 +140,7 @@ def _entry(result: NashResult, theta: str, split: str, index: int, t0: float, re
 
 Task = tuple[str, str, str, int, list[float], float, int, dict, dict]
 """(case id, θ pair, split, index, x0, t0, order, params dict, solver settings dict): one case to solve (order 0:
-the game's selection, 1 / 2: only equilibria with that car first, :data:`training.dataset.ORDERS`)."""
+the game's selection, 1 / 2: only equilibria with that car first, :data:`training.dataset.format.ORDERS`)."""
 
 
 def solve_case(task: Task) -> tuple[str, dict[str, Any], dict[str, np.ndarray] | None]:
@@ -345,12 +345,12 @@ def run_generate(
 
     Parameters
     ----------
-    out : path, default :func:`training.dataset.default_data_dir`
+    out : path, default :func:`training.dataset.format.default_data_dir`
         Data directory (created if missing). Raises :class:`DataDirBusy` while another run writes it.
     thetas : θ pairs in any spelling ``parse_theta_pair`` accepts, default all four
     split : a split name, a list of them, or "all"
-        "train", "test", "wide" (:data:`training.dataset.BUILTIN_SPLITS`) or a start set stored in
-        ``out`` (:func:`training.dataset.write_starts`); "all" = the built-in splits plus every start
+        "train", "test", "wide" (:data:`training.dataset.format.BUILTIN_SPLITS`) or a start set stored in
+        ``out`` (:func:`training.dataset.format.write_starts`); "all" = the built-in splits plus every start
         set stored for the θ pair. A named split without starts for a θ pair is a ``ValueError``.
     workers : int
         Worker processes (local, ≤ 1: solve in this process), or the CPUs of a local Ray instance.
@@ -404,7 +404,7 @@ def write_other_order_starts(
     radius: float = 1.0,
     params: GameParams = DEFAULT_PARAMS,
 ) -> dict[str, int]:
-    """Store the start set ``<split>_other`` of every θ pair (:func:`training.dataset.other_order_starts`: the
+    """Store the start set ``<split>_other`` of every θ pair (:func:`training.dataset.format.other_order_starts`: the
     solved cases of ``split`` within ``radius`` of the other order, to be solved with the other car first);
     returns θ pair → its number of starts (θ pairs with none get no start set). ``split`` must be solved."""
     out = default_data_dir() if out is None else Path(out)

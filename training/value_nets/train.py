@@ -4,7 +4,7 @@ Fits one network per θ pair on the certified training split of a Nash data set;
 :class:`TrainConfig` and metrics are saved beside the model (``<out>/<theta>.json``). The default
 ``--out`` is ``runs/value_nets`` under the current directory, never the shipped ``agents/models``;
 a directory that already holds a model of the θ pair is refused unless ``--force`` is given. The
-accuracy report and the closed-loop check are in :mod:`training.value_report`.
+accuracy report and the closed-loop check are in :mod:`training.value_nets.report`.
 
 Loss (the paper's Σ‖V̂ − V‖² + C·‖∇ₓV̂ − λ‖², made dimensionless)::
 
@@ -56,9 +56,9 @@ from intersection_env.game import first_to_zone, swap_state
 from intersection_env.game import free_value as free_value_bound
 from intersection_env.params import DEFAULT_PARAMS, GameParams, mirror_theta_pair, parse_theta_pair, theta_pair
 from intersection_env.rewards import collision_term
-from training.dataset import TrajectoryData, default_data_dir, load_splits
+from training.dataset.format import TrajectoryData, default_data_dir, load_splits
 from training.errors import CLIError
-from training.value_report import _cli_thetas, accuracy
+from training.value_nets.report import _cli_thetas, accuracy
 
 __all__ = [
     "DEFAULT_OUT",
@@ -330,7 +330,7 @@ def _subset(
     ``case_v2`` (float64) is each point's case scale (its mean ΣV²); ``split_w`` the weight of its case's split
     (``split_weights``, 1 for splits not named); with ``branches`` (per case, :func:`case_branches`) ``branch``
     its case's equilibrium branch and ``selected`` whether that equilibrium is the game's selection (a case solved
-    for the other order, :attr:`~training.dataset.TrajectoryData.order`, fits its branch but is not selected).
+    for the other order, :attr:`~training.dataset.format.TrajectoryData.order`, fits its branch but is not selected).
     """
     mask = np.isin(data.case, cases)
     if stride > 1:
@@ -544,12 +544,12 @@ def load_training_data(
     certified_only: bool = True,
     value_gradient: bool = False,
 ) -> TrajectoryData:
-    """The points of ``splits`` of θ pair ``theta``, in the order given (:func:`training.dataset.load_splits`);
+    """The points of ``splits`` of θ pair ``theta``, in the order given (:func:`training.dataset.format.load_splits`);
     with ``value_gradient`` their ``costate`` holds the value gradients ∇ₓV
-    (:func:`training.value_gradients.load_gradients`) instead of the co-states."""
+    (:func:`training.dataset.gradients.load_gradients`) instead of the co-states."""
     data = load_splits(directory, theta, splits, params, certified_only=certified_only)
     if value_gradient:
-        from training.value_gradients import load_gradients
+        from training.dataset.gradients import load_gradients
 
         data = replace(data, costate=load_gradients(directory, data))
     return data

@@ -26,8 +26,7 @@ from tqdm.auto import tqdm
 
 from intersection_env.nash import value_gradient
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
-
-from .dataset import (
+from training.dataset.format import (
     TrajectoryData,
     _atomic_write_bytes,
     _npz_bytes,
@@ -103,7 +102,7 @@ def build_gradients(
     """Write the gradient file of every certified case of ``thetas`` × ``splits`` (default all splits) that has
     none, or one made from other case bytes. Returns counts: ``done`` (this run), ``kept`` (already there),
     ``failed`` (NaN: the re-solve did not reproduce the case; those points keep their co-states)."""
-    from .generate_data import run_pool
+    from training.dataset.generate import run_pool
 
     directory = default_data_dir() if directory is None else Path(directory)
     if workers < 1:

@@ -93,7 +93,7 @@ def default_data_dir() -> Path:
     Anchored on this package's location like ``agents.value_net.MODEL_DIR``, so every command
     finds the same data set whatever directory it is started from.
     """
-    return Path(__file__).resolve().parents[1] / "data" / "nash"
+    return Path(__file__).resolve().parents[2] / "data" / "nash"
 
 
 def jsonable(obj: Any) -> Any:
@@ -140,7 +140,7 @@ def initial_states(split: str, params: GameParams = DEFAULT_PARAMS) -> NDArray[n
 WIDE_SEED = 3131
 """Seed of the wide split (one stream per θ pair: ``SeedSequence(WIDE_SEED, spawn_key=(θ index,))``).
 
-Differs from the visited-state test set's seed (1212, ``training.visited.DEFAULT_SEED``) and from
+Differs from the visited-state test set's seed (1212, ``training.dataset.visited.DEFAULT_SEED``) and from
 training's seed 0, so the wide split shares no random stream with either."""
 WIDE_COUNT = 200
 """Starts per θ pair in the wide split."""
@@ -330,7 +330,8 @@ def split_starts_ordered(
     if not path.is_file():
         raise ValueError(
             f"split {split!r} has no starts for theta={theta}: {path} does not exist "
-            f"(built-in splits: {', '.join(BUILTIN_SPLITS)}; store a start set with training.dataset.write_starts)"
+            f"(built-in splits: {', '.join(BUILTIN_SPLITS)}; "
+            "store a start set with training.dataset.format.write_starts)"
         )
     try:
         with np.load(path, allow_pickle=False) as data:

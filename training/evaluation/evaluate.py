@@ -3,8 +3,8 @@
 ``python -m training evaluate [--out DIR] [--quick]`` is the project's main job. It builds
 every scenario s = (x0, p0, θ*, empathy pair) of the interaction space (docs/evaluation.md
 describes it), runs them all together with the batched engine
-(:func:`training.rollout.run_scenarios`) and writes one directory that describes exactly
-this run (file formats in :mod:`training.results`):
+(:func:`agents.rollout.run_scenarios`) and writes one directory that describes exactly
+this run (file formats in :mod:`training.evaluation.store`):
 
 - ``episodes.csv``: one row per episode (values under the true θ*, social value, physical
   collision, closest approach, each car's fraction of steps with the right estimate of the
@@ -12,7 +12,7 @@ this run (file formats in :mod:`training.results`):
 - ``trajectories.npz``: states, actions, beliefs and estimates of every step, for re-plotting;
 - ``summary.json``: the hypotheses as paired comparisons over x0 (wins / losses / ties,
   mean difference, Wilcoxon signed-rank and sign-test p-values) per (θ*, prior);
-- the pictures (:mod:`training.plots`) and ``report.md`` (:mod:`training.report`);
+- the pictures (:mod:`training.evaluation.figures`) and ``report.md`` (:mod:`training.evaluation.report`);
 - ``config.json``: the :class:`EvalConfig` of the run and the list of files it wrote.
 
 Rerunning into the same ``--out`` removes the files the previous run listed and this run
@@ -46,17 +46,17 @@ import numpy as np
 from scipy import stats
 
 from agents.hypotheses import EMPATHY_PAIRS, PRIOR_NAMES, empathy_pair
+from agents.rollout import RolloutBatch, run_scenarios
 from intersection_env.game import first_to_zone
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, THETA_PAIRS, parse_theta_pair
 from training.errors import CLIError
-from training.results import (
+from training.evaluation.store import (
     EvalConfig,
     EvalResult,
     build_scenarios,
     previous_run_files,
     remove_stale_files,
 )
-from training.rollout import RolloutBatch, run_scenarios
 
 __all__ = [
     "EvalConfig",
@@ -286,7 +286,7 @@ def evaluate(
     """Run the sweep of ``config``; write the outputs into ``out`` unless it is None.
 
     ``value_set`` defaults to the networks in ``config.models`` (the shipped ones if None).
-    ``out`` is checked before any work (:func:`training.results.previous_run_files`: a file, or
+    ``out`` is checked before any work (:func:`training.evaluation.store.previous_run_files`: a file, or
     a non-empty directory no run wrote without ``force``, is refused); after writing, the files
     of the previous run there that this run did not write are removed (``result.removed``).
     """
@@ -306,7 +306,8 @@ def evaluate(
         out = Path(out)
         written: list[str] = []
         if config.plots:
-            from training import plots, report
+            from training.evaluation import figures as plots
+            from training.evaluation import report
 
             # until the run is complete, config.json lists every file it or the previous run may leave
             result.save(out, extra_files=[*previous, *plots.FIGURE_FILES, report.REPORT_FILE])

@@ -5,19 +5,19 @@
 1. **H1 / H2** over the dense x0 grid (d1, d2 on [15, 20] in 0.25 m steps, both cars at each speed of
    ``speeds``), both priors, θ* a_a and na_na, (e, e) and (ne, ne), at the env's 0.05 s step. Every
    comparison (e, e) − (ne, ne) is paired over x0: mean difference, bootstrap 95 % interval,
-   wins / losses / ties, Wilcoxon signed-rank and sign tests (:mod:`training.stats`), per seed and
+   wins / losses / ties, Wilcoxon signed-rank and sign tests (:mod:`training.evaluation.stats`), per seed and
    pooled (the per-x0 mean over seeds), under both reward modes (integrated: the headline).
 2. **H3**, the paper's dropped hypothesis: the decision / belief-update interval ΔT ∈ ``h3_dts``
    (plus the 0.05 s of item 1) in the two wrong-belief settings; Δv̄_ΔT = mean over x0 of the
    (e, e) − (ne, ne) social value; "it grows with ΔT" is tested on adjacent ΔT pairs, paired over x0.
 3. **Policies**: each car's share of steps with the correct estimate of the other's θ (= the correct
    policy), split by leader / trailer (:func:`intersection_env.game.first_to_zone`), per setting.
-4. **Closed loop** (:func:`training.value_report.closed_loop_report`): complete information, argmax Q
+4. **Closed loop** (:func:`training.value_nets.report.closed_loop_report`): complete information, argmax Q
    on a 0.1 m/s² grid, at 0.01 s and at 0.05 s, both reward modes, per seed.
 
 Every p-value of items 1-2 is also given Holm-adjusted over the whole family of those tests.
 The outputs (``report.md``, ``study.json``, ``config.json``, pictures) are written by
-:mod:`training.study_report`.
+:mod:`training.evaluation.study_report`.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from agents.hypotheses import EMPATHY_PAIRS
 from intersection_env.game import first_to_zone
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, THETA_PAIRS
 from training.errors import CLIError
-from training.stats import holm, paired_stats
+from training.evaluation.stats import holm, paired_stats
 
 __all__ = ["StudyConfig", "analyse", "register", "run_tasks", "study"]
 
@@ -156,7 +156,7 @@ def _models(seed: int) -> Any:
 
 def _run_task(task: dict[str, Any]) -> dict[str, Any]:
     """One engine run: seed, ΔT and (θ*, prior) settings × both empathy pairs over all x0; compact outcomes."""
-    from training.rollout import Scenario, run_scenarios
+    from agents.rollout import Scenario, run_scenarios
 
     config: StudyConfig = task["config"]
     params = replace(DEFAULT_PARAMS, dt=task["dt"])
@@ -195,7 +195,7 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
 def _closed_loop_task(task: dict[str, Any]) -> dict[str, Any]:
     """The closed-loop check of one seed, ΔT and θ pair under both reward modes (rows of ``closed_loop``)."""
     from agents.value_net import seed_model_dir
-    from training.value_report import closed_loop_reports
+    from training.value_nets.report import closed_loop_reports
 
     config: StudyConfig = task["config"]
     grid = _grid(DEFAULT_PARAMS.u_min, DEFAULT_PARAMS.u_max, config.closed_loop_grid_step)
@@ -589,7 +589,7 @@ def _collisions(data: dict, config: StudyConfig) -> list[dict[str, Any]]:
 def study(config: StudyConfig, out: str | None = "results/study", force: bool = False, progress: bool = True):
     """Run the study of ``config``; write it into ``out`` (checked before any work) unless None. Returns
     (analysis dict, timings)."""
-    from training import study_report
+    from training.evaluation import study_report
 
     t0 = time.perf_counter()
     previous = study_report.previous_study_files(out, force) if out is not None else []
@@ -624,7 +624,7 @@ def _cmd_study(args: argparse.Namespace) -> int:
                 seed_model_dir(s)
             except (ValueError, FileNotFoundError) as err:
                 raise CLIError(f"--seeds: {err}") from None
-    from training import study_report
+    from training.evaluation import study_report
 
     study_report.previous_study_files(args.out, args.force)  # refuse a bad --out before any work
     result, timing = study(config, args.out, args.force, progress=not args.no_progress)

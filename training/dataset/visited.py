@@ -9,7 +9,7 @@ Query states:
 
 - **Rollout states.** The evaluation's interaction space (docs/evaluation.md: x0 on {15, …, 20}²
   at v = 18, priors "na" and "a", every true θ* pair, every empathy pair and complete
-  information) is rolled out with the batched engine (:func:`training.rollout.run_scenarios`)
+  information) is rolled out with the batched engine (:func:`agents.rollout.run_scenarios`)
   and the shipped networks. States at t = k·dt in (0, ``t_max``] at which neither car's front is
   past the zone exit are deduplicated (with the previous actions, which enter Q) and
   ``n_states`` of them are drawn without replacement.
@@ -59,10 +59,10 @@ from intersection_env.game import free_value
 from intersection_env.nash import SolverSettings, solve_nash
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
 from intersection_env.rewards import running_reward, terminal_reward, terminal_reward_gradient
-from training.dataset import _atomic_write_bytes, _npz_bytes, initial_states
+from training.dataset.format import _atomic_write_bytes, _npz_bytes, initial_states
+from training.dataset.generate import run_pool
 from training.errors import CLIError
-from training.evaluate import EvalConfig, build_scenarios
-from training.generate_data import run_pool
+from training.evaluation.evaluate import EvalConfig, build_scenarios
 
 __all__ = [
     "DEFAULT_OUT",
@@ -198,7 +198,7 @@ def query_states(
 ) -> QueryStates:
     """Roll out ``config.evaluation`` with ``value_set`` (default the shipped networks) and draw the query states."""
     from agents.policies import default_value_set
-    from training.rollout import run_scenarios
+    from agents.rollout import run_scenarios
 
     vs = default_value_set() if value_set is None else value_set
     scenarios, labels = build_scenarios(config.evaluation)

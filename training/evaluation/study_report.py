@@ -1,9 +1,9 @@
 """What ``python -m training study`` leaves behind: pictures, ``report.md``, ``study.json``, ``config.json``.
 
 Every file is written atomically (a hidden temporary file in the directory, then renamed); ``config.json``
-(the run's :class:`training.study.StudyConfig`, versions, timings and the list of files) is written last. A
+(the run's :class:`training.evaluation.study.StudyConfig`, versions, timings and the list of files) is written last. A
 rerun into the same directory removes the files of the previous study there that it did not write again
-(:func:`training.results.remove_stale_files`); a non-empty directory no study wrote is refused unless
+(:func:`training.evaluation.store.remove_stale_files`); a non-empty directory no study wrote is refused unless
 ``force`` (then nothing is removed), as ``evaluate`` refuses one.
 """
 
@@ -17,7 +17,13 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from training.results import CONFIG_FILE, previous_run_files, remove_stale_files, strict_json, write_text_atomic
+from training.evaluation.store import (
+    CONFIG_FILE,
+    previous_run_files,
+    remove_stale_files,
+    strict_json,
+    write_text_atomic,
+)
 
 __all__ = ["FIGURE_FILES", "REPORT_FILE", "STUDY_WRITTEN_BY", "previous_study_files", "summary_text", "write_study"]
 
@@ -327,7 +333,7 @@ def summary_text(result: dict[str, Any], config: Any) -> str:
 
 def report_markdown(result: dict[str, Any], config: Any, timing: dict[str, float]) -> str:
     """The study's report (markdown): every table the study computes, with the pictures."""
-    from training.study import StudyConfig
+    from training.evaluation.study import StudyConfig
 
     n_x0 = len(config.x0())
     if config == StudyConfig(workers=config.workers):

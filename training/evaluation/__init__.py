@@ -1,0 +1,1 @@
+"""The evaluation harness: interaction sweeps, paired statistics, stored results, reports and figures."""
