@@ -182,3 +182,20 @@ def test_evaluate_seed_names_a_shipped_network_set(capsys, tmp_path):
     assert main(["evaluate", "--seed", "1", "--models", str(tmp_path), "--out", str(tmp_path / "e")]) == 2
     assert "give one of them" in capsys.readouterr().err
     assert not (tmp_path / "e").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "start"),
+    [
+        (["marl", "--algo", "dqn"], "error: --algo: invalid choice: 'dqn'"),
+        (["marl", "--steps", "1e4"], "error: --steps: invalid"),
+        (["evaluate", "--seed", "x"], "error: --seed: invalid int value: 'x'"),
+        (["evaluate", "--no-such-flag"], "error: unrecognized arguments: --no-such-flag"),
+        (["bogus"], "error: <command>: invalid choice: 'bogus'"),
+    ],
+)
+def test_argument_errors_are_one_error_line(argv, start, capsys):
+    """argparse's own errors go through the one error handler: exit 2, one line on stderr, no usage block."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and err.startswith(start), err

@@ -59,8 +59,18 @@ COMMANDS: dict[str, tuple[str, str]] = {
 TRACEBACK_ENV = "TRAINING_TRACEBACK"
 
 
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are :class:`CLIError` (one ``error:`` line from :func:`main`), not usage + exit.
+
+    Sub-command parsers are of this class too (``add_subparsers`` makes them with the parent's class).
+    """
+
+    def error(self, message: str):  # type: ignore[override]
+        raise CLIError(f"{message.removeprefix('argument ')} (see {self.prog} --help)")
+
+
 def _parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="python -m training",
         description="Empathetic and non-empathetic agents at an uncontrolled intersection.",
         epilog=f"Bad input gives one line 'error: ...' and exit code 2; {TRACEBACK_ENV}=1 shows the traceback.",
@@ -95,13 +105,13 @@ def _show_traceback() -> bool:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] not in COMMANDS:
-        parser = build_parser()
-        parser.parse_args(argv)  # prints the help (exit 0) or the error (exit 2)
-        parser.print_help()
-        return 2
-    args = command_parser(argv[0]).parse_args(argv)
     try:
+        if not argv or argv[0] not in COMMANDS:
+            parser = build_parser()
+            parser.parse_args(argv)  # prints the help (exit 0) or raises the error
+            parser.print_help()
+            return 2
+        args = command_parser(argv[0]).parse_args(argv)
         return int(args.func(args) or 0)
     except (CLIError, ValueError, OSError) as err:
         if _show_traceback() and not isinstance(err, CLIError):

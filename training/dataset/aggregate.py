@@ -36,8 +36,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, mirror_theta_pair
-from training.dataset.format import default_data_dir, jsonable
+from training.dataset.format import default_data_dir
 from training.errors import CLIError
+from training.io import atomic_write_json
 
 __all__ = ["AggregateConfig", "draw_round_states", "register", "run_aggregate"]
 
@@ -176,9 +177,8 @@ def _load_log(out: Path) -> dict[str, Any]:
 
 
 def _save_log(out: Path, log: dict[str, Any]) -> None:
-    from training.dataset.format import _atomic_write_bytes
 
-    _atomic_write_bytes(out / LOG_FILE, (json.dumps(jsonable(log), indent=1, allow_nan=False) + "\n").encode())
+    atomic_write_json(out / LOG_FILE, log)
 
 
 def run_aggregate(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True) -> dict:

@@ -29,17 +29,17 @@ import json
 import math
 import os
 import re
-import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from intersection_env.game import symmetric_tie
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
+from training.io import atomic_write, jsonable, npz_bytes
 
 __all__ = [
     "BUILTIN_SPLITS",
@@ -55,7 +55,6 @@ __all__ = [
     "default_data_dir",
     "file_sha256",
     "initial_states",
-    "jsonable",
     "load_manifest",
     "load_split",
     "load_splits",
@@ -94,24 +93,6 @@ def default_data_dir() -> Path:
     finds the same data set whatever directory it is started from.
     """
     return Path(__file__).resolve().parents[2] / "data" / "nash"
-
-
-def jsonable(obj: Any) -> Any:
-    """``obj`` with every non-finite float (NaN, ±inf) replaced by ``None``, for strict JSON.
-
-    Recurses into dicts, lists and tuples (tuples become lists); numpy scalars become Python numbers.
-    """
-    if isinstance(obj, dict):
-        return {k: jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def file_sha256(path: str | os.PathLike) -> str:
@@ -248,7 +229,7 @@ def write_starts(
         if order.any():  # all zeros: the same file as without orders
             arrays["first"] = order.astype(np.int64)
     path = _starts_path(directory, theta, split)
-    data = _npz_bytes(arrays)
+    data = npz_bytes(arrays)
     if path.exists():
         if path.read_bytes() == data:
             return path
@@ -256,7 +237,7 @@ def write_starts(
             f"start set file {path} exists with other starts; a start set never changes "
             "(its cases may be solved already): pick another split name"
         )
-    _atomic_write_bytes(path, data)
+    atomic_write(path, data)
     return path
 
 
@@ -350,35 +331,6 @@ def case_id(theta: str, split: str, index: int) -> str:
     return f"{theta}/{check_split_name(split)}_{index:03d}"
 
 
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def _atomic_write_bytes(path: Path, data: bytes | Callable[[BinaryIO], Any]) -> None:
-    """Replace ``path`` by ``data`` atomically, with the mode a plain ``open(path, "w")`` would give.
-
-    ``data``: the bytes, or a function that writes them to the binary file object it is given.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            if callable(data):
-                data(fh)
-            else:
-                fh.write(data)
-            fh.flush()
-            os.fchmod(fh.fileno(), 0o666 & ~_umask())  # mkstemp creates 0600
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def write_case(
     directory: str | os.PathLike,
     cid: str,
@@ -406,15 +358,8 @@ def write_case(
         if not np.all(np.isfinite(arrays[name])):
             raise ValueError(f"case {cid}: {name} has non-finite entries")
     rel = f"cases/{cid}.npz"
-    _atomic_write_bytes(Path(directory) / rel, _npz_bytes(arrays))
+    atomic_write(Path(directory) / rel, npz_bytes(arrays))
     return rel
-
-
-def _npz_bytes(arrays: dict[str, NDArray]) -> bytes:
-    """``np.savez_compressed`` into memory (numpy stamps members 1980-01-01: same arrays, same bytes)."""
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    return buf.getvalue()
 
 
 def read_case(directory: str | os.PathLike, rel: str, sha256: str | None = None) -> dict[str, NDArray[np.float32]]:
@@ -470,7 +415,7 @@ def write_manifest(directory: str | os.PathLike, manifest: dict[str, Any]) -> No
             return
     except OSError:
         pass
-    _atomic_write_bytes(path, text)
+    atomic_write(path, text)
 
 
 def load_manifest(directory: str | os.PathLike, params: GameParams | None = DEFAULT_PARAMS) -> dict[str, Any]:

@@ -29,16 +29,10 @@ out by default); cases where no guess converged have no file and are listed unde
 from __future__ import annotations
 
 import argparse
-import fcntl
 import json
 import os
-import signal
-import sys
-import threading
 import time
-from collections.abc import Iterable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from contextlib import contextmanager
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +47,6 @@ from training.dataset.format import (
     check_split_name,
     default_data_dir,
     file_sha256,
-    jsonable,
     load_manifest,
     new_manifest,
     other_order_starts,
@@ -66,6 +59,8 @@ from training.dataset.format import (
     write_starts,
 )
 from training.errors import CLIError
+from training.io import LOCK_NAME, DirectoryBusy, jsonable, write_lock
+from training.pool import BACKENDS, check_ray_address, import_ray, run_pool
 
 __all__ = [
     "BACKENDS",
@@ -83,14 +78,8 @@ __all__ = [
 DATA_STEP = 0.01
 """Step of the uniform time grid the stored trajectories are resampled on [s]."""
 
-LOCK_NAME = ".generate.lock"
-"""Lock file of a data directory while a ``generate`` run writes it (holds the writer's PID)."""
-
-_WATCHDOG_PERIOD = 0.25  # [s] how often a worker checks that its parent is alive
-
-
-class DataDirBusy(RuntimeError):
-    """Another process holds the data directory's write lock."""
+DataDirBusy = DirectoryBusy
+"""Another process holds the data directory's write lock (the shared :class:`training.io.DirectoryBusy`)."""
 
 
 def _software_version() -> str:
@@ -178,72 +167,6 @@ def _data_index(t0: float, params: GameParams) -> int:
     return j
 
 
-def _worker_init(parent_pid: int) -> None:
-    """Worker initializer: die with the parent (a killed ``generate`` leaves no worker behind).
-
-    Linux: the kernel sends SIGKILL when the parent exits (``prctl(PR_SET_PDEATHSIG)``).
-    Elsewhere, and as a fallback, a daemon thread exits the worker once ``os.getppid()`` is no
-    longer ``parent_pid`` (checked every 0.25 s).
-    """
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
-        except (OSError, AttributeError):
-            pass
-    if os.getppid() != parent_pid:  # the parent died before prctl took effect
-        os._exit(1)
-    threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True, name="parent-watchdog").start()
-
-
-def _watch_parent(parent_pid: int) -> None:
-    while os.getppid() == parent_pid:
-        time.sleep(_WATCHDOG_PERIOD)
-    os._exit(1)
-
-
-@contextmanager
-def _write_lock(out: Path) -> Iterator[None]:
-    """Hold the exclusive write lock of data directory ``out`` (``fcntl.flock`` on ``out/.generate.lock``).
-
-    Raises :class:`DataDirBusy` naming the directory and the holder's PID when another process
-    has it; ``ValueError`` when the directory cannot be written. The lock file is removed on exit.
-    """
-    path = out / LOCK_NAME
-    while True:
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-        except OSError as err:
-            raise ValueError(f"cannot write to data directory {out}: {err.strerror or err}") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
-            os.close(fd)
-            raise DataDirBusy(
-                f"data directory {out} is being written by another `generate` run (PID {holder}); "
-                "wait for it to finish or pass another --out"
-            ) from None
-        try:
-            current = os.stat(path).st_ino == os.fstat(fd).st_ino
-        except FileNotFoundError:
-            current = False
-        if current:
-            break
-        os.close(fd)  # the previous holder removed the file between our open and flock: take the new one
-    try:
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        yield
-    finally:
-        try:
-            os.unlink(path)
-        except FileNotFoundError:
-            pass
-        os.close(fd)
-
-
 def _check_case(out: Path, entry: dict[str, Any]) -> str | None:
     """None when the listed case file is intact, else why not. Adds ``sha256`` to an old entry."""
     if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
@@ -317,18 +240,6 @@ def _open_manifest(out: Path, params: GameParams, solver: dict[str, Any]) -> dic
     return manifest
 
 
-BACKENDS = ("local", "ray")
-"""Where the solves run: ``local`` worker processes or a ``ray`` cluster (a local instance by default)."""
-
-
-def _import_ray():
-    try:
-        import ray
-    except ImportError:
-        raise ValueError('--backend ray needs Ray, which is not installed: pip install -e ".[ray]"') from None
-    return ray
-
-
 def run_generate(
     out: str | os.PathLike | None = None,
     thetas: list[str] | None = None,
@@ -374,8 +285,12 @@ def run_generate(
         raise ValueError(f"unknown backend {backend!r}; accepted: {', '.join(BACKENDS)}")
     if address is not None and backend != "ray":
         raise ValueError("--address is a Ray cluster's address: pass it with --backend ray")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"--workers must be a whole number >= 1 (got {workers!r})")
     if backend == "ray":
-        _import_ray()  # a missing Ray is one error line before anything is touched
+        import_ray()  # a missing Ray is one error line before anything is touched
+        if address is not None:
+            check_ray_address(address)  # nothing answers there: one error line now, not minutes of retries
     for name in [split] if isinstance(split, str) else list(split):
         if name != "all":
             check_split_name(name)
@@ -386,11 +301,7 @@ def run_generate(
     solver = solver_record(settings, params)
     if out.exists() and not out.is_dir():
         raise ValueError(f"data directory {out} is a file, not a directory; pass a directory to --out")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ValueError(f"cannot create data directory {out}: {err.strerror or err}") from None
-    with _write_lock(out):
+    with write_lock(out, "generate"):
         manifest = _open_manifest(out, params, solver)
         tasks = _tasks(thetas, split, limit, params, out)
         _remove_stale_temporaries(out)
@@ -473,86 +384,10 @@ def _generate_locked(
         bar.set_postfix(certified=sum(e["certified"] for e in manifest["cases"].values()))
 
     try:
-        if backend == "ray":
-            _run_ray(todo, workers, address, record)
-        else:
-            _run_local(todo, workers, record)
+        run_pool(solve_case, todo, workers, record, backend=backend, address=address)
     finally:
         bar.close()
     return manifest
-
-
-def _run_local(todo: list[Task], workers: int, record) -> None:
-    """Solve ``todo`` in this process (workers ≤ 1) or in ``workers`` spawned processes that die with it."""
-    run_pool(solve_case, todo, workers, record)
-
-
-def run_pool(fn, tasks: list, workers: int, record) -> None:
-    """``record(*fn(task))`` for every task as results arrive: in this process (workers ≤ 1) or in
-    ``workers`` spawned processes (one BLAS thread each) that exit when this process dies.
-
-    ``fn`` must be importable (a module-level function) and return a tuple; ``record`` runs here.
-    """
-    if workers <= 1:
-        for task in tasks:
-            record(*fn(task))
-        return
-    # one BLAS thread per worker: the cores are the workers
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    import multiprocessing as mp
-
-    with ProcessPoolExecutor(
-        max_workers=workers,
-        mp_context=mp.get_context("spawn"),
-        initializer=_worker_init,
-        initargs=(os.getpid(),),
-    ) as pool:
-        pending = {pool.submit(fn, task) for task in tasks}
-        try:
-            while pending:
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    record(*fut.result())
-        except BaseException:
-            for fut in pending:
-                fut.cancel()
-            raise
-
-
-def _run_ray(todo: list[Task], workers: int, address: str | None, record) -> None:
-    """Solve ``todo`` as Ray tasks (one CPU each) and ``record`` each result in this process as it arrives.
-
-    Starts a local instance (``num_cpus=workers``) when none is running and no ``address`` is given,
-    else connects to ``address``; shuts down only what it started. Interrupted: pending tasks are cancelled.
-    """
-    ray = _import_ray()
-    started = not ray.is_initialized()
-    if started:
-        if address is None:
-            # "local": a new instance even when a `ray start` cluster runs on this machine
-            opts = {"address": "local", "num_cpus": max(int(workers), 1), "include_dashboard": False}
-        else:
-            opts = {"address": address}
-        try:
-            ray.init(**opts, logging_level="ERROR", log_to_driver=False)
-        except ConnectionError as err:
-            raise ValueError(f"cannot connect to the Ray cluster at --address {address}: {err}") from None
-    pending: list = []
-    try:
-        remote = ray.remote(num_cpus=1)(solve_case)
-        pending = [remote.remote(task) for task in todo]
-        while pending:
-            finished, pending = ray.wait(pending, num_returns=1)
-            for ref in finished:
-                record(*ray.get(ref))
-    except BaseException:
-        for ref in pending:
-            ray.cancel(ref, force=True)
-        raise
-    finally:
-        if started:
-            ray.shutdown()
 
 
 # ------------------------------------------------------------------------- CLI

@@ -28,13 +28,12 @@ from intersection_env.nash import value_gradient
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
 from training.dataset.format import (
     TrajectoryData,
-    _atomic_write_bytes,
-    _npz_bytes,
     default_data_dir,
     load_manifest,
     read_case,
     start_step,
 )
+from training.io import atomic_savez
 
 __all__ = ["GRADIENT_DIR", "VALUE_TOLERANCE", "build_gradients", "gradient_path", "load_gradients", "register"]
 
@@ -119,7 +118,7 @@ def build_gradients(
     bar = tqdm(total=len(todo), desc="value gradients", unit="case", disable=not progress or not todo)
 
     def record(cid: str, arrays: dict[str, NDArray]) -> None:
-        _atomic_write_bytes(gradient_path(directory, cid), _npz_bytes(arrays))
+        atomic_savez(gradient_path(directory, cid), arrays)
         counts["done"] += 1
         counts["failed"] += int(np.isnan(arrays["gradient"]).any())
         bar.update()

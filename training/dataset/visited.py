@@ -59,10 +59,11 @@ from intersection_env.game import free_value
 from intersection_env.nash import SolverSettings, solve_nash
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
 from intersection_env.rewards import running_reward, terminal_reward, terminal_reward_gradient
-from training.dataset.format import _atomic_write_bytes, _npz_bytes, initial_states
+from training.dataset.format import initial_states
 from training.dataset.generate import run_pool
 from training.errors import CLIError
 from training.evaluation.evaluate import EvalConfig, build_scenarios
+from training.io import atomic_savez, atomic_write_json
 
 __all__ = [
     "DEFAULT_OUT",
@@ -304,12 +305,12 @@ def _read_cache(path: Path) -> dict[str, Any] | None:
 
 
 def _write_json(path: Path, data: dict[str, Any]) -> None:
-    _atomic_write_bytes(path, (json.dumps(data, indent=1, sort_keys=True) + "\n").encode())
+    atomic_write_json(path, data, sort_keys=True)
 
 
 def _write_npz(path: Path, arrays: dict[str, NDArray]) -> None:
     """Atomic, byte-reproducible .npz (numpy stamps every member 1980-01-01), readable by ``np.load``."""
-    _atomic_write_bytes(path, _npz_bytes(arrays))
+    atomic_savez(path, arrays)
 
 
 def _value_set_record(vs: ValueSet) -> dict[str, Any]:

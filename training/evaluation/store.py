@@ -20,6 +20,7 @@ rerun into the same directory removes exactly the stale ones it wrote before):
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 from collections.abc import Iterable
@@ -33,6 +34,7 @@ from agents.hypotheses import EMPATHY_PAIRS, PRIOR_NAMES, empathy_pair
 from agents.q_values import check_grid
 from agents.rollout import RolloutBatch, Scenario
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, GameParams, parse_theta_pair
+from training.io import atomic_write, atomic_write_text, strict_json
 
 __all__ = [
     "CONFIG_FILE",
@@ -43,8 +45,6 @@ __all__ = [
     "build_scenarios",
     "previous_run_files",
     "remove_stale_files",
-    "strict_json",
-    "write_text_atomic",
 ]
 
 CONFIG_FILE = "config.json"
@@ -167,28 +167,6 @@ the crossing first (:func:`intersection_env.game.first_to_zone` on the states at
 _LABELS = ("d1", "d2", "prior", "theta", "empathy")
 
 
-def _nan_to_none(obj: Any) -> Any:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _nan_to_none(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_nan_to_none(v) for v in obj]
-    return obj
-
-
-def strict_json(obj: Any) -> str:
-    """``obj`` as strict JSON (RFC 8259): NaN and ±inf become ``null``, never the invalid ``NaN``."""
-    return json.dumps(_nan_to_none(obj), indent=1, allow_nan=False)
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a hidden temporary file and a rename (never a half-written file)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
 @dataclass
 class EvalResult:
     """Outputs of :func:`training.evaluation.evaluate.evaluate`: the run's settings, every episode and the verdicts."""
@@ -213,16 +191,15 @@ class EvalResult:
         """
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
-        tmp = out / ".episodes.csv.tmp"
-        with tmp.open("w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(CSV_COLUMNS))
-            writer.writeheader()
-            writer.writerows(self.rows)
-        tmp.replace(out / "episodes.csv")
+        text = io.StringIO(newline="")
+        writer = csv.DictWriter(text, fieldnames=list(CSV_COLUMNS))
+        writer.writeheader()
+        writer.writerows(self.rows)
+        atomic_write_text(out / "episodes.csv", text.getvalue())
         b = self.batch
-        tmp = out / ".trajectories.npz.tmp"
-        with tmp.open("wb") as fh:
-            np.savez_compressed(
+        atomic_write(
+            out / "trajectories.npz",
+            lambda fh: np.savez_compressed(
                 fh,
                 states=b.states,
                 actions=b.actions,
@@ -238,13 +215,13 @@ class EvalResult:
                 correct=b.correct,
                 grid=b.grid,
                 labels=np.array([json.dumps({k: r[k] for k in _LABELS}) for r in self.rows]),
-            )
-        tmp.replace(out / "trajectories.npz")
+            ),
+        )
         summary = {**self.summary, "seconds": self.seconds, "episodes": len(self.rows)}
-        write_text_atomic(out / "summary.json", strict_json(summary))
+        atomic_write_text(out / "summary.json", strict_json(summary))
         files = sorted({"episodes.csv", "trajectories.npz", "summary.json", CONFIG_FILE, *extra_files})
         config = {**asdict(self.config), "game_params": b.params.to_dict(), "written_by": WRITTEN_BY, "files": files}
-        write_text_atomic(out / CONFIG_FILE, strict_json(config))
+        atomic_write_text(out / CONFIG_FILE, strict_json(config))
         return files
 
     @classmethod

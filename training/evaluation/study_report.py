@@ -21,9 +21,8 @@ from training.evaluation.store import (
     CONFIG_FILE,
     previous_run_files,
     remove_stale_files,
-    strict_json,
-    write_text_atomic,
 )
+from training.io import atomic_write, atomic_write_text, strict_json
 
 __all__ = ["FIGURE_FILES", "REPORT_FILE", "STUDY_WRITTEN_BY", "previous_study_files", "summary_text", "write_study"]
 
@@ -44,9 +43,7 @@ def previous_study_files(out: str | Path | None, force: bool = False) -> list[st
 
 
 def _atomic_figure(fig: Figure, path: Path, dpi: int = 90) -> str:
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=dpi)
-    tmp.replace(path)
+    atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=dpi))
     return path.name
 
 
@@ -107,10 +104,10 @@ def write_study(
         _atomic_figure(h3_plot(result, config), out / "h3_delta_T.png"),
         _atomic_figure(policy_plot(result, config), out / "correct_policy.png"),
     ]
-    write_text_atomic(out / "study.json", strict_json(result))
+    atomic_write_text(out / "study.json", strict_json(result))
     files.append("study.json")
     timing = {**timing, "until_report": time.perf_counter() - t0}
-    write_text_atomic(out / REPORT_FILE, report_markdown(result, config, timing))
+    atomic_write_text(out / REPORT_FILE, report_markdown(result, config, timing))
     files.append(REPORT_FILE)
     files = sorted({*files, CONFIG_FILE})
     from intersection_env.params import DEFAULT_PARAMS
@@ -125,7 +122,7 @@ def write_study(
         "seconds": {**timing, "total": time.perf_counter() - t0},
         "files": files,
     }
-    write_text_atomic(out / CONFIG_FILE, strict_json(meta))
+    atomic_write_text(out / CONFIG_FILE, strict_json(meta))
     remove_stale_files(out, previous, files)
     return files
 

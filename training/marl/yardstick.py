@@ -32,7 +32,6 @@ Columns (all over the x0 without ties):
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -44,6 +43,7 @@ from numpy.typing import NDArray
 
 from intersection_env.params import AGENTS, DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair
 from training.errors import CLIError
+from training.io import strict_json
 
 __all__ = [
     "ReportRow",
@@ -333,16 +333,6 @@ def format_report(report: dict[str, ThetaReport]) -> str:
     return "\n".join(lines).lstrip("\n")
 
 
-def _strict(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _strict(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_strict(v) for v in obj]
-    return obj
-
-
 def _cmd(args: argparse.Namespace) -> int:
     import torch
 
@@ -361,7 +351,7 @@ def _cmd(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as err:
         raise CLIError(str(err)) from None
     if args.json:
-        print(json.dumps(_strict({k: r.to_dict() for k, r in report.items()}), indent=1, allow_nan=False))
+        print(strict_json({k: r.to_dict() for k, r in report.items()}))
     else:
         print(format_report(report))
     return 0

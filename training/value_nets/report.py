@@ -15,7 +15,6 @@ Importing this module does not import torch (the networks are loaded inside the 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 from collections.abc import Iterable, Sequence
@@ -31,6 +30,7 @@ from intersection_env.game import first_to_zone, symmetric_tie
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
 from training.dataset.format import default_data_dir
 from training.errors import CLIError
+from training.io import strict_json
 
 __all__ = [
     "PAPER_NUMBERS",
@@ -462,17 +462,6 @@ def _by_set(m: dict[str, Any]) -> str:
     return "  " + " / ".join(f"{100 * agree[k]:.1f}% ({n[k]})" for k in n)
 
 
-def _strict_json(obj: Any) -> Any:
-    """``obj`` with every non-finite float replaced by None (JSON has no NaN)."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _strict_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_strict_json(v) for v in obj]
-    return obj
-
-
 # ------------------------------------------------------------------------ command line
 def _cmd_value_report(args: argparse.Namespace) -> int:
     try:
@@ -482,7 +471,7 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
     if args.json:
         keys = ("value_rel_mae", "costate_rel_err", "gradient_rel_err", "gradient_costate_gap")
         table = {k: {m: getattr(r, m) for m in keys} | (r.visited or {}) for k, r in report.items()}
-        print(json.dumps(_strict_json(table), indent=1, allow_nan=False))
+        print(strict_json(table))
         return 0
     print(
         f"Value-network accuracy on the test split of {args.data} (docs/value_networks.md; pooled over both cars "
@@ -558,7 +547,7 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from None
     if args.json:
-        print(json.dumps(_strict_json({k: r.to_dict() for k, r in report.items()}), indent=1, allow_nan=False))
+        print(strict_json({k: r.to_dict() for k, r in report.items()}))
         return 0
     tol = 100 * args.tolerance
     values = args.grid or DEFAULT_GRID
