@@ -1,0 +1,236 @@
+"""Command-line flags generated from the config dataclasses, and the one ``--theta`` convention.
+
+A command's settings live in a frozen dataclass; each field that is a flag carries its help text in the field's
+metadata (:func:`option`). :func:`add_config_arguments` turns those fields into argparse flags (name, type,
+default and help from the field), and :func:`config_from_args` builds the dataclass back from the parsed
+arguments, so a flag's default is always the dataclass default and its help is written once::
+
+    @dataclass(frozen=True)
+    class Config:
+        steps: int = option(100, "game steps in all")
+        grid: tuple[float, ...] = option((-5.0, 0.0, 3.0, 7.0, 10.0), "acceleration grid [m/s²]")
+        plots: bool = option(True, "draw the figures")
+
+    add_config_arguments(parser, Config)      # --steps N, --grid G [G ...], --plots / --no-plots
+    config = config_from_args(Config, args)   # Config(...) with the values given, the defaults otherwise
+
+Every command that takes θ pairs takes them the same way (:func:`add_theta_argument`): ``--theta T [T ...]``,
+each T a pair name (``a_na``), two names (``a,na``) or two numbers (``1,5``); a command that plays one pair takes
+exactly one. The flag may also be repeated (``--theta a_a --theta na_na``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import types
+import typing
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
+
+from intersection_env.params import THETA_PAIRS, parse_theta_pair
+from training.errors import CLIError
+
+__all__ = [
+    "THETA_HELP",
+    "add_config_arguments",
+    "add_theta_argument",
+    "config_from_args",
+    "finite_float",
+    "flag_name",
+    "option",
+    "parse_thetas",
+    "positive_float",
+    "positive_int",
+]
+
+THETA_HELP = f"a pair name ({', '.join(THETA_PAIRS)}), two names such as a,na, or two numbers such as 1,5"
+"""How a θ pair is written on the command line (car 1 first)."""
+
+_HELP, _TYPE, _FLAG, _METAVAR, _CHOICES = "cli_help", "cli_type", "cli_flag", "cli_metavar", "cli_choices"
+
+
+def option(
+    default: Any = dataclasses.MISSING,
+    help: str = "",
+    *,
+    type: Callable[[str], Any] | None = None,
+    flag: str | None = None,
+    metavar: str | None = None,
+    choices: Sequence[Any] | None = None,
+    default_factory: Callable[[], Any] | Any = dataclasses.MISSING,
+) -> Any:
+    """A dataclass field that is also a command-line flag (``--field-name`` unless ``flag`` is given).
+
+    ``type`` parses one command-line word (default: from the field's annotation); ``choices`` limits the words.
+    """
+    meta = {_HELP: help, _TYPE: type, _FLAG: flag, _METAVAR: metavar, _CHOICES: choices}
+    if default_factory is not dataclasses.MISSING:
+        return dataclasses.field(default_factory=default_factory, metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def flag_name(field: dataclasses.Field) -> str:
+    """The flag of a config field: its ``flag`` metadata, else ``--`` and the name with dashes."""
+    return field.metadata.get(_FLAG) or "--" + field.name.replace("_", "-")
+
+
+def _annotation(cls: type, field: dataclasses.Field) -> Any:
+    hints = typing.get_type_hints(cls)
+    return hints.get(field.name, field.type)
+
+
+def _strip_optional(tp: Any) -> tuple[Any, bool]:
+    """``(T, True)`` for ``T | None``, ``(tp, False)`` otherwise."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(tp)) == 2:
+            return args[0], True
+    return tp, False
+
+
+def _word_parser(tp: Any) -> Callable[[str], Any]:
+    if tp is bool:
+        raise TypeError("bool fields are switches")
+    if tp in (int, float, str):
+        return {int: int, float: finite_float, str: str}[tp]
+    raise TypeError(f"no command-line parser for {tp!r}: give option(type=...)")
+
+
+def _default_text(value: Any) -> str:
+    if isinstance(value, (tuple, list)):
+        return " ".join(str(v) for v in value) if value else "none"
+    return "none" if value is None else str(value)
+
+
+def add_config_arguments(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    cls: type,
+    skip: Iterable[str] = (),
+) -> None:
+    """Add one flag per :func:`option` field of dataclass ``cls`` (fields without help text are not flags).
+
+    The parsed value is ``None`` when the flag is not given, so :func:`config_from_args` leaves the dataclass's
+    own default (or a preset's) in place. ``bool`` fields become ``--x`` / ``--no-x``; ``tuple[T, ...]`` fields
+    take one or more words; ``T | None`` fields take one word.
+    """
+    skip = set(skip)
+    for field in dataclasses.fields(cls):
+        if field.name in skip or not field.metadata.get(_HELP):
+            continue
+        tp, _ = _strip_optional(_annotation(cls, field))
+        default = field.default if field.default is not dataclasses.MISSING else None
+        if field.default_factory is not dataclasses.MISSING:
+            default = field.default_factory()
+        text = f"{field.metadata[_HELP]} (default: {_default_text(default)})"
+        kwargs: dict[str, Any] = {"dest": field.name, "default": None, "help": text}
+        if field.metadata.get(_METAVAR):
+            kwargs["metavar"] = field.metadata[_METAVAR]
+        if field.metadata.get(_CHOICES) is not None:
+            kwargs["choices"] = list(field.metadata[_CHOICES])
+        if tp is bool:
+            parser.add_argument(flag_name(field), action=argparse.BooleanOptionalAction, **kwargs)
+            continue
+        word = field.metadata.get(_TYPE)
+        if typing.get_origin(tp) is tuple:
+            args = typing.get_args(tp)
+            kwargs["type"] = word or _word_parser(args[0])
+            kwargs["nargs"] = "+" if len(args) == 2 and args[1] is Ellipsis else len(args)
+        else:
+            kwargs["type"] = word or _word_parser(tp)
+        parser.add_argument(flag_name(field), **kwargs)
+
+
+def config_from_args(cls: type, args: argparse.Namespace, base: Any = None, **extra: Any) -> Any:
+    """The dataclass ``cls`` from parsed ``args``: the flags given override ``base`` (default: ``cls()``'s defaults).
+
+    ``extra`` sets fields that are not flags. A ``ValueError`` of the dataclass's own checks is re-raised as a
+    :class:`~training.errors.CLIError` naming the flag when the message names the field.
+    """
+    given = {}
+    for field in dataclasses.fields(cls):
+        value = getattr(args, field.name, None)
+        if value is not None and field.metadata.get(_HELP):
+            tp, _ = _strip_optional(_annotation(cls, field))
+            given[field.name] = tuple(value) if typing.get_origin(tp) is tuple else value
+    given.update(extra)
+    try:
+        return dataclasses.replace(base, **given) if base is not None else cls(**given)
+    except ValueError as err:
+        message = str(err)
+        for field in dataclasses.fields(cls):
+            if field.name in given and message.startswith((field.name, f"{field.name}:")):
+                raise CLIError(f"{flag_name(field)}: {message.removeprefix(field.name).lstrip(': ')}") from None
+        raise CLIError(message) from None
+
+
+def finite_float(text: str) -> float:
+    """A command-line word as a finite float (``nan`` and ``inf`` are refused)."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"not a finite number: {text}")
+    return value
+
+
+finite_float.__name__ = "finite number"
+
+
+def positive_float(text: str) -> float:
+    """A command-line word as a finite float > 0."""
+    value = finite_float(text)
+    if value <= 0:
+        raise ValueError(f"not > 0: {text}")
+    return value
+
+
+positive_float.__name__ = "number > 0"
+
+
+def positive_int(text: str) -> int:
+    """A command-line word as an integer >= 1."""
+    value = int(text)
+    if value < 1:
+        raise ValueError(f"not >= 1: {text}")
+    return value
+
+
+positive_int.__name__ = "whole number >= 1"
+
+
+def add_theta_argument(
+    parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+    many: bool = True,
+    default: Sequence[str] | str | None = None,
+    help: str | None = None,
+    dest: str = "theta",
+) -> None:
+    """The one ``--theta`` flag: ``--theta T [T ...]`` (``many``), else exactly one pair; see :data:`THETA_HELP`.
+
+    Parse the words with :func:`parse_thetas`. ``default`` is shown in the help (``None``: every pair).
+    """
+    shown = "all four" if default is None else _default_text(default)
+    text = help or ("θ pairs, car 1 first" if many else "θ pair, car 1 first")
+    text = f"{text}: {THETA_HELP} (default: {shown})"
+    if many:
+        parser.add_argument("--theta", dest=dest, nargs="+", action="extend", metavar="T", default=None, help=text)
+    else:
+        parser.add_argument("--theta", dest=dest, metavar="T", default=None, help=text)
+
+
+def parse_thetas(values: Sequence[str] | str | None, default: Sequence[str] | None = None) -> tuple[str, ...]:
+    """The θ-pair names of ``--theta`` words, in order, each once; ``default`` (every pair) when none are given.
+
+    Raises :class:`~training.errors.CLIError` ``--theta: ...`` naming what is accepted.
+    """
+    if values is None:
+        return tuple(default if default is not None else THETA_PAIRS)
+    words = [values] if isinstance(values, str) else list(values)
+    names = []
+    for word in words:
+        try:
+            names.append(parse_theta_pair(word)[0])
+        except ValueError as err:
+            raise CLIError(f"--theta: {err}") from None
+    return tuple(dict.fromkeys(names))
