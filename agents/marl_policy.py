@@ -1,8 +1,8 @@
 """A policy learned by multi-agent PPO (``python -m training marl``), as a policy object for one car.
 
-The learned network is shared by both cars (IPPO and MAPPO both train one actor; docs/marl.md): it
-reads a car's own ego-first observation (the env's 7 floats, docs/game.md) plus the two θ of the
-game, known to both cars (complete information), and returns that car's acceleration.
+The learned network is shared by both cars (IPPO and MAPPO both train one actor): it reads a car's own
+ego-first observation (the env's 7 floats: own d, own v, other d, other v, t, own u†, other u†) plus the
+two θ of the game, known to both cars (complete information), and returns that car's acceleration.
 
 :class:`MARLPolicy` is what :mod:`agents.policies`'s game-theoretic policies are to the evaluation:
 ``act(obs)`` on the 7-float observation returns ``np.array([u], float32)`` (continuous) or the grid
@@ -14,14 +14,18 @@ either seat of the evaluation. :meth:`MARLPolicy.act_batch` decides for many gam
 A trained policy is a directory: ``policy.pt`` (the actor's torch state dict) and ``policy.json``
 (everything needed to rebuild it: architecture, θ pair, action type and grid, the observation
 normalisation, the game constants, and how it was trained). :meth:`MARLPolicy.save` /
-:meth:`MARLPolicy.load` round-trip it exactly.
+:meth:`MARLPolicy.load` round-trip it exactly. Loading treats both files as untrusted: ``policy.pt`` is
+read with ``torch.load(weights_only=True)`` (it never runs code), the architecture in ``policy.json`` is
+bounded (:data:`MAX_HIDDEN_WIDTH`, :data:`MAX_HIDDEN_LAYERS`, :data:`MAX_ACTIONS`) before anything is
+allocated, and every defect is one ``ValueError`` naming the file and the problem.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -42,12 +46,20 @@ from intersection_env.params import (
 __all__ = [
     "FORMAT_NAME",
     "MARL_POLICY_DIR",
+    "MAX_ACTIONS",
+    "MAX_HIDDEN_LAYERS",
+    "MAX_HIDDEN_WIDTH",
     "OBS_CENTER",
     "OBS_SCALE",
     "MARLPolicy",
     "PolicyConfig",
     "PolicyNet",
+    "check_hidden",
     "features",
+    "load_matching",
+    "load_untrusted",
+    "read_config",
+    "read_state_dict",
     "shipped_policy_dirs",
 ]
 
@@ -66,6 +78,44 @@ metres of gap, a 20th of the positions' normalised range, which a small network 
 THETA_CENTER, THETA_SCALE = 3.0, 2.0
 """θ ∈ {1, 5} enters the network as (θ − 3)/2 ∈ {−1, +1}."""
 N_FEATURES = len(OBS_CENTER) + 3
+MAX_HIDDEN_WIDTH = 4096
+"""Largest hidden layer width accepted (from a file or in code): a 4096-wide layer is 64 MB of float32."""
+MAX_HIDDEN_LAYERS = 8
+"""Most hidden layers accepted: with :data:`MAX_HIDDEN_WIDTH`, at most ~0.5 GB of weights."""
+MAX_ACTIONS = 256
+"""Most discrete actions (grid values) accepted."""
+MAX_JSON_BYTES = 1 << 20
+"""Largest ``policy.json`` read (a real one is ~1 KB)."""
+
+
+def _short(x: Any, limit: int = 60) -> str:
+    text = repr(x)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _is_number(x: Any, whole: bool = False) -> bool:
+    kinds = (int, np.integer) if whole else (int, float, np.integer, np.floating)
+    return isinstance(x, kinds) and not isinstance(x, (bool, np.bool_))
+
+
+def check_hidden(hidden: Any) -> tuple[int, ...]:
+    """``hidden`` as a tuple of layer widths, or a ``ValueError``: 1 … :data:`MAX_HIDDEN_LAYERS` whole numbers
+    in [1, :data:`MAX_HIDDEN_WIDTH`] (checked before any network is allocated)."""
+    ok = isinstance(hidden, (list, tuple)) and 1 <= len(hidden) <= MAX_HIDDEN_LAYERS
+    if not ok or not all(_is_number(h, whole=True) and 1 <= h <= MAX_HIDDEN_WIDTH for h in hidden):
+        raise ValueError(
+            f"hidden must be 1 to {MAX_HIDDEN_LAYERS} whole-number layer widths in [1, {MAX_HIDDEN_WIDTH}]; "
+            f"got {_short(hidden)}"
+        )
+    return tuple(int(h) for h in hidden)
+
+
+def _grid(grid: Any) -> tuple[float, ...]:
+    """The action grid as a tuple of floats, or a ``ValueError``: 1 … :data:`MAX_ACTIONS` finite accelerations."""
+    ok = isinstance(grid, (list, tuple)) and 1 <= len(grid) <= MAX_ACTIONS and all(_is_number(u) for u in grid)
+    if not ok or not all(math.isfinite(u) for u in grid):
+        raise ValueError(f"action_grid must be 1 to {MAX_ACTIONS} finite accelerations [m/s²]; got {_short(grid)}")
+    return tuple(float(u) for u in grid)
 
 
 def features(obs: ArrayLike, own_theta: ArrayLike, other_theta: ArrayLike) -> torch.Tensor:
@@ -97,7 +147,7 @@ class PolicyConfig:
     action_grid: tuple[float, ...] = DEFAULT_ACTION_GRID
     """Accelerations [m/s²] of the discrete actions (used when ``action_type="discrete"``)."""
     hidden: tuple[int, ...] = (64, 64)
-    """Hidden layer widths of the actor (tanh)."""
+    """Hidden layer widths of the actor (tanh): 1 … MAX_HIDDEN_LAYERS of them, each ≤ MAX_HIDDEN_WIDTH."""
     action_scale: float = 5.0
     """Continuous: u = action_scale · a [m/s²] for the network's output a (a = 0 coasts); clipped to [u_min, u_max]."""
     params: dict[str, float] = field(default_factory=DEFAULT_PARAMS.to_dict)
@@ -111,11 +161,21 @@ class PolicyConfig:
         object.__setattr__(self, "theta", name)
         if self.action_type not in ACTION_TYPES:
             raise ValueError(f"unknown action_type {self.action_type!r}; accepted: {', '.join(ACTION_TYPES)}")
-        object.__setattr__(self, "action_grid", tuple(float(u) for u in self.action_grid))
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
-        if not self.hidden or min(self.hidden) < 1:
-            raise ValueError(f"hidden must be one or more positive layer widths; got {self.hidden}")
-        GameParams.from_dict(self.params)  # validates
+        object.__setattr__(self, "action_grid", _grid(self.action_grid))
+        object.__setattr__(self, "hidden", check_hidden(self.hidden))
+        scale = self.action_scale
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (0 < scale < math.inf):
+            raise ValueError(f"action_scale must be a finite number > 0; got {scale!r}")
+        if not isinstance(self.algo, str) or not self.algo:
+            raise ValueError(f"algo must be a name (ippo, mappo); got {self.algo!r}")
+        if not isinstance(self.training, dict):
+            raise ValueError(f"training must be a JSON object; got {type(self.training).__name__}")
+        if not isinstance(self.params, dict):
+            raise ValueError(f"params must be a JSON object of game constants; got {type(self.params).__name__}")
+        try:
+            GameParams.from_dict(self.params)  # validates
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"params: {err}") from None
 
     @property
     def game_params(self) -> GameParams:
@@ -219,35 +279,127 @@ class MARLPolicy:
 
     # ------------------------------------------------------------- persistence
     def save(self, directory: str | Path) -> Path:
-        """Write ``policy.pt`` and ``policy.json`` into ``directory`` (created); returns it."""
+        """Write ``policy.pt`` and ``policy.json`` into ``directory`` (created), each atomically; returns it."""
+        from training.io import atomic_write, atomic_write_text, strict_json
+
         directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
-        torch.save(self.net.state_dict(), directory / "policy.pt")
+        buf = io.BytesIO()  # serialised first: a failed write is then an OSError, the old file left whole
+        torch.save(self.net.state_dict(), buf)
+        atomic_write(directory / "policy.pt", buf.getvalue())
         meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "config": self.config.to_dict()}
-        (directory / "policy.json").write_text(json.dumps(meta, indent=1) + "\n")
+        atomic_write_text(directory / "policy.json", strict_json(meta) + "\n")
         return directory
 
     @classmethod
     def load(cls, directory: str | Path, agent: str = "car_1", params: GameParams | None = None) -> MARLPolicy:
-        """The policy saved in ``directory`` driving ``agent``; refused under other game constants than ``params``."""
+        """The policy saved in ``directory`` driving ``agent``; refused under other game constants than ``params``.
+
+        Raises ``FileNotFoundError`` when a file is missing and ``ValueError`` naming the file and the problem
+        when one is damaged, of another format, names an architecture beyond the bounds, or does not match.
+        """
         directory = Path(directory)
-        meta_path = directory / "policy.json"
-        if not meta_path.is_file() or not (directory / "policy.pt").is_file():
+        meta_path, pt_path = directory / "policy.json", directory / "policy.pt"
+        if not meta_path.is_file() or not pt_path.is_file():
             raise FileNotFoundError(f"{directory} is not a saved MARL policy (needs policy.json and policy.pt)")
-        meta = json.loads(meta_path.read_text())
-        if meta.get("format") != FORMAT_NAME or meta.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"{meta_path}: not a {FORMAT_NAME} v{FORMAT_VERSION} file")
-        config = PolicyConfig(**meta["config"])
+        config = read_config(meta_path)
         if params is not None:
             diff = params.mismatch(config.params)
             if diff:
                 raise ValueError(f"{directory} was trained under other game constants ({diff}); refusing to use it")
         net = PolicyNet(config)
-        net.load_state_dict(torch.load(directory / "policy.pt", map_location="cpu", weights_only=True))
+        load_matching(net, read_state_dict(pt_path), pt_path)
         return cls(net, config, agent)
 
     def __repr__(self) -> str:
         return f"MARLPolicy({self.config.algo}, theta={self.config.theta!r}, agent={self.agent!r})"
+
+
+def read_config(path: str | Path) -> PolicyConfig:
+    """The :class:`PolicyConfig` in a ``policy.json``; ``ValueError`` naming the file when it is not a valid one."""
+    path = Path(path)
+    size = path.stat().st_size
+    if size > MAX_JSON_BYTES:
+        raise ValueError(f"{path}: {size:,} bytes; a policy.json is at most {MAX_JSON_BYTES:,} bytes")
+    try:
+        meta = json.loads(path.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not an {FORMAT_NAME} file (not UTF-8 JSON: {err})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"{path}: not an {FORMAT_NAME} file (a JSON {type(meta).__name__}, not an object)")
+    if meta.get("format") != FORMAT_NAME:
+        raise ValueError(f'{path}: not an {FORMAT_NAME} file (no "format": "{FORMAT_NAME}")')
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: {FORMAT_NAME} version {meta.get('format_version')!r}; accepted: {FORMAT_VERSION}")
+    config = meta.get("config")
+    if not isinstance(config, dict):
+        raise ValueError(f'{path}: "config" must be a JSON object of the policy\'s settings; got {_short(config)}')
+    names = [f.name for f in fields(PolicyConfig)]
+    unknown = sorted(set(config) - set(names))
+    if unknown:
+        raise ValueError(f"{path}: unknown config key(s) {unknown}; accepted: {', '.join(names)}")
+    try:
+        return PolicyConfig(**config)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path}: {err}") from None
+
+
+def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
+    """A state dict of tensors saved by ``torch.save``, loaded without running code (``weights_only=True``).
+
+    ``ValueError`` naming the file when it is damaged, truncated, empty, holds Python objects other than
+    tensors and plain containers (refused unread), or is not a mapping of names to tensors.
+    """
+    path = Path(path)
+    obj = load_untrusted(path)
+    if not isinstance(obj, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in obj.items()):
+        raise ValueError(f"{path}: not a state dict (a mapping of parameter names to tensors)")
+    return obj
+
+
+def load_untrusted(path: str | Path) -> Any:
+    """``torch.load(path, weights_only=True)`` on the CPU, every failure one ``ValueError`` naming the file."""
+    import pickle
+    import re
+    import warnings
+
+    path = Path(path)
+    try:
+        with warnings.catch_warnings():  # e.g. "Detected pickle protocol 4": noise next to the one error line
+            warnings.simplefilter("ignore")
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        found = re.search(r"unsupported(?: global:)? GLOBAL (\S+)", str(err), re.IGNORECASE)
+        if found:
+            why = f"it holds a Python object ({found.group(1)}), not only tensors and plain data; refused unread"
+        else:
+            why = "not a torch.save file of tensors and plain data"
+    except EOFError:
+        why = "empty or truncated"
+    except OSError as err:
+        why = f"damaged or truncated ({err.strerror or _first_line(err)})"
+    except Exception as err:  # any other parse failure of a file from outside: one message, not a traceback
+        why = f"damaged or truncated ({type(err).__name__}: {_first_line(err)})"
+    raise ValueError(f"{path}: cannot be read: {why}")
+
+
+def load_matching(module: nn.Module, state: dict[str, torch.Tensor], path: str | Path) -> None:
+    """``module.load_state_dict(state)`` after checking names and shapes; ``ValueError`` naming ``path`` otherwise."""
+    want = {k: tuple(v.shape) for k, v in module.state_dict().items()}
+    got = {k: tuple(v.shape) for k, v in state.items()}
+    if got != want:
+        missing, extra = sorted(set(want) - set(got)), sorted(set(got) - set(want))
+        shapes = [f"{k} {got[k]} (expected {want[k]})" for k in want if k in got and got[k] != want[k]]
+        parts = [f"missing {missing}"] * bool(missing) + [f"unexpected {extra}"] * bool(extra) + shapes[:3]
+        raise ValueError(f"{path}: does not match the architecture in policy.json: {'; '.join(parts)}")
+    bad = [k for k, v in state.items() if not v.is_floating_point() or not bool(torch.isfinite(v).all())]
+    if bad:
+        raise ValueError(f"{path}: parameters {bad[:3]} are not finite floating-point numbers")
+    module.load_state_dict(state)
+
+
+def _first_line(err: BaseException) -> str:
+    lines = str(err).strip().splitlines()
+    return _short(lines[0], 120).strip("'\"") if lines else type(err).__name__
 
 
 def shipped_policy_dirs(root: str | Path = MARL_POLICY_DIR) -> list[Path]:

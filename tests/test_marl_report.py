@@ -171,3 +171,100 @@ def test_shipped_policies_are_small_named_after_their_run_and_drive_both_cars():
         assert (policy.config.algo, policy.config.theta) == (algo, theta)
         u = policy.accelerations(obs[None], [0, 1])[0]
         assert np.all((u >= -5) & (u <= 10))
+
+
+# ------------------------------------------------------------------ policy directories from outside
+def _edit_config(path, **changes):
+    import json
+
+    meta = json.loads((path / "policy.json").read_text())
+    meta["config"].update(changes)
+    (path / "policy.json").write_text(json.dumps(meta))
+
+
+def _damage(path, how):
+    """Damage the saved policy at ``path``; returns the file that is wrong."""
+    import json
+
+    meta, pt = path / "policy.json", path / "policy.pt"
+    if how == "json is a list":
+        meta.write_text("[1, 2]")
+    elif how == "no config":
+        meta.write_text(json.dumps({k: v for k, v in json.loads(meta.read_text()).items() if k != "config"}))
+    elif how == "unknown key":
+        _edit_config(path, colour="red")
+    elif how == "garbage json":
+        meta.write_bytes(bytes(range(256)))
+    elif how == "truncated pt":
+        pt.write_bytes(pt.read_bytes()[:5000])
+        return pt
+    elif how == "garbage pt":
+        pt.write_bytes(np.random.default_rng(0).bytes(2000))
+        return pt
+    elif how == "mismatched pt":
+        _edit_config(path, hidden=[32, 32])
+        return pt
+    return meta
+
+
+DAMAGES = [
+    "json is a list",
+    "no config",
+    "unknown key",
+    "garbage json",
+    "truncated pt",
+    "garbage pt",
+    "mismatched pt",
+]
+
+
+@pytest.mark.parametrize("how", DAMAGES)
+def test_a_damaged_policy_directory_is_one_error_naming_the_file(tmp_path, capsys, how):
+    from agents.marl_policy import MARLPolicy
+    from training.__main__ import main
+
+    path = _saved_random_policy(tmp_path / "p")
+    wrong = _damage(path, how)
+    with pytest.raises(ValueError) as info:
+        MARLPolicy.load(path)
+    assert str(wrong) in str(info.value) and "\n" not in str(info.value), info.value
+    args = ["marl-report", "--runs", str(path), "--theta", "a_na", "--best-response", "none", "--no-baselines"]
+    assert main([*args, "--no-cross-play"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and str(wrong) in err[0], err
+
+
+@pytest.mark.parametrize("hidden", [[40000, 40000], [100000, 100000], [64] * 9, [0, 64], [64.5, 64], [], "64"])
+def test_architecture_sizes_read_from_a_file_are_bounded_before_allocating(tmp_path, monkeypatch, hidden):
+    """A 1 KB edit of policy.json must not make loading allocate gigabytes: widths <= 4096, <= 8 layers."""
+    import torch
+
+    from agents.marl_policy import MARLPolicy
+
+    path = _saved_random_policy(tmp_path / "p")
+    _edit_config(path, hidden=hidden)
+    real_linear = torch.nn.Linear
+
+    def guarded_linear(n_in, n_out, *args, **kwargs):
+        assert max(n_in, n_out) <= 4096, f"allocating a {n_in} x {n_out} layer"
+        return real_linear(n_in, n_out, *args, **kwargs)
+
+    monkeypatch.setattr(torch.nn, "Linear", guarded_linear)
+    bound = r"policy\.json: hidden must be 1 to 8 whole-number layer widths in \[1, 4096\]"
+    with pytest.raises(ValueError, match=bound):
+        MARLPolicy.load(path)
+    # the documented bounds themselves are accepted
+    from agents.marl_policy import MAX_HIDDEN_LAYERS, MAX_HIDDEN_WIDTH, PolicyConfig
+
+    assert PolicyConfig(hidden=(MAX_HIDDEN_WIDTH,) * MAX_HIDDEN_LAYERS).hidden == (4096,) * 8
+
+
+def test_marl_report_refuses_a_run_trained_for_another_theta(tmp_path, capsys):
+    from training.__main__ import main
+
+    path = _saved_random_policy(tmp_path / "p", theta="a_na")
+    args = ["marl-report", "--runs", str(path), "--theta", "a_a", "--theta", "na_na", "--best-response", "none"]
+    assert main([*args, "--no-baselines", "--no-cross-play"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    assert str(path) in err[0] and "trained for θ a_na" in err[0] and "a_a, na_na" in err[0], err

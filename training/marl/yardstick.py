@@ -1,4 +1,4 @@
-"""``python -m training marl-report``: learned policies measured against the certified equilibria (docs/marl.md).
+"""``python -m training marl-report``: learned policies measured against the certified equilibria.
 
 Per θ pair, on the test split's initial states (training/dataset/format.py ``load_split(..., "test")``, the
 certified equilibria of data/nash) without the symmetric ties (θ1 = θ2 and d1 = d2:
@@ -249,6 +249,8 @@ def marl_report(
 
     ``best_response``: on which rows the best-response gains are computed (about 0.3 s per car and x0):
     ``"none"``, ``"learned"`` (the replayed equilibrium and each learned policy on both cars) or ``"all"``.
+    ``runs`` given: every run must have been trained for one of ``thetas`` (``ValueError`` naming the run and
+    its θ otherwise: a run asked for is never left out silently); the shipped ones are picked by ``thetas``.
     """
     if best_response not in BR_ROWS:
         raise ValueError(f"unknown best_response {best_response!r}; accepted: {', '.join(BR_ROWS)}")
@@ -259,6 +261,13 @@ def marl_report(
     run_dirs = shipped_policy_dirs() if runs is None else [Path(r) for r in runs]
     policies = [(d.name, MARLPolicy.load(d, params=params)) for d in run_dirs]
     names = [parse_theta_pair(t)[0] for t in thetas]
+    if runs is not None:
+        for d, (_, policy) in zip(run_dirs, policies, strict=True):
+            if policy.config.theta not in names:
+                raise ValueError(
+                    f"run {d} was trained for θ {policy.config.theta}, not for the θ asked for ({', '.join(names)}); "
+                    f"add --theta {policy.config.theta} or leave the run out"
+                )
     out: dict[str, ThetaReport] = {}
     for theta in names:
         th = parse_theta_pair(theta)[1]
