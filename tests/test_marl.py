@@ -481,16 +481,6 @@ def test_seeded_marl_training_is_reproducible_and_saves_a_loadable_policy(tmp_pa
     assert (tmp_path / "a" / "learning_curve.png").stat().st_size > 1000
 
 
-def test_marl_training_resumes_to_the_uninterrupted_run(tmp_path):
-    from training.marl.train import train
-
-    whole = train(_tiny_settings(steps=3 * 20 * N_STEPS), tmp_path / "whole", progress=False)
-    train(_tiny_settings(steps=3 * 20 * N_STEPS), tmp_path / "part", progress=False, stop_after=1)
-    resumed = train(_tiny_settings(steps=3 * 20 * N_STEPS), tmp_path / "part", progress=False, resume=True)
-    for p, q in zip(whole.net.state_dict().values(), resumed.net.state_dict().values(), strict=True):
-        assert torch.equal(p, q)
-
-
 def test_marl_command_refuses_to_overwrite_a_run_and_bad_flags(tmp_path, capsys):
     from training.__main__ import main
 
@@ -505,3 +495,322 @@ def test_marl_command_refuses_to_overwrite_a_run_and_bad_flags(tmp_path, capsys)
     assert main(["marl", "--theta", "x_y", "--out", str(tmp_path / "bad")]) == 2
     assert "theta pair" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+# ------------------------------------------------------------ the trainer's run directory
+# A run as the command line makes it (3 iterations of 20 games, the default recipe otherwise).
+CLI_ARGS = ["--theta", "a_na", "--steps", str(3 * 20 * N_STEPS), "--num-envs", "20"]
+
+
+def _cli_settings():
+    from training.marl.train import TrainSettings
+
+    return TrainSettings(theta="a_na", steps=3 * 20 * N_STEPS, num_envs=20)
+
+
+@pytest.fixture(scope="module")
+def cli_runs(tmp_path_factory):
+    """``whole``: the uninterrupted run; ``partial``: the same run stopped after its first iteration.
+    Also the wall time [s] of the whole run's training."""
+    import time
+
+    from training.marl.train import train
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the command line does
+    root = tmp_path_factory.mktemp("marl_cli")
+    train(_cli_settings(), root / "partial", progress=False, stop_after=1)
+    start = time.perf_counter()
+    train(_cli_settings(), root / "whole", progress=False)
+    seconds = time.perf_counter() - start
+    torch.set_num_threads(threads)
+    return root, seconds
+
+
+def _copy_run(src, dst):
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _same_run(a, b):
+    """The saved policies are equal bit for bit and so are the learning curves (not the CPU seconds)."""
+    import json
+
+    wa, wb = (torch.load(d / "policy.pt", weights_only=True) for d in (a, b))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    ha, hb = (json.loads((d / "history.json").read_text()) for d in (a, b))
+    for key in ("settings", "saved_iteration", "steps", "train_social", "train_collision", "eval"):
+        assert ha[key] == hb[key], key
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    return err[0]
+
+
+def _no_training(*args, **kwargs):
+    raise AssertionError("the run trained although it should have been refused first")
+
+
+class _TouchOnLoad:
+    """A pickle payload: unpickling it calls open(marker, "w"), creating the marker file."""
+
+    def __init__(self, marker) -> None:
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_resume_never_runs_code_from_a_crafted_checkpoint(tmp_path, capsys):
+    from training.__main__ import main
+
+    out, marker = tmp_path / "run", tmp_path / "ran"
+    out.mkdir()
+    torch.save({"settings": _TouchOnLoad(marker)}, out / "checkpoint.pt")
+    torch.load(out / "checkpoint.pt", weights_only=False)  # the payload is real: an unrestricted load runs it
+    assert marker.exists()
+    marker.unlink()
+    assert main(["marl", *CLI_ARGS, "--out", str(out), "--resume", "--quiet"]) == 2
+    line = _one_error_line(capsys)
+    assert str(out / "checkpoint.pt") in line and "refused unread" in line, line
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize(
+    "damage, words",
+    [
+        ("garbage", "cannot be read"),
+        ("empty", "empty or truncated"),
+        ("truncated", "truncated"),
+        ("not a checkpoint", "not a checkpoint of this trainer"),
+        ("other settings", "other settings"),
+    ],
+)
+def test_a_damaged_checkpoint_is_one_error_line_naming_it(tmp_path, capsys, cli_runs, damage, words):
+    from training.__main__ import main
+
+    out = _copy_run(cli_runs[0] / "partial", tmp_path / "run")
+    ckpt = out / "checkpoint.pt"
+    good = ckpt.read_bytes()
+    args = list(CLI_ARGS)
+    if damage == "garbage":
+        ckpt.write_bytes(np.random.default_rng(0).bytes(len(good)))
+    elif damage == "empty":
+        ckpt.write_bytes(b"")
+    elif damage == "truncated":
+        ckpt.write_bytes(good[: len(good) // 2])
+    elif damage == "not a checkpoint":
+        torch.save({"weights": torch.zeros(3)}, ckpt)
+    else:
+        args[-1] = "21"  # --num-envs
+    before = ckpt.read_bytes()
+    assert main(["marl", *args, "--out", str(out), "--resume", "--quiet"]) == 2
+    line = _one_error_line(capsys)
+    assert str(ckpt) in line and words in line, line
+    assert ckpt.read_bytes() == before
+
+
+def test_a_failed_checkpoint_write_keeps_the_last_good_one(tmp_path, cli_runs):
+    """``ulimit -f``: the write of the next checkpoint fails (EFBIG); the previous one stays whole and resumes."""
+    import resource
+
+    from training.marl.train import train
+
+    root, _ = cli_runs
+    out = _copy_run(root / "partial", tmp_path / "run")
+    good = (out / "checkpoint.pt").read_bytes()
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (len(good) // 2, hard))  # Python ignores SIGXFSZ: writes fail
+    try:
+        with pytest.raises(OSError, match=r"cannot write .*checkpoint\.pt: File too large"):
+            train(_cli_settings(), out, resume=True, progress=False)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
+    assert (out / "checkpoint.pt").read_bytes() == good
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in (root / "partial").iterdir())
+    train(_cli_settings(), out, resume=True, progress=False)  # room again: on from the kept checkpoint
+    _same_run(out, root / "whole")
+
+
+def test_a_failed_policy_save_keeps_the_saved_policy(tmp_path, monkeypatch):
+    import errno
+    import os
+
+    first, second = _random_marl_policy(seed=0), _random_marl_policy(seed=1)
+    first.save(tmp_path / "p")
+    before = {p.name: p.read_bytes() for p in (tmp_path / "p").iterdir()}
+    real_save = torch.save
+
+    def disk_full(obj, f, *args, **kwargs):
+        if isinstance(f, (str, os.PathLike)):
+            f = open(f, "wb")  # in place, the old code's way
+        f.write(b"PK\x03\x04 half a policy")  # a partial write, as a full disk leaves it
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        second.save(tmp_path / "p")
+    monkeypatch.setattr(torch, "save", real_save)
+    assert {p.name: p.read_bytes() for p in (tmp_path / "p").iterdir()} == before
+
+
+def test_a_second_writer_is_refused_and_a_foreign_directory_kept(tmp_path, capsys, monkeypatch):
+    import os
+
+    import training.marl.train as marl_train
+    from training.__main__ import main
+    from training.io import write_lock
+
+    monkeypatch.setattr(marl_train, "_collect", _no_training)
+    out = tmp_path / "run"
+    with write_lock(out, "marl"):  # another run is writing into out
+        assert main(["marl", *CLI_ARGS, "--out", str(out), "--quiet"]) == 2
+        line = _one_error_line(capsys)
+        assert str(out) in line and f"PID {os.getpid()}" in line, line
+    foreign = tmp_path / "notes"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    for flags in ([], ["--resume"]):
+        assert main(["marl", *CLI_ARGS, "--out", str(foreign), "--quiet", *flags]) == 2
+        line = _one_error_line(capsys)
+        assert str(foreign) in line and "does not hold a MARL run" in line, line
+    assert os.listdir(foreign) == ["notes.txt"] and (foreign / "notes.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize("flag", ["--resume", "--force"])
+def test_an_unwritable_run_directory_is_refused_before_training(tmp_path, capsys, monkeypatch, cli_runs, flag):
+    import os
+
+    import training.marl.train as marl_train
+    from training.__main__ import main
+
+    out = _copy_run(cli_runs[0] / "partial", tmp_path / "run")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    monkeypatch.setattr(marl_train, "_collect", _no_training)
+    if os.geteuid() == 0:  # root writes anywhere: make the file system refuse writes under out instead
+        real_open = os.open
+
+        def refusing_open(path, flags, *rest, **kw):
+            if str(path).startswith(str(out)) and flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT):
+                raise PermissionError(13, "Permission denied", str(path))
+            return real_open(path, flags, *rest, **kw)
+
+        monkeypatch.setattr(os, "open", refusing_open)
+    else:
+        out.chmod(0o555)
+    try:
+        assert main(["marl", *CLI_ARGS, "--out", str(out), "--quiet", flag]) == 2
+    finally:
+        out.chmod(0o755)
+    line = _one_error_line(capsys)
+    assert str(out) in line and "cannot write" in line, line
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+
+@pytest.mark.parametrize(
+    "flag, value, words",
+    [
+        ("--steps", "1" + "0" * 400, "--steps must be a whole number in [1, 1,000,000,000,000]; got a number of"),
+        ("--steps", "0", "--steps must be a whole number in [1, "),
+        ("--seed", "-1", "--seed must be a whole number in [0, 4,294,967,295]; got -1"),
+        ("--seed", str(2**32), "--seed must be a whole number in [0, 4,294,967,295]"),
+        ("--num-envs", "0", "--num-envs must be a whole number in [1, 100,000]; got 0"),
+        ("--num-envs", "1000000", "--num-envs must be a whole number in [1, 100,000]"),
+        ("--resume", None, "--resume: no checkpoint at"),
+        ("--force --resume", None, "exclude each other"),
+    ],
+)
+def test_bad_marl_flags_are_one_error_line_and_leave_no_directory(tmp_path, capsys, monkeypatch, flag, value, words):
+    import training.marl.train as marl_train
+    from training.__main__ import main
+
+    monkeypatch.setattr(marl_train, "_collect", _no_training)
+    out = tmp_path / "new" / "run"
+    flags = {"--steps": "1200", "--num-envs": "20", "--seed": "0"}
+    extra = flag.split() if value is None else []
+    if value is not None:
+        flags[flag] = value
+    args = ["marl", "--theta", "a_na", *[x for kv in flags.items() for x in kv], "--out", str(out), "--quiet", *extra]
+    assert main(args) == 2
+    line = _one_error_line(capsys)
+    assert words in line, line
+    assert not out.exists()
+
+
+def test_marl_training_resumes_to_the_uninterrupted_run(tmp_path, cli_runs):
+    from training.marl.train import train
+
+    root, _ = cli_runs
+    out = _copy_run(root / "partial", tmp_path / "run")
+    train(_cli_settings(), out, resume=True, progress=False)
+    _same_run(out, root / "whole")
+
+
+def test_a_checkpoint_recording_the_pruned_switches_still_resumes(tmp_path, monkeypatch, cli_runs):
+    """final_std and advantage_norm were ablation switches: a checkpoint with their kept values is accepted
+    (the run reaches its next rollout), one made with a dropped value is refused."""
+    import training.marl.train as marl_train
+
+    class Accepted(Exception):
+        pass
+
+    def accepted(*args, **kwargs):
+        raise Accepted
+
+    monkeypatch.setattr(marl_train, "_collect", accepted)
+    out = _copy_run(cli_runs[0] / "partial", tmp_path / "run")
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert "final_std" not in ckpt["settings"] and "advantage_norm" not in ckpt["settings"]
+    ckpt["settings"] = {**ckpt["settings"], "final_std": None, "advantage_norm": "game"}
+    torch.save(ckpt, out / "checkpoint.pt")
+    with pytest.raises(Accepted):
+        marl_train.train(_cli_settings(), out, resume=True, progress=False)
+    ckpt["settings"]["advantage_norm"] = "batch"
+    torch.save(ckpt, out / "checkpoint.pt")
+    with pytest.raises(ValueError, match=r"other settings.*advantage_norm"):
+        marl_train.train(_cli_settings(), out, resume=True, progress=False)
+
+
+def test_marl_killed_at_a_random_moment_resumes_to_the_uninterrupted_run(tmp_path, capsys, cli_runs):
+    """SIGKILL of `marl` at a seeded random moment after its first checkpoint (possibly inside a write),
+    then --resume: the saved policy and the learning curve equal the uninterrupted run's bit for bit.
+    While it runs, a second run into its directory is refused."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from training.__main__ import main
+    from training.io import LOCK_NAME
+
+    root, seconds = cli_runs
+    out = tmp_path / "killed"
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1]) + os.pathsep + env.get("PYTHONPATH", "")
+    cmd = [sys.executable, "-m", "training", "marl", *CLI_ARGS, "--out", str(out), "--quiet"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (out / "checkpoint.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.005)
+        # a second run into the same directory meanwhile is refused at once, naming the one that writes it
+        assert main(["marl", *CLI_ARGS, "--out", str(out), "--quiet", "--resume"]) == 2
+        line = _one_error_line(capsys)
+        assert str(out) in line and f"PID {proc.pid}" in line, line
+        time.sleep(np.random.default_rng(7).uniform(0.0, 0.5) * seconds)  # within the two iterations left
+        running = proc.poll() is None
+        if running:
+            os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    assert running, "the kill should land while the run is working"
+    assert (out / LOCK_NAME).exists()  # the killed run never released its lock file: the next run takes it over
+    assert main(["marl", *CLI_ARGS, "--out", str(out), "--quiet", "--resume"]) == 0
+    _same_run(out, root / "whole")
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no lock, no temporary file left

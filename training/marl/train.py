@@ -1,4 +1,4 @@
-"""``python -m training marl``: multi-agent PPO on the native vector env (docs/marl.md, "the recipe").
+"""``python -m training marl``: multi-agent PPO on the native vector env.
 
 One actor is shared by both cars (:class:`agents.marl_policy.PolicyNet`: a car's own ego-first
 observation and the two θ, known to both). The critic is the difference between the algorithms:
@@ -18,9 +18,10 @@ Rewards (why they are scaled): the collision term pays −dt·b·C ≈ −500 pe
 in their danger zones, a normal episode −0.2 … −240 in all. The critic regresses *scaled* returns,
 r / :data:`REWARD_SCALE` (a constant, so the optimal policy does not change), with a Huber loss:
 collision episodes then weigh as a few units, in the Huber's linear part, and do not drown the
-O(0.01–1) differences between good episodes; advantages are normalised per minibatch. Observations
-enter as (entry − centre)/scale with fixed constants (:data:`agents.marl_policy.OBS_CENTER`,
-``OBS_SCALE``): no running statistics, so a saved policy is a pure function of the observation.
+O(0.01–1) differences between good episodes; advantages are normalised per game (and once more per
+minibatch by ``ClipPPOLoss``). Observations enter as (entry − centre)/scale with fixed constants
+(:data:`agents.marl_policy.OBS_CENTER`, ``OBS_SCALE``): no running statistics, so a saved policy is a
+pure function of the observation.
 
 Selection: every ``eval_every`` iterations the deterministic policy plays the 121 x0 of the data set's
 train mesh (never the test x0); the iterate with the best mean social value there is the one saved
@@ -28,16 +29,17 @@ train mesh (never the test x0); the iterate with the best mean social value ther
 
 Output directory: ``policy.pt`` + ``policy.json`` (the policy object, :class:`agents.marl_policy.MARLPolicy`),
 ``history.json`` (the learning curve's numbers), ``learning_curve.png`` and ``checkpoint.pt`` (actor,
-critic, optimiser and RNG state after the last finished iteration: ``--resume`` continues from it and
-ends exactly where an uninterrupted run ends). An existing run directory is never overwritten
-without ``--force``.
+critic, optimiser and RNG state after the last finished iteration, tensors and plain data only: ``--resume``
+reads it with ``torch.load(weights_only=True)``, continues from it and ends exactly where an uninterrupted
+run ends). Every file is replaced atomically (a kill or a full disk leaves the previous one whole); one
+run writes a directory at a time (the lock ``.lock``, :func:`training.io.write_lock`). A directory that
+holds a run is never overwritten without ``--force``, nor one holding anything else.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
-import json
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -48,16 +50,56 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.marl_policy import MARLPolicy, PolicyConfig, PolicyNet, features
+from agents.marl_policy import MARLPolicy, PolicyConfig, PolicyNet, check_hidden, features
 from intersection_env.params import ACTION_TYPES, DEFAULT_PARAMS, GameParams, parse_theta_pair
 from intersection_env.rewards import physical_collision
 from training.errors import CLIError
+from training.io import DirectoryBusy, strict_json, write_lock
+from training.marl.run_dir import (
+    CHECKPOINT,
+    claim_run_dir,
+    plot_history,
+    read_checkpoint,
+    remove_stale_temporaries,
+    state_error,
+    torch_bytes,
+    write_artefact,
+)
 
-__all__ = ["ALGOS", "REWARD_SCALE", "TrainSettings", "default_run_dir", "register", "train"]
+__all__ = [
+    "ALGOS",
+    "MAX_NUM_ENVS",
+    "MAX_SEED",
+    "MAX_STEPS",
+    "REWARD_SCALE",
+    "TrainSettings",
+    "check_whole",
+    "default_run_dir",
+    "register",
+    "train",
+]
 
 ALGOS = ("ippo", "mappo")
 REWARD_SCALE = 100.0
 """Rewards are divided by this before PPO sees them (see the module docstring)."""
+MAX_STEPS = 10**12
+"""Largest ``--steps`` accepted (game steps in all; 4·10⁶ train a shipped policy)."""
+MAX_SEED = 2**32 - 1
+"""Largest ``--seed`` accepted (seeds are whole numbers in [0, MAX_SEED])."""
+MAX_NUM_ENVS = 100_000
+"""Largest ``--num-envs`` accepted (games collected together; the batch is num_envs × 60 × 2 car-steps)."""
+
+
+def check_whole(name: str, value: Any, lo: int, hi: int) -> int:
+    """``value`` as an int, or a ``ValueError`` naming ``name`` and the accepted range [lo, hi]."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not lo <= value <= hi:
+        big = isinstance(value, int) and abs(value) >= 10**30
+        shown = f"a number of about {int(value.bit_length() * 0.30103) + 1} digits" if big else repr(value)
+        raise ValueError(f"{name} must be a whole number in [{lo:,}, {hi:,}]; got {shown}")
+    return int(value)
+
+
+_REALS = ("lr", "init_std", "reward_scale", "clip_epsilon", "max_grad_norm", "entropy_coef", "gamma", "lmbda")
 
 
 @dataclass(frozen=True)
@@ -85,33 +127,39 @@ class TrainSettings:
     max_grad_norm: float = 0.5
     hidden: tuple[int, ...] = (64, 64)
     init_std: float = 1.0
-    """Standard deviation of the Gaussian policy at the start, in units of action_scale (1.0: 5 m/s²)."""
-    final_std: float | None = None
-    """None (default): the std is a learned parameter; a number: it decays log-linearly to this and is not learned."""
+    """Standard deviation of the Gaussian policy at the start, in units of action_scale (1.0: 5 m/s²); learned."""
     reward_scale: float = REWARD_SCALE
-    advantage_norm: str = "game"
-    """How advantages are normalised: per game (default) or over the whole batch (:func:`_normalise_advantage`)."""
     eval_every: int = 2
     """Iterations between deterministic evaluations: train-mesh x0 (the selection), test x0 (the curve)."""
     select: bool = True
     """Save the iterate with the best mean social value on the train-mesh x0 (validation), not the last one."""
-    """Iterations between deterministic evaluations on the test-split x0 (learning curve)."""
 
     def __post_init__(self) -> None:
         name, _ = parse_theta_pair(self.theta)
         object.__setattr__(self, "theta", name)
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        object.__setattr__(self, "hidden", check_hidden(self.hidden))
         if self.algo not in ALGOS:
             raise ValueError(f"unknown algo {self.algo!r}; accepted: {', '.join(ALGOS)}")
         if self.action_type not in ACTION_TYPES:
             raise ValueError(f"unknown action_type {self.action_type!r}; accepted: {', '.join(ACTION_TYPES)}")
-        for name_ in ("steps", "num_envs", "epochs", "minibatch", "eval_every"):
-            if int(getattr(self, name_)) < 1:
-                raise ValueError(f"{name_} must be >= 1 (got {getattr(self, name_)!r})")
-        if self.advantage_norm not in ADVANTAGE_NORMS:
-            raise ValueError(f"unknown advantage_norm {self.advantage_norm!r}; accepted: {', '.join(ADVANTAGE_NORMS)}")
-        if not (self.reward_scale > 0 and self.lr > 0 and self.init_std > 0 and (self.final_std or 1) > 0):
-            raise ValueError("reward_scale, lr, init_std and final_std must be > 0")
+        bounds = {
+            "steps": (1, MAX_STEPS),
+            "seed": (0, MAX_SEED),
+            "num_envs": (1, MAX_NUM_ENVS),
+            "epochs": (1, 10_000),
+            "minibatch": (1, 10**9),
+            "eval_every": (1, 10**9),
+        }
+        for key, (lo, hi) in bounds.items():
+            object.__setattr__(self, key, check_whole(key, getattr(self, key), lo, hi))
+        for key in _REALS:
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{key} must be a finite number; got {value!r}")
+        if not (self.reward_scale > 0 and self.lr > 0 and self.init_std > 0 and self.clip_epsilon > 0):
+            raise ValueError("reward_scale, lr, init_std and clip_epsilon must be > 0")
+        if not (0 < self.gamma <= 1 and 0 <= self.lmbda <= 1 and self.max_grad_norm > 0 and self.entropy_coef >= 0):
+            raise ValueError("gamma must be in (0, 1], lmbda in [0, 1], max_grad_norm > 0 and entropy_coef >= 0")
 
     @property
     def iterations(self) -> int:
@@ -203,16 +251,6 @@ def _build(settings: TrainSettings, config: PolicyConfig) -> tuple[PolicyNet, An
     return net, actor, critic, loss
 
 
-def _set_std(net: PolicyNet, settings: TrainSettings, it: int) -> None:
-    """The Gaussian's std of iteration ``it``: init_std → final_std, log-linearly over the run."""
-    if net.log_std is None or settings.final_std is None:
-        return
-    frac = it / max(1, settings.iterations - 1)
-    log_std = (1 - frac) * math.log(settings.init_std) + frac * math.log(settings.final_std)
-    with torch.no_grad():
-        net.log_std.fill_(log_std)
-
-
 # ------------------------------------------------------------------------ rollouts
 def _features(obs: np.ndarray, theta: tuple[float, float]) -> torch.Tensor:
     """Features (..., 2, 10) of both cars' observations (..., 2, 7) (row 0 car 1: own θ1, other θ2)."""
@@ -301,20 +339,15 @@ def evaluate_policy(policy: MARLPolicy, x0: np.ndarray, params: GameParams = DEF
 
 
 # ------------------------------------------------------------------------ training
-ADVANTAGE_NORMS = ("game", "batch")
+def _normalise_advantage(adv: torch.Tensor) -> torch.Tensor:
+    """Advantages (games, steps, 2, 1) scaled to zero mean and unit std per game.
 
-
-def _normalise_advantage(adv: torch.Tensor, how: str) -> torch.Tensor:
-    """Advantages (games, steps, 2, 1) scaled to zero mean and unit std per game ("game") or over the batch.
-
-    Per game (why): a near-tie x0 where the stochastic policy sometimes collides has advantages of
+    Why per game: a near-tie x0 where the stochastic policy sometimes collides has advantages of
     ±10 (scaled reward), a clear x0 of ±0.01; normalised over the batch, the clear x0 — most of the
     test x0 — get almost no gradient and the policy never refines its effort there. Scaling each
     game's advantages by its own std weights the x0 equally; every positive per-state weight keeps
     a policy that is best at every state a stationary point, so the target does not change.
     """
-    if how == "batch":
-        return (adv - adv.mean()) / (adv.std() + 1e-8)
     dims = tuple(range(1, adv.ndim))
     return (adv - adv.mean(dim=dims, keepdim=True)) / (adv.std(dim=dims, keepdim=True) + 1e-6)
 
@@ -333,20 +366,45 @@ def train(
     ``stop_after``: end this call after that many iterations (the checkpoint is kept, ``resume=True``
     continues the run to the same result as an uninterrupted one).
 
-    Raises ``FileExistsError`` when ``out`` holds a run and neither ``force`` (start over) nor
-    ``resume`` (continue its checkpoint; the settings must match) is given.
+    The directory is locked for the whole call (:class:`training.io.DirectoryBusy` when another run holds
+    it; ``ValueError`` when it cannot be written, before any training). Raises ``FileExistsError`` when
+    ``out`` holds a run and neither ``force`` (start over) nor ``resume`` (continue its checkpoint; the
+    settings must match) is given, or holds anything else and ``force`` is not given; ``ValueError``
+    naming the checkpoint when it is damaged or of other settings. A directory this call created is
+    removed again when it is refused before anything is written into it.
     """
+    out = Path(out)
+    if force and resume:
+        raise ValueError("--force (start over) and --resume (continue the checkpoint) exclude each other")
+    if stop_after is not None:
+        check_whole("stop_after", stop_after, 1, MAX_STEPS)
+    created = not out.exists()
+    try:
+        with write_lock(out, "marl"):
+            claim_run_dir(out, force, resume)
+            remove_stale_temporaries(out)  # of a run killed while it wrote a file
+            return _train_locked(settings, out, resume, progress, params, stop_after)
+    finally:
+        if created:
+            try:
+                out.rmdir()  # only when empty: a refused call leaves no directory behind
+            except OSError:
+                pass
+
+
+def _train_locked(
+    settings: TrainSettings,
+    out: Path,
+    resume: bool,
+    progress: bool,
+    params: GameParams,
+    stop_after: int | None,
+) -> MARLPolicy:
     from intersection_env.game import symmetric_tie
     from intersection_env.vector import VectorIntersectionEnv
     from training.dataset.format import initial_states
 
-    out = Path(out)
-    ckpt_path = out / "checkpoint.pt"
-    if out.exists() and any(out.iterdir()) and not (force or resume):
-        raise FileExistsError(f"{out} already holds a run; pass --force to overwrite it or --resume to continue it")
-    if resume and not ckpt_path.is_file():
-        raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
-    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / CHECKPOINT
     theta = parse_theta_pair(settings.theta)[1]
     config = PolicyConfig(
         theta=settings.theta,
@@ -358,23 +416,23 @@ def train(
     )
     torch.manual_seed(settings.seed)
     net, actor, _, loss = _build(settings, config)
-    fixed = {net.log_std.data_ptr()} if net.log_std is not None and settings.final_std is not None else set()
-    trained = [p for p in loss.parameters() if p.data_ptr() not in fixed]  # the std is scheduled, not learned
+    trained = list(loss.parameters())
     optim = torch.optim.Adam(trained, lr=settings.lr)
     gen = torch.Generator().manual_seed(settings.seed)
     history: dict[str, list] = {"steps": [], "train_social": [], "train_collision": [], "eval": []}
     start_it, seconds = 0, 0.0
     best: dict[str, Any] = {"val_social": -math.inf, "iteration": 0, "state": None}
     if resume:
-        ckpt = torch.load(ckpt_path, weights_only=False)
-        if ckpt["settings"] != asdict(settings):
-            raise ValueError(f"--resume: {ckpt_path} was made with other settings ({ckpt['settings']})")
-        loss.load_state_dict(ckpt["loss"])
-        optim.load_state_dict(ckpt["optim"])
-        torch.set_rng_state(ckpt["torch_rng"])
-        gen.set_state(ckpt["gen_rng"])
-        history, start_it, seconds = ckpt["history"], ckpt["iteration"], ckpt["seconds"]
-        best = ckpt["best"]
+        shapes = {k: v.shape for k, v in net.state_dict().items()}
+        ckpt = read_checkpoint(ckpt_path, asdict(settings), settings.iterations, shapes)
+        try:
+            loss.load_state_dict(ckpt["loss"])
+            optim.load_state_dict(ckpt["optim"])
+            torch.set_rng_state(ckpt["torch_rng"])
+            gen.set_state(ckpt["gen_rng"])
+        except (RuntimeError, ValueError, TypeError, KeyError, IndexError, AttributeError) as err:
+            raise state_error(ckpt_path, err) from None
+        history, start_it, seconds, best = ckpt["history"], ckpt["iteration"], float(ckpt["seconds"]), ckpt["best"]
     env = VectorIntersectionEnv(
         settings.num_envs, theta=settings.theta, action_type=settings.action_type, params=params
     )
@@ -384,7 +442,6 @@ def train(
     val_x0 = initial_states("train", params)  # 121 x0 off the test mesh (d1 - d2 is never 0 there)
     per_iter = settings.num_envs * params.n_steps
     end_it = settings.iterations if stop_after is None else min(settings.iterations, start_it + stop_after)
-    iterations = range(start_it, end_it)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -392,18 +449,17 @@ def train(
         bar = tqdm(
             total=settings.iterations, initial=start_it, desc=f"marl {settings.algo} {settings.theta}", unit="it"
         )
-    for it in iterations:
+    for it in range(start_it, end_it):
         t0 = time.process_time()
         for group in optim.param_groups:
             group["lr"] = settings.lr * (1.0 - it / settings.iterations)
-        _set_std(net, settings, it)
         net.train()
         data, stats = _collect(env, actor, settings, settings.seed * 1_000_003 + it, theta, config.action_scale)
         with torch.no_grad():
             loss.value_estimator(
                 data, params=loss.critic_network_params, target_params=loss.target_critic_network_params
             )
-            data["advantage"] = _normalise_advantage(data["advantage"], settings.advantage_norm)
+            data["advantage"] = _normalise_advantage(data["advantage"])
         flat = data.reshape(-1)
         # samples are (game, step) pairs holding both cars; a minibatch of M car-steps is M/2 of them
         per_batch = max(1, settings.minibatch // 2)
@@ -435,20 +491,18 @@ def train(
             )
             if val > best["val_social"]:
                 best = {"val_social": val, "iteration": it + 1, "state": copy.deepcopy(net.state_dict())}
-        torch.save(
-            {
-                "settings": asdict(settings),
-                "loss": loss.state_dict(),
-                "optim": optim.state_dict(),
-                "torch_rng": torch.get_rng_state(),
-                "gen_rng": gen.get_state(),
-                "history": history,
-                "iteration": it + 1,
-                "seconds": seconds,
-                "best": best,
-            },
-            ckpt_path,
-        )
+        state = {
+            "settings": asdict(settings),
+            "loss": loss.state_dict(),
+            "optim": optim.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "gen_rng": gen.get_state(),
+            "history": history,
+            "iteration": it + 1,
+            "seconds": seconds,
+            "best": best,
+        }
+        write_artefact(ckpt_path, torch_bytes(state))
         if bar is not None:
             bar.update(1)
             bar.set_postfix(social=f"{history['train_social'][-1]:.1f}", coll=f"{history['train_collision'][-1]:.2f}")
@@ -459,50 +513,23 @@ def train(
     chosen = best["iteration"] if settings.select and best["state"] is not None else end_it
     info = {**asdict(settings), "cpu_seconds": round(seconds, 1), "saved_iteration": chosen}
     final = MARLPolicy(net, PolicyConfig(**{**config.to_dict(), "training": info}))
-    final.save(out)
-    (out / "history.json").write_text(
-        json.dumps({"settings": asdict(settings), "cpu_seconds": seconds, "saved_iteration": chosen, **history}) + "\n"
-    )
+    try:
+        final.save(out)  # policy.pt and policy.json, each atomically
+    except OSError as err:
+        raise OSError(f"cannot write the policy into {out}: {err.strerror or err}") from None
+    record = {"settings": asdict(settings), "cpu_seconds": seconds, "saved_iteration": chosen, **history}
+    write_artefact(out / "history.json", (strict_json(record, indent=None) + "\n").encode())
     title = f"{settings.algo} {settings.theta} (seed {settings.seed})"
-    plot_history(history, out / "learning_curve.png", title, chosen * per_iter)
+    write_artefact(out / "learning_curve.png", lambda fh: plot_history(history, fh, title, chosen * per_iter))
     return final
-
-
-def plot_history(history: dict, path: str | Path, title: str, selected: int | None = None) -> None:
-    """Learning curve: social value and collision rate of the training episodes and of the deterministic
-    evaluations (test x0 without ties; train-mesh x0, the selection); ``selected``: game steps of the saved iterate."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    steps = np.asarray(history["steps"]) / 1e6
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(8, 3), dpi=80)
-    ax1.plot(steps, history["train_social"], label="training episodes", lw=1)
-    ax2.plot(steps, 100 * np.asarray(history["train_collision"]), label="training episodes", lw=1)
-    if history["eval"]:
-        es = np.asarray([e["steps"] for e in history["eval"]]) / 1e6
-        ax1.plot(es, [e["social"] for e in history["eval"]], "o-", ms=3, label="test x0 without ties (deterministic)")
-        ax2.plot(es, [100 * e["collision"] for e in history["eval"]], "o-", ms=3, label="test x0 without ties")
-        ax1.plot(
-            es, [e.get("val_social", np.nan) for e in history["eval"]], "-", lw=1, label="train-mesh x0 (selection)"
-        )
-    if selected:
-        for ax in (ax1, ax2):
-            ax.axvline(selected / 1e6, color="grey", ls=":", lw=1)
-    ax1.set_yscale("symlog", linthresh=10)
-    ax1.set(xlabel="game steps [M]", ylabel="mean social value v1 + v2", title=title)
-    ax2.set(xlabel="game steps [M]", ylabel="collisions [%]", ylim=(-2, 102))
-    ax1.legend(fontsize=7)
-    ax2.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
 
 
 # ------------------------------------------------------------------------ command line
 def _cmd(args: argparse.Namespace) -> int:
-    try:
+    try:  # every flag checked before anything is touched; the messages name the flag
+        check_whole("--steps", args.steps, 1, MAX_STEPS)
+        check_whole("--seed", args.seed, 0, MAX_SEED)
+        check_whole("--num-envs", args.num_envs, 1, MAX_NUM_ENVS)
         settings = TrainSettings(
             theta=args.theta,
             algo=args.algo,
@@ -517,7 +544,7 @@ def _cmd(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)  # tiny networks: one thread is much faster on a shared machine
     try:
         policy = train(settings, out, force=args.force, resume=args.resume, progress=not args.quiet)
-    except FileExistsError as err:
+    except (FileExistsError, FileNotFoundError, NotADirectoryError, DirectoryBusy) as err:
         raise CLIError(str(err)) from None
     seconds = policy.config.training.get("cpu_seconds", float("nan"))
     print(
@@ -533,9 +560,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--algo", default="ippo", choices=ALGOS, help="ippo (own-observation critic) or mappo (global-state critic)"
     )
-    p.add_argument("--steps", type=int, default=TrainSettings.steps, help="game steps in all (default %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the env, the networks and the sampling")
-    p.add_argument("--num-envs", type=int, default=TrainSettings.num_envs, help="games collected together")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=TrainSettings.steps,
+        help=f"game steps in all, 1 … {MAX_STEPS:,} (default %(default)s)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=0, help=f"seed of the env, the networks and the sampling, 0 … {MAX_SEED:,}"
+    )
+    p.add_argument(
+        "--num-envs", type=int, default=TrainSettings.num_envs, help=f"games collected together, 1 … {MAX_NUM_ENVS:,}"
+    )
     p.add_argument("--action-type", default="continuous", choices=ACTION_TYPES, help="Gaussian acceleration or grid")
     p.add_argument("--out", default=None, help="run directory (default runs/marl/<algo>_<theta>)")
     p.add_argument("--force", action="store_true", help="overwrite an existing run directory")
