@@ -5,10 +5,11 @@
   ``os.replace``), with the mode a plain ``open(path, "w")`` would give. Two writers never share a temporary name.
 - :func:`jsonable` / :func:`strict_json`: JSON as RFC 8259 has it (NaN and ±inf become ``null``).
 - :func:`write_lock`: one writer per output directory (``fcntl.flock`` on ``DIR/.lock``); a second writer is refused
-  at once with :class:`DirectoryBusy`, naming the directory and the holder's PID.
+  at once with :class:`DirectoryBusy`, naming the directory and the holder's PID. The process holding it may take it
+  again (a command that calls another writer on the same directory).
 - :func:`claim_output_dir`: whether a directory may receive a command's output. A path that does not exist, an empty
   directory, or one whose marker file says this kind wrote it is accepted; anything else (a foreign directory, a
-  data set of another kind) is refused unless ``force``.
+  data set of another kind) is refused unless ``force``, and ``force`` never replaces a file of another kind.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -47,6 +48,10 @@ LOCK_NAME = ".lock"
 
 class DirectoryBusy(RuntimeError):
     """Another process holds the output directory's write lock."""
+
+
+_HELD: dict[str, int] = {}
+"""Real paths of the directories whose write lock this process holds -> the PID that took it."""
 
 
 def _umask() -> int:
@@ -131,7 +136,8 @@ def write_lock(out: str | os.PathLike, command: str = "another run") -> Iterator
 
     Creates ``out`` when missing. Raises :class:`DirectoryBusy` naming the directory and the holder's PID
     when another process holds it, ``ValueError`` when the directory cannot be written (checked here, before
-    any work). The lock file is removed on exit; the kernel releases the lock when the holder dies.
+    any work). The lock file is removed on exit; the kernel releases the lock when the holder dies. Taken
+    again by the process that holds it (nested), it is held on until the outermost ``with`` ends.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -140,6 +146,10 @@ def write_lock(out: str | os.PathLike, command: str = "another run") -> Iterator
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ValueError(f"cannot create output directory {out}: {err.strerror or err}") from None
+    key = os.path.realpath(out)
+    if _HELD.get(key) == os.getpid():  # this process is the writer already
+        yield
+        return
     path = out / LOCK_NAME
     while True:
         try:
@@ -165,8 +175,10 @@ def write_lock(out: str | os.PathLike, command: str = "another run") -> Iterator
     try:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"`{command}` (PID {os.getpid()})\n".encode(), 0)
+        _HELD[key] = os.getpid()
         yield
     finally:
+        _HELD.pop(key, None)
         try:
             os.unlink(path)
         except FileNotFoundError:
@@ -180,13 +192,16 @@ def claim_output_dir(
     recognise: Callable[[Path], bool],
     force: bool = False,
     flag: str = "--out",
+    protect: Iterable[str] = (),
 ) -> bool:
     """Check that ``out`` may receive output of ``kind``; return whether it already holds such output.
 
     Accepted: a path that does not exist, an empty directory (hidden files such as the lock are ignored), or a
     directory for which ``recognise(out)`` is true (an earlier output of this kind). Anything else is refused
-    with ``FileExistsError`` naming ``flag``, the directory and what it is not, unless ``force``. A path that is
-    a file is always refused (``NotADirectoryError``).
+    with ``FileExistsError`` naming ``flag``, the directory and what it is not, unless ``force``. ``protect``:
+    the names (relative to ``out``) this kind writes, such as its manifest; in a directory not of this kind
+    one of them that exists is refused even with ``force`` (``force`` never replaces another kind's file). A
+    path that is a file is always refused (``NotADirectoryError``).
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -197,8 +212,16 @@ def claim_output_dir(
         ours = bool(recognise(out))
     except (OSError, ValueError):
         ours = False
-    if ours or force:
-        return ours
+    if ours:
+        return True
+    if force:
+        taken = [name for name in protect if (out / name).exists()]
+        if taken:
+            raise FileExistsError(
+                f"{flag} {out} does not hold {kind} but has {', '.join(taken)}, which writing {kind} there would "
+                "replace; --force never replaces another kind's file: choose another directory"
+            )
+        return False
     raise FileExistsError(
         f"{flag} {out} is a non-empty directory that does not hold {kind}; "
         "choose another directory or pass --force to write into it"
