@@ -8,7 +8,8 @@ import pytest
 from analytic_values import AnalyticValueSet
 
 from training.dataset.aggregate import AggregateConfig, draw_round_states, run_aggregate, split_name
-from training.dataset.format import load_manifest, split_starts
+from training.dataset.format import load_manifest
+from training.dataset.starts import split_starts
 from training.dataset.visited import VisitedConfig, query_states
 
 

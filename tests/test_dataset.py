@@ -14,22 +14,24 @@ import pytest
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
 from training.__main__ import main
 from training.dataset.format import (
-    WIDE_BOX,
-    WIDE_COUNT,
     file_sha256,
-    initial_states,
     load_manifest,
     load_split,
     load_splits,
     new_manifest,
-    other_order_starts,
     read_case,
+    write_case,
+    write_manifest,
+)
+from training.dataset.starts import (
+    WIDE_BOX,
+    WIDE_COUNT,
+    initial_states,
+    other_order_starts,
     split_starts,
     split_starts_ordered,
     stored_start_sets,
     wide_starts,
-    write_case,
-    write_manifest,
     write_starts,
 )
 

@@ -18,16 +18,9 @@ import pytest
 from intersection_env.nash import SolverSettings
 from intersection_env.params import GameParams
 from training.__main__ import build_parser, main
-from training.dataset.format import (
-    initial_states,
-    load_manifest,
-    load_split,
-    new_manifest,
-    read_case,
-    write_manifest,
-    write_starts,
-)
+from training.dataset.format import load_manifest, load_split, new_manifest, read_case, write_manifest
 from training.dataset.generate import LOCK_NAME, data_grid, resolve_splits, run_generate, solver_record
+from training.dataset.starts import initial_states, write_starts
 
 ROOT = Path(__file__).resolve().parents[1]
 GUESSES = ("paper_1", "paper_2")  # two guesses keep the end-to-end runs short
@@ -487,7 +480,7 @@ def test_ray_backend_without_ray_is_one_error_line(tmp_path, capsys, monkeypatch
 
 def test_generate_split_wide_from_the_command_line(tmp_path, capsys):
     """`generate --split wide`: the case starts where the wide split says, and its file runs from t0 to T."""
-    from training.dataset.format import wide_starts
+    from training.dataset.starts import wide_starts
 
     out = tmp_path / "data"
     args = ["generate", "--out", str(out), "--theta", "a_na", "--split", "wide", "--limit", "1", "--workers", "1"]

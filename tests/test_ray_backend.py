@@ -17,8 +17,9 @@ from pathlib import Path
 import pytest
 
 from intersection_env.nash import SolverSettings
-from training.dataset.format import load_manifest, write_starts
+from training.dataset.format import load_manifest
 from training.dataset.generate import run_generate
+from training.dataset.starts import write_starts
 
 ray = pytest.importorskip("ray")
 

@@ -17,7 +17,8 @@ from intersection_env.dynamics import car_trajectory
 from intersection_env.game import free_value
 from intersection_env.nash import SolverSettings
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, GameParams
-from training.dataset.format import initial_states, load_split
+from training.dataset.format import load_split
+from training.dataset.starts import initial_states
 from training.dataset.visited import (
     VisitedConfig,
     _on_data_grid,

@@ -184,8 +184,8 @@ def _save_log(out: Path, log: dict[str, Any]) -> None:
 def run_aggregate(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True) -> dict:
     """Run (or resume) ``config.rounds`` rounds; returns the log (also written to ``out/aggregate.json``)."""
     from agents.value_net import load_value_models
-    from training.dataset.format import split_starts, write_starts
     from training.dataset.generate import run_generate
+    from training.dataset.starts import split_starts, write_starts
     from training.dataset.visited import visited_accuracy
 
     out = Path(config.out)

@@ -42,20 +42,22 @@ from intersection_env.nash import GUESSES, NashResult, SolverSettings, solve_nas
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
 from training.dataset.format import (
     BUILTIN_SPLITS,
-    OTHER_ORDER_SUFFIX,
     case_id,
     check_split_name,
     default_data_dir,
     file_sha256,
     load_manifest,
     new_manifest,
-    other_order_starts,
     read_case,
+    write_case,
+    write_manifest,
+)
+from training.dataset.starts import (
+    OTHER_ORDER_SUFFIX,
+    other_order_starts,
     split_starts_ordered,
     start_step,
     stored_start_sets,
-    write_case,
-    write_manifest,
     write_starts,
 )
 from training.errors import CLIError

@@ -26,13 +26,8 @@ from tqdm.auto import tqdm
 
 from intersection_env.nash import value_gradient
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
-from training.dataset.format import (
-    TrajectoryData,
-    default_data_dir,
-    load_manifest,
-    read_case,
-    start_step,
-)
+from training.dataset.format import TrajectoryData, default_data_dir, load_manifest, read_case
+from training.dataset.starts import start_step
 from training.io import atomic_savez
 
 __all__ = ["GRADIENT_DIR", "VALUE_TOLERANCE", "build_gradients", "gradient_path", "load_gradients", "register"]

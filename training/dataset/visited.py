@@ -59,8 +59,8 @@ from intersection_env.game import free_value
 from intersection_env.nash import SolverSettings, solve_nash
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
 from intersection_env.rewards import running_reward, terminal_reward, terminal_reward_gradient
-from training.dataset.format import initial_states
 from training.dataset.generate import run_pool
+from training.dataset.starts import initial_states
 from training.errors import CLIError
 from training.evaluation.evaluate import EvalConfig, build_scenarios
 from training.io import atomic_savez, atomic_write_json

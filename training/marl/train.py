@@ -338,7 +338,7 @@ def train(
     """
     from intersection_env.game import symmetric_tie
     from intersection_env.vector import VectorIntersectionEnv
-    from training.dataset.format import initial_states
+    from training.dataset.starts import initial_states
 
     out = Path(out)
     ckpt_path = out / "checkpoint.pt"
