@@ -26,8 +26,9 @@ from agents.q_values import action_values
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
 from training.dataset.format import default_data_dir, load_manifest, load_splits
 from training.dataset.gradients import load_gradients
-from training.dataset.visited import DEFAULT_OUT as VISITED_DIR
-from training.dataset.visited import Q_GAP, _q_successors, load_visited
+from training.dataset.visited import Q_GAP, load_visited
+from training.dataset.visited_states import q_successors
+from training.dataset.visited_store import shipped_visited_dir
 
 
 class _Zero:
@@ -48,7 +49,9 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default=str(default_data_dir()), help="data set (default data/nash)")
-    parser.add_argument("--visited", default=str(VISITED_DIR), help="visited-state set (default data/visited)")
+    parser.add_argument(
+        "--visited", default=str(shipped_visited_dir()), help="visited-state set (default: the shipped data/visited)"
+    )
     args = parser.parse_args()
     manifest = load_manifest(args.data)
     p = DEFAULT_PARAMS
@@ -73,7 +76,7 @@ def main() -> int:
         rows, exact, grid = v["q_rows"], v["q"], v["grid"]
         x, t, prev = v["x"][rows], v["t"][rows], v["prev_u"][rows]
         r = action_values(_Zero(), x, t, prev, grid)[:, p_idx]  # (K, 2, A)
-        x_next = np.stack([_q_successors(xk, uk, grid, p.dt)[1] for xk, uk in zip(x, prev, strict=True)])
+        x_next = np.stack([q_successors(xk, uk, grid, p.dt)[1] for xk, uk in zip(x, prev, strict=True)])
         dx = x_next - x[:, None, None, :]  # (K, 2, A, 4): the successors the exact Q was solved at
         lin = r + np.einsum("kiaj,kij->kia", dx, v["costate"][rows])
         srt = np.sort(exact, axis=-1)

@@ -21,16 +21,16 @@ from training.dataset.format import load_split
 from training.dataset.starts import initial_states
 from training.dataset.visited import (
     VisitedConfig,
-    _on_data_grid,
-    _solve_item,
-    _write_npz,
     build_visited,
     query_states,
     register,
     visited_accuracy,
 )
+from training.dataset.visited_states import on_data_grid
+from training.dataset.visited_store import solve_item
 from training.errors import CLIError
 from training.evaluation.evaluate import EvalConfig, build_scenarios
+from training.io import atomic_savez
 
 ROOT = Path(__file__).resolve().parents[1]
 P = DEFAULT_PARAMS
@@ -59,7 +59,7 @@ def test_sampling_is_deterministic_per_seed_and_off_the_training_grid():
     np.testing.assert_array_equal(a.x0[:, [1, 3]], P.v0)
     gap = np.abs(a.x0[:, None, [0, 2]] - grid[None, :, [0, 2]]).max(axis=-1).min()
     assert gap > 1e-3
-    assert _on_data_grid(grid[[0, 130]], P).all()  # the grid check itself recognises grid points
+    assert on_data_grid(grid[[0, 130]], P).all()  # the grid check itself recognises grid points
     # rollout states: t in (0, 1.5], both fronts not past the zone exit, and really reached with those previous
     # actions by an independent rollout of the same scenarios
     assert np.all((a.k >= 1) & (a.k * P.dt <= 1.5 + 1e-9))
@@ -88,7 +88,7 @@ def test_time_shifted_solve_matches_the_full_horizon_equilibrium():
     k = 10
     i = int(np.argmin(np.abs(pts["t"] - k * P.dt)))
     assert abs(pts["t"][i] - k * P.dt) < 1e-6
-    _, rec = _solve_item(("key", pts["x"][i].tolist(), P.n_steps - k, "a_na", P.to_dict(), {}, None))
+    _, rec = solve_item(("key", pts["x"][i].tolist(), P.n_steps - k, "a_na", P.to_dict(), {}, None))
     assert rec["certified"]
     np.testing.assert_allclose(rec["values"], pts["value"][i], atol=1e-3)
     lam = pts["costate"][i]
@@ -263,7 +263,7 @@ def _hand_set() -> dict[str, np.ndarray]:
 
 
 def test_visited_accuracy_against_a_hand_computation(tmp_path):
-    _write_npz(tmp_path / "a_na.npz", _hand_set())
+    atomic_savez(tmp_path / "a_na.npz", _hand_set())
     acc = visited_accuracy(_LinearSet(), tmp_path)
     assert set(acc) == {"a_na"}
     a = acc["a_na"]
@@ -287,14 +287,14 @@ def test_pooled_visited_sets_count_every_state_and_triple_once(tmp_path):
     second set's exact-Q rows are re-indexed into the pooled states."""
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
-    _write_npz(tmp_path / "a" / "a_na.npz", _hand_set())
+    atomic_savez(tmp_path / "a" / "a_na.npz", _hand_set())
     # set b: the first state only, its car 2 now best at u = 0 (the network's choice), x0 as in a
     b = _hand_set()
     for key in ("x", "t", "k", "prev_u", "source", "value", "costate", "certified"):
         b[key] = b[key][:1]
     b["q_rows"], b["q"], b["q_certified"] = np.array([0]), b["q"][:1].copy(), b["q_certified"][:1]
     b["q"][0, 1] = [1, 5, 0, 2, 3]  # grid (−5, 0, 3, 7, 10): u = 0 best
-    _write_npz(tmp_path / "b" / "a_na.npz", b)
+    atomic_savez(tmp_path / "b" / "a_na.npz", b)
     pooled = visited_accuracy(_LinearSet(), [tmp_path / "a", tmp_path / "b"])["a_na"]
     # values: a's errors 3 over 13 (the hand computation above), b's state 0 again: 1 + 0.5 over 9 + 2
     assert pooled["visited_value_rel_mae"] == pytest.approx(4.5 / 24.0)
@@ -313,7 +313,7 @@ def test_pooled_visited_sets_count_every_state_and_triple_once(tmp_path):
         assert pooled["visited_q_agreement_by_set"][name] == alone["visited_q_agreement"]
     # sets of different action grids are not pooled
     b["grid"] = b["grid"] + 1.0
-    _write_npz(tmp_path / "b" / "a_na.npz", b)
+    atomic_savez(tmp_path / "b" / "a_na.npz", b)
     with pytest.raises(ValueError, match="differ in grid"):
         visited_accuracy(_LinearSet(), [tmp_path / "a", tmp_path / "b"])
 
@@ -329,3 +329,99 @@ def test_cli_refuses_bad_sizes_with_a_clear_message(tmp_path):
     with pytest.raises(CLIError, match="--workers"):
         args.func(args)
     assert not list(tmp_path.iterdir())  # nothing written
+
+
+# ------------------------------------------------------------------------- output directory
+def _tree(directory: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(directory)): p.read_bytes() for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+def _nash_data_set(directory: Path) -> Path:
+    """A Nash data set of one case (what `generate` writes: manifest.json and cases/)."""
+    from training.dataset.format import new_manifest, write_case, write_manifest
+
+    t = np.linspace(0.0, 3.0, 4)
+    rel = write_case(directory, "a_a/test_000", t, np.ones((4, 4)), np.zeros((4, 2, 4)), np.zeros((4, 2)))
+    entry = {"theta": "a_a", "split": "test", "x0": [15.0, 18.0, 15.0, 18.0], "certified": True, "file": rel}
+    write_manifest(directory, new_manifest(P, {}, "test") | {"cases": {"a_a/test_000": entry}})
+    return directory
+
+
+def _error_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    return err[0]
+
+
+def test_visited_never_writes_into_a_nash_data_set_even_with_force(tmp_path, capsys):
+    """`visited --out <a Nash data set>` is refused without --force (the directory holds another kind of data), and
+    with --force too: the data set's manifest.json would be replaced. Nothing is written either way."""
+    from training.__main__ import main
+
+    nash = _nash_data_set(tmp_path / "nash")
+    before = _tree(nash)
+    args = ["visited", "--out", str(nash), "--n-states", "2", "--n-x0", "0", "--n-q", "0", "--workers", "1"]
+    assert main([*args, "--no-progress"]) == 2
+    line = _error_line(capsys)
+    assert f"--out {nash}" in line and "visited-state set" in line and "--force" in line
+    assert main([*args, "--no-progress", "--force"]) == 2
+    line = _error_line(capsys)
+    assert f"--out {nash}" in line and "manifest.json" in line and "never replaces" in line
+    assert _tree(nash) == before and sorted(p.name for p in nash.iterdir()) == ["cases", "manifest.json"]
+
+
+def test_visited_default_out_is_not_the_shipped_set():
+    """Run from the repository, the default --out must not be the shipped data/visited (rebuilding with other sizes
+    would replace it): it is a directory under the current one."""
+    from training.__main__ import command_parser
+
+    out = Path(command_parser("visited").parse_args(["visited"]).out)
+    assert not out.is_absolute()
+    assert (ROOT / out).resolve() != (ROOT / "data" / "visited").resolve()
+    assert not (ROOT / out).resolve().is_relative_to((ROOT / "data").resolve())
+
+
+def test_visited_refuses_a_foreign_directory_and_other_settings_without_force(tmp_path, capsys):
+    from training.__main__ import main
+
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    assert (
+        main(["visited", "--out", str(foreign), "--n-states", "2", "--n-x0", "0", "--n-q", "0", "--no-progress"]) == 2
+    )
+    assert f"--out {foreign}" in _error_line(capsys)
+    assert [p.name for p in foreign.iterdir()] == ["notes.txt"]
+
+    config = _tiny(n_states=3, n_x0=1, n_q=1, theta_pairs=("a_na",))
+    out = tmp_path / "set"
+    build_visited(out, config, workers=1, progress=False, solver=_fake_solve)
+    again = build_visited(out, config, workers=1, progress=False, solver=_fake_solve)  # same settings: a resume
+    assert again["times"]["solved_this_run"] == 0
+    before = _tree(out)
+    other = _tiny(n_states=4, n_x0=1, n_q=1, theta_pairs=("a_na",))
+    with pytest.raises(ValueError, match=r"other settings \(n_states 3 -> 4\).*--force"):
+        build_visited(out, other, workers=1, progress=False, solver=_fake_solve)
+    assert _tree(out) == before
+    manifest = build_visited(out, other, workers=1, progress=False, solver=_fake_solve, force=True)
+    assert manifest["counts"]["n_states"] == 4
+    assert json.loads((out / "manifest.json").read_text())["config"]["n_states"] == 4
+    # --force writes into a foreign directory, next to what is there
+    build_visited(foreign, config, workers=1, progress=False, solver=_fake_solve, force=True)
+    assert (foreign / "notes.txt").read_text() == "mine" and (foreign / "a_na.npz").is_file()
+
+
+def test_a_second_visited_writer_is_refused(tmp_path, capsys):
+    from lock_holder import held_by_another_process
+
+    from training.__main__ import main
+    from training.io import DirectoryBusy
+
+    out = tmp_path / "set"
+    with held_by_another_process(out) as pid:
+        with pytest.raises(DirectoryBusy, match=f"PID {pid}"):
+            build_visited(out, _tiny(theta_pairs=("a_na",)), workers=1, progress=False, solver=_fake_solve)
+        args = ["visited", "--out", str(out), "--n-states", "2", "--n-x0", "0", "--n-q", "0", "--no-progress"]
+        assert main(args) == 2
+        assert f"PID {pid}" in _error_line(capsys)
+    assert [p.name for p in out.iterdir()] == []
