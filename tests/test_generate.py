@@ -543,3 +543,40 @@ def test_other_order_solves_the_equilibria_the_game_does_not_select_near_the_swi
         == 0
     )
     assert (out / "manifest.json").read_bytes() == before
+
+
+@pytest.mark.parametrize("workers", ["0", "-4"])
+def test_generate_refuses_fewer_than_one_worker_before_writing(tmp_path, capsys, workers):
+    out = tmp_path / "d"
+    assert main(["generate", "--out", str(out), "--split", "test", "--limit", "1", "--workers", workers]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --workers") and workers in err[0], err
+    assert not out.exists()
+
+
+def test_generate_refuses_a_foreign_directory_without_force_and_never_replaces_another_manifest(tmp_path, capsys):
+    """A non-empty directory that holds no data set is refused (exit 2, the flag and --force named); with --force the
+    cases go in beside what is there. A visited-state set's manifest.json is never replaced, --force or not."""
+    args = ["--theta", "a_a", "--split", "test", "--limit", "1", "--workers", "1", "--guesses", *GUESSES]
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    assert main(["generate", "--out", str(foreign), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--out {foreign}" in err[0] and "--force" in err[0], err
+    assert [p.name for p in foreign.iterdir()] == ["notes.txt"]
+    assert main(["generate", "--out", str(foreign), *args, "--force"]) == 0
+    assert (foreign / "notes.txt").read_text() == "mine" and list(load_manifest(foreign)["cases"]) == ["a_a/test_000"]
+    assert main(["generate", "--out", str(foreign), *args]) == 0  # now it holds a data set: a resume
+    capsys.readouterr()
+
+    visited = ROOT / "data" / "visited"
+    other = tmp_path / "visited"
+    other.mkdir()
+    (other / "manifest.json").write_bytes((visited / "manifest.json").read_bytes())
+    for flags in ([], ["--force"]):
+        assert main(["generate", "--out", str(other), *args, *flags]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"--out {other}" in err[0], err
+    assert (other / "manifest.json").read_bytes() == (visited / "manifest.json").read_bytes()
+    assert [p.name for p in other.iterdir()] == ["manifest.json"]

@@ -116,3 +116,17 @@ def test_killed_ray_run_resumes_to_identical_bytes(tmp_path, local_ray, referenc
     assert _case_bytes(out) == _case_bytes(reference)
     assert _entries(out) == _entries(reference)
     assert not list(out.rglob("*.tmp"))
+
+
+def test_an_address_where_nothing_listens_is_one_error_line_and_nothing_written(tmp_path, capsys):
+    """Nothing listens on port 1 of this machine: refused at once (not after minutes of Ray retries), before the
+    directory is touched."""
+    from training.__main__ import main
+
+    out = tmp_path / "d"
+    args = ["generate", "--out", str(out), "--split", "test", "--limit", "1", "--workers", "1"]
+    assert main([*args, "--backend", "ray", "--address", "127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "--address 127.0.0.1:1" in err[0], err
+    assert not out.exists()
+    assert not ray.is_initialized()

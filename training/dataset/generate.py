@@ -3,7 +3,7 @@
 ``python -m training solve --theta a_na --x0 17 18 16 18 [--json]`` solves one case.
 
 ``python -m training generate [--out data/nash] [--theta a_a ...] [--split all] [--workers 2]
-[--backend local|ray [--address ADDR]]`` solves the data set's splits (docs/nash.md): the meshes
+[--backend local|ray [--address ADDR]]`` solves the data set's splits: the meshes
 "train" (121) and "test" (36), the seeded random "wide" split (200 per θ pair, start times
 t0 = k·dt in [0, 1.5] s) and any start set stored in the directory, for 4 θ pairs. The solves
 run in worker processes (``local``) or as Ray tasks (``ray``); either way this process writes
@@ -12,9 +12,10 @@ SHA-256, in ``DIR/manifest.json`` right away, so a run killed at any moment resu
 stopped and ends with the same bytes. Local workers die with their parent. On resume every
 listed case file of the run's θ pairs and splits is verified (checksum, or loading it when the
 manifest predates checksums) and a damaged or missing one is solved again. One run writes a
-directory at a time (an exclusive lock on ``DIR/.generate.lock``; a second run is refused with
+directory at a time (an exclusive lock on ``DIR/.lock``; a second run is refused with
 the PID of the first). A directory made under other game constants or other solver settings is
-refused, and so is a listed case whose split now gives it another start.
+refused, and so is a listed case whose split now gives it another start; a non-empty directory
+that holds no data set is refused unless ``--force`` (which never replaces another kind's manifest).
 
 ``--other-order SPLIT [--switch-radius R]`` then also solves SPLIT's cases near the "who goes
 first" switch with the other car first (:func:`write_other_order_starts`, start set
@@ -42,10 +43,13 @@ from intersection_env.nash import GUESSES, NashResult, SolverSettings, solve_nas
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
 from training.dataset.format import (
     BUILTIN_SPLITS,
+    DATA_KIND,
+    PROTECTED,
     case_id,
     check_split_name,
     default_data_dir,
     file_sha256,
+    is_nash_data_dir,
     load_manifest,
     new_manifest,
     read_case,
@@ -61,7 +65,7 @@ from training.dataset.starts import (
     write_starts,
 )
 from training.errors import CLIError
-from training.io import LOCK_NAME, DirectoryBusy, jsonable, write_lock
+from training.io import LOCK_NAME, DirectoryBusy, claim_output_dir, jsonable, write_lock
 from training.pool import BACKENDS, check_ray_address, import_ray, run_pool
 
 __all__ = [
@@ -131,7 +135,7 @@ def _entry(result: NashResult, theta: str, split: str, index: int, t0: float, re
 
 Task = tuple[str, str, str, int, list[float], float, int, dict, dict]
 """(case id, θ pair, split, index, x0, t0, order, params dict, solver settings dict): one case to solve (order 0:
-the game's selection, 1 / 2: only equilibria with that car first, :data:`training.dataset.format.ORDERS`)."""
+the game's selection, 1 / 2: only equilibria with that car first, :data:`training.dataset.starts.ORDERS`)."""
 
 
 def solve_case(task: Task) -> tuple[str, dict[str, Any], dict[str, np.ndarray] | None]:
@@ -253,6 +257,7 @@ def run_generate(
     settings: SolverSettings | None = None,
     backend: str = "local",
     address: str | None = None,
+    force: bool = False,
 ) -> dict[str, Any]:
     """Generate (or resume) the data set in ``out``; returns the final manifest.
 
@@ -263,7 +268,7 @@ def run_generate(
     thetas : θ pairs in any spelling ``parse_theta_pair`` accepts, default all four
     split : a split name, a list of them, or "all"
         "train", "test", "wide" (:data:`training.dataset.format.BUILTIN_SPLITS`) or a start set stored in
-        ``out`` (:func:`training.dataset.format.write_starts`); "all" = the built-in splits plus every start
+        ``out`` (:func:`training.dataset.starts.write_starts`); "all" = the built-in splits plus every start
         set stored for the θ pair. A named split without starts for a θ pair is a ``ValueError``.
     workers : int
         Worker processes (local, ≤ 1: solve in this process), or the CPUs of a local Ray instance.
@@ -281,6 +286,9 @@ def run_generate(
         process already started is used as it is).
     address : str, optional
         Address of a running Ray cluster (``ray.init(address=...)``), e.g. ``"auto"`` or ``"ray://host:10001"``.
+    force : bool
+        Write into a non-empty ``out`` that holds no data set (``FileExistsError`` without it); a manifest or
+        ``cases/`` of another kind there is refused even so (:data:`training.dataset.format.PROTECTED`).
     """
     thetas = list(dict.fromkeys(parse_theta_pair(th)[0] for th in (thetas or THETA_PAIRS)))
     if backend not in BACKENDS:
@@ -301,8 +309,7 @@ def run_generate(
     out = default_data_dir() if out is None else Path(out)
     settings = settings or SolverSettings()
     solver = solver_record(settings, params)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"data directory {out} is a file, not a directory; pass a directory to --out")
+    claim_output_dir(out, DATA_KIND, is_nash_data_dir, force=force, flag="--out", protect=PROTECTED)
     with write_lock(out, "generate"):
         manifest = _open_manifest(out, params, solver)
         tasks = _tasks(thetas, split, limit, params, out)
@@ -317,7 +324,7 @@ def write_other_order_starts(
     radius: float = 1.0,
     params: GameParams = DEFAULT_PARAMS,
 ) -> dict[str, int]:
-    """Store the start set ``<split>_other`` of every θ pair (:func:`training.dataset.format.other_order_starts`: the
+    """Store the start set ``<split>_other`` of every θ pair (:func:`training.dataset.starts.other_order_starts`: the
     solved cases of ``split`` within ``radius`` of the other order, to be solved with the other car first);
     returns θ pair → its number of starts (θ pairs with none get no start set). ``split`` must be solved."""
     out = default_data_dir() if out is None else Path(out)
@@ -436,6 +443,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
             settings=settings,
             backend=args.backend,
             address=args.address,
+            force=args.force,
         )
         if args.other_order:
             counts = write_other_order_starts(args.out, args.theta, args.other_order, args.switch_radius)
@@ -491,10 +499,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     g = subparsers.add_parser(
         "generate",
-        help="the Nash data set (docs/nash.md), resumable",
-        description="Solve the data set's meshes (docs/nash.md) in parallel; each case is written atomically, "
-        "the run resumes where it stopped and re-solves damaged case files. Exit code 0 when every case is "
-        "certified, 2 for bad input or a directory another run is writing.",
+        help="the Nash data set (certified equilibria from every start of the splits), resumable",
+        description="Solve the data set's splits (the train and test meshes, the wide split, stored start sets) in "
+        "parallel; each case is written atomically, the run resumes where it stopped and re-solves damaged case "
+        "files. A directory that holds anything but a data set is refused without --force. Exit code 0 when every "
+        "case is certified, 2 for bad input or a directory another run is writing.",
     )
     g.add_argument("--out", default=None, help=f"data directory (default {default_data_dir()})")
     g.add_argument("--theta", nargs="+", default=None, help=f"θ pairs (default: all four), each {_THETA_HELP}")
@@ -524,7 +533,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         metavar="SPLIT",
         help=f"then also solve SPLIT's cases near the 'who goes first' switch with the other car first (start set "
-        f"SPLIT{OTHER_ORDER_SUFFIX}; docs/nash.md)",
+        f"SPLIT{OTHER_ORDER_SUFFIX}: the equilibria the game does not select there)",
     )
     g.add_argument(
         "--switch-radius",
@@ -539,5 +548,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         metavar="GUESS",
         help=f"initial guesses (default all: {' '.join(GUESSES)}); recorded in the manifest",
+    )
+    g.add_argument(
+        "--force",
+        action="store_true",
+        help="write into a non-empty directory that holds no data set (never replacing another kind's "
+        "manifest.json or cases/)",
     )
     g.set_defaults(func=_cmd_generate)
