@@ -86,3 +86,27 @@ def test_training_data_take_the_gradients_and_say_how_to_make_missing_ones(data_
     path.unlink()
     with pytest.raises(ValueError, match="run `python -m training gradients"):
         load_gradients(other, plain)
+
+
+def test_an_unknown_split_is_refused_naming_the_flag_and_the_splits_there(data_set, capsys):
+    before = {p: p.read_bytes() for p in sorted((data_set / "gradients").rglob("*.npz"))}
+    args = ["gradients", "--data", str(data_set), "--theta", "a_a", "--workers", "1", "--no-progress"]
+    assert main([*args, "--splits", "train", "trian"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --splits trian"), err
+    assert "accepted: agg1, train" in err[0]
+    assert {p: p.read_bytes() for p in sorted((data_set / "gradients").rglob("*.npz"))} == before
+    assert main([*args, "--splits", "train"]) == 0  # a split of the data set is accepted
+
+
+def test_a_second_writer_of_the_data_set_is_refused(data_set, capsys):
+    from lock_holder import held_by_another_process
+
+    path = gradient_path(data_set, CASES[0])
+    path.unlink()  # there is work to do
+    with held_by_another_process(data_set) as pid:
+        assert main(["gradients", "--data", str(data_set), "--theta", "a_a", "--workers", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"PID {pid}" in err[0] and str(data_set) in err[0], err
+    assert not path.exists()
+    assert build_gradients(data_set, ["a_a"], workers=1, progress=False)["done"] == 1  # free again

@@ -1,4 +1,4 @@
-"""Value-gradient targets of the Nash data set: ∇ₓV along every stored equilibrium (docs/value_networks.md).
+"""Value-gradient targets of the Nash data set: ∇ₓV along every stored equilibrium.
 
 The data set stores Pontryagin's co-states λ_i along each equilibrium. In this game they are not the
 gradient of the equilibrium value (the other car's plan reacts to the state: :mod:`intersection_env.nash.gradient`);
@@ -28,9 +28,19 @@ from intersection_env.nash import value_gradient
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
 from training.dataset.format import TrajectoryData, default_data_dir, load_manifest, read_case
 from training.dataset.starts import start_step
-from training.io import atomic_savez
+from training.errors import CLIError
+from training.io import DirectoryBusy, atomic_savez, write_lock
+from training.pool import run_pool
 
-__all__ = ["GRADIENT_DIR", "VALUE_TOLERANCE", "build_gradients", "gradient_path", "load_gradients", "register"]
+__all__ = [
+    "GRADIENT_DIR",
+    "VALUE_TOLERANCE",
+    "build_gradients",
+    "check_splits",
+    "gradient_path",
+    "load_gradients",
+    "register",
+]
 
 GRADIENT_DIR = "gradients"
 """Sub-directory of the data set holding the value-gradient files."""
@@ -95,12 +105,43 @@ def build_gradients(
 ) -> dict[str, int]:
     """Write the gradient file of every certified case of ``thetas`` × ``splits`` (default all splits) that has
     none, or one made from other case bytes. Returns counts: ``done`` (this run), ``kept`` (already there),
-    ``failed`` (NaN: the re-solve did not reproduce the case; those points keep their co-states)."""
-    from training.dataset.generate import run_pool
+    ``failed`` (NaN: the re-solve did not reproduce the case; those points keep their co-states).
 
+    ``ValueError`` before anything is written when ``workers`` < 1, ``directory`` holds no data set, or a split
+    has no certified case of ``thetas`` there (the message names the splits it has). One writer at a time: the
+    data set's write lock (:func:`training.io.write_lock`, the one ``generate`` takes) is held throughout.
+    """
     directory = default_data_dir() if directory is None else Path(directory)
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1 (got {workers})")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"--workers must be a whole number >= 1 (got {workers!r})")
+    thetas = list(thetas)
+    splits = None if splits is None else ([splits] if isinstance(splits, str) else list(splits))
+    check_splits(load_manifest(directory, params), thetas, splits, directory)
+    with write_lock(directory, "gradients"):
+        return _build_locked(directory, thetas, splits, workers, params, progress)
+
+
+def check_splits(
+    manifest: dict[str, Any], thetas: Iterable[str], splits: Iterable[str] | None, directory: str | os.PathLike
+) -> None:
+    """``ValueError`` naming ``--splits`` when one of ``splits`` has no certified case of ``thetas`` in ``manifest``
+    (the data set at ``directory``); the message lists the splits that have. None: every split, accepted."""
+    if splits is None:
+        return
+    thetas = set(thetas)
+    present = sorted({e["split"] for e in manifest["cases"].values() if e["certified"] and e["theta"] in thetas})
+    missing = [s for s in splits if s not in present]
+    if missing:
+        raise ValueError(
+            f"--splits {' '.join(missing)}: no certified case of {', '.join(sorted(thetas))} in the data set at "
+            f"{directory}; accepted: {', '.join(present) or 'none (the data set has no certified case)'}"
+        )
+
+
+def _build_locked(
+    directory: Path, thetas: list[str], splits: Iterable[str] | None, workers: int, params: GameParams, progress: bool
+) -> dict[str, int]:
+    """The body of :func:`build_gradients`, run with the data set's write lock held."""
     manifest = load_manifest(directory, params)
     todo, kept = [], 0
     for cid, entry in _cases(manifest, thetas, splits):
@@ -153,7 +194,10 @@ def load_gradients(directory: str | os.PathLike, data: TrajectoryData) -> NDArra
 def _cmd_gradients(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     thetas = list(dict.fromkeys(parse_theta_pair(t)[0] for t in (args.theta or THETA_PAIRS)))
-    counts = build_gradients(args.data, thetas, args.splits, args.workers, progress=not args.no_progress)
+    try:
+        counts = build_gradients(args.data, thetas, args.splits, args.workers, progress=not args.no_progress)
+    except DirectoryBusy as err:
+        raise CLIError(str(err)) from None
     print(
         f"value gradients: {counts['done']} computed ({counts['failed']} kept their co-states), "
         f"{counts['kept']} already there, {time.perf_counter() - start:.0f} s"
@@ -167,9 +211,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="value-gradient targets ∇ₓV of the data set's equilibria (not their co-states)",
         description=__doc__.split("\n\n")[0],
     )
-    p.add_argument("--data", default=None, help="data set directory (default data/nash)")
+    p.add_argument("--data", default=None, help="data set directory (default: the shipped data/nash)")
     p.add_argument("--theta", nargs="+", default=None, help="θ pairs (default all four)")
-    p.add_argument("--splits", nargs="+", default=None, help="splits (default every split)")
+    p.add_argument(
+        "--splits", nargs="+", default=None, help="splits with certified cases in the data set (default every split)"
+    )
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_gradients)
