@@ -49,7 +49,7 @@ def test_a_round_solves_trains_and_resumes_without_redoing_anything(tmp_path: Pa
     tiny = {"epochs": 3, "lbfgs_steps": 0, "val_fraction": 0.0, "max_minutes": 0.2}
     cfg = AggregateConfig(
         rounds=1, n_states=2, data=str(tmp_path / "data"), out=str(tmp_path / "out"), base_splits=(),
-        visited=str(tmp_path / "no_visited"), workers=1, train=tiny,
+        visited=None, workers=1, train=tiny,
     )  # fmt: skip
     log = run_aggregate(cfg, progress=False)
     x, t0 = split_starts(split_name(1), "a_na", directory=cfg.data)
@@ -111,7 +111,7 @@ def test_a_value_gradient_round_builds_the_new_cases_gradients_and_trains_on_the
     tiny = {"epochs": 2, "lbfgs_steps": 0, "val_fraction": 0.0, "max_minutes": 0.2, "value_gradient": True}
     cfg = AggregateConfig(
         rounds=1, n_states=1, data=str(tmp_path / "data"), out=str(tmp_path / "out"), base_splits=(),
-        visited=str(tmp_path / "no_visited"), workers=1, train=tiny,
+        visited=None, workers=1, train=tiny,
     )  # fmt: skip
     run_aggregate(cfg, progress=False)
     manifest = load_manifest(cfg.data)
@@ -124,3 +124,110 @@ def test_a_value_gradient_round_builds_the_new_cases_gradients_and_trains_on_the
     saved = json.loads((tmp_path / "out" / "round1" / "a_a.json").read_text())
     assert saved["train_config"]["value_gradient"] is True
     assert build_gradients(cfg.data, splits=["agg1"], workers=1, progress=False)["done"] == 0
+
+
+# ------------------------------------------------------------------ flags checked before any work
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _train_data_set(directory: Path) -> Path:
+    """A Nash data set holding the shipped train_000 case of every θ pair (copied with its manifest entry)."""
+    import shutil
+
+    from training.dataset.format import write_manifest
+
+    manifest = json.loads((REPO / "data" / "nash" / "manifest.json").read_text())
+    manifest["cases"] = {cid: e for cid, e in manifest["cases"].items() if cid.endswith("/train_000")}
+    assert len(manifest["cases"]) == 4
+    for entry in manifest["cases"].values():
+        (directory / entry["file"]).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(REPO / "data" / "nash" / entry["file"], directory / entry["file"])
+    write_manifest(directory, manifest)
+    return directory
+
+
+def _tree(directory: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(directory)): p.read_bytes() for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def no_rollouts(monkeypatch):
+    """A rollout (the first expensive step) fails the test: every check must come before it."""
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("aggregate rolled out before it had checked its flags")
+
+    monkeypatch.setattr("training.dataset.aggregate.draw_round_states", refuse)
+
+
+@pytest.mark.parametrize(
+    ("flags", "named"),
+    [
+        (["--data", "{tmp}/no_such_data"], "--data"),
+        (["--data", "{visited}"], "--data"),  # a visited-state set is not a Nash data set
+        (["--visited", "{tmp}/no_such_visited"], "--visited"),
+        (["--visited", "{data}"], "--visited"),  # a Nash data set is not a visited-state set
+        (["--models", "{tmp}/no_such_models"], "--models"),
+        (["--max-minutes", "nan"], "--max-minutes"),
+        (["--max-minutes", "inf"], "--max-minutes"),
+        (["--max-minutes", "0"], "--max-minutes"),
+        (["--train-seed", "-1"], "--train-seed"),
+        (["--base-splits", "bogus"], "--base-splits"),
+        (["--base-splits", "train", "bogus"], "--base-splits"),
+        (["--address", "127.0.0.1:1"], "--address"),  # without --backend ray
+        (["--backend", "ray", "--address", "127.0.0.1:1"], "--address"),  # nothing listens on port 1
+        (["--out", "{data}/manifest.json"], "--out"),
+        (["--out", "{data}"], "--out"),  # a Nash data set is not an aggregation run
+    ],
+)
+def test_every_flag_is_checked_before_any_work_and_named(tmp_path, capsys, no_rollouts, flags, named):
+    from training.__main__ import main
+
+    data = _train_data_set(tmp_path / "data")
+    before = _tree(data)
+    fill = {"tmp": str(tmp_path), "data": str(data), "visited": str(REPO / "data" / "visited")}
+    args = ["aggregate", "--rounds", "1", "--n-states", "1", "--workers", "1", "--no-progress"]
+    args += ["--data", str(data), "--out", str(tmp_path / "out"), *(f.format(**fill) for f in flags)]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and named in err[0], err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "no_such_data").exists()
+    assert _tree(data) == before
+
+
+def test_the_checks_accept_what_a_run_needs(tmp_path, no_rollouts):
+    """The same flags, each valid, pass the checks: the run gets to its first rollout."""
+    data = _train_data_set(tmp_path / "data")
+    cfg = AggregateConfig(rounds=1, n_states=1, data=str(data), out=str(tmp_path / "out"), workers=1)
+    with pytest.raises(AssertionError, match="rolled out"):
+        run_aggregate(cfg, progress=False)
+    # a new data set of aggregated rounds only is a directory that does not exist yet, when nothing is read from it
+    new = AggregateConfig(rounds=1, data=str(tmp_path / "new"), out=str(tmp_path / "out2"), base_splits=())
+    with pytest.raises(AssertionError, match="rolled out"):
+        run_aggregate(new, progress=False)
+
+
+def test_a_second_writer_of_the_data_set_or_the_run_is_refused(tmp_path, no_rollouts):
+    from lock_holder import held_by_another_process
+
+    from training.io import DirectoryBusy
+
+    data = _train_data_set(tmp_path / "data")
+    cfg = AggregateConfig(rounds=1, n_states=1, data=str(data), out=str(tmp_path / "out"), workers=1)
+    for busy in (data, tmp_path / "out"):
+        with held_by_another_process(busy) as pid:
+            with pytest.raises(DirectoryBusy, match=f"PID {pid}"):
+                run_aggregate(cfg, progress=False)
+
+
+def test_an_aggregation_run_is_recognised_by_its_log_or_its_round_directories(tmp_path):
+    from training.dataset.aggregate import is_aggregate_run
+
+    (tmp_path / "round1").mkdir()
+    assert is_aggregate_run(tmp_path)  # stopped during round 1: no log yet
+    (tmp_path / "notes.txt").write_text("")
+    assert not is_aggregate_run(tmp_path)
+    (tmp_path / "aggregate.json").write_text(json.dumps({"rounds": {}}))
+    assert is_aggregate_run(tmp_path)
+    (tmp_path / "aggregate.json").write_text(json.dumps({"format": "something else"}))
+    assert not is_aggregate_run(tmp_path)

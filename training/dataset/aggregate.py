@@ -10,7 +10,7 @@ aggregate`` closes that gap the way DAgger does for imitation:
 2. draw ``n_states`` of the distinct states at t = k·dt in (0, t_max] before either car has left
    the zone, leaving out every state of the visited-state test set (``--visited``: it stays a
    test set), and store them as the start set ``agg<r>`` of all four θ pairs (the cars query
-   every θ pair, not only the true one): :func:`training.dataset.format.write_starts`;
+   every θ pair, not only the true one): :func:`training.dataset.starts.write_starts`;
 3. solve certified equilibria from them with the remaining horizon (time shift
    V(x, t; T) = V(x, 0; T − t)): :func:`training.dataset.generate.run_generate`, local or Ray
    backend; uncertified solves are recorded and never trained on;
@@ -21,12 +21,20 @@ aggregate`` closes that gap the way DAgger does for imitation:
 Every stage is resumable: a round's start set is reused when it exists (so a killed run never
 redraws it), solved cases are kept by the generator, and a round's trained models are kept.
 The final networks are those of the last round (``out/round<K>``); ship them by copying.
+
+Everything the run reads is checked before the first rollout (:func:`check_inputs`): the data set,
+its base splits, the visited-state set, the round-1 networks, the Ray address, the training
+settings. ``--out`` and ``--data`` are claimed (a directory holding anything else is refused
+without ``--force``) and locked for the whole run: one writer each.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
+import re
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -36,17 +44,39 @@ import numpy as np
 from numpy.typing import NDArray
 
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, mirror_theta_pair
-from training.dataset.format import default_data_dir
+from training.dataset.format import (
+    DATA_KIND,
+    PROTECTED,
+    default_data_dir,
+    is_nash_data_dir,
+    load_manifest,
+    manifest_format,
+    split_cases,
+)
 from training.errors import CLIError
-from training.io import atomic_write_json
+from training.io import DirectoryBusy, atomic_write_json, claim_output_dir, write_lock
+from training.pool import run_pool
 
-__all__ = ["AggregateConfig", "draw_round_states", "register", "run_aggregate"]
+__all__ = [
+    "RUN_KIND",
+    "AggregateConfig",
+    "check_inputs",
+    "draw_round_states",
+    "is_aggregate_run",
+    "register",
+    "run_aggregate",
+]
 
 DEFAULT_OUT = "runs/aggregate"
 """Default output directory (relative to the current directory; never the package's models)."""
 DEFAULT_SEED = 7
 """Root seed of the rounds' draws; differs from the visited-state test set's 1212 and training's 0."""
 LOG_FILE = "aggregate.json"
+MAX_LOG_BYTES = 64 << 20
+"""An aggregation log larger than this (64 MiB; a round adds about 2 kB) is not read."""
+RUN_KIND = "an aggregation run"
+"""What ``--out`` holds, as :func:`training.io.claim_output_dir`'s messages say it."""
+_ROUND_DIR = re.compile(r"round[0-9]+")
 TRAIN_DEFAULTS: dict[str, Any] = {
     "costate_weight": 0.1,
     "own_costate_weight": 5.0,
@@ -56,11 +86,13 @@ TRAIN_DEFAULTS: dict[str, Any] = {
 }
 """Training settings of every round: those the shipped rounds agg1 and agg2 were made with (round 2's states come
 from round 1's networks, so these stay fixed for the data set to regenerate). The shipped networks were then
-retrained on all rounds with ``training.value_nets.train.SHIPPED_SETTINGS`` (docs/value_networks.md)."""
+retrained on all rounds with ``training.value_nets.train.SHIPPED_SETTINGS``."""
 
 
 def _default_visited() -> str:
-    return str(default_data_dir().parent / "visited")
+    from training.dataset.visited_store import shipped_visited_dir
+
+    return str(shipped_visited_dir())
 
 
 @dataclass(frozen=True)
@@ -81,8 +113,9 @@ class AggregateConfig:
     """Where each round's networks go (``out/round<r>/<theta>.pt``) and the log ``aggregate.json``."""
     models: str | None = None
     """Networks of round 1's rollouts (None: the shipped ones)."""
-    visited: str = field(default_factory=_default_visited)
-    """Visited-state test set: its states are never drawn, and each round is measured on it (if present)."""
+    visited: str | None = field(default_factory=_default_visited)
+    """Visited-state test set (default the shipped one): its states are never drawn, and each round is measured
+    on it. None: no test set (nothing left out, no measurement); a directory that holds none is refused."""
     base_splits: tuple[str, ...] = ("train",)
     """Splits every round trains on besides its aggregated ones (e.g. ``train wide``)."""
     workers: int = 2
@@ -104,8 +137,8 @@ class AggregateConfig:
             raise ValueError(f"AggregateConfig.seed must be a non-negative integer (got {self.seed!r})")
         if self.backend not in ("local", "ray"):
             raise ValueError(f"AggregateConfig.backend must be 'local' or 'ray' (got {self.backend!r})")
-        if not self.t_max > 0:
-            raise ValueError(f"AggregateConfig.t_max must be > 0 s (got {self.t_max!r})")
+        if not (isinstance(self.t_max, (int, float)) and math.isfinite(self.t_max) and self.t_max > 0):
+            raise ValueError(f"AggregateConfig.t_max must be a finite time > 0 s (got {self.t_max!r})")
         from training.value_nets.train import TrainConfig
 
         known = set(TrainConfig.__dataclass_fields__) - {"theta", "data", "out", "splits"}
@@ -114,6 +147,20 @@ class AggregateConfig:
             raise ValueError(
                 f"AggregateConfig.train has unknown TrainConfig field(s) {unknown}; accepted: {sorted(known)}"
             )
+        minutes = self.train.get("max_minutes", 1.0)
+        if not (isinstance(minutes, (int, float)) and math.isfinite(minutes) and minutes > 0):
+            raise ValueError(f"AggregateConfig.train max_minutes must be a finite number > 0 (got {minutes!r})")
+        seed = self.train.get("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"AggregateConfig.train seed must be a non-negative integer (got {seed!r})")
+        for theta in THETA_PAIRS:  # every round's TrainConfig, checked now rather than after the solves
+            train = dict(self.train)
+            if train.get("swap_twin") and mirror_theta_pair(theta) == theta:
+                train["swap_twin"] = False  # as round_trainings sets it
+            try:
+                TrainConfig(theta=theta, data=self.data, out=self.out, splits=(*self.base_splits, "agg1"), **train)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"AggregateConfig.train is not a training setting of {theta}: {err}") from None
 
 
 def split_name(round_index: int) -> str:
@@ -163,10 +210,26 @@ def draw_round_states(
     return rows[:, 1:].copy(), rows[:, 0] * params.dt
 
 
+def is_aggregate_run(directory: str | os.PathLike) -> bool:
+    """Whether ``directory`` holds an aggregation run (the recogniser :func:`training.io.claim_output_dir` is given):
+    its ``aggregate.json`` is a log with a ``rounds`` table, or it has none yet and holds only ``round<r>/``
+    directories (a run stopped during its first round)."""
+    directory = Path(directory)
+    if (directory / LOG_FILE).exists():
+        try:
+            return isinstance(_load_log(directory).get("rounds"), dict)
+        except (OSError, ValueError):
+            return False
+    names = [p for p in directory.iterdir() if not p.name.startswith(".")]
+    return bool(names) and all(p.is_dir() and _ROUND_DIR.fullmatch(p.name) for p in names)
+
+
 def _load_log(out: Path) -> dict[str, Any]:
     path = out / LOG_FILE
     if not path.is_file():
         return {"rounds": {}}
+    if path.stat().st_size > MAX_LOG_BYTES:
+        raise ValueError(f"{path} has {path.stat().st_size} bytes, more than an aggregation log's {MAX_LOG_BYTES}")
     try:
         log = json.loads(path.read_text())
     except json.JSONDecodeError as err:
@@ -177,24 +240,94 @@ def _load_log(out: Path) -> dict[str, Any]:
 
 
 def _save_log(out: Path, log: dict[str, Any]) -> None:
-
     atomic_write_json(out / LOG_FILE, log)
 
 
-def run_aggregate(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True) -> dict:
-    """Run (or resume) ``config.rounds`` rounds; returns the log (also written to ``out/aggregate.json``)."""
+def check_inputs(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, force: bool = False) -> None:
+    """Refuse, before anything is rolled out, solved or written, what ``run_aggregate(config)`` could not use.
+
+    Each ``ValueError`` / ``OSError`` names the flag: ``--out`` and ``--data`` holding something else than an
+    aggregation run and a Nash data set (unless ``force``, which never replaces another kind's files);
+    ``--data`` missing while ``--base-splits`` are to be read from it (a missing ``--data`` is a new data set
+    only when ``base_splits`` is empty: then nothing is read from it before the first round writes it, so it
+    cannot be a typo that silently changes what is trained on); a base split without certified cases of
+    every θ pair there; ``--visited`` not a visited-state set; ``--models`` without a network of every θ
+    pair; ``--address`` without ``--backend ray`` or where no Ray cluster answers.
+    """
+    from agents.value_net import load_value_models, model_path
+    from training.dataset.visited_store import FORMAT_NAME as VISITED_FORMAT
+    from training.pool import check_ray_address, import_ray
+
+    rounds = tuple(f"round{r}" for r in range(1, config.rounds + 1))
+    claim_output_dir(config.out, RUN_KIND, is_aggregate_run, force=force, flag="--out", protect=(LOG_FILE, *rounds))
+    claim_output_dir(config.data, DATA_KIND, is_nash_data_dir, force=force, flag="--data", protect=PROTECTED)
+    # a damaged manifest, or one of other game constants, is refused now, not after the first round's rollouts
+    manifest = load_manifest(config.data, params) if (Path(config.data) / "manifest.json").is_file() else None
+    if config.base_splits:
+        if manifest is None:
+            raise FileNotFoundError(
+                f"--data {config.data} holds no Nash data set (no manifest.json), so --base-splits "
+                f"{' '.join(config.base_splits)} cannot be read from it; give the data set's directory"
+            )
+        for split in config.base_splits:
+            missing = [th for th in THETA_PAIRS if not split_cases(manifest, th, split, True)]
+            if missing:
+                names = sorted({e["split"] for e in manifest["cases"].values()})
+                have = [s for s in names if all(split_cases(manifest, th, s, True) for th in THETA_PAIRS)]
+                raise ValueError(
+                    f"--base-splits {split}: the data set at {config.data} has no certified case of "
+                    f"{', '.join(missing)} in it; accepted (certified cases of every θ pair): "
+                    f"{', '.join(have) or 'none'}"
+                )
+    if config.visited is not None and manifest_format(Path(config.visited) / "manifest.json") != VISITED_FORMAT:
+        what = "a manifest.json of another kind" if (Path(config.visited) / "manifest.json").exists() else "none"
+        raise FileNotFoundError(
+            f"--visited {config.visited} holds no finished visited-state set (its manifest: {what}); give the "
+            "directory of one, or build it with `python -m training visited --out DIR`"
+        )
+    if config.models is not None:
+        absent = [th for th in THETA_PAIRS if not model_path(th, config.models).is_file()]
+        if absent:
+            raise FileNotFoundError(
+                f"--models {config.models} has no network of {', '.join(absent)} "
+                f"(expected {', '.join(th + '.pt' for th in absent)} there)"
+            )
+        try:
+            load_value_models(directory=config.models, params=params)
+        except (OSError, ValueError, RuntimeError) as err:
+            raise ValueError(f"--models {config.models}: {err}") from None
+    if config.address is not None and config.backend != "ray":
+        raise ValueError("--address is a Ray cluster's address: pass it with --backend ray")
+    if config.backend == "ray":
+        import_ray()
+        if config.address is not None:
+            check_ray_address(config.address)
+
+
+def run_aggregate(
+    config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True, force: bool = False
+) -> dict:
+    """Run (or resume) ``config.rounds`` rounds; returns the log (also written to ``out/aggregate.json``).
+
+    Everything is checked first (:func:`check_inputs`; ``force``: write into foreign directories); ``out``
+    and ``data`` are then locked against a second writer for the whole run.
+    """
+    check_inputs(config, params, force)
+    out = Path(config.out)
+    with write_lock(out, "aggregate"), write_lock(config.data, "aggregate"):
+        return _run_locked(config, out, params, progress)
+
+
+def _run_locked(config: AggregateConfig, out: Path, params: GameParams, progress: bool) -> dict:
+    """The rounds of :func:`run_aggregate`, run with ``out`` and the data set locked."""
     from agents.value_net import load_value_models
     from training.dataset.generate import run_generate
     from training.dataset.starts import split_starts, write_starts
     from training.dataset.visited import visited_accuracy
 
-    out = Path(config.out)
-    if out.exists() and not out.is_dir():
-        raise NotADirectoryError(f"--out {out} is a file; give a directory for the rounds' networks")
-    out.mkdir(parents=True, exist_ok=True)
     log = _load_log(out)
     log["config"] = asdict(config)
-    exclude = _visited_states(config.visited)
+    exclude = _visited_states(config.visited) if config.visited is not None else np.empty((0, 5))
     for r in range(1, config.rounds + 1):
         entry = log["rounds"].setdefault(str(r), {})
         split = split_name(r)
@@ -236,7 +369,7 @@ def run_aggregate(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, 
         entry.setdefault("train_seconds", {}).update(train_networks(todo, config.workers, params, progress))
         entry["splits"] = list(splits)
         # 5: where the agents look
-        if Path(config.visited, "manifest.json").is_file():
+        if config.visited is not None:
             entry["visited"] = visited_accuracy(load_value_models(directory=round_dir), config.visited)
         entry["seconds"] = entry.get("seconds", 0.0) + (time.perf_counter() - t_round)
         _save_log(out, log)
@@ -285,8 +418,6 @@ def train_networks(configs: list[Any], workers: int, params: GameParams, progres
     thread each, as the trainer sets); returns the training seconds by θ pair. Each run is seeded on its own,
     so ``workers`` changes nothing but the wall time (unless a run stops on its time budget, which depends on
     how fast the machine is)."""
-    from training.dataset.generate import run_pool
-
     seconds: dict[str, float] = {}
     parallel = workers > 1 and len(configs) > 1
     tasks = [(c, params, progress and not parallel) for c in configs]
@@ -309,11 +440,20 @@ def _print_round(r: int, entry: dict[str, Any]) -> None:
 
 
 # ----------------------------------------------------------------------------------- CLI
+def _flag_names(message: str) -> str:
+    """``AggregateConfig.n_states`` -> ``--n-states`` in an error message (the flags carry the fields' names)."""
+    return re.sub(r"AggregateConfig\.(\w+)", lambda m: "--" + m.group(1).replace("_", "-"), message)
+
+
 def _cmd_aggregate(args: argparse.Namespace) -> int:
     train: dict[str, Any] = dict(TRAIN_DEFAULTS)
     if args.max_minutes is not None:
+        if not (math.isfinite(args.max_minutes) and args.max_minutes > 0):
+            raise CLIError(f"--max-minutes must be a finite number of minutes > 0 (got {args.max_minutes})")
         train["max_minutes"] = args.max_minutes
     if args.train_seed is not None:
+        if args.train_seed < 0:
+            raise CLIError(f"--train-seed must be a non-negative integer (got {args.train_seed})")
         train["seed"] = args.train_seed
     if args.value_gradient:
         train["value_gradient"] = True
@@ -333,8 +473,11 @@ def _cmd_aggregate(args: argparse.Namespace) -> int:
             train=train,
         )
     except ValueError as err:
-        raise CLIError(str(err).replace("AggregateConfig.", "--").replace("_", "-")) from None
-    run_aggregate(config, progress=not args.no_progress)
+        raise CLIError(_flag_names(str(err))) from None
+    try:
+        run_aggregate(config, progress=not args.no_progress, force=args.force)
+    except DirectoryBusy as err:
+        raise CLIError(str(err)) from None
     return 0
 
 
@@ -352,7 +495,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data", default=defaults.data, help="Nash data directory (default: the shipped data/nash)")
     p.add_argument("--out", default=defaults.out, help=f"rounds' networks and log (default {defaults.out})")
     p.add_argument("--models", default=None, help="networks of round 1's rollouts (default: the shipped ones)")
-    p.add_argument("--visited", default=defaults.visited, help="visited-state test set (default data/visited)")
+    p.add_argument(
+        "--visited", default=defaults.visited, help="visited-state test set (default: the shipped data/visited)"
+    )
     p.add_argument(
         "--base-splits", nargs="+", default=list(defaults.base_splits), help="splits trained on besides agg<r>"
     )
@@ -365,6 +510,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--value-gradient",
         action="store_true",
         help="fit the networks' gradients to the value gradients ∇ₓV (computed for each round's cases), not λ",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="write into a non-empty --out or --data that holds something else (never replacing its "
+        "aggregate.json, round directories, manifest.json or cases/)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_aggregate)
