@@ -125,8 +125,9 @@ def test_an_address_where_nothing_listens_is_one_error_line_and_nothing_written(
 
     out = tmp_path / "d"
     args = ["generate", "--out", str(out), "--split", "test", "--limit", "1", "--workers", "1"]
+    initialized = ray.is_initialized()  # the module's local instance may be running
     assert main([*args, "--backend", "ray", "--address", "127.0.0.1:1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and "--address 127.0.0.1:1" in err[0], err
     assert not out.exists()
-    assert not ray.is_initialized()
+    assert ray.is_initialized() == initialized  # no Ray instance started or stopped
