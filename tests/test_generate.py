@@ -18,16 +18,9 @@ import pytest
 from intersection_env.nash import SolverSettings
 from intersection_env.params import GameParams
 from training.__main__ import build_parser, main
-from training.dataset.format import (
-    initial_states,
-    load_manifest,
-    load_split,
-    new_manifest,
-    read_case,
-    write_manifest,
-    write_starts,
-)
+from training.dataset.format import load_manifest, load_split, new_manifest, read_case, write_manifest
 from training.dataset.generate import LOCK_NAME, data_grid, resolve_splits, run_generate, solver_record
+from training.dataset.starts import initial_states, write_starts
 
 ROOT = Path(__file__).resolve().parents[1]
 GUESSES = ("paper_1", "paper_2")  # two guesses keep the end-to-end runs short
@@ -487,7 +480,7 @@ def test_ray_backend_without_ray_is_one_error_line(tmp_path, capsys, monkeypatch
 
 def test_generate_split_wide_from_the_command_line(tmp_path, capsys):
     """`generate --split wide`: the case starts where the wide split says, and its file runs from t0 to T."""
-    from training.dataset.format import wide_starts
+    from training.dataset.starts import wide_starts
 
     out = tmp_path / "data"
     args = ["generate", "--out", str(out), "--theta", "a_na", "--split", "wide", "--limit", "1", "--workers", "1"]
@@ -550,3 +543,40 @@ def test_other_order_solves_the_equilibria_the_game_does_not_select_near_the_swi
         == 0
     )
     assert (out / "manifest.json").read_bytes() == before
+
+
+@pytest.mark.parametrize("workers", ["0", "-4"])
+def test_generate_refuses_fewer_than_one_worker_before_writing(tmp_path, capsys, workers):
+    out = tmp_path / "d"
+    assert main(["generate", "--out", str(out), "--split", "test", "--limit", "1", "--workers", workers]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --workers") and workers in err[0], err
+    assert not out.exists()
+
+
+def test_generate_refuses_a_foreign_directory_without_force_and_never_replaces_another_manifest(tmp_path, capsys):
+    """A non-empty directory that holds no data set is refused (exit 2, the flag and --force named); with --force the
+    cases go in beside what is there. A visited-state set's manifest.json is never replaced, --force or not."""
+    args = ["--theta", "a_a", "--split", "test", "--limit", "1", "--workers", "1", "--guesses", *GUESSES]
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    assert main(["generate", "--out", str(foreign), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--out {foreign}" in err[0] and "--force" in err[0], err
+    assert [p.name for p in foreign.iterdir()] == ["notes.txt"]
+    assert main(["generate", "--out", str(foreign), *args, "--force"]) == 0
+    assert (foreign / "notes.txt").read_text() == "mine" and list(load_manifest(foreign)["cases"]) == ["a_a/test_000"]
+    assert main(["generate", "--out", str(foreign), *args]) == 0  # now it holds a data set: a resume
+    capsys.readouterr()
+
+    visited = ROOT / "data" / "visited"
+    other = tmp_path / "visited"
+    other.mkdir()
+    (other / "manifest.json").write_bytes((visited / "manifest.json").read_bytes())
+    for flags in ([], ["--force"]):
+        assert main(["generate", "--out", str(other), *args, *flags]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and f"--out {other}" in err[0], err
+    assert (other / "manifest.json").read_bytes() == (visited / "manifest.json").read_bytes()
+    assert [p.name for p in other.iterdir()] == ["manifest.json"]

@@ -402,7 +402,7 @@ def _train_locked(
 ) -> MARLPolicy:
     from intersection_env.game import symmetric_tie
     from intersection_env.vector import VectorIntersectionEnv
-    from training.dataset.format import initial_states
+    from training.dataset.starts import initial_states
 
     ckpt_path = out / CHECKPOINT
     theta = parse_theta_pair(settings.theta)[1]
