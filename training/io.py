@@ -3,6 +3,7 @@
 - :func:`atomic_write` / :func:`atomic_write_text` / :func:`atomic_write_json` / :func:`atomic_savez`: a file is
   replaced whole or not at all (a uniquely named hidden temporary file in the same directory, fsync, then
   ``os.replace``), with the mode a plain ``open(path, "w")`` would give. Two writers never share a temporary name.
+  :func:`atomic_write` itself is :func:`agents.atomic.atomic_write`, shared with the library's model files.
 - :func:`jsonable` / :func:`strict_json`: JSON as RFC 8259 has it (NaN and ±inf become ``null``).
 - :func:`write_lock`: one writer per output directory (``fcntl.flock`` on ``DIR/.lock``); a second writer is refused
   at once with :class:`DirectoryBusy`, naming the directory and the holder's PID.
@@ -18,14 +19,15 @@ import io
 import json
 import math
 import os
-import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from agents.atomic import atomic_write
 
 __all__ = [
     "LOCK_NAME",
@@ -47,37 +49,6 @@ LOCK_NAME = ".lock"
 
 class DirectoryBusy(RuntimeError):
     """Another process holds the output directory's write lock."""
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write(path: str | os.PathLike, data: bytes | Callable[[BinaryIO], Any]) -> None:
-    """Replace ``path`` by ``data`` atomically: after a crash at any moment it holds the old bytes or the new ones.
-
-    ``data``: the bytes, or a function that writes them to the binary file object it is given. The parent
-    directory is created when missing. The temporary file is unique to this call and removed on failure.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            if callable(data):
-                data(fh)
-            else:
-                fh.write(data)
-            fh.flush()
-            os.fchmod(fh.fileno(), 0o666 & ~_umask())  # mkstemp creates 0600
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
