@@ -32,7 +32,7 @@ from agents.policies import EmpatheticPolicy, NonEmpatheticPolicy  # noqa: E402
 from intersection_env.params import AGENTS  # noqa: E402
 
 
-def value_set(kind: str, arch: str = "default"):
+def value_set(kind: str, arch: str = "branched"):
     """(value set, label) for ``kind`` in auto | shipped | analytic | untrained."""
     if kind == "untrained":
         import torch
@@ -106,7 +106,7 @@ def time_sweep(vs) -> tuple[int, float]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--values", choices=("auto", "shipped", "analytic", "untrained"), default="auto")
-    parser.add_argument("--arch", default="default", help="architecture preset for --values untrained")
+    parser.add_argument("--arch", default="branched", help="architecture preset for --values untrained")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--sweep", action="store_true", help="also time the batched engine on 720 episodes")
     args = parser.parse_args()

@@ -1,11 +1,11 @@
 """Per-call latency of the value networks (all four θ pairs in one batched call).
 
-    python benchmarks/value_net.py [--arch default|paper] [--shipped]
+    python benchmarks/value_net.py [--shipped]
 
-Prints, for several points-per-θ-pair N, the wall and CPU time of one
-``ValueModelSet.values`` call (numpy float64, the path the agents use at every batch size)
-and of the float32 torch forward for reference, and of one single-model co-state call. CPU time is reported beside
-wall time because the machines this runs on are shared.
+Prints, for several points-per-θ-pair N, the wall and CPU time of one ``ValueModelSet.values`` call (numpy
+float64, the path the agents use at every batch size) and of the float32 torch forward for reference, and of one
+single-model co-state call, for the shipped networks (``--shipped``) or untrained ones of the shipped
+architectures. CPU time is reported beside wall time because the machines this runs on are shared.
 """
 
 from __future__ import annotations
@@ -22,12 +22,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 
 from agents.value_net import (
     ARCH_PRESETS,
+    TorchOps,
     ValueModel,
     ValueModelSet,
     ValueNetwork,
-    _forward,
-    _TorchOps,
     load_value_models,
+    stacked_forward,
 )
 from intersection_env.params import THETA_PAIRS, theta_pair
 
@@ -42,7 +42,6 @@ def _time(fn, reps: int) -> tuple[float, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--arch", default="default", choices=tuple(ARCH_PRESETS))
     parser.add_argument("--shipped", action="store_true", help="time the shipped models instead of untrained ones")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
@@ -52,9 +51,10 @@ def main() -> None:
         label = "shipped"
     else:
         g = torch.Generator().manual_seed(0)
-        nets = [ValueNetwork(theta_pair(p), arch=ARCH_PRESETS[args.arch], generator=g) for p in THETA_PAIRS]
+        arch = {p: ARCH_PRESETS["branched_mirror" if p in ("a_a", "na_na") else "branched"] for p in THETA_PAIRS}
+        nets = [ValueNetwork(theta_pair(p), arch=arch[p], generator=g) for p in THETA_PAIRS]
         models = ValueModelSet([ValueModel(p, n) for p, n in zip(THETA_PAIRS, nets, strict=True)])
-        label = f"untrained '{args.arch}'"
+        label = "untrained"
     print(f"{label} networks, arch {models.arch}; values() is numpy float64; torch threads {args.threads}")
     print(
         f"{'N per pair':>10s} {'values wall':>11s} {'values cpu':>10s} {'torch wall':>11s} {'torch cpu':>10s} [us/call]"
@@ -68,7 +68,7 @@ def main() -> None:
             [torch.from_numpy(a).float() for a in b],
             {k: torch.from_numpy(v).float() for k, v in buf.items()},
         )
-        for idx, arch, w, b, buf in models._stacks
+        for idx, arch, w, b, buf in models.stacks
     ]
     rng = np.random.default_rng(0)
     for n in (1, 10, 40, 200, 1000, 10000):
@@ -83,7 +83,7 @@ def main() -> None:
             with torch.inference_mode():
                 for idx, arch, w32, b32, buf32 in stacks:
                     xs, ts = torch.from_numpy(x[idx]).float(), torch.from_numpy(t[idx]).float()
-                    _forward(w32, b32, buf32, xs, ts, arch, _TorchOps, models.params)
+                    stacked_forward(w32, b32, buf32, xs, ts, arch, TorchOps, models.params)
 
         nw, nc = _time(numpy_call, reps)
         tw, tc = _time(torch_call, reps)

@@ -1,21 +1,18 @@
 """Benchmark: value-network training time and test accuracy per θ pair.
 
-Trains with the settings of the shipped models (``SHIPPED_SETTINGS`` and the per-pair ``SHIPPED_OVERRIDES`` of
-``training.value_nets.train``: the ``branched`` architecture, ``branched_mirror`` for a_a and na_na, the splits train
-wide agg1 agg2 train_other, C = 0.1, own-velocity co-states weighted 5×, case balance 0.5, the t = 0 grid and its
-other-order cases ×10, every third
-point, L-BFGS on a 9.5-minute clock with 2 torch threads, one run at a time; a_na's run also writes na_a, its swap
-twin; ``--arch``, ``--max-minutes``, ``--costate-weight``, ``--own-costate-weight``, ``--lbfgs-steps``,
-``--hji-weight``, ``--seed``, ``--splits``, ``--threads``, ``--workers`` override) into a temporary directory, and
-prints per θ pair the wall time, the optimiser iterations, why it stopped, and the test errors of
-docs/value_networks.md. Targets: ≤ 10 minutes per model on 2 cores; value rel. MAE ≤ 3 %, co-state rel. err
-≤ 25 %. With ``--visited DIR`` (a visited-state test set, ``python -m training visited``) it adds the
-visited-state metrics of :func:`training.dataset.visited.visited_accuracy` per θ pair.
+Trains with the recipe of the shipped models (``RECIPES["shipped"]`` of ``training.value_nets.config``, the
+default of ``python -m training train``; a_na's run also writes na_a, its swap twin; ``--recipe``, ``--arch``,
+``--max-minutes``, ``--costate-weight``, ``--own-costate-weight``, ``--lbfgs-steps``, ``--seed``, ``--splits``,
+``--threads``, ``--workers`` override) into a temporary directory, one run at a time, and prints per θ pair the wall
+time, the optimiser iterations, why it stopped, and the test errors (value relative MAE, co-state relative error).
+Targets: ≤ 10 minutes per model on 2 cores; value rel. MAE ≤ 3 %, co-state rel. err ≤ 25 %. With ``--visited DIR``
+(a visited-state test set, ``python -m training visited``) it adds the visited-state metrics of
+:func:`training.dataset.visited.visited_accuracy` per θ pair.
 
     python benchmarks/value_training.py                       # all four pairs: three runs (~30 min on 2 cores)
-    python benchmarks/value_training.py --theta na_na --arch paper
+    python benchmarks/value_training.py --theta na_na --max-minutes 2
     python benchmarks/value_training.py --max-minutes 0.2     # a quick smoke run
-    python benchmarks/value_training.py --theta a_na --arch bounded --visited data/visited
+    python benchmarks/value_training.py --theta a_na --visited data/visited
 """
 
 from __future__ import annotations
@@ -33,8 +30,9 @@ from agents.value_net import ARCH_PRESETS, ValueModelSet, swap_twin
 from intersection_env.params import THETA_PAIRS
 from training.dataset.format import default_data_dir, load_split
 from training.dataset.visited import visited_accuracy
-from training.value_nets.report import TARGETS, accuracy
-from training.value_nets.train import SHIPPED_OVERRIDES, SHIPPED_SETTINGS, SHIPPED_TWINS, TrainConfig, run_train
+from training.value_nets.accuracy import TARGETS, accuracy
+from training.value_nets.config import RECIPES, TrainConfig
+from training.value_nets.fit import run_train
 
 
 def _one(job: tuple[TrainConfig, str | None]) -> list[dict]:
@@ -72,58 +70,42 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--data", default=str(default_data_dir()), help="Nash data set (default: the shipped data/nash)"
     )
+    parser.add_argument("--recipe", choices=tuple(RECIPES), default=TrainConfig.recipe, help="default: shipped")
+    parser.add_argument("--arch", choices=tuple(ARCH_PRESETS), default=None, help="default: the recipe's")
+    parser.add_argument("--max-minutes", type=float, default=None, help="time budget of a run (default: the recipe's)")
+    parser.add_argument("--costate-weight", type=float, default=None, help="C (default: the recipe's)")
     parser.add_argument(
-        "--arch", choices=tuple(ARCH_PRESETS), default=None, help="default: the shipped one of each θ pair"
+        "--own-costate-weight", type=float, default=None, help="weight of λi[vi] (default: the recipe's)"
     )
-    parser.add_argument(
-        "--max-minutes", type=float, default=None, help="time budget of a run (default: the shipped one of each pair)"
-    )
-    parser.add_argument("--costate-weight", type=float, default=SHIPPED_SETTINGS["costate_weight"], help="C")
-    parser.add_argument(
-        "--own-costate-weight", type=float, default=SHIPPED_SETTINGS["own_costate_weight"], help="weight of λi[vi]"
-    )
-    parser.add_argument("--lbfgs-steps", type=int, default=None, help="default: the shipped one of each pair")
-    parser.add_argument("--hji-weight", type=float, default=TrainConfig.hji_weight, help="W of the HJI term")
+    parser.add_argument("--lbfgs-steps", type=int, default=None, help="default: the recipe's")
     parser.add_argument("--seed", type=int, default=TrainConfig.seed)
-    parser.add_argument("--splits", nargs="+", default=list(SHIPPED_SETTINGS["splits"]), help="training splits")
+    parser.add_argument("--splits", nargs="+", default=None, help="training splits (default: the recipe's)")
     parser.add_argument("--visited", default=None, help="visited-state test set directory (adds its metrics)")
     parser.add_argument(
         "--workers", type=int, default=1, help="runs at the same time (default 1: each run uses 2 torch threads)"
     )
-    parser.add_argument("--threads", type=int, default=SHIPPED_SETTINGS["threads"], help="torch threads per run")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads per run (default: the recipe's)")
     parser.add_argument("--out", default=None, help="keep the models here (default: a temporary directory)")
     args = parser.parse_args(argv)
     if args.workers < 1:
         parser.error("--workers must be >= 1")
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or tmp
-        chosen = {
-            "data": args.data,
-            "out": out,
-            "costate_weight": args.costate_weight,
-            "own_costate_weight": args.own_costate_weight,
-            "hji_weight": args.hji_weight,
-            "seed": args.seed,
-            "splits": tuple(args.splits),
-            "threads": args.threads,
-        }
-        for name in ("arch", "max_minutes", "lbfgs_steps"):
+        chosen = {"data": args.data, "out": out, "recipe": args.recipe, "seed": args.seed}
+        for name in ("arch", "max_minutes", "costate_weight", "own_costate_weight", "lbfgs_steps", "threads"):
             if getattr(args, name) is not None:
                 chosen[name] = getattr(args, name)
-        trained = dict.fromkeys(SHIPPED_TWINS.get(theta, theta) for theta in args.theta)  # a twin comes with its run
-        configs = [
-            (
-                TrainConfig(theta=theta, **{**SHIPPED_SETTINGS, **SHIPPED_OVERRIDES.get(theta, {}), **chosen}),
-                args.visited,
-            )
-            for theta in trained
-        ]
+        if args.splits is not None:
+            chosen["splits"] = tuple(args.splits)
+        twins = RECIPES[args.recipe].twins
+        trained = dict.fromkeys(twins.get(theta, theta) for theta in args.theta)  # a twin comes with its run
+        configs = [(TrainConfig(theta=theta, **chosen), args.visited) for theta in trained]
         with ProcessPoolExecutor(max_workers=args.workers) as pool:
             rows = [row for run in pool.map(_one, configs) for row in run if row["theta"] in args.theta]
+    arch = args.arch or "the recipe's"
     print(
-        f"value-network training, arch {args.arch or 'shipped'}, C = {args.costate_weight:g}, own-velocity co-state "
-        f"weight {args.own_costate_weight:g}, {args.lbfgs_steps or 'shipped'} L-BFGS, HJI weight {args.hji_weight:g}, "
-        f"seed {args.seed}, iterations, {args.workers} at a time ({os.cpu_count()} CPUs)"
+        f"value-network training, recipe {args.recipe}, arch {arch}, seed {args.seed}, "
+        f"{args.workers} at a time ({os.cpu_count()} CPUs)"
     )
     print(f"{'theta':6s} {'seconds':>8s} {'Adam':>5s} {'L-BFGS':>6s} {'value':>7s} {'co-state':>8s}  stop")
     ok = True

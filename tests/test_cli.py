@@ -17,7 +17,7 @@ HEAVY = (
     "scipy",
     "matplotlib",
     "training.evaluation.evaluate",
-    "training.value_nets.train",
+    "training.value_nets.fit",
     "training.dataset.generate",
 )
 

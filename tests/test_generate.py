@@ -506,7 +506,7 @@ def test_other_order_solves_the_equilibria_the_game_does_not_select_near_the_swi
     """`generate --other-order s`: the cases of s within the radius of the other order are solved again with the
     other car first; each is certified, has that car first and a V1 + V2 no larger than the game's selection
     (the largest certified one) from the same x0; a far case does not qualify."""
-    from training.value_nets.train import mirror
+    from training.value_nets.points import mirror
 
     out = tmp_path / "data"
     # a_a near its diagonal: car 1 ahead by 0.1 m goes first, car 2 ahead by 0.4 m goes first; 4 m ahead: far

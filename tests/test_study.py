@@ -263,7 +263,7 @@ def test_closed_loop_reports_pay_the_same_episodes_both_ways():
     from intersection_env.nash import replay_return
     from intersection_env.params import DEFAULT_PARAMS, theta_pair
     from training.dataset.format import default_data_dir, load_split
-    from training.value_nets.report import closed_loop_report, closed_loop_reports
+    from training.value_nets.closed_loop import closed_loop_report, closed_loop_reports
 
     both = closed_loop_reports(thetas=("na_a",))
     assert both["sampled"]["na_a"].to_dict() == closed_loop_report(thetas=("na_a",))["na_a"].to_dict()

@@ -15,8 +15,11 @@ from agents.value_net import MODEL_DIR, load_value_model
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
 from training.__main__ import main
 from training.dataset.format import case_id, load_split, new_manifest, write_case, write_manifest
-from training.value_nets.report import accuracy, closed_loop_report, value_report
-from training.value_nets.train import DEFAULT_OUT, TrainConfig, mirror, split_cases, train_value_model
+from training.value_nets.accuracy import accuracy, value_report
+from training.value_nets.closed_loop import closed_loop_report
+from training.value_nets.config import DEFAULT_OUT, RECIPES, TrainConfig
+from training.value_nets.fit import train_value_model
+from training.value_nets.points import mirror, split_cases
 
 REPO_DATA = Path(__file__).resolve().parents[1] / "data" / "nash"
 
@@ -43,8 +46,8 @@ def closed_form(x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def write_tiny_dataset(directory: Path, theta: str = "a_a") -> None:
     """Straight-line trajectories (constant speeds) from a grid of x0, labelled with :func:`closed_form`."""
     manifest = new_manifest(DEFAULT_PARAMS, {"kind": "closed-form test data"}, "test")
-    # t ≤ 0.5 s keeps every car short of the zone exit (d ≤ 30 m < 38.75 m), where the default
-    # architecture's learnt part is switched off by construction (there V̂ is the free value)
+    # t ≤ 0.5 s keeps every car short of the zone exit (d ≤ 30 m < 38.75 m), where the networks' learnt part is
+    # switched off by construction (there V̂ is the free value)
     t = np.linspace(0.0, 0.5, 21)
     speeds = [(v1, v2) for v1 in (16.0, 18.0, 20.0) for v2 in (16.0, 18.0, 20.0)]
     x0s = {
@@ -76,8 +79,24 @@ def tiny_data(tmp_path_factory) -> Path:
     return directory
 
 
+PLAIN = {
+    "arch": "branched",  # the closed form is not symmetric under swapping the cars: no branched_mirror
+    "splits": ("train",),
+    "costate_weight": 1.0,
+    "own_costate_weight": 1.0,
+    "value_gradient": False,
+    "threads": 1,
+    "case_balance": 0.0,
+    "split_weights": {},
+    "time_stride": 1,
+    "swap_twin": False,
+}
+"""Every recipe field set: the paper's plain loss on the t = 0 grid's points (what the tiny data sets have)."""
+
+
 def _config(data: Path, **kw) -> TrainConfig:
     base = {
+        **PLAIN,
         "theta": "a_a",
         "data": str(data),
         "hidden": 16,
@@ -155,8 +174,10 @@ def test_same_seed_same_weights(tiny_data) -> None:
 def test_config_rejects_bad_values() -> None:
     with pytest.raises(ValueError, match="a_a, a_na, na_a, na_na"):
         TrainConfig(theta="x")
-    with pytest.raises(ValueError, match=r"accepted: paper, default, bounded, branched, branched_mirror$"):
+    with pytest.raises(ValueError, match=r"accepted: branched, branched_mirror$"):
         TrainConfig(arch="big")
+    with pytest.raises(ValueError, match=r"unknown recipe 'paper'; accepted: shipped, aggregate$"):
+        TrainConfig(recipe="paper")
     with pytest.raises(ValueError, match=r"needs a θ pair with θ1 = θ2 \(a_a, na_na\); got a_na"):
         TrainConfig(theta="a_na", arch="branched_mirror")
     for spelling in ("na_a", ("na", "a"), "na,a", (5, 1), "5,1"):  # the one θ parser: names and numbers
@@ -181,11 +202,14 @@ def test_cli_train_and_report(tiny_data, tmp_path, capsys) -> None:
         "8",
         "--lbfgs-steps",
         "20",
+        "--recipe",
+        "aggregate",
     ]
-    assert main([*argv, "--arch", "paper", "--seed", "2", "--no-progress"]) == 0
+    assert main([*argv, "--arch", "branched", "--seed", "2", "--no-progress"]) == 0
     side = json.loads((out / "a_a.json").read_text())
-    assert side["train_config"]["arch"] == "paper" and side["train_config"]["seed"] == 2
-    assert side["arch"]["gating"] == "any" and side["arch"]["hidden"] == 8
+    assert side["train_config"]["arch"] == "branched" and side["train_config"]["seed"] == 2
+    assert side["train_config"]["recipe"] == "aggregate" and side["train_config"]["lbfgs_steps"] == 20
+    assert not side["arch"]["mirror"] and side["arch"]["hidden"] == 8
     assert side["game_params"] == DEFAULT_PARAMS.to_dict()
     before = (out / "a_a.pt").read_bytes()
     assert main([*argv, "--skip-existing", "--no-progress"]) == 0  # resuming leaves finished models alone
@@ -226,7 +250,7 @@ def _real_test_split_present() -> bool:
 # Bounds asserted on the shipped models as they stand (value-report over the three seeds, networks fitted to the
 # value gradients: test split 0.1–0.7 % values, 0.5–2.5 % gradients against ∇V (co-states λ: up to 30 %, they are
 # not ∇V here); at the visited states of the two shipped sets, pooled: values 0.1–1.0 %, Q argmax agreement
-# 96.5–100 % (the target is 95 %); fresh x0 0.1–0.9 %; docs/value_networks.md).
+# 96.5–100 % (the target is 95 %); fresh x0 0.1–0.9 %).
 SHIPPED_VALUE_MAE_BOUND = 0.015
 COSTATE_TARGET = 0.25
 LAMBDA_BOUND = 0.35
@@ -248,7 +272,7 @@ def test_shipped_models_accuracy_on_test_split(seed) -> None:
     for theta, r in report.items():
         assert r.value_rel_mae <= SHIPPED_VALUE_MAE_BOUND, (theta, r)
         # the networks fit the value gradients: their error there is the target; λ differs from ∇V by up to
-        # 30 % on a_a's test split (docs/nash.md), and the gradient files of the test split are committed
+        # 30 % on a_a's test split, and the gradient files of the test split are committed
         assert r.gradient_rel_err is not None and r.gradient_rel_err <= COSTATE_TARGET, (theta, r)
         assert r.costate_rel_err <= LAMBDA_BOUND, (theta, r)
         assert r.visited is not None, "data/visited is shipped: value-report must measure there"
@@ -285,27 +309,134 @@ def test_value_report_gives_the_exact_gradients_distance_from_the_costates() -> 
     assert report["a_a"].gradient_costate_gap > COSTATE_TARGET
 
 
+REMOVED_OFF = {"hji_weight": 0.0, "weight_decay": 0.0, "split_balance": 0.0, "collocation": None}
+"""Fields of earlier TrainConfigs whose features were removed, with the value that switched them off (None: any;
+the HJI collocation points were drawn only with an HJI weight)."""
+LOCATIONS = ("data", "out")
+"""Fields that say where a run read and wrote, not how it trained."""
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_shipped_models_were_trained_with_the_documented_settings(seed) -> None:
-    """Every shipped file's saved TrainConfig is the default one with SHIPPED_SETTINGS (what the docs say)."""
+def test_the_default_config_of_each_theta_pair_is_the_one_its_shipped_network_was_trained_with(seed) -> None:
+    """For every shipped file, TrainConfig(theta=T, seed=K) with nothing else equals the config saved in the file,
+    field by field (a swap twin carries the config of the run that made it, which that run's default equals); the
+    removed features were off in every shipped run."""
     from dataclasses import asdict
 
     from agents.value_net import seed_model_dir
-    from training.value_nets.train import SHIPPED_OVERRIDES, SHIPPED_SETTINGS, SHIPPED_TWINS
 
     for theta in THETA_PAIRS:
         model = load_value_model(theta, directory=seed_model_dir(seed))
-        saved = model.metadata["train_config"]
-        trained = SHIPPED_TWINS.get(theta, theta)  # a twin carries the config of the run that made it
-        assert model.metadata.get("swap_of") == (trained if theta in SHIPPED_TWINS else None), theta
-        assert model.arch.swapped == (theta in SHIPPED_TWINS), theta
-        settings = {**SHIPPED_SETTINGS, **SHIPPED_OVERRIDES.get(trained, {}), "seed": seed}
-        expected = asdict(TrainConfig(theta=trained, **settings))
-        default = asdict(TrainConfig(theta=theta))  # fields added after a model was made had their default then
-        saved = {**default, **saved}
-        saved = {k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()}  # JSON lists
-        differ = {k: (saved[k], v) for k, v in expected.items() if k not in ("data", "out") and saved[k] != v}
-        assert not differ, (theta, differ)
+        saved = json.loads(model_path_json(seed_model_dir(seed), theta).read_text())["train_config"]
+        assert saved == model.metadata["train_config"]  # the sidecar is the file's own record
+        trainer = RECIPES["shipped"].twins.get(theta, theta)
+        assert model.metadata.get("swap_of") == (trainer if trainer != theta else None), theta
+        resolved = asdict(TrainConfig(theta=trainer, seed=seed))
+        for name, off in REMOVED_OFF.items():
+            assert off is None or saved.pop(name) == off, (theta, name)
+            saved.pop(name, None)
+        assert set(saved) == set(resolved) - {"recipe"}, theta
+        for name, value in saved.items():
+            want = resolved[name]
+            if name in LOCATIONS:
+                continue
+            assert (tuple(value) if isinstance(value, list) else value) == want, (theta, name, value, want)
+        assert Path(saved["data"]).parts[-2:] == Path(resolved["data"]).parts[-2:] == ("data", "nash")
+
+
+def model_path_json(directory: Path, theta: str) -> Path:
+    """The sidecar of a model file."""
+    from agents.value_net import model_path
+
+    return model_path(theta, directory).with_suffix(".json")
+
+
+class _Captured:
+    """Stands in for run_train: records the configs the CLI would train and returns plausible metrics."""
+
+    def __init__(self) -> None:
+        self.configs: list[TrainConfig] = []
+
+    def __call__(self, config: TrainConfig, progress: bool = True, force: bool = False):
+        from training.value_nets.fit import TrainResult
+
+        self.configs.append(config)
+        acc = {"value_rel_mae": 0.0, "costate_rel_err": 0.0}
+        return TrainResult(None, {"train_seconds": 0.0, "steps": 0, "stop_reason": "test", "train": acc})
+
+
+def _cli_configs(monkeypatch, argv: list[str]) -> list[TrainConfig]:
+    import training.value_nets.fit as fit
+
+    captured = _Captured()
+    monkeypatch.setattr(fit, "run_train", captured)
+    assert main(["train", *argv]) == 0
+    return captured.configs
+
+
+SHIPPED_COMMAND_LINES = {
+    "a_na": "--theta a_na --swap-twin --arch branched --splits train wide agg1 agg2 train_other --value-gradient "
+    "--costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 20000 --max-minutes 19 --threads 2 --case-balance 0.5 "
+    "--split-weight train=10 train_other=10 --time-stride 3",
+    "a_a": "--theta a_a --arch branched_mirror --splits train wide agg1 agg2 train_other --value-gradient "
+    "--costate-weight 0.1 --own-costate-weight 5 --lbfgs-steps 9000 --max-minutes 9.5 --threads 2 --case-balance 0.5 "
+    "--split-weight train=10 train_other=10 --time-stride 3",
+    "na_na": "--theta na_na --arch branched_mirror --splits train wide agg1 agg2 --value-gradient --costate-weight 1 "
+    "--own-costate-weight 5 --lbfgs-steps 9000 --max-minutes 9.5 --threads 2 --case-balance 0.5 --split-weight "
+    "train=10 --time-stride 3",
+}
+"""The command lines the shipped networks were trained with (seed 0), every setting spelt out."""
+
+
+def test_train_without_flags_runs_the_shipped_command_lines(tmp_path, monkeypatch, capsys) -> None:
+    """`train` alone plans three runs, a_a, a_na (writing na_a as its twin) and na_na, each with exactly the config
+    of its spelt-out shipped command line; `--theta na_a` alone is the a_na run; `--recipe aggregate` is an
+    aggregation round's run."""
+    from dataclasses import asdict
+
+    out = ["--out", str(tmp_path)]
+    runs = _cli_configs(monkeypatch, out)
+    assert [(c.theta, c.swap_twin) for c in runs] == [("a_a", False), ("a_na", True), ("na_na", False)]
+    for config in runs:
+        spelt = _cli_configs(monkeypatch, [*SHIPPED_COMMAND_LINES[config.theta].split(), *out])
+        assert [asdict(c) for c in spelt] == [asdict(config)], config.theta
+    assert [asdict(c) for c in _cli_configs(monkeypatch, ["--theta", "na_a", *out])] == [asdict(runs[1])]
+    assert "na_a: written by the a_na run as its swap twin" in capsys.readouterr().out
+    alone = _cli_configs(monkeypatch, ["--theta", "na_a", "--no-swap-twin", *out])
+    assert [(c.theta, c.swap_twin) for c in alone] == [("na_a", False)]
+    rounds = _cli_configs(monkeypatch, ["--recipe", "aggregate", "--theta", "a_na", *out])
+    assert asdict(rounds[0]) == asdict(TrainConfig(theta="a_na", recipe="aggregate", out=str(tmp_path)))
+
+
+def test_the_aggregate_recipe_keeps_the_settings_the_rounds_were_trained_with(tmp_path) -> None:
+    """Every round of `aggregate` trains with the aggregate recipe: C = 0.1, own-speed weight 5, 1500 L-BFGS
+    iterations, an 8-minute clock, case balance 0.5 and otherwise the plain settings (one thread, every point, no
+    split weights, co-state targets), as the shipped rounds agg1 and agg2 were; its own train settings go on top."""
+    from training.dataset.aggregate import AggregateConfig, round_trainings
+
+    cfg = AggregateConfig(data=str(tmp_path / "data"), out=str(tmp_path / "out"), train={"seed": 3})
+    todo = round_trainings(cfg, tmp_path / "out" / "round1", ("train", "agg1"))
+    assert [c.theta for c in todo] == list(THETA_PAIRS)
+    want = {"costate_weight": 0.1, "own_costate_weight": 5.0, "lbfgs_steps": 1500, "max_minutes": 8.0}
+    want |= {"case_balance": 0.5, "threads": 1, "time_stride": 1, "split_weights": {}, "value_gradient": False}
+    want |= {"swap_twin": False, "seed": 3, "recipe": "aggregate", "splits": ("train", "agg1")}
+    for c in todo:
+        assert {k: getattr(c, k) for k in want} == want, c.theta
+        assert c.arch == ("branched_mirror" if c.theta in ("a_a", "na_na") else "branched")
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "-inf", "0", "-1", "soon"])
+def test_max_minutes_must_be_a_finite_positive_number(tmp_path, capsys, bad: str) -> None:
+    """`--max-minutes nan` would switch the clock off (every comparison with NaN is false): refused, naming the flag,
+    before anything is written; the config refuses it too."""
+    out = tmp_path / "models"
+    assert main(["train", "--theta", "a_a", "--out", str(out), f"--max-minutes={bad}"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --max-minutes:") and "finite number > 0" in err and err.count("\n") == 1
+    assert not out.exists()
+    if bad != "soon":
+        with pytest.raises(ValueError, match="max_minutes must be a finite number > 0"):
+            TrainConfig(max_minutes=float(bad))
 
 
 class ZeroValues:
@@ -427,9 +558,12 @@ def test_mirror_cases_join_training_only(tiny_data) -> None:
 
 
 def test_dropping_resolved_points_leaves_the_gradient_unchanged() -> None:
-    """Where the learnt part is gated off the loss does not depend on the weights: same gradient without them."""
+    """Where the learnt part is gated off the value and co-state terms do not depend on the weights: same gradient
+    without those points. (The branch hinge compares the ungated heads; dropping the points leaves it out there, so
+    it is off in this batch, as at points of equilibria the game does not select.)"""
     from agents.value_net import ARCH_PRESETS, Normalisation, ValueNetwork
-    from training.value_nets.train import _drop_resolved, _loss
+    from training.value_nets.loss import supervised_loss
+    from training.value_nets.points import drop_resolved
 
     rng = np.random.default_rng(0)
     n = 400
@@ -439,18 +573,20 @@ def test_dropping_resolved_points_leaves_the_gradient_unchanged() -> None:
         "t": torch.tensor(rng.uniform(0.0, 3.0, n)),
         "value": torch.tensor(rng.normal(-20.0, 5.0, (n, 2))),
         "costate": torch.tensor(rng.normal(0.0, 3.0, (n, 2, 4))),
+        "branch": torch.tensor(rng.integers(0, 2, n)),
+        "selected": torch.zeros(n, dtype=torch.bool),
     }
-    kept = _drop_resolved(batch, DEFAULT_PARAMS, ARCH_PRESETS["default"])
+    kept = drop_resolved(batch, DEFAULT_PARAMS)
     assert 0 < kept["t"].shape[0] < n
     # by hand: kept iff both cars are short of the exit by more than ln(1e6)/γ ≈ 1.4 m (or both nearly so)
     d = x[:, 0::2]
     gate = np.prod(1.0 / (1.0 + np.exp(10.0 * (d - DEFAULT_PARAMS.zone_exit))), axis=1)
     assert kept["t"].shape[0] == int((gate >= 1e-6).sum())
-    net = ValueNetwork((1.0, 1.0), DEFAULT_PARAMS, ARCH_PRESETS["default"], Normalisation()).double()
+    net = ValueNetwork((1.0, 1.0), DEFAULT_PARAMS, ARCH_PRESETS["branched_mirror"], Normalisation()).double()
 
     def grad(b: dict, scale: float) -> torch.Tensor:
         net.zero_grad()
-        (scale * _loss(net, b, 400.0, 5000.0, 1.0, create_graph=True)[0]).backward()
+        (scale * supervised_loss(net, b, 400.0, 5000.0, 1.0, create_graph=True)[0]).backward()
         return torch.cat([p.grad.flatten() for p in net.parameters()])
 
     g_all = grad(batch, 1.0)
@@ -459,65 +595,81 @@ def test_dropping_resolved_points_leaves_the_gradient_unchanged() -> None:
 
 
 def test_time_stride_keeps_every_nth_point_of_each_case(tiny_data) -> None:
-    from training.value_nets.train import _subset
+    from training.value_nets.points import subset_points
 
     data = load_split(tiny_data, "a_a", "train")
     cases = np.array([0, 3, 5])
-    sub = _subset(data, cases, stride=4)
+    sub = subset_points(data, cases, stride=4)
     want = np.concatenate([data.x[data.case == k][::4] for k in cases])
     np.testing.assert_array_equal(sub["x"].numpy(), want)
     with pytest.raises(ValueError, match="time_stride"):
         TrainConfig(time_stride=0)
 
 
-def test_own_costate_weight_scales_only_the_control_components() -> None:
-    """Loss with own weight W = the plain loss + (W − 1)·C·mean Σᵢ (∂V̂ᵢ/∂vᵢ − λᵢ[vᵢ])² / s_λ², by hand in numpy."""
-    from agents.value_net import ARCH_PRESETS, Normalisation, ValueNetwork
-    from training.value_nets.train import _loss
-
-    rng = np.random.default_rng(3)
-    n = 50
-    x = rng.uniform([15.0, 15.0, 15.0, 15.0], [30.0, 21.0, 30.0, 21.0], size=(n, 4))
-    batch = {
-        "x": torch.tensor(x),
+def _random_batch(seed: int, n: int) -> dict[str, torch.Tensor]:
+    rng = np.random.default_rng(seed)
+    return {
+        "x": torch.tensor(rng.uniform([15.0, 15.0, 15.0, 15.0], [30.0, 21.0, 30.0, 21.0], size=(n, 4))),
         "t": torch.tensor(rng.uniform(0.0, 3.0, n)),
         "value": torch.tensor(rng.normal(-20.0, 5.0, (n, 2))),
         "costate": torch.tensor(rng.normal(0.0, 3.0, (n, 2, 4))),
+        "branch": torch.tensor(rng.integers(0, 2, n)),
     }
-    net = ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS["default"], Normalisation()).double()
-    plain, lv, ll = (float(a.detach()) for a in _loss(net, batch, 400.0, 5000.0, 0.1, create_graph=False))
-    weighted, lv5, _ = (float(a.detach()) for a in _loss(net, batch, 400.0, 5000.0, 0.1, False, own_weight=5.0))
-    _, lam = net.value_and_costate(batch["x"], batch["t"])
-    err = (lam.detach().numpy() - batch["costate"].numpy()) ** 2
+
+
+def _by_hand(net, batch: dict[str, torch.Tensor]):
+    """Each point's own head, its co-states and the hinge relu(S_own − S_other + margin)², in numpy."""
+    from training.value_nets.loss import BRANCH_MARGIN
+
+    x = batch["x"].detach().requires_grad_(True)
+    heads, social = net.branch_values(x, batch["t"])
+    rows, own = torch.arange(len(batch["t"])), batch["branch"]
+    v = heads[rows, own]
+    lam = torch.stack([torch.autograd.grad(v[:, i].sum(), x, retain_graph=True)[0] for i in range(2)], 1)
+    social = social.detach().numpy()
+    hinge = np.maximum(social[rows, own] - social[rows, 1 - own] + BRANCH_MARGIN * net.arch.branch_width, 0.0) ** 2
+    return v.detach().numpy(), lam.numpy(), hinge
+
+
+def test_own_costate_weight_scales_only_the_control_components() -> None:
+    """Loss with own weight W = the plain loss + (W − 1)·C·mean Σᵢ (∂V̂ᵢ/∂vᵢ − λᵢ[vᵢ])² / s_λ², by hand in numpy, each
+    point on its own head, plus the branch hinge."""
+    from agents.value_net import ARCH_PRESETS, Normalisation, ValueNetwork
+    from training.value_nets.loss import supervised_loss
+
+    batch = _random_batch(3, 50)
+    net = ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS["branched"], Normalisation()).double()
+    plain, lv, ll = (float(a.detach()) for a in supervised_loss(net, batch, 400.0, 5000.0, 0.1, create_graph=False))
+    weighted, lv5, _ = (float(a.detach()) for a in supervised_loss(net, batch, 400.0, 5000.0, 0.1, False, 5.0))
+    v, lam, hinge = _by_hand(net, batch)
+    err = (lam - batch["costate"].numpy()) ** 2
     own = (err[:, 0, 1] + err[:, 1, 3]).mean() / 5000.0
-    assert lv5 == pytest.approx(lv) and plain == pytest.approx(lv + 0.1 * ll)
+    assert lv == pytest.approx(((v - batch["value"].numpy()) ** 2).sum(-1).mean() / 400.0, rel=1e-10)
+    assert lv5 == pytest.approx(lv) and plain == pytest.approx(lv + 0.1 * ll + hinge.mean() / 400.0, rel=1e-10)
+    assert hinge.mean() > 0  # the hinge term is really there
     assert weighted == pytest.approx(plain + 4.0 * 0.1 * own, rel=1e-10)
     with pytest.raises(ValueError, match="own_costate_weight"):
         TrainConfig(own_costate_weight=0.0)
 
 
 def test_point_weights_scale_each_point_s_errors_by_hand() -> None:
-    """With per-point weights w the loss is mean(w·‖V̂ − V‖²)/s_V² + C·mean(w·‖∇V̂ − λ‖²)/s_λ², by hand in numpy."""
+    """With per-point weights w the loss is mean(w·‖V̂ − V‖²)/s_V² + C·mean(w·‖∇V̂ − λ‖²)/s_λ² + mean(w·hinge)/s_V²,
+    by hand in numpy."""
     from agents.value_net import ARCH_PRESETS, Normalisation, ValueNetwork
-    from training.value_nets.train import _loss
+    from training.value_nets.loss import supervised_loss
 
-    rng = np.random.default_rng(4)
     n = 40
-    batch = {
-        "x": torch.tensor(rng.uniform([15.0, 15.0, 15.0, 15.0], [30.0, 21.0, 30.0, 21.0], size=(n, 4))),
-        "t": torch.tensor(rng.uniform(0.0, 3.0, n)),
-        "value": torch.tensor(rng.normal(-20.0, 5.0, (n, 2))),
-        "costate": torch.tensor(rng.normal(0.0, 3.0, (n, 2, 4))),
-    }
-    w = rng.uniform(0.1, 3.0, n)
-    net = ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS["bounded"], Normalisation()).double()
-    total, lv, ll = (float(a.detach()) for a in _loss(net, {**batch, "w": torch.tensor(w)}, 400.0, 5000.0, 0.1, False))
-    v, lam = (a.detach().numpy() for a in net.value_and_costate(batch["x"], batch["t"]))
+    batch = _random_batch(4, n)
+    w = np.random.default_rng(5).uniform(0.1, 3.0, n)
+    net = ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS["branched"], Normalisation()).double()
+    weighted = {**batch, "w": torch.tensor(w)}
+    total, lv, ll = (float(a.detach()) for a in supervised_loss(net, weighted, 400.0, 5000.0, 0.1, False))
+    v, lam, hinge = _by_hand(net, batch)
     ev = ((v - batch["value"].numpy()) ** 2).sum(-1)
     el = ((lam - batch["costate"].numpy()) ** 2).sum((-1, -2))
     assert lv == pytest.approx((w * ev).mean() / 400.0, rel=1e-12)
     assert ll == pytest.approx((w * el).mean() / 5000.0, rel=1e-12)
-    assert total == pytest.approx(lv + 0.1 * ll, rel=1e-12)
+    assert total == pytest.approx(lv + 0.1 * ll + (w * hinge).mean() / 400.0, rel=1e-12)
 
 
 @pytest.mark.parametrize("power", [0.5, 1.0])
@@ -526,8 +678,9 @@ def test_case_balance_weights_each_case_by_its_value_scale(tmp_path, power) -> N
     from training.dataset.format import load_split
 
     data = load_split(REPO_DATA, "na_na", "train")
-    cfg = TrainConfig(theta="na_na", out=str(tmp_path), epochs=1, lbfgs_steps=0, val_fraction=0.0, mirror=False,
-                      case_balance=power, drop_resolved=False)  # fmt: skip
+    cfg = TrainConfig(**{**PLAIN, "theta": "na_na", "out": str(tmp_path), "epochs": 1, "lbfgs_steps": 0,
+                         "val_fraction": 0.0, "mirror": False, "arch": "branched_mirror", "case_balance": power,
+                         "drop_resolved": False})  # fmt: skip
     metrics = train_value_model(cfg, data=data, progress=False).metrics
     v2 = (data.value.astype(np.float32).astype(np.float64) ** 2).sum(-1)
     m_case = np.array([v2[data.case == c].mean() for c in range(len(data.case_ids))])
@@ -538,35 +691,10 @@ def test_case_balance_weights_each_case_by_its_value_scale(tmp_path, power) -> N
     assert plain.metrics["loss_scales"]["s_v2"] == pytest.approx(v2.mean(), rel=1e-4)
 
 
-def test_split_balance_weighs_each_split_by_its_mean_square_value(tmp_path) -> None:
-    """split_balance q: every point of split s weighs w_s·(m_s)^-q, m_s the split's mean ΣV² (by hand, two splits
-    of the shipped data set), normalised to mean 1; s_V² is the weighted mean of ΣV²."""
-    from training.dataset.format import load_splits
-    from training.value_nets.train import balanced_split_weights
-
-    data = load_splits(REPO_DATA, "a_na", ["train", "test"])
-    names = np.array([c.rsplit("/", 1)[-1].rsplit("_", 1)[0] for c in data.case_ids])[data.case]
-    v2 = (data.value.astype(np.float32).astype(np.float64) ** 2).sum(-1)
-    m = {s: v2[names == s].mean() for s in ("train", "test")}
-    assert m["test"] != pytest.approx(m["train"], rel=0.05)  # two different scales
-    every = np.arange(len(data.case_ids))
-    got = balanced_split_weights(data, every, {"train": 3.0}, 1.0)
-    low = min(m.values())
-    assert got == pytest.approx({"train": 3.0 * low / m["train"], "test": low / m["test"]}, rel=1e-9)
-    assert balanced_split_weights(data, every, {"train": 3.0}, 0.0) == {"train": 3.0}
-    cfg = TrainConfig(theta="a_na", out=str(tmp_path), epochs=1, lbfgs_steps=0, val_fraction=0.0, mirror=False,
-                      split_balance=1.0, split_weights={"train": 3.0}, drop_resolved=False)  # fmt: skip
-    metrics = train_value_model(cfg, data=data, progress=False).metrics
-    w = np.where(names == "train", 3.0 / m["train"], 1.0 / m["test"])
-    assert metrics["loss_scales"]["s_v2"] == pytest.approx((v2 * w).mean() / w.mean(), rel=1e-4)
-    with pytest.raises(ValueError, match="split_balance must be a finite number >= 0"):
-        TrainConfig(split_balance=-1.0)
-
-
 def _train_parser_defaults(argv: list[str]):
     import argparse
 
-    from training.value_nets.train import register
+    from training.value_nets.fit import register
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers(dest="command"))
@@ -587,13 +715,14 @@ def test_train_refuses_to_replace_an_existing_model_before_training(tiny_data, t
     trained.model.save(out / "na_na.pt")
     before = (out / "na_na.pt").read_bytes()
     quick = ["--data", str(tiny_data), "--out", str(out), "--epochs", "3", "--lbfgs-steps", "0", "--hidden", "8"]
+    quick += ["--recipe", "aggregate", "--arch", "branched"]
     argv = ["train", "--theta", "a_a", "--theta", "na_na", *quick, "--no-mirror", "--no-progress"]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and str(out / "na_na.pt") in err and "--force" in err
     assert (out / "na_na.pt").read_bytes() == before and not (out / "a_a.pt").exists()  # nothing trained
     with pytest.raises(FileExistsError, match=r"na_na\.pt"):
-        from training.value_nets.train import run_train
+        from training.value_nets.fit import run_train
 
         run_train(_config(tiny_data, theta="na_na", out=str(out)))
     # --force replaces it (a_a data stand in for na_na here: only the file handling is under test)
@@ -607,7 +736,7 @@ def test_swap_twin_run_writes_the_mirror_pair_beside_it(tmp_path, capsys) -> Non
     """One a_na run with swap_twin writes a_na.pt and na_a.pt, na_a being a_na read with the cars swapped; an
     existing twin is kept unless forced, before any training; a_a has no twin."""
     from agents.value_net import load_value_model
-    from training.value_nets.train import run_train
+    from training.value_nets.fit import run_train
 
     data = tmp_path / "nash"
     write_tiny_dataset(data, theta="a_na")
@@ -635,29 +764,22 @@ def test_train_cli_theta_spellings_and_bad_theta(tmp_path, capsys) -> None:
     assert err.startswith("error: --theta") and "a_a, a_na, na_a, na_na" in err and "\n" not in err
     assert main(["value-report", "--theta", "7,7", "--models", str(tmp_path)]) == 2
     assert "--theta" in capsys.readouterr().err
-    from training.value_nets.report import theta_names
+    from training.value_nets.accuracy import theta_names
 
     assert theta_names(["a,na", (5, 5), "a_na"]) == ("a_na", "na_na")
 
 
-# ------------------------------------------------------------------ bounded default, HJI, splits
+# ------------------------------------------------------------------ bound, splits
 def _torch_free_value(params):
-    """intersection_env.game's free value on torch tensors (the formula the bounded architecture evaluates)."""
+    """intersection_env.game's free value on torch tensors (the formula the networks evaluate)."""
     from intersection_env.game import free_value_core
 
     return lambda x, t: free_value_core(x[:, 0::2], x[:, 1::2], (params.horizon - t)[:, None], params, torch.clamp)
 
 
-def test_new_training_defaults_to_the_bounded_arch_within_ten_minutes() -> None:
-    config = TrainConfig()
-    assert config.arch == "bounded" and config.arch_config().bounded
-    assert config.max_minutes <= 10 and config.splits == ("train",) and config.hji_weight == 0.0
-
-
-def test_trained_bounded_net_never_exceeds_the_free_value(trained) -> None:
+def test_trained_net_never_exceeds_the_free_value(trained) -> None:
     from intersection_env.game import free_value as free_value_bound
 
-    assert trained.model.arch.bounded
     rng = np.random.default_rng(3)
     x = rng.uniform([-10.0, 0.0, -10.0, 0.0], [100.0, 40.0, 100.0, 40.0], size=(20000, 4))
     t = rng.uniform(0.0, DEFAULT_PARAMS.horizon, size=20000)
@@ -671,68 +793,8 @@ def test_trained_bounded_net_never_exceeds_the_free_value(trained) -> None:
         assert (trained.model.network(x32, t32) <= _torch_free_value(DEFAULT_PARAMS)(x32, t32)).all()
 
 
-def test_hji_residual_of_the_exact_free_value_is_zero_without_collision_term() -> None:
-    """With b = 0 the solo optimum is the value of the game, so it solves HJI; a perturbed value does not."""
-    from training.value_nets.train import collocation_points, hji_residual
-
-    solo = replace(DEFAULT_PARAMS, collision_weight=0.0)
-    x, t = collocation_points(2000, torch.Generator().manual_seed(0), solo)
-    x, t = x.double(), t.double()
-    tau = solo.horizon - t
-    clipped = ((x[:, 1::2] - solo.v_ref).abs() / (1.0 + tau[:, None]) > solo.u_max).any(-1)  # u < u_min = −5
-    fv = _torch_free_value(solo)
-    r = hji_residual(fv, x, t, (1.0, 5.0), solo)
-    assert r.shape == (2000, 2) and (~clipped).sum() > 1000
-    assert r[~clipped].abs().max() < 1e-8
-    assert r.abs().max() < 1e-8  # the clipped constant control is optimal too (λ[v] is constant along the path)
-    bumped = hji_residual(lambda a, b: fv(a, b) + 0.5 * torch.sin(a[:, 0::2] / 5.0), x, t, (1.0, 5.0), solo)
-    assert bumped.abs().max() > 0.5
-
-
-def test_hji_residual_carries_minus_b_times_the_collision_term() -> None:
-    """With the collision term on, the free value's residual is exactly −b·C(x; θ) (rewards.collision_term)."""
-    from intersection_env.rewards import collision_term
-    from training.value_nets.train import collocation_points, hji_residual
-
-    x, t = collocation_points(500, torch.Generator().manual_seed(1))
-    x, t = x.double(), t.double()
-    r = hji_residual(_torch_free_value(DEFAULT_PARAMS), x, t, (1.0, 5.0), DEFAULT_PARAMS)
-    bc = DEFAULT_PARAMS.collision_weight * collision_term(x.numpy(), np.array([1.0, 5.0]))
-    assert bc.max() > 1000.0  # the points reach into both danger zones
-    np.testing.assert_allclose(r.detach().numpy(), -np.stack([bc, bc], -1), rtol=0, atol=1e-8)
-
-
-def test_collocation_points_are_seeded_and_span_the_domain() -> None:
-    from training.value_nets.train import collocation_points
-
-    a = collocation_points(4000, torch.Generator().manual_seed(7))
-    b = collocation_points(4000, torch.Generator().manual_seed(7))
-    c = collocation_points(4000, torch.Generator().manual_seed(8))
-    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]) and not torch.equal(a[0], c[0])
-    x, t = a
-    for k, (lo, hi) in enumerate([(15.0, 43.75), (15.0, 25.0)] * 2):
-        assert lo <= float(x[:, k].min()) < lo + 0.1 and hi - 0.1 < float(x[:, k].max()) <= hi
-    assert float(t.min()) < 0.01 and float(t.max()) > DEFAULT_PARAMS.horizon - 0.01
-
-
-def test_hji_term_lowers_the_residual_and_is_seeded(tiny_data) -> None:
-    """Training with W > 0 reaches a smaller collocation residual than without; the same seed gives the same net."""
-    from training.value_nets.train import _HJITerm
-
-    cfg = _config(tiny_data, epochs=60, lbfgs_steps=0, collocation=256)
-    plain = train_value_model(cfg, progress=False).model.network
-    hji_cfg = replace(cfg, hji_weight=10.0)
-    with_hji = train_value_model(hji_cfg, progress=False)
-    term = _HJITerm(hji_cfg, DEFAULT_PARAMS, 1.0)
-    assert float(term(with_hji.model.network, False).detach()) < float(term(plain, False).detach())
-    assert "hji_loss" in with_hji.metrics["history"][-1]
-    again = train_value_model(hji_cfg, progress=False).model.network
-    for wa, wb in zip(with_hji.model.network.parameters(), again.parameters(), strict=True):
-        assert torch.equal(wa, wb)
-
-
 def test_multi_split_training_concatenates_splits(tiny_data) -> None:
-    from training.value_nets.train import load_training_data
+    from training.value_nets.points import load_training_data
 
     both = load_training_data(str(tiny_data), "a_a", ("train", "test"), DEFAULT_PARAMS)
     train, test = load_split(tiny_data, "a_a", "train"), load_split(tiny_data, "a_a", "test")
@@ -744,17 +806,16 @@ def test_multi_split_training_concatenates_splits(tiny_data) -> None:
         train_value_model(_config(tiny_data, splits=("train", "nope"), epochs=5), progress=False)
 
 
-def test_cli_passes_splits_hji_and_seed_and_refuses_a_bad_split(tiny_data, tmp_path, capsys) -> None:
+def test_cli_passes_splits_and_seed_and_refuses_a_bad_split(tiny_data, tmp_path, capsys) -> None:
     out = tmp_path / "cli"
     argv = ["train", "--theta", "a_a", "--data", str(tiny_data), "--out", str(out), "--epochs", "3"]
-    argv += ["--lbfgs-steps", "0", "--hidden", "8", "--no-progress", "--no-mirror"]
-    assert main([*argv, "--splits", "train", "test", "--hji-weight", "0.5", "--collocation", "64", "--seed", "3"]) == 0
+    argv += ["--lbfgs-steps", "0", "--hidden", "8", "--no-progress", "--no-mirror", "--no-value-gradient"]
+    assert main([*argv, "--splits", "train", "test", "--seed", "3", "--time-stride", "1"]) == 0
     saved = json.loads((out / "a_a.json").read_text())
     cfg = saved["train_config"]
-    assert cfg["splits"] == ["train", "test"] and cfg["hji_weight"] == 0.5 and cfg["collocation"] == 64
-    assert cfg["seed"] == 3 and cfg["arch"] == "bounded" and saved["arch"]["bounded"] is True
+    assert cfg["splits"] == ["train", "test"] and cfg["seed"] == 3 and cfg["time_stride"] == 1
+    assert cfg["arch"] == "branched_mirror" and saved["arch"]["mirror"] is True  # the shipped recipe's, for a_a
     assert saved["metrics"]["n_train_cases"] + saved["metrics"]["n_val_cases"] == 38
-    assert "hji_loss" in saved["metrics"]["history"][0]
     capsys.readouterr()
     assert main([*argv, "--force", "--splits", "train", "bogus"]) == 2
     assert "split=bogus" in capsys.readouterr().err
@@ -763,9 +824,9 @@ def test_cli_passes_splits_hji_and_seed_and_refuses_a_bad_split(tiny_data, tmp_p
 def test_lbfgs_line_search_steps_over_a_non_finite_loss(tiny_data, monkeypatch) -> None:
     """Trial points whose loss is not finite are reported to the line search as a huge loss without slope: the
     run goes on with finite weights, and L-BFGS still improves on Adam's state."""
-    import training.value_nets.train as tv
+    import training.value_nets.loss as tv
 
-    real, calls = tv._loss, {"n": 0}
+    real, calls = tv.supervised_loss, {"n": 0}
 
     def poisoned(net, batch, s_v2, s_l2, c, create_graph, *rest):
         out = real(net, batch, s_v2, s_l2, c, create_graph, *rest)
@@ -775,7 +836,7 @@ def test_lbfgs_line_search_steps_over_a_non_finite_loss(tiny_data, monkeypatch) 
                 return (out[0] * math.nan, *out[1:])
         return out
 
-    monkeypatch.setattr(tv, "_loss", poisoned)
+    monkeypatch.setattr(tv, "supervised_loss", poisoned)
     m = train_value_model(_config(tiny_data, epochs=1, lbfgs_steps=50), progress=False).metrics
     assert calls["n"] > 7 and m["stop_reason"] == "epochs" and m["lbfgs_steps"] == 50
     assert not [h for h in m["history"] if "lbfgs_restart_lr" in h]
@@ -818,11 +879,12 @@ def test_split_weights_scale_each_split_s_points_by_hand(tmp_path) -> None:
     """split_weights {"train": 4}: the t = 0 grid's points weigh 4x the wide ones (normalised to mean 1), so the
     recorded scale s_V² is that weighted mean of ΣV²; bad weights are refused by name."""
     from training.dataset.format import load_splits
-    from training.value_nets.train import case_split
+    from training.value_nets.points import case_split
 
     data = load_splits(REPO_DATA, "na_na", ("train", "wide"))
-    cfg = TrainConfig(theta="na_na", out=str(tmp_path), epochs=1, lbfgs_steps=0, val_fraction=0.0, mirror=False,
-                      splits=("train", "wide"), split_weights={"train": 4.0}, drop_resolved=False)  # fmt: skip
+    cfg = TrainConfig(**{**PLAIN, "theta": "na_na", "out": str(tmp_path), "epochs": 1, "lbfgs_steps": 0,
+                         "val_fraction": 0.0, "mirror": False, "arch": "branched_mirror", "splits": ("train", "wide"),
+                         "split_weights": {"train": 4.0}, "drop_resolved": False})  # fmt: skip
     metrics = train_value_model(cfg, data=data, progress=False).metrics
     v2 = (data.value.astype(np.float32).astype(np.float64) ** 2).sum(-1)
     is_train = np.array([cid.split("/")[1].startswith("train_") for cid in data.case_ids])[data.case]
@@ -882,7 +944,7 @@ def _write_two_branch_dataset(directory: Path) -> None:
 
 
 def test_case_branches_read_who_reaches_the_zone_first_and_mirror_swaps_them(tmp_path) -> None:
-    from training.value_nets.train import case_branches
+    from training.value_nets.points import case_branches
 
     _write_two_branch_dataset(tmp_path)
     data = load_split(tmp_path, "a_a", "train")
@@ -893,7 +955,7 @@ def test_case_branches_read_who_reaches_the_zone_first_and_mirror_swaps_them(tmp
 
 @pytest.mark.skipif(not (REPO_DATA / "manifest.json").is_file(), reason="no data set in data/nash")
 def test_case_branches_agree_with_the_solver_s_first_car_on_the_data_set() -> None:
-    from training.value_nets.train import case_branches
+    from training.value_nets.points import case_branches
 
     manifest = json.loads((REPO_DATA / "manifest.json").read_text())
     data = load_split(REPO_DATA, "a_na", "test")
@@ -924,41 +986,25 @@ def test_branched_net_learns_a_value_that_jumps_where_the_first_car_changes(tmp_
     assert accuracy(model, test.x, test.t, test.value, test.costate)["value_rel_mae"] < 0.04
 
 
-def test_weight_decay_adds_lambda_times_the_squared_weight_matrices_and_refuses_bad_values() -> None:
-    from training.value_nets.train import weight_penalty
-
-    net = load_value_model("a_na").network
-    by_hand = sum(float(np.sum(v.numpy().astype(np.float64) ** 2)) for k, v in net.state_dict().items()
-                  if k.startswith("weights."))  # fmt: skip
-    assert by_hand > 0 and any(k.startswith("biases.") for k in net.state_dict())  # biases are left out
-    np.testing.assert_allclose(float(weight_penalty(net, 3e-8)), 3e-8 * by_hand, rtol=1e-5)
-    assert weight_penalty(net, 0.0) == 0.0
-    penalty = weight_penalty(net, 1.0)
-    penalty.backward()  # its gradient is 2 λ w on every weight matrix
-    for w in net.weights:
-        np.testing.assert_allclose(w.grad.numpy(), 2.0 * w.detach().numpy(), rtol=1e-6)
-    for bad in (-1e-6, float("nan"), float("inf")):
-        with pytest.raises(ValueError, match="weight_decay"):
-            TrainConfig(theta="a_na", weight_decay=bad)
-
-
 def test_other_order_points_fit_their_branch_but_do_not_ask_to_be_selected(tmp_path) -> None:
     """The branch hinge relu(S_own − S_other + margin)² (by hand from the heads' social penalties) applies to the
     game's selected equilibria only; a point solved for the other order keeps its value and co-state terms, and
     the training-point accuracy compares the network with the selected points alone."""
     from agents.value_net import ARCH_PRESETS, Normalisation, ValueModel, ValueNetwork
-    from training.value_nets.train import BRANCH_MARGIN, _accuracy_tensors, _branch_fit, _subset, case_branches
+    from training.value_nets.fit import selected_accuracy
+    from training.value_nets.loss import BRANCH_MARGIN, branch_fit
+    from training.value_nets.points import case_branches, subset_points
 
     _write_two_branch_dataset(tmp_path)
     data = load_split(tmp_path, "a_a", "train")
     data = replace(data, order=np.where(np.arange(len(data.case_ids)) % 2 == 1, 3 - (case_branches(data) + 1), 0))
-    batch = _subset(data, np.arange(len(data.case_ids)), 1, None, case_branches(data))
+    batch = subset_points(data, np.arange(len(data.case_ids)), 1, None, case_branches(data))
     sel = batch["selected"].numpy()
     np.testing.assert_array_equal(sel, (data.order == 0)[data.case])
     assert sel.any() and not sel.all()
     net = ValueNetwork((1.0, 1.0), DEFAULT_PARAMS, ARCH_PRESETS["branched"], Normalisation()).double()
     batch = {k: (v.double() if v.is_floating_point() else v) for k, v in batch.items()}
-    _, _, hinge = _branch_fit(net, batch, create_graph=False)
+    _, _, hinge = branch_fit(net, batch, create_graph=False)
     with torch.no_grad():
         _, social = net.branch_values(batch["x"], batch["t"])
     rows, own = torch.arange(len(sel)), batch["branch"]
@@ -967,7 +1013,7 @@ def test_other_order_points_fit_their_branch_but_do_not_ask_to_be_selected(tmp_p
     assert by_hand[~batch["selected"]].max() > 0  # the mask, not the hinge, zeroes them
     model = ValueModel("a_a", net.float())
     only = {k: v[batch["selected"]] for k, v in batch.items()}
-    got = _accuracy_tensors(model, {k: (v.float() if v.is_floating_point() else v) for k, v in batch.items()})
+    got = selected_accuracy(model, {k: (v.float() if v.is_floating_point() else v) for k, v in batch.items()})
     assert got["n_points"] == int(sel.sum())
     want = accuracy(
         model, only["x"].float().numpy(), only["t"].float().numpy(), only["value"].numpy(), only["costate"].numpy()
@@ -977,7 +1023,7 @@ def test_other_order_points_fit_their_branch_but_do_not_ask_to_be_selected(tmp_p
 
 def test_visited_targets_verdict_at_its_edges() -> None:
     """value ≤ 5 %, Q ≥ 95 %, x0 ≤ 3 %: met at the edges, missed just past any one of them or on a NaN."""
-    from training.value_nets.report import meets_visited_targets
+    from training.value_nets.accuracy import meets_visited_targets
 
     edge = {"visited_value_rel_mae": 0.05, "visited_q_agreement": 0.95, "x0_value_rel_mae": 0.03}
     assert meets_visited_targets(edge)

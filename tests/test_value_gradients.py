@@ -14,7 +14,7 @@ from intersection_env.rewards import terminal_reward_gradient
 from training.__main__ import main
 from training.dataset.format import load_split
 from training.dataset.gradients import build_gradients, gradient_path, load_gradients
-from training.value_nets.train import load_training_data
+from training.value_nets.points import load_training_data
 
 REPO_DATA = Path(__file__).resolve().parents[1] / "data" / "nash"
 CASES = ("a_a/train_000", "a_a/agg1_003")  # a t = 0 start and a time-shifted start from an evaluation rollout

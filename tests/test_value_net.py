@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +23,6 @@ from agents.value_net import (
     ValueModel,
     ValueModelSet,
     ValueNetwork,
-    free_value,
     load_value_model,
     load_value_models,
     seed_model_dir,
@@ -28,21 +30,27 @@ from agents.value_net import (
 )
 from intersection_env.game import free_value as free_value_bound
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
-from intersection_env.rewards import terminal_reward
 
+ROOT = Path(__file__).resolve().parents[1]
 NORM = Normalisation(
     x_mean=(25.0, 18.0, 25.0, 18.0),
     x_scale=(8.0, 4.0, 8.0, 4.0),
     t_mean=1.5,
     t_scale=0.9,
-    v_shift=(-200.0, -150.0),
-    v_scale=(120.0, 80.0),
+    v_shift=(0.5, -1.0),
+    v_scale=(30.0, 10.0),
 )
 
 
+def _arch_for(theta: str) -> str:
+    """The shipped models' architecture of a θ pair: swap-symmetric when θ1 = θ2."""
+    return "branched_mirror" if theta in ("a_a", "na_na") else "branched"
+
+
 def _model(
-    theta: str = "a_na", arch: str = "default", seed: int = 0, params: GameParams = DEFAULT_PARAMS
+    theta: str = "a_na", arch: str | None = None, seed: int = 0, params: GameParams = DEFAULT_PARAMS
 ) -> ValueModel:
+    arch = arch or _arch_for(theta)
     net = ValueNetwork(theta_pair(theta), params, ARCH_PRESETS[arch], NORM, torch.Generator().manual_seed(seed))
     with torch.no_grad():  # non-zero biases so that every parameter matters
         for b in net.biases:
@@ -57,7 +65,7 @@ def _states(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return x, rng.uniform(0.0, 3.0, size=n)
 
 
-ARCHS = ["paper", "default", "bounded", "branched", "branched_mirror"]
+ARCHS = ["branched", "branched_mirror"]
 
 
 def _theta_for(arch: str) -> str:
@@ -87,48 +95,6 @@ def test_costate_matches_central_differences(arch: str) -> None:
         fd = (model(x + e, t) - model(x - e, t)) / (2 * h)
         # + 1e-8: the finite-difference noise floor (values ~1e2, h = 1e-5) where a column is only α = 1e-6
         np.testing.assert_allclose(lam[:, :, k], fd, rtol=1e-6, atol=1e-6 * np.abs(fd).max() + 1e-8)
-
-
-def test_paper_gate_switches_on_physical_position() -> None:
-    """With constant experts f1 = A, f2 = B the paper network is η·A + (1 − η)·B, η from metres."""
-    model = _model(arch="paper")
-    net = model.network
-    a, b = np.array([0.5, -0.25]), np.array([-0.4, 0.3])
-    with torch.no_grad():
-        for w in net.weights:
-            w.zero_()
-        net.biases[-1][0, 0] = torch.tensor(np.arctanh(a))  # expert 0 = f1 (η), tanh output
-        net.biases[-1][1, 0] = torch.tensor(np.arctanh(b))
-    exit_, gam = DEFAULT_PARAMS.zone_exit, DEFAULT_PARAMS.sigmoid_sharpness
-    d = np.array([20.0, exit_ - 0.1, exit_, exit_ + 0.2, 60.0])
-    x = np.column_stack([d, np.full(5, 18.0), np.full(5, 18.0), np.full(5, 18.0)])  # car 2 far behind
-    eta = 1.0 / (1.0 + np.exp(-gam * (d - exit_)))
-    expected = np.array(NORM.v_shift) + np.array(NORM.v_scale) * (eta[:, None] * a + (1 - eta[:, None]) * b)
-    np.testing.assert_allclose(model(x, np.zeros(5)), expected, rtol=1e-5)
-
-
-def test_default_is_free_value_once_a_car_has_passed() -> None:
-    """Default gating: after either car is through the zone, V̂ is the closed-form free value."""
-    model = _model(arch="default")
-    x, t = _states(200, seed=8)
-    x[:100, 0] = 60.0  # car 1 well past 38.75 m
-    x[100:, 2] = 60.0  # car 2 well past
-    np.testing.assert_allclose(model(x, t), free_value(x, t), rtol=1e-5, atol=1e-4)
-    inside = x.copy()
-    inside[:, [0, 2]] = 36.0  # both in the crossing: the learnt part matters
-    assert np.abs(model(inside, t) - free_value(inside, t)).max() > 1.0
-
-
-def test_free_value_is_the_optimal_solo_value() -> None:
-    """Brute force: the best constant acceleration of one car without collision term gives free_value."""
-    p = DEFAULT_PARAMS
-    v, t = 14.0, 1.2
-    tau = p.horizon - t
-    u = np.linspace(-5, 10, 300001)
-    best = np.max(-(u**2) * tau - (v + u * tau - p.v_ref) ** 2)
-    x = np.array([[20.0, v, 20.0, p.v_ref]])
-    assert free_value(x, np.array([t]))[0, 0] - p.progress_weight * 20.0 == pytest.approx(best, abs=1e-8)
-    assert free_value(x, np.array([p.horizon]))[0] == pytest.approx(terminal_reward(x)[0])
 
 
 def test_save_load_round_trip(tmp_path) -> None:
@@ -204,7 +170,7 @@ def test_truncated_and_missing_files_name_the_file_in_one_line(tmp_path) -> None
     [
         ("weights_sha256", "0" * 64),
         ("theta_pair", "na_na"),
-        ("arch", dataclasses.asdict(dataclasses.replace(ARCH_PRESETS["default"], hidden=8))),
+        ("arch", dataclasses.replace(ARCH_PRESETS["branched_mirror"], hidden=8).to_dict()),
         ("train_config", None),  # a key the .pt does not have
     ],
 )
@@ -233,14 +199,45 @@ def test_sidecar_unreadable_is_an_error_and_absent_is_fine(tmp_path) -> None:
     np.testing.assert_array_equal(load_value_model("a_a", tmp_path)(x, t), model(x, t))
 
 
-def test_removed_architectures_are_refused_and_old_metadata_loads() -> None:
-    legacy = {**ARCH_PRESETS["default"].to_dict(), "conflict_features": False}  # as the shipped files store it
-    assert ArchConfig.from_dict(legacy) == ARCH_PRESETS["default"]
-    removed = [{**legacy, "conflict_features": True}, {**legacy, "gating": "per_car"}, {**legacy, "gating": "branches"}]
+def test_removed_architectures_are_refused_and_the_shipped_records_load() -> None:
+    """The architecture record of every shipped file is what this code writes; legacy ``conflict_features: false``
+    is accepted; an entry with another value than the one architecture has (or a file from before an entry existed,
+    which meant the other value) is refused, saying it is no longer supported."""
+    for path in sorted(MODEL_DIR.glob("**/*.json")):
+        stored = json.loads(path.read_text())["arch"]
+        arch = ArchConfig.from_dict(stored)
+        assert arch.to_dict() == stored, path
+        assert ArchConfig.from_dict({**stored, "conflict_features": False}) == arch
+    record = ARCH_PRESETS["branched"].to_dict()
+    removed = [
+        {**record, "conflict_features": True},
+        {**record, "gating": "any"},
+        {**record, "gating": "per_car"},
+        {**record, "output": "tanh"},
+        {**record, "baseline": True, "bounded": False},
+        {**record, "branches": False},
+        {**record, "gate_sharpness": 5.0},
+        {k: v for k, v in record.items() if k != "bounded"},  # the unbounded networks of earlier versions
+        {k: v for k, v in record.items() if k != "branches"},  # single-headed
+    ]
     for arch in removed:
-        with pytest.raises(ValueError, match="value_networks_ablations"):
+        with pytest.raises(ValueError, match="no longer supported"):
             ArchConfig.from_dict(arch)
-    assert set(ARCH_PRESETS) == {"paper", "default", "bounded", "branched", "branched_mirror"}
+    with pytest.raises(ValueError, match=r"unknown ArchConfig field\(s\) \['wings'\]"):
+        ArchConfig.from_dict({**record, "wings": 2})
+
+
+def test_a_model_with_a_removed_architecture_is_refused_by_name(tmp_path) -> None:
+    path = _model("a_na").save(tmp_path / "a_na.pt")
+    blob = torch.load(path, weights_only=True)
+    meta = json.loads(blob["metadata"])
+    meta["arch"]["output"] = "tanh"
+    blob["metadata"] = json.dumps(meta)
+    torch.save(blob, path)
+    path.with_suffix(".json").unlink()
+    with pytest.raises(ValueError) as err:
+        load_value_model("a_na", tmp_path)
+    assert str(path) in str(err.value) and "no longer supported" in str(err.value) and "output" in str(err.value)
 
 
 def _stacked_torch_and_numpy(models: list[ValueModel], x: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -252,10 +249,9 @@ def _stacked_torch_and_numpy(models: list[ValueModel], x: np.ndarray, t: np.ndar
     return by_torch, ValueModelSet(models).values(x, t)
 
 
-@pytest.mark.parametrize("arch", ["paper", "default", "bounded", "branched"])
-def test_torch_and_numpy_forward_agree_to_1e_12_in_float64(arch: str) -> None:
+def test_torch_and_numpy_forward_agree_to_1e_12_in_float64() -> None:
     """The one forward pass over two operation sets: the same numbers in float64, states on both zones' edges."""
-    models = [_model(name, arch=arch, seed=20 + k) for k, name in enumerate(THETA_PAIRS)]
+    models = [_model(name, seed=20 + k) for k, name in enumerate(THETA_PAIRS)]
     rng = np.random.default_rng(11)
     x = rng.uniform([15.0, 0.0, 15.0, 0.0], [45.0, 28.0, 45.0, 28.0], size=(4, 300, 4))
     t = rng.uniform(0.0, 3.0, size=(4, 300))
@@ -295,10 +291,10 @@ def test_bad_input_shapes() -> None:
         models.values(np.zeros((3, 5, 4)), np.zeros((3, 5)))
 
 
-@pytest.mark.parametrize(("n", "arch"), [(7, "default"), (2000, "default"), (300, "paper")])
-def test_model_set_equals_single_models(tmp_path, n: int, arch: str) -> None:
+@pytest.mark.parametrize("n", [7, 2000])
+def test_model_set_equals_single_models(tmp_path, n: int) -> None:
     for k, name in enumerate(THETA_PAIRS):
-        _model(name, arch=arch, seed=10 + k).save(tmp_path / f"{name}.pt")
+        _model(name, seed=10 + k).save(tmp_path / f"{name}.pt")
     models = load_value_models(directory=tmp_path)
     assert isinstance(models, ValueSet)
     assert models.theta_pairs == THETA_PAIRS
@@ -315,7 +311,12 @@ def test_model_set_equals_single_models(tmp_path, n: int, arch: str) -> None:
 
 def test_model_set_refuses_mixed_architectures() -> None:
     with pytest.raises(ValueError, match="share an architecture"):
-        ValueModelSet([_model("a_a", arch="paper"), _model("a_na", arch="default")])
+        ValueModelSet([_model("a_a"), _model_hidden("a_na", 16)])
+
+
+def _model_hidden(theta: str, hidden: int) -> ValueModel:
+    arch = dataclasses.replace(ARCH_PRESETS[_arch_for(theta)], hidden=hidden)
+    return ValueModel(theta, ValueNetwork(theta_pair(theta), DEFAULT_PARAMS, arch, NORM))
 
 
 @pytest.mark.skipif(not (MODEL_DIR / "a_a.pt").is_file(), reason="no shipped models in agents/models yet")
@@ -335,8 +336,8 @@ def test_shipped_models_load_and_agree_with_terminal_reward() -> None:
     np.testing.assert_allclose(v, c, rtol=1e-5, atol=1e-4)
 
 
-# ------------------------------------------------------------------------ bounded architecture
-def _wild_bounded(seed: int, arch: str = "bounded", theta: str | None = None) -> ValueModel:
+# ------------------------------------------------------------------------ bounded by construction
+def _wild_bounded(seed: int, arch: str = "branched", theta: str | None = None) -> ValueModel:
     """An untrained bounded net with large random weights and biases (outputs over a wide range)."""
     norm = dataclasses.replace(NORM, v_shift=(0.5, -1.0), v_scale=(50.0, 20.0))
     theta = theta or _theta_for(arch)
@@ -353,7 +354,7 @@ def _wild_bounded(seed: int, arch: str = "bounded", theta: str | None = None) ->
 
 
 @pytest.mark.parametrize(
-    ("seed", "arch"), [(0, "bounded"), (1, "bounded"), (2, "bounded"), (3, "branched"), (6, "branched_mirror")]
+    ("seed", "arch"), [(0, "branched"), (1, "branched"), (2, "branched_mirror"), (6, "branched_mirror")]
 )
 def test_bounded_never_exceeds_the_free_value_in_torch_and_numpy(seed: int, arch: str) -> None:
     """V̂ᵢ ≤ V_free,i (intersection_env.game.free_value) at random states over a box much wider than the data."""
@@ -370,7 +371,7 @@ def test_bounded_never_exceeds_the_free_value_in_torch_and_numpy(seed: int, arch
 
 
 def test_bounded_is_the_free_value_bit_for_bit_once_a_car_has_passed() -> None:
-    """Once the gate (1 − p1)(1 − p2) is 0, the bounded net's numpy values are game.free_value exactly."""
+    """Once the gate (1 − p1)(1 − p2) is 0, the net's numpy values are game.free_value exactly."""
     model = _wild_bounded(4)
     rng = np.random.default_rng(4)
     x = rng.uniform([15.0, 10.0, 15.0, 10.0], [45.0, 28.0, 45.0, 28.0], size=(200, 4))
@@ -399,8 +400,6 @@ def test_branched_net_takes_the_branch_with_the_smaller_social_penalty() -> None
     np.testing.assert_allclose(v[far], by_hand[far], rtol=1e-12, atol=1e-9)
     lo, hi = heads.min(axis=1), heads.max(axis=1)
     assert (v >= lo - 1e-9).all() and (v <= hi + 1e-9).all()
-    with pytest.raises(ValueError, match="branches=True"):
-        _model(arch="bounded").network.branch_values(torch.tensor(x), torch.tensor(t))
 
 
 def test_mirror_net_is_exactly_swap_symmetric_and_takes_branch_1_at_symmetric_states() -> None:
@@ -429,9 +428,7 @@ def test_mirror_net_is_exactly_swap_symmetric_and_takes_branch_1_at_symmetric_st
     np.testing.assert_allclose(ValueModelSet([model]).values(tie[None], t[None])[0], tie_heads[:, 0].numpy(), rtol=1e-9)
 
 
-def test_mirror_needs_branches_and_a_symmetric_theta_pair_and_mixes_with_other_models_in_a_set() -> None:
-    with pytest.raises(ValueError, match="mirror needs branches=True"):
-        ArchConfig(baseline=False, bounded=True, mirror=True)
+def test_mirror_needs_a_symmetric_theta_pair_and_mixes_with_other_models_in_a_set() -> None:
     with pytest.raises(ValueError, match="θ1 = θ2"):
         ValueNetwork(theta_pair("a_na"), DEFAULT_PARAMS, ARCH_PRESETS["branched_mirror"], NORM)
     # mirror models (a_a, na_na) and plain branched ones (a_na, na_a) in one set: each gives what it gives alone
@@ -444,7 +441,7 @@ def test_mirror_needs_branches_and_a_symmetric_theta_pair_and_mixes_with_other_m
     for p, m in enumerate(models):
         np.testing.assert_allclose(vs[p], ValueModelSet([m]).values(x[None], t[None])[0], rtol=1e-12, atol=1e-9)
     with pytest.raises(ValueError, match="share an architecture"):
-        ValueModelSet([models[0], _wild_bounded(3, "bounded")])
+        ValueModelSet([models[0], _model_hidden("a_na", 8)])
 
 
 def test_swap_twin_is_the_mirror_pair_read_with_the_cars_swapped(tmp_path) -> None:
@@ -494,39 +491,29 @@ def test_swap_twin_needs_a_mixed_pair() -> None:
         dataclasses.replace(ARCH_PRESETS["branched_mirror"], swapped=True)
 
 
-def test_branches_need_the_bounded_arch_and_a_positive_width() -> None:
-    with pytest.raises(ValueError, match="bounded=True"):
-        ArchConfig(branches=True)
-    with pytest.raises(ValueError, match="branch_width"):
-        ArchConfig(baseline=False, bounded=True, branches=True, branch_width=0.0)
-    # files written before the field existed are single-headed
-    arch = ArchConfig.from_dict({k: v for k, v in ARCH_PRESETS["bounded"].to_dict().items() if "branch" not in k})
-    assert arch == ARCH_PRESETS["bounded"] and arch.n_outputs == 2
-
-
-def test_bounded_arch_needs_positive_scale_and_no_second_baseline() -> None:
+def test_branch_width_and_sizes_must_be_valid_and_the_scale_positive() -> None:
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="branch_width"):
+            ArchConfig(branch_width=bad)
+    with pytest.raises(ValueError, match="hidden and depth"):
+        ArchConfig(hidden=0)
     with pytest.raises(ValueError, match="v_scale > 0"):
-        ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS["bounded"], dataclasses.replace(NORM, v_scale=(1.0, 0.0)))
-    with pytest.raises(ValueError, match="baseline=False"):
-        ArchConfig(bounded=True)
+        ValueNetwork((1.0, 5.0), DEFAULT_PARAMS, ARCH_PRESETS["branched"], dataclasses.replace(NORM, v_scale=(1, 0)))
 
 
-def test_bounded_normalisation_maps_output_zero_to_the_mean_penalty() -> None:
+def test_normalisation_maps_output_zero_to_the_mean_penalty() -> None:
     x, t = _states(50)
     penalty = np.abs(np.random.default_rng(0).normal(size=(50, 2))) * [30.0, 5.0]
-    norm = Normalisation.fit(x, t, penalty, "linear", bounded=True)
+    norm = Normalisation.fit(x, t, penalty)
     np.testing.assert_allclose(np.array(norm.v_scale) * np.log1p(np.exp(norm.v_shift)), penalty.mean(0), rtol=1e-12)
-
-
-def test_shipped_arch_files_load_unbounded() -> None:
-    """Metadata without a "bounded" key (every shipped model) is the unbounded architecture it was trained as."""
-    arch = ArchConfig.from_dict({k: v for k, v in ArchConfig().to_dict().items() if k != "bounded"})
-    assert arch == ARCH_PRESETS["default"] and not arch.bounded and arch.baseline
+    w = np.random.default_rng(1).uniform(0.1, 2.0, 50)
+    weighted = Normalisation.fit(x, t, penalty, w)
+    np.testing.assert_allclose(weighted.v_scale, (w[:, None] * penalty).sum(0) / w.sum(), rtol=1e-12)
 
 
 # -------------------------------------------------------------------------- sets by seed
 def test_seed_sets_load_from_their_directories(tmp_path, monkeypatch) -> None:
-    import agents.value_net as vn
+    import agents.value_net.io as vn
 
     for k, name in enumerate(THETA_PAIRS):
         _model(name, seed=k).save(tmp_path / f"{name}.pt")
@@ -547,12 +534,12 @@ def test_seed_sets_load_from_their_directories(tmp_path, monkeypatch) -> None:
 
 
 def test_torch_softplus_is_twice_differentiable_without_nan_and_matches_numpy() -> None:
-    """The co-state loss differentiates the bounded architecture's softplus twice: torch's logaddexp gives NaN
+    """The co-state loss differentiates the penalty's softplus twice: torch's logaddexp gives NaN
     there below about −88 in float32; the floor keeps the values (numpy's logaddexp) and the slopes σ(a), σ'(a)."""
-    from agents.value_net import SOFTPLUS_FLOOR, _TorchOps
+    from agents.value_net import SOFTPLUS_FLOOR, TorchOps
 
     a = torch.tensor([-300.0, -90.0, -60.0, -20.0, -1.0, 0.0, 1.0, 20.0, 90.0], requires_grad=True)
-    y = _TorchOps.softplus(a)
+    y = TorchOps.softplus(a)
     (g,) = torch.autograd.grad(y.sum(), a, create_graph=True)
     (gg,) = torch.autograd.grad(g.sum(), a)
     assert torch.isfinite(gg).all()
@@ -563,3 +550,59 @@ def test_torch_softplus_is_twice_differentiable_without_nan_and_matches_numpy() 
     np.testing.assert_allclose(g.detach().numpy()[above], sig[above], rtol=1e-5, atol=1e-30)
     np.testing.assert_allclose(gg.numpy()[above], (sig * (1 - sig))[above], rtol=1e-4, atol=1e-30)
     assert (g.detach().numpy()[~above] == 0).all() and (gg.numpy()[~above] == 0).all()
+
+
+# ------------------------------------------------------------------ shipped values, files, layering
+SHIPPED_X0_VALUE_BOUND = 0.015
+"""Pooled value relative MAE at the test split's x0 that every shipped network stays within (value-report's test
+split errors of the three seeds are 0.1–0.7 %)."""
+
+
+@pytest.mark.skipif(not (MODEL_DIR / "a_a.pt").is_file(), reason="no shipped models in agents/models yet")
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_shipped_models_give_the_certified_values_at_the_test_x0(seed: int) -> None:
+    """The batched float64 path the agents use, at the certified equilibria's x0 (t = 0) of the test split, one
+    batch for all four θ pairs: within the networks' known accuracy of the data set's values."""
+    from training.dataset.format import load_split
+
+    data = ROOT / "data" / "nash"
+    if not (data / "manifest.json").is_file():
+        pytest.skip("no data set in data/nash")
+    tests = [load_split(data, theta, "test") for theta in THETA_PAIRS]
+    x = np.stack([d.x[d.t == 0.0] for d in tests]).astype(np.float64)  # (4, 36, 4): every test x0
+    value = np.stack([d.value[d.t == 0.0] for d in tests]).astype(np.float64)
+    got = load_value_models(seed=seed).values(x, np.zeros(x.shape[:2]))
+    for p, theta in enumerate(THETA_PAIRS):
+        rel = np.abs(got[p] - value[p]).sum() / np.abs(value[p]).sum()
+        assert rel <= SHIPPED_X0_VALUE_BOUND, (seed, theta, rel)
+
+
+def test_a_failed_save_leaves_the_old_model_and_no_temporary_file(tmp_path, monkeypatch) -> None:
+    """A save that dies half-way (here torch.save after writing some bytes) keeps the previous model whole, and
+    leaves no temporary file behind; two models saved into one directory never share a temporary name."""
+    old = _model("a_a", seed=1)
+    path = old.save(tmp_path / "a_a.pt")
+    before = path.read_bytes(), path.with_suffix(".json").read_bytes()
+
+    def dies(obj, fh, *args, **kwargs):
+        fh.write(b"half a model")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", dies)
+    with pytest.raises(OSError, match="disk full"):
+        _model("a_a", seed=2).save(path)
+    assert (path.read_bytes(), path.with_suffix(".json").read_bytes()) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_a.json", "a_a.pt"]
+    monkeypatch.undo()
+    x, t = _states(20)
+    np.testing.assert_array_equal(load_value_model("a_a", tmp_path)(x, t), old(x, t))
+
+
+def test_the_library_never_imports_the_pipelines() -> None:
+    """agents (the library) writes its files without importing training (the pipelines build on it)."""
+    code = (
+        "import sys, agents.value_net, agents.atomic\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'training'))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, cwd=ROOT).stdout
+    assert out.strip() == "[]"

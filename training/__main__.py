@@ -26,9 +26,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "solve": ("training.dataset.generate", "solve one Nash equilibrium (BVP) from an initial state and print it"),
     "generate": ("training.dataset.generate", "generate the Nash data set (certified equilibria) of the θ pairs"),
     "gradients": ("training.dataset.gradients", "value-gradient targets (∇ₓV, not the co-states) of the equilibria"),
-    "train": ("training.value_nets.train", "train the value network of a θ pair on the Nash data set"),
-    "value-report": ("training.value_nets.report", "accuracy of the value networks on the test split"),
-    "closed-loop": ("training.value_nets.report", "closed-loop check of the value networks against the equilibria"),
+    "train": ("training.value_nets.fit", "train the value network of a θ pair on the Nash data set"),
+    "value-report": ("training.value_nets.accuracy", "accuracy of the value networks on the test split"),
+    "closed-loop": (
+        "training.value_nets.closed_loop",
+        "closed-loop check of the value networks against the equilibria",
+    ),
     "aggregate": (
         "training.dataset.aggregate",
         "rounds of roll out -> solve at visited states -> retrain the value networks",

@@ -47,16 +47,9 @@ DEFAULT_OUT = "runs/aggregate"
 DEFAULT_SEED = 7
 """Root seed of the rounds' draws; differs from the visited-state test set's 1212 and training's 0."""
 LOG_FILE = "aggregate.json"
-TRAIN_DEFAULTS: dict[str, Any] = {
-    "costate_weight": 0.1,
-    "own_costate_weight": 5.0,
-    "lbfgs_steps": 1500,
-    "max_minutes": 8.0,
-    "case_balance": 0.5,
-}
-"""Training settings of every round: those the shipped rounds agg1 and agg2 were made with (round 2's states come
-from round 1's networks, so these stay fixed for the data set to regenerate). The shipped networks were then
-retrained on all rounds with ``training.value_nets.train.SHIPPED_SETTINGS`` (docs/value_networks.md)."""
+TRAIN_DEFAULTS: dict[str, Any] = {"recipe": "aggregate"}
+"""Training settings of every round: the ``aggregate`` recipe of :data:`training.value_nets.config.RECIPES`. The
+shipped networks were then retrained on all rounds with its ``shipped`` recipe."""
 
 
 def _default_visited() -> str:
@@ -92,8 +85,8 @@ class AggregateConfig:
     address: str | None = None
     """Ray cluster address (None: a local Ray instance)."""
     train: dict[str, Any] = field(default_factory=lambda: dict(TRAIN_DEFAULTS))
-    """Fields of :class:`training.value_nets.train.TrainConfig` (default :data:`TRAIN_DEFAULTS`; e.g. ``max_minutes``,
-    ``seed``); the architecture is TrainConfig's default (``bounded``), as when the shipped rounds were made."""
+    """Fields of :class:`training.value_nets.config.TrainConfig` on top of :data:`TRAIN_DEFAULTS` (e.g. ``max_minutes``,
+    ``seed``)."""
 
     def __post_init__(self) -> None:
         for name in ("rounds", "n_states", "workers"):
@@ -106,7 +99,7 @@ class AggregateConfig:
             raise ValueError(f"AggregateConfig.backend must be 'local' or 'ray' (got {self.backend!r})")
         if not self.t_max > 0:
             raise ValueError(f"AggregateConfig.t_max must be > 0 s (got {self.t_max!r})")
-        from training.value_nets.train import TrainConfig
+        from training.value_nets.config import TrainConfig
 
         known = set(TrainConfig.__dataclass_fields__) - {"theta", "data", "out", "splits"}
         unknown = sorted(set(self.train) - known)
@@ -246,20 +239,20 @@ def run_aggregate(config: AggregateConfig, params: GameParams = DEFAULT_PARAMS, 
 
 
 def round_trainings(config: AggregateConfig, round_dir: Path, splits: tuple[str, ...]) -> list[Any]:
-    """The :class:`~training.value_nets.train.TrainConfig` of every network a round still has to train.
+    """The :class:`~training.value_nets.config.TrainConfig` of every network a round still has to train.
 
     With ``swap_twin`` in ``config.train`` the run of the first pair of each mirror pair (a_na) also writes the
     other (na_a) as its swap twin, so that one is not trained; a twin missing beside its trained network (a run
     stopped between the two files) is written from it; a_a and na_na train without the flag.
     """
     from agents.value_net import load_value_model, model_path, swap_twin
-    from training.value_nets.train import TrainConfig
+    from training.value_nets.config import TrainConfig
 
     todo: list[Any] = []
     for theta in THETA_PAIRS:
         if model_path(theta, round_dir).is_file():
             continue
-        train = dict(config.train)
+        train = {**TRAIN_DEFAULTS, **config.train}
         mirror = mirror_theta_pair(theta)
         if train.get("swap_twin"):
             if mirror == theta:
@@ -274,14 +267,14 @@ def round_trainings(config: AggregateConfig, round_dir: Path, splits: tuple[str,
 
 
 def _train_one(args: tuple[Any, GameParams, bool]) -> tuple[str, float]:
-    from training.value_nets.train import run_train
+    from training.value_nets.fit import run_train
 
     config, params, progress = args
     return config.theta, float(run_train(config, params, progress=progress).metrics["train_seconds"])
 
 
 def train_networks(configs: list[Any], workers: int, params: GameParams, progress: bool) -> dict[str, float]:
-    """Train every :class:`~training.value_nets.train.TrainConfig` in ``configs``, ``workers`` at a time (one torch
+    """Train every :class:`~training.value_nets.config.TrainConfig` in ``configs``, ``workers`` at a time (one torch
     thread each, as the trainer sets); returns the training seconds by θ pair. Each run is seeded on its own,
     so ``workers`` changes nothing but the wall time (unless a run stops on its time budget, which depends on
     how fast the machine is)."""

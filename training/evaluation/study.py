@@ -12,7 +12,7 @@
    (e, e) − (ne, ne) social value; "it grows with ΔT" is tested on adjacent ΔT pairs, paired over x0.
 3. **Policies**: each car's share of steps with the correct estimate of the other's θ (= the correct
    policy), split by leader / trailer (:func:`intersection_env.game.first_to_zone`), per setting.
-4. **Closed loop** (:func:`training.value_nets.report.closed_loop_report`): complete information, argmax Q
+4. **Closed loop** (:func:`training.value_nets.closed_loop.closed_loop_report`): complete information, argmax Q
    on a 0.1 m/s² grid, at 0.01 s and at 0.05 s, both reward modes, per seed.
 
 Every p-value of items 1-2 is also given Holm-adjusted over the whole family of those tests.
@@ -195,7 +195,7 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
 def _closed_loop_task(task: dict[str, Any]) -> dict[str, Any]:
     """The closed-loop check of one seed, ΔT and θ pair under both reward modes (rows of ``closed_loop``)."""
     from agents.value_net import seed_model_dir
-    from training.value_nets.report import closed_loop_reports
+    from training.value_nets.closed_loop import closed_loop_reports
 
     config: StudyConfig = task["config"]
     grid = _grid(DEFAULT_PARAMS.u_min, DEFAULT_PARAMS.u_max, config.closed_loop_grid_step)

@@ -1,0 +1,486 @@
+"""Training of the value networks: ``python -m training train``.
+
+Fits one network per θ pair on a Nash data set (:mod:`training.value_nets.points`, loss
+:mod:`training.value_nets.loss`) with the run's :class:`~training.value_nets.config.TrainConfig`; without flags a
+run is the recipe of the shipped network of its θ pair. The config and metrics are saved beside the model
+(``<out>/<theta>.json``). The default ``--out`` is ``runs/value_nets`` under the current directory, never the
+shipped ``agents/models``; a directory that already holds a model of the θ pair is refused unless ``--force``.
+
+Optimiser: Adam (cosine decay, seeded minibatches) and then full-batch L-BFGS (strong-Wolfe line search) until the
+step or wall-clock budget is spent; validation on held-out training *cases* (never points of a case seen in
+training) decides early stopping and which state is kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from agents.value_net import ARCH_PRESETS, MODEL_DIR, Normalisation, ValueModel, ValueNetwork, model_path, swap_twin
+from intersection_env.game import free_value
+from intersection_env.params import DEFAULT_PARAMS, GameParams, mirror_theta_pair, theta_pair
+from training.dataset.format import TrajectoryData, default_data_dir
+from training.errors import CLIError
+from training.value_nets.accuracy import accuracy, cli_thetas
+from training.value_nets.config import DEFAULT_OUT, RECIPES, TrainConfig
+from training.value_nets.loss import objective, supervised_loss
+from training.value_nets.points import fit_points
+
+__all__ = [
+    "LBFGS_OVERFLOW_LOSS",
+    "LBFGS_RESTARTS",
+    "TrainResult",
+    "register",
+    "run_model_paths",
+    "run_train",
+    "selected_accuracy",
+    "train_value_model",
+]
+
+
+@dataclass
+class TrainResult:
+    """Outcome of :func:`train_value_model`."""
+
+    model: ValueModel
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+
+def train_value_model(
+    config: TrainConfig,
+    params: GameParams = DEFAULT_PARAMS,
+    data: TrajectoryData | None = None,
+    progress: bool = True,
+    mirror_data: TrajectoryData | None = None,
+) -> TrainResult:
+    """Fit the value network of ``config.theta`` (does not save; see :func:`run_train`).
+
+    Parameters
+    ----------
+    config : TrainConfig
+        The run's hyper-parameters.
+    params : GameParams
+        Game constants; the data set must have been made under them.
+    data : TrajectoryData, optional
+        Training points; default the points of ``config.splits``
+        (:func:`~training.value_nets.points.load_training_data`).
+    mirror_data : TrajectoryData, optional
+        Extra training cases already mirrored into this θ pair (:func:`~training.value_nets.points.mirror`);
+        default, when ``config.mirror``, the mirrored splits of the mirror θ pair (θ2, θ1) from ``config.data``.
+    progress : bool
+        Show a tqdm bar.
+
+    Returns
+    -------
+    TrainResult
+        The model (best validation state) and metrics: losses, the accuracy of :func:`selected_accuracy` on the
+        training and validation points, steps, seconds.
+    """
+    torch.set_num_threads(config.threads)
+    start = time.perf_counter()
+    points = fit_points(config, params, data, mirror_data)
+    train, val, scales = points.train, points.val, points.scales
+    arch = config.arch_config()
+    # the MLP fits the penalty V_free − V ≥ 0; scale its outputs to it
+    target = free_value(train["x"].numpy(), train["t"].numpy(), params) - train["value"].numpy().astype(np.float64)
+    weights = train["w"].numpy() if "w" in train else None
+    norm = Normalisation.fit(train["x"].numpy(), train["t"].numpy(), target, weights)
+    gen = torch.Generator().manual_seed(config.seed)
+    budget = 60.0 * config.max_minutes
+    n = int(train["t"].shape[0])
+    net = ValueNetwork(theta_pair(config.theta), params, arch, norm, generator=gen)
+    metrics: dict[str, Any] = fit_values(net, train, val, scales, config, gen, start + budget, progress)
+    model = ValueModel(config.theta, net)
+    metrics |= {
+        "train_seconds": time.perf_counter() - start,
+        "n_train_cases": points.n_train_cases,
+        "n_val_cases": points.n_val_cases,
+        "n_mirror_cases": points.n_mirror_cases,
+        "n_train_points": int(points.train_all["t"].shape[0]),
+        "n_fit_points": n,
+        "loss_scales": {"s_v2": scales[0], "s_lambda2": scales[1]},
+        "train": selected_accuracy(model, points.train_all),
+    }
+    if points.val_all is not None:
+        metrics["val"] = selected_accuracy(model, points.val_all)
+    model.metadata = {"train_config": asdict(config), "metrics": metrics}
+    return TrainResult(model, metrics)
+
+
+def fit_values(
+    net: ValueNetwork,
+    train: dict[str, torch.Tensor],
+    val: dict[str, torch.Tensor] | None,
+    scales: tuple[float, float],
+    config: TrainConfig,
+    gen: torch.Generator,
+    deadline: float,
+    progress: bool,
+) -> dict[str, Any]:
+    """Adam (cosine lr, minibatches drawn from ``gen``) then full-batch L-BFGS (:func:`polish_lbfgs`) on the loss,
+    until ``config`` limits or the ``time.perf_counter`` ``deadline`` [s]; leaves ``net`` at its best validation
+    state. Returns the step counts, the kept state's step and validation loss, the stop reason and the history."""
+    s_v2, s_l2 = scales
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr)
+    lr_min = config.lr * config.lr_final_fraction
+    n = train["t"].shape[0]
+    best = (math.inf, None, 0)
+    history: list[dict[str, float]] = []
+    bar = tqdm(range(config.epochs), desc=f"train {config.theta}", disable=not progress, file=sys.stderr)
+    step = 0
+    stop_reason = "epochs"
+    for step in bar:
+        frac = step / max(config.epochs - 1, 1)
+        for group in opt.param_groups:
+            group["lr"] = lr_min + 0.5 * (config.lr - lr_min) * (1.0 + math.cos(math.pi * frac))
+        if config.batch_size and config.batch_size < n:
+            idx = torch.randint(0, n, (config.batch_size,), generator=gen)
+            batch = {k: v[idx] for k, v in train.items()}
+        else:
+            batch = train
+        opt.zero_grad(set_to_none=True)
+        loss, lv, ll = objective(net, batch, scales, config)
+        if torch.isfinite(loss):  # a minibatch whose loss or gradient is not finite is skipped, never applied
+            loss.backward()
+            if finite_grads(net):
+                opt.step()
+        last = step % config.val_every == 0 or step == config.epochs - 1
+        if last:
+            if val is not None:
+                vl = supervised_loss(net, val, s_v2, s_l2, config.costate_weight, False, config.own_costate_weight)[0]
+                vloss = float(vl.detach())
+            else:
+                vloss = float(loss.detach())
+            history.append(
+                {
+                    "step": step,
+                    "loss": float(loss.detach()),
+                    "value_loss": float(lv.detach()),
+                    "costate_loss": float(ll.detach()),
+                    "val_loss": vloss,
+                }
+            )
+            if vloss < best[0]:
+                best = (vloss, {k: v.detach().clone() for k, v in net.state_dict().items()}, step)
+            bar.set_postfix(loss=f"{float(loss.detach()):.2e}", val=f"{vloss:.2e}", best=f"{best[0]:.2e}")
+            if step - best[2] >= config.patience:
+                stop_reason = "early stopping"
+                break
+        if time.perf_counter() > deadline:
+            stop_reason = "time budget"
+            break
+    bar.close()
+    if best[1] is not None:
+        net.load_state_dict(best[1])
+    lbfgs_done = 0
+    if config.lbfgs_steps and stop_reason != "time budget":
+        best, lbfgs_done, lbfgs_stop = polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress)
+        if lbfgs_stop is not None:
+            stop_reason = lbfgs_stop
+    if best[1] is not None:
+        net.load_state_dict(best[1])
+    return {
+        "steps": step + 1,
+        "lbfgs_steps": lbfgs_done,
+        "best_step": best[2],  # Adam step of the kept state; negative: after that many L-BFGS iterations
+        "best_val_loss": best[0],
+        "stop_reason": stop_reason,
+        "history": history[-50:],
+    }
+
+
+LBFGS_RESTARTS = 3
+"""How often L-BFGS restarts from the best state, with its step halved, after a chunk ends non-finite."""
+LBFGS_OVERFLOW_LOSS = 1e30
+"""What the L-BFGS closure reports for a trial point whose loss is not finite."""
+
+
+def finite_grads(net: torch.nn.Module) -> bool:
+    """Whether every gradient ``net`` holds is finite."""
+    return all(bool(torch.isfinite(p.grad).all()) for p in net.parameters() if p.grad is not None)
+
+
+def polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress):
+    """Full-batch L-BFGS after Adam, in chunks of ``val_every`` iterations with a validation check each.
+
+    A trial point whose loss or gradient is not finite is reported to the line search as
+    :data:`LBFGS_OVERFLOW_LOSS` without slope, so the search shrinks the step. A chunk that still ends with
+    a non-finite loss or non-finite weights is undone: the net goes back to the best state so far and L-BFGS
+    starts afresh with half the step, at most :data:`LBFGS_RESTARTS` times. ``best`` = (validation loss, state,
+    step) so far; entries are appended to ``history``. Returns ``(best, iterations, reason)``, ``reason`` None
+    when the iterations ran out as configured.
+    """
+    s_v2, s_l2 = scales
+    c = config.costate_weight
+
+    def new_optimiser(lr: float) -> torch.optim.LBFGS:
+        return torch.optim.LBFGS(
+            net.parameters(), lr=lr, max_iter=config.val_every, history_size=50, line_search_fn="strong_wolfe"
+        )
+
+    def closure():
+        opt.zero_grad(set_to_none=True)
+        loss = objective(net, train, scales, config)[0]
+        if torch.isfinite(loss):
+            loss.backward()
+            if finite_grads(net):
+                return loss
+        # a trial point of the line search whose loss or gradient is not finite: a huge loss with no slope makes
+        # the strong-Wolfe search shrink the step (its sufficient-decrease test fails) instead of taking NaN
+        opt.zero_grad(set_to_none=True)
+        return loss.new_tensor(LBFGS_OVERFLOW_LOSS)
+
+    lr, restarts, reason = 1.0, 0, None
+    opt = new_optimiser(lr)
+    done = 0
+    bar = tqdm(total=config.lbfgs_steps, desc=f"L-BFGS {config.theta}", disable=not progress, file=sys.stderr)
+    while done < config.lbfgs_steps:
+        if time.perf_counter() >= deadline:
+            reason = f"time budget after {done} L-BFGS iterations"
+            break
+        loss = float(opt.step(closure).detach())
+        done += config.val_every
+        bar.update(config.val_every)
+        weights_ok = all(bool(torch.isfinite(p).all()) for p in net.parameters())
+        if not (math.isfinite(loss) and weights_ok):
+            if best[1] is not None:
+                net.load_state_dict(best[1])
+            if restarts == LBFGS_RESTARTS:
+                what = "weights" if math.isfinite(loss) else "loss"
+                reason = f"L-BFGS non-finite {what} after {done} iterations ({restarts} restarts)"
+                break
+            restarts += 1
+            lr *= 0.5
+            opt = new_optimiser(lr)
+            history.append({"step": -done, "loss": None, "val_loss": None, "lbfgs_restart_lr": lr})
+            continue
+        if val is not None:
+            vloss = float(supervised_loss(net, val, s_v2, s_l2, c, False, config.own_costate_weight)[0].detach())
+        else:
+            vloss = loss
+        history.append({"step": -done, "loss": loss, "val_loss": vloss})
+        bar.set_postfix(loss=f"{loss:.2e}", val=f"{vloss:.2e}", best=f"{best[0]:.2e}")
+        if vloss < best[0]:
+            best = (vloss, {k: v.detach().clone() for k, v in net.state_dict().items()}, -done)
+    bar.close()
+    return best, done, reason
+
+
+def selected_accuracy(model: ValueModel, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+    """:func:`~training.value_nets.accuracy.accuracy` of ``model`` on the points of ``batch`` whose equilibrium is
+    the game's selection (``batch["selected"]``; all points without it): the network's value is that one's."""
+    if "selected" in batch:
+        batch = {k: v[batch["selected"]] for k, v in batch.items()}
+    return accuracy(model, batch["x"].numpy(), batch["t"].numpy(), batch["value"].numpy(), batch["costate"].numpy())
+
+
+def run_model_paths(theta: str, out: str | Path, twin: bool) -> list[Path]:
+    """The model files a training run of θ pair ``theta`` writes into ``out``: ``<theta>.pt``, and with ``twin``
+    (``TrainConfig.swap_twin``) its mirror pair's after it (:func:`agents.value_net.model_path`)."""
+    names = [theta] + ([mirror_theta_pair(theta)] if twin else [])
+    return [model_path(name, out) for name in names]
+
+
+def run_train(
+    config: TrainConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True, force: bool = False
+) -> TrainResult:
+    """Train and save ``<config.out>/<theta>.pt`` (+ ``.json`` with config and metrics), and with
+    ``config.swap_twin`` the mirror pair's ``<twin>.pt`` beside it (:func:`~intersection_env.params.mirror_theta_pair`).
+
+    An existing file is replaced only with ``force``; otherwise ``FileExistsError`` before training.
+    """
+    paths = run_model_paths(config.theta, config.out, config.swap_twin)
+    for path in paths:
+        if path.exists() and not force:
+            raise FileExistsError(f"{path} already holds a model of {path.stem}; pass force=True to replace it")
+    result = train_value_model(config, params, progress=progress)
+    result.model.save(paths[0])
+    if config.swap_twin:
+        swap_twin(result.model).save(paths[1])
+    return result
+
+
+# ------------------------------------------------------------------------ command line
+def _split_weight_arg(text: str) -> tuple[str, float]:
+    """``SPLIT=W`` → (name, W); which weights are accepted is :class:`TrainConfig`'s to say."""
+    name, sep, weight = text.partition("=")
+    try:
+        if sep and name:
+            return name, float(weight)
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"expected SPLIT=W with W a number, e.g. train=10 (got {text!r})")
+
+
+def _number(strict: bool):
+    """An argparse type: a finite float, > 0 (``strict``) or ≥ 0."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not (math.isfinite(value) and (value > 0 if strict else value >= 0)):
+            raise argparse.ArgumentTypeError(f"expected a finite number {'>' if strict else '>='} 0 (got {text!r})")
+        return value
+
+    return parse
+
+
+def _written(config: TrainConfig) -> set[str]:
+    """The θ pairs whose model ``config``'s run writes."""
+    return {config.theta} | ({mirror_theta_pair(config.theta)} if config.swap_twin else set())
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    thetas = cli_thetas(args.theta)
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"--out {out} is a file; give a directory for the <theta>.pt models")
+    overrides = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name, None) is not None}
+    todo: list[TrainConfig] = []
+    for theta in thetas:  # every refusal before any training
+        if any(theta in _written(c) for c in todo):
+            continue  # a run already planned writes it
+        try:
+            config = TrainConfig(**{**overrides, "theta": theta})
+            trainer = RECIPES[config.recipe].twins.get(theta)
+            if trainer is not None:  # the recipe makes this model as another pair's swap twin
+                by_trainer = TrainConfig(**{**overrides, "theta": trainer})
+                if by_trainer.swap_twin:
+                    print(f"{theta}: written by the {trainer} run as its swap twin")
+                    config = by_trainer
+        except ValueError as exc:
+            raise CLIError(str(exc)) from None
+        if any(_written(config) & _written(c) for c in todo):
+            continue
+        paths = run_model_paths(config.theta, out, config.swap_twin)
+        there = [p for p in paths if p.exists()]
+        if there and args.skip_existing and len(there) == len(paths):
+            print(f"{config.theta}: {', '.join(map(str, there))} exist(s), skipped (--skip-existing)")
+        elif there and not args.force:
+            raise CLIError(
+                f"{there[0]} already holds a model; pass --force to replace it"
+                + ("" if config.swap_twin else ", --skip-existing to keep it")
+                + ", or another --out"
+            )
+        else:
+            todo.append(config)
+    for config in todo:
+        try:
+            result = run_train(config, progress=not args.no_progress, force=True)
+        except (ValueError, FileNotFoundError) as exc:
+            raise CLIError(str(exc)) from None
+        m = result.metrics
+        val = m.get("val", m["train"])
+        paths = run_model_paths(config.theta, config.out, config.swap_twin)
+        twin = f" and {paths[1]} (its swap twin)" if config.swap_twin else ""
+        print(
+            f"{config.theta}: {m['train_seconds']:.0f} s, {m['steps']} steps ({m['stop_reason']}), validation "
+            f"value rel MAE {100 * val['value_rel_mae']:.2f} %, co-state rel err "
+            f"{100 * val['costate_rel_err']:.2f} % -> {paths[0]}{twin}"
+        )
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``train``."""
+    p = subparsers.add_parser("train", help="train the value networks on a Nash data set")
+    recipe = "default: the recipe's for the θ pair"
+    p.add_argument(
+        "--theta",
+        action="append",
+        help="θ pair: a name (a_na), two names (a,na) or two numbers (1,5); repeatable; default all four",
+    )
+    p.add_argument(
+        "--recipe",
+        choices=tuple(RECIPES),
+        default=TrainConfig.recipe,
+        help=f"what every flag not given defaults to (default {TrainConfig.recipe}: the run that made the shipped "
+        "network of each θ pair; aggregate: an aggregation round's)",
+    )
+    p.add_argument(
+        "--data", default=str(default_data_dir()), help="Nash data-set directory (default: the shipped data/nash)"
+    )
+    p.add_argument(
+        "--out",
+        default=DEFAULT_OUT,
+        help=f"output directory (default {DEFAULT_OUT}; the shipped models are in {MODEL_DIR})",
+    )
+    p.add_argument("--arch", choices=tuple(ARCH_PRESETS), help=f"architecture ({recipe}; branched_mirror: θ1 = θ2)")
+    p.add_argument("--hidden", type=int, help="override the architecture's hidden width (default 32)")
+    p.add_argument("--epochs", type=int, help=f"max Adam steps (default {TrainConfig.epochs})")
+    p.add_argument("--lbfgs-steps", dest="lbfgs_steps", type=int, help=f"L-BFGS iterations after Adam ({recipe})")
+    p.add_argument("--lr", type=_number(True), help=f"Adam learning rate (default {TrainConfig.lr})")
+    p.add_argument("--costate-weight", dest="costate_weight", type=_number(False), help=f"C ({recipe})")
+    p.add_argument(
+        "--own-costate-weight",
+        dest="own_costate_weight",
+        type=_number(True),
+        help=f"extra weight of λ1[v1], λ2[v2] (what the controls are made of) in the gradient error ({recipe})",
+    )
+    p.add_argument(
+        "--value-gradient",
+        dest="value_gradient",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="fit the gradients to the equilibria's value gradients (`python -m training gradients`), not λ "
+        f"({recipe})",
+    )
+    p.add_argument(
+        "--case-balance",
+        dest="case_balance",
+        type=_number(False),
+        help=f"p: weight each case's points by (its mean V² + the median)^-p ({recipe})",
+    )
+    p.add_argument(
+        "--split-weight",
+        dest="split_weights",
+        type=_split_weight_arg,
+        nargs="+",
+        metavar="SPLIT=W",
+        help=f"extra weight of a split's cases, e.g. train=10, 1 for splits not named ({recipe})",
+    )
+    p.add_argument(
+        "--batch-size", dest="batch_size", type=int, help=f"Adam minibatch (default {TrainConfig.batch_size})"
+    )
+    p.add_argument("--max-minutes", dest="max_minutes", type=_number(True), help=f"time budget [min] ({recipe})")
+    p.add_argument("--seed", type=int, help="seed of weights, validation split and minibatches (default 0)")
+    p.add_argument("--threads", type=int, help=f"torch CPU threads of the run ({recipe})")
+    p.add_argument("--splits", nargs="+", help=f"data-set splits to train on, concatenated ({recipe})")
+    p.add_argument(
+        "--time-stride", dest="time_stride", type=int, help=f"fit every n-th point of each trajectory ({recipe})"
+    )
+    p.add_argument(
+        "--keep-resolved",
+        dest="drop_resolved",
+        action="store_false",
+        default=None,
+        help="also fit the points where a car has passed (the learnt part is gated off there)",
+    )
+    p.add_argument(
+        "--no-mirror", dest="mirror", action="store_false", default=None, help="no car-swapped cases of the mirror pair"
+    )
+    p.add_argument(
+        "--swap-twin",
+        dest="swap_twin",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help=f"(a_na, na_a) train one network and write the mirror pair's model as it with the cars swapped ({recipe})",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    existing = p.add_mutually_exclusive_group()
+    existing.add_argument(
+        "--skip-existing", action="store_true", help="resume: leave θ pairs whose model already exists in --out"
+    )
+    existing.add_argument("--force", action="store_true", help="replace models that already exist in --out")
+    p.set_defaults(func=_cmd_train)
