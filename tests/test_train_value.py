@@ -432,7 +432,7 @@ def test_max_minutes_must_be_a_finite_positive_number(tmp_path, capsys, bad: str
     out = tmp_path / "models"
     assert main(["train", "--theta", "a_a", "--out", str(out), f"--max-minutes={bad}"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: --max-minutes:") and "finite number > 0" in err and err.count("\n") == 1
+    assert err.startswith("error: --max-minutes:") and "number > 0" in err and repr(bad) in err and err.count("\n") == 1
     assert not out.exists()
     if bad != "soon":
         with pytest.raises(ValueError, match="max_minutes must be a finite number > 0"):

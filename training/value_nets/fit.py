@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 from agents.value_net import ARCH_PRESETS, MODEL_DIR, Normalisation, ValueModel, ValueNetwork, model_path, swap_twin
 from intersection_env.game import free_value
 from intersection_env.params import DEFAULT_PARAMS, GameParams, mirror_theta_pair, theta_pair
+from training.cli import finite_float, positive_float
 from training.dataset.format import TrajectoryData, default_data_dir
 from training.errors import CLIError
 from training.value_nets.accuracy import accuracy, cli_thetas
@@ -321,21 +322,6 @@ def _split_weight_arg(text: str) -> tuple[str, float]:
     raise argparse.ArgumentTypeError(f"expected SPLIT=W with W a number, e.g. train=10 (got {text!r})")
 
 
-def _number(strict: bool):
-    """An argparse type: a finite float, > 0 (``strict``) or ≥ 0."""
-
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            value = math.nan
-        if not (math.isfinite(value) and (value > 0 if strict else value >= 0)):
-            raise argparse.ArgumentTypeError(f"expected a finite number {'>' if strict else '>='} 0 (got {text!r})")
-        return value
-
-    return parse
-
-
 def _written(config: TrainConfig) -> set[str]:
     """The θ pairs whose model ``config``'s run writes."""
     return {config.theta} | ({mirror_theta_pair(config.theta)} if config.swap_twin else set())
@@ -420,12 +406,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--hidden", type=int, help="override the architecture's hidden width (default 32)")
     p.add_argument("--epochs", type=int, help=f"max Adam steps (default {TrainConfig.epochs})")
     p.add_argument("--lbfgs-steps", dest="lbfgs_steps", type=int, help=f"L-BFGS iterations after Adam ({recipe})")
-    p.add_argument("--lr", type=_number(True), help=f"Adam learning rate (default {TrainConfig.lr})")
-    p.add_argument("--costate-weight", dest="costate_weight", type=_number(False), help=f"C ({recipe})")
+    p.add_argument("--lr", type=positive_float, help=f"Adam learning rate (default {TrainConfig.lr})")
+    p.add_argument("--costate-weight", dest="costate_weight", type=finite_float, help=f"C ({recipe})")
     p.add_argument(
         "--own-costate-weight",
         dest="own_costate_weight",
-        type=_number(True),
+        type=positive_float,
         help=f"extra weight of λ1[v1], λ2[v2] (what the controls are made of) in the gradient error ({recipe})",
     )
     p.add_argument(
@@ -439,7 +425,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--case-balance",
         dest="case_balance",
-        type=_number(False),
+        type=finite_float,
         help=f"p: weight each case's points by (its mean V² + the median)^-p ({recipe})",
     )
     p.add_argument(
@@ -453,7 +439,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--batch-size", dest="batch_size", type=int, help=f"Adam minibatch (default {TrainConfig.batch_size})"
     )
-    p.add_argument("--max-minutes", dest="max_minutes", type=_number(True), help=f"time budget [min] ({recipe})")
+    p.add_argument("--max-minutes", dest="max_minutes", type=positive_float, help=f"time budget [min] ({recipe})")
     p.add_argument("--seed", type=int, help="seed of weights, validation split and minibatches (default 0)")
     p.add_argument("--threads", type=int, help=f"torch CPU threads of the run ({recipe})")
     p.add_argument("--splits", nargs="+", help=f"data-set splits to train on, concatenated ({recipe})")
