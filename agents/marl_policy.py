@@ -34,6 +34,7 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
+from agents.atomic import atomic_write
 from intersection_env.params import (
     ACTION_TYPES,
     AGENTS,
@@ -280,14 +281,12 @@ class MARLPolicy:
     # ------------------------------------------------------------- persistence
     def save(self, directory: str | Path) -> Path:
         """Write ``policy.pt`` and ``policy.json`` into ``directory`` (created), each atomically; returns it."""
-        from training.io import atomic_write, atomic_write_text, strict_json
-
         directory = Path(directory)
         buf = io.BytesIO()  # serialised first: a failed write is then an OSError, the old file left whole
         torch.save(self.net.state_dict(), buf)
         atomic_write(directory / "policy.pt", buf.getvalue())
         meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, "config": self.config.to_dict()}
-        atomic_write_text(directory / "policy.json", strict_json(meta) + "\n")
+        atomic_write(directory / "policy.json", (json.dumps(meta, indent=1, allow_nan=False) + "\n").encode())
         return directory
 
     @classmethod
