@@ -704,7 +704,8 @@ def _train_parser_defaults(argv: list[str]):
 def test_default_output_is_outside_the_package(tmp_path, monkeypatch) -> None:
     """`train` without --out writes under the current directory, never into the shipped agents/models."""
     monkeypatch.chdir(tmp_path)
-    out = Path(_train_parser_defaults(["train"]).out).resolve()
+    configs = _cli_configs(monkeypatch, ["--theta", "a_a"])
+    out = Path(configs[0].out).resolve()
     assert out == (tmp_path / DEFAULT_OUT).resolve() and TrainConfig().out == DEFAULT_OUT
     assert MODEL_DIR.resolve() not in (out, *out.parents) and MODEL_DIR.parent.resolve() not in (out, *out.parents)
 
@@ -755,7 +756,7 @@ def test_swap_twin_run_writes_the_mirror_pair_beside_it(tmp_path, capsys) -> Non
     with pytest.raises(ValueError, match="swap_twin needs a θ pair with θ1 ≠ θ2"):
         TrainConfig(theta="a_a", swap_twin=True)
     assert main(["train", "--theta", "na_na", "--swap-twin", "--out", str(out)]) == 2
-    assert "swap_twin needs a θ pair with θ1 ≠ θ2" in capsys.readouterr().err
+    assert "error: --swap-twin: needs a θ pair with θ1 ≠ θ2" in capsys.readouterr().err
 
 
 def test_train_cli_theta_spellings_and_bad_theta(tmp_path, capsys) -> None:

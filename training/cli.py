@@ -49,6 +49,7 @@ THETA_HELP = f"a pair name ({', '.join(THETA_PAIRS)}), two names such as a,na, o
 """How a θ pair is written on the command line (car 1 first)."""
 
 _HELP, _TYPE, _FLAG, _METAVAR, _CHOICES = "cli_help", "cli_type", "cli_flag", "cli_metavar", "cli_choices"
+_SHOWN = "cli_shown"
 
 
 def option(
@@ -60,12 +61,15 @@ def option(
     metavar: str | None = None,
     choices: Sequence[Any] | None = None,
     default_factory: Callable[[], Any] | Any = dataclasses.MISSING,
+    shown: str | None = None,
 ) -> Any:
     """A dataclass field that is also a command-line flag (``--field-name`` unless ``flag`` is given).
 
-    ``type`` parses one command-line word (default: from the field's annotation); ``choices`` limits the words.
+    ``type`` parses one command-line word (default: from the field's annotation; a ``dict`` field needs one that
+    turns a word into a (key, value) pair); ``choices`` limits the words; ``shown`` is the default as the help
+    states it (default: the default's value), e.g. "the preset's" for a field that a preset fills in.
     """
-    meta = {_HELP: help, _TYPE: type, _FLAG: flag, _METAVAR: metavar, _CHOICES: choices}
+    meta = {_HELP: help, _TYPE: type, _FLAG: flag, _METAVAR: metavar, _CHOICES: choices, _SHOWN: shown}
     if default_factory is not dataclasses.MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -114,7 +118,8 @@ def add_config_arguments(
 
     The parsed value is ``None`` when the flag is not given, so :func:`config_from_args` leaves the dataclass's
     own default (or a preset's) in place. ``bool`` fields become ``--x`` / ``--no-x``; ``tuple[T, ...]`` fields
-    take one or more words; ``T | None`` fields take one word.
+    take one or more words; ``dict`` fields one or more words, each a (key, value) pair; ``T | None`` fields take
+    one word.
     """
     skip = set(skip)
     for field in dataclasses.fields(cls):
@@ -124,7 +129,8 @@ def add_config_arguments(
         default = field.default if field.default is not dataclasses.MISSING else None
         if field.default_factory is not dataclasses.MISSING:
             default = field.default_factory()
-        text = f"{field.metadata[_HELP]} (default: {_default_text(default)})"
+        shown = field.metadata.get(_SHOWN) or _default_text(default)
+        text = f"{field.metadata[_HELP]} (default: {shown})"
         kwargs: dict[str, Any] = {"dest": field.name, "default": None, "help": text}
         if field.metadata.get(_METAVAR):
             kwargs["metavar"] = field.metadata[_METAVAR]
@@ -138,6 +144,10 @@ def add_config_arguments(
             args = typing.get_args(tp)
             kwargs["type"] = word or _word_parser(args[0])
             kwargs["nargs"] = "+" if len(args) == 2 and args[1] is Ellipsis else len(args)
+        elif typing.get_origin(tp) is dict or tp is dict:
+            if word is None:
+                raise TypeError(f"{field.name}: a dict field needs option(type=...) giving a (key, value) pair")
+            kwargs["type"], kwargs["nargs"] = word, "+"
         else:
             kwargs["type"] = word or _word_parser(tp)
         parser.add_argument(flag_name(field), **kwargs)
@@ -154,14 +164,15 @@ def config_from_args(cls: type, args: argparse.Namespace, base: Any = None, **ex
         value = getattr(args, field.name, None)
         if value is not None and field.metadata.get(_HELP):
             tp, _ = _strip_optional(_annotation(cls, field))
-            given[field.name] = tuple(value) if typing.get_origin(tp) is tuple else value
+            origin = typing.get_origin(tp)
+            given[field.name] = tuple(value) if origin is tuple else dict(value) if dict in (origin, tp) else value
     given.update(extra)
     try:
         return dataclasses.replace(base, **given) if base is not None else cls(**given)
     except ValueError as err:
         message = str(err)
         for field in dataclasses.fields(cls):
-            if field.name in given and message.startswith((field.name, f"{field.name}:")):
+            if field.name in given and message.startswith((f"{field.name} ", f"{field.name}:")):
                 raise CLIError(f"{flag_name(field)}: {message.removeprefix(field.name).lstrip(': ')}") from None
         raise CLIError(message) from None
 

@@ -7,6 +7,7 @@ of T; ``recipe="aggregate"`` is the one every round of ``python -m training aggr
 
 from __future__ import annotations
 
+import argparse
 import copy
 import math
 from collections.abc import Mapping
@@ -15,6 +16,7 @@ from typing import Any
 
 from agents.value_net import ARCH_PRESETS, ArchConfig
 from intersection_env.params import THETA_PAIRS, parse_theta_pair, theta_pair
+from training.cli import option, positive_float, positive_int
 from training.dataset.format import default_data_dir
 
 __all__ = ["DEFAULT_OUT", "RECIPES", "RECIPE_FIELDS", "Recipe", "TrainConfig"]
@@ -126,87 +128,140 @@ the t = 0 grid's points unweighted, co-state targets, a shorter clock, one threa
 networks train side by side."""
 
 
+_RECIPE = "the recipe's for the θ pair"
+"""How the help of ``train`` states the default of a :data:`RECIPE_FIELDS` flag."""
+
+
+def _split_weight_word(text: str) -> tuple[str, float]:
+    """A ``--split-weight`` word ``SPLIT=W`` → (name, W); which weights are accepted is TrainConfig's to say."""
+    name, sep, weight = text.partition("=")
+    try:
+        if sep and name:
+            return name, float(weight)
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"expected SPLIT=W with W a number, e.g. train=10 (got {text!r})")
+
+
 @dataclass
 class TrainConfig:
     """Hyper-parameters of one value-network training run (saved beside the model).
 
     Fields left ``None`` (those of :data:`RECIPE_FIELDS`) are filled in from ``RECIPES[recipe]`` for ``theta``
-    when the config is made.
+    when the config is made. The fields with help text are the flags of ``python -m training train``
+    (:func:`training.cli.add_config_arguments`).
     """
 
     theta: str = "a_a"
-    """θ pair to train: any spelling :func:`~intersection_env.params.parse_theta_pair` accepts, kept as its name."""
-    recipe: str = "shipped"
+    """θ pair to train: any spelling :func:`~intersection_env.params.parse_theta_pair` accepts, kept as its name
+    (on the command line ``--theta``, which takes several)."""
+    recipe: str = option(
+        "shipped",
+        "the recipe that gives every flag below whose default is the recipe's: shipped, the run that made the "
+        "shipped network of each θ pair; aggregate, an aggregation round's",
+        choices=tuple(RECIPES),
+    )
     """Name of the recipe (:data:`RECIPES`) that gives the fields left ``None``."""
-    data: str = str(default_data_dir())
-    """Directory of the Nash data set."""
-    out: str = DEFAULT_OUT
-    """Directory to write ``<theta>.pt`` and ``<theta>.json`` to."""
-    arch: str | None = None
-    """Architecture: ``branched``, or ``branched_mirror`` (swap-symmetric; θ1 = θ2 only)
-    (:data:`agents.value_net.ARCH_PRESETS`)."""
-    hidden: int | None = None
-    """Override the architecture's hidden width (None: keep it)."""
-    costate_weight: float | None = None
-    """C: weight of the normalised gradient error against the normalised value error."""
-    own_costate_weight: float | None = None
-    """Extra weight of each car's own-velocity entry λ1[v1], λ2[v2] in the gradient error (1 = the plain
-    ‖∇ₓV̂ − λ‖²): the controls are made of exactly these, u_i = λ_i[v_i]/2, so argmax-Q play hinges on them."""
-    value_gradient: bool | None = None
-    """Fit ∇ₓV̂ to the equilibria's value gradients ∇ₓV (``python -m training gradients``) instead of their
-    co-states λ: in this game they differ where the cars interact (the other car's plan reacts to the state),
-    and decisions compare values at neighbouring states, i.e. use ∇ₓV."""
-    lr: float = 0.01
-    """Adam learning rate at the start."""
-    lr_final_fraction: float = 0.01
-    """The cosine schedule ends at lr · this."""
-    epochs: int = 1000
-    """Maximum number of Adam steps (minibatches of ``batch_size`` points)."""
-    lbfgs_steps: int | None = None
-    """L-BFGS iterations (strong-Wolfe line search, full batch) after Adam, to polish the fit; 0 = none."""
-    batch_size: int = 4096
-    """Points per Adam minibatch (drawn with the seeded generator); 0 = full batch."""
-    val_fraction: float = 0.15
-    """Fraction of the training *cases* held out for validation and early stopping."""
-    val_every: int = 20
-    """Evaluate the validation loss every this many steps."""
-    patience: int = 1000
-    """Stop after this many steps without a better validation loss."""
-    max_minutes: float | None = None
-    """Wall-clock budget of Adam + L-BFGS [min], finite and > 0; whichever limit comes first ends the run."""
-    seed: int = 0
-    """Seed of the weight initialisation, validation split and minibatch order."""
-    threads: int | None = None
-    """torch CPU threads of the run."""
-    certified_only: bool = True
-    """Train only on cases certified as equilibria."""
-    mirror: bool = True
-    """Add the training cases of the mirror θ pair (θ2, θ1) with the cars swapped
-    (:func:`training.value_nets.points.mirror`): exact equilibria of this pair that fill in the other side of the
-    offset training grid (never the test split). A ``branched_mirror`` network needs no copies: it learns each
-    case's mirror image from the case itself."""
-    time_stride: int | None = None
-    """Fit every this-many-th point of each trajectory (the data step is 0.01 s: neighbours are nearly the same
-    point); ``value-report`` uses every test point."""
-    splits: tuple[str, ...] | None = None
-    """Splits of the data set to train on, concatenated; the mirror cases are added for every one of them."""
-    case_balance: float | None = None
-    """p: weight every point by (m_c + m̃)^−p, m_c the mean ΣV² of its case and m̃ the median over the cases,
-    normalised to mean 1. p = 1 makes each trajectory count by its relative error, so the t = 0 grid's cases
-    (small values) are not drowned by the wide and aggregated starts (large ones); 0 weighs every point the same."""
-    split_weights: dict[str, float] | None = None
-    """Extra weight of every point of a split's cases, by split name (``{"train": 10}``: the t = 0 grid's
-    trajectories count ten times; 1 for splits not named), on top of ``case_balance``; weights are normalised to
+    data: str = option(str(default_data_dir()), "Nash data-set directory", shown="the shipped data/nash")
+    out: str = option(
+        DEFAULT_OUT,
+        "directory to write <theta>.pt and <theta>.json to (relative to the current directory; never the shipped "
+        "models)",
+    )
+    arch: str | None = option(
+        None,
+        "architecture: branched, or branched_mirror (swap-symmetric; θ1 = θ2 only)",
+        choices=tuple(ARCH_PRESETS),
+        shown=_RECIPE,
+    )
+    """See :data:`agents.value_net.ARCH_PRESETS`."""
+    hidden: int | None = option(None, "hidden width of the network", type=positive_int, shown="the architecture's")
+    costate_weight: float | None = option(
+        None, "C: weight of the normalised gradient error against the normalised value error", shown=_RECIPE
+    )
+    own_costate_weight: float | None = option(
+        None,
+        "extra weight of each car's own-speed entry λ1[v1], λ2[v2] (what the controls are made of) in the gradient "
+        "error; 1 = the plain error",
+        type=positive_float,
+        shown=_RECIPE,
+    )
+    """The controls are made of exactly these entries, u_i = λ_i[v_i]/2, so argmax-Q play hinges on them."""
+    value_gradient: bool | None = option(
+        None,
+        "fit the gradients to the equilibria's value gradients ∇V (`python -m training gradients` makes them), "
+        "not to their co-states λ",
+        shown=_RECIPE,
+    )
+    """In this game ∇ₓV and λ differ where the cars interact (the other car's plan reacts to the state), and
+    decisions compare values at neighbouring states, i.e. use ∇ₓV."""
+    lr: float = option(0.01, "Adam learning rate at the start", type=positive_float)
+    lr_final_fraction: float = option(0.01, "the cosine schedule ends at the learning rate times this")
+    epochs: int = option(1000, "maximum number of Adam steps (minibatches)", type=positive_int)
+    lbfgs_steps: int | None = option(
+        None, "full-batch L-BFGS iterations after Adam, to polish the fit; 0: none", shown=_RECIPE
+    )
+    """Strong-Wolfe line search."""
+    batch_size: int = option(4096, "points per Adam minibatch, drawn with the seeded generator; 0: full batch")
+    val_fraction: float = option(0.15, "fraction of the training cases held out for validation and early stopping")
+    val_every: int = option(20, "evaluate the validation loss every this many steps", type=positive_int)
+    patience: int = option(1000, "stop after this many steps without a better validation loss", type=positive_int)
+    max_minutes: float | None = option(
+        None,
+        "wall-clock budget of Adam + L-BFGS [min]; whichever limit comes first ends the run",
+        type=positive_float,
+        shown=_RECIPE,
+    )
+    seed: int = option(0, "seed of the weight initialisation, validation split and minibatch order")
+    threads: int | None = option(None, "torch CPU threads of the run", type=positive_int, shown=_RECIPE)
+    certified_only: bool = option(True, "train only on cases certified as equilibria")
+    mirror: bool = option(
+        True, "add the training cases of the mirror θ pair (θ2, θ1) with the cars swapped (never the test split)"
+    )
+    """:func:`training.value_nets.points.mirror`: exact equilibria of this pair that fill in the other side of the
+    offset training grid. A ``branched_mirror`` network needs no copies: it learns each case's mirror image from
+    the case itself."""
+    time_stride: int | None = option(
+        None, "fit every this-many-th point of each trajectory", type=positive_int, shown=_RECIPE
+    )
+    """The data step is 0.01 s: neighbours are nearly the same point; ``value-report`` uses every test point."""
+    splits: tuple[str, ...] | None = option(
+        None,
+        "splits of the data set to train on, concatenated; the mirror cases are added for every one of them",
+        shown=_RECIPE,
+    )
+    case_balance: float | None = option(
+        None,
+        "p: weight every point by (m_c + m̃)^−p, m_c the mean ΣV² of its case and m̃ the median over the cases; "
+        "0 weighs every point the same",
+        shown=_RECIPE,
+    )
+    """Normalised to mean 1. p = 1 makes each trajectory count by its relative error, so the t = 0 grid's cases
+    (small values) are not drowned by the wide and aggregated starts (large ones)."""
+    split_weights: dict[str, float] | None = option(
+        None,
+        "extra weight of every point of a split's cases, on top of the case balance, e.g. train=10 (1 for splits "
+        "not named)",
+        type=_split_weight_word,
+        flag="--split-weight",
+        metavar="SPLIT=W",
+        shown=_RECIPE,
+    )
+    """By split name (``{"train": 10}``: the t = 0 grid's trajectories count ten times); weights are normalised to
     mean 1 over the training points, and validation points are weighted alike."""
-    swap_twin: bool | None = None
-    """(θ1 ≠ θ2) also write the model of the mirror pair (θ2, θ1): the same network read with the cars swapped
-    (:func:`agents.value_net.swap_twin`). Swapping the cars maps one pair's game onto the other's, so with
+    swap_twin: bool | None = option(
+        None,
+        "(θ1 ≠ θ2) also write the mirror pair's model: the same network read with the cars swapped",
+        shown=_RECIPE,
+    )
+    """:func:`agents.value_net.swap_twin`. Swapping the cars maps one pair's game onto the other's, so with
     ``mirror`` both pairs' networks would be fitted to the same points; one run then serves both, and they agree
     exactly (V̂_(θ2,θ1)(x) = swap V̂_(θ1,θ2)(swap x))."""
-    drop_resolved: bool = True
-    """Leave out points where the learnt part's gate (1 − p1)(1 − p2) is below 1e-6: there V̂ is the free value
-    whatever the weights, so those points add cost to every step but nothing to the gradient (about two thirds of
-    each trajectory, after a car has passed)."""
+    drop_resolved: bool = option(
+        True, "leave out the points where a car has passed (the learnt part is gated off there)"
+    )
+    """Points where the gate (1 − p1)(1 − p2) is below 1e-6: there V̂ is the free value whatever the weights, so
+    those points add cost to every step but nothing to the gradient (about two thirds of each trajectory)."""
 
     def __post_init__(self) -> None:
         self.theta = parse_theta_pair(self.theta)[0]
@@ -234,8 +289,9 @@ class TrainConfig:
         for name in ("epochs", "val_every", "patience", "threads", "time_stride"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1 (got {getattr(self, name)})")
-        if self.batch_size < 0 or self.lbfgs_steps < 0:
-            raise ValueError(f"batch_size and lbfgs_steps must be >= 0 (got {self.batch_size}, {self.lbfgs_steps})")
+        for name in ("batch_size", "lbfgs_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 (got {getattr(self, name)})")
         self.splits = (self.splits,) if isinstance(self.splits, str) else tuple(self.splits)
         if not self.splits:
             raise ValueError("splits must name at least one split of the data set (e.g. train)")

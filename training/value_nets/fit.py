@@ -17,7 +17,7 @@ import argparse
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -25,13 +25,13 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from agents.value_net import ARCH_PRESETS, MODEL_DIR, Normalisation, ValueModel, ValueNetwork, model_path, swap_twin
+from agents.value_net import Normalisation, ValueModel, ValueNetwork, model_path, swap_twin
 from intersection_env.game import free_value
 from intersection_env.params import DEFAULT_PARAMS, GameParams, mirror_theta_pair, theta_pair
-from training.cli import finite_float, positive_float
-from training.dataset.format import TrajectoryData, default_data_dir
+from training.cli import add_config_arguments, add_theta_argument, config_from_args, parse_thetas
+from training.dataset.format import TrajectoryData
 from training.errors import CLIError
-from training.value_nets.accuracy import accuracy, cli_thetas
+from training.value_nets.accuracy import accuracy
 from training.value_nets.config import DEFAULT_OUT, RECIPES, TrainConfig
 from training.value_nets.loss import objective, supervised_loss
 from training.value_nets.points import fit_points
@@ -311,42 +311,27 @@ def run_train(
 
 
 # ------------------------------------------------------------------------ command line
-def _split_weight_arg(text: str) -> tuple[str, float]:
-    """``SPLIT=W`` → (name, W); which weights are accepted is :class:`TrainConfig`'s to say."""
-    name, sep, weight = text.partition("=")
-    try:
-        if sep and name:
-            return name, float(weight)
-    except ValueError:
-        pass
-    raise argparse.ArgumentTypeError(f"expected SPLIT=W with W a number, e.g. train=10 (got {text!r})")
-
-
 def _written(config: TrainConfig) -> set[str]:
     """The θ pairs whose model ``config``'s run writes."""
     return {config.theta} | ({mirror_theta_pair(config.theta)} if config.swap_twin else set())
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    thetas = cli_thetas(args.theta)
-    out = Path(args.out)
+    thetas = parse_thetas(args.theta)
+    out = Path(DEFAULT_OUT if args.out is None else args.out)
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out {out} is a file; give a directory for the <theta>.pt models")
-    overrides = {f.name: getattr(args, f.name) for f in fields(TrainConfig) if getattr(args, f.name, None) is not None}
     todo: list[TrainConfig] = []
     for theta in thetas:  # every refusal before any training
         if any(theta in _written(c) for c in todo):
             continue  # a run already planned writes it
-        try:
-            config = TrainConfig(**{**overrides, "theta": theta})
-            trainer = RECIPES[config.recipe].twins.get(theta)
-            if trainer is not None:  # the recipe makes this model as another pair's swap twin
-                by_trainer = TrainConfig(**{**overrides, "theta": trainer})
-                if by_trainer.swap_twin:
-                    print(f"{theta}: written by the {trainer} run as its swap twin")
-                    config = by_trainer
-        except ValueError as exc:
-            raise CLIError(str(exc)) from None
+        config = config_from_args(TrainConfig, args, theta=theta)
+        trainer = RECIPES[config.recipe].twins.get(theta)
+        if trainer is not None:  # the recipe makes this model as another pair's swap twin
+            by_trainer = config_from_args(TrainConfig, args, theta=trainer)
+            if by_trainer.swap_twin:
+                print(f"{theta}: written by the {trainer} run as its swap twin")
+                config = by_trainer
         if any(_written(config) & _written(c) for c in todo):
             continue
         paths = run_model_paths(config.theta, out, config.swap_twin)
@@ -379,90 +364,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``train``."""
-    p = subparsers.add_parser("train", help="train the value networks on a Nash data set")
-    recipe = "default: the recipe's for the θ pair"
-    p.add_argument(
-        "--theta",
-        action="append",
-        help="θ pair: a name (a_na), two names (a,na) or two numbers (1,5); repeatable; default all four",
+    """Add ``train``: one flag per :class:`TrainConfig` option, ``--theta T [T ...]`` and the run's switches."""
+    p = subparsers.add_parser(
+        "train",
+        help="train the value networks on a Nash data set",
+        description="Train one value network per θ pair; every flag not given is the recipe's (by default the run "
+        "that made the shipped network of the θ pair).",
     )
-    p.add_argument(
-        "--recipe",
-        choices=tuple(RECIPES),
-        default=TrainConfig.recipe,
-        help=f"what every flag not given defaults to (default {TrainConfig.recipe}: the run that made the shipped "
-        "network of each θ pair; aggregate: an aggregation round's)",
-    )
-    p.add_argument(
-        "--data", default=str(default_data_dir()), help="Nash data-set directory (default: the shipped data/nash)"
-    )
-    p.add_argument(
-        "--out",
-        default=DEFAULT_OUT,
-        help=f"output directory (default {DEFAULT_OUT}; the shipped models are in {MODEL_DIR})",
-    )
-    p.add_argument("--arch", choices=tuple(ARCH_PRESETS), help=f"architecture ({recipe}; branched_mirror: θ1 = θ2)")
-    p.add_argument("--hidden", type=int, help="override the architecture's hidden width (default 32)")
-    p.add_argument("--epochs", type=int, help=f"max Adam steps (default {TrainConfig.epochs})")
-    p.add_argument("--lbfgs-steps", dest="lbfgs_steps", type=int, help=f"L-BFGS iterations after Adam ({recipe})")
-    p.add_argument("--lr", type=positive_float, help=f"Adam learning rate (default {TrainConfig.lr})")
-    p.add_argument("--costate-weight", dest="costate_weight", type=finite_float, help=f"C ({recipe})")
-    p.add_argument(
-        "--own-costate-weight",
-        dest="own_costate_weight",
-        type=positive_float,
-        help=f"extra weight of λ1[v1], λ2[v2] (what the controls are made of) in the gradient error ({recipe})",
-    )
-    p.add_argument(
-        "--value-gradient",
-        dest="value_gradient",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="fit the gradients to the equilibria's value gradients (`python -m training gradients`), not λ "
-        f"({recipe})",
-    )
-    p.add_argument(
-        "--case-balance",
-        dest="case_balance",
-        type=finite_float,
-        help=f"p: weight each case's points by (its mean V² + the median)^-p ({recipe})",
-    )
-    p.add_argument(
-        "--split-weight",
-        dest="split_weights",
-        type=_split_weight_arg,
-        nargs="+",
-        metavar="SPLIT=W",
-        help=f"extra weight of a split's cases, e.g. train=10, 1 for splits not named ({recipe})",
-    )
-    p.add_argument(
-        "--batch-size", dest="batch_size", type=int, help=f"Adam minibatch (default {TrainConfig.batch_size})"
-    )
-    p.add_argument("--max-minutes", dest="max_minutes", type=positive_float, help=f"time budget [min] ({recipe})")
-    p.add_argument("--seed", type=int, help="seed of weights, validation split and minibatches (default 0)")
-    p.add_argument("--threads", type=int, help=f"torch CPU threads of the run ({recipe})")
-    p.add_argument("--splits", nargs="+", help=f"data-set splits to train on, concatenated ({recipe})")
-    p.add_argument(
-        "--time-stride", dest="time_stride", type=int, help=f"fit every n-th point of each trajectory ({recipe})"
-    )
-    p.add_argument(
-        "--keep-resolved",
-        dest="drop_resolved",
-        action="store_false",
-        default=None,
-        help="also fit the points where a car has passed (the learnt part is gated off there)",
-    )
-    p.add_argument(
-        "--no-mirror", dest="mirror", action="store_false", default=None, help="no car-swapped cases of the mirror pair"
-    )
-    p.add_argument(
-        "--swap-twin",
-        dest="swap_twin",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help=f"(a_na, na_a) train one network and write the mirror pair's model as it with the cars swapped ({recipe})",
-    )
+    add_theta_argument(p, help="θ pairs to train, car 1 first")
+    add_config_arguments(p, TrainConfig)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     existing = p.add_mutually_exclusive_group()
     existing.add_argument(
