@@ -94,3 +94,34 @@ def test_single_theta_takes_exactly_one_word():
     assert "(default: na_na)" in p.format_help()
     with pytest.raises(CLIError):
         p.parse_args(["--theta", "a_a", "na_na"])
+
+
+def _pair(text: str) -> tuple[str, float]:
+    key, _, value = text.partition("=")
+    return key, float(value)
+
+
+@dataclass(frozen=True)
+class _Preset:
+    weights: dict[str, float] | None = option(None, "weight by name", type=_pair, flag="--weight", shown="the preset's")
+    lr: float = option(0.1, "learning rate")
+    lr_final: float = option(0.01, "final learning rate")
+
+    def __post_init__(self) -> None:
+        if self.lr_final > 1:
+            raise ValueError(f"lr_final must be <= 1 (got {self.lr_final})")
+
+
+def test_dict_fields_take_key_value_words_and_a_shown_default():
+    p = _Raise(prog="x")
+    add_config_arguments(p, _Preset)
+    args = p.parse_args(["--weight", "a=1", "b=2.5"])
+    assert config_from_args(_Preset, args).weights == {"a": 1.0, "b": 2.5}
+    assert "(default: the preset's)" in p.format_help() and "(default: none)" not in p.format_help()
+
+
+def test_a_check_names_the_flag_of_its_own_field_not_of_a_field_named_like_its_prefix():
+    p = _Raise(prog="x")
+    add_config_arguments(p, _Preset)
+    with pytest.raises(CLIError, match=r"^--lr-final: must be <= 1"):
+        config_from_args(_Preset, p.parse_args(["--lr", "0.2", "--lr-final", "2"]))

@@ -770,6 +770,73 @@ def test_train_cli_theta_spellings_and_bad_theta(tmp_path, capsys) -> None:
     assert theta_names(["a,na", (5, 5), "a_na"]) == ("a_na", "na_na")
 
 
+def _command_parser(module: str, command: str):
+    import argparse
+    import importlib
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    importlib.import_module(module).register(sub)
+    return sub.choices[command]
+
+
+@pytest.mark.parametrize(
+    ("module", "command"),
+    [
+        ("training.value_nets.fit", "train"),
+        ("training.value_nets.accuracy", "value-report"),
+        ("training.value_nets.closed_loop", "closed-loop"),
+    ],
+)
+def test_theta_takes_several_words_and_repeats_in_every_value_net_command(module, command) -> None:
+    from training.cli import parse_thetas
+
+    parser = _command_parser(module, command)
+    args = parser.parse_args(["--theta", "a,a", "1,5", "--theta", "na_na", "a_a"])
+    assert parse_thetas(args.theta) == ("a_a", "a_na", "na_na")
+    assert parse_thetas(parser.parse_args([]).theta) == THETA_PAIRS
+    assert "docs/" not in parser.format_help()
+
+
+def test_train_flags_come_from_the_config_and_recipe_fields_default_to_the_recipe(tmp_path, monkeypatch) -> None:
+    """Every TrainConfig field but theta is a flag of `train`; a field a recipe fills in (RECIPE_FIELDS) says its
+    default is the recipe's, every other one states the dataclass's default; several θ pairs in one --theta."""
+    from dataclasses import MISSING, fields
+
+    from training.value_nets.config import RECIPE_FIELDS
+
+    parser = _command_parser("training.value_nets.fit", "train")
+    helps = {a.dest: a.help for a in parser._actions}
+    for f in fields(TrainConfig):
+        if f.name == "theta":
+            continue
+        assert f.name in helps, f.name
+        if f.name in RECIPE_FIELDS:
+            assert helps[f.name].endswith("(default: the recipe's for the θ pair)"), f.name
+        elif f.name not in ("data", "hidden"):  # a path and "the architecture's" are said in words
+            assert f.default is not MISSING and helps[f.name].endswith(f"(default: {f.default})"), f.name
+    runs = _cli_configs(monkeypatch, ["--theta", "a_a", "na_na", "--out", str(tmp_path), "--seed", "4"])
+    assert [(c.theta, c.seed, c.out) for c in runs] == [("a_a", 4, str(tmp_path)), ("na_na", 4, str(tmp_path))]
+
+
+@pytest.mark.parametrize(
+    ("flags", "start"),
+    [
+        (["--tolerance", "-1"], "error: --tolerance: must be a finite number >= 0"),
+        (["--dt", "0.07"], "error: --dt: GameParams.horizon must be a whole multiple of dt"),
+        (["--dt", "0"], "error: --dt: invalid number > 0 value: '0'"),
+        (["--grid", "nan"], "error: --grid: invalid finite number value: 'nan'"),
+        (["--reward", "exact"], "error: --reward: invalid choice: 'exact'"),
+        (["--theta", "a_b"], "error: --theta: "),
+    ],
+)
+def test_closed_loop_bad_flags_are_one_line_naming_the_flag_before_any_model_is_read(
+    flags, start, tmp_path, capsys
+) -> None:
+    assert main(["closed-loop", "--models", str(tmp_path / "none"), *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(start) and err.count("\n") == 1, err
+
+
 # ------------------------------------------------------------------ bound, splits
 def _torch_free_value(params):
     """intersection_env.game's free value on torch tensors (the formula the networks evaluate)."""

@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 from intersection_env.game import symmetric_tie
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
+from training.cli import add_config_arguments, add_theta_argument, config_from_args, option, parse_thetas
 from training.dataset.format import default_data_dir
 from training.errors import CLIError
 from training.io import strict_json
@@ -30,9 +31,10 @@ __all__ = [
     "SHIPPED_VISITED",
     "TARGETS",
     "VISITED_TARGETS",
+    "ModelSources",
     "ValueReport",
+    "ValueReportConfig",
     "accuracy",
-    "cli_thetas",
     "default_visited_dirs",
     "meets_visited_targets",
     "register",
@@ -71,14 +73,6 @@ def theta_names(values: Iterable[Any] | None) -> tuple[str, ...]:
     if values is None:
         return THETA_PAIRS
     return tuple(dict.fromkeys(parse_theta_pair(v)[0] for v in values))
-
-
-def cli_thetas(values: Sequence[str] | None) -> tuple[str, ...]:
-    """:func:`theta_names` of the ``--theta`` values; a bad spelling is a :class:`~training.errors.CLIError`."""
-    try:
-        return theta_names(values)
-    except ValueError as exc:
-        raise CLIError(f"--theta: {exc}") from None
 
 
 def accuracy(
@@ -153,6 +147,26 @@ class ValueReport:
         networks' gradient is ∇ₓV̂, and ∇ₓV is what it estimates), else the co-states'."""
         grad = self.costate_rel_err if self.gradient_rel_err is None else self.gradient_rel_err
         return self.value_rel_mae <= TARGETS["value_rel_mae"] and grad <= TARGETS["costate_rel_err"]
+
+
+@dataclass(frozen=True)
+class ModelSources:
+    """Where ``value-report`` and ``closed-loop`` read the data set and the networks (their shared flags)."""
+
+    data: str = option(str(default_data_dir()), "Nash data-set directory", shown="the shipped data/nash")
+    models: str | None = option(None, "model directory", shown="the shipped agents/models")
+
+
+@dataclass(frozen=True)
+class ValueReportConfig(ModelSources):
+    """The settings of ``python -m training value-report`` (its flags, besides ``--theta`` and ``--json``)."""
+
+    visited: tuple[str, ...] | None = option(
+        None,
+        "visited-state test set(s), pooled",
+        metavar="DIR",
+        shown="the shipped data/visited, data/visited_1313 and data/visited_1414",
+    )
 
 
 SHIPPED_VISITED = ("visited", "visited_1313", "visited_1414")
@@ -256,8 +270,10 @@ def _by_set(m: dict[str, Any]) -> str:
 
 # ------------------------------------------------------------------------ command line
 def _cmd_value_report(args: argparse.Namespace) -> int:
+    thetas = parse_thetas(args.theta)
+    config = config_from_args(ValueReportConfig, args)
     try:
-        report = value_report(args.data, args.models, cli_thetas(args.theta), visited=args.visited)
+        report = value_report(config.data, config.models, thetas, visited=config.visited)
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from None
     if args.json:
@@ -266,7 +282,7 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
         print(strict_json(table))
         return 0
     print(
-        f"Value-network accuracy on the test split of {args.data} (docs/value_networks.md; pooled over both cars "
+        f"Value-network accuracy on the test split of {config.data} (docs/value_networks.md; pooled over both cars "
         "and all points)"
     )
     print(
@@ -329,24 +345,9 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``value-report``."""
+    """Add ``value-report``: the :class:`ValueReportConfig` flags, ``--theta T [T ...]`` and ``--json``."""
     p = subparsers.add_parser("value-report", help="value / co-state errors of the value networks on the test split")
-    p.add_argument(
-        "--data", default=str(default_data_dir()), help="Nash data-set directory (default: the shipped data/nash)"
-    )
-    p.add_argument("--models", default=None, help="model directory (default: the shipped agents/models)")
-    p.add_argument(
-        "--theta",
-        action="append",
-        help="θ pair: a name (a_na), two names (a,na) or two numbers (1,5); repeatable; default all four",
-    )
-    p.add_argument(
-        "--visited",
-        nargs="+",
-        default=None,
-        metavar="DIR",
-        help="visited-state test set(s), pooled (default: the shipped data/visited, data/visited_1313 and "
-        "data/visited_1414)",
-    )
+    add_theta_argument(p)
+    add_config_arguments(p, ValueReportConfig)
     p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair")
     p.set_defaults(func=_cmd_value_report)

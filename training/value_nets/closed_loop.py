@@ -20,14 +20,62 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.q_values import DEFAULT_GRID
-from intersection_env.game import first_to_zone, symmetric_tie
+from intersection_env.game import REWARD_MODES, first_to_zone, symmetric_tie
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
+from training.cli import (
+    add_config_arguments,
+    add_theta_argument,
+    config_from_args,
+    option,
+    parse_thetas,
+    positive_float,
+)
 from training.dataset.format import default_data_dir
 from training.errors import CLIError
 from training.io import strict_json
-from training.value_nets.accuracy import cli_thetas, theta_names
+from training.value_nets.accuracy import ModelSources, theta_names
 
-__all__ = ["ClosedLoopCase", "ClosedLoopReport", "closed_loop_report", "closed_loop_reports", "register"]
+__all__ = [
+    "ClosedLoopCase",
+    "ClosedLoopConfig",
+    "ClosedLoopReport",
+    "closed_loop_report",
+    "closed_loop_reports",
+    "register",
+]
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig(ModelSources):
+    """The settings of ``python -m training closed-loop`` (its flags, besides ``--theta`` and ``--json``)."""
+
+    tolerance: float = option(0.05, "relative social-value tolerance")
+    grid: tuple[float, ...] = option(DEFAULT_GRID, "acceleration grid [m/s²]")
+    dt: float = option(
+        DEFAULT_PARAMS.dt,
+        f"decision step [s] of the closed loop; must divide T = {DEFAULT_PARAMS.horizon:g} s: a finer step than the "
+        "env's separates the networks' error from the env's discretisation",
+        type=positive_float,
+    )
+    reward: str = option(
+        "sampled",
+        "how the closed loop and the replay are paid: sampled, the env's (the running reward at each step's "
+        "start), or integrated (over each step)",
+        choices=REWARD_MODES,
+    )
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.tolerance) and self.tolerance >= 0):
+            raise ValueError(f"tolerance must be a finite number >= 0 (got {self.tolerance})")
+        try:
+            replace(DEFAULT_PARAMS, dt=self.dt)  # GameParams is the one judge of a decision step
+        except ValueError as err:
+            raise ValueError(f"dt: {err}") from None
+
+    @property
+    def params(self) -> GameParams:
+        """The game constants of the closed loop: the defaults with this decision step."""
+        return DEFAULT_PARAMS if self.dt == DEFAULT_PARAMS.dt else replace(DEFAULT_PARAMS, dt=self.dt)
 
 
 @dataclass(frozen=True)
@@ -234,27 +282,32 @@ def _closed_loop_summary(
 
 
 def _cmd_closed_loop(args: argparse.Namespace) -> int:
-    thetas = cli_thetas(args.theta)
+    thetas = parse_thetas(args.theta)
+    config = config_from_args(ClosedLoopConfig, args)
     try:
-        grid = tuple(args.grid) if args.grid else DEFAULT_GRID
-        params = DEFAULT_PARAMS if args.dt is None else replace(DEFAULT_PARAMS, dt=args.dt)
         report = closed_loop_report(
-            args.data, args.models, thetas, params, tolerance=args.tolerance, grid=grid, reward_mode=args.reward
+            config.data,
+            config.models,
+            thetas,
+            config.params,
+            tolerance=config.tolerance,
+            grid=config.grid,
+            reward_mode=config.reward,
         )
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from None
     if args.json:
         print(strict_json({k: r.to_dict() for k, r in report.items()}))
         return 0
-    tol = 100 * args.tolerance
-    values = args.grid or DEFAULT_GRID
+    tol = 100 * config.tolerance
+    values = config.grid
     grid = ",".join(f"{g:g}" for g in values)
     if len(values) > 8:
         grid = f"{len(values)} values {min(values):g}…{max(values):g}"
-    dt = DEFAULT_PARAMS.dt if args.dt is None else args.dt
+    dt = config.dt
     print(
-        f"Closed loop (both cars argmax Q every {dt:g} s, true θ, grid {grid}, {args.reward} rewards) vs BVP "
-        f"equilibria, test split of {args.data}"
+        f"Closed loop (both cars argmax Q every {dt:g} s, true θ, grid {grid}, {config.reward} rewards) vs BVP "
+        f"equilibria, test split of {config.data}"
     )
     print(
         f"{'theta':7s} {'cases':>5s} {'same first':>10s} {f'|gap|<={tol:g}%':>11s} {'both':>6s} "
@@ -278,28 +331,9 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``closed-loop``."""
-    theta_help = "θ pair: a name (a_na), two names (a,na) or two numbers (1,5); repeatable; default all four"
+    """Add ``closed-loop``: the :class:`ClosedLoopConfig` flags, ``--theta T [T ...]`` and ``--json``."""
     p = subparsers.add_parser("closed-loop", help="argmax-Q play with the value networks vs the BVP equilibria")
-    p.add_argument(
-        "--data", default=str(default_data_dir()), help="Nash data-set directory (default: the shipped data/nash)"
-    )
-    p.add_argument("--models", default=None, help="model directory (default: the shipped agents/models)")
-    p.add_argument("--theta", action="append", help=theta_help)
-    p.add_argument("--tolerance", type=float, default=0.05, help="relative social-value tolerance (default 0.05)")
-    p.add_argument("--grid", nargs="+", type=float, help="acceleration grid [m/s²] (default the paper's -5 0 3 7 10)")
-    p.add_argument(
-        "--dt",
-        type=float,
-        help="decision step [s] of the closed loop (default the env's 0.05; must divide T = 3 s): a finer step "
-        "separates the networks' error from the env's discretisation",
-    )
-    p.add_argument(
-        "--reward",
-        choices=("sampled", "integrated"),
-        default="sampled",
-        help="how the closed loop and the replay are paid (default sampled, the env's: at each step's start; "
-        "integrated: over each step)",
-    )
+    add_theta_argument(p)
+    add_config_arguments(p, ClosedLoopConfig)
     p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair (NaN as null)")
     p.set_defaults(func=_cmd_closed_loop)
