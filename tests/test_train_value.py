@@ -253,7 +253,8 @@ def test_shipped_models_accuracy_on_test_split(seed) -> None:
         assert r.costate_rel_err <= LAMBDA_BOUND, (theta, r)
         assert r.visited is not None, "data/visited is shipped: value-report must measure there"
         # both shipped sets are pooled; their triples add up
-        assert set(r.visited["n_q_triples_by_set"]) == {"visited", "visited_1313", "visited_1414"}, r.visited
+        shipped = {"visited", "visited_costate_nets", "visited_gradient_nets"}
+        assert set(r.visited["n_q_triples_by_set"]) == shipped, r.visited
         assert sum(r.visited["n_q_triples_by_set"].values()) == r.visited["n_q_triples"]
         assert r.visited["visited_value_rel_mae"] <= SHIPPED_VISITED_VALUE_BOUND, (theta, r.visited)
         assert r.visited["visited_free_value_violations"] == 0.0, (theta, r.visited)

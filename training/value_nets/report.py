@@ -161,9 +161,10 @@ class ValueReport:
         return self.value_rel_mae <= TARGETS["value_rel_mae"] and grad <= TARGETS["costate_rel_err"]
 
 
-SHIPPED_VISITED = ("visited", "visited_1313", "visited_1414")
-"""The visited-state test sets in ``data/`` that ``value-report`` pools by default (seeds 1212, 1313, 1414: 16, 48
-and 32 states with exact Q; docs/value_networks.md)."""
+SHIPPED_VISITED = ("visited", "visited_costate_nets", "visited_gradient_nets")
+"""The shipped visited-state test sets that ``value-report`` pools by default, named by the networks whose play
+drew them: the first ones (fitted on the t = 0 grid), those whose gradients were fitted to the co-states, and
+those fitted to the value gradients (16, 48 and 32 states with exact Q)."""
 
 
 def default_visited_dirs() -> list[Path]:
@@ -597,8 +598,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             nargs="+",
             default=None,
             metavar="DIR",
-            help="visited-state test set(s), pooled (default: the shipped data/visited, data/visited_1313 and "
-            "data/visited_1414)",
+            help="visited-state test set(s), pooled (default: the shipped data/visited, data/visited_costate_nets and "
+            "data/visited_gradient_nets)",
         )
         p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair")
         p.set_defaults(func=_cmd_value_report)
