@@ -26,6 +26,7 @@ import io
 import json
 import math
 from dataclasses import asdict, dataclass, field, fields
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -65,8 +66,8 @@ __all__ = [
 
 FORMAT_NAME = "intersection-marl-policy"
 FORMAT_VERSION = 1
-MARL_POLICY_DIR = Path(__file__).resolve().parent / "marl_policies"
-"""The shipped learned policies, one directory ``<algo>_<theta>`` each."""
+MARL_POLICY_DIR = Path(str(resources.files("agents") / "marl_policies")).resolve()
+"""The shipped learned policies, one directory ``<algo>_<theta>`` each (``agents/marl_policies``, package data)."""
 
 OBS_CENTER: tuple[float, ...] = (40.0, 18.0, 40.0, 18.0, 1.5, 0.0, 0.0)
 """Centre of each observation entry (own d, own v, other d, other v, t, own u†, other u†) [m, m/s, s, m/s²]."""

@@ -73,6 +73,7 @@ import os
 import pickle
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, fields, replace
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -112,8 +113,8 @@ __all__ = [
 
 FORMAT_NAME = "intersection-value-net"
 FORMAT_VERSION = 1
-MODEL_DIR = Path(__file__).resolve().parent / "models"
-"""Directory of the shipped models (``agents/models``)."""
+MODEL_DIR = Path(str(resources.files("agents") / "models")).resolve()
+"""Directory of the shipped models (``agents/models``, package data of ``agents``)."""
 
 GATINGS = ("any", "unresolved")
 """Accepted ``ArchConfig.gating`` values."""

@@ -24,9 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.q_values import action_values
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
-from training.dataset.format import default_data_dir, load_manifest, load_splits
+from training.dataset.format import default_data_dir, load_manifest, load_splits, shipped_data_root
 from training.dataset.gradients import load_gradients
-from training.dataset.visited import DEFAULT_OUT as VISITED_DIR
 from training.dataset.visited import Q_GAP, _q_successors, load_visited
 
 
@@ -48,7 +47,8 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", default=str(default_data_dir()), help="data set (default data/nash)")
-    parser.add_argument("--visited", default=str(VISITED_DIR), help="visited-state set (default data/visited)")
+    visited = str(shipped_data_root() / "visited")
+    parser.add_argument("--visited", default=visited, help="visited-state set (default data/visited)")
     args = parser.parse_args()
     manifest = load_manifest(args.data)
     p = DEFAULT_PARAMS

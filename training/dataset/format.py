@@ -31,6 +31,7 @@ import os
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -45,10 +46,12 @@ __all__ = [
     "BUILTIN_SPLITS",
     "FORMAT_NAME",
     "FORMAT_VERSION",
+    "SHIPPED_DATA_PACKAGE",
     "SPLITS",
     "WIDE_BOX",
     "WIDE_COUNT",
     "WIDE_SEED",
+    "WORKING_DATA_DIR",
     "TrajectoryData",
     "case_id",
     "check_split_name",
@@ -61,6 +64,7 @@ __all__ = [
     "new_manifest",
     "other_order_starts",
     "read_case",
+    "shipped_data_root",
     "split_starts",
     "split_starts_ordered",
     "start_step",
@@ -84,15 +88,33 @@ OTHER_ORDER_SUFFIX = "_other"
 """Name of a split's other-order start set: ``<split>_other`` (:func:`other_order_starts`)."""
 _SPLIT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
 CASE_ARRAYS = ("t", "x", "costate", "value")
+SHIPPED_DATA_PACKAGE = "intersection_data"
+"""The package that carries the shipped data (the repository's ``data/``)."""
+WORKING_DATA_DIR = "runs/nash"
+"""Where ``generate`` writes a data set, and ``gradients`` and ``aggregate`` add to one, by default: under the
+working directory, never the shipped data set."""
+
+
+def shipped_data_root() -> Path:
+    """The directory of the shipped data: the package ``intersection_data`` (``data/`` in the repository).
+
+    Found with ``importlib.resources``, so every command reads the same data whatever directory it is
+    started from, from a checkout, an editable install or a wheel. Nothing writes there by default.
+    """
+    try:
+        root = resources.files(SHIPPED_DATA_PACKAGE)
+    except ModuleNotFoundError:
+        raise FileNotFoundError(
+            f"the shipped data (package {SHIPPED_DATA_PACKAGE}) is not installed; reinstall the project "
+            "(pip install -e . in a checkout)"
+        ) from None
+    return Path(str(root)).resolve()
 
 
 def default_data_dir() -> Path:
-    """The shipped data set's directory, ``data/nash`` in the repository (not the working directory).
-
-    Anchored on this package's location like ``agents.value_net.MODEL_DIR``, so every command
-    finds the same data set whatever directory it is started from.
-    """
-    return Path(__file__).resolve().parents[2] / "data" / "nash"
+    """The shipped Nash data set's directory (``nash`` in :func:`shipped_data_root`, ``data/nash`` in the
+    repository): what the commands read by default."""
+    return shipped_data_root() / "nash"
 
 
 def file_sha256(path: str | os.PathLike) -> str:

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from agents.q_values import DEFAULT_GRID
 from intersection_env.game import first_to_zone, symmetric_tie
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
-from training.dataset.format import default_data_dir
+from training.dataset.format import default_data_dir, shipped_data_root
 from training.errors import CLIError
 from training.io import strict_json
 
@@ -168,8 +168,9 @@ those fitted to the value gradients (16, 48 and 32 states with exact Q)."""
 
 
 def default_visited_dirs() -> list[Path]:
-    """The shipped visited-state test sets that exist (:data:`SHIPPED_VISITED`, under ``data/``)."""
-    root = default_data_dir().parent
+    """The shipped visited-state test sets that exist (:data:`SHIPPED_VISITED`, in
+    :func:`~training.dataset.format.shipped_data_root`, ``data/`` in the repository)."""
+    root = shipped_data_root()
     return [root / name for name in SHIPPED_VISITED if (root / name / "manifest.json").is_file()]
 
 
