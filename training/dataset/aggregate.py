@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, mirror_theta_pair
-from training.dataset.format import default_data_dir
+from training.dataset.format import WORKING_DATA_DIR, shipped_data_root
 from training.errors import CLIError
 from training.io import atomic_write_json
 
@@ -60,7 +60,7 @@ retrained on all rounds with ``training.value_nets.train.SHIPPED_SETTINGS`` (doc
 
 
 def _default_visited() -> str:
-    return str(default_data_dir().parent / "visited")
+    return str(shipped_data_root() / "visited")
 
 
 @dataclass(frozen=True)
@@ -75,8 +75,9 @@ class AggregateConfig:
     """Latest query time [s] of a drawn state."""
     seed: int = DEFAULT_SEED
     """Root seed; round r draws with ``SeedSequence([seed, r])``."""
-    data: str = field(default_factory=lambda: str(default_data_dir()))
-    """Nash data directory: the start sets ``agg<r>`` and their cases are added to it."""
+    data: str = WORKING_DATA_DIR
+    """Nash data directory: the start sets ``agg<r>`` and their cases are added to it (default ``runs/nash`` under
+    the working directory, never the shipped data set: copy that one there to aggregate on it)."""
     out: str = DEFAULT_OUT
     """Where each round's networks go (``out/round<r>/<theta>.pt``) and the log ``aggregate.json``."""
     models: str | None = None
@@ -349,10 +350,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--rounds", type=int, default=defaults.rounds, help=f"rounds (default {defaults.rounds})")
     p.add_argument("--n-states", type=int, default=defaults.n_states, help="visited states per round")
     p.add_argument("--seed", type=int, default=defaults.seed, help=f"root seed (default {defaults.seed})")
-    p.add_argument("--data", default=defaults.data, help="Nash data directory (default: the shipped data/nash)")
+    p.add_argument(
+        "--data",
+        default=defaults.data,
+        help=f"Nash data directory the rounds add their start sets and cases to (default {defaults.data})",
+    )
     p.add_argument("--out", default=defaults.out, help=f"rounds' networks and log (default {defaults.out})")
     p.add_argument("--models", default=None, help="networks of round 1's rollouts (default: the shipped ones)")
-    p.add_argument("--visited", default=defaults.visited, help="visited-state test set (default data/visited)")
+    p.add_argument("--visited", default=defaults.visited, help="visited-state test set (default: the shipped one)")
     p.add_argument(
         "--base-splits", nargs="+", default=list(defaults.base_splits), help="splits trained on besides agg<r>"
     )

@@ -2,7 +2,7 @@
 
 ``python -m training solve --theta a_na --x0 17 18 16 18 [--json]`` solves one case.
 
-``python -m training generate [--out data/nash] [--theta a_a ...] [--split all] [--workers 2]
+``python -m training generate [--out runs/nash] [--theta a_a ...] [--split all] [--workers 2]
 [--backend local|ray [--address ADDR]]`` solves the data set's splits (docs/nash.md): the meshes
 "train" (121) and "test" (36), the seeded random "wide" split (200 per θ pair, start times
 t0 = k·dt in [0, 1.5] s) and any start set stored in the directory, for 4 θ pairs. The solves
@@ -43,9 +43,9 @@ from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, par
 from training.dataset.format import (
     BUILTIN_SPLITS,
     OTHER_ORDER_SUFFIX,
+    WORKING_DATA_DIR,
     case_id,
     check_split_name,
-    default_data_dir,
     file_sha256,
     load_manifest,
     new_manifest,
@@ -256,7 +256,7 @@ def run_generate(
 
     Parameters
     ----------
-    out : path, default :func:`training.dataset.format.default_data_dir`
+    out : path, default :data:`training.dataset.format.WORKING_DATA_DIR` (``runs/nash`` under the working directory)
         Data directory (created if missing). Raises :class:`DataDirBusy` while another run writes it.
     thetas : θ pairs in any spelling ``parse_theta_pair`` accepts, default all four
     split : a split name, a list of them, or "all"
@@ -296,7 +296,7 @@ def run_generate(
             check_split_name(name)
     if limit is not None and limit < 1:
         raise ValueError(f"--limit must be >= 1 (got {limit})")
-    out = default_data_dir() if out is None else Path(out)
+    out = Path(WORKING_DATA_DIR if out is None else out)
     settings = settings or SolverSettings()
     solver = solver_record(settings, params)
     if out.exists() and not out.is_dir():
@@ -318,7 +318,7 @@ def write_other_order_starts(
     """Store the start set ``<split>_other`` of every θ pair (:func:`training.dataset.format.other_order_starts`: the
     solved cases of ``split`` within ``radius`` of the other order, to be solved with the other car first);
     returns θ pair → its number of starts (θ pairs with none get no start set). ``split`` must be solved."""
-    out = default_data_dir() if out is None else Path(out)
+    out = Path(WORKING_DATA_DIR if out is None else out)
     counts = {}
     for theta in dict.fromkeys(parse_theta_pair(th)[0] for th in (thetas or THETA_PAIRS)):
         x0, t0, first = other_order_starts(out, theta, split, radius, params)
@@ -456,7 +456,7 @@ def _cmd_generate(args: argparse.Namespace) -> int:
         raise CLIError(str(err)) from None
     cases = manifest["cases"]
     n_cert = sum(e["certified"] for e in cases.values())
-    out = args.out or default_data_dir()
+    out = args.out or WORKING_DATA_DIR
     print(
         f"{len(cases)} cases in {out} ({n_cert} certified, {len(manifest['failed'])} failed); "
         f"this run {time.perf_counter() - start:.1f} s"
@@ -494,7 +494,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "the run resumes where it stopped and re-solves damaged case files. Exit code 0 when every case is "
         "certified, 2 for bad input or a directory another run is writing.",
     )
-    g.add_argument("--out", default=None, help=f"data directory (default {default_data_dir()})")
+    g.add_argument(
+        "--out",
+        default=None,
+        help=f"data directory (default {WORKING_DATA_DIR} under the working directory; the shipped data set is "
+        "never written by default)",
+    )
     g.add_argument("--theta", nargs="+", default=None, help=f"θ pairs (default: all four), each {_THETA_HELP}")
     g.add_argument(
         "--split",

@@ -27,8 +27,8 @@ from tqdm.auto import tqdm
 from intersection_env.nash import value_gradient
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
 from training.dataset.format import (
+    WORKING_DATA_DIR,
     TrajectoryData,
-    default_data_dir,
     load_manifest,
     read_case,
     start_step,
@@ -98,12 +98,13 @@ def build_gradients(
     params: GameParams = DEFAULT_PARAMS,
     progress: bool = True,
 ) -> dict[str, int]:
-    """Write the gradient file of every certified case of ``thetas`` × ``splits`` (default all splits) that has
-    none, or one made from other case bytes. Returns counts: ``done`` (this run), ``kept`` (already there),
-    ``failed`` (NaN: the re-solve did not reproduce the case; those points keep their co-states)."""
+    """Write the gradient file of every certified case of ``thetas`` × ``splits`` (default all splits) in the data set
+    ``directory`` (default ``runs/nash``) that has none, or one made from other case bytes. Returns counts:
+    ``done`` (this run), ``kept`` (already there), ``failed`` (NaN: the re-solve did not reproduce the case; those
+    points keep their co-states)."""
     from training.dataset.generate import run_pool
 
-    directory = default_data_dir() if directory is None else Path(directory)
+    directory = Path(WORKING_DATA_DIR if directory is None else directory)
     if workers < 1:
         raise ValueError(f"workers must be >= 1 (got {workers})")
     manifest = load_manifest(directory, params)
@@ -172,7 +173,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="value-gradient targets ∇ₓV of the data set's equilibria (not their co-states)",
         description=__doc__.split("\n\n")[0],
     )
-    p.add_argument("--data", default=None, help="data set directory (default data/nash)")
+    p.add_argument(
+        "--data",
+        default=None,
+        help=f"data set the gradient files are added to (default {WORKING_DATA_DIR}, generate's default --out; "
+        "the shipped one is never written by default)",
+    )
     p.add_argument("--theta", nargs="+", default=None, help="θ pairs (default all four)")
     p.add_argument("--splits", nargs="+", default=None, help="splits (default every split)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")

@@ -31,7 +31,7 @@ Exact one-step Q at the first ``n_q`` rollout states, for every θ pair, car i a
 Q_i = dt·f_i(x, u; θ) + V_i(x⁺, t + dt), u_i = grid[a], u_j = the other car's previous action,
 x⁺ = step(x, u), V_i from a certified solve at x⁺ with horizon T − t − dt (c_i when t + dt = T).
 
-Output (``--out``, default ``data/visited``): ``<theta>.npz`` per θ pair (see :func:`load_visited`)
+Output (``--out``, default ``runs/visited``): ``<theta>.npz`` per θ pair (see :func:`load_visited`)
 and ``manifest.json``; every solve is cached in ``cache/<key>.json`` (atomic writes), so a killed
 run resumes without re-solving what is done and ends with the same files.
 """
@@ -59,7 +59,7 @@ from intersection_env.game import free_value
 from intersection_env.nash import SolverSettings, solve_nash
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
 from intersection_env.rewards import running_reward, terminal_reward, terminal_reward_gradient
-from training.dataset.format import initial_states
+from training.dataset.format import initial_states, shipped_data_root
 from training.dataset.generate import run_pool
 from training.errors import CLIError
 from training.evaluation.evaluate import EvalConfig, build_scenarios
@@ -83,7 +83,8 @@ __all__ = [
 
 FORMAT_NAME = "intersection-visited-states"
 FORMAT_VERSION = 1
-DEFAULT_OUT = "data/visited"
+DEFAULT_OUT = "runs/visited"
+"""Default output directory (under the working directory; the shipped sets are never written by default)."""
 DEFAULT_SEED = 1212
 """Seed of the visited-state test set; the training pipeline uses seed 0 and deterministic grids."""
 Q_GAP = 0.1
@@ -565,13 +566,13 @@ def _rel(err: float, norm: float) -> float:
 
 def visited_accuracy(
     value_set: ValueSet,
-    data_dir: str | os.PathLike | Sequence[str | os.PathLike] = DEFAULT_OUT,
+    data_dir: str | os.PathLike | Sequence[str | os.PathLike] | None = None,
     params: GameParams | None = None,
 ) -> dict[str, dict[str, float]]:
-    """Errors of ``value_set`` on the visited-state test set in ``data_dir``, keyed by θ pair; with several
-    directories, on their pooled states and triples (:func:`load_visited_sets`), and each set's Q agreement
-    beside (``visited_q_agreement_by_set``, ``n_q_triples_by_set``, keyed by directory name, or by path when
-    two names coincide).
+    """Errors of ``value_set`` on the visited-state test set in ``data_dir`` (default: the shipped ``visited``),
+    keyed by θ pair; with several directories, on their pooled states and triples (:func:`load_visited_sets`), and
+    each set's Q agreement beside (``visited_q_agreement_by_set``, ``n_q_triples_by_set``, keyed by directory name,
+    or by path when two names coincide).
 
     Per θ pair (only certified solves are ground truth):
 
@@ -589,6 +590,7 @@ def visited_accuracy(
     """
     params = params or value_set.params
     names = tuple(value_set.theta_pairs)
+    data_dir = shipped_data_root() / "visited" if data_dir is None else data_dir
     dirs = [data_dir] if isinstance(data_dir, (str, os.PathLike)) else list(data_dir)
     unique = len({Path(d).name for d in dirs}) == len(dirs)
     set_names = [Path(d).name if unique else str(d) for d in dirs]
