@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from extras import require
 
 from intersection_env.vector import VectorIntersectionEnv, game_seed
 
@@ -32,7 +33,7 @@ def _reference(action_type: str):
 # --------------------------------------------------------------------------------------------- SB3
 @pytest.mark.parametrize("action_type", ["continuous", "discrete"])
 def test_sb3_vec_env_follows_sb3_conventions(action_type):
-    pytest.importorskip("stable_baselines3")
+    require("marl", "stable_baselines3")
     from intersection_env.adapters import sb3_vec_env
 
     env = sb3_vec_env(N, action_type=action_type, info_keys=("reward_collision", "applied_action"))
@@ -68,7 +69,7 @@ def test_sb3_vec_env_follows_sb3_conventions(action_type):
 
 
 def test_sb3_monitor_and_ppo_run():
-    pytest.importorskip("stable_baselines3")
+    require("marl", "stable_baselines3")
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
@@ -97,8 +98,9 @@ def test_sb3_monitor_and_ppo_run():
 # ----------------------------------------------------------------------------------------- TorchRL
 @pytest.mark.parametrize("action_type", ["continuous", "discrete"])
 def test_torchrl_env_passes_check_env_specs_and_matches_the_vector_env(action_type):
-    torch = pytest.importorskip("torch")
-    pytest.importorskip("torchrl")
+    import torch
+
+    require("marl", "torchrl", "tensordict")
     from torchrl.envs.utils import check_env_specs
 
     from intersection_env.adapters import torchrl_env
@@ -132,8 +134,9 @@ def test_torchrl_env_passes_check_env_specs_and_matches_the_vector_env(action_ty
 
 
 def test_torchrl_reset_of_some_games_in_mid_episode():
-    torch = pytest.importorskip("torch")
-    pytest.importorskip("torchrl")
+    import torch
+
+    require("marl", "torchrl", "tensordict")
     from tensordict import TensorDict
 
     from intersection_env.adapters import torchrl_env

@@ -1,6 +1,7 @@
 """The env and the agents inside real MARL libraries: SuperSuit + Stable-Baselines3, TorchRL, Gymnasium.
 
-Tests that need an optional library skip without it (``pip install -e ".[marl]"``; CI installs it).
+Tests that need the marl extra skip without it, naming it (``pip install -e ".[marl]"``; CI installs it and
+fails on such a skip: tests/extras.py).
 Every expectation is computed independently, by driving the plain PettingZoo env (or the policy
 objects) directly with the same seeds and actions.
 """
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from analytic_values import AnalyticValueSet
+from extras import require
 from gymnasium.utils.env_checker import check_env
 
 import intersection_env
@@ -34,8 +36,7 @@ def one_torch_thread():
 
 def supersuit_sb3_vec_env(num_copies: int, seed: int, **env_kwargs):
     """The README's recipe: both cars of ``num_copies`` envs as one SB3 VecEnv, seeded copy by copy."""
-    ss = pytest.importorskip("supersuit")
-    pytest.importorskip("stable_baselines3")
+    ss = require("marl", "supersuit", "stable_baselines3")
     vec = ss.pettingzoo_env_to_vec_env_v1(intersection_env.parallel_env(**env_kwargs))
     vec = ss.concat_vec_envs_v1(vec, num_copies, num_cpus=0, base_class="stable_baselines3")
     # SB3's seed() does not reach SuperSuit's ConcatVecEnv; its gymnasium reset does (copy i gets seed + i),
@@ -85,8 +86,7 @@ def test_supersuit_vec_env_matches_plain_envs_across_episode_boundary():
 
 
 def _short_ppo(seed: int, total: int = 480):
-    pytest.importorskip("supersuit")
-    pytest.importorskip("stable_baselines3")
+    require("marl", "supersuit", "stable_baselines3")
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import VecMonitor
@@ -127,7 +127,7 @@ def test_seeded_supersuit_ppo_run_is_reproducible():
 # ------------------------------------------------------------------------ TorchRL
 @pytest.mark.parametrize("action_type", ["continuous", "discrete"])
 def test_torchrl_pettingzoo_wrapper_passes_check_env_specs(action_type):
-    pytest.importorskip("torchrl")
+    require("marl", "torchrl")
     from torchrl.envs import PettingZooWrapper
     from torchrl.envs.utils import check_env_specs
 
@@ -302,7 +302,7 @@ def test_seeded_single_car_view_with_stochastic_opponent_is_reproducible():
 
 
 def test_sb3_seed_reaches_the_single_car_view():
-    pytest.importorskip("stable_baselines3")
+    require("marl", "stable_baselines3")
     from stable_baselines3 import PPO
 
     def run(seed):
@@ -319,7 +319,7 @@ def test_sb3_seed_reaches_the_single_car_view():
 
 # ------------------------------------------------------------ learning vs agents
 def test_ppo_learns_against_an_empathetic_opponent_with_the_shipped_networks():
-    pytest.importorskip("stable_baselines3")
+    require("marl", "stable_baselines3")
     from stable_baselines3 import PPO
 
     try:
@@ -345,7 +345,7 @@ def test_ppo_learns_against_an_empathetic_opponent_with_the_shipped_networks():
 
 
 def test_shared_policy_example_runs_and_reports(capsys):
-    pytest.importorskip("torchrl")
+    require("marl", "torchrl")
     import importlib.util
     from pathlib import Path
 
@@ -454,6 +454,8 @@ def _tiny_settings(**kw):
 def test_seeded_marl_training_is_reproducible_and_saves_a_loadable_policy(tmp_path, algo):
     import json
 
+    require("marl", "torchrl", "tensordict")
+
     from agents.marl_policy import MARLPolicy
     from training.marl.train import train
 
@@ -482,6 +484,7 @@ def test_seeded_marl_training_is_reproducible_and_saves_a_loadable_policy(tmp_pa
 
 
 def test_marl_command_refuses_to_overwrite_a_run_and_bad_flags(tmp_path, capsys):
+    require("marl", "torchrl", "tensordict")
     from training.__main__ import main
 
     out = tmp_path / "run"

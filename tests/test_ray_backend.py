@@ -15,12 +15,13 @@ import time
 from pathlib import Path
 
 import pytest
+from extras import require
 
 from intersection_env.nash import SolverSettings
 from training.dataset.format import load_manifest, write_starts
 from training.dataset.generate import run_generate
 
-ray = pytest.importorskip("ray")
+ray = require("ray")
 
 ROOT = Path(__file__).resolve().parents[1]
 GUESSES = ("paper_1", "paper_2")  # two guesses keep the runs short
