@@ -517,6 +517,7 @@ def cli_runs(tmp_path_factory):
     Also the wall time [s] of the whole run's training."""
     import time
 
+    require("marl", "torchrl", "tensordict")
     from training.marl.train import train
 
     threads = torch.get_num_threads()
@@ -569,6 +570,7 @@ class _TouchOnLoad:
 
 
 def test_resume_never_runs_code_from_a_crafted_checkpoint(tmp_path, capsys):
+    require("marl", "torchrl", "tensordict")
     from training.__main__ import main
 
     out, marker = tmp_path / "run", tmp_path / "ran"
