@@ -15,13 +15,14 @@ import time
 from pathlib import Path
 
 import pytest
+from extras import require
 
 from intersection_env.nash import SolverSettings
 from training.dataset.format import load_manifest
 from training.dataset.generate import run_generate
 from training.dataset.starts import write_starts
 
-ray = pytest.importorskip("ray")
+ray = require("ray")
 
 ROOT = Path(__file__).resolve().parents[1]
 GUESSES = ("paper_1", "paper_2")  # two guesses keep the runs short

@@ -15,6 +15,7 @@ import json
 import os
 import pickle
 from dataclasses import replace
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +41,7 @@ __all__ = [
 
 FORMAT_NAME = "intersection-value-net"
 FORMAT_VERSION = 1
-MODEL_DIR = Path(__file__).resolve().parents[1] / "models"
+MODEL_DIR = Path(str(resources.files("agents") / "models")).resolve()
 """Directory of the shipped models (``agents/models``)."""
 
 

@@ -47,7 +47,7 @@ from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, mir
 from training.dataset.format import (
     DATA_KIND,
     PROTECTED,
-    default_data_dir,
+    WORKING_DATA_DIR,
     is_nash_data_dir,
     load_manifest,
     manifest_format,
@@ -100,8 +100,9 @@ class AggregateConfig:
     """Latest query time [s] of a drawn state."""
     seed: int = DEFAULT_SEED
     """Root seed; round r draws with ``SeedSequence([seed, r])``."""
-    data: str = field(default_factory=lambda: str(default_data_dir()))
-    """Nash data directory: the start sets ``agg<r>`` and their cases are added to it."""
+    data: str = WORKING_DATA_DIR
+    """Nash data directory: the start sets ``agg<r>`` and their cases are added to it (default ``runs/nash`` under
+    the working directory, never the shipped data set: copy that one there to aggregate on it)."""
     out: str = DEFAULT_OUT
     """Where each round's networks go (``out/round<r>/<theta>.pt``) and the log ``aggregate.json``."""
     models: str | None = None
@@ -485,7 +486,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--rounds", type=int, default=defaults.rounds, help=f"rounds (default {defaults.rounds})")
     p.add_argument("--n-states", type=int, default=defaults.n_states, help="visited states per round")
     p.add_argument("--seed", type=int, default=defaults.seed, help=f"root seed (default {defaults.seed})")
-    p.add_argument("--data", default=defaults.data, help="Nash data directory (default: the shipped data/nash)")
+    p.add_argument(
+        "--data",
+        default=defaults.data,
+        help=f"Nash data directory the rounds add their start sets and cases to (default {defaults.data})",
+    )
     p.add_argument("--out", default=defaults.out, help=f"rounds' networks and log (default {defaults.out})")
     p.add_argument("--models", default=None, help="networks of round 1's rollouts (default: the shipped ones)")
     p.add_argument(

@@ -26,7 +26,7 @@ from tqdm.auto import tqdm
 
 from intersection_env.nash import value_gradient
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
-from training.dataset.format import TrajectoryData, default_data_dir, load_manifest, read_case
+from training.dataset.format import WORKING_DATA_DIR, TrajectoryData, load_manifest, read_case
 from training.dataset.starts import start_step
 from training.errors import CLIError
 from training.io import DirectoryBusy, atomic_savez, write_lock
@@ -104,14 +104,15 @@ def build_gradients(
     progress: bool = True,
 ) -> dict[str, int]:
     """Write the gradient file of every certified case of ``thetas`` × ``splits`` (default all splits) that has
-    none, or one made from other case bytes. Returns counts: ``done`` (this run), ``kept`` (already there),
-    ``failed`` (NaN: the re-solve did not reproduce the case; those points keep their co-states).
+    none, or one made from other case bytes, in the data set ``directory`` (default ``runs/nash``). Returns
+    counts: ``done`` (this run), ``kept`` (already there), ``failed`` (NaN: the re-solve did not reproduce the
+    case; those points keep their co-states).
 
     ``ValueError`` before anything is written when ``workers`` < 1, ``directory`` holds no data set, or a split
     has no certified case of ``thetas`` there (the message names the splits it has). One writer at a time: the
     data set's write lock (:func:`training.io.write_lock`, the one ``generate`` takes) is held throughout.
     """
-    directory = default_data_dir() if directory is None else Path(directory)
+    directory = Path(WORKING_DATA_DIR if directory is None else directory)
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"--workers must be a whole number >= 1 (got {workers!r})")
     thetas = list(thetas)
@@ -211,7 +212,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="value-gradient targets ∇ₓV of the data set's equilibria (not their co-states)",
         description=__doc__.split("\n\n")[0],
     )
-    p.add_argument("--data", default=None, help="data set directory (default: the shipped data/nash)")
+    p.add_argument(
+        "--data",
+        default=None,
+        help=f"data set the gradient files are added to (default {WORKING_DATA_DIR}, generate's default --out; "
+        "the shipped one is never written by default)",
+    )
     p.add_argument("--theta", nargs="+", default=None, help="θ pairs (default all four)")
     p.add_argument(
         "--splits", nargs="+", default=None, help="splits with certified cases in the data set (default every split)"

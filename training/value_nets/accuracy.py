@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from intersection_env.game import symmetric_tie
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
 from training.cli import add_config_arguments, add_theta_argument, config_from_args, option, parse_thetas
-from training.dataset.format import default_data_dir
+from training.dataset.format import default_data_dir, shipped_data_root
 from training.errors import CLIError
 from training.io import strict_json
 
@@ -165,18 +165,20 @@ class ValueReportConfig(ModelSources):
         None,
         "visited-state test set(s), pooled",
         metavar="DIR",
-        shown="the shipped data/visited, data/visited_1313 and data/visited_1414",
+        shown="the shipped data/visited, data/visited_costate_nets and data/visited_gradient_nets",
     )
 
 
-SHIPPED_VISITED = ("visited", "visited_1313", "visited_1414")
-"""The visited-state test sets in ``data/`` that ``value-report`` pools by default (seeds 1212, 1313, 1414: 16, 48
-and 32 states with exact Q)."""
+SHIPPED_VISITED = ("visited", "visited_costate_nets", "visited_gradient_nets")
+"""The shipped visited-state test sets that ``value-report`` pools by default, named by the networks whose play
+drew them: the first ones (fitted on the t = 0 grid), those whose gradients were fitted to the co-states, and
+those fitted to the value gradients (16, 48 and 32 states with exact Q)."""
 
 
 def default_visited_dirs() -> list[Path]:
-    """The shipped visited-state test sets that exist (:data:`SHIPPED_VISITED`, under ``data/``)."""
-    root = default_data_dir().parent
+    """The shipped visited-state test sets that exist (:data:`SHIPPED_VISITED`, in
+    :func:`~training.dataset.format.shipped_data_root`, ``data/`` in the repository)."""
+    root = shipped_data_root()
     return [root / name for name in SHIPPED_VISITED if (root / name / "manifest.json").is_file()]
 
 
