@@ -189,6 +189,9 @@ def test_evaluate_seed_names_a_shipped_network_set(capsys, tmp_path):
     [
         (["marl", "--algo", "dqn"], "error: --algo: invalid choice: 'dqn'"),
         (["marl", "--steps", "1e4"], "error: --steps: invalid"),
+        (["marl", "--theta", "a_a", "na_na"], "error: unrecognized arguments: na_na"),  # one pair only
+        (["marl", "--select", "3"], "error: unrecognized arguments: 3"),  # a switch takes no word
+        (["marl-report", "--best-response", "some"], "error: --best-response: invalid choice: 'some'"),
         (["evaluate", "--seed", "x"], "error: --seed: invalid int value: 'x'"),
         (["evaluate", "--no-such-flag"], "error: unrecognized arguments: --no-such-flag"),
         (["bogus"], "error: <command>: invalid choice: 'bogus'"),
@@ -199,3 +202,32 @@ def test_argument_errors_are_one_error_line(argv, start, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert len(err.splitlines()) == 1 and err.startswith(start), err
+
+
+@pytest.mark.parametrize(
+    ("command", "settings"),
+    [("marl", "training.marl.train:TrainSettings"), ("marl-report", "training.marl.yardstick:YardstickOptions")],
+)
+def test_marl_help_shows_every_setting_with_its_dataclass_default(command, settings, capsys, monkeypatch):
+    import dataclasses
+    import importlib
+
+    monkeypatch.setenv("COLUMNS", "1000")  # no line wrapping (it splits words at hyphens)
+    module, name = settings.split(":")
+    cls = getattr(importlib.import_module(module), name)
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "docs/" not in text and ".md" not in text
+    assert "--theta T" in text
+    shown = 0
+    for field in dataclasses.fields(cls):
+        if field.name == "theta":
+            continue
+        default = field.default
+        default = " ".join(map(str, default)) if isinstance(default, tuple) else str(default).replace("None", "none")
+        flag = "--" + field.name.replace("_", "-")
+        assert flag in text and f"{' '.join(field.metadata['cli_help'].split())} (default: {default})" in text, flag
+        shown += 1
+    assert shown == len(dataclasses.fields(cls)) - (command == "marl")

@@ -714,12 +714,20 @@ def test_an_unwritable_run_directory_is_refused_before_training(tmp_path, capsys
 @pytest.mark.parametrize(
     "flag, value, words",
     [
-        ("--steps", "1" + "0" * 400, "--steps must be a whole number in [1, 1,000,000,000,000]; got a number of"),
-        ("--steps", "0", "--steps must be a whole number in [1, "),
-        ("--seed", "-1", "--seed must be a whole number in [0, 4,294,967,295]; got -1"),
-        ("--seed", str(2**32), "--seed must be a whole number in [0, 4,294,967,295]"),
-        ("--num-envs", "0", "--num-envs must be a whole number in [1, 100,000]; got 0"),
-        ("--num-envs", "1000000", "--num-envs must be a whole number in [1, 100,000]"),
+        ("--steps", "1" + "0" * 400, "--steps: must be a whole number in [1, 1,000,000,000,000]; got a number of"),
+        ("--steps", "0", "--steps: must be a whole number in [1, "),
+        ("--seed", "-1", "--seed: must be a whole number in [0, 4,294,967,295]; got -1"),
+        ("--seed", str(2**32), "--seed: must be a whole number in [0, 4,294,967,295]"),
+        ("--num-envs", "0", "--num-envs: must be a whole number in [1, 100,000]; got 0"),
+        ("--num-envs", "1000000", "--num-envs: must be a whole number in [1, 100,000]"),
+        ("--epochs", "0", "--epochs: must be a whole number in [1, 10,000]; got 0"),
+        ("--lr", "0", "--lr: must be a finite number > 0; got 0.0"),
+        ("--lr", "nan", "--lr: invalid finite number value: 'nan'"),
+        ("--gamma", "1.5", "--gamma: must be a finite number in (0, 1]; got 1.5"),
+        ("--lmbda", "-0.1", "--lmbda: must be a finite number in [0, 1]; got -0.1"),
+        ("--entropy-coef", "-1", "--entropy-coef: must be a finite number >= 0; got -1.0"),
+        ("--hidden", "0", "--hidden: must be 1 to 8 whole-number layer widths in [1, 4096]; got (0,)"),
+        ("--theta", "a,b", "--theta: theta pair must be"),
         ("--resume", None, "--resume: no checkpoint at"),
         ("--force --resume", None, "exclude each other"),
     ],
@@ -730,15 +738,60 @@ def test_bad_marl_flags_are_one_error_line_and_leave_no_directory(tmp_path, caps
 
     monkeypatch.setattr(marl_train, "_collect", _no_training)
     out = tmp_path / "new" / "run"
-    flags = {"--steps": "1200", "--num-envs": "20", "--seed": "0"}
+    flags = {"--theta": "a_na", "--steps": "1200", "--num-envs": "20", "--seed": "0"}
     extra = flag.split() if value is None else []
     if value is not None:
         flags[flag] = value
-    args = ["marl", "--theta", "a_na", *[x for kv in flags.items() for x in kv], "--out", str(out), "--quiet", *extra]
+    args = ["marl", *[x for kv in flags.items() for x in kv], "--out", str(out), "--quiet", *extra]
     assert main(args) == 2
     line = _one_error_line(capsys)
     assert words in line, line
     assert not out.exists()
+
+
+def _marl_settings(argv):
+    from training.__main__ import command_parser
+    from training.marl.train import settings_from_args
+
+    return settings_from_args(command_parser("marl").parse_args(["marl", *argv]))
+
+
+def test_marl_defaults_are_the_recipe_of_the_shipped_policies():
+    """No flag but θ and the algorithm: the settings each shipped policy recorded in its policy.json (they were
+    trained with the defaults), and those records still make TrainSettings (the field names are unchanged)."""
+    import json
+    from dataclasses import asdict
+
+    from agents.marl_policy import shipped_policy_dirs
+    from training.marl.run_dir import PRUNED_SETTINGS
+    from training.marl.train import TrainSettings
+
+    dirs = shipped_policy_dirs()
+    assert len(dirs) == 5
+    for d in dirs:
+        recorded = json.loads((d / "policy.json").read_text())["config"]["training"]
+        kept = {k: v for k, v in recorded.items() if k not in ("cpu_seconds", "saved_iteration", *PRUNED_SETTINGS)}
+        assert {k: recorded[k] for k in PRUNED_SETTINGS} == PRUNED_SETTINGS
+        settings = _marl_settings(["--theta", recorded["theta"], "--algo", recorded["algo"]])
+        assert asdict(settings) == {**kept, "hidden": tuple(kept["hidden"])}, d
+        assert TrainSettings(**kept) == settings
+
+
+def test_every_marl_setting_is_a_flag_and_reaches_the_settings():
+    from dataclasses import fields
+
+    from training.marl.train import TrainSettings
+
+    argv = "--theta 1,5 --algo mappo --steps 1200 --seed 3 --num-envs 20 --action-type discrete --lr 5e-4"
+    argv += " --epochs 2 --minibatch 600 --clip-epsilon 0.1 --entropy-coef 0 --gamma 0.99 --lmbda 0.9"
+    argv += " --max-grad-norm 1 --hidden 32 16 8 --init-std 0.5 --reward-scale 10 --eval-every 3 --no-select"
+    want = dict(theta="a_na", algo="mappo", steps=1200, seed=3, num_envs=20, action_type="discrete", lr=5e-4)
+    want |= dict(epochs=2, minibatch=600, clip_epsilon=0.1, entropy_coef=0.0, gamma=0.99, lmbda=0.9)
+    want |= dict(max_grad_norm=1.0, hidden=(32, 16, 8), init_std=0.5, reward_scale=10.0, eval_every=3, select=False)
+    default = TrainSettings()
+    assert set(want) == {f.name for f in fields(TrainSettings)}
+    assert all(getattr(default, k) != v for k, v in want.items())  # every flag has to act
+    assert _marl_settings(argv.split()) == TrainSettings(**want)
 
 
 def test_marl_training_resumes_to_the_uninterrupted_run(tmp_path, cli_runs):

@@ -13,7 +13,7 @@ import pytest
 from intersection_env import DEFAULT_PARAMS
 from intersection_env.game import episode_return, free_value
 from intersection_env.params import GameParams
-from training.marl.yardstick import br_gains, equilibrium_reference, row_metrics
+from training.marl.yardstick import br_gains, equilibrium_reference, marl_report, row_metrics
 
 N = DEFAULT_PARAMS.n_steps
 
@@ -268,3 +268,32 @@ def test_marl_report_refuses_a_run_trained_for_another_theta(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: "), err
     assert str(path) in err[0] and "trained for θ a_na" in err[0] and "a_a, na_na" in err[0], err
+
+
+def test_marl_report_flags_reach_the_report_with_its_own_defaults(monkeypatch, capsys):
+    """--theta takes several pairs per use and may be repeated (every spelling, each pair once, in order); the
+    other flags are marl_report's keyword arguments, their defaults the function's own."""
+    import inspect
+
+    import training.marl.yardstick as yardstick
+    from training.__main__ import main
+
+    calls = []
+
+    def record(**kwargs):
+        calls.append(kwargs)
+        return {}
+
+    monkeypatch.setattr(yardstick, "marl_report", record)
+    assert main(["marl-report"]) == 0
+    signature = inspect.signature(marl_report)
+    defaults = {k: p.default for k, p in signature.parameters.items() if k != "params"}
+    assert calls[-1] == {**defaults, "thetas": ("a_a", "a_na", "na_a", "na_na")}
+    argv = ["--theta", "a_a", "1,5", "--theta", "na,a", "a_a", "--runs", "r1", "r2", "--data", "d"]
+    assert main(["marl-report", *argv, "--best-response", "all", "--no-baselines"]) == 0
+    want = dict(runs=("r1", "r2"), thetas=("a_a", "a_na", "na_a"), data="d", best_response="all", baselines=False)
+    assert calls[-1] == {**want, "cross_play": True}
+    assert main(["marl-report", "--no-cross-play"]) == 0 and calls[-1]["cross_play"] is False
+    assert main(["marl-report", "--theta", "a_a", "2,3"]) == 2 and len(calls) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --theta: theta pair must be"), err

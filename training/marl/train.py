@@ -42,7 +42,8 @@ import argparse
 import copy
 import math
 import time
-from dataclasses import asdict, dataclass
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +54,7 @@ from torch import nn
 from agents.marl_policy import MARLPolicy, PolicyConfig, PolicyNet, check_hidden, features
 from intersection_env.params import ACTION_TYPES, DEFAULT_PARAMS, GameParams, parse_theta_pair
 from intersection_env.rewards import physical_collision
+from training.cli import add_config_arguments, add_theta_argument, config_from_args, option, parse_thetas
 from training.errors import CLIError
 from training.io import DirectoryBusy, strict_json, write_lock
 from training.marl.run_dir import (
@@ -76,6 +78,7 @@ __all__ = [
     "check_whole",
     "default_run_dir",
     "register",
+    "settings_from_args",
     "train",
 ]
 
@@ -99,40 +102,70 @@ def check_whole(name: str, value: Any, lo: int, hi: int) -> int:
     return int(value)
 
 
-_REALS = ("lr", "init_std", "reward_scale", "clip_epsilon", "max_grad_norm", "entropy_coef", "gamma", "lmbda")
+_REALS: dict[str, tuple[str, Callable[[float], bool]]] = {
+    "lr": ("> 0", lambda v: v > 0),
+    "init_std": ("> 0", lambda v: v > 0),
+    "reward_scale": ("> 0", lambda v: v > 0),
+    "clip_epsilon": ("> 0", lambda v: v > 0),
+    "max_grad_norm": ("> 0", lambda v: v > 0),
+    "entropy_coef": (">= 0", lambda v: v >= 0),
+    "gamma": ("in (0, 1]", lambda v: 0 < v <= 1),
+    "lmbda": ("in [0, 1]", lambda v: 0 <= v <= 1),
+}
+"""{real-valued setting: (its accepted range in words, the check)}."""
+_RUN_FIELDS = ("algo", "steps", "seed", "num_envs", "action_type")
+"""The settings the command line shows first; the rest are PPO's (their own help group)."""
 
 
 @dataclass(frozen=True)
 class TrainSettings:
-    """Settings of one training run (recorded in ``policy.json`` and the checkpoint)."""
+    """Settings of one training run (recorded in ``policy.json`` and the checkpoint).
+
+    Each field but ``theta`` is a flag of ``python -m training marl`` (:func:`training.cli.option`: the help text
+    below is the flag's), ``theta`` is the one ``--theta`` pair (:func:`training.cli.add_theta_argument`).
+    """
 
     theta: str = "na_na"
-    algo: str = "ippo"
-    steps: int = 4_000_000
-    """Game steps in all (one step of one game, both cars); rounded up to whole iterations."""
-    seed: int = 0
-    num_envs: int = 250
-    """Games collected together; an iteration is num_envs × 60 game steps."""
-    action_type: str = "continuous"
-    lr: float = 1e-3
-    """Adam learning rate at the start; it decays linearly to 0 over the run."""
-    epochs: int = 5
-    minibatch: int = 3000
-    """Samples (car-steps) per PPO minibatch."""
-    clip_epsilon: float = 0.2
-    entropy_coef: float = 1e-3
-    gamma: float = 1.0
-    """Undiscounted: the game's value is the plain sum of rewards over the fixed 3 s horizon (t is observed)."""
-    lmbda: float = 0.95
-    max_grad_norm: float = 0.5
-    hidden: tuple[int, ...] = (64, 64)
-    init_std: float = 1.0
-    """Standard deviation of the Gaussian policy at the start, in units of action_scale (1.0: 5 m/s²); learned."""
-    reward_scale: float = REWARD_SCALE
-    eval_every: int = 2
-    """Iterations between deterministic evaluations: train-mesh x0 (the selection), test x0 (the curve)."""
-    select: bool = True
-    """Save the iterate with the best mean social value on the train-mesh x0 (validation), not the last one."""
+    algo: str = option("ippo", "ippo: a critic of the car's own observation; mappo: of the global state", choices=ALGOS)
+    steps: int = option(
+        4_000_000,
+        f"game steps in all (one step of one game, both cars), 1 … {MAX_STEPS:,}; rounded up to whole iterations",
+        metavar="N",
+    )
+    seed: int = option(0, f"seed of the env, the networks and the sampling, 0 … {MAX_SEED:,}", metavar="N")
+    num_envs: int = option(
+        250, f"games collected together, 1 … {MAX_NUM_ENVS:,}; an iteration is num-envs × 60 game steps", metavar="N"
+    )
+    action_type: str = option(
+        "continuous", "continuous: a Gaussian acceleration; discrete: one of the grid's", choices=ACTION_TYPES
+    )
+    lr: float = option(1e-3, "Adam learning rate at the start; it decays linearly to 0 over the run", metavar="X")
+    epochs: int = option(5, "PPO epochs over each iteration's samples, 1 … 10,000", metavar="N")
+    minibatch: int = option(3000, "samples (car-steps) per PPO minibatch", metavar="N")
+    clip_epsilon: float = option(0.2, "PPO's clipping of the probability ratio, > 0", metavar="X")
+    entropy_coef: float = option(1e-3, "weight of the entropy bonus, >= 0", metavar="X")
+    gamma: float = option(
+        1.0, "discount in (0, 1]; 1: the plain sum of rewards over the fixed 3 s horizon (t is observed)", metavar="X"
+    )
+    lmbda: float = option(0.95, "GAE's λ, in [0, 1]", metavar="X")
+    max_grad_norm: float = option(0.5, "gradients are clipped to this norm, > 0", metavar="X")
+    hidden: tuple[int, ...] = option((64, 64), "hidden-layer widths of the actor and of the critic", metavar="W")
+    init_std: float = option(
+        1.0,
+        "standard deviation of the Gaussian policy at the start, in units of the action scale (1: 5 m/s²); learned",
+        metavar="X",
+    )
+    reward_scale: float = option(
+        REWARD_SCALE, "rewards are divided by this before PPO sees them (the critic's returns stay O(1))", metavar="X"
+    )
+    eval_every: int = option(
+        2,
+        "iterations between deterministic evaluations (train-mesh x0: selection; test x0: the curve)",
+        metavar="N",
+    )
+    select: bool = option(
+        True, "save the iterate with the best mean social value on the train-mesh x0 (validation), not the last one"
+    )
 
     def __post_init__(self) -> None:
         name, _ = parse_theta_pair(self.theta)
@@ -152,14 +185,11 @@ class TrainSettings:
         }
         for key, (lo, hi) in bounds.items():
             object.__setattr__(self, key, check_whole(key, getattr(self, key), lo, hi))
-        for key in _REALS:
+        for key, (words, accepted) in _REALS.items():
             value = getattr(self, key)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise ValueError(f"{key} must be a finite number; got {value!r}")
-        if not (self.reward_scale > 0 and self.lr > 0 and self.init_std > 0 and self.clip_epsilon > 0):
-            raise ValueError("reward_scale, lr, init_std and clip_epsilon must be > 0")
-        if not (0 < self.gamma <= 1 and 0 <= self.lmbda <= 1 and self.max_grad_norm > 0 and self.entropy_coef >= 0):
-            raise ValueError("gamma must be in (0, 1], lmbda in [0, 1], max_grad_norm > 0 and entropy_coef >= 0")
+            real = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+            if not (real and accepted(value)):
+                raise ValueError(f"{key} must be a finite number {words}; got {value!r}")
 
     @property
     def iterations(self) -> int:
@@ -525,21 +555,17 @@ def _train_locked(
 
 
 # ------------------------------------------------------------------------ command line
+def settings_from_args(args: argparse.Namespace) -> TrainSettings:
+    """The :class:`TrainSettings` of parsed ``marl`` flags (the dataclass defaults for the flags not given).
+
+    Raises :class:`~training.errors.CLIError` naming the flag of a value out of its range.
+    """
+    theta = parse_thetas(args.theta, default=(TrainSettings.theta,))[0]
+    return config_from_args(TrainSettings, args, theta=theta)
+
+
 def _cmd(args: argparse.Namespace) -> int:
-    try:  # every flag checked before anything is touched; the messages name the flag
-        check_whole("--steps", args.steps, 1, MAX_STEPS)
-        check_whole("--seed", args.seed, 0, MAX_SEED)
-        check_whole("--num-envs", args.num_envs, 1, MAX_NUM_ENVS)
-        settings = TrainSettings(
-            theta=args.theta,
-            algo=args.algo,
-            steps=args.steps,
-            seed=args.seed,
-            num_envs=args.num_envs,
-            action_type=args.action_type,
-        )
-    except ValueError as err:
-        raise CLIError(str(err)) from None
+    settings = settings_from_args(args)  # every flag checked before anything is touched
     out = Path(args.out) if args.out else default_run_dir(settings.algo, settings.theta)
     torch.set_num_threads(1)  # tiny networks: one thread is much faster on a shared machine
     try:
@@ -554,27 +580,20 @@ def _cmd(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``marl``."""
-    p = subparsers.add_parser("marl", help="train a shared driving policy by multi-agent PPO (IPPO / MAPPO)")
-    p.add_argument("--theta", default="na_na", help="θ pair: a name (a_na), two names (a,na) or two numbers (1,5)")
-    p.add_argument(
-        "--algo", default="ippo", choices=ALGOS, help="ippo (own-observation critic) or mappo (global-state critic)"
+    """Add ``marl``: its settings' flags generated from :class:`TrainSettings`, then the run-time flags."""
+    p = subparsers.add_parser(
+        "marl",
+        help="train a shared driving policy by multi-agent PPO (IPPO / MAPPO)",
+        description="Train one policy shared by both cars by multi-agent PPO on the vector env and save it, "
+        "with its learning curve and a checkpoint, into a run directory.",
     )
-    p.add_argument(
-        "--steps",
-        type=int,
-        default=TrainSettings.steps,
-        help=f"game steps in all, 1 … {MAX_STEPS:,} (default %(default)s)",
-    )
-    p.add_argument(
-        "--seed", type=int, default=0, help=f"seed of the env, the networks and the sampling, 0 … {MAX_SEED:,}"
-    )
-    p.add_argument(
-        "--num-envs", type=int, default=TrainSettings.num_envs, help=f"games collected together, 1 … {MAX_NUM_ENVS:,}"
-    )
-    p.add_argument("--action-type", default="continuous", choices=ACTION_TYPES, help="Gaussian acceleration or grid")
-    p.add_argument("--out", default=None, help="run directory (default runs/marl/<algo>_<theta>)")
+    add_theta_argument(p, many=False, default=TrainSettings.theta)
+    ppo = [f.name for f in fields(TrainSettings) if f.name not in _RUN_FIELDS]
+    add_config_arguments(p, TrainSettings, skip=ppo)
+    p.add_argument("--out", default=None, metavar="DIR", help="run directory (default: runs/marl/<algo>_<theta>)")
     p.add_argument("--force", action="store_true", help="overwrite an existing run directory")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    group = p.add_argument_group("PPO", "the recipe of the shipped policies by default")
+    add_config_arguments(group, TrainSettings, skip=_RUN_FIELDS)
     p.set_defaults(func=_cmd)

@@ -42,12 +42,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from intersection_env.params import AGENTS, DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair
+from training.cli import add_config_arguments, add_theta_argument, config_from_args, option, parse_thetas
 from training.errors import CLIError
 from training.io import strict_json
 
 __all__ = [
+    "BR_ROWS",
     "ReportRow",
     "ThetaReport",
+    "YardstickOptions",
     "br_gains",
     "equilibrium_reference",
     "format_report",
@@ -60,6 +63,26 @@ BR_SUBSTEPS = 5
 """Fine-grid steps per env step of the best-response search (δ = dt/5 = 10 ms by default)."""
 BR_ROWS = ("none", "learned", "all")
 """Accepted values of ``marl_report(best_response=...)`` / ``--best-response``."""
+
+
+@dataclass(frozen=True)
+class YardstickOptions:
+    """What :func:`marl_report` measures besides the θ pairs (its keyword arguments; flags of ``marl-report``)."""
+
+    runs: tuple[str, ...] | None = option(
+        None, "policy directories to measure (none: the policies shipped with the package)", metavar="DIR"
+    )
+    data: str | None = option(
+        None, "Nash data-set directory (none: the certified equilibria shipped with the package)", metavar="DIR"
+    )
+    best_response: str = option(
+        "learned",
+        "rows with best-response gains (the slow part): none, learned (the replayed equilibrium and each learned "
+        "policy on both cars) or all",
+        choices=BR_ROWS,
+    )
+    baselines: bool = option(True, "rows of the game-theoretic agents (complete information, e-e, ne-ne)")
+    cross_play: bool = option(True, "rows of each learned policy against an empathetic / non-empathetic car")
 
 
 @dataclass(frozen=True)
@@ -346,17 +369,10 @@ def _cmd(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(1)
+    options = config_from_args(YardstickOptions, args)
+    thetas = parse_thetas(args.theta)
     try:
-        thetas = [parse_theta_pair(t)[0] for t in args.theta] if args.theta else THETA_PAIRS
-        runs = None if not args.runs else args.runs
-        report = marl_report(
-            runs,
-            thetas,
-            data=args.data,
-            best_response=args.best_response,
-            baselines=not args.no_baselines,
-            cross_play=not args.no_cross_play,
-        )
+        report = marl_report(thetas=thetas, **asdict(options))
     except (ValueError, FileNotFoundError) as err:
         raise CLIError(str(err)) from None
     if args.json:
@@ -367,22 +383,14 @@ def _cmd(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``marl-report``."""
+    """Add ``marl-report``: the θ pairs, the flags generated from :class:`YardstickOptions`, and ``--json``."""
     p = subparsers.add_parser(
-        "marl-report", help="learned MARL policies against the certified equilibria (the yardstick)"
+        "marl-report",
+        help="learned MARL policies against the certified equilibria (the yardstick)",
+        description="Per θ pair, the learned policies, the game-theoretic agents and cross play measured against "
+        "the certified equilibria of the test split: collisions, who goes first, value gaps, best-response gains.",
     )
-    p.add_argument(
-        "--runs", nargs="+", default=None, help="policy directories (default: the shipped agents/marl_policies/*)"
-    )
-    p.add_argument("--theta", action="append", help="θ pair (a_na, a,na or 1,5); repeatable; default all four")
-    p.add_argument("--data", default=None, help="Nash data-set directory (default: the shipped data/nash)")
-    p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair")
-    p.add_argument(
-        "--best-response",
-        default="learned",
-        choices=BR_ROWS,
-        help="rows with best-response gains (the slow part): none, learned (+ the equilibrium; default) or all",
-    )
-    p.add_argument("--no-baselines", action="store_true", help="skip the game-theoretic agents' rows")
-    p.add_argument("--no-cross-play", action="store_true", help="skip learned vs empathetic / non-empathetic rows")
+    add_theta_argument(p, many=True)
+    add_config_arguments(p, YardstickOptions)
+    p.add_argument("--json", action="store_true", help="print a JSON object keyed by θ pair instead of the tables")
     p.set_defaults(func=_cmd)
