@@ -660,17 +660,29 @@ def test_a_failed_policy_save_keeps_the_saved_policy(tmp_path, monkeypatch):
 
 def test_a_second_writer_is_refused_and_a_foreign_directory_kept(tmp_path, capsys, monkeypatch):
     import os
+    import subprocess
+    import sys
+    from pathlib import Path
 
     import training.marl.train as marl_train
     from training.__main__ import main
-    from training.io import write_lock
 
     monkeypatch.setattr(marl_train, "_collect", _no_training)
     out = tmp_path / "run"
-    with write_lock(out, "marl"):  # another run is writing into out
+    # another process is writing into out (the process holding a lock may take it again, so not this one)
+    hold = f"from training.io import write_lock\nwith write_lock({str(out)!r}, 'marl'):\n"
+    hold += " print('held', flush=True)\n input()"  # holds it until told (or its stdin closes with this process)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    holder = subprocess.Popen(
+        [sys.executable, "-c", hold], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
         assert main(["marl", *CLI_ARGS, "--out", str(out), "--quiet"]) == 2
         line = _one_error_line(capsys)
-        assert str(out) in line and f"PID {os.getpid()}" in line, line
+        assert str(out) in line and f"PID {holder.pid}" in line, line
+    finally:
+        holder.communicate("\n", timeout=60)
     foreign = tmp_path / "notes"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
