@@ -137,7 +137,7 @@ class TrainSettings:
         250, f"games collected together, 1 … {MAX_NUM_ENVS:,}; an iteration is num-envs × 60 game steps", metavar="N"
     )
     action_type: str = option(
-        "continuous", "continuous: a Gaussian acceleration; discrete: one of the grid's", choices=ACTION_TYPES
+        "continuous", "continuous: a Gaussian acceleration; discrete: one from a grid", choices=ACTION_TYPES
     )
     lr: float = option(1e-3, "Adam learning rate at the start; it decays linearly to 0 over the run", metavar="X")
     epochs: int = option(5, "PPO epochs over each iteration's samples, 1 … 10,000", metavar="N")
