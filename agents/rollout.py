@@ -9,13 +9,13 @@ here equals the env stepped with those policies (tests/test_rollout.py checks th
 Rewards use the true θ* and the game's core :func:`intersection_env.game.step` exactly as the
 env: ``r_k = dt·f(x_k, u_k; θ*)`` for k = 0..K−1, plus ``c(x_K)`` on the last step ("sampled",
 the rewards and values the decisions and the evaluation use), and alongside it the same episode
-with "integrated" rewards (∫ f over each step; ``values_integrated``, docs/game.md).
+with "integrated" rewards (∫ f over each step; ``values_integrated``).
 
 Other decision steps: ``params=GameParams(dt=ΔT)`` (any ΔT that divides T) lets the cars decide and
 update their belief every ΔT, with Q = ΔT·f + V̂(x⁺, t + ΔT) (the networks are continuous-time
 values). The sampled reward is then ΔT·f(x_k, u_k), the collision term sampled once per ΔT, so it is
 not comparable across ΔT; the integrated reward is (steps longer than ``max_integration_step`` are
-integrated in pieces), which is why the ΔT study (docs/study.md) compares integrated values.
+integrated in pieces), which is why the ΔT study (``python -m training study``) compares integrated values.
 
 What the agents *see* is what the env's observations carry: by default the states and
 previous actions that enter Q and the likelihoods are rounded to float32, as the env's

@@ -21,7 +21,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from training.__main__ import main as cli
-from training.evaluation.evaluate import REWARD_MODES
+from training.evaluation.analysis import COLUMNS as REWARD_MODES
 from training.evaluation.store import EvalResult
 
 

@@ -102,12 +102,12 @@ def test_traceback_switch_and_bugs_stay_visible(monkeypatch):
 @pytest.fixture
 def no_sweep(monkeypatch):
     """Fail the test if the evaluation gets as far as a sweep."""
-    import training.evaluation.evaluate as ev
+    import training.evaluation.engine as engine
 
     def refuse(*args, **kwargs):
         raise AssertionError("the sweep started")
 
-    monkeypatch.setattr(ev, "run_scenarios", refuse)
+    monkeypatch.setattr(engine, "run", refuse)
     monkeypatch.delenv(cli.TRACEBACK_ENV, raising=False)
 
 

@@ -1,7 +1,6 @@
 """The evaluation harness: paired statistics by hand, outputs consistent with the engine, one run per
 output directory, results that re-load, modules that import alone, CLI end to end."""
 
-import ast
 import csv
 import json
 import math
@@ -12,10 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from analytic_values import AnalyticValueSet
+from scipy import stats
 
 from intersection_env.params import DEFAULT_PARAMS
 from training.evaluation.evaluate import EvalConfig, build_scenarios, evaluate, paired_comparison, summarise
-from training.evaluation.store import EvalResult, strict_json
+from training.evaluation.store import EvalResult
+from training.io import strict_json
 
 EVALUATION = Path(__file__).resolve().parent.parent / "training" / "evaluation"
 
@@ -207,22 +208,21 @@ def test_out_that_is_a_file_or_foreign_directory_is_refused_before_work(tmp_path
     assert (foreign / "report.md").read_text() == "someone else's"
 
 
-def test_hypotheses_without_their_comparison_are_not_tested(tmp_path, capsys, fast_figures):
-    from training.evaluation.evaluate import _print_summary
+def test_hypotheses_without_their_comparison_are_not_tested(tmp_path, fast_figures):
+    from training.evaluation.report import evaluation_summary
 
     res = evaluate(
         EvalConfig(d_values=(15.0,), empathy=("e_e",)), out=tmp_path, value_set=AnalyticValueSet(), progress=False
     )
     for name in ("H1", "H2"):
         h = res.summary["hypotheses"][name]
-        assert h["tested"] is False and h["supported"] is None and h["cases"] == []
+        assert h["tested"] is False and h["holds"] is None and h["cases"] == []
         assert "needs e_e and ne_ne" in h["not_tested"]
-    _print_summary(res)
-    out = capsys.readouterr().out
+    out = "\n".join(evaluation_summary(res))
     assert "H1" in out and "not tested (needs e_e and ne_ne with a wrong-belief prior" in out
-    assert "NOT supported" not in out
+    assert "does NOT hold" not in out and res.summary["family"]["tests"] == 0
     report = (tmp_path / "report.md").read_text()
-    assert "**not tested**" in report and "not supported" not in report
+    assert "**not tested**" in report and "does NOT hold" not in report
     # only the right-belief settings: H2 tested, H1 not
     rows = res.rows
     part = summarise(rows, EvalConfig(d_values=(15.0,), thetas=("a_a",), priors=("a",), empathy=("e_e", "ne_ne")))
@@ -281,25 +281,118 @@ def test_result_round_trips_through_its_files(tmp_path):
         "training.evaluation.evaluate",
         "training.evaluation.figures",
         "training.evaluation.report",
+        "training.evaluation.study",
     ],
 )
 def test_each_module_imports_alone(module):
     subprocess.run([sys.executable, "-c", f"import {module}"], check=True, cwd=EVALUATION.parent.parent)
 
 
-def _imports(path: Path) -> set[str]:
-    names = set()
-    for node in ast.walk(ast.parse(path.read_text())):
-        if isinstance(node, ast.Import):
-            names |= {a.name for a in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.module:
-            names.add(node.module)
-            names |= {f"{node.module}.{a.name}" for a in node.names}
-    return names
+# ----------------------------------------------------------------------------- the one verdict rule
+def _rows_with(differences: dict[tuple[str, str], np.ndarray]) -> list[dict]:
+    """Episode rows on the 6 × 6 paper grid where (e,e) − (ne,ne) is ``differences[(θ*, prior)]`` (36,) in both
+    reward modes ((ne,ne) at −100 everywhere)."""
+    rows = []
+    d = (15.0, 16.0, 17.0, 18.0, 19.0, 20.0)
+    for (theta, prior), diff in differences.items():
+        for emp in ("e_e", "ne_ne"):
+            for k, (d1, d2) in enumerate((d1, d2) for d1 in d for d2 in d):
+                v = -100.0 + (diff[k] if emp == "e_e" else 0.0)
+                rows.append({"d1": d1, "d2": d2, "prior": prior, "theta": theta, "empathy": emp, "social_value": v,
+                             "social_value_integrated": v, "collision": 0, "min_distance": 1.0, "correct_1": 0.0,
+                             "correct_2": 0.0})  # fmt: skip
+    return rows
 
 
-def test_no_import_circle_between_evaluate_plots_report():
-    for reader in ("figures", "report", "store"):
-        imported = _imports(EVALUATION / f"{reader}.py")
-        others = {f"training.evaluation.{m}" for m in ("evaluate", "figures", "report") if m != reader}
-        assert not imported & others, f"training/evaluation/{reader}.py imports {imported & others}"
+def test_wins_at_some_x0_are_counts_and_never_a_verdict():
+    """The old rule called H1 "supported" when (e,e) won at one x0; now H1 holds only with a positive mean whose
+    interval excludes 0 after Holm, and H2 fails on a firm loss. Intervals and Holm p recomputed from the parts."""
+    from training.evaluation.stats import bootstrap_mean_ci, holm
+
+    wins_but_worse = np.r_[np.full(16, 1.0), np.full(4, -100.0), np.zeros(16)]  # 16 wins, mean −10.7
+    gain = 50.0 + np.linspace(0.0, 1.0, 36)
+    firm_loss = np.full(36, -5.0) + np.linspace(0.0, 0.1, 36)
+    diffs = {
+        ("a_a", "na"): wins_but_worse,
+        ("a_a", "a"): firm_loss,
+        ("na_na", "na"): np.zeros(36),
+        ("na_na", "a"): gain,
+    }
+    cfg = EvalConfig(empathy=("e_e", "ne_ne"))
+    summary = summarise(_rows_with(diffs), cfg)
+    for hyps in (summary["hypotheses"], summary["integrated"]["hypotheses"]):
+        h1 = {(c["theta"], c["prior"]): c for c in hyps["H1"]["cases"]}
+        h2 = {(c["theta"], c["prior"]): c for c in hyps["H2"]["cases"]}
+        weak = h1[("a_a", "na")]
+        assert (weak["wins"], weak["losses"], weak["ties"]) == (16, 4, 16) and weak["mean_difference"] < 0
+        assert weak["holds"] is False and h1[("na_na", "a")]["holds"] is True and hyps["H1"]["holds"] is False
+        assert h2[("a_a", "a")]["holds"] is False and h2[("na_na", "na")]["holds"] is True
+        assert hyps["H2"]["holds"] is False
+    # the family: per (θ*, prior) of a_a/na, a_a/a, na_na/na, na_na/a, integrated then sampled
+    order = [(s, m) for s in diffs for m in ("integrated", "sampled")]
+    p_wilcoxon = [stats.wilcoxon(diffs[s][np.abs(diffs[s]) > 1e-6]).pvalue if np.any(diffs[s]) else 1.0
+                  for s, _ in order]  # fmt: skip
+    p_sign = []
+    for s, _ in order:
+        w, loss = int(np.sum(diffs[s] > 1e-6)), int(np.sum(diffs[s] < -1e-6))
+        p_sign.append(stats.binomtest(w, w + loss).pvalue if w + loss else 1.0)
+    adjusted = holm(p_wilcoxon + p_sign)
+    assert summary["family"]["tests"] == 16
+    for k, (setting, mode) in enumerate(order):
+        view = summary["hypotheses"] if mode == "sampled" else summary["integrated"]["hypotheses"]
+        case = next(c for h in view.values() for c in h["cases"] if (c["theta"], c["prior"]) == setting)
+        lo, hi = bootstrap_mean_ci(diffs[setting], np.random.default_rng([cfg.rng_seed, k]), cfg.n_boot)
+        assert (case["ci_low"], case["ci_high"]) == pytest.approx((lo, hi), abs=1e-9)
+        assert case["wilcoxon_p_holm"] == pytest.approx(adjusted[k], rel=1e-9)
+        assert case["sign_test_p_holm"] == pytest.approx(adjusted[len(order) + k], rel=1e-9)
+
+
+def test_the_summary_lines_say_holds_only_when_the_rule_does():
+    from training.evaluation.report import evaluation_summary
+
+    diffs = {("a_a", "na"): np.r_[np.full(16, 1.0), np.full(4, -100.0), np.zeros(16)], ("na_na", "a"): np.full(36, 9.0)}
+    cfg = EvalConfig(empathy=("e_e", "ne_ne"), priors=("na", "a"))
+    rows = _rows_with(diffs)
+    summary = summarise(rows, cfg)
+    result = EvalResult(cfg, None, rows, summary, {"sweep": 1.0, "load_models": 0.5})
+    lines = evaluation_summary(result)
+    h1 = [line for line in lines if line.startswith("H1:")]
+    assert h1 == [f"H1: {summary['hypotheses']['H1']['statement']} -> does NOT hold (holds in 1 of 2 cases)"] * 2
+    case = next(line for line in lines if "theta*=a_a" in line)
+    assert "wins/losses/ties 16/4/16" in case and case.endswith("-> does NOT hold")
+    assert not any("supported" in line for line in lines)
+
+
+# ----------------------------------------------------------------------------- the one output writer
+def test_a_second_writer_is_refused_and_a_failed_first_run_leaves_nothing(tmp_path):
+    from training.evaluation.store import EVALUATE, OutputDir
+    from training.io import DirectoryBusy
+
+    out = tmp_path / "run"
+    with OutputDir(out, EVALUATE), pytest.raises(DirectoryBusy, match=str(out)):
+        evaluate(EvalConfig(**SMALL), out=out, value_set=_NoSweep(), progress=False)
+    assert not out.exists()  # the holder created it, wrote nothing, and removed it on exit
+    with pytest.raises(AssertionError, match="the sweep started"):
+        evaluate(EvalConfig(**SMALL), out=out, value_set=_NoSweep(), progress=False)
+    assert not out.exists()
+
+
+def test_a_run_killed_while_writing_leaves_a_directory_the_next_run_cleans(tmp_path):
+    """A writer that dies after its provisional config.json and a few files (and a temporary file): the
+    directory is an evaluation's (not foreign), an unfinished one that does not load, and the next run into it
+    removes what the dead run listed and did not write again, and its temporary file."""
+    from training.evaluation.store import EVALUATE, OutputDir
+
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt), OutputDir(out, EVALUATE) as d:
+        d.begin(["episodes.csv", "interactions.png"], {"note": "dying"})
+        d.write("interactions.png", b"half a picture")
+        (out / ".episodes.csv.x1y2.tmp").write_text("partial")
+        raise KeyboardInterrupt
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["complete"] is False and "interactions.png" in meta["files"]
+    with pytest.raises(ValueError, match="did not finish"):
+        EvalResult.load(out)
+    res = evaluate(EvalConfig(**SMALL, plots=False), out=out, value_set=AnalyticValueSet(), progress=False)
+    assert sorted(p.name for p in out.iterdir()) == res.files == json.loads((out / "config.json").read_text())["files"]
+    assert "interactions.png" in res.removed and EvalResult.load(out).rows == res.rows

@@ -1,7 +1,13 @@
-"""The study (training/evaluation: study, stats, study_report): statistics by hand, the analysis on
-synthetic outcomes with known answers, the engine runs against `evaluate`, and the output directory's rules."""
+"""The study (training/evaluation: study, analysis, stats): statistics by hand, the analysis on synthetic
+outcomes with known answers, the engine runs against `evaluate`, the output directory's rules, and a study
+killed at a random moment (no worker outlives it; a rerun into its directory succeeds)."""
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -9,11 +15,21 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from training.evaluation.analysis import analyse
+from training.evaluation.config import WRONG, EvalConfig
+from training.evaluation.engine import run_task
 from training.evaluation.evaluate import evaluate
+from training.evaluation.figures import STUDY_FIGURE_FILES
 from training.evaluation.stats import bootstrap_mean_ci, holm, paired_stats
-from training.evaluation.store import EvalConfig
-from training.evaluation.study import WRONG, StudyConfig, _run_task, analyse, study
-from training.evaluation.study_report import FIGURE_FILES, STUDY_WRITTEN_BY, previous_study_files, write_study
+from training.evaluation.store import STUDY, OutputDir, previous_run_files
+from training.evaluation.study import study, write_study
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def dense(**overrides) -> EvalConfig:
+    """The study's preset with ``overrides``."""
+    return EvalConfig.preset("dense", **overrides)
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -89,17 +105,17 @@ def _synthetic(config, gain):
     return data
 
 
-SMALL = StudyConfig(seeds=(0, 1), d_values=(15.0, 16.0, 17.0, 18.0), speeds=(18.0,), n_boot=300)
+SMALL = dense(seeds=(0, 1), d_values=(15.0, 16.0, 17.0, 18.0), speeds=(18.0,), n_boot=300)
 
 
 def test_analysis_finds_a_known_effect_that_grows_with_the_interval():
     # a positive effect everywhere, larger at each larger ΔT: H1 firm in every seed, H2 untouched, H3 supported
     result = analyse(_synthetic(SMALL, lambda dt, seed, x0: 10.0 * dt + 1.0 + 0.01 * x0[:, 0]), SMALL)
     for key, v in result["verdicts"]["H1"].items():
-        assert v["firm_mean_better"] and v["paper_form_some_win"], key
+        assert v["holds"] and (v["wins"], v["losses"], v["ties"]) == (16, 0, 0), key
     for key, v in result["verdicts"]["H2"].items():
-        assert v["not_significantly_worse"] and not v["significantly_better"], key
-    assert all(v.startswith("supported") for v in result["verdicts"]["H3"].values())
+        assert v["holds"] and (v["wins"], v["losses"], v["ties"]) == (0, 0, 16), key
+    assert all(v.startswith("holds") for v in result["verdicts"]["H3"].values())
     h1 = next(c for c in result["h1_h2"] if c["hypothesis"] == "H1" and c["seed"] == "pooled")
     assert h1["mean_difference"] == pytest.approx(0.5 + 1.0 + 0.01 * 16.5)
     assert (h1["wins"], h1["losses"], h1["ties"]) == (16, 0, 0)
@@ -116,7 +132,7 @@ def test_analysis_finds_a_known_effect_that_grows_with_the_interval():
 
 def test_analysis_refuses_a_decreasing_effect_and_splits_policies_by_leader():
     result = analyse(_synthetic(SMALL, lambda dt, seed, x0: 5.0 - 4.0 * dt + 0.01 * x0[:, 1]), SMALL)
-    assert all(v.startswith("NOT supported") for v in result["verdicts"]["H3"].values())
+    assert all(v.startswith("does NOT hold") for v in result["verdicts"]["H3"].values())
     rows = result["policies"]["rows"]
     wrong_e = [r for r in rows if r["belief"] == "wrong" and r["empathy"] == "e_e"]
     assert wrong_e and all(r["trailer_correct"] == 1.0 and r["leader_correct"] == 0.0 for r in wrong_e)
@@ -142,8 +158,11 @@ def test_analysis_sees_a_claim_fail():
 # ----------------------------------------------------------------------------- the engine runs
 def test_a_study_run_equals_evaluate_on_the_same_scenarios():
     """The study's scenarios, slicing and leader column are evaluate's: same values in both modes, same first car."""
-    cfg = StudyConfig(seeds=(0,), d_values=(15.0, 17.0, 19.0), speeds=(18.0,), workers=1)
-    got = _run_task({"config": cfg, "seed": 0, "dt": cfg.dt, "settings": [("na_na", "a")]})["out"]
+    cfg = dense(seeds=(0,), d_values=(15.0, 17.0, 19.0), speeds=(18.0,), workers=1)
+    task = {"kind": "rollout", "index": 3, "config": cfg, "seed": 0, "dt": cfg.dt, "settings": [("na_na", "a")]}
+    index, outcome = run_task(task)
+    got = outcome["out"]
+    assert index == 3
     ev = evaluate(EvalConfig(d_values=cfg.d_values, thetas=("na_na",), priors=("a",), empathy=cfg.empathy), out=None,
                   progress=False)  # fmt: skip
     for emp in cfg.empathy:
@@ -162,19 +181,21 @@ def test_config_is_validated():
         ({"seeds": ()}, "seeds"),
         ({"h3_dts": (0.05,)}, "h3_dts"),
         ({"h3_dts": (0.07,)}, "multiple of dt"),
-        ({"empathy": ("e_e",)}, "empathy"),
+        ({"empathy": ("kind",)}, "empathy"),
         ({"workers": 0}, "workers"),
         ({"h3_speeds": (17.0,)}, "h3_speeds"),
+        ({"d_values": (15.0, 15.0)}, "duplicates"),
+        ({"seeds": (0, 1), "models": "agents/models"}, "single seed"),
     ):
         with pytest.raises(ValueError, match=match):
-            StudyConfig(**kwargs)
-    cfg = StudyConfig(speeds=(16.0, 18.0), h3_speeds=(18.0,), d_values=(15.0, 16.0))
+            dense(**kwargs)
+    cfg = dense(speeds=(16.0, 18.0), h3_speeds=(18.0,), d_values=(15.0, 16.0))
     assert len(cfg.x0()) == 8 and len(cfg.x0(0.25)) == 4
     np.testing.assert_array_equal(cfg.x0()[cfg.h3_mask()], cfg.x0(0.25))
 
 
 # ----------------------------------------------------------------------------- the output directory
-TINY = StudyConfig(
+TINY = dense(
     seeds=(0,), d_values=(15.0, 19.0), speeds=(18.0,), h3_dts=(1.0,), closed_loop_dts=(), n_boot=100, workers=1
 )
 
@@ -189,9 +210,9 @@ def tiny_run(tmp_path_factory):
 def test_the_study_writes_its_directory(tiny_run):
     out, result, timing = tiny_run
     meta = json.loads((out / "config.json").read_text())
-    assert meta["written_by"] == STUDY_WRITTEN_BY
-    assert sorted(p.name for p in out.iterdir()) == meta["files"]  # no temporary file left behind
-    assert set(FIGURE_FILES) <= set(meta["files"])
+    assert meta["written_by"] == STUDY and "complete" not in meta
+    assert sorted(p.name for p in out.iterdir()) == meta["files"]  # no temporary file or lock left behind
+    assert set(STUDY_FIGURE_FILES) <= set(meta["files"])
     assert meta["config"]["seeds"] == [0] and meta["x0"]["n"] == 4
     import hashlib
 
@@ -212,10 +233,10 @@ def test_a_rerun_removes_only_the_previous_studys_stale_files(tiny_run, tmp_path
     (out / "stale.png").write_text("x")
     meta["files"].append("stale.png")
     (out / "config.json").write_text(json.dumps(meta))
-    previous = previous_study_files(out)
-    assert "stale.png" in previous
-    write_study(out, TINY, result, timing, previous, 0.0)
-    assert not (out / "stale.png").exists()
+    with OutputDir(out, STUDY) as directory:
+        assert "stale.png" in directory.previous
+        write_study(directory, TINY, result, timing, 0.0)
+    assert not (out / "stale.png").exists() and directory.removed == ["stale.png"]
     assert sorted(p.name for p in out.iterdir()) == json.loads((out / "config.json").read_text())["files"]
 
 
@@ -223,17 +244,17 @@ def test_a_directory_no_study_wrote_is_refused_before_any_work(tmp_path):
     other = tmp_path / "other"
     other.mkdir()
     (other / "notes.txt").write_text("mine")
-    with pytest.raises(FileExistsError, match="did not write"):
+    with pytest.raises(FileExistsError, match="does not hold the output of `python -m training study`"):
         study(TINY, other, progress=False)
     assert [p.name for p in other.iterdir()] == ["notes.txt"]
     with pytest.raises(NotADirectoryError):
-        previous_study_files(other / "notes.txt")
-    assert previous_study_files(other, force=True) == []
+        previous_run_files(other / "notes.txt", written_by=STUDY)
+    assert previous_run_files(other, force=True, written_by=STUDY) == []
     evaluated = tmp_path / "evaluated"  # an evaluation's directory is not a study's
     evaluated.mkdir()
     (evaluated / "config.json").write_text(json.dumps({"written_by": "python -m training evaluate", "files": []}))
     with pytest.raises(FileExistsError):
-        previous_study_files(evaluated)
+        previous_run_files(evaluated, written_by=STUDY)
 
 
 def test_the_command_line(tmp_path, capsys):
@@ -242,7 +263,7 @@ def test_the_command_line(tmp_path, capsys):
     (tmp_path / "x").mkdir()
     (tmp_path / "x" / "a").write_text("a")
     assert main(["study", "--quick", "--out", str(tmp_path / "x")]) == 2
-    assert "did not write" in capsys.readouterr().err
+    assert "does not hold the output" in capsys.readouterr().err
     assert main(["study", "--quick", "--seeds", "7", "--out", str(tmp_path / "y")]) == 2
     assert "--seeds" in capsys.readouterr().err
     assert main(["study", "--quick", "--workers", "0", "--out", str(tmp_path / "y")]) == 2
@@ -250,7 +271,7 @@ def test_the_command_line(tmp_path, capsys):
 
 
 def test_quick_config_is_a_subset_of_the_full_one():
-    q, f = StudyConfig.quick(), StudyConfig()
+    q, f = EvalConfig.preset("quick"), EvalConfig.preset("dense")
     assert set(q.seeds) <= set(f.seeds) and set(q.d_values) <= set(f.d_values) and set(q.speeds) <= set(f.speeds)
     assert len(f.x0()) == 21 * 21 * 3 and {15.0, 16.0, 17.0, 18.0, 19.0, 20.0} <= set(f.d_values)
     assert replace(q, workers=1).workers == 1
@@ -281,3 +302,125 @@ def test_closed_loop_reports_pay_the_same_episodes_both_ways():
     assert max(abs(g) for g in gaps) > 1e-3  # the two modes really pay differently
     with pytest.raises(ValueError, match="reward"):
         closed_loop_reports(thetas=("na_a",), reward_modes=("trapezoid",))
+
+
+# ----------------------------------------------------------------------------- one seed: no "pooled" duplicate
+def test_a_single_seed_is_not_pooled_again():
+    """With one seed, "pooled" would repeat every comparison and double the Holm family: it is left out, and the
+    per-speed comparisons hang on the seed itself."""
+    cfg = dense(seeds=(0,), d_values=(15.0, 16.0, 17.0), speeds=(16.0, 18.0), h3_speeds=(18.0,), n_boot=50)
+    result = analyse(_synthetic(cfg, lambda dt, seed, x0: 1.0 + 0.01 * x0[:, 0]), cfg)
+    assert {c["seed"] for c in result["h1_h2"] + result["h3_levels"] + result["h3_trend"]} == {0}
+    per_speed = [c for c in result["h1_h2"] if c["speed"] != "all"]
+    assert len(per_speed) == 4 * 2 * 2  # settings × modes × speeds
+    n_h3 = 2 * 2 * (4 + 3)  # wrong settings × modes × (levels at 4 ΔT + 3 adjacent pairs)
+    assert result["family"]["tests"] == 2 * (4 * 2 + len(per_speed) + n_h3)
+    assert list(result["verdicts"]["H1"]) == [f"{th}/{p}/{m}/0" for th, p in WRONG for m in ("integrated", "sampled")]
+
+
+# ----------------------------------------------------------------------------- an unwritable --out, a killed study
+def _refuse_writes_under(directory: Path, monkeypatch) -> None:
+    """Make writes under ``directory`` fail with EACCES (root writes anywhere: refuse them at os.open)."""
+    if os.geteuid() != 0:
+        directory.chmod(0o555)
+        return
+    real_open = os.open
+
+    def refusing_open(path, flags, *rest, **kw):
+        if str(path).startswith(str(directory)) and flags & (os.O_WRONLY | os.O_RDWR | os.O_CREAT):
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, flags, *rest, **kw)
+
+    monkeypatch.setattr(os, "open", refusing_open)
+
+
+@pytest.mark.parametrize("command", ["study", "evaluate"])
+def test_an_unwritable_out_is_one_error_line_before_any_work(command, tmp_path, capsys, monkeypatch):
+    import training.evaluation.engine as engine
+    from training.__main__ import main
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("the engine started")
+
+    monkeypatch.setattr(engine, "run", no_work)
+    ro = tmp_path / "read_only"
+    ro.mkdir()
+    _refuse_writes_under(ro, monkeypatch)
+    args = ["--quick", "--no-progress", "--out", str(ro / "out")]
+    try:
+        assert main([command, *args]) == 2
+    finally:
+        ro.chmod(0o755)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and str(ro) in err[0], err
+    assert list(ro.iterdir()) == []
+
+
+def children(pid: int) -> list[int]:
+    """PIDs of the live descendants of ``pid`` (psutil when installed, else the direct children from /proc)."""
+    try:
+        import psutil
+
+        return [c.pid for c in psutil.Process(pid).children(recursive=True)]
+    except ImportError:
+        kids = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                kids.append(int(stat.parent.name))
+        return kids
+
+
+def alive(pid: int) -> bool:
+    """True while ``pid`` runs (a zombie counts as gone)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+KILLED = {"seeds": (0,), "d_values": (15.0, 17.0, 19.0), "h3_dts": (0.25, 1.0), "n_boot": 50, "closed_loop_dts": ()}
+"""A small two-worker study (8 rollout tasks) for the kill test: its workers take seconds to start."""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_a_study_killed_at_a_random_moment_leaves_no_worker_and_reruns(sig, tmp_path):
+    """SIGKILL / SIGTERM of a two-worker study's parent at a seeded random moment while its workers run: the
+    workers and the resource tracker end within seconds, and a rerun into the same directory succeeds."""
+    out = tmp_path / "study"
+    code = (
+        "import sys; from training.evaluation.config import EvalConfig; from training.evaluation.study import study; "
+        f"study(EvalConfig.preset('quick', **{KILLED!r}), sys.argv[1], progress=False)"
+    )
+    env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    proc = subprocess.Popen([sys.executable, "-c", code, str(out)], env=env, stderr=subprocess.DEVNULL)
+    kids: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None and len(kids) < 3:
+            kids = children(proc.pid)  # the resource tracker and the two workers
+            time.sleep(0.05)
+        time.sleep(np.random.default_rng(int(sig)).uniform(0.2, 1.5))  # a seeded random moment of the run
+        kids = sorted(set(kids) | set(children(proc.pid)))
+        assert proc.poll() is None and len(kids) >= 2, "the kill should land while the workers run"
+        os.kill(proc.pid, sig)
+        proc.wait()
+        deadline = time.monotonic() + 5
+        while any(alive(k) for k in kids) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        survivors = [k for k in kids if alive(k)]
+    finally:
+        for k in kids:  # processes this test started: never leave them running
+            if alive(k):
+                os.kill(k, signal.SIGKILL)
+    assert survivors == [], f"processes outlived the killed study: {survivors}"
+    if sig != signal.SIGKILL:
+        return  # the directory a SIGTERM leaves is the one a SIGKILL leaves: rerun once
+    result, _ = study(EvalConfig.preset("quick", **KILLED, workers=1), out, progress=False)
+    meta = json.loads((out / "config.json").read_text())
+    assert sorted(p.name for p in out.iterdir()) == meta["files"]  # no lock, no temporary file
+    assert meta["config"]["seeds"] == [0] and len(result["h1_h2"]) == 4 * 2 and len(result["h3_trend"]) == 2 * 2 * 2

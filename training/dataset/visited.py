@@ -62,7 +62,7 @@ from intersection_env.rewards import running_reward, terminal_reward, terminal_r
 from training.dataset.format import initial_states
 from training.dataset.generate import run_pool
 from training.errors import CLIError
-from training.evaluation.evaluate import EvalConfig, build_scenarios
+from training.evaluation.config import EvalConfig, build_scenarios
 from training.io import atomic_savez, atomic_write_json
 
 __all__ = [

@@ -1,9 +1,13 @@
-"""Pictures of the evaluation (docs/evaluation.md; paper figure numbers in brackets).
+"""The pictures of the harness, every one written atomically (:func:`save_figure`).
 
-Every function writes one PNG and returns its path. They read only a
-:class:`training.evaluation.store.EvalResult` (its arrays) and the Nash data set, so they can be
-re-run from saved outputs (``EvalResult.load(out)``). Figures are built with
-``matplotlib.figure.Figure`` (no pyplot state, no backend change for the caller).
+The evaluation's (paper figure numbers in brackets; :func:`evaluation_figures`): each ``plot_*`` function
+writes one PNG and returns its path. They read only a :class:`training.evaluation.store.EvalResult` (its
+arrays) and the Nash data set, so they can be re-run from saved outputs (``EvalResult.load(out)``).
+
+The study's (:func:`study_figures`): a forest plot of every H1 / H2 comparison, where in (d1, d2) empathy
+helps, H3's gain against ΔT and the policies' correct-estimate shares, from the study's analysis.
+
+Figures are built with ``matplotlib.figure.Figure`` (no pyplot state, no backend change for the caller).
 """
 
 from __future__ import annotations
@@ -23,10 +27,14 @@ from intersection_env.params import DEFAULT_PARAMS, GameParams, theta_pair
 from intersection_env.rewards import collision_term
 from training.dataset.format import default_data_dir
 from training.evaluation.store import EvalResult
+from training.io import atomic_write
 
 __all__ = [
     "FIGURE_FILES",
+    "STUDY_FIGURE_FILES",
     "evaluation_figures",
+    "forest_plot",
+    "h3_plot",
     "plot_belief_over_time",
     "plot_collision_term",
     "plot_correct_policy",
@@ -34,6 +42,10 @@ __all__ = [
     "plot_interactions",
     "plot_social_value_heatmap",
     "plot_value_over_time",
+    "policy_plot",
+    "save_figure",
+    "study_figures",
+    "where_map",
 ]
 
 DEFAULT_DATA = default_data_dir()
@@ -44,6 +56,12 @@ FIGURES: tuple[str, ...] = (
 """Names of the pictures :func:`evaluation_figures` may draw (each into ``<name>.png``)."""
 FIGURE_FILES: tuple[str, ...] = tuple(f"{name}.png" for name in FIGURES)
 _LIMITS = (14.0, 70.0)
+
+
+def save_figure(fig: Figure, path: Path, dpi: int) -> Path:
+    """Write ``fig`` as a PNG at ``path`` atomically (a temporary file in the same directory, then renamed)."""
+    atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=dpi))
+    return Path(path)
 
 
 def _zones(ax: Axes, params: GameParams, theta: tuple[float, float]) -> None:
@@ -92,7 +110,7 @@ def plot_collision_term(path: Path, params: GameParams = DEFAULT_PARAMS) -> Path
         ax.set_xlabel("$d_1$ [m]")
         ax.set_ylabel("$d_2$ [m]")
     fig.colorbar(im, ax=axes, shrink=0.8)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, 110)
     return path
 
 
@@ -132,7 +150,7 @@ def plot_value_over_time(path: Path, value_set: Any, data_dir: Path | None, para
         ax.set_xlabel("t [s]")
         ax.set_ylabel("value-to-go V")
         ax.legend(fontsize=7)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, 110)
     return path
 
 
@@ -186,7 +204,7 @@ def plot_equilibria(path: Path, result: EvalResult, data_dir: Path | None) -> Pa
     if not drew:
         return None
     fig.colorbar(lc, ax=axes, shrink=0.7, label="$V_1$ at t = 0")
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, 110)
     return path
 
 
@@ -230,7 +248,7 @@ def plot_interactions(path: Path, result: EvalResult, empathies: tuple[str, ...]
             n_col = len(hit)
             _square(ax, f"{emp}: θ*=({theta.replace('_', ',')}), prior {prior}\n{n_col}/{len(sel)} collisions")
     fig.colorbar(lc, ax=axes, shrink=0.7, label="social value $v_1+v_2$")
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path, 100)
     return path
 
 
@@ -256,7 +274,7 @@ def plot_correct_policy(path: Path, result: EvalResult, empathy: str) -> Path | 
                 f"{empathy}, car {i + 1}: θ*=({theta.replace('_', ',')}), prior {prior}\n"
                 f"correct {ok.mean():.0%} of steps",
             )
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path, 100)
     return path
 
 
@@ -299,7 +317,7 @@ def plot_social_value_heatmap(path: Path, result: EvalResult, a: str = "e_e", b:
         ax.set_xlabel("$d_1(0)$ [m]")
         ax.set_ylabel("$d_2(0)$ [m]")
     fig.colorbar(im, ax=axes, shrink=0.8, label=f"social value {a} − {b}")
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, 110)
     return path
 
 
@@ -328,7 +346,7 @@ def plot_belief_over_time(path: Path, result: EvalResult) -> Path | None:
         ax.set_title(f"θ*=({theta.replace('_', ',')}), prior {prior}", fontsize=9)
     axes[0, 0].set_ylabel("mean belief in the truth")
     axes[0, -1].legend(fontsize=6)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path, 110)
     return path
 
 
@@ -352,3 +370,155 @@ def evaluation_figures(
         "belief_over_time": plot_belief_over_time(path["belief_over_time"], result),
     }
     return {k: v for k, v in figs.items() if v is not None}
+
+
+# ----------------------------------------------------------------------------- the study's pictures
+STUDY_FIGURES: dict[str, str] = {
+    "forest": "forest.png",
+    "where_empathy_helps": "where_empathy_helps.png",
+    "h3_delta_T": "h3_delta_T.png",
+    "correct_policy": "correct_policy.png",
+}
+"""The study's pictures by name, and their files."""
+STUDY_FIGURE_FILES: tuple[str, ...] = tuple(STUDY_FIGURES.values())
+_MODE_LABEL = {"integrated": "integrated (game value)", "sampled": "sampled (paper's simulation)"}
+
+
+def _seed_label(seed: Any) -> str:
+    return "pooled" if seed == "pooled" else f"seed {seed}"
+
+
+def forest_plot(result: dict[str, Any], config: Any) -> Figure:
+    """(e,e) − (ne,ne) mean social value with its bootstrap 95 % interval per case, seed and pooled."""
+    rows = [c for c in result["h1_h2"] if c["speed"] == "all"]
+    cases = list(dict.fromkeys((c["theta"], c["prior"], c["hypothesis"]) for c in rows))
+    cases.sort(key=lambda c: c[2])  # H1 first
+    seeds = config.seed_keys()
+    fig = Figure(figsize=(9, 0.5 + 0.32 * max(1, len(cases)) * len(seeds)))
+    axes = fig.subplots(1, 2, sharey=True)
+    for ax, mode in zip(axes, ("integrated", "sampled"), strict=True):
+        labels, y = [], 0
+        for theta, prior, hyp in cases:
+            for seed in seeds:
+                c = next(
+                    r
+                    for r in rows
+                    if r["theta"] == theta and r["prior"] == prior and r["mode"] == mode and r["seed"] == seed
+                )
+                headline = seed == config.headline_seed
+                ax.errorbar(
+                    c["mean_difference"],
+                    -y,
+                    xerr=[[c["mean_difference"] - c["ci_low"]], [c["ci_high"] - c["mean_difference"]]],
+                    fmt="D" if headline else "o",
+                    color="k" if headline else "tab:blue",
+                    ms=4,
+                    capsize=2,
+                )
+                labels.append(f"{hyp} θ*={theta} p0={prior} {_seed_label(seed)}")
+                y += 1
+        ax.axvline(0, color="grey", lw=0.8)
+        ax.set_yticks([-k for k in range(len(labels))], labels, fontsize=7)
+        ax.set_xlabel("mean (e,e) − (ne,ne) social value, 95 % CI")
+        ax.set_title(_MODE_LABEL[mode], fontsize=9)
+        ax.set_xscale("symlog", linthresh=10)
+    fig.tight_layout()
+    return fig
+
+
+def where_map(result: dict[str, Any], config: Any) -> Figure:
+    """Mean (e,e) − (ne,ne) per (d1, d2) cell for each wrong-belief setting; dots: the sign of every seed agrees."""
+    keys = list(result["maps"])
+    fig = Figure(figsize=(4.2 * max(1, len(keys) // 2), 7.4))
+    axes = np.atleast_2d(fig.subplots(2, max(1, len(keys) // 2), squeeze=False))
+    d = np.asarray(config.d_values)
+    step = d[1] - d[0] if d.size > 1 else 1.0
+    extent = (d[0] - step / 2, d[-1] + step / 2, d[0] - step / 2, d[-1] + step / 2)
+    for k, key in enumerate(keys):
+        theta, prior, mode = key.split("/")
+        ax = axes[0 if mode == "integrated" else 1, k // 2]
+        m = np.asarray(result["maps"][key]["mean"])
+        lim = max(float(np.abs(m).max()), 1.0)
+        im = ax.imshow(
+            m.T, origin="lower", extent=extent, cmap="RdBu", norm=SymLogNorm(linthresh=1.0, vmin=-lim, vmax=lim)
+        )
+        cons = np.asarray(result["maps"][key]["consistent"])
+        i, j = np.nonzero(cons)
+        ax.plot(d[i], d[j], "k.", ms=2)
+        ax.set_title(f"θ*={theta}, p0={prior}, {mode}", fontsize=8)
+        ax.set_xlabel("d1 [m]")
+        ax.set_ylabel("d2 [m]")
+        fig.colorbar(im, ax=ax, shrink=0.8)
+    fig.suptitle("where empathy helps: mean (e,e) − (ne,ne) over seeds and speeds (dots: all seeds agree)", fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def h3_plot(result: dict[str, Any], config: Any) -> Figure:
+    """Δv̄_ΔT with its 95 % interval against ΔT per wrong-belief setting (integrated and sampled)."""
+    fig = Figure(figsize=(9, 3.6))
+    axes = fig.subplots(1, 2)
+    settings = sorted({(c["theta"], c["prior"]) for c in result["h3_levels"]})
+    for ax, (theta, prior) in zip(axes, settings, strict=False):
+        for mode, ls in (("integrated", "-"), ("sampled", ":")):
+            for n_seed, seed in enumerate(config.seed_keys()):
+                rows = sorted(
+                    (
+                        c
+                        for c in result["h3_levels"]
+                        if c["theta"] == theta and c["prior"] == prior and c["mode"] == mode and c["seed"] == seed
+                    ),
+                    key=lambda c: c["dt"],
+                )
+                x = np.array([c["dt"] for c in rows])
+                y = np.array([c["mean_difference"] for c in rows])
+                err = np.array(
+                    [[c["mean_difference"] - c["ci_low"], c["ci_high"] - c["mean_difference"]] for c in rows]
+                )
+                pooled = seed == "pooled"
+                ax.errorbar(
+                    x * (1.0 + 0.04 * (n_seed - len(config.seeds) / 2) * (not pooled)),
+                    y,
+                    yerr=err.T,
+                    ls=ls,
+                    marker="D" if pooled else "o",
+                    ms=4 if pooled else 2,
+                    lw=1.6 if pooled else 0.7,
+                    color="k" if pooled else None,
+                    alpha=1.0 if pooled else 0.6,
+                    capsize=2,
+                    label=f"{_seed_label(seed)}, {mode}",
+                )
+        ax.set_xscale("log")
+        ax.axhline(0, color="grey", lw=0.8)
+        ax.set_xlabel("decision / belief-update interval ΔT [s]")
+        ax.set_ylabel("Δv̄_ΔT = mean (e,e) − (ne,ne)")
+        ax.set_title(f"θ*={theta}, prior {prior}", fontsize=9)
+        ax.legend(fontsize=5)
+    fig.tight_layout()
+    return fig
+
+
+def policy_plot(result: dict[str, Any], config: Any) -> Figure:
+    """Correct-estimate share of the leader and the trailer per setting (pooled over seeds)."""
+    rows = [r for r in result["policies"]["rows"] if r["seed"] == config.headline_seed]
+    fig = Figure(figsize=(8, 3.4))
+    ax = fig.subplots()
+    x = np.arange(len(rows))
+    ax.bar(x - 0.2, [r["leader_correct"] for r in rows], 0.4, label="leader")
+    ax.bar(x + 0.2, [r["trailer_correct"] for r in rows], 0.4, label="trailer")
+    ax.set_xticks(x, [f"{r['theta']}/p0 {r['prior']}\n{r['empathy']} ({r['belief']})" for r in rows], fontsize=6)
+    ax.set_ylabel("share of steps with the correct estimate")
+    ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=7)
+    where = "pooled over seeds" if config.headline_seed == "pooled" else f"seed {config.headline_seed}"
+    ax.set_title(f"correct policy by who passes first ({where}, {config.dt:g} s)", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def study_figures(result: dict[str, Any], config: Any, out: Path) -> dict[str, Path]:
+    """Write the study's pictures into ``out``; returns {name: path}."""
+    draw = {"forest": forest_plot, "where_empathy_helps": where_map, "h3_delta_T": h3_plot}
+    draw["correct_policy"] = policy_plot
+    return {name: save_figure(draw[name](result, config), Path(out) / file, 90) for name, file in STUDY_FIGURES.items()}
