@@ -357,7 +357,7 @@ def test_the_summary_lines_say_holds_only_when_the_rule_does():
     result = EvalResult(cfg, None, rows, summary, {"sweep": 1.0, "load_models": 0.5})
     lines = evaluation_summary(result)
     h1 = [line for line in lines if line.startswith("H1:")]
-    assert h1 == [f"H1: {summary['hypotheses']['H1']['statement']} -> does NOT hold (holds in 1 of 2 cases)"] * 2
+    assert h1 == [f"H1: {summary['hypotheses']['H1']['statement']} -> does NOT hold (1 of 2 cases hold)"] * 2
     case = next(line for line in lines if "theta*=a_a" in line)
     assert "wins/losses/ties 16/4/16" in case and case.endswith("-> does NOT hold")
     assert not any("supported" in line for line in lines)

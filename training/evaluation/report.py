@@ -198,7 +198,7 @@ def evaluation_summary(result: EvalResult) -> list[str]:
                 lines.append(f"{name}: {h['statement']} -> not tested ({h['not_tested']})")
                 continue
             k = sum(c["holds"] for c in h["cases"])
-            lines.append(f"{name}: {h['statement']} -> {verdict(h['holds'])} (holds in {k} of {len(h['cases'])} cases)")
+            lines.append(f"{name}: {h['statement']} -> {verdict(h['holds'])} ({k} of {len(h['cases'])} cases hold)")
             lines += [_case_line(c) for c in h["cases"]]
     gap = result.summary["integrated"]["vs_sampled"]
     lines.append(
