@@ -55,11 +55,10 @@ def test_the_wheel_carries_every_shipped_file(package, source, tracked):
 def test_the_shipped_data_is_the_checkouts_data_directory():
     """In a checkout importlib.resources finds the package ``intersection_data`` in the top-level data/ (through
     the link beside it), and every reader default lies in it or in agents/."""
-    from training.value_nets.report import SHIPPED_VISITED, default_visited_dirs
-
     from agents.marl_policy import MARL_POLICY_DIR, shipped_policy_dirs
     from agents.value_net import MODEL_DIR
     from training.dataset.format import default_data_dir, shipped_data_root
+    from training.value_nets.accuracy import SHIPPED_VISITED, default_visited_dirs
 
     assert shipped_data_root() == (ROOT / "data").resolve()
     assert (default_data_dir() / "manifest.json").is_file()

@@ -29,7 +29,7 @@ from training.dataset.visited import (
 from training.dataset.visited_states import on_data_grid
 from training.dataset.visited_store import solve_item
 from training.errors import CLIError
-from training.evaluation.evaluate import EvalConfig, build_scenarios
+from training.evaluation.config import EvalConfig, build_scenarios
 from training.io import atomic_savez
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -29,7 +29,7 @@ from agents.q_values import candidate_actions
 from intersection_env.dynamics import step
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
 from training.dataset.starts import initial_states
-from training.evaluation.evaluate import EvalConfig, build_scenarios
+from training.evaluation.config import EvalConfig, build_scenarios
 
 __all__ = [
     "DEFAULT_SEED",
