@@ -14,7 +14,7 @@ seed:
    pairs, paired over x0;
 3. **Policies**: each car's share of steps with the correct estimate of the other's θ (= the correct policy),
    split by leader / trailer (:func:`intersection_env.game.first_to_zone`), per setting;
-4. **Closed loop** (:func:`training.value_nets.report.closed_loop_reports`): complete information, argmax Q
+4. **Closed loop** (:func:`training.value_nets.closed_loop.closed_loop_reports`): complete information, argmax Q
    on a 0.1 m/s² grid, at 0.01 s and at 0.05 s, both reward modes.
 
 Items 1-2 are one family of tests under the harness's one verdict rule (:mod:`training.evaluation.analysis`).
