@@ -365,13 +365,16 @@ def test_the_summary_lines_say_holds_only_when_the_rule_does():
 
 # ----------------------------------------------------------------------------- the one output writer
 def test_a_second_writer_is_refused_and_a_failed_first_run_leaves_nothing(tmp_path):
-    from training.evaluation.store import EVALUATE, OutputDir
+    from lock_holder import held_by_another_process
+
     from training.io import DirectoryBusy
 
     out = tmp_path / "run"
-    with OutputDir(out, EVALUATE), pytest.raises(DirectoryBusy, match=str(out)):
+    # another process holds the lock (the process holding a lock may take it again: aggregate does)
+    with held_by_another_process(out) as pid, pytest.raises(DirectoryBusy, match=f"PID {pid}"):
         evaluate(EvalConfig(**SMALL), out=out, value_set=_NoSweep(), progress=False)
-    assert not out.exists()  # the holder created it, wrote nothing, and removed it on exit
+    assert not any(out.iterdir())  # the refused run wrote nothing; the holder's lock file went with it
+    out.rmdir()
     with pytest.raises(AssertionError, match="the sweep started"):
         evaluate(EvalConfig(**SMALL), out=out, value_set=_NoSweep(), progress=False)
     assert not out.exists()
