@@ -125,3 +125,36 @@ def test_a_check_names_the_flag_of_its_own_field_not_of_a_field_named_like_its_p
     add_config_arguments(p, _Preset)
     with pytest.raises(CLIError, match=r"^--lr-final: must be <= 1"):
         config_from_args(_Preset, p.parse_args(["--lr", "0.2", "--lr-final", "2"]))
+
+
+@dataclass(frozen=True)
+class _Sizes:
+    n_states: int = option(4, "states drawn")
+    n_q: int = option(1, "states with exact Q")
+    seed: int = option(0, "seed")
+    grid: tuple[float, ...] = (0.0,)  # not a flag
+
+    def __post_init__(self) -> None:
+        if self.n_q > self.n_states:
+            raise ValueError(f"_Sizes.n_q must be <= _Sizes.n_states = {self.n_states} (got {self.n_q})")
+        if self.seed < 0:
+            raise ValueError(f"_Sizes.seed must be >= 0 (got {self.seed}; _Sizes.grid {self.grid})")
+
+
+def test_a_message_naming_class_fields_names_their_flags():
+    p = _Raise(prog="x")
+    add_config_arguments(p, _Sizes)
+    with pytest.raises(CLIError, match=r"^--n-q must be <= --n-states = 2 \(got 3\)$"):
+        config_from_args(_Sizes, p.parse_args(["--n-states", "2", "--n-q", "3"]))
+    # a field that is not a flag keeps its name: there is no flag to point at
+    with pytest.raises(CLIError, match=r"^--seed must be >= 0 \(got -1; _Sizes\.grid \(0\.0,\)\)$"):
+        config_from_args(_Sizes, p.parse_args(["--seed", "-1"]))
+
+
+def test_a_required_theta_has_no_default():
+    p = _Raise(prog="x")
+    add_theta_argument(p, many=False, required=True)
+    assert parse_thetas(p.parse_args(["--theta", "na_na"]).theta) == ("na_na",)
+    assert "(default" not in p.format_help()
+    with pytest.raises(CLIError, match="--theta"):
+        p.parse_args([])

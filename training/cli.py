@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import re
 import types
 import typing
 from collections.abc import Callable, Iterable, Sequence
@@ -157,7 +158,9 @@ def config_from_args(cls: type, args: argparse.Namespace, base: Any = None, **ex
     """The dataclass ``cls`` from parsed ``args``: the flags given override ``base`` (default: ``cls()``'s defaults).
 
     ``extra`` sets fields that are not flags. A ``ValueError`` of the dataclass's own checks is re-raised as a
-    :class:`~training.errors.CLIError` naming the flag when the message names the field.
+    :class:`~training.errors.CLIError` naming the flag when the message names the field: when it starts with the
+    field's name, or wherever it says ``<Class>.<field>`` (``Config.n_q must be <= Config.n_states`` becomes
+    ``--n-q must be <= --n-states``).
     """
     given = {}
     for field in dataclasses.fields(cls):
@@ -174,7 +177,9 @@ def config_from_args(cls: type, args: argparse.Namespace, base: Any = None, **ex
         for field in dataclasses.fields(cls):
             if field.name in given and message.startswith((f"{field.name} ", f"{field.name}:")):
                 raise CLIError(f"{flag_name(field)}: {message.removeprefix(field.name).lstrip(': ')}") from None
-        raise CLIError(message) from None
+        flags = {field.name: flag_name(field) for field in dataclasses.fields(cls) if field.metadata.get(_HELP)}
+        named = re.compile(rf"\b{re.escape(cls.__name__)}\.(\w+)")
+        raise CLIError(named.sub(lambda m: flags.get(m.group(1), m.group(0)), message)) from None
 
 
 def finite_float(text: str) -> float:
@@ -216,18 +221,21 @@ def add_theta_argument(
     default: Sequence[str] | str | None = None,
     help: str | None = None,
     dest: str = "theta",
+    required: bool = False,
 ) -> None:
     """The one ``--theta`` flag: ``--theta T [T ...]`` (``many``), else exactly one pair; see :data:`THETA_HELP`.
 
-    Parse the words with :func:`parse_thetas`. ``default`` is shown in the help (``None``: every pair).
+    Parse the words with :func:`parse_thetas`. ``default`` is shown in the help (``None``: every pair) unless the
+    flag is ``required``.
     """
     shown = "all four" if default is None else _default_text(default)
     text = help or ("θ pairs, car 1 first" if many else "θ pair, car 1 first")
-    text = f"{text}: {THETA_HELP} (default: {shown})"
+    text = f"{text}: {THETA_HELP}" + ("" if required else f" (default: {shown})")
+    kwargs: dict[str, Any] = {"dest": dest, "metavar": "T", "default": None, "required": required, "help": text}
     if many:
-        parser.add_argument("--theta", dest=dest, nargs="+", action="extend", metavar="T", default=None, help=text)
+        parser.add_argument("--theta", nargs="+", action="extend", **kwargs)
     else:
-        parser.add_argument("--theta", dest=dest, metavar="T", default=None, help=text)
+        parser.add_argument("--theta", **kwargs)
 
 
 def parse_thetas(values: Sequence[str] | str | None, default: Sequence[str] | None = None) -> tuple[str, ...]:
