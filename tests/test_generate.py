@@ -554,6 +554,28 @@ def test_generate_refuses_fewer_than_one_worker_before_writing(tmp_path, capsys,
     assert not out.exists()
 
 
+@pytest.mark.parametrize(
+    ("flags", "named"),
+    [
+        (["--guesses", "paper_1", "nope"], "--guesses"),
+        (["--other-order", "test", "--switch-radius", "-1"], "--switch-radius"),
+        (["--other-order", "test", "--switch-radius", "nan"], "--switch-radius"),
+        (["--theta", "a_a", "--theta", "2,3"], "--theta"),
+        (["--limit", "0"], "--limit"),
+        (["--backend", "dask"], "--backend"),
+    ],
+)
+def test_generate_refuses_a_bad_flag_naming_it_before_solving(tmp_path, capsys, flags, named):
+    """Each flag is checked before the first solve (a bad --switch-radius too, though it is used after the first
+    pass): one error line that starts with the flag, and no directory left behind."""
+    out = tmp_path / "d"
+    argv = ["generate", "--out", str(out), "--theta", "a_a", "--split", "test", "--limit", "1", "--workers", "1"]
+    assert main([*argv, *flags]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {named}"), err
+    assert not out.exists()
+
+
 def test_generate_refuses_a_foreign_directory_without_force_and_never_replaces_another_manifest(tmp_path, capsys):
     """A non-empty directory that holds no data set is refused (exit 2, the flag and --force named); with --force the
     cases go in beside what is there. A visited-state set's manifest.json is never replaced, --force or not."""

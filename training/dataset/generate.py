@@ -34,6 +34,7 @@ import json
 import os
 import time
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +42,15 @@ import numpy as np
 
 from intersection_env.nash import GUESSES, NashResult, SolverSettings, solve_nash
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
+from training.cli import (
+    add_config_arguments,
+    add_theta_argument,
+    config_from_args,
+    option,
+    parse_thetas,
+    positive_float,
+    positive_int,
+)
 from training.dataset.format import (
     BUILTIN_SPLITS,
     DATA_KIND,
@@ -73,6 +83,7 @@ __all__ = [
     "DATA_STEP",
     "LOCK_NAME",
     "DataDirBusy",
+    "GenerateConfig",
     "register",
     "resolve_splits",
     "run_generate",
@@ -400,10 +411,57 @@ def _generate_locked(
 
 
 # ------------------------------------------------------------------------- CLI
+@dataclass(frozen=True)
+class GenerateConfig:
+    """What ``generate`` solves and how: the settings it passes to :func:`run_generate` (and, with ``other_order``,
+    to :func:`write_other_order_starts`). The data directory (``--out``) and ``--force`` are given beside it."""
+
+    thetas: tuple[str, ...] = THETA_PAIRS
+    """θ pair names (the ``--theta`` flag)."""
+    split: tuple[str, ...] = option(
+        ("all",),
+        f"splits: {', '.join(BUILTIN_SPLITS)}, a start set stored in --out, or all = the built-in splits and every "
+        "stored start set",
+        metavar="NAME",
+    )
+    workers: int = option(
+        2, "worker processes, or the CPUs of a local Ray instance; 1 solves in this process", type=positive_int
+    )
+    backend: str = option("local", "where the solves run: local worker processes or Ray tasks", choices=BACKENDS)
+    address: str | None = option(
+        None, "a running Ray cluster's address, used with --backend ray instead of a local Ray instance", metavar="ADDR"
+    )
+    limit: int | None = option(
+        None, "solve only the first K cases per θ pair and split", type=positive_int, metavar="K"
+    )
+    other_order: str | None = option(
+        None,
+        "then also solve SPLIT's cases near the 'who goes first' switch with the other car first, as the start set "
+        f"SPLIT{OTHER_ORDER_SUFFIX}: the equilibria the game does not select there",
+        metavar="SPLIT",
+    )
+    switch_radius: float = option(
+        1.0,
+        "with --other-order: a case qualifies when a case of the other order lies within R [m, m/s]",
+        type=positive_float,
+        metavar="R",
+    )
+    guesses: tuple[str, ...] = option(
+        GUESSES, "initial guesses of the solver; recorded in the manifest", metavar="GUESS"
+    )
+
+    def solver_settings(self) -> SolverSettings:
+        """The solver settings of the run (``ValueError`` naming ``--guesses`` for an unknown guess)."""
+        try:
+            return SolverSettings(guesses=self.guesses)
+        except ValueError as err:
+            raise ValueError(f"--guesses: {err}") from None
+
+
 def _cmd_solve(args: argparse.Namespace) -> int:
+    (name,) = parse_thetas(args.theta)
     try:
-        name, pair = parse_theta_pair(args.theta)
-        result = solve_nash(np.asarray(args.x0, dtype=np.float64), pair)
+        result = solve_nash(np.asarray(args.x0, dtype=np.float64), theta_pair(name))
     except ValueError as err:
         raise CLIError(str(err)) from None
     summary = result.summary() | {"theta_pair": name}
@@ -432,35 +490,36 @@ def _cmd_solve(args: argparse.Namespace) -> int:
 
 def _cmd_generate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
+    config = config_from_args(GenerateConfig, args, thetas=parse_thetas(args.theta))
     try:
-        settings = SolverSettings(guesses=tuple(args.guesses)) if args.guesses else None
+        settings = config.solver_settings()
         manifest = run_generate(
             args.out,
-            args.theta,
-            args.split,
-            args.workers,
-            args.limit,
+            list(config.thetas),
+            config.split,
+            config.workers,
+            config.limit,
             settings=settings,
-            backend=args.backend,
-            address=args.address,
+            backend=config.backend,
+            address=config.address,
             force=args.force,
         )
-        if args.other_order:
-            counts = write_other_order_starts(args.out, args.theta, args.other_order, args.switch_radius)
+        if config.other_order:
+            counts = write_other_order_starts(args.out, list(config.thetas), config.other_order, config.switch_radius)
             print(
-                f"other-order starts ({args.other_order}{OTHER_ORDER_SUFFIX}, within {args.switch_radius} of the "
+                f"other-order starts ({config.other_order}{OTHER_ORDER_SUFFIX}, within {config.switch_radius} of the "
                 "switch): " + ", ".join(f"{th} {n}" for th, n in counts.items())
             )
             if any(counts.values()):
                 manifest = run_generate(
                     args.out,
                     [th for th, n in counts.items() if n],
-                    args.other_order + OTHER_ORDER_SUFFIX,
-                    args.workers,
-                    args.limit,
+                    config.other_order + OTHER_ORDER_SUFFIX,
+                    config.workers,
+                    config.limit,
                     settings=settings,
-                    backend=args.backend,
-                    address=args.address,
+                    backend=config.backend,
+                    address=config.address,
                 )
     except (ValueError, OSError, DataDirBusy) as err:
         raise CLIError(str(err)) from None
@@ -474,9 +533,6 @@ def _cmd_generate(args: argparse.Namespace) -> int:
     return 0 if n_cert == len(cases) and not manifest["failed"] else 1
 
 
-_THETA_HELP = f"a name ({', '.join(THETA_PAIRS)}), two names 'a,na' or two numbers '1,5' (a = 1 aggressive, na = 5)"
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``solve`` and ``generate`` subcommands."""
     p = subparsers.add_parser(
@@ -485,7 +541,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Solve the Pontryagin BVP from several guesses and certify by best responses. "
         "Exit code 0 when certified, 1 when not, 2 for bad input.",
     )
-    p.add_argument("--theta", required=True, help=f"θ pair, car 1 first: {_THETA_HELP}")
+    add_theta_argument(p, many=False, required=True)
     p.add_argument(
         "--x0",
         required=True,
@@ -511,49 +567,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=f"data directory (default {WORKING_DATA_DIR} under the working directory; the shipped data set is "
         "never written by default)",
     )
-    g.add_argument("--theta", nargs="+", default=None, help=f"θ pairs (default: all four), each {_THETA_HELP}")
-    g.add_argument(
-        "--split",
-        nargs="+",
-        default=["all"],
-        metavar="NAME",
-        help=f"splits: {', '.join(BUILTIN_SPLITS)}, a start set stored in --out, or all "
-        "(= the built-in splits and every stored start set; default)",
-    )
-    g.add_argument(
-        "--workers",
-        type=int,
-        default=2,
-        help="worker processes, or the CPUs of a local Ray instance (default 2; 1 = in this process)",
-    )
-    g.add_argument("--backend", choices=BACKENDS, default="local", help="local processes (default) or ray")
-    g.add_argument(
-        "--address",
-        default=None,
-        help="a running Ray cluster's address (with --backend ray; default: a local instance)",
-    )
-    g.add_argument("--limit", type=int, default=None, help="only the first K cases per θ pair and split")
-    g.add_argument(
-        "--other-order",
-        default=None,
-        metavar="SPLIT",
-        help=f"then also solve SPLIT's cases near the 'who goes first' switch with the other car first (start set "
-        f"SPLIT{OTHER_ORDER_SUFFIX}: the equilibria the game does not select there)",
-    )
-    g.add_argument(
-        "--switch-radius",
-        type=float,
-        default=1.0,
-        metavar="R",
-        help="with --other-order: a case qualifies when a case of the other order lies within R [m, m/s] (default 1)",
-    )
-    g.add_argument(
-        "--guesses",
-        nargs="+",
-        default=None,
-        metavar="GUESS",
-        help=f"initial guesses (default all: {' '.join(GUESSES)}); recorded in the manifest",
-    )
+    add_theta_argument(g)
+    add_config_arguments(g, GenerateConfig)
     g.add_argument(
         "--force",
         action="store_true",
