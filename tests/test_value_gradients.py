@@ -99,6 +99,20 @@ def test_an_unknown_split_is_refused_naming_the_flag_and_the_splits_there(data_s
     assert main([*args, "--splits", "train"]) == 0  # a split of the data set is accepted
 
 
+def test_theta_takes_every_spelling_and_repeats(data_set, capsys):
+    """`--theta 1,1 --theta na_na`: both words count (a_a written as numbers), so a_a's missing file is made."""
+    path = gradient_path(data_set, CASES[0])
+    path.unlink()
+    args = ["gradients", "--data", str(data_set), "--workers", "1", "--no-progress"]
+    assert main([*args, "--theta", "1,1", "--theta", "na_na", "2,3"]) == 2  # one bad word: nothing done
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --theta: theta pair must be") and "'2,3'" in err[0], err
+    assert not path.exists()
+    assert main([*args, "--theta", "1,1", "--theta", "na_na"]) == 0
+    assert "1 computed (0 kept their co-states), 1 already there" in capsys.readouterr().out
+    assert path.is_file()
+
+
 def test_a_second_writer_of_the_data_set_is_refused(data_set, capsys):
     from lock_holder import held_by_another_process
 

@@ -17,6 +17,7 @@ import io
 import os
 import time
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,8 @@ from numpy.typing import NDArray
 from tqdm.auto import tqdm
 
 from intersection_env.nash import value_gradient
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
+from training.cli import add_config_arguments, add_theta_argument, config_from_args, option, parse_thetas, positive_int
 from training.dataset.format import WORKING_DATA_DIR, TrajectoryData, load_manifest, read_case
 from training.dataset.starts import start_step
 from training.errors import CLIError
@@ -35,6 +37,7 @@ from training.pool import run_pool
 __all__ = [
     "GRADIENT_DIR",
     "VALUE_TOLERANCE",
+    "GradientsConfig",
     "build_gradients",
     "check_splits",
     "gradient_path",
@@ -192,11 +195,26 @@ def load_gradients(directory: str | os.PathLike, data: TrajectoryData) -> NDArra
     return out
 
 
+@dataclass(frozen=True)
+class GradientsConfig:
+    """What ``gradients`` computes and how: the settings it passes to :func:`build_gradients` (the data set,
+    ``--data``, is given beside it)."""
+
+    thetas: tuple[str, ...] = THETA_PAIRS
+    """θ pair names (the ``--theta`` flag)."""
+    splits: tuple[str, ...] | None = option(
+        None,
+        "only the cases of these splits, each with certified cases in the data set; none: every split",
+        metavar="SPLIT",
+    )
+    workers: int = option(2, "worker processes; 1 computes in this process", type=positive_int)
+
+
 def _cmd_gradients(args: argparse.Namespace) -> int:
     start = time.perf_counter()
-    thetas = list(dict.fromkeys(parse_theta_pair(t)[0] for t in (args.theta or THETA_PAIRS)))
+    config = config_from_args(GradientsConfig, args, thetas=parse_thetas(args.theta))
     try:
-        counts = build_gradients(args.data, thetas, args.splits, args.workers, progress=not args.no_progress)
+        counts = build_gradients(args.data, config.thetas, config.splits, config.workers, progress=not args.no_progress)
     except DirectoryBusy as err:
         raise CLIError(str(err)) from None
     print(
@@ -218,10 +236,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=f"data set the gradient files are added to (default {WORKING_DATA_DIR}, generate's default --out; "
         "the shipped one is never written by default)",
     )
-    p.add_argument("--theta", nargs="+", default=None, help="θ pairs (default all four)")
-    p.add_argument(
-        "--splits", nargs="+", default=None, help="splits with certified cases in the data set (default every split)"
-    )
-    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    add_theta_argument(p)
+    add_config_arguments(p, GradientsConfig)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_gradients)
