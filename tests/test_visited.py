@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from pathlib import Path
@@ -23,12 +22,10 @@ from training.dataset.visited import (
     VisitedConfig,
     build_visited,
     query_states,
-    register,
     visited_accuracy,
 )
 from training.dataset.visited_states import on_data_grid
 from training.dataset.visited_store import solve_item
-from training.errors import CLIError
 from training.evaluation.config import EvalConfig, build_scenarios
 from training.io import atomic_savez
 
@@ -319,16 +316,25 @@ def test_pooled_visited_sets_count_every_state_and_triple_once(tmp_path):
 
 
 # ------------------------------------------------------------------------------------ CLI
-def test_cli_refuses_bad_sizes_with_a_clear_message(tmp_path):
-    parser = argparse.ArgumentParser()
-    register(parser.add_subparsers())
-    args = parser.parse_args(["visited", "--out", str(tmp_path), "--n-states", "2", "--n-q", "5"])
-    with pytest.raises(CLIError, match="--n-q must be <= --n-states"):
-        args.func(args)
-    args = parser.parse_args(["visited", "--out", str(tmp_path), "--workers", "0"])
-    with pytest.raises(CLIError, match="--workers"):
-        args.func(args)
-    assert not list(tmp_path.iterdir())  # nothing written
+@pytest.mark.parametrize(
+    ("flags", "line"),
+    [
+        (["--n-states", "2", "--n-q", "5"], "--n-q must be <= --n-states = 2 (got 5)"),
+        (["--n-x0", "-1"], "--n-x0 must be an integer >= 0 (got -1)"),
+        (["--seed", "-3"], "--seed must be a non-negative integer (got -3)"),
+        (["--n-states", "0"], "--n-states: invalid whole number >= 1 value: '0'"),
+        (["--t-max", "nan"], "--t-max: invalid number > 0 value: 'nan'"),
+        (["--workers", "0"], "--workers: invalid whole number >= 1 value: '0'"),
+    ],
+)
+def test_cli_refuses_bad_sizes_with_a_clear_message(tmp_path, capsys, flags, line):
+    """Every size is checked before anything runs, in one line naming the flag (the config's own check or the
+    flag's parser), and nothing is written."""
+    from training.__main__ import main
+
+    assert main(["visited", "--out", str(tmp_path / "v"), "--no-progress", *flags]) == 2
+    assert _error_line(capsys).startswith(f"error: {line}")
+    assert not list(tmp_path.iterdir())
 
 
 # ------------------------------------------------------------------------- output directory

@@ -37,6 +37,7 @@ import numpy as np
 from agents.protocols import ValueSet
 from intersection_env.nash import SolverSettings
 from intersection_env.params import DEFAULT_PARAMS, GameParams
+from training.cli import add_config_arguments, config_from_args, positive_int
 from training.dataset.format import MANIFEST
 from training.dataset.visited_metrics import Q_GAP, visited_accuracy
 from training.dataset.visited_states import DEFAULT_SEED, QueryStates, VisitedConfig, query_states
@@ -229,16 +230,7 @@ def build_visited(
 
 # ----------------------------------------------------------------------------------- CLI
 def _cmd_visited(args: argparse.Namespace) -> int:
-    if args.workers < 1:
-        raise CLIError(f"--workers must be >= 1 (got {args.workers})")
-    for flag, value, low in (("--n-states", args.n_states, 1), ("--n-x0", args.n_x0, 0), ("--n-q", args.n_q, 0)):
-        if value < low:
-            raise CLIError(f"{flag} must be >= {low} (got {value})")
-    if args.n_q > args.n_states:
-        raise CLIError(f"--n-q must be <= --n-states = {args.n_states} (got {args.n_q})")
-    if args.seed < 0:
-        raise CLIError(f"--seed must be a non-negative integer (got {args.seed})")
-    config = VisitedConfig(n_states=args.n_states, n_x0=args.n_x0, n_q=args.n_q, seed=args.seed)
+    config = config_from_args(VisitedConfig, args)
     try:
         manifest = build_visited(args.out, config, args.workers, progress=not args.no_progress, force=args.force)
     except DirectoryBusy as err:
@@ -268,11 +260,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=f"output directory (default {DEFAULT_OUT} under the current directory); a directory holding anything "
         "but a visited-state set, or one made with other settings, is refused without --force",
     )
-    p.add_argument("--n-states", dest="n_states", type=int, default=VisitedConfig.n_states, help="rollout states")
-    p.add_argument("--n-x0", dest="n_x0", type=int, default=VisitedConfig.n_x0, help="fresh random x0 at t = 0")
-    p.add_argument("--n-q", dest="n_q", type=int, default=VisitedConfig.n_q, help="rollout states with exact Q")
-    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2; 1 = in this process)")
-    p.add_argument("--seed", type=int, default=DEFAULT_SEED, help=f"seed (default {DEFAULT_SEED}; training uses 0)")
+    add_config_arguments(p, VisitedConfig)
+    p.add_argument(
+        "--workers", type=positive_int, default=2, help="worker processes; 1 solves in this process (default: 2)"
+    )
     p.add_argument(
         "--force",
         action="store_true",

@@ -28,6 +28,7 @@ from agents.protocols import ValueSet
 from agents.q_values import candidate_actions
 from intersection_env.dynamics import step
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
+from training.cli import option, positive_float, positive_int
 from training.dataset.starts import initial_states
 from training.evaluation.config import EvalConfig, build_scenarios
 
@@ -52,16 +53,15 @@ GRID_TOL = 1e-6
 class VisitedConfig:
     """What the visited-state test set is made of."""
 
-    n_states: int = 120
-    """Rollout states drawn (fewer if the rollouts have fewer distinct ones)."""
-    n_x0: int = 40
-    """Fresh random initial states at t = 0."""
-    n_q: int = 16
-    """Rollout states (the first of the drawn ones) with exact one-step Q for every grid action."""
-    seed: int = DEFAULT_SEED
-    """Root of the two generator streams (rollout states, fresh x0)."""
-    t_max: float = 1.5
-    """Latest query time [s]; states are taken at t = k·dt in (0, t_max]."""
+    n_states: int = option(
+        120, "rollout states drawn (fewer if the rollouts have fewer distinct ones)", type=positive_int
+    )
+    n_x0: int = option(40, "fresh random initial states at t = 0")
+    n_q: int = option(16, "rollout states (the first of the drawn ones) with exact one-step Q for every grid action")
+    seed: int = option(
+        DEFAULT_SEED, "root of the two random streams (rollout states, fresh x0); the training pipeline uses 0"
+    )
+    t_max: float = option(1.5, "latest query time [s]: states are taken at t = k·dt in (0, t_max]", type=positive_float)
     evaluation: EvalConfig = field(default_factory=lambda: EvalConfig(thetas=THETA_PAIRS, plots=False))
     """The interaction space rolled out (default: the evaluation's, with every true θ* pair)."""
     theta_pairs: tuple[str, ...] = THETA_PAIRS
@@ -77,7 +77,7 @@ class VisitedConfig:
         if self.n_states < 1:
             raise ValueError(f"VisitedConfig.n_states must be >= 1 (got {self.n_states})")
         if self.n_q > self.n_states:
-            raise ValueError(f"VisitedConfig.n_q must be <= n_states = {self.n_states} (got {self.n_q})")
+            raise ValueError(f"VisitedConfig.n_q must be <= VisitedConfig.n_states = {self.n_states} (got {self.n_q})")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise ValueError(f"VisitedConfig.seed must be a non-negative integer (got {self.seed!r})")
         if not (math.isfinite(self.t_max) and self.t_max > 0):
