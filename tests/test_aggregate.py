@@ -178,6 +178,12 @@ def no_rollouts(monkeypatch):
         (["--backend", "ray", "--address", "127.0.0.1:1"], "--address"),  # nothing listens on port 1
         (["--out", "{data}/manifest.json"], "--out"),
         (["--out", "{data}"], "--out"),  # a Nash data set is not an aggregation run
+        (["--seed", "-2"], "--seed"),
+        (["--rounds", "0"], "--rounds"),
+        (["--n-states", "0"], "--n-states"),
+        (["--t-max", "0"], "--t-max"),
+        (["--workers", "0"], "--workers"),
+        (["--backend", "dask"], "--backend"),
     ],
 )
 def test_every_flag_is_checked_before_any_work_and_named(tmp_path, capsys, no_rollouts, flags, named):

@@ -44,6 +44,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, mirror_theta_pair
+from training.cli import add_config_arguments, config_from_args, option, positive_float, positive_int
 from training.dataset.format import (
     DATA_KIND,
     PROTECTED,
@@ -55,7 +56,7 @@ from training.dataset.format import (
 )
 from training.errors import CLIError
 from training.io import DirectoryBusy, atomic_write_json, claim_output_dir, write_lock
-from training.pool import run_pool
+from training.pool import BACKENDS, run_pool
 
 __all__ = [
     "RUN_KIND",
@@ -92,32 +93,40 @@ def _default_visited() -> str:
 class AggregateConfig:
     """One aggregation run (saved in ``out/aggregate.json``)."""
 
-    rounds: int = 2
-    """Rounds of roll out → solve → retrain."""
-    n_states: int = 150
-    """Visited states drawn per round; each is solved for all four θ pairs."""
-    t_max: float = 1.5
-    """Latest query time [s] of a drawn state."""
-    seed: int = DEFAULT_SEED
-    """Root seed; round r draws with ``SeedSequence([seed, r])``."""
-    data: str = WORKING_DATA_DIR
-    """Nash data directory: the start sets ``agg<r>`` and their cases are added to it (default ``runs/nash`` under
-    the working directory, never the shipped data set: copy that one there to aggregate on it)."""
-    out: str = DEFAULT_OUT
-    """Where each round's networks go (``out/round<r>/<theta>.pt``) and the log ``aggregate.json``."""
-    models: str | None = None
-    """Networks of round 1's rollouts (None: the shipped ones)."""
-    visited: str | None = field(default_factory=_default_visited)
-    """Visited-state test set (default the shipped one): its states are never drawn, and each round is measured
-    on it. None: no test set (nothing left out, no measurement); a directory that holds none is refused."""
-    base_splits: tuple[str, ...] = ("train",)
-    """Splits every round trains on besides its aggregated ones (e.g. ``train wide``)."""
-    workers: int = 2
-    """Solver processes (local) or CPUs (a local Ray instance), and networks trained at once."""
-    backend: str = "local"
-    """``local`` or ``ray``."""
-    address: str | None = None
-    """Ray cluster address (None: a local Ray instance)."""
+    rounds: int = option(2, "rounds of roll out -> solve -> retrain", type=positive_int)
+    n_states: int = option(
+        150, "visited states drawn per round; each is solved for all four θ pairs", type=positive_int
+    )
+    t_max: float = option(1.5, "latest query time [s] of a drawn state", type=positive_float)
+    seed: int = option(DEFAULT_SEED, "root seed; round r draws with SeedSequence([seed, r])")
+    data: str = option(
+        WORKING_DATA_DIR,
+        "Nash data directory: the start sets agg<r> and their cases are added to it (never the shipped data set by "
+        "default: copy that one there to aggregate on it)",
+    )
+    out: str = option(
+        DEFAULT_OUT, "where each round's networks go (out/round<r>/<theta>.pt) and the log aggregate.json"
+    )
+    models: str | None = option(None, "networks of round 1's rollouts, if not the shipped ones")
+    visited: str | None = option(
+        default_factory=_default_visited,
+        help="visited-state test set: its states are never drawn, and each round is measured on it",
+    )
+    """None (from Python only): no test set, so nothing is left out and nothing measured."""
+    base_splits: tuple[str, ...] = option(
+        ("train",),
+        "splits every round trains on besides its aggregated ones agg1 ... agg<r> (e.g. train wide)",
+        metavar="SPLIT",
+    )
+    workers: int = option(
+        2,
+        "solver processes (local) or CPUs (a local Ray instance), and networks trained at once",
+        type=positive_int,
+    )
+    backend: str = option("local", "where the solves run: local worker processes or Ray tasks", choices=BACKENDS)
+    address: str | None = option(
+        None, "a running Ray cluster's address, used with --backend ray instead of a local Ray instance", metavar="ADDR"
+    )
     train: dict[str, Any] = field(default_factory=lambda: dict(TRAIN_DEFAULTS))
     """Fields of :class:`training.value_nets.config.TrainConfig` on top of :data:`TRAIN_DEFAULTS` (e.g. ``max_minutes``,
     ``seed``)."""
@@ -434,16 +443,9 @@ def _print_round(r: int, entry: dict[str, Any]) -> None:
 
 
 # ----------------------------------------------------------------------------------- CLI
-def _flag_names(message: str) -> str:
-    """``AggregateConfig.n_states`` -> ``--n-states`` in an error message (the flags carry the fields' names)."""
-    return re.sub(r"AggregateConfig\.(\w+)", lambda m: "--" + m.group(1).replace("_", "-"), message)
-
-
 def _cmd_aggregate(args: argparse.Namespace) -> int:
     train: dict[str, Any] = dict(TRAIN_DEFAULTS)
     if args.max_minutes is not None:
-        if not (math.isfinite(args.max_minutes) and args.max_minutes > 0):
-            raise CLIError(f"--max-minutes must be a finite number of minutes > 0 (got {args.max_minutes})")
         train["max_minutes"] = args.max_minutes
     if args.train_seed is not None:
         if args.train_seed < 0:
@@ -451,23 +453,7 @@ def _cmd_aggregate(args: argparse.Namespace) -> int:
         train["seed"] = args.train_seed
     if args.value_gradient:
         train["value_gradient"] = True
-    try:
-        config = AggregateConfig(
-            rounds=args.rounds,
-            n_states=args.n_states,
-            seed=args.seed,
-            data=args.data,
-            out=args.out,
-            models=args.models,
-            visited=args.visited,
-            base_splits=tuple(args.base_splits),
-            workers=args.workers,
-            backend=args.backend,
-            address=args.address,
-            train=train,
-        )
-    except ValueError as err:
-        raise CLIError(_flag_names(str(err))) from None
+    config = config_from_args(AggregateConfig, args, train=train)
     try:
         run_aggregate(config, progress=not args.no_progress, force=args.force)
     except DirectoryBusy as err:
@@ -482,27 +468,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="rounds of roll out -> solve at visited states -> retrain (training data where the agents look)",
         description=__doc__.splitlines()[0],
     )
-    defaults = AggregateConfig()
-    p.add_argument("--rounds", type=int, default=defaults.rounds, help=f"rounds (default {defaults.rounds})")
-    p.add_argument("--n-states", type=int, default=defaults.n_states, help="visited states per round")
-    p.add_argument("--seed", type=int, default=defaults.seed, help=f"root seed (default {defaults.seed})")
-    p.add_argument(
-        "--data",
-        default=defaults.data,
-        help=f"Nash data directory the rounds add their start sets and cases to (default {defaults.data})",
-    )
-    p.add_argument("--out", default=defaults.out, help=f"rounds' networks and log (default {defaults.out})")
-    p.add_argument("--models", default=None, help="networks of round 1's rollouts (default: the shipped ones)")
-    p.add_argument(
-        "--visited", default=defaults.visited, help="visited-state test set (default: the shipped data/visited)"
-    )
-    p.add_argument(
-        "--base-splits", nargs="+", default=list(defaults.base_splits), help="splits trained on besides agg<r>"
-    )
-    p.add_argument("--workers", type=int, default=defaults.workers, help="solver processes / Ray CPUs (default 2)")
-    p.add_argument("--backend", choices=("local", "ray"), default="local", help="solver backend (default local)")
-    p.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray instance)")
-    p.add_argument("--max-minutes", type=float, default=None, help="training budget per network [min]")
+    add_config_arguments(p, AggregateConfig)
+    p.add_argument("--max-minutes", type=positive_float, default=None, help="training budget per network [min]")
     p.add_argument("--train-seed", type=int, default=None, help="training seed (default TrainConfig's)")
     p.add_argument(
         "--value-gradient",
