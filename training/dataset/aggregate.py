@@ -107,10 +107,11 @@ class AggregateConfig:
     out: str = option(
         DEFAULT_OUT, "where each round's networks go (out/round<r>/<theta>.pt) and the log aggregate.json"
     )
-    models: str | None = option(None, "networks of round 1's rollouts, if not the shipped ones")
+    models: str | None = option(None, "networks of round 1's rollouts", shown="the shipped agents/models")
     visited: str | None = option(
         default_factory=_default_visited,
         help="visited-state test set: its states are never drawn, and each round is measured on it",
+        shown="the shipped data/visited",
     )
     """None (from Python only): no test set, so nothing is left out and nothing measured."""
     base_splits: tuple[str, ...] = option(
@@ -125,7 +126,7 @@ class AggregateConfig:
     )
     backend: str = option("local", "where the solves run: local worker processes or Ray tasks", choices=BACKENDS)
     address: str | None = option(
-        None, "a running Ray cluster's address, used with --backend ray instead of a local Ray instance", metavar="ADDR"
+        None, "a running Ray cluster's address, with --backend ray", metavar="ADDR", shown="a local Ray instance"
     )
     train: dict[str, Any] = field(default_factory=lambda: dict(TRAIN_DEFAULTS))
     """Fields of :class:`training.value_nets.config.TrainConfig` on top of :data:`TRAIN_DEFAULTS` (e.g. ``max_minutes``,
@@ -469,8 +470,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__.splitlines()[0],
     )
     add_config_arguments(p, AggregateConfig)
-    p.add_argument("--max-minutes", type=positive_float, default=None, help="training budget per network [min]")
-    p.add_argument("--train-seed", type=int, default=None, help="training seed (default TrainConfig's)")
+    p.add_argument(
+        "--max-minutes",
+        type=positive_float,
+        default=None,
+        help="training budget per network [min] (default: the aggregate recipe's)",
+    )
+    p.add_argument("--train-seed", type=int, default=None, help="training seed (default: TrainConfig's)")
     p.add_argument(
         "--value-gradient",
         action="store_true",

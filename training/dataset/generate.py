@@ -429,10 +429,10 @@ class GenerateConfig:
     )
     backend: str = option("local", "where the solves run: local worker processes or Ray tasks", choices=BACKENDS)
     address: str | None = option(
-        None, "a running Ray cluster's address, used with --backend ray instead of a local Ray instance", metavar="ADDR"
+        None, "a running Ray cluster's address, with --backend ray", metavar="ADDR", shown="a local Ray instance"
     )
     limit: int | None = option(
-        None, "solve only the first K cases per θ pair and split", type=positive_int, metavar="K"
+        None, "solve only the first K cases per θ pair and split", type=positive_int, metavar="K", shown="every case"
     )
     other_order: str | None = option(
         None,

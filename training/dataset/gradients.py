@@ -204,8 +204,9 @@ class GradientsConfig:
     """θ pair names (the ``--theta`` flag)."""
     splits: tuple[str, ...] | None = option(
         None,
-        "only the cases of these splits, each with certified cases in the data set; none: every split",
+        "only the cases of these splits, each with certified cases in the data set",
         metavar="SPLIT",
+        shown="every split",
     )
     workers: int = option(2, "worker processes; 1 computes in this process", type=positive_int)
 
