@@ -6,8 +6,10 @@ value-report and marl-report there; these tests check the same things quickly fr
 
 from __future__ import annotations
 
+import dataclasses
 import glob
 import hashlib
+import importlib
 import shutil
 import subprocess
 import sys
@@ -92,6 +94,27 @@ def test_generate_and_gradients_write_under_the_working_directory_by_default(tmp
     assert ((shipped / "manifest.json").read_bytes(), sorted(p.name for p in shipped.iterdir())) == before
 
 
+CONFIGS = {
+    "aggregate": "training.dataset.aggregate:AggregateConfig",
+    "train": "training.value_nets.config:TrainConfig",
+    "value-report": "training.value_nets.accuracy:ValueReportConfig",
+}
+"""The config dataclass whose fields a command's flags are generated from."""
+
+
+def _default(command: str, dest: str):
+    """What ``command`` runs with when the flag ``dest`` is not given: its parsed default, or for a flag generated
+    from a config dataclass (parsed as None, "not given") the field's default."""
+    from training.__main__ import command_parser
+
+    value = getattr(command_parser(command).parse_args([command]), dest)
+    if value is None:
+        module, name = CONFIGS[command].split(":")
+        field = {f.name: f for f in dataclasses.fields(getattr(importlib.import_module(module), name))}[dest]
+        value = field.default if field.default is not dataclasses.MISSING else field.default_factory()
+    return value
+
+
 @pytest.mark.parametrize(
     ("command", "dest"),
     [("visited", "out"), ("aggregate", "data"), ("aggregate", "out"), ("train", "out"), ("evaluate", "out")],
@@ -99,10 +122,9 @@ def test_generate_and_gradients_write_under_the_working_directory_by_default(tmp
 def test_writers_default_to_a_directory_under_the_working_directory(command, dest):
     """The default output of every command that writes is a relative path: under the working directory, never
     the shipped data set or networks (generate and gradients: the test above; marl: runs/marl/<run>)."""
-    from training.__main__ import command_parser
     from training.dataset.format import shipped_data_root
 
-    value = getattr(command_parser(command).parse_args([command]), dest)
+    value = _default(command, dest)
     assert not Path(value).is_absolute(), (command, dest, value)
     assert Path(value).parts[0] in ("runs", "results"), (command, dest, value)
     assert not str(value).startswith("data"), shipped_data_root()
@@ -110,12 +132,11 @@ def test_writers_default_to_a_directory_under_the_working_directory(command, des
 
 def test_readers_default_to_the_shipped_data():
     """value-report, train and aggregate's visited-state set read the shipped data by default."""
-    from training.__main__ import command_parser
     from training.dataset.format import default_data_dir, shipped_data_root
 
-    assert Path(command_parser("value-report").parse_args(["value-report"]).data) == default_data_dir()
-    assert Path(command_parser("train").parse_args(["train"]).data) == default_data_dir()
-    assert Path(command_parser("aggregate").parse_args(["aggregate"]).visited) == shipped_data_root() / "visited"
+    assert Path(_default("value-report", "data")) == default_data_dir()
+    assert Path(_default("train", "data")) == default_data_dir()
+    assert Path(_default("aggregate", "visited")) == shipped_data_root() / "visited"
 
 
 def test_a_missing_extra_skips_naming_it_and_fails_under_ci(monkeypatch):
