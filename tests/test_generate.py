@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import alive, children
 
 from intersection_env.nash import SolverSettings
 from intersection_env.params import GameParams
@@ -167,33 +168,6 @@ def _strict_json(text: str):
     return json.loads(text, parse_constant=refuse)
 
 
-def _children(pid: int) -> list[int]:
-    """PIDs of the live child processes of ``pid`` (psutil when installed, else /proc)."""
-    try:
-        import psutil
-
-        return [c.pid for c in psutil.Process(pid).children(recursive=True)]
-    except ImportError:
-        kids = []
-        for stat in Path("/proc").glob("[0-9]*/stat"):
-            try:
-                fields = stat.read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                kids.append(int(stat.parent.name))
-        return kids
-
-
-def _alive(pid: int) -> bool:
-    """True while ``pid`` runs (a zombie waiting to be reaped by init counts as gone)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-    return state not in ("Z", "X")
-
-
 def test_second_writer_is_refused_and_no_entry_is_lost(tmp_path, capsys):
     """Two runs into one directory at once: the second is refused (exit 2, the directory and the first
     run's PID named); after the first ends, the second run adds its cases next to the first's."""
@@ -263,25 +237,25 @@ def test_workers_die_with_their_parent(tmp_path):
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and proc.poll() is None:
-            kids = _children(proc.pid)
+            kids = children(proc.pid)
             if len(kids) >= 3:  # the resource tracker and two workers
                 break
             time.sleep(0.05)
         time.sleep(1.0)  # the workers import and start solving
-        kids = sorted(set(kids) | set(_children(proc.pid)))
+        kids = sorted(set(kids) | set(children(proc.pid)))
         assert proc.poll() is None and len(kids) >= 2, kids
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         written = _case_bytes(out) if (out / "cases").exists() else {}
         deadline = time.monotonic() + 5
-        while any(_alive(k) for k in kids) and time.monotonic() < deadline:
+        while any(alive(k) for k in kids) and time.monotonic() < deadline:
             time.sleep(0.05)
-        survivors = [k for k in kids if _alive(k)]
+        survivors = [k for k in kids if alive(k)]
         time.sleep(0.5)
         after = _case_bytes(out) if (out / "cases").exists() else {}
     finally:
         for k in kids:  # processes this test started: never leave them running
-            if _alive(k):
+            if alive(k):
                 os.kill(k, signal.SIGKILL)
     assert survivors == [], f"processes outlived their parent: {survivors}"
     assert after == written, "a case was written after the parent died"

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from processes import alive, children
 from scipy import stats
 
 from training.evaluation.analysis import analyse
@@ -354,33 +355,6 @@ def test_an_unwritable_out_is_one_error_line_before_any_work(command, tmp_path, 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and str(ro) in err[0], err
     assert list(ro.iterdir()) == []
-
-
-def children(pid: int) -> list[int]:
-    """PIDs of the live descendants of ``pid`` (psutil when installed, else the direct children from /proc)."""
-    try:
-        import psutil
-
-        return [c.pid for c in psutil.Process(pid).children(recursive=True)]
-    except ImportError:
-        kids = []
-        for stat in Path("/proc").glob("[0-9]*/stat"):
-            try:
-                fields = stat.read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                kids.append(int(stat.parent.name))
-        return kids
-
-
-def alive(pid: int) -> bool:
-    """True while ``pid`` runs (a zombie counts as gone)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError):
-        return False
-    return state not in ("Z", "X")
 
 
 KILLED = {"seeds": (0,), "d_values": (15.0, 17.0, 19.0), "h3_dts": (0.25, 1.0), "n_boot": 50, "closed_loop_dts": ()}
