@@ -4,20 +4,23 @@
 (:class:`intersection_env.IntersectionParallelEnv`) at once. Every transition, reward and
 observation comes from the game core :mod:`intersection_env.game` (:func:`~intersection_env.game.step_rows`,
 :func:`~intersection_env.game.observation`, :func:`~intersection_env.game.initial_state`), so each game
-equals a PettingZoo env step for step, bit for bit (tests/test_vector_env.py); docs/vector_env.md.
+equals a PettingZoo env step for step, bit for bit.
 
 Auto-reset is *same-step* (SB3's convention, gymnasium's ``AutoresetMode.SAME_STEP``): the ``step`` call in
 which a game ends returns that game's first observation of its next episode; its last observation is in
 ``infos["final_observation"]`` and ``infos["_final_observation"]`` marks the games that ended.
 
-Seeding: game i of ``reset(seed=s)`` draws its initial states from its own generator, the one
+Seeding: game i of ``reset(seed=s)`` draws its initial states from the stream of the generator
 ``parallel_env().reset(seed=game_seed(s, i))`` creates, and continues with it at every auto-reset as
-that env does at ``reset()`` without a seed.
+that env does at ``reset()`` without a seed. The N streams are held as arrays (numpy's SeedSequence and
+PCG64 computed for all games at once, 32 bytes per game), checked against numpy's own generators once per
+process; where they would differ the env uses one numpy generator per game instead.
 """
 
 from __future__ import annotations
 
 import numbers
+import sys
 from typing import Any
 
 import numpy as np
@@ -25,11 +28,11 @@ from gymnasium.utils import seeding
 from numpy.typing import ArrayLike, NDArray
 
 from .environment import IntersectionParallelEnv, check_theta
-from .game import check_reward_mode, initial_state, observation_from_state, step_rows
+from .game import _OBS_INDEX, check_reward_mode, initial_state, step_rows
 from .params import ACTION_TYPES, AGENTS, DEFAULT_PARAMS, GameParams
 from .rewards import _both_inside, _gap
 
-__all__ = ["AUTORESET_MODE", "INFO_KEYS", "VectorIntersectionEnv", "game_seed"]
+__all__ = ["AUTORESET_MODE", "INFO_KEYS", "MAX_NUM_ENVS", "VectorIntersectionEnv", "game_seed"]
 
 AUTORESET_MODE = "same-step"
 """A game that ends is reset inside the same ``step`` call (its last observation in ``infos["final_observation"]``)."""
@@ -44,8 +47,13 @@ INFO_KEYS: dict[str, str] = {
 }
 """The numeric infos of the PettingZoo env, as arrays over the games (per car or shared)."""
 
-_BUFFER_EPISODES = 32
-"""Initial states drawn ahead per game (one generator call per 32 episodes: the same stream as one per episode)."""
+_CHUNK = 4096
+"""Games per pass of the game core in a step. Its temporaries are then arrays of 32 KB that the allocator
+reuses from step to step (and that stay in cache); arrays of 128 KB and more would be mapped from the OS
+and page-faulted in afresh at every step."""
+
+MAX_NUM_ENVS = 2**22
+"""Largest ``num_envs`` accepted (4,194,304 games)."""
 
 
 def game_seed(seed: int, index: int) -> int:
@@ -57,55 +65,324 @@ def game_seed(seed: int, index: int) -> int:
     return int(np.random.SeedSequence(seed, spawn_key=(index,)).generate_state(1, np.uint64)[0])
 
 
-def _two_square(x: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """(x² rounded, its exact rounding error): Dekker's splitting, exact for |x| < 1 (no overflow or underflow)."""
-    p = x * x
-    c = 134217729.0 * x  # 2^27 + 1
-    hi = c - (c - x)
-    lo = x - hi
-    return p, ((hi * hi - p) + 2.0 * hi * lo) + lo * lo
+_HYPOT_SCRATCH = 13
+"""Float rows :func:`_hypot` works in (besides its output)."""
 
 
-def _hypot(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
-    """√(a² + b²) of non-negative finite arrays, rounded as CPython's ``math.hypot`` rounds it.
+def _two_square_into(x, p, err, t1, t2) -> None:
+    """p = x² rounded and err its exact rounding error (Dekker's splitting, exact for |x| < 1), into p, err.
+
+    ``t1``, ``t2`` are scratch arrays; all are the shape of x, which is left unchanged.
+    """
+    np.multiply(x, x, out=p)
+    np.multiply(134217729.0, x, out=t1)  # c = (2^27 + 1)·x
+    np.subtract(t1, x, out=t2)
+    np.subtract(t1, t2, out=t2)  # hi = c − (c − x)
+    np.subtract(x, t2, out=t1)  # lo = x − hi
+    np.multiply(t2, t2, out=err)
+    err -= p
+    np.multiply(2.0, t2, out=t2)
+    t2 *= t1
+    err += t2  # (hi·hi − p) + 2·hi·lo
+    t1 *= t1
+    err += t1  # ... + lo·lo
+
+
+def _hypot(
+    a: NDArray[np.float64],
+    b: NDArray[np.float64],
+    out: NDArray[np.float64] | None = None,
+    scratch: NDArray[np.float64] | None = None,
+) -> NDArray[np.float64]:
+    """√(a² + b²) of non-negative finite arrays (M,), rounded as CPython's ``math.hypot`` rounds it.
 
     The PettingZoo env's distance is ``math.hypot`` of the two gaps (:func:`rewards.car_distance_scalar`);
     ``np.hypot`` (libm) differs from it in the last bit for about 0.6 % of inputs. These are the steps of
     CPython's algorithm for two numbers (scale by a power of two, exact squares and sums, one
-    differential correction), so the distance info is bit-identical; tests/test_vector_env.py checks
-    it against ``math.hypot``. Not for subnormal inputs or ratios beyond 1e150 (gaps are neither).
+    differential correction), so the distance info is bit-identical (tested against ``math.hypot``).
+    Not for subnormal inputs or ratios beyond 1e150 (gaps are neither). ``out`` (M,) receives the
+    result; ``scratch`` (:data:`_HYPOT_SCRATCH`, M) float64 rows to work in (new arrays if None).
     """
-    top = np.maximum(a, b)
-    scale = np.ldexp(1.0, -np.frexp(top)[1])
-    sq_a, err_a = _two_square(a * scale)
-    sq_b, err_b = _two_square(b * scale)
-    s1 = 1.0 + sq_a
-    s2 = s1 + sq_b
-    frac1 = (0.0 + err_a) + err_b
-    frac2 = (0.0 + ((1.0 - s1) + sq_a)) + ((s1 - s2) + sq_b)
+    m = a.shape[0]
+    h = np.empty(m) if out is None else out
+    scale, x, sq_a, err_a, sq_b, err_b, s1, s2, f1, f2, t1, t2, mant = (
+        np.empty((_HYPOT_SCRATCH, m)) if scratch is None else scratch[:, :m]
+    )
+    np.maximum(a, b, out=scale)
+    zero = scale == 0.0  # (M,) bool
+    expo = np.frexp(scale, out=(mant, np.empty(m, dtype=np.intc)))[1]
+    np.negative(expo, out=expo)
+    np.ldexp(1.0, expo, out=scale)  # 2^−e with top = m·2^e, m in [0.5, 1)
+    np.multiply(a, scale, out=x)
+    _two_square_into(x, sq_a, err_a, t1, t2)
+    np.multiply(b, scale, out=x)
+    _two_square_into(x, sq_b, err_b, t1, t2)
+    np.add(1.0, sq_a, out=s1)
+    np.add(s1, sq_b, out=s2)
+    np.add(0.0, err_a, out=f1)
+    f1 += err_b  # frac1 = (0 + err_a) + err_b
+    np.subtract(1.0, s1, out=f2)
+    f2 += sq_a
+    np.add(0.0, f2, out=f2)
+    np.subtract(s1, s2, out=x)
+    x += sq_b
+    f2 += x  # frac2 = (0 + ((1 − s1) + sq_a)) + ((s1 − s2) + sq_b)
     with np.errstate(invalid="ignore", divide="ignore"):  # top = 0: 0/0 below, replaced by 0
-        h = np.sqrt(s2 - 1.0 + (frac1 + frac2))
-        sq_h, err_h = _two_square(h)
-        s3 = s2 - sq_h
-        frac2 += (s2 - s3) - sq_h
-        frac1 -= err_h
-        h += (s3 - 1.0 + (frac1 + frac2)) / (2.0 * h)
+        np.subtract(s2, 1.0, out=h)
+        np.add(f1, f2, out=x)
+        h += x
+        np.sqrt(h, out=h)  # h = √(s2 − 1 + (frac1 + frac2))
+        _two_square_into(h, sq_a, err_a, t1, t2)  # sq_h, err_h
+        np.subtract(s2, sq_a, out=s1)  # s3 = s2 − sq_h
+        np.subtract(s2, s1, out=x)
+        x -= sq_a
+        f2 += x  # frac2 += (s2 − s3) − sq_h
+        f1 -= err_a  # frac1 −= err_h
+        np.subtract(s1, 1.0, out=x)
+        f1 += f2
+        x += f1
+        np.multiply(2.0, h, out=f2)
+        x /= f2
+        h += x  # h += (s3 − 1 + (frac1 + frac2)) / (2h)
         h /= scale
-    h[top == 0.0] = 0.0
+    h[zero] = 0.0
     return h
 
 
+# ------------------------------------------------------------------------ the games' random streams
+# numpy's SeedSequence (bit_generator.pyx) and PCG64 (pcg64.h, XSL-RR 128/64) written over arrays of games,
+# so N generators cost N·32 bytes and one pass of array code instead of N Python objects.
+_M32 = 0xFFFFFFFF
+_INIT_A, _MULT_A, _INIT_B, _MULT_B = 0x43B0D7E5, 0x931E8875, 0x8B51F9DD, 0x58F38DED
+_MIX_L, _MIX_R = 0xCA01F9DD, 0x4973F715
+_PCG_MULT_HI, _PCG_MULT_LO = 0x2360ED051FC65DA4, 0x4385DF649FCCF645  # PCG's 128-bit default multiplier
+_U32, _U64 = np.uint32, np.uint64
+
+
+def _uint32_words(value: int) -> list[int]:
+    """A non-negative integer as numpy's SeedSequence reads it: 32-bit words, lowest first ([0] for 0)."""
+    words = [] if value else [0]
+    while value:
+        words.append(value & _M32)
+        value >>= 32
+    return words
+
+
+class _Hash:
+    """SeedSequence's multiplicative hash, whose constant advances at every call (one per word hashed)."""
+
+    def __init__(self, init: int, mult: int) -> None:
+        self.const, self.mult = init, mult
+
+    def __call__(self, value: NDArray[np.uint32]) -> NDArray[np.uint32]:
+        value = value ^ _U32(self.const)
+        self.const = (self.const * self.mult) & _M32
+        value *= _U32(self.const)
+        value ^= value >> _U32(16)
+        return value
+
+
+def _mix(x: NDArray[np.uint32], y: NDArray[np.uint32]) -> NDArray[np.uint32]:
+    out = _U32(_MIX_L) * x - _U32(_MIX_R) * y
+    out ^= out >> _U32(16)
+    return out
+
+
+def _seed_pools(words: list[NDArray[np.uint32]]) -> list[NDArray[np.uint32]]:
+    """The 4-word pools of SeedSequences whose entropy is ``words`` (each word an array over games, broadcast).
+
+    numpy's ``mix_entropy``: the first 4 words (0 where there are fewer) hashed and mixed with each other, then
+    every further word mixed into each pool word. Words the games share can be (1,) arrays: they cost nothing.
+    """
+    hashmix = _Hash(_INIT_A, _MULT_A)
+    zero = np.zeros(1, dtype=_U32)
+    pool = [hashmix(words[i] if i < len(words) else zero) for i in range(4)]
+    for src in range(4):
+        for dst in range(4):
+            if src != dst:
+                pool[dst] = _mix(pool[dst], hashmix(pool[src]))
+    for word in words[4:]:
+        for dst in range(4):
+            pool[dst] = _mix(pool[dst], hashmix(word))
+    return pool
+
+
+def _pool_state64(pool: list[NDArray[np.uint32]], n_words: int) -> list[NDArray[np.uint64]]:
+    """``SeedSequence.generate_state(n_words, np.uint64)`` of the pools: n_words arrays of uint64."""
+    hashmix = _Hash(_INIT_B, _MULT_B)
+    words32 = [hashmix(pool[i % 4]) for i in range(2 * n_words)]
+    return [words32[2 * j].astype(_U64) | (words32[2 * j + 1].astype(_U64) << _U64(32)) for j in range(n_words)]
+
+
+def _game_seeds(seed: int, n: int) -> NDArray[np.uint64]:
+    """(n,) uint64: :func:`game_seed` (seed, i) of i = 0..n−1 (n < 2**32), computed for all games at once."""
+    run = _uint32_words(seed)
+    run += [0] * (4 - len(run))  # numpy pads the run entropy to the pool size when there is a spawn key
+    words = [np.array([w], dtype=_U32) for w in run] + [np.arange(n, dtype=_U32)]
+    return _pool_state64(_seed_pools(words), 1)[0]
+
+
+def _mulhi64(a: NDArray[np.uint64], b: int) -> NDArray[np.uint64]:
+    """The high 64 bits of the 128-bit products a·b (a uint64 array, b a 64-bit constant), by 32-bit limbs."""
+    a0, a1 = a & _U64(_M32), a >> _U64(32)
+    b0, b1 = _U64(b & _M32), _U64(b >> 32)
+    p01, p10 = a0 * b1, a1 * b0
+    mid = a0 * b0
+    mid >>= _U64(32)
+    mid += p01 & _U64(_M32)
+    mid += p10 & _U64(_M32)
+    mid >>= _U64(32)
+    a1 *= b1
+    a1 += p01 >> _U64(32)
+    a1 += p10 >> _U64(32)
+    a1 += mid
+    return a1
+
+
+def _add128(hi: NDArray[np.uint64], lo: NDArray[np.uint64], add_hi, add_lo) -> None:
+    """(hi, lo) += (add_hi, add_lo) modulo 2**128, in place."""
+    lo += add_lo
+    carry = lo < add_lo
+    hi += add_hi
+    hi += carry
+
+
+def _pcg_step(s: NDArray[np.uint64]) -> None:
+    """One PCG64 state step of the generators ``s`` (4, M) = (state hi, state lo, inc hi, inc lo), in place."""
+    hi, lo, inc_hi, inc_lo = s
+    new_hi = _mulhi64(lo, _PCG_MULT_LO)
+    new_hi += lo * _U64(_PCG_MULT_HI)
+    new_hi += hi * _U64(_PCG_MULT_LO)
+    lo *= _U64(_PCG_MULT_LO)
+    hi[...] = new_hi
+    _add128(hi, lo, inc_hi, inc_lo)
+
+
+def _pcg_double(s: NDArray[np.uint64]) -> NDArray[np.float64]:
+    """The next double in [0, 1) of each generator ``s`` (4, M) (numpy's ``next_double`` of PCG64), stepping it."""
+    _pcg_step(s)
+    hi, lo = s[0], s[1]
+    x = hi ^ lo
+    rot = hi >> _U64(58)
+    out = x >> rot
+    out |= x << ((_U64(64) - rot) & _U64(63))  # XSL-RR output
+    out >>= _U64(11)
+    return out.astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+class _ArrayStreams:
+    """The PCG64 generators of ``seeding.np_random(game_seed(seed, i))``, i < n, as one (4, n) uint64 array."""
+
+    def __init__(self, seed: int, n: int) -> None:
+        seeds = _game_seeds(seed, n)
+        words = [(seeds & _U64(_M32)).astype(_U32), (seeds >> _U64(32)).astype(_U32)]  # [lo] ≡ [lo, 0] here
+        v0, v1, v2, v3 = _pool_state64(_seed_pools(words), 4)  # PCG64(SeedSequence(seed_i)) seeding words
+        s = np.zeros((4, n), dtype=_U64)
+        s[2] = (v2 << _U64(1)) | (v3 >> _U64(63))  # inc = (initseq << 1) | 1, initseq = v2·2^64 + v3
+        s[3] = (v3 << _U64(1)) | _U64(1)
+        _pcg_step(s)  # pcg_setseq_128_srandom_r: state = 0, step, state += initstate, step
+        _add128(s[0], s[1], v0, v1)
+        _pcg_step(s)
+        self._s = s
+
+    def initial_states(self, games: NDArray[np.int64] | None, params: GameParams) -> NDArray[np.float64]:
+        """(4, M) the next initial states (d1, v1, d2, v2) of ``games`` (None: all), as ``game.initial_state`` draws."""
+        s = self._s if games is None else self._s[:, games]
+        low, scale = params.d0_low, params.d0_high - params.d0_low  # Generator.uniform: low + (high − low)·u
+        out = np.empty((4, s.shape[1]))
+        out[0] = low + scale * _pcg_double(s)
+        out[2] = low + scale * _pcg_double(s)
+        out[1] = out[3] = float(params.v0)
+        if games is not None:
+            self._s[:, games] = s
+        return out
+
+
+class _GeneratorStreams:
+    """The same streams as :class:`_ArrayStreams` from one numpy generator per game (where those would differ)."""
+
+    def __init__(self, seed: int, n: int) -> None:
+        self._rngs = [seeding.np_random(game_seed(seed, i))[0] for i in range(n)]
+
+    def initial_states(self, games: NDArray[np.int64] | None, params: GameParams) -> NDArray[np.float64]:
+        """(4, M) the next initial states of ``games`` (None: all), one ``game.initial_state`` call per game."""
+        games = range(len(self._rngs)) if games is None else games.tolist()
+        out = np.empty((4, len(games)))
+        for col, i in enumerate(games):
+            out[:, col] = initial_state(self._rngs[i], params)
+        return out
+
+
+_ARRAY_STREAMS_EXACT: list[bool] = []
+
+
+def _array_streams_exact() -> bool:
+    """Whether :class:`_ArrayStreams` gives numpy's own draws here (checked once per process on 1,024 draws)."""
+    if not _ARRAY_STREAMS_EXACT:
+        same = True
+        for seed in (0, 2**64 + 5):  # one- and three-word seeds
+            array, numpy = _ArrayStreams(seed, 16), _GeneratorStreams(seed, 16)
+            for _ in range(16):
+                a, b = array.initial_states(None, DEFAULT_PARAMS), numpy.initial_states(None, DEFAULT_PARAMS)
+                same = same and a.tobytes() == b.tobytes()
+        _ARRAY_STREAMS_EXACT.append(same)
+    return _ARRAY_STREAMS_EXACT[0]
+
+
+def _streams(seed: int, n: int) -> _ArrayStreams | _GeneratorStreams:
+    """Game i's generator of ``parallel_env().reset(seed=game_seed(seed, i))``, i < n, in the cheapest exact form."""
+    return _ArrayStreams(seed, n) if _array_streams_exact() else _GeneratorStreams(seed, n)
+
+
+def _refcount(slots: list[NDArray], i: int) -> int:
+    return sys.getrefcount(slots[i])
+
+
+_COUNTS_REFERENCES = hasattr(sys, "getrefcount")
+_LIST_ONLY = _refcount([np.empty(0)], 0) if _COUNTS_REFERENCES else 0
+"""What :func:`_refcount` gives for an array that only its slot list refers to (measured, as it differs by version)."""
+
+
+class _Recycled:
+    """The arrays a step hands out, reused by a later step only once nothing else refers to them.
+
+    A variable, a container, a view of the array and a tensor sharing its memory all hold a reference
+    (CPython's reference count tells), so an array a caller still holds is never overwritten; one it
+    dropped is filled again instead of a new one being allocated (each new array of some 100 KB would
+    be page-faulted in afresh once the allocator has returned the last one to the OS). Up to
+    :attr:`SLOTS` arrays per name; interpreters without reference counts get new arrays.
+    """
+
+    SLOTS = 3
+
+    def __init__(self) -> None:
+        self._slots: dict[str, list[NDArray]] = {}
+
+    def array(self, name: str, shape: tuple[int, ...], dtype: type = np.float64) -> NDArray:
+        """An array of ``shape`` and ``dtype`` (contents undefined) that nothing outside refers to."""
+        if not _COUNTS_REFERENCES:
+            return np.empty(shape, dtype)
+        slots = self._slots.setdefault(name, [])
+        for i in range(len(slots)):
+            if _refcount(slots, i) <= _LIST_ONLY:
+                return slots[i]
+        slots.append(np.empty(shape, dtype))
+        if len(slots) > self.SLOTS:
+            del slots[0]  # the oldest stays with whoever holds it
+        return slots[-1]
+
+
 class VectorIntersectionEnv:
-    """``num_envs`` games of the PettingZoo env stepped together, with same-step auto-reset (docs/vector_env.md).
+    """``num_envs`` games of the PettingZoo env stepped together, with same-step auto-reset.
 
     Parameters
     ----------
-    num_envs : int >= 1
-        Number of games N.
+    num_envs : int in [1, MAX_NUM_ENVS]
+        Number of games N (at most :data:`MAX_NUM_ENVS`).
     theta : pair name ("a_na", ...) or 2 positive numbers
         True (θ1, θ2) of every game, as ``parallel_env(theta=...)`` accepts (default "na_na" = (5, 5)).
     reward_mode : "sampled" or "integrated"
-        As the PettingZoo env (docs/game.md).
+        As the PettingZoo env: the paper's dt·f(x_k, u_k), or ∫ f over the step.
     action_type : "continuous" or "discrete"
         Continuous actions are accelerations [m/s²] (finite; clipped to [u_min, u_max] like the env);
         discrete actions index ``action_grid``.
@@ -140,8 +417,12 @@ class VectorIntersectionEnv:
         seed: int | None = None,
         action_grid: ArrayLike | None = None,
     ) -> None:
-        if isinstance(num_envs, bool) or not isinstance(num_envs, numbers.Integral) or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1; got {num_envs!r}")
+        if (
+            isinstance(num_envs, bool)
+            or not isinstance(num_envs, numbers.Integral)
+            or not 1 <= num_envs <= MAX_NUM_ENVS
+        ):
+            raise ValueError(f"num_envs must be an integer in [1, {MAX_NUM_ENVS:,}] (MAX_NUM_ENVS); got {num_envs!r}")
         params = DEFAULT_PARAMS if params is None else params
         if not isinstance(params, GameParams):
             raise ValueError(f"params must be a GameParams instance or None; got {type(params).__name__}")
@@ -168,11 +449,14 @@ class VectorIntersectionEnv:
         self._x0 = None if x0 is None else self._check_x0(x0, "x0")
         self._seed = self._check_seed(seed)
         self._n_steps = params.n_steps
-        self._rngs: list[np.random.Generator] | None = None
-        self._buffer: NDArray[np.float64] | None = None  # (K, N, 4) initial states drawn ahead
-        self._buffer_pos = np.zeros(self.num_envs, dtype=np.int64)
-        self._g: NDArray[np.float64] | None = None  # (7, N) global states (d1, v1, d2, v2, t, u1_prev, u2_prev)
+        self._streams: _ArrayStreams | _GeneratorStreams | None = None  # the games' generators
+        # (7, N) global states (d1, v1, d2, v2, t, u1_prev, u2_prev), updated in place by every step
+        self._g: NDArray[np.float64] | None = None
+        self._g32: NDArray[np.float32] | None = None  # (7, N) scratch: _g rounded to float32 (observations)
         self._k = np.zeros(self.num_envs, dtype=np.int64)  # steps taken in each game's episode
+        self._out = _Recycled()
+        self._hypot_scratch = np.empty((_HYPOT_SCRATCH, min(_CHUNK, self.num_envs)))
+        self._chunks = [slice(a, min(a + _CHUNK, self.num_envs)) for a in range(0, self.num_envs, _CHUNK)]
 
     # ------------------------------------------------------------------ state
     @property
@@ -209,23 +493,31 @@ class VectorIntersectionEnv:
         x0 = None if x0 is None else self._check_x0(x0, "x0")
         # --- validated: from here on nothing can fail
         if seed is not None:
-            self._seed_games(seed)
-        elif self._rngs is None:
-            self._seed_games(self._seed if self._seed is not None else int(np.random.SeedSequence().entropy))
+            self._streams = _streams(seed, self.num_envs)
+        elif self._streams is None:
+            fresh = self._seed if self._seed is not None else int(np.random.SeedSequence().entropy)
+            self._streams = _streams(fresh, self.num_envs)
         n = self.num_envs
-        self._g = self._fresh(np.arange(n)) if x0 is None else np.zeros((7, n))
-        if x0 is not None:
+        if self._g is None:
+            self._g, self._g32 = np.empty((7, n)), np.empty((7, n), dtype=np.float32)
+        if x0 is None:
+            self._start_episodes(None)
+        else:
             self._g[:4] = np.broadcast_to(x0, (n, 4)).T
-        self._k = np.zeros(n, dtype=np.int64)
+            self._g[4:] = 0.0
+        self._k[:] = 0
         infos = {
             "applied_action": np.zeros((n, 2)),
             "reward_effort": np.zeros((n, 2)),
             "reward_collision": np.zeros(n),
             "reward_terminal": np.zeros((n, 2)),
-            **self._contact_infos(self._g[0], self._g[2]),
+            "collision": np.empty(n),
+            "distance": np.empty(n),
             "_final_observation": np.zeros(n, dtype=bool),
         }
-        return observation_from_state(self._g.T), infos
+        for rows in self._chunks:
+            self._contact_into(self._g[0, rows], self._g[2, rows], infos["collision"][rows], infos["distance"][rows])
+        return self._observe("obs"), infos
 
     def step(
         self, actions: ArrayLike
@@ -238,52 +530,70 @@ class VectorIntersectionEnv:
         (N, 2) float64, terminated (N,) (True at T), truncated (N,) (always False) and infos
         (:data:`INFO_KEYS` of the step, plus ``_final_observation`` (N,) and, when a game ended,
         ``final_observation`` (N, 2, 7) whose rows are valid where ``_final_observation``).
+
+        The arrays are the caller's: a later step overwrites one only once nothing refers to it any more
+        (then it refills it rather than allocate a new one; see :class:`_Recycled`).
         """
         g = self._require_reset()
-        u = self._parse_actions(actions)  # (N, 2) float64, a new array
+        u = self._parse_actions(actions)  # (N, 2) float64, the applied_action info
         # --- validated: from here on nothing can fail
-        p, n = self.params, self.num_envs
-        k = self._k + 1
-        ended = k >= self._n_steps
+        p, n, k, out = self.params, self.num_envs, self._k, self._out
+        k += 1
+        ended = np.greater_equal(k, self._n_steps, out=out.array("ended", (n,), np.bool_))
         last = bool(ended[0]) if ended.all() or not ended.any() else ended
-        (nd1, nv1, nd2, nv2), (e1, e2), collision, (t1, t2), (r1, r2) = step_rows(
-            g[0], g[1], g[2], g[3], u[:, 0], u[:, 1], self._theta, p, last, self.reward_mode
-        )
-        new = np.empty((7, n))  # component-major: the core's inputs are contiguous rows
-        new[0], new[1], new[2], new[3] = nd1, nv1, nd2, nv2
-        new[4] = p.horizon * (k / self._n_steps)  # as the env: exactly T at the end
-        new[5:7] = u.T
-        rewards, effort, terminal = np.empty((n, 2)), np.empty((n, 2)), np.empty((n, 2))
-        rewards[:, 0], rewards[:, 1] = r1, r2
-        effort[:, 0], effort[:, 1] = e1, e2
-        terminal[:, 0], terminal[:, 1] = t1, t2
+        rewards, effort, terminal = (out.array(name, (n, 2)) for name in ("rewards", "effort", "terminal"))
+        collision, contact, distance = (out.array(name, (n,)) for name in ("collision", "contact", "distance"))
+        for rows in self._chunks:  # the core on slices of the games: small temporaries that stay in cache
+            (nd1, nv1, nd2, nv2), (e1, e2), coll, (t1, t2), (r1, r2) = step_rows(
+                g[0, rows],
+                g[1, rows],
+                g[2, rows],
+                g[3, rows],
+                u[rows, 0],
+                u[rows, 1],
+                self._theta,
+                p,
+                last if last is True or last is False else last[rows],
+                self.reward_mode,
+            )
+            g[0, rows], g[1, rows], g[2, rows], g[3, rows] = nd1, nv1, nd2, nv2  # in place: the core has read them
+            rewards[rows, 0], rewards[rows, 1] = r1, r2
+            effort[rows, 0], effort[rows, 1] = e1, e2
+            terminal[rows, 0], terminal[rows, 1] = t1, t2
+            collision[rows] = coll
+            self._contact_into(nd1, nd2, contact[rows], distance[rows])
+        np.divide(k, self._n_steps, out=g[4])
+        g[4] *= p.horizon  # as the env: T·(k/K), exactly T at the end
+        g[5:7] = u.T
         infos = {
             "applied_action": u,
             "reward_effort": effort,
             "reward_collision": collision,
             "reward_terminal": terminal,
-            **self._contact_infos(nd1, nd2),
+            "collision": contact,
+            "distance": distance,
             "_final_observation": ended,
         }
-        obs = observation_from_state(new.T)
-        self._g, self._k = new, k
+        obs = self._observe("final_observation" if last is not False else "obs")
         if last is not False:  # same-step autoreset of the games that ended
             infos["final_observation"] = obs
-            games = np.flatnonzero(ended)
-            if games.size == n:  # every game ends at T together (episodes have one length): no copies
-                self._g, self._k = self._fresh(games), np.zeros(n, dtype=np.int64)
-                obs = observation_from_state(self._g.T)
+            if last is True:  # every game ends at T together (episodes have one length)
+                self._start_episodes(None)
+                k[:] = 0
+                obs = self._observe("obs")
             else:
-                self._g, self._k, obs = new.copy(), k.copy(), obs.copy()
-                obs[games] = self._reset_games(games)
-        return obs, rewards, ended, np.zeros(n, dtype=bool), infos
+                obs = obs.copy()
+                obs[ended] = self._reset_games(np.flatnonzero(ended))
+        truncated = out.array("truncated", (n,), np.bool_)
+        truncated[...] = False
+        return obs, rewards, ended, truncated, infos
 
     def reset_games(self, games: ArrayLike) -> NDArray[np.float32]:
         """Start the next episode of ``games`` only (M game indices; the others go on); their observations (M, 2, 7).
 
         Each game draws its next initial state from its own generator, as a reset of that game alone would
         (for partial resets, e.g. TorchRL's ``_reset`` mask). Needs a :meth:`reset` first; indices outside
-        [0, num_envs) are a ``ValueError``.
+        [0, num_envs) or named twice are a ``ValueError`` (and change nothing).
         """
         if self._g is None:
             raise RuntimeError("call reset() before reset_games()")
@@ -292,50 +602,56 @@ class VectorIntersectionEnv:
             raise ValueError(f"games must be a 1-D array of game indices (integers); got {games!r}")
         if idx.size and (idx.min() < 0 or idx.max() >= self.num_envs):
             raise ValueError(f"game indices must be in [0, {self.num_envs}); got {idx.min()}…{idx.max()}")
+        unique, counts = np.unique(idx, return_counts=True)
+        if (counts > 1).any():
+            raise ValueError(
+                f"game indices must be distinct (each game is reset once); got {unique[counts > 1].tolist()} "
+                "more than once"
+            )
         return self._reset_games(idx.astype(np.int64))
 
     def _reset_games(self, games: NDArray[np.int64]) -> NDArray[np.float32]:
-        self._g[:, games] = self._fresh(games)
+        """Start the next episode of the distinct ``games``; their observations (M, 2, 7)."""
+        self._start_episodes(games)
         self._k[games] = 0
-        return observation_from_state(self._g[:, games].T)
+        return self._g[:, games].T.astype(np.float32)[..., _OBS_INDEX].reshape(games.size, 2, 7)
 
     # --------------------------------------------------------------- helpers
-    def _contact_infos(self, d1: NDArray[np.float64], d2: NDArray[np.float64]) -> dict[str, NDArray[np.float64]]:
+    def _contact_into(
+        self,
+        d1: NDArray[np.float64],
+        d2: NDArray[np.float64],
+        collision: NDArray[np.float64],
+        distance: NDArray[np.float64],
+    ) -> None:
+        """The contact infos of positions d1, d2 (M,) written into ``collision`` and ``distance`` (M,)."""
         p = self.params
-        return {
-            "collision": _both_inside(d1, d2, p).astype(np.float64),
-            "distance": _hypot(_gap(d1, p, np.maximum), _gap(d2, p, np.maximum)),
-        }
+        collision[...] = _both_inside(d1, d2, p)
+        _hypot(_gap(d1, p, np.maximum), _gap(d2, p, np.maximum), out=distance, scratch=self._hypot_scratch)
 
-    def _seed_games(self, seed: int) -> None:
-        self._rngs = [seeding.np_random(game_seed(seed, i))[0] for i in range(self.num_envs)]
-        self._buffer = None
-        self._buffer_pos[:] = 0
-
-    def _fresh(self, games: NDArray[np.int64]) -> NDArray[np.float64]:
-        """(7, M) global states of ``games`` at the start of their next episode (t = 0, no previous actions)."""
-        out = np.zeros((7, games.size))
-        out[:4] = self._initial_states(games).T
-        return out
-
-    def _initial_states(self, games: NDArray[np.int64]) -> NDArray[np.float64]:
-        """(M, 4) the next episode's initial states of ``games``: the constructor's x0, else each game's next draw."""
+    def _start_episodes(self, games: NDArray[np.int64] | None) -> None:
+        """Put ``games`` (distinct indices; None: all) at the start of their next episode: the constructor's x0,
+        else each game's next draw; t = 0, no previous actions."""
+        g = self._g
         if self._x0 is not None:
-            return np.broadcast_to(self._x0, (self.num_envs, 4))[games]
-        k_ahead = _BUFFER_EPISODES
-        if self._buffer is None:
-            self._buffer = np.empty((k_ahead, self.num_envs, 4))
-            self._buffer_pos[:] = k_ahead
-        stale = games[self._buffer_pos[games] >= k_ahead]
-        for i in stale.tolist():  # initial_state(rng, size=K) is the same stream as K calls of initial_state(rng)
-            self._buffer[:, i] = initial_state(self._rngs[i], self.params, size=k_ahead)
-        self._buffer_pos[stale] = 0
-        pos = self._buffer_pos[games]
-        self._buffer_pos[games] = pos + 1
-        return self._buffer[pos, games]
+            x0 = np.broadcast_to(self._x0, (self.num_envs, 4))
+            states = x0.T if games is None else x0[games].T
+        else:
+            states = self._streams.initial_states(games, self.params)
+        if games is None:
+            g[:4], g[4:] = states, 0.0
+        else:
+            g[:4, games], g[4:, games] = states, 0.0
+
+    def _observe(self, name: str) -> NDArray[np.float32]:
+        """(N, 2, 7) float32: ``game.observation_from_state`` of every game's global state (a recycled ``name``)."""
+        np.copyto(self._g32, self._g, casting="same_kind")  # each entry rounded to float32 once
+        rows = self._out.array(name, (14, self.num_envs), np.float32)  # (component, game): the old layout
+        np.take(self._g32, _OBS_INDEX, axis=0, out=rows, mode="clip")  # valid indices: "clip" writes directly
+        return rows.T.reshape(self.num_envs, 2, 7)
 
     def _parse_actions(self, actions: Any) -> NDArray[np.float64]:
-        """(N, 2) float64 accelerations to apply (a new array), or a ValueError saying what is accepted."""
+        """(N, 2) float64 accelerations to apply (a recycled array), or a ValueError saying what is accepted."""
         a = np.asarray(actions)
         if a.shape == (self.num_envs, 2, 1):
             a = a[..., 0]
@@ -344,20 +660,20 @@ class VectorIntersectionEnv:
                 self._refuse(f"got shape {a.shape}")
             if a.dtype.kind not in "iuf":
                 self._refuse(f"got dtype {a.dtype}")
-            a = a.astype(np.float64, copy=False)
-            if not np.isfinite(a).all():
+            if a.dtype.kind == "f" and not (np.isfinite(a.min()) and np.isfinite(a.max())):  # NaN propagates
                 bad = np.argwhere(~np.isfinite(a))[0]
-                self._refuse(f"got {a[tuple(bad)]} at game {bad[0]}, car {bad[1] + 1}")
-            return np.clip(a, self.params.u_min, self.params.u_max)
+                self._refuse(f"got {float(a[tuple(bad)])} at game {bad[0]}, car {bad[1] + 1}")
+            u = self._out.array("applied_action", (self.num_envs, 2))
+            np.copyto(u, a)  # float64 first, then clipped (the env's order)
+            return np.clip(u, self.params.u_min, self.params.u_max, out=u)
         if a.shape != (self.num_envs, 2):
             self._refuse(f"got shape {a.shape}")
         if a.dtype.kind not in "iu":
             self._refuse(f"got dtype {a.dtype}")
-        bad_index = (a < 0) | (a >= len(self.action_grid))
-        if bad_index.any():
-            bad = np.argwhere(bad_index)[0]
+        if a.min() < 0 or a.max() >= len(self.action_grid):
+            bad = np.argwhere((a < 0) | (a >= len(self.action_grid)))[0]
             self._refuse(f"got {a[tuple(bad)]} at game {bad[0]}, car {bad[1] + 1}")
-        return self.action_grid[a]
+        return np.take(self.action_grid, a, out=self._out.array("applied_action", (self.num_envs, 2)), mode="clip")
 
     def _refuse(self, what: str) -> None:
         n = self.num_envs
@@ -399,6 +715,12 @@ class VectorIntersectionEnv:
         if self._g is None:
             raise RuntimeError("call reset() before step() or reading the state")
         return self._g
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickled without the arrays kept for reuse (an unpickled env starts with none)."""
+        state = self.__dict__.copy()
+        state["_out"] = _Recycled()
+        return state
 
     def __repr__(self) -> str:
         return (

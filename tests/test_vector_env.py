@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import math
+import tracemalloc
+import weakref
 
 import numpy as np
 import pytest
 
-from intersection_env import parallel_env
+from intersection_env import parallel_env, vector
 from intersection_env.params import AGENTS, DEFAULT_ACTION_GRID
-from intersection_env.vector import INFO_KEYS, VectorIntersectionEnv, _hypot, game_seed
+from intersection_env.vector import INFO_KEYS, MAX_NUM_ENVS, VectorIntersectionEnv, _hypot, game_seed
 
 SHARED = ("reward_collision", "collision", "distance")  # (N,) infos; the others are (N, 2), one column per car
 
@@ -187,8 +189,10 @@ def test_interface():
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"num_envs": 0}, "num_envs must be an integer >= 1"),
-        ({"num_envs": 2.0}, "num_envs must be an integer >= 1"),
+        ({"num_envs": 0}, r"num_envs must be an integer in \[1, 4,194,304\]"),
+        ({"num_envs": 2.0}, r"num_envs must be an integer in \[1, 4,194,304\]"),
+        ({"num_envs": MAX_NUM_ENVS + 1}, r"num_envs must be an integer in \[1, 4,194,304\].*got 4194305"),
+        ({"num_envs": 10**7}, r"num_envs must be an integer in \[1, 4,194,304\]"),
         ({"num_envs": 2, "theta": "b_na"}, "theta must be"),
         ({"num_envs": 2, "theta": (1, -5)}, "theta must be"),
         ({"num_envs": 2, "reward_mode": "exact"}, "reward_mode must be one of"),
@@ -253,3 +257,132 @@ def test_step_rows_is_step_scalar_row_for_row(reward_mode):
     for i in range(0, n, 37):
         ref = game.observation_scalar(tuple(x[i].tolist()), float(g[i, 4]), tuple(u[i].tolist()))
         assert _same_bits(obs[i, 0], ref[0]) and _same_bits(obs[i, 1], ref[1])
+
+
+def test_marl_command_refuses_more_games_than_the_vector_env_takes(tmp_path, capsys):
+    """``marl --num-envs`` beyond MAX_NUM_ENVS: one clear error before anything is written."""
+    from training.__main__ import main
+
+    out = tmp_path / "run"
+    assert main(["marl", "--num-envs", str(MAX_NUM_ENVS + 1), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "num_envs" in err and "4,194,304" in err
+    assert not out.exists()
+
+
+def _lone_env_draws(seed: int, i: int, episodes: int) -> np.ndarray:
+    """(episodes, 4): the initial states of the first resets of a PettingZoo env seeded ``game_seed(seed, i)``."""
+    env = parallel_env()
+    first = [env.reset(seed=game_seed(seed, i))[0]["car_1"][:4]]
+    return np.array(first + [env.reset()[0]["car_1"][:4] for _ in range(episodes - 1)])
+
+
+def test_reset_games_refuses_duplicates_and_the_stream_goes_on():
+    """reset_games([1, 1]) is refused and changes nothing: game 1 draws on as a lone env, past 32 episodes."""
+    n, seed, episodes = 3, 4, 40
+    vec = VectorIntersectionEnv(n, seed=seed)
+    draws = [vec.reset()[0][1, 0, :4]]
+    for e in range(1, episodes):
+        if e in (5, 31, 32):  # the old env's draw-ahead buffer of 32 episodes ran out at 32
+            state = vec.global_state()
+            with pytest.raises(ValueError, match=r"distinct.*\[1\]"):
+                vec.reset_games([1, 1])
+            with pytest.raises(ValueError, match=r"distinct.*\[0, 2\]"):
+                vec.reset_games(np.array([2, 0, 2, 1, 0]))
+            assert _same_bits(vec.global_state(), state)  # refused: nothing changed
+        draws.append(vec.reset_games([1])[0, 0, :4])
+    assert _same_bits(np.array(draws), _lone_env_draws(seed, 1, episodes))
+
+
+def test_array_streams_are_numpys_generators_bit_for_bit():
+    """The games' generators as arrays (SeedSequence and PCG64 over games) give numpy's own numbers."""
+    idx = np.array([0, 1, 2, 3, 1000, 2**20 + 7, MAX_NUM_ENVS - 1])
+    for seed in (0, 1, 7, 2**32 - 1, 2**32, 2**64 + 5, 2**128 - 1, 2**128 + 7, 3**200):
+        seeds = vector._game_seeds(seed, int(idx.max()) + 1)[idx]
+        assert seeds.tolist() == [game_seed(seed, int(i)) for i in idx], seed
+    params = vector.GameParams(d0_low=3.25, d0_high=41.0, v0=12.5)  # another draw range
+    for seed in (0, 11, 2**64 + 5):
+        array, numpy = vector._ArrayStreams(seed, 20), vector._GeneratorStreams(seed, 20)
+        for episode in range(70):
+            games = None if episode % 3 else np.array([19, 0, 7])  # all games, or a few of them
+            a, b = array.initial_states(games, params), numpy.initial_states(games, params)
+            assert _same_bits(a, b), (seed, episode)
+    assert vector._array_streams_exact()
+
+
+def test_one_generator_per_game_where_the_array_streams_would_differ(monkeypatch):
+    """Where the check against numpy fails, the env falls back to numpy generators: the same games."""
+    monkeypatch.setattr(vector, "_ARRAY_STREAMS_EXACT", [False])
+    vec = VectorIntersectionEnv(3, seed=7)
+    first = vec.reset()[0]
+    assert isinstance(vec._streams, vector._GeneratorStreams)
+    for _ in range(60):
+        obs, *_ = vec.step(np.zeros((3, 2)))
+    monkeypatch.setattr(vector, "_ARRAY_STREAMS_EXACT", [True])
+    twin = VectorIntersectionEnv(3, seed=7)
+    assert isinstance(twin.reset()[0], np.ndarray) and isinstance(twin._streams, vector._ArrayStreams)
+    assert _same_bits(first, VectorIntersectionEnv(3).reset(seed=7)[0])
+    for _ in range(60):
+        twin_obs, *_ = twin.step(np.zeros((3, 2)))
+    assert _same_bits(obs, twin_obs)
+
+
+def test_large_n_draws_each_game_as_its_lone_env():
+    """100,000 games: the last one starts (and auto-resets) from its own seed's draws (cheap: no per-game objects)."""
+    n, seed = 100_000, 12
+    vec = VectorIntersectionEnv(n, seed=seed)
+    obs, _ = vec.reset()
+    expected = _lone_env_draws(seed, n - 1, 2)
+    assert _same_bits(obs[n - 1, 0, :4], expected[0])
+    assert _same_bits(vec.reset_games([n - 1])[0, 0, :4], expected[1])
+
+
+def test_returned_arrays_are_never_overwritten_while_held_and_reused_once_dropped():
+    """A step reuses an array it handed out only when nothing refers to it any more (no variable, view, container)."""
+    n = 4
+    vec = VectorIntersectionEnv(n, seed=0)
+    vec.reset()
+    rng = np.random.default_rng(5)
+    held = []  # (what the caller kept, a copy made at the time)
+    for k in range(130):  # two episode ends
+        obs, rewards, terminated, _, infos = vec.step(rng.uniform(-5.0, 10.0, size=(n, 2)))
+        if k % 7 == 0:
+            held.append((obs, obs.copy()))
+        if k % 11 == 0:
+            held.append((rewards[:, 1], rewards[:, 1].copy()))  # only a view of it
+        if k % 13 == 0:
+            held.append(([infos], [{key: value.copy() for key, value in infos.items()}]))  # inside containers
+        if "final_observation" in infos:
+            held.append((infos["final_observation"][2:], infos["final_observation"][2:].copy()))
+            held.append((memoryview(terminated), terminated.copy()))
+    for kept, copy in held:
+        if isinstance(kept, list):
+            for key, value in copy[0].items():
+                assert _same_bits(kept[0][key], value), key
+        else:
+            assert _same_bits(np.asarray(kept), copy)
+    step = vec.step(np.zeros((n, 2)))
+    old_rewards, old_obs = weakref.ref(step[1]), weakref.ref(step[0].base)
+    del step
+    obs, rewards, *_ = vec.step(np.zeros((n, 2)))
+    assert rewards is old_rewards() and obs.base is old_obs()  # dropped: filled again, not allocated anew
+
+
+def test_steady_steps_allocate_no_outputs_and_small_temporaries():
+    """In mid-episode a step (the caller keeping the last step's arrays) allocates far less than its outputs."""
+    n = 8 * vector._CHUNK
+    vec = VectorIntersectionEnv(n, seed=0)
+    vec.reset()
+    actions = np.random.default_rng(0).uniform(-5.0, 10.0, size=(n, 2))
+    out = [vec.step(actions) for _ in range(3)][-1]
+    output_bytes = sum(a.nbytes for a in (*out[:4], *out[4].values()))  # obs, rewards, flags and the infos
+    tracemalloc.start()
+    try:
+        for _ in range(3):
+            before = tracemalloc.get_traced_memory()[0]
+            tracemalloc.reset_peak()
+            out = vec.step(actions)
+            peak = tracemalloc.get_traced_memory()[1] - before
+            assert peak < 0.25 * output_bytes, (peak, output_bytes)
+    finally:
+        tracemalloc.stop()

@@ -51,6 +51,7 @@ from torch import nn
 from agents.marl_policy import MARLPolicy, PolicyConfig, PolicyNet, features
 from intersection_env.params import ACTION_TYPES, DEFAULT_PARAMS, GameParams, parse_theta_pair
 from intersection_env.rewards import physical_collision
+from intersection_env.vector import MAX_NUM_ENVS
 from training.errors import CLIError
 
 __all__ = ["ALGOS", "REWARD_SCALE", "TrainSettings", "default_run_dir", "register", "train"]
@@ -108,6 +109,8 @@ class TrainSettings:
         for name_ in ("steps", "num_envs", "epochs", "minibatch", "eval_every"):
             if int(getattr(self, name_)) < 1:
                 raise ValueError(f"{name_} must be >= 1 (got {getattr(self, name_)!r})")
+        if int(self.num_envs) > MAX_NUM_ENVS:
+            raise ValueError(f"num_envs must be <= {MAX_NUM_ENVS:,}, the vector env's limit (got {self.num_envs!r})")
         if self.advantage_norm not in ADVANTAGE_NORMS:
             raise ValueError(f"unknown advantage_norm {self.advantage_norm!r}; accepted: {', '.join(ADVANTAGE_NORMS)}")
         if not (self.reward_scale > 0 and self.lr > 0 and self.init_std > 0 and (self.final_std or 1) > 0):
