@@ -397,9 +397,10 @@ class VectorIntersectionEnv:
         Discrete actions' accelerations (default the env's grid); only with ``action_type="discrete"``.
 
     Attributes: ``num_envs``, ``num_agents`` (2), ``agents`` (:data:`AGENTS`), ``observation_dim`` (7),
-    ``action_grid`` ((A,) float64, None for continuous actions), ``params``, ``theta`` ((2,) float64),
-    ``reward_mode``, ``action_type``, ``single_observation_space``, ``single_action_space`` and
-    ``state_space`` (the PettingZoo env's spaces of one car and of :meth:`global_state` rows).
+    ``action_grid`` ((A,) float64, None for continuous actions), ``params``, ``theta`` ((2,) float64) and
+    ``reward_mode`` (both assignable, validated), ``action_type``, ``single_observation_space``,
+    ``single_action_space`` and ``state_space`` (the PettingZoo env's spaces of one car and of
+    :meth:`global_state` rows).
     """
 
     num_agents = 2
@@ -438,9 +439,7 @@ class VectorIntersectionEnv:
         self.params = params
         self.reward_mode = reward_mode
         self.action_type = action_type
-        self._theta = theta_pair
-        self.theta = np.array(theta_pair)
-        self.theta.setflags(write=False)
+        self.theta = theta_pair
         self.action_grid = None if template.action_grid is None else np.array(template.action_grid)
         self.single_observation_space = template.observation_space(AGENTS[0])
         self.single_action_space = template.action_space(AGENTS[0])
@@ -459,6 +458,28 @@ class VectorIntersectionEnv:
         self._chunks = [slice(a, min(a + _CHUNK, self.num_envs)) for a in range(0, self.num_envs, _CHUNK)]
 
     # ------------------------------------------------------------------ state
+    @property
+    def theta(self) -> NDArray[np.float64]:
+        """(2,) float64 true (θ1, θ2) of every game (read-only). Assigning a pair as the constructor takes
+        it (validated) changes the game from the next step on."""
+        return self._theta_array
+
+    @theta.setter
+    def theta(self, value: Any) -> None:
+        pair = check_theta(value, "theta")
+        array = np.array(pair)
+        array.setflags(write=False)
+        self._theta, self._theta_array = pair, array
+
+    @property
+    def reward_mode(self) -> str:
+        """ "sampled" or "integrated"; assigning one (validated) changes the rewards from the next step on."""
+        return self._reward_mode
+
+    @reward_mode.setter
+    def reward_mode(self, value: str) -> None:
+        self._reward_mode = check_reward_mode(value)
+
     @property
     def state(self) -> NDArray[np.float64]:
         """(N, 4) float64 joint states (d1, v1, d2, v2) [m, m/s] (a copy)."""

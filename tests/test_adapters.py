@@ -156,8 +156,150 @@ def test_adapters_import_the_libraries_lazily():
     import sys
 
     code = (
-        "import sys, intersection_env.adapters; "
-        "print(sorted(m for m in ('stable_baselines3', 'torchrl', 'torch') if m in sys.modules))"
+        "import sys, intersection_env, intersection_env.adapters as a; "
+        "print('SB3VecEnv' in dir(a), sorted(m for m in ('stable_baselines3', 'torchrl', 'torch') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    assert out.stdout.strip() == "True []"
+    code = "import sys; from intersection_env.adapters import SB3VecEnv; print('torchrl' in sys.modules, SB3VecEnv)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False <class 'intersection_env.sb3_adapter.SB3VecEnv'>"
+
+
+# ------------------------------------------------------------------------------------ errors and state
+def test_sb3_bad_seed_is_refused_and_the_last_good_one_kept():
+    pytest.importorskip("stable_baselines3")
+    from intersection_env.adapters import sb3_vec_env
+
+    env = sb3_vec_env(N)
+    env.seed(SEED)
+    errors = []
+    for bad in (-1, 1.5, "7"):
+        with pytest.raises(ValueError) as err:
+            env.seed(bad)
+        errors.append(str(err.value))
+    first, _ = _reference("continuous")
+    np.testing.assert_array_equal(env.reset(), first.reshape(2 * N, 7))  # the seed SEED still applies
+    assert all("seed must be None or a non-negative integer" in e for e in errors)
+
+
+def test_torchrl_bad_seed_is_refused_and_the_last_good_one_kept():
+    pytest.importorskip("torchrl")
+    from intersection_env.adapters import torchrl_env
+
+    env = torchrl_env(N)
+    env.set_seed(SEED)
+    with pytest.raises(ValueError) as err:
+        env.set_seed(-1)
+    first, _ = _reference("continuous")
+    np.testing.assert_array_equal(env.reset()["car", "observation"].numpy(), first)  # the seed SEED still applies
+    assert "seed must be None or a non-negative integer" in str(err.value)
+
+
+def _episode_rewards(env, actions) -> np.ndarray:
+    """(60, 2N) rewards of one SB3 episode from reset under ``actions`` (60, 2N, 1)."""
+    env.reset()
+    return np.array([env.step(a)[1] for a in actions])
+
+
+def test_sb3_set_attr_changes_the_game_or_refuses():
+    pytest.importorskip("stable_baselines3")
+    from intersection_env.adapters import sb3_vec_env
+
+    actions = np.zeros((60, 2 * N, 1))  # both cars at v0 through the zone: the collision term matters
+    env = sb3_vec_env(N, x0=[16.0, 18.0, 16.5, 18.0])
+    default = _episode_rewards(env, actions)
+    env.set_attr("theta", "a_a")
+    env.set_attr("reward_mode", "integrated")
+    assert env.get_attr("reward_mode") == ["integrated"] * (2 * N)
+    changed = _episode_rewards(env, actions)
+    twin = sb3_vec_env(N, x0=[16.0, 18.0, 16.5, 18.0], theta="a_a", reward_mode="integrated")
+    assert np.array_equal(changed, _episode_rewards(twin, actions))  # the game really changed
+    assert not np.array_equal(changed, default)
+    for name, value, match in (
+        ("reward_mode", "bogus", "reward_mode must be one of"),
+        ("theta", (1.0, -1.0), "theta must be"),
+        ("num_envs", 7, r"set_attr can change \('theta', 'reward_mode'\)"),
+        ("params", None, "set_attr can change"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            env.set_attr(name, value)
+    assert env.get_attr("reward_mode")[0] == "integrated" and env.vec.num_envs == N  # refused: unchanged
+    np.testing.assert_array_equal(env.get_attr("theta")[0], [1.0, 1.0])
+
+
+def test_sb3_indices_out_of_range_are_an_index_error():
+    pytest.importorskip("stable_baselines3")
+    from intersection_env.adapters import sb3_vec_env
+
+    env = sb3_vec_env(N)
+    assert len(env.get_attr("theta", indices=[-1, 0, 2 * N - 1])) == 3  # SB3's sub-env indices, as a list takes them
+    for call in (
+        lambda: env.get_attr("theta", indices=[99]),
+        lambda: env.get_attr("theta", indices=2 * N),
+        lambda: env.get_attr("theta", indices=[-2 * N - 1]),
+        lambda: env.env_method("global_state", indices=[2 * N]),
+        lambda: env.env_is_wrapped(object, indices=[6, 0]),
+        lambda: env.set_attr("theta", "a_a", indices=[*range(2 * N), 2 * N]),
+    ):
+        with pytest.raises(IndexError, match=rf"out of range for {2 * N} sub-envs"):
+            call()
+    np.testing.assert_array_equal(env.vec.theta, [5.0, 5.0])
+
+
+def test_torchrl_low_precision_actions_are_converted_or_refused_clearly():
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("torchrl")
+    from intersection_env.adapters import torchrl_env
+
+    rng = np.random.default_rng(3)
+    values = torch.as_tensor(rng.uniform(-6.0, 11.0, size=(N, 2, 1))).to(torch.bfloat16)  # exact in float32
+    out = {}
+    for dtype in (torch.bfloat16, torch.float32):
+        env = torchrl_env(N, seed=SEED)
+        td = env.reset()
+        td.set(("car", "action"), values.to(dtype))
+        out[dtype] = env.step(td)["next"]
+    assert (out[torch.bfloat16] == out[torch.float32]).all()
+    env = torchrl_env(N, seed=SEED, action_type="discrete")
+    td = env.reset()
+    td.set(("car", "action"), torch.zeros(N, 2, dtype=torch.bfloat16))
+    with pytest.raises(ValueError, match=r"integer indices into action_grid; got dtype torch.bfloat16"):
+        env.step(td)
+
+
+# ------------------------------------------------------------------------------------- classes, pickle
+def test_adapter_classes_are_importable_and_picklable_mid_episode():
+    pytest.importorskip("stable_baselines3")
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("torchrl")
+    import pickle
+
+    from intersection_env.adapters import SB3VecEnv, TorchRLIntersectionEnv, sb3_vec_env, torchrl_env
+
+    actions = _actions("continuous", 100)
+    sb3 = sb3_vec_env(N, info_keys=("distance",))
+    assert isinstance(sb3, SB3VecEnv) and SB3VecEnv.__module__ == "intersection_env.sb3_adapter"
+    sb3.seed(SEED)
+    sb3.reset()
+    for a in actions[:30]:
+        sb3.step(a.reshape(-1, 1))
+    clone = pickle.loads(pickle.dumps(sb3))
+    for a in actions[30:]:  # through an episode end: the same numbers and auto-reset draws
+        for x, y in zip(sb3.step(a.reshape(-1, 1)), clone.step(a.reshape(-1, 1)), strict=True):
+            if isinstance(x, list):
+                assert [sorted(i) for i in x] == [sorted(i) for i in y]
+                assert all(np.array_equal(i[k], j[k]) for i, j in zip(x, y, strict=True) for k in i)
+            else:
+                np.testing.assert_array_equal(x, y)
+
+    trl = torchrl_env(N, seed=SEED)
+    assert isinstance(trl, TorchRLIntersectionEnv)
+    td = trl.reset()
+    for a in actions[:30]:
+        _, td = trl.step_and_maybe_reset(td.set(("car", "action"), torch.as_tensor(a)[..., None]))
+    twin, twin_td = pickle.loads(pickle.dumps((trl, td)))
+    for a in actions[30:]:
+        out, td = trl.step_and_maybe_reset(td.set(("car", "action"), torch.as_tensor(a)[..., None]))
+        twin_out, twin_td = twin.step_and_maybe_reset(twin_td.set(("car", "action"), torch.as_tensor(a)[..., None]))
+        assert (out == twin_out).all()
