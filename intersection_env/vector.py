@@ -19,6 +19,7 @@ process; where they would differ the env uses one numpy generator per game inste
 
 from __future__ import annotations
 
+import math
 import numbers
 import sys
 from typing import Any
@@ -68,6 +69,9 @@ def game_seed(seed: int, index: int) -> int:
 _HYPOT_SCRATCH = 13
 """Float rows :func:`_hypot` works in (besides its output)."""
 
+_HYPOT_LOOP = 128
+"""Up to this many values :func:`_hypot` calls ``math.hypot`` on each (cheaper than its ~50 array operations)."""
+
 
 def _two_square_into(x, p, err, t1, t2) -> None:
     """p = x² rounded and err its exact rounding error (Dekker's splitting, exact for |x| < 1), into p, err.
@@ -102,9 +106,13 @@ def _hypot(
     differential correction), so the distance info is bit-identical (tested against ``math.hypot``).
     Not for subnormal inputs or ratios beyond 1e150 (gaps are neither). ``out`` (M,) receives the
     result; ``scratch`` (:data:`_HYPOT_SCRATCH`, M) float64 rows to work in (new arrays if None).
+    Up to :data:`_HYPOT_LOOP` values it is ``math.hypot`` of each pair itself.
     """
     m = a.shape[0]
     h = np.empty(m) if out is None else out
+    if m <= _HYPOT_LOOP:
+        h[...] = list(map(math.hypot, a.tolist(), b.tolist()))
+        return h
     scale, x, sq_a, err_a, sq_b, err_b, s1, s2, f1, f2, t1, t2, mant = (
         np.empty((_HYPOT_SCRATCH, m)) if scratch is None else scratch[:, :m]
     )
@@ -320,11 +328,12 @@ def _array_streams_exact() -> bool:
     """Whether :class:`_ArrayStreams` gives numpy's own draws here (checked once per process on 1,024 draws)."""
     if not _ARRAY_STREAMS_EXACT:
         same = True
-        for seed in (0, 2**64 + 5):  # one- and three-word seeds
-            array, numpy = _ArrayStreams(seed, 16), _GeneratorStreams(seed, 16)
-            for _ in range(16):
-                a, b = array.initial_states(None, DEFAULT_PARAMS), numpy.initial_states(None, DEFAULT_PARAMS)
-                same = same and a.tobytes() == b.tobytes()
+        for seed in (0, 2**64 + 5):  # one- and three-word seeds; 32 games, 8 episodes
+            array = _ArrayStreams(seed, 32)
+            ours = np.stack([array.initial_states(None, DEFAULT_PARAMS) for _ in range(8)], axis=1)  # (4, 8, 32)
+            rngs = _GeneratorStreams(seed, 32)._rngs  # initial_state(rng, size=8): the stream of 8 single draws
+            theirs = np.stack([initial_state(rng, DEFAULT_PARAMS, size=8).T for rng in rngs], axis=-1)
+            same = same and ours.tobytes() == theirs.tobytes()
         _ARRAY_STREAMS_EXACT.append(same)
     return _ARRAY_STREAMS_EXACT[0]
 
@@ -338,9 +347,20 @@ def _refcount(slots: list[NDArray], i: int) -> int:
     return sys.getrefcount(slots[i])
 
 
-_COUNTS_REFERENCES = hasattr(sys, "getrefcount")
-_LIST_ONLY = _refcount([np.empty(0)], 0) if _COUNTS_REFERENCES else 0
-"""What :func:`_refcount` gives for an array that only its slot list refers to (measured, as it differs by version)."""
+def _calibrate() -> int | None:
+    """What :func:`_refcount` gives for an array only its list refers to (it differs between Python versions),
+    or None when reference counts cannot tell that from an array held elsewhere (then nothing is reused)."""
+    if not hasattr(sys, "getrefcount"):
+        return None
+    slots = [np.empty(0)]
+    alone = _refcount(slots, 0)
+    held = slots[0]  # one reference more
+    tells = _refcount(slots, 0) == alone + 1
+    del held
+    return alone if tells else None
+
+
+_LIST_ONLY = _calibrate()
 
 
 class _Recycled:
@@ -350,7 +370,7 @@ class _Recycled:
     (CPython's reference count tells), so an array a caller still holds is never overwritten; one it
     dropped is filled again instead of a new one being allocated (each new array of some 100 KB would
     be page-faulted in afresh once the allocator has returned the last one to the OS). Up to
-    :attr:`SLOTS` arrays per name; interpreters without reference counts get new arrays.
+    :attr:`SLOTS` arrays per name; where reference counts cannot tell (other interpreters) every array is new.
     """
 
     SLOTS = 3
@@ -360,9 +380,11 @@ class _Recycled:
 
     def array(self, name: str, shape: tuple[int, ...], dtype: type = np.float64) -> NDArray:
         """An array of ``shape`` and ``dtype`` (contents undefined) that nothing outside refers to."""
-        if not _COUNTS_REFERENCES:
+        if _LIST_ONLY is None:
             return np.empty(shape, dtype)
-        slots = self._slots.setdefault(name, [])
+        slots = self._slots.get(name)
+        if slots is None:
+            slots = self._slots[name] = []
         for i in range(len(slots)):
             if _refcount(slots, i) <= _LIST_ONLY:
                 return slots[i]

@@ -136,6 +136,8 @@ def test_hypot_is_math_hypot_bit_for_bit():
     b = np.concatenate([np.abs(rng.normal(0.0, 20.0, 20000)), [0.0, 2.5, 0.0], [7.0, 4.0, 3.0]])
     expected = np.array([math.hypot(x, y) for x, y in zip(a.tolist(), b.tolist(), strict=True)])
     assert _same_bits(_hypot(a, b), expected)
+    assert _same_bits(_hypot(a[-7:], b[-7:]), expected[-7:])  # few values: math.hypot itself
+    assert vector._HYPOT_LOOP < a.size  # the array algorithm was the one tested above
 
 
 def test_seeding_per_game_and_reproducible():
