@@ -1,7 +1,7 @@
 """Game steps per second of the native vectorised env as a user's script gets them: each figure from a fresh process.
 
-    python benchmarks/vector_env.py                       # ~2 min
-    python benchmarks/vector_env.py --sizes 1 64 4096 --repeats 1 --no-adapters --no-integrated
+    python benchmarks/vector_env.py                       # ~3 min on a quiet machine
+    python benchmarks/vector_env.py --sizes 1 64 4096 --repeats 1 --no-adapters --no-integrated --large
 
 Every row is measured in new Python processes (``--repeats`` of them; the median is shown) that do what
 a user's script does: import the package, build ONE env, ``reset(seed=0)`` and step it ``--steps``
@@ -21,7 +21,11 @@ Rows:
   its heap (so freed memory is never returned to the OS and faulted in again): the gap to the row
   above is what the allocator's returns cost.
 - ``SB3 VecEnv adapter`` / ``TorchRL adapter``: the same games through ``intersection_env.adapters``
-  (SB3: ``step`` of 2N cars; TorchRL: ``step_and_maybe_reset``), when the library is installed.
+  (SB3: ``step`` of 2N cars; TorchRL: ``step_and_maybe_reset``), when the library is installed
+  (imported before the clock starts).
+- Then, for each ``--large`` N (default 1e5 and 1e6; none with a bare ``--large``): the CPU and wall
+  time of the first ``reset(seed=0)`` in a fresh process and its peak memory before, after the reset
+  and after 3 steps.
 
 Rates divide by the worker's CPU time ("what one core delivers" when other jobs share the machine),
 with BLAS/OpenMP threads set to 1 and the worker pinned to one core when the OS allows it. ``faults/step``
@@ -55,6 +59,9 @@ def _worker(spec: dict) -> dict:
     if spec["pin"] and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     import numpy as np
+
+    if spec["kind"] == "large":
+        return _large(spec["n"])
 
     kind, n, steps = spec["kind"], spec["n"], spec["steps"]
     rng = np.random.default_rng(0)
@@ -116,9 +123,43 @@ def _worker(spec: dict) -> dict:
     return {"rate": steps * n / cpu, "faults_per_step": faults / steps, "cpu": cpu}
 
 
+def _large(n: int) -> dict:
+    """Reset time and peak memory of ``VectorIntersectionEnv(n)``: its first ``reset(seed=0)``, then 3 steps."""
+    import resource
+
+    import numpy as np
+
+    from intersection_env import VectorIntersectionEnv
+
+    def peak_mb() -> float:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+
+    before = peak_mb()
+    env = VectorIntersectionEnv(n, seed=0)
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    env.reset()
+    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    after_reset = peak_mb()
+    actions = np.zeros((n, 2), dtype=np.float32)
+    cpu1 = time.process_time()
+    kept = [env.step(actions) for _ in range(3)][-1:]  # the last step's outputs held, as by a script
+    step = (time.process_time() - cpu1) / 3
+    del kept
+    return {
+        "reset_cpu": cpu,
+        "reset_wall": wall,
+        "base": before,
+        "after_reset": after_reset,
+        "after_steps": peak_mb(),
+        "step_cpu": step,
+    }
+
+
 # ------------------------------------------------------------------------------ the parent
-def measure(spec: dict, repeats: int, extra_env: dict | None = None) -> dict | None:
-    """Median rate (and the range) of ``repeats`` fresh worker processes; None if the library is missing."""
+def measure(spec: dict, repeats: int, extra_env: dict | None = None, raw: bool = False) -> dict | None:
+    """Median rate (and the range) of ``repeats`` fresh worker processes; None if the library is missing.
+
+    ``raw``: the one worker's result as it reported it."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
     env.update({var: "1" for var in THREAD_VARS}, **(extra_env or {}))
     runs = []
@@ -135,6 +176,8 @@ def measure(spec: dict, repeats: int, extra_env: dict | None = None) -> dict | N
                 return None
             raise RuntimeError(f"worker {spec} failed:\n{proc.stderr}")
         runs.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    if raw:
+        return runs[0]
     rates = [r["rate"] for r in runs]
     return {
         "rate": statistics.median(rates),
@@ -153,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-integrated", action="store_true", help="skip the integrated reward mode rows")
     parser.add_argument("--no-adapters", action="store_true", help="skip the SB3 and TorchRL adapter rows")
     parser.add_argument("--no-pin", action="store_true", help="do not pin the workers to one CPU core")
+    parser.add_argument(
+        "--large", type=int, nargs="*", default=[100_000, 1_000_000], help="N for the reset time / memory table"
+    )
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.worker:
@@ -225,6 +271,25 @@ def main(argv: list[str] | None = None) -> int:
             f"variable, and >= {TARGET_RATIO:g}x the loop: {'met' if met else 'MISSED'} "
             f"({rate / 1e6:.2f} M/s, {rate / loop:.0f}x)"
         )
+    if args.large:
+        print("\nfirst reset(seed=0) of VectorIntersectionEnv(N) in a fresh process, then 3 steps (peak RSS, MB):")
+        header = (
+            "N",
+            "reset CPU [s]",
+            "reset wall [s]",
+            "process before",
+            "after reset",
+            "after 3 steps",
+            "step CPU [s]",
+        )
+        widths = (9, 13, 14, 14, 11, 13, 12)
+        print(" | ".join(h.ljust(w) for h, w in zip(header, widths, strict=True)))
+        print("-|-".join("-" * w for w in widths))
+        for n in args.large:
+            r = measure({"kind": "large", "n": n, "pin": not args.no_pin}, 1, raw=True)
+            cells = (f"{n:,}", *(f"{r[k]:.2f}" for k in ("reset_cpu", "reset_wall")))
+            cells += (*(f"{r[k]:,.0f}" for k in ("base", "after_reset", "after_steps")), f"{r['step_cpu']:.2f}")
+            print(" | ".join(c.ljust(w) for c, w in zip(cells, widths, strict=True)))
     return 0
 
 
