@@ -262,13 +262,14 @@ def test_step_rows_is_step_scalar_row_for_row(reward_mode):
 
 
 def test_marl_command_refuses_more_games_than_the_vector_env_takes(tmp_path, capsys):
-    """``marl --num-envs`` beyond MAX_NUM_ENVS: one clear error before anything is written."""
+    """``marl --num-envs`` beyond the vector env's MAX_NUM_ENVS (the command's own bound is lower): one clear error
+    naming the flag before anything is written."""
     from training.__main__ import main
 
     out = tmp_path / "run"
     assert main(["marl", "--num-envs", str(MAX_NUM_ENVS + 1), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: ") and "num_envs" in err and "4,194,304" in err
+    assert err.startswith("error: --num-envs") and len(err.splitlines()) == 1
     assert not out.exists()
 
 
