@@ -1,4 +1,4 @@
-"""The common belief over both cars' β and the estimates drawn from it (docs/agents.md, paper Sec. III-A).
+"""The common belief over both cars' β and the estimates drawn from it (paper Sec. III-A).
 
 Pure, batched functions (any leading shape ``...``) used by both the policy objects
 (:mod:`agents.policies`) and the batched rollout engine (:mod:`agents.rollout`), so
@@ -43,7 +43,7 @@ __all__ = [
 ]
 
 DEFAULT_EPSILON = 0.05
-"""ε of the mixing step: the weight of the prior mixed back in before each Bayes update (docs/agents.md)."""
+"""ε of the mixing step: the weight of the prior mixed back in before each Bayes update."""
 
 
 def log_prior(spec: str | ArrayLike) -> NDArray[np.float64]:

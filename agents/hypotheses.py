@@ -1,4 +1,4 @@
-"""The hypothesis grid β = (θ, λ) of one car and the priors over both cars (docs/agents.md).
+"""The hypothesis grid β = (θ, λ) of one car and the priors over both cars.
 
 Order of one car's hypotheses (index b, fixed; ties in every estimate break by it)::
 
@@ -58,7 +58,7 @@ EMPATHY_PAIRS: dict[str, tuple[str, str]] = {
 }
 """Empathy settings of both cars by name: estimation mode of (car 1, car 2)."""
 
-_BELIEVED = 0.8  # Pr(believed θ) of a named prior (docs/agents.md)
+_BELIEVED = 0.8  # Pr(believed θ) of a named prior
 _LESS_NOISY = 0.8  # Pr(λ = ln) of a named prior
 
 assert set(THETA_NAMES) == set(THETA_VALUES) and set(LAMBDA_NAMES) == set(LAMBDA_VALUES)

@@ -1,4 +1,4 @@
-"""Empathetic, non-empathetic and complete-information driving policies (docs/agents.md, paper Alg. 1).
+"""Empathetic, non-empathetic and complete-information driving policies (paper Alg. 1).
 
 Each policy object drives one car from the environment's 7-float observation alone:
 

@@ -1,4 +1,4 @@
-"""Action values Q_i of both cars for every θ pair and candidate action (docs/agents.md).
+"""Action values Q_i of both cars for every θ pair and candidate action.
 
     Q_i(x, t, (u_i, u_j); θ) = r_i(x, u; θ) + V̂_i(x⁺, t + dt; θ)
 

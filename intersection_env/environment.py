@@ -1,4 +1,4 @@
-"""PettingZoo environment of the two-car uncontrolled intersection (the game: docs/game.md).
+"""PettingZoo environment of the two-car uncontrolled intersection.
 
 A thin, seeded shell over the game's functional core :mod:`intersection_env.game`: the initial
 state, every transition, reward and observation come from it, the same functions the rollout
@@ -112,7 +112,7 @@ class IntersectionParallelEnv(ParallelEnv):
     zones at once. How early a car starts to worry is its private aggressiveness θ
     (1 = aggressive, 5 = non-aggressive): car i's danger zone is
     d_i ∈ [R/2 − θ_i·W/2, R/2 + W/2 + L]. All physics and rewards are
-    :mod:`intersection_env.game` (docs/game.md).
+    :mod:`intersection_env.game`.
 
     ## Action Space
 
@@ -149,7 +149,7 @@ class IntersectionParallelEnv(ParallelEnv):
     reward c_i(x_60) = α·d_i − (v_i − 18)² on the last step (``reward_mode="sampled"``, the
     paper's, default). With ``reward_mode="integrated"`` the running part is ∫ f_i over the step
     under the step's constant accelerations instead (the effort term is the same, the collision
-    term −b·∫C ds follows the cars through the zone's sharp edges; docs/game.md).
+    term −b·∫C ds follows the cars through the zone's sharp edges).
     ``infos[agent]`` holds (all floats)
     ``applied_action``, ``reward_effort`` = −dt·u_i², ``reward_collision`` = −dt·b·C(x_k)
     (integrated: −b·∫C ds), ``reward_terminal`` (0 before the last step) — the reward is their sum — and

@@ -8,7 +8,7 @@ of a control sequence. The env, the rollout engine, the agents' action values an
 equilibrium replay all call it. Three paths run the same formula code: Python floats
 (:func:`step_scalar`, the PettingZoo env), broadcast arrays (:func:`step`) and 1-D arrays of N games
 (:func:`step_rows`, the vectorised env), the last bit-identical row for row to the scalar path.
-Two reward modes (:data:`REWARD_MODES`, docs/game.md): "sampled"
+Two reward modes (:data:`REWARD_MODES`): "sampled"
 (the paper's left-point dt·f(x_k, u_k), the default) and "integrated" (∫ f over the step under the
 step's constant accelerations: effort exactly, the collision term by composite Gauss–Legendre).
 
@@ -126,7 +126,7 @@ def first_to_zone(t: ArrayLike, x: ArrayLike, params: GameParams = DEFAULT_PARAM
 
 REWARD_MODES: tuple[str, str] = ("sampled", "integrated")
 """How a step's running reward is computed: ``"sampled"`` = dt·f(x_k, u_k) (the paper's, the default);
-``"integrated"`` = ∫ f over the step under the step's constant accelerations (see docs/game.md)."""
+``"integrated"`` = ∫ f over the step under the step's constant accelerations."""
 
 _GL_PANELS, _GL_NODES = 8, 8
 _gl_x, _gl_w = np.polynomial.legendre.leggauss(_GL_NODES)
@@ -502,9 +502,9 @@ def free_value(x: ArrayLike, t: ArrayLike, params: GameParams = DEFAULT_PARAMS) 
 
         V_free,i = −u²τ − (vᵢ − v_ref + uτ)² + α·(dᵢ + vᵢτ + uτ²/2)
 
-    (= −(vᵢ − v_ref)²/(1 + τ) + α·dᵢ(T) when the constant is not clipped; docs/value_networks.md,
-    "bound"). Letting α shape the control gains at most O(α²τ³) ≈ 1e-11, so every equilibrium value
-    satisfies Vᵢ ≤ V_free,i up to that: the collision term −b·C only subtracts. x (..., 4) [m, m/s];
+    (= −(vᵢ − v_ref)²/(1 + τ) + α·dᵢ(T) when the constant is not clipped). Letting α shape the control
+    gains at most O(α²τ³) ≈ 1e-11, so every equilibrium value satisfies Vᵢ ≤ V_free,i up to that: the
+    collision term −b·C only subtracts. x (..., 4) [m, m/s];
     t (...) [s] in [0, T].
     """
     x = np.asarray(x, dtype=np.float64)

@@ -1,4 +1,4 @@
-"""Constants of the uncontrolled-intersection game (docs/game.md), with units.
+"""Constants of the uncontrolled-intersection game, with units.
 
 Everything that the environment, the Nash solver and the agents share about the
 game lives in :class:`GameParams`. It is frozen: a value network or a data set
@@ -33,7 +33,7 @@ __all__ = [
 class GameParams:
     """Constants of the two-car intersection game.
 
-    Defaults are the paper's values (docs/game.md lists them). Derived quantities are
+    Defaults are the paper's values. Derived quantities are
     properties so that they can never disagree with the fields.
     """
 

@@ -1,4 +1,4 @@
-"""Rewards of the intersection game (docs/game.md), written once for env, solver and agents.
+"""Rewards of the intersection game, written once for env, solver and agents.
 
 All functions are pure and batched: ``x`` has shape (..., 4) = (d1, v1, d2, v2),
 ``u`` shape (..., 2), ``theta`` shape (..., 2) = (θ1, θ2), broadcast together.

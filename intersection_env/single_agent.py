@@ -29,7 +29,7 @@ class SingleCarEnv(gymnasium.Env):
 
     ## Description
 
-    Two cars approach an uncontrolled intersection (the game: docs/game.md). The car named ``learner`` is
+    Two cars approach an uncontrolled intersection. The car named ``learner`` is
     controlled through :meth:`step`; the other car is driven by ``opponent``, which sees its own
     observation of the same step (ego first, like the learner's). Both act simultaneously: the
     opponent chooses from the observation of step k, before it knows the learner's action of step k.

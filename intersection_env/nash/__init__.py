@@ -1,4 +1,4 @@
-"""Certified complete-information open-loop Nash equilibria of the intersection game (docs/nash.md).
+"""Certified complete-information open-loop Nash equilibria of the intersection game.
 
 - :mod:`.bvp`: the Pontryagin boundary-value problem with analytic Jacobians;
 - :mod:`.certificate`: best responses by direct transcription (the certificate);

@@ -1,4 +1,4 @@
-"""Pontryagin boundary-value problem of the open-loop Nash equilibrium (docs/nash.md).
+"""Pontryagin boundary-value problem of the open-loop Nash equilibrium.
 
 Car i's Hamiltonian is H_i = λ_iᵀh(x, u) + f_i(x, u; θ) with h = (v1, u1, v2, u2) and
 f_i = −u_i² − b·C(x; θ). Its maximiser is u_i* = clip(λ_i[v_i]/2, u_min, u_max), and the

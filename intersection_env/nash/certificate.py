@@ -1,4 +1,4 @@
-"""Best-response certificate of a candidate open-loop Nash equilibrium (docs/nash.md).
+"""Best-response certificate of a candidate open-loop Nash equilibrium.
 
 A candidate (u1(t), u2(t)) is an open-loop Nash equilibrium when neither car can raise
 its own reward by changing its own control trajectory while the other keeps its own.

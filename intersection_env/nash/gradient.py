@@ -1,4 +1,4 @@
-"""The gradient of the equilibrium value, which in this game is not the co-state (docs/nash.md).
+"""The gradient of the equilibrium value, which in this game is not the co-state.
 
 Pontryagin's co-state λ_i(t) is the sensitivity of car i's payoff to the state *with both control
 trajectories held* (the envelope theorem over car i's own control). The equilibrium value

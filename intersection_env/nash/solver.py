@@ -1,4 +1,4 @@
-"""Certified open-loop Nash equilibria of the intersection game (docs/nash.md).
+"""Certified open-loop Nash equilibria of the intersection game.
 
 :func:`solve_nash` runs the Pontryagin BVP (:mod:`.bvp`) with ``scipy.integrate.solve_bvp``
 from several initial guesses, certifies the converged candidates by best responses
