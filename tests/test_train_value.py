@@ -1043,7 +1043,14 @@ def test_branched_net_learns_a_value_that_jumps_where_the_first_car_changes(tmp_
 
     mirror_net = ARCH_PRESETS[arch].mirror  # asked to add mirrored cases, which it must not need
     cfg = _config(
-        tmp_path, arch=arch, costate_weight=0.0, epochs=300, lbfgs_steps=200, val_fraction=0.0, mirror=mirror_net
+        tmp_path,
+        arch=arch,
+        costate_weight=0.0,
+        epochs=300,
+        lbfgs_steps=200,
+        val_fraction=0.0,
+        mirror=mirror_net,
+        max_minutes=30.0,  # a safety cap only: the iteration counts end the fit, so a loaded machine fits the same
     )
     result = train_value_model(cfg, progress=False)
     model = result.model
