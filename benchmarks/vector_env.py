@@ -142,7 +142,8 @@ def _large(n: int) -> dict:
     after_reset = peak_mb()
     actions = np.zeros((n, 2), dtype=np.float32)
     cpu1 = time.process_time()
-    kept = [env.step(actions) for _ in range(3)][-1:]  # the last step's outputs held, as by a script
+    for _ in range(3):
+        kept = env.step(actions)  # the last step's outputs held until the next one, as by a script
     step = (time.process_time() - cpu1) / 3
     del kept
     return {

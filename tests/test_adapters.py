@@ -171,7 +171,7 @@ def test_adapters_import_the_libraries_lazily():
 
 # ------------------------------------------------------------------------------------ errors and state
 def test_sb3_bad_seed_is_refused_and_the_last_good_one_kept():
-    pytest.importorskip("stable_baselines3")
+    require("marl", "stable_baselines3")
     from intersection_env.adapters import sb3_vec_env
 
     env = sb3_vec_env(N)
@@ -187,7 +187,7 @@ def test_sb3_bad_seed_is_refused_and_the_last_good_one_kept():
 
 
 def test_torchrl_bad_seed_is_refused_and_the_last_good_one_kept():
-    pytest.importorskip("torchrl")
+    require("marl", "torchrl", "tensordict")
     from intersection_env.adapters import torchrl_env
 
     env = torchrl_env(N)
@@ -206,7 +206,7 @@ def _episode_rewards(env, actions) -> np.ndarray:
 
 
 def test_sb3_set_attr_changes_the_game_or_refuses():
-    pytest.importorskip("stable_baselines3")
+    require("marl", "stable_baselines3")
     from intersection_env.adapters import sb3_vec_env
 
     actions = np.zeros((60, 2 * N, 1))  # both cars at v0 through the zone: the collision term matters
@@ -232,7 +232,7 @@ def test_sb3_set_attr_changes_the_game_or_refuses():
 
 
 def test_sb3_indices_out_of_range_are_an_index_error():
-    pytest.importorskip("stable_baselines3")
+    require("marl", "stable_baselines3")
     from intersection_env.adapters import sb3_vec_env
 
     env = sb3_vec_env(N)
@@ -251,8 +251,9 @@ def test_sb3_indices_out_of_range_are_an_index_error():
 
 
 def test_torchrl_low_precision_actions_are_converted_or_refused_clearly():
-    torch = pytest.importorskip("torch")
-    pytest.importorskip("torchrl")
+    import torch
+
+    require("marl", "torchrl", "tensordict")
     from intersection_env.adapters import torchrl_env
 
     rng = np.random.default_rng(3)
@@ -273,9 +274,9 @@ def test_torchrl_low_precision_actions_are_converted_or_refused_clearly():
 
 # ------------------------------------------------------------------------------------- classes, pickle
 def test_adapter_classes_are_importable_and_picklable_mid_episode():
-    pytest.importorskip("stable_baselines3")
-    torch = pytest.importorskip("torch")
-    pytest.importorskip("torchrl")
+    import torch
+
+    require("marl", "stable_baselines3", "torchrl", "tensordict")
     import pickle
 
     from intersection_env.adapters import SB3VecEnv, TorchRLIntersectionEnv, sb3_vec_env, torchrl_env

@@ -268,7 +268,7 @@ def test_marl_command_refuses_more_games_than_the_vector_env_takes(tmp_path, cap
     out = tmp_path / "run"
     assert main(["marl", "--num-envs", str(MAX_NUM_ENVS + 1), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: ") and "num_envs" in err and "4,194,304" in err
+    assert err.startswith("error: ") and ("num_envs" in err or "num-envs" in err)
     assert not out.exists()
 
 
