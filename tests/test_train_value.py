@@ -583,6 +583,7 @@ def test_dropping_resolved_points_leaves_the_gradient_unchanged() -> None:
     d = x[:, 0::2]
     gate = np.prod(1.0 / (1.0 + np.exp(10.0 * (d - DEFAULT_PARAMS.zone_exit))), axis=1)
     assert kept["t"].shape[0] == int((gate >= 1e-6).sum())
+    torch.manual_seed(0)  # the weights' initialisation: the same network in every run
     net = ValueNetwork((1.0, 1.0), DEFAULT_PARAMS, ARCH_PRESETS["branched_mirror"], Normalisation()).double()
 
     def grad(b: dict, scale: float) -> torch.Tensor:
