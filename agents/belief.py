@@ -24,14 +24,19 @@ from functools import lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.special import log_ndtr
 
 from .hypotheses import LAMBDA_GRID, prior
 
 __all__ = [
     "Belief",
     "action_log_likelihood",
+    "bayes_update",
+    "costate_log_likelihood",
     "empathetic_estimate",
     "joint_argmax",
+    "joint_cells",
+    "log_ndtr_difference",
     "log_prior",
     "marginals",
     "mix_with_prior",
@@ -115,9 +120,60 @@ def action_log_likelihood(q: NDArray[np.float64], action_index: ArrayLike) -> ND
     lse = m + np.log(np.exp(z - m[..., None]).sum(axis=-1))  # (N, θ1, θ2, car, λ)
     taken = qf[np.arange(n)[:, None], :, _CARS, idx]  # (N, car, pair): Q of the action each car took
     ll = taken.reshape(n, 2, 2, 2, 1) * LAMBDA_GRID - lse.transpose(0, 3, 1, 2, 4)  # (N, car, θ1, θ2, λ)
-    # cell (b1, b2) = ((θ1, λ1), (θ2, λ2)); car 1's term is free of λ2, car 2's of λ1
+    return joint_cells(ll).reshape(*lead, 4, 4)
+
+
+def joint_cells(ll: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Both cars' log-likelihood terms ``ll`` (N, car, θ1, θ2, λ) as one table (N, 4, 4) over (β1, β2).
+
+    Cell (b1, b2) = ((θ1, λ1), (θ2, λ2)) adds car 1's term under (θ1, θ2, λ1) and car 2's under (θ1, θ2, λ2).
+    """
+    n = ll.shape[0]
     joint = ll[:, 0].transpose(0, 1, 3, 2)[..., None] + ll[:, 1][:, :, None]
-    return joint.reshape(*lead, 4, 4)
+    return joint.reshape(n, 4, 4)
+
+
+def costate_log_likelihood(lam: ArrayLike, u: ArrayLike, dt: float, u_min: float, u_max: float) -> NDArray[np.float64]:
+    """log p(u1, u2 | x; β1, β2) of continuous actions under the ``"costate"`` rule, for every joint hypothesis.
+
+    The rule maximises Hᵢ(u) = dt·(λ̂ᵢ[vᵢ]·u − u²) over [u_min, u_max]; its Boltzmann model exp(λᵢ·Hᵢ(u)) is the
+    Gaussian of mean λ̂ᵢ[vᵢ]/2 and variance 1/(2·λᵢ·dt) truncated to [u_min, u_max], whose log density is taken.
+
+    Parameters
+    ----------
+    lam : array (..., 4, 2)
+        λ̂ᵢ[vᵢ] of both cars (axis -1) under each θ pair (axis -2, ``THETA_PAIRS`` order) at the step's state.
+    u : array (..., 2)
+        The accelerations the two cars took [m/s²].
+    dt : float
+        Decision step [s].
+    u_min, u_max : float
+        Bounds of the accelerations [m/s²].
+
+    Returns
+    -------
+    array (..., 4, 4)
+        Sum of both cars' log densities, indexed (β1, β2).
+    """
+    lam = np.asarray(lam, dtype=np.float64)
+    lead = lam.shape[:-2]
+    lf = lam.reshape(-1, 2, 2, 2)  # (N, θ1, θ2, car)
+    n = lf.shape[0]
+    uf = np.asarray(u, dtype=np.float64).reshape(n, 1, 1, 2, 1)
+    sigma = 1.0 / np.sqrt(2.0 * LAMBDA_GRID * dt)  # (λ,)
+    mean = 0.5 * lf[..., None]  # (N, θ1, θ2, car, 1)
+    z = (uf - mean) / sigma
+    log_z = log_ndtr_difference((u_min - mean) / sigma, (u_max - mean) / sigma)
+    ll = -0.5 * z * z - np.log(sigma) - 0.5 * np.log(2.0 * np.pi) - log_z  # (N, θ1, θ2, car, λ)
+    return joint_cells(ll.transpose(0, 3, 1, 2, 4)).reshape(*lead, 4, 4)
+
+
+def log_ndtr_difference(lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.float64]:
+    """log(Φ(hi) − Φ(lo)) for lo < hi, accurate in both tails (the upper tail through Φ(−lo) − Φ(−hi))."""
+    upper = lo > 0
+    a, b = np.where(upper, -hi, lo), np.where(upper, -lo, hi)
+    lb, la = log_ndtr(b), log_ndtr(a)
+    return lb + np.log1p(-np.exp(la - lb))
 
 
 _LAM_COLUMN = LAMBDA_GRID[:, None]
@@ -152,8 +208,14 @@ def update_log_belief(
     array (..., 4, 4)
         The normalised log posterior.
     """
+    return bayes_update(log_p, log_p0, action_log_likelihood(q, action_index), epsilon)
+
+
+def bayes_update(
+    log_p: NDArray[np.float64], log_p0: NDArray[np.float64], ll: NDArray[np.float64], epsilon: float = DEFAULT_EPSILON
+) -> NDArray[np.float64]:
+    """ε-mixing with p0, then Bayes with the joint log-likelihood ``ll`` (..., 4, 4); the normalised log posterior."""
     mixed = mix_with_prior(log_p, log_p0, epsilon)
-    ll = action_log_likelihood(q, action_index)
     # shift so the best cell's likelihood is exactly 0: huge |λQ| then costs no digits of the belief
     flat = ll.reshape(-1, 16)
     ll = (flat - flat.max(axis=-1, keepdims=True)).reshape(ll.shape)

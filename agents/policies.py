@@ -57,11 +57,14 @@ from intersection_env.params import ACTION_TYPES, AGENTS, THETA_PAIRS, GameParam
 from .belief import (
     DEFAULT_EPSILON,
     Belief,
+    action_log_likelihood,
+    bayes_update,
+    costate_log_likelihood,
     joint_argmax,
     nearest_grid_index,
     nonempathetic_estimate,
-    update_log_belief,
 )
+from .decision import DEFAULT_DECISION_RULE, CostateSet, check_decision_rule, costate_control, hamiltonian_grid
 from .hypotheses import BETAS, EMPATHY_MODES, THETA_NAMES, beta_index, pair_index
 from .protocols import ValueSet
 from .q_values import DEFAULT_GRID, action_values, check_grid, pair_order, resolve_params
@@ -72,6 +75,7 @@ __all__ = [
     "GamePolicy",
     "NonEmpatheticPolicy",
     "StepRecord",
+    "default_costate_set",
     "default_value_set",
     "planning_estimate",
 ]
@@ -94,6 +98,35 @@ def default_value_set() -> ValueSet:
             ) from err
         _default_value_set = load_value_models()
     return _default_value_set
+
+
+_default_costate_set: CostateSet | None = None
+
+
+def default_costate_set() -> CostateSet:
+    """The shipped co-state networks (``agents.costate_net.load_costate_models()``), loaded once on first use."""
+    global _default_costate_set
+    if _default_costate_set is None:
+        try:
+            from .costate_net import load_costate_models  # lazy: torch and the weights only when needed
+        except ImportError as err:
+            raise ValueError(
+                f"no costate_set given and the shipped co-state networks are not available ({err}); pass costate_set="
+            ) from err
+        _default_costate_set = load_costate_models()
+    return _default_costate_set
+
+
+def costate_table(costate_set: CostateSet, x: NDArray[np.float64], t: float | NDArray[np.float64]) -> NDArray:
+    """λ̂ᵢ[vᵢ] of both cars under every θ pair of ``costate_set`` at states x (N, 4) [m, m/s] and times t [s]:
+    (N, P, 2), θ pairs in the set's order (one call)."""
+    n, p = x.shape[0], len(costate_set.theta_pairs)
+    xs = np.ascontiguousarray(np.broadcast_to(x, (p, n, 4)))
+    ts = np.ascontiguousarray(np.broadcast_to(np.asarray(t, dtype=np.float64), (p, n)))
+    lam = np.asarray(costate_set.costates(xs, ts), dtype=np.float64)
+    if lam.shape != (p, n, 2):
+        raise ValueError(f"costate_set.costates returned shape {lam.shape}; expected {(p, n, 2)} (P, N, 2)")
+    return lam.transpose(1, 0, 2)
 
 
 def planning_estimate(
@@ -175,12 +208,20 @@ class GamePolicy:
     prior : {"na", "a"} or array (4, 4)
         Common prior p0(β1, β2) (validated).
     value_set : ValueSet, optional
-        Value approximator for all four θ pairs; default the shipped networks, loaded on first use.
+        Value approximator for all four θ pairs (``"value"`` rule); default the shipped networks, loaded on first use.
+    decision_rule : {"costate", "value"}
+        How the car acts on the θ pair it plans with (:mod:`agents.decision`): ``"costate"`` (default), the
+        Hamiltonian maximiser clip(λ̂[v]/2) of the co-state networks, whose complete-information play is the
+        equilibrium; ``"value"``, the paper's argmax over the grid of dt·f + V̂(x⁺). The belief's likelihood is the
+        Boltzmann model of what the rule maximises.
+    costate_set : CostateSet, optional
+        Co-state approximator for all four θ pairs (``"costate"`` rule); default the shipped co-state networks.
     action_grid : sequence of float
         Candidate accelerations [m/s²] inside [u_min, u_max], distinct; the env's discrete grid
         must be the same when ``action_type="discrete"``.
     action_type : {"continuous", "discrete"}
-        Return ``np.array([u], float32)`` or the int index of u in ``action_grid``.
+        Return ``np.array([u], float32)`` or the int index of u in ``action_grid``. Under ``"costate"`` a continuous
+        car plays clip(λ̂[v]/2) itself and a discrete one the grid's Hamiltonian maximiser.
     epsilon : float
         Mixing weight ε of the belief update.
     params : GameParams, optional
@@ -200,6 +241,8 @@ class GamePolicy:
         action_type: str = "continuous",
         epsilon: float = DEFAULT_EPSILON,
         params: GameParams | None = None,
+        decision_rule: str = DEFAULT_DECISION_RULE,
+        costate_set: CostateSet | None = None,
     ) -> None:
         if agent not in AGENTS:
             raise ValueError(f"unknown agent {agent!r}; accepted: {', '.join(AGENTS)}")
@@ -211,11 +254,19 @@ class GamePolicy:
         self.own_beta = beta_index(theta, lam)
         self.theta, self.lam = theta, lam
         self._busy = threading.Lock()  # held during act()/reset(): concurrent use is refused, never interleaved
-        self.value_set = default_value_set() if value_set is None else value_set
-        self.params = resolve_params(self.value_set, params)
+        self.decision_rule = check_decision_rule(decision_rule)
+        if self.decision_rule == "value":
+            self.value_set = default_value_set() if value_set is None else value_set
+            self.costate_set = None
+            source: Any = self.value_set
+        else:
+            self.costate_set = default_costate_set() if costate_set is None else costate_set
+            self.value_set = value_set
+            source = self.costate_set
+        self.params = resolve_params(source, params)
         self.grid = check_grid(action_grid, self.params)
         self.action_type = action_type
-        self._order = pair_order(self.value_set)
+        self._order = pair_order(source)
         self._belief = Belief(prior, epsilon)
         self._mode_code = EMPATHY_MODES.index(self.mode)
         self._other_theta = 0  # overridden by the complete-information policy
@@ -282,7 +333,8 @@ class GamePolicy:
 
     @property
     def last_q(self) -> NDArray[np.float64] | None:
-        """Q table of the latest step, shape (4, 2, A), θ pairs in ``THETA_PAIRS`` order."""
+        """The latest step's table the likelihood reads, θ pairs in ``THETA_PAIRS`` order: Q (4, 2, A) under
+        ``"value"``, λ̂ᵢ[vᵢ] (4, 2) under ``"costate"``."""
         return None if self._q is None else self._q.copy()
 
     # ------------------------------------------------------------------- act
@@ -358,28 +410,40 @@ class GamePolicy:
                     stacklevel=2,
                 )
             # the same batched update the engine runs, on a batch of one
-            log_p = update_log_belief(
-                belief.log_p[None],
-                belief.log_p0,
-                self._q[None],
-                nearest_grid_index(prev_u, self.grid)[None],
-                belief.epsilon,
-            )[0]
+            log_p = bayes_update(belief.log_p[None], belief.log_p0, self._likelihood(prev_u), belief.epsilon)[0]
         est, pair = planning_estimate(log_p[None], self.index, self._mode_code, self.own_beta, self._other_theta)
         pair_i = int(pair[0])
-        q = action_values(
-            self.value_set, x[None], np.array([k * self.params.dt]), prev_u[None], self.grid, self.params
-        )[0][self._order]
-        a = int(np.argmax(q[pair_i, self.index]))
+        t = k * self.params.dt
+        if self.decision_rule == "value":
+            q = action_values(self.value_set, x[None], np.array([t]), prev_u[None], self.grid, self.params)[0]
+            q = q[self._order]
+            a = int(np.argmax(q[pair_i, self.index]))
+            u = float(self.grid[a])
+        else:
+            q = costate_table(self.costate_set, x[None], t)[0][self._order]  # (4, 2)
+            lam = q[pair_i, self.index]
+            if self.action_type == "discrete":
+                a = int(np.argmax(hamiltonian_grid(lam, self.grid, self.params.dt)))
+                u = float(self.grid[a])
+            else:
+                a, u = -1, float(np.float32(costate_control(lam, self.params)))
         # commit only now: a call that raised above has left the policy as it was
         if k == 0:
             self._clear()
         belief.log_p = log_p if k else belief.log_p0.copy()
         self._q, self._k, self._t_obs = q, k, t_obs
-        self.log.append(StepRecord(k, THETA_NAMES[int(est[0])], THETA_PAIRS[pair_i], float(self.grid[a])))
+        self.log.append(StepRecord(k, THETA_NAMES[int(est[0])], THETA_PAIRS[pair_i], u))
         if self.action_type == "discrete":
             return a
-        return np.array([self.grid[a]], dtype=np.float32)
+        return np.array([u], dtype=np.float32)
+
+    def _likelihood(self, prev_u: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Joint log-likelihood (1, 4, 4) of the observed previous actions under the kept table (see the rule)."""
+        if self.decision_rule == "costate" and self.action_type == "continuous":
+            p = self.params
+            return costate_log_likelihood(self._q[None], prev_u[None], p.dt, p.u_min, p.u_max)
+        table = self._q if self.decision_rule == "value" else hamiltonian_grid(self._q, self.grid, self.params.dt)
+        return action_log_likelihood(table[None], nearest_grid_index(prev_u, self.grid)[None])
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(agent={self.agent!r}, beta={BETAS[self.own_beta]})"

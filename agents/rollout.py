@@ -36,13 +36,22 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from agents.belief import DEFAULT_EPSILON, log_prior, update_log_belief
+from agents.belief import (
+    DEFAULT_EPSILON,
+    action_log_likelihood,
+    bayes_update,
+    costate_log_likelihood,
+    log_prior,
+    nearest_grid_index,
+    update_log_belief,
+)
+from agents.decision import DEFAULT_DECISION_RULE, CostateSet, check_decision_rule, costate_control, hamiltonian_grid
 from agents.hypotheses import EMPATHY_MODES, LAMBDA_NAMES, THETA_NAMES, beta_index
-from agents.policies import default_value_set, planning_estimate
+from agents.policies import costate_table, default_costate_set, default_value_set, planning_estimate
 from agents.protocols import ValueSet
 from agents.q_values import DEFAULT_GRID, action_values, check_grid, greedy_action_index, pair_order, resolve_params
 from intersection_env import game
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, THETA_VALUES, GameParams
+from intersection_env.params import ACTION_TYPES, DEFAULT_PARAMS, THETA_PAIRS, THETA_VALUES, GameParams
 from intersection_env.rewards import car_distance, physical_collision
 
 __all__ = ["RolloutBatch", "Scenario", "run_scenarios"]
@@ -99,7 +108,7 @@ class RolloutBatch:
     actions: NDArray[np.float64]
     """(S, K, 2) accelerations u_0..u_{K-1} [m/s²]."""
     action_index: NDArray[np.intp]
-    """(S, K, 2) grid indices of the actions."""
+    """(S, K, 2) grid indices of the actions (continuous actions: of the nearest grid action)."""
     beliefs: NDArray[np.float64]
     """(S, K+1, 4, 4) common belief p_0..p_K (p_k is the one used at step k)."""
     other_theta: NDArray[np.intp]
@@ -118,6 +127,8 @@ class RolloutBatch:
     """(S,) closest approach of the car bodies over x_0..x_K [m]."""
     correct: NDArray[np.float64]
     """(S, 2) fraction of steps at which car i's estimate of the other's θ is the other's true θ."""
+    decision_rule: str = "value"
+    """How the cars acted (:mod:`agents.decision`)."""
 
     @property
     def social_value(self) -> NDArray[np.float64]:
@@ -160,6 +171,9 @@ def run_scenarios(
     observation_dtype: type = np.float32,
     dedupe: bool = True,
     max_integration_step: float = DEFAULT_PARAMS.dt,
+    decision_rule: str = DEFAULT_DECISION_RULE,
+    costate_set: CostateSet | None = None,
+    action_type: str = "continuous",
 ) -> RolloutBatch:
     """Run every scenario to T, all in lock step.
 
@@ -168,9 +182,9 @@ def run_scenarios(
     scenarios : list of Scenario
         The S interactions.
     value_set : ValueSet, optional
-        Values for all four θ pairs; default the shipped networks. When every scenario is
+        Values for all four θ pairs (``"value"`` rule); default the shipped networks. When every scenario is
         complete-information for both cars, the scenarios' true θ pairs suffice (the belief is
-        then not updated: ``beliefs`` stay p0).
+        then not updated: ``beliefs`` stay p0); likewise for ``costate_set``.
     grid : array (A,)
         Action grid [m/s²] (both cars).
     epsilon : float
@@ -191,6 +205,13 @@ def run_scenarios(
         with the same held accelerations, each integrated by the core and summed (the integral is split,
         not approximated: the core's quadrature panels stay as short as at the env's step). At dt ≤ it
         (every default run) the step is one piece, exactly as before. The sampled rewards are never split.
+    decision_rule : {"costate", "value"}
+        How the cars act on the θ pair they plan with, as the policy objects' ``decision_rule``.
+    costate_set : CostateSet, optional
+        Co-states for all four θ pairs (``"costate"`` rule); default the shipped co-state networks.
+    action_type : {"continuous", "discrete"}
+        Under ``"costate"``: play clip(λ̂[v]/2) itself (continuous; the likelihood is the truncated Gaussian) or the
+        grid's Hamiltonian maximiser (discrete). The ``"value"`` rule plays grid actions either way.
 
     Returns
     -------
@@ -199,13 +220,22 @@ def run_scenarios(
     scenarios = list(scenarios)
     if not scenarios or not all(isinstance(s, Scenario) for s in scenarios):
         raise ValueError("scenarios must be a non-empty list of Scenario")
-    vs = default_value_set() if value_set is None else value_set
-    params = resolve_params(vs, params)
+    rule = check_decision_rule(decision_rule)
+    if action_type not in ACTION_TYPES:
+        raise ValueError(f"unknown action_type {action_type!r}; accepted: {', '.join(ACTION_TYPES)}")
+    continuous = rule == "costate" and action_type == "continuous"
+    if rule == "value":
+        vs = default_value_set() if value_set is None else value_set
+        source: Any = vs
+    else:
+        cs = default_costate_set() if costate_set is None else costate_set
+        source = cs
+    params = resolve_params(source, params)
     grid = check_grid(grid, params)
     # beliefs need Q under all four θ pairs; if no car estimates, the true pairs are enough (beliefs stay p0)
     complete_only = all(s.empathy == ("complete", "complete") for s in scenarios)
     needed = sorted({f"{s.theta[0]}_{s.theta[1]}" for s in scenarios})
-    order = pair_order(vs, needed if complete_only else THETA_PAIRS)
+    order = pair_order(source, needed if complete_only else THETA_PAIRS)
     present = order >= 0
     update_beliefs = bool(present.all())
     seen = np.dtype(observation_dtype)
@@ -252,6 +282,29 @@ def run_scenarios(
                 log_p, i, mode[:, i], own_beta[:, i], true_theta[:, 1 - i]
             )
         seen_x, seen_u = observed(x), observed(prev_u)
+        if rule == "costate":
+            lam = _costate_step(cs, seen_x, k * dt, dedupe, order, present, update_beliefs)  # (S, 4, 2)
+            own = np.stack([lam[np.arange(n), planning[:, k, i], i] for i in (0, 1)], -1)  # (S, 2)
+            if continuous:
+                u = costate_control(own, params).astype(np.float32).astype(np.float64)  # as the env receives it
+                idx = nearest_grid_index(u, grid)
+            else:
+                idx = np.argmax(hamiltonian_grid(own, grid, dt), axis=-1)
+                u = grid[idx]
+            action_index[:, k], actions[:, k] = idx, u
+            last = k == n_steps - 1
+            outcome = game.step(x, u, theta_star, params, last)
+            rewards[:, k] = outcome.reward
+            rewards_integrated[:, k] = _integrated_step_reward(x, u, theta_star, params, last, sub_params, n_sub)
+            x = outcome.next_state
+            if update_beliefs:
+                if continuous:  # the agents see the applied actions as the env's float32 observations carry them
+                    ll = costate_log_likelihood(lam, observed(u), dt, params.u_min, params.u_max)
+                else:
+                    ll = action_log_likelihood(hamiltonian_grid(lam, grid, dt), idx)
+                log_p = bayes_update(log_p, log_p0, ll, epsilon)
+            prev_u = u
+            continue
         if dedupe:
             # Q depends on (x, t, u†) only, and sweeps hold many scenarios in the same state (same x0 with
             # other priors / empathy, or trajectories that have not yet diverged): evaluate each once
@@ -296,4 +349,28 @@ def run_scenarios(
         collision=physical_collision(states, params).any(axis=1),
         min_distance=car_distance(states, params).min(axis=1),
         correct=correct,
+        decision_rule=rule,
     )
+
+
+def _costate_step(
+    cs: CostateSet,
+    seen_x: NDArray[np.float64],
+    t: float,
+    dedupe: bool,
+    order: NDArray[np.intp],
+    present: NDArray[np.bool_],
+    update_beliefs: bool,
+) -> NDArray[np.float64]:
+    """λ̂ᵢ[vᵢ] (S, 4, 2) of every scenario's observed state at time t [s], θ pairs in ``THETA_PAIRS`` order (NaN for
+    pairs the set lacks, never read); each distinct state evaluated once with ``dedupe``."""
+    if dedupe:
+        rows, inverse = np.unique(seen_x, axis=0, return_inverse=True)
+        raw = costate_table(cs, rows, t)[inverse.reshape(-1)]
+    else:
+        raw = costate_table(cs, seen_x, t)
+    if update_beliefs:
+        return raw[:, order]
+    lam = np.full((len(seen_x), len(THETA_PAIRS), 2), np.nan)
+    lam[:, present] = raw[:, order[present]]
+    return lam

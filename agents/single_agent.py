@@ -19,6 +19,7 @@ from numpy.typing import ArrayLike
 from intersection_env.params import AGENTS, GameParams, parse_theta_pair
 from intersection_env.single_agent import SingleCarEnv
 
+from .decision import DEFAULT_DECISION_RULE, CostateSet
 from .policies import CompleteInformationPolicy, EmpatheticPolicy, GamePolicy, NonEmpatheticPolicy, theta_name
 from .protocols import ValueSet
 from .q_values import DEFAULT_GRID
@@ -60,6 +61,8 @@ def make_opponent(
     action_type: str = "continuous",
     action_grid: ArrayLike = DEFAULT_GRID,
     params: GameParams | None = None,
+    decision_rule: str = DEFAULT_DECISION_RULE,
+    costate_set: CostateSet | None = None,
 ) -> GamePolicy:
     """A game-theoretic policy for car ``agent``.
 
@@ -72,13 +75,20 @@ def make_opponent(
     theta, other_theta : {"a", "na"} or {1, 5}
         Its own true aggressiveness and the other car's, by name or θ value; only the
         complete-information policy is told ``other_theta``, the others estimate it.
-    lam, prior, value_set, action_type, action_grid, params
-        As :class:`agents.policies.GamePolicy`.
+    lam, prior, value_set, action_type, action_grid, params, decision_rule, costate_set
+        As :class:`agents.policies.GamePolicy` (the default rule: the co-state networks' clip(λ̂[v]/2)).
     """
     kind = _kind(kind)
     other_theta = theta_name(other_theta, "other_theta")
     kwargs: dict[str, Any] = dict(
-        lam=lam, prior=prior, value_set=value_set, action_type=action_type, action_grid=action_grid, params=params
+        lam=lam,
+        prior=prior,
+        value_set=value_set,
+        action_type=action_type,
+        action_grid=action_grid,
+        params=params,
+        decision_rule=decision_rule,
+        costate_set=costate_set,
     )
     if kind == "complete_information":
         return CompleteInformationPolicy(agent, theta, other_theta=other_theta, **kwargs)
@@ -98,6 +108,8 @@ def make_single_car_env(
     action_grid: ArrayLike | None = None,
     params: GameParams | None = None,
     render_mode: str | None = None,
+    decision_rule: str = DEFAULT_DECISION_RULE,
+    costate_set: CostateSet | None = None,
 ) -> SingleCarEnv:
     """A :class:`SingleCarEnv` in which ``learner`` is trained against a game-theoretic opponent.
 
@@ -123,6 +135,8 @@ def make_single_car_env(
         Game constants of the env (default the paper's); a built opponent's value set must match.
     render_mode : {None, "rgb_array", "human"}
         Passed to the env.
+    decision_rule, costate_set
+        The built opponent's decision rule and co-state networks (:class:`agents.policies.GamePolicy`).
     """
     learner_theta = theta_name(learner_theta, "learner_theta")
     opponent_theta = theta_name(opponent_theta, "opponent_theta")
@@ -144,6 +158,8 @@ def make_single_car_env(
             action_type=action_type,
             action_grid=grid,
             params=params,
+            decision_rule=decision_rule,
+            costate_set=costate_set,
         )
     env_kwargs: dict[str, Any] = dict(
         theta=theta,

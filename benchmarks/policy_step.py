@@ -1,8 +1,12 @@
-"""Per-step decision time of one policy object (target: under 1 ms), and of the batched engine.
+"""Per-step decision time of one policy object under each decision rule, and of the batched engine.
 
 Usage::
 
-    python benchmarks/policy_step.py [--values auto|shipped|analytic|untrained] [--episodes 20] [--sweep]
+    python benchmarks/policy_step.py [--rule both|value|costate] [--values auto|shipped|analytic|untrained]
+                                     [--episodes 20] [--sweep]
+
+Targets: a ``"costate"`` decision (the co-state networks' clip(λ̂[v]/2) and the truncated-Gaussian likelihood)
+≤ 0.3 ms median, a ``"value"`` decision (Q of every grid action under every θ pair) ≤ 1 ms.
 
 ``--values auto`` (default) uses the shipped value networks when they are in ``agents/models``
 and the closed-form test double of ``tests/analytic_values.py`` otherwise; ``untrained``
@@ -58,7 +62,26 @@ def value_set(kind: str, arch: str = "branched"):
     return AnalyticValueSet(), "analytic test double (tests/analytic_values.py)"
 
 
-def time_policy(vs, episodes: int) -> tuple[list[float], float]:
+def costate_set(kind: str):
+    """(co-state set, label): the shipped co-state networks, or seeded untrained ones of the same size."""
+    if kind != "untrained":
+        try:
+            from agents.costate_net import load_costate_models
+
+            return load_costate_models(), "shipped co-state networks"
+        except (ImportError, FileNotFoundError, ValueError) as err:
+            if kind == "shipped":
+                raise SystemExit(f"shipped co-state networks unavailable: {err}") from err
+    import torch
+
+    from agents.costate_net import CostateModelSet, CostateNetwork
+    from intersection_env.params import THETA_PAIRS, theta_pair
+
+    g = torch.Generator().manual_seed(0)
+    return CostateModelSet([(p, CostateNetwork(theta_pair(p), generator=g)) for p in THETA_PAIRS]), "untrained"
+
+
+def time_policy(vs, episodes: int, rule: str = "value") -> tuple[list[float], float]:
     """(wall seconds of each act() call, CPU seconds per call) over ``episodes`` env episodes, E and NE car.
 
     CPU time (``time.process_time``) is reported beside wall time because these machines are shared: it
@@ -67,9 +90,10 @@ def time_policy(vs, episodes: int) -> tuple[list[float], float]:
     from intersection_env.environment import parallel_env
 
     env = parallel_env()
+    nets = {"value_set": vs} if rule == "value" else {"costate_set": vs}
     policies = {
-        AGENTS[0]: EmpatheticPolicy(AGENTS[0], "a", prior="na", value_set=vs),
-        AGENTS[1]: NonEmpatheticPolicy(AGENTS[1], "a", prior="na", value_set=vs),
+        AGENTS[0]: EmpatheticPolicy(AGENTS[0], "a", prior="na", decision_rule=rule, **nets),
+        AGENTS[1]: NonEmpatheticPolicy(AGENTS[1], "a", prior="na", decision_rule=rule, **nets),
     }
     times = []
     cpu = 0.0
@@ -86,7 +110,7 @@ def time_policy(vs, episodes: int) -> tuple[list[float], float]:
     return times, cpu / len(times)
 
 
-def time_sweep(vs) -> tuple[int, float]:
+def time_sweep(vs, rule: str = "value") -> tuple[int, float]:
     """(episodes, seconds) of the default interaction space in the batched engine."""
     from agents.rollout import Scenario, run_scenarios
 
@@ -99,36 +123,46 @@ def time_sweep(vs) -> tuple[int, float]:
         for emp in (("e", "e"), ("ne", "ne"), ("e", "ne"), ("ne", "e"), ("complete", "complete"))
     ]
     t0 = time.perf_counter()
-    run_scenarios(scenarios, vs)
+    nets = {"value_set": vs} if rule == "value" else {"costate_set": vs}
+    run_scenarios(scenarios, decision_rule=rule, **nets)
     return len(scenarios), time.perf_counter() - t0
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rule", choices=("both", "value", "costate"), default="both")
     parser.add_argument("--values", choices=("auto", "shipped", "analytic", "untrained"), default="auto")
     parser.add_argument("--arch", default="branched", help="architecture preset for --values untrained")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--sweep", action="store_true", help="also time the batched engine on 720 episodes")
     args = parser.parse_args()
-    vs, label = value_set(args.values, args.arch)
-    time_policy(vs, 1)  # warm-up (imports, allocations)
-    wall, cpu = time_policy(vs, args.episodes)
-    times = np.array(wall) * 1e3
-    print(f"values: {label}; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"{'measure':<38} {'value':>10}")
-    print(f"{'act() calls':<38} {times.size:>10d}")
-    print(f"{'decision time, median [ms]':<38} {statistics.median(times):>10.3f}")
-    print(f"{'decision time, mean [ms]':<38} {times.mean():>10.3f}")
-    print(f"{'decision time, 99th percentile [ms]':<38} {np.percentile(times, 99):>10.3f}")
-    print(f"{'decision CPU time, mean [ms]':<38} {cpu * 1e3:>10.3f}")
-    print(f"{'target [ms]':<38} {1.0:>10.3f}")
-    if args.sweep:
-        c0 = time.process_time()
-        n, sec = time_sweep(vs)
-        cpu_sweep = time.process_time() - c0
-        print(f"{'engine: episodes x 60 steps':<38} {n:>10d}")
-        print(f"{'engine: wall time [s]':<38} {sec:>10.2f}")
-        print(f"{'engine: CPU time, all threads [s]':<38} {cpu_sweep:>10.2f}")
+    rules = ("costate", "value") if args.rule == "both" else (args.rule,)
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"{'rule':<8} {'measure':<38} {'value':>10}")
+    for rule in rules:
+        nets, label = value_set(args.values, args.arch) if rule == "value" else costate_set(args.values)
+        time_policy(nets, 1, rule)  # warm-up (imports, allocations)
+        wall, cpu = time_policy(nets, args.episodes, rule)
+        times = np.array(wall) * 1e3
+        rows = [
+            ("networks", label),
+            ("act() calls", f"{times.size:d}"),
+            ("decision time, median [ms]", f"{statistics.median(times):.3f}"),
+            ("decision time, mean [ms]", f"{times.mean():.3f}"),
+            ("decision time, 99th percentile [ms]", f"{np.percentile(times, 99):.3f}"),
+            ("decision CPU time, mean [ms]", f"{cpu * 1e3:.3f}"),
+            ("target, median [ms]", f"{0.3 if rule == 'costate' else 1.0:.3f}"),
+        ]
+        if args.sweep:
+            c0 = time.process_time()
+            n, sec = time_sweep(nets, rule)
+            rows += [
+                ("engine: episodes x 60 steps", f"{n:d}"),
+                ("engine: wall time [s]", f"{sec:.2f}"),
+                ("engine: CPU time, all threads [s]", f"{time.process_time() - c0:.2f}"),
+            ]
+        for name, value in rows:
+            print(f"{rule:<8} {name:<38} {value:>10}")
     return 0
 
 

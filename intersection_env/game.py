@@ -44,6 +44,7 @@ __all__ = [
     "check_reward_mode",
     "episode_return",
     "first_to_zone",
+    "free_costate_core",
     "free_value",
     "initial_state",
     "observation",
@@ -491,6 +492,18 @@ def free_value_core(d, v, tau, params: GameParams, clip: Callable):
     err = v - params.v_ref
     u = clip(-err / (1.0 + tau), params.u_min, params.u_max)
     return -(u * u) * tau - (err + u * tau) ** 2 + params.progress_weight * (d + v * tau + 0.5 * u * tau * tau)
+
+
+def free_costate_core(v, tau, params: GameParams, clip: Callable):
+    """∂V_free,i/∂vᵢ of one car (its own-speed co-state once the collision term is off), on arrays of any kind.
+
+    With the solo optimum u = clip(−(v − v_ref)/(1 + τ)) held to T, the co-state ends at λ_v(T) = −2(v(T) − v_ref)
+    and grows by α per second backwards (λ_v' = −λ_d = −α), so λ_v = −2(v − v_ref + uτ) + ατ: twice the control
+    where it is not clipped. v [m/s], τ = T − t [s]; ``clip`` as in :func:`free_value_core`.
+    """
+    err = v - params.v_ref
+    u = clip(-err / (1.0 + tau), params.u_min, params.u_max)
+    return -2.0 * (err + u * tau) + params.progress_weight * tau
 
 
 def free_value(x: ArrayLike, t: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:

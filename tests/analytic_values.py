@@ -56,3 +56,33 @@ class AnalyticValueSet:
         assert t.shape == x.shape[:2], (t.shape, x.shape)
         self.calls += 1
         return np.stack([self.value(x[k], t[k], self._theta[k]) for k in range(len(self.theta_pairs))])
+
+
+class AnalyticCostateSet:
+    """Own-speed co-states of :class:`AnalyticValueSet`: ∂V̂ᵢ/∂vᵢ by a central difference (step ``h`` m/s).
+
+    θ-dependent through the collision term and elementwise in the batch, like the values it differentiates.
+    """
+
+    def __init__(self, theta_pairs: tuple[str, ...] = THETA_PAIRS, params: GameParams = DEFAULT_PARAMS, h=1e-4):
+        self.values_of = AnalyticValueSet(theta_pairs, params)
+        self.theta_pairs = self.values_of.theta_pairs
+        self.params = params
+        self.h = h
+        self.calls = 0
+
+    def costates(self, x: np.ndarray, t: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        t = np.asarray(t, dtype=np.float64)
+        assert x.ndim == 3 and x.shape[0] == len(self.theta_pairs) and x.shape[-1] == 4, x.shape
+        self.calls += 1
+        out = np.empty((*x.shape[:2], 2))
+        for k, theta in enumerate(self.values_of._theta):
+            for i, col in ((0, 1), (1, 3)):
+                up, down = x[k].copy(), x[k].copy()
+                up[..., col] += self.h
+                down[..., col] -= self.h
+                vu = self.values_of.value(up, t[k], theta)[..., i]
+                vd = self.values_of.value(down, t[k], theta)[..., i]
+                out[k, :, i] = (vu - vd) / (2 * self.h)
+        return out

@@ -82,7 +82,7 @@ def _first_by_hand(states: np.ndarray, dt: float) -> int:
 
 
 def test_outputs_agree_with_the_engine(tmp_path):
-    cfg = EvalConfig(d_values=(15.0, 18.0), empathy=("e_e", "ne_ne", "complete"))
+    cfg = EvalConfig(d_values=(15.0, 18.0), empathy=("e_e", "ne_ne", "complete"), decision_rule="value")
     res = evaluate(cfg, out=tmp_path, value_set=AnalyticValueSet(), progress=False)
     with (tmp_path / "episodes.csv").open() as fh:
         rows = list(csv.DictReader(fh))
@@ -140,12 +140,15 @@ def test_quick_cli_end_to_end(tmp_path):
     from training.__main__ import main
 
     assert main(["evaluate", "--quick", "--out", str(tmp_path), "--no-progress"]) == 0
-    summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["episodes"] == 9 * 2 * 2 * 3
-    assert (tmp_path / "report.md").exists() and (tmp_path / "episodes.csv").exists()
+    # both decision rules: the default (costate) run in --out, the paper's rule in <out>/value
+    for where, rule in ((tmp_path, "costate"), (tmp_path / "value", "value")):
+        summary = json.loads((where / "summary.json").read_text())
+        assert summary["episodes"] == 9 * 2 * 2 * 3
+        assert json.loads((where / "config.json").read_text())["decision_rule"] == rule
+        assert (where / "report.md").exists() and (where / "episodes.csv").exists()
 
 
-SMALL = {"d_values": (15.0, 18.0), "empathy": ("e_e", "ne_ne")}
+SMALL = {"d_values": (15.0, 18.0), "empathy": ("e_e", "ne_ne"), "decision_rule": "value"}
 
 
 @pytest.fixture
@@ -212,7 +215,10 @@ def test_hypotheses_without_their_comparison_are_not_tested(tmp_path, fast_figur
     from training.evaluation.report import evaluation_summary
 
     res = evaluate(
-        EvalConfig(d_values=(15.0,), empathy=("e_e",)), out=tmp_path, value_set=AnalyticValueSet(), progress=False
+        EvalConfig(d_values=(15.0,), empathy=("e_e",), decision_rule="value"),
+        out=tmp_path,
+        value_set=AnalyticValueSet(),
+        progress=False,
     )
     for name in ("H1", "H2"):
         h = res.summary["hypotheses"][name]
@@ -228,7 +234,7 @@ def test_hypotheses_without_their_comparison_are_not_tested(tmp_path, fast_figur
     part = summarise(rows, EvalConfig(d_values=(15.0,), thetas=("a_a",), priors=("a",), empathy=("e_e", "ne_ne")))
     assert part["hypotheses"]["H1"]["tested"] is False and part["hypotheses"]["H2"]["tested"] is False
     res2 = evaluate(
-        EvalConfig(d_values=(15.0,), thetas=("a_a",), priors=("a",), empathy=("e_e", "ne_ne")),
+        EvalConfig(d_values=(15.0,), thetas=("a_a",), priors=("a",), empathy=("e_e", "ne_ne"), decision_rule="value"),
         out=None,
         value_set=AnalyticValueSet(),
         progress=False,

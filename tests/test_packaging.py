@@ -39,6 +39,7 @@ def _package_data() -> dict[str, list[str]]:
     [
         ("intersection_data", "data", "data"),
         ("agents", "agents", "agents/models"),
+        ("agents", "agents", "agents/costate_models"),
         ("agents", "agents", "agents/marl_policies"),
     ],
 )

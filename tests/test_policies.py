@@ -41,8 +41,12 @@ def test_plain_env_loop(action_type):
         kwargs["action_grid"] = DEFAULT_GRID
     env = env_module.parallel_env(**kwargs)
     policies = {
-        "car_1": EmpatheticPolicy("car_1", "a", prior="na", value_set=VS, action_type=action_type),
-        "car_2": NonEmpatheticPolicy("car_2", "a", prior="na", value_set=VS, action_type=action_type),
+        "car_1": EmpatheticPolicy(
+            "car_1", "a", prior="na", value_set=VS, decision_rule="value", action_type=action_type
+        ),
+        "car_2": NonEmpatheticPolicy(
+            "car_2", "a", prior="na", value_set=VS, decision_rule="value", action_type=action_type
+        ),
     }
     for episode in range(2):  # the second episode starts at t = 0: detected as a new episode
         obs, _ = env.reset(seed=episode, options={"theta": (1.0, 1.0)})
@@ -85,8 +89,8 @@ def _drive(policy_pairs, x0, n_steps):
 
 def test_alg1_order_by_hand():
     """At step k: Bayes-update with u_{k-1} at x_{k-1} (the kept Q), then estimate, then argmax of Q at x_k."""
-    pol = EmpatheticPolicy("car_2", "na", prior="a", value_set=VS)
-    other = NonEmpatheticPolicy("car_1", "a", prior="a", value_set=VS)
+    pol = EmpatheticPolicy("car_2", "na", prior="a", value_set=VS, decision_rule="value")
+    other = NonEmpatheticPolicy("car_1", "a", prior="a", value_set=VS, decision_rule="value")
     xs, us = _drive([("car_1", other), ("car_2", pol)], (16.0, 18.0, 18.0, 18.0), 12)
     order = pair_order(VS)
     lp0 = log_prior("a")
@@ -111,23 +115,23 @@ def test_alg1_order_by_hand():
 
 
 def test_nonempathetic_and_complete_planning_pairs():
-    ne = NonEmpatheticPolicy("car_1", "na", lam="n", prior="a", value_set=VS)
-    ci = CompleteInformationPolicy("car_1", "na", other_theta="a", prior="a", value_set=VS)
+    ne = NonEmpatheticPolicy("car_1", "na", lam="n", prior="a", value_set=VS, decision_rule="value")
+    ci = CompleteInformationPolicy("car_1", "na", other_theta="a", prior="a", value_set=VS, decision_rule="value")
     _drive([("car_1", ne), ("car_2", ci)], (17.0, 18.0, 17.0, 18.0), 1)
     # NE car 1 conditions on its own row (na, n) = 2 of the prior "a": argmax column (a, ln) -> plans na_a
     p0 = prior("a")
     assert np.argmax(p0[2]) == 1
     assert ne.log[0].planning == "na_a" and ne.log[0].other_theta == "a"
     assert ci.log[0].planning == "na_a" and ci.log[0].other_theta == "a"
-    ci2 = CompleteInformationPolicy("car_2", "a", other_theta="na", value_set=VS)
+    ci2 = CompleteInformationPolicy("car_2", "a", other_theta="na", value_set=VS, decision_rule="value")
     ci2.act(_obs("car_2", (17.0, 18.0, 17.0, 18.0), 0, (0.0, 0.0)))
     assert ci2.estimate == "na_a"
 
 
 def test_off_grid_observed_actions_use_the_nearest_grid_action():
     x0 = np.array([20.0, 18.0, 21.0, 18.0])
-    a = EmpatheticPolicy("car_1", "na", value_set=VS)
-    b = EmpatheticPolicy("car_1", "na", value_set=VS)
+    a = EmpatheticPolicy("car_1", "na", value_set=VS, decision_rule="value")
+    b = EmpatheticPolicy("car_1", "na", value_set=VS, decision_rule="value")
     for pol in (a, b):
         pol.act(_obs("car_1", x0, 0, (0.0, 0.0)))
     x1 = x0 + np.array([0.9, 0.0, 0.9, 0.0])
@@ -139,8 +143,12 @@ def test_off_grid_observed_actions_use_the_nearest_grid_action():
 
 
 def test_new_episode_on_t0_and_reset():
-    pol = EmpatheticPolicy("car_1", "na", prior="a", value_set=VS)
-    _drive([("car_1", pol), ("car_2", EmpatheticPolicy("car_2", "na", prior="a", value_set=VS))], (17, 18, 17, 18), 5)
+    pol = EmpatheticPolicy("car_1", "na", prior="a", value_set=VS, decision_rule="value")
+    _drive(
+        [("car_1", pol), ("car_2", EmpatheticPolicy("car_2", "na", prior="a", value_set=VS, decision_rule="value"))],
+        (17, 18, 17, 18),
+        5,
+    )
     assert len(pol.log) == 5 and not np.allclose(pol.belief, prior("a"))
     pol.act(_obs("car_1", (17, 18, 17, 18), 0, (0.0, 0.0)))
     assert len(pol.log) == 1
@@ -150,7 +158,7 @@ def test_new_episode_on_t0_and_reset():
 
 
 def test_skipped_or_repeated_steps_raise():
-    pol = EmpatheticPolicy("car_1", "na", value_set=VS)
+    pol = EmpatheticPolicy("car_1", "na", value_set=VS, decision_rule="value")
     x = (17.0, 18.0, 17.0, 18.0)
     with pytest.raises(RuntimeError, match="step 3"):
         pol.act(_obs("car_1", x, 3, (0.0, 0.0)))
@@ -170,7 +178,7 @@ def test_skipped_or_repeated_steps_raise():
     ],
 )
 def test_bad_observations_are_refused(obs, match):
-    pol = EmpatheticPolicy("car_1", "na", value_set=VS)
+    pol = EmpatheticPolicy("car_1", "na", value_set=VS, decision_rule="value")
     with pytest.raises(ValueError, match=match):
         pol.act(obs)
 
@@ -188,24 +196,25 @@ def test_bad_observations_are_refused(obs, match):
         ({"value_set": AnalyticValueSet(theta_pairs=("a_a", "na_na"))}, "lacks theta pair"),
         ({"params": GameParams(collision_weight=1.0)}, "other game constants"),
         ({"epsilon": -0.1}, "epsilon"),
+        ({"decision_rule": "greedy"}, "decision rule 'greedy'; accepted: value, costate"),
     ],
 )
 def test_bad_constructor_arguments_are_refused(kwargs, match):
-    args = {"agent": "car_1", "theta": "na", "value_set": VS, **kwargs}
+    args = {"agent": "car_1", "theta": "na", "value_set": VS, "decision_rule": "value", **kwargs}
     with pytest.raises(ValueError, match=match):
         EmpatheticPolicy(**args)
 
 
 def test_complete_information_needs_the_other_theta():
     with pytest.raises(TypeError):
-        CompleteInformationPolicy("car_1", "na", value_set=VS)
+        CompleteInformationPolicy("car_1", "na", value_set=VS, decision_rule="value")
     with pytest.raises(ValueError, match="other_theta"):
-        CompleteInformationPolicy("car_1", "na", other_theta="x", value_set=VS)
+        CompleteInformationPolicy("car_1", "na", other_theta="x", value_set=VS, decision_rule="value")
 
 
 def test_custom_grid_discrete_index():
     grid = (-3.0, 0.5, 6.0)
-    pol = EmpatheticPolicy("car_2", "a", value_set=VS, action_grid=grid, action_type="discrete")
+    pol = EmpatheticPolicy("car_2", "a", value_set=VS, decision_rule="value", action_grid=grid, action_type="discrete")
     a = pol.act(_obs("car_2", (30.0, 18.0, 30.5, 18.0), 0, (0.0, 0.0)))
     assert isinstance(a, int) and grid[a] == pol.log[-1].action
     q = pol.last_q
@@ -220,7 +229,7 @@ SHIPPED = importlib.util.find_spec("agents.value_net") is not None and all(
 
 @pytest.mark.skipif(not SHIPPED, reason="shipped value models not in agents/models yet")
 def test_default_value_set_is_the_shipped_models():
-    pol = EmpatheticPolicy("car_1", "na")
+    pol = EmpatheticPolicy("car_1", "na", decision_rule="value")
     assert tuple(sorted(pol.value_set.theta_pairs)) == tuple(sorted(THETA_PAIRS))
     a = pol.act(_obs("car_1", (17.0, 18.0, 17.0, 18.0), 0, (0.0, 0.0)))
     assert a.shape == (1,) and float(a[0]) in DEFAULT_GRID
@@ -241,8 +250,8 @@ class FlakyValueSet(AnalyticValueSet):
 
 
 def test_a_failed_step_leaves_the_policy_unchanged():
-    flaky = EmpatheticPolicy("car_1", "a", prior="a", value_set=FlakyValueSet(fail_at=3))
-    sound = EmpatheticPolicy("car_1", "a", prior="a", value_set=VS)
+    flaky = EmpatheticPolicy("car_1", "a", prior="a", value_set=FlakyValueSet(fail_at=3), decision_rule="value")
+    sound = EmpatheticPolicy("car_1", "a", prior="a", value_set=VS, decision_rule="value")
     x, prev = np.array([17.0, 18.0, 17.0, 18.0]), np.zeros(2)
     for k in range(6):
         o = _obs("car_1", x, k, prev)
@@ -266,7 +275,8 @@ def test_a_mismatched_env_grid_is_reported():
     env = env_module.parallel_env(action_type="discrete", action_grid=DEFAULT_GRID)
     own_grid = (-4.0, 0.0, 2.0, 6.0, 9.0)  # same length, other values: indices mean other accelerations
     policies = {
-        a: EmpatheticPolicy(a, "na", value_set=VS, action_grid=own_grid, action_type="discrete") for a in AGENTS
+        a: EmpatheticPolicy(a, "na", value_set=VS, decision_rule="value", action_grid=own_grid, action_type="discrete")
+        for a in AGENTS
     }
     obs, _ = env.reset(seed=0)
     with pytest.warns(UserWarning, match="action_grid must be the policy's"):
@@ -294,7 +304,7 @@ def test_time_is_the_step_count_not_the_float32_observation():
     params = GameParams(dt=1e-4, horizon=2.0002)  # 20002 steps: the old t-snapping failed at step 20001
     n = params.n_steps
     vs = RecordingValueSet(params)
-    pol = EmpatheticPolicy("car_1", "na", value_set=vs, params=params)
+    pol = EmpatheticPolicy("car_1", "na", value_set=vs, decision_rule="value", params=params)
     # the float32 t of the last step is off k·dt by more than the old 1e-3·dt snapping tolerance
     t_last = params.horizon * ((n - 1) / n)
     assert abs(float(np.float32(t_last)) - t_last) > 1e-3 * params.dt
@@ -312,13 +322,13 @@ def test_an_env_at_another_dt_is_named_in_the_error():
     from intersection_env import environment as env_module
 
     env = env_module.parallel_env(params=GameParams(dt=0.1))
-    pol = EmpatheticPolicy("car_1", "na", value_set=VS)  # dt 0.05, the value set's
+    pol = EmpatheticPolicy("car_1", "na", value_set=VS, decision_rule="value")  # dt 0.05, the value set's
     obs, _ = env.reset(seed=0)
     obs, *_ = env.step({"car_1": pol.act(obs["car_1"]), "car_2": np.zeros(1, np.float32)})
     with pytest.raises(RuntimeError, match=r"advanced by 0\.1 s.*dt is 0\.05 s.*params=env\.params"):
         pol.act(obs["car_1"])
     # the other way round (env dt 0.05, policy dt 0.1): t = 0.05 is no decision time of the policy
-    slow = EmpatheticPolicy("car_1", "na", value_set=VS, params=GameParams(dt=0.1))
+    slow = EmpatheticPolicy("car_1", "na", value_set=VS, decision_rule="value", params=GameParams(dt=0.1))
     env = env_module.parallel_env()
     obs, _ = env.reset(seed=0)
     obs, *_ = env.step({"car_1": slow.act(obs["car_1"]), "car_2": np.zeros(1, np.float32)})
@@ -345,7 +355,7 @@ class HoldingValueSet(AnalyticValueSet):
 
 def _episode_observations(n_steps):
     """Observations of car 1 along an episode driven by a serial twin (its own choices fed back), and the twin."""
-    twin = EmpatheticPolicy("car_1", "a", prior="na", value_set=VS)
+    twin = EmpatheticPolicy("car_1", "a", prior="na", value_set=VS, decision_rule="value")
     x, prev, observations = np.array([17.0, 18.0, 16.0, 18.0]), np.zeros(2), []
     for k in range(n_steps):
         observations.append(_obs("car_1", x, k, prev))
@@ -358,7 +368,7 @@ def _episode_observations(n_steps):
 def test_a_policy_refuses_a_second_thread_and_the_owner_is_undisturbed():
     observations, twin = _episode_observations(6)
     held = HoldingValueSet(hold_at=2)
-    pol = EmpatheticPolicy("car_1", "a", prior="na", value_set=held)
+    pol = EmpatheticPolicy("car_1", "a", prior="na", value_set=held, decision_rule="value")
     errors = {}
 
     def owner():
@@ -394,7 +404,7 @@ def test_a_policy_refuses_a_second_thread_and_the_owner_is_undisturbed():
 
 def test_clone_is_an_independent_policy_in_the_same_state():
     observations, twin = _episode_observations(6)
-    pol = EmpatheticPolicy("car_1", "a", prior="na", value_set=VS)
+    pol = EmpatheticPolicy("car_1", "a", prior="na", value_set=VS, decision_rule="value")
     for o in observations[:3]:
         pol.act(o)
     clone, copied = pol.clone(), copy.copy(pol)
@@ -415,11 +425,15 @@ def test_theta_by_name_or_value():
     """θ 1 and 5 are the names a and na (the one θ parser); a policy built either way decides the same."""
     x = (17.0, 18.0, 17.0, 18.0)
     for value, name in ((1, "a"), (5.0, "na")):
-        by_value = CompleteInformationPolicy("car_2", value, other_theta=6.0 - value, value_set=VS)
-        by_name = CompleteInformationPolicy("car_2", name, other_theta="na" if name == "a" else "a", value_set=VS)
+        by_value = CompleteInformationPolicy(
+            "car_2", value, other_theta=6.0 - value, value_set=VS, decision_rule="value"
+        )
+        by_name = CompleteInformationPolicy(
+            "car_2", name, other_theta="na" if name == "a" else "a", value_set=VS, decision_rule="value"
+        )
         assert by_value.theta == name and by_value.own_beta == by_name.own_beta
         by_value.act(_obs("car_2", x, 0, (0.0, 0.0)))
         by_name.act(_obs("car_2", x, 0, (0.0, 0.0)))
         assert by_value.log == by_name.log
     with pytest.raises(ValueError, match=r"unknown theta 3.*1 \(a\), 5 \(na\)"):
-        EmpatheticPolicy("car_1", 3, value_set=VS)
+        EmpatheticPolicy("car_1", 3, value_set=VS, decision_rule="value")

@@ -35,7 +35,9 @@ SCENARIOS = [
 def _policies(s, vs, action_type, grid):
     out = {}
     for i, agent in enumerate(AGENTS):
-        kwargs = dict(lam=s.lam[i], prior=s.prior, value_set=vs, action_grid=grid, action_type=action_type)
+        kwargs = dict(
+            lam=s.lam[i], prior=s.prior, value_set=vs, action_grid=grid, action_type=action_type, decision_rule="value"
+        )
         if s.empathy[i] == "complete":
             kwargs["other_theta"] = s.theta[1 - i]
         out[agent] = POLICY[s.empathy[i]](agent, s.theta[i], **kwargs)
@@ -71,7 +73,7 @@ def _env_episode(s, vs, action_type, grid=DEFAULT_GRID):
 
 @pytest.fixture(scope="module")
 def batch():
-    return run_scenarios(SCENARIOS, AnalyticValueSet())
+    return run_scenarios(SCENARIOS, AnalyticValueSet(), decision_rule="value")
 
 
 @pytest.mark.parametrize("action_type", ["continuous", "discrete"])
@@ -148,29 +150,29 @@ def test_integrated_values_are_the_trajectories_paid_with_integrated_rewards(bat
 
 def test_one_value_call_per_step():
     vs = AnalyticValueSet()
-    run_scenarios(SCENARIOS[:3], vs)
+    run_scenarios(SCENARIOS[:3], vs, decision_rule="value")
     assert vs.calls == P.n_steps - 1  # the last step uses the terminal reward, no value call
 
 
 def test_sharing_q_between_scenarios_in_the_same_state_changes_nothing(batch):
-    plain = run_scenarios(SCENARIOS, AnalyticValueSet(), dedupe=False)
+    plain = run_scenarios(SCENARIOS, AnalyticValueSet(), dedupe=False, decision_rule="value")
     for name in ("states", "actions", "beliefs", "rewards", "planning", "other_theta", "values", "correct"):
         np.testing.assert_array_equal(getattr(plain, name), getattr(batch, name), err_msg=name)
 
 
 def test_exact_observations_option_and_progress_bar():
     vs = AnalyticValueSet()
-    exact = run_scenarios(SCENARIOS[:2], vs, observation_dtype=np.float64, progress=True)
+    exact = run_scenarios(SCENARIOS[:2], vs, observation_dtype=np.float64, progress=True, decision_rule="value")
     assert exact.states.shape == (2, P.n_steps + 1, 4)
     with pytest.raises(ValueError, match="observation_dtype"):
-        run_scenarios(SCENARIOS[:1], vs, observation_dtype=np.int32)
+        run_scenarios(SCENARIOS[:1], vs, observation_dtype=np.int32, decision_rule="value")
 
 
 def test_a_custom_grid_runs_in_engine_and_env_alike():
     grid = (-5.0, -2.0, 1.0, 4.0, 8.5)
     vs = AnalyticValueSet()
     s = SCENARIOS[0]
-    b = run_scenarios([s], vs, grid=grid)
+    b = run_scenarios([s], vs, grid=grid, decision_rule="value")
     ep = _env_episode(s, vs, "discrete", grid)
     np.testing.assert_array_equal(ep["actions"], b.actions[0])
     assert set(np.unique(b.actions)) <= set(grid)
@@ -197,11 +199,11 @@ def test_bad_scenarios_are_refused(kwargs, match):
 
 def test_bad_engine_arguments_are_refused():
     with pytest.raises(ValueError, match="non-empty list"):
-        run_scenarios([], AnalyticValueSet())
+        run_scenarios([], AnalyticValueSet(), decision_rule="value")
     with pytest.raises(ValueError, match="grid"):
-        run_scenarios(SCENARIOS[:1], AnalyticValueSet(), grid=(0.0, 12.0))
+        run_scenarios(SCENARIOS[:1], AnalyticValueSet(), grid=(0.0, 12.0), decision_rule="value")
     with pytest.raises(ValueError, match="lacks theta pair"):
-        run_scenarios(SCENARIOS[:1], AnalyticValueSet(theta_pairs=("a_a",)))
+        run_scenarios(SCENARIOS[:1], AnalyticValueSet(theta_pairs=("a_a",)), decision_rule="value")
 
 
 MODELS = Path(__file__).resolve().parents[1] / "agents" / "models"
@@ -221,7 +223,7 @@ def test_engine_equals_env_with_the_shipped_models():
     from agents.policies import default_value_set
 
     vs = default_value_set()
-    batch = run_scenarios(SCENARIOS, vs)
+    batch = run_scenarios(SCENARIOS, vs, decision_rule="value")
     for s_i, s in enumerate(SCENARIOS):
         ep = _env_episode(s, vs, "discrete")
         np.testing.assert_array_equal(ep["actions"], batch.actions[s_i], err_msg=f"scenario {s_i}")
@@ -255,8 +257,8 @@ def test_long_decision_steps_integrate_the_reward_in_pieces():
 
     params = replace(DEFAULT_PARAMS, dt=1.0)
     scen = SCENARIOS[:4]
-    pieces = run_scenarios(scen, AnalyticValueSet(), params=params)
-    whole = run_scenarios(scen, AnalyticValueSet(), params=params, max_integration_step=1.0)
+    pieces = run_scenarios(scen, AnalyticValueSet(), params=params, decision_rule="value")
+    whole = run_scenarios(scen, AnalyticValueSet(), params=params, max_integration_step=1.0, decision_rule="value")
     assert pieces.states.shape == (4, 4, 4)
     assert np.all(pieces.states[..., [1, 3]] > 0)  # no car stops: the by-hand quadratic paths hold
     np.testing.assert_array_equal(pieces.states, whole.states)  # the decisions never see the integrated reward
@@ -273,8 +275,8 @@ def test_long_decision_steps_integrate_the_reward_in_pieces():
 
 
 def test_the_default_step_is_one_piece_bit_for_bit(batch):
-    one_piece = run_scenarios(SCENARIOS, AnalyticValueSet(), max_integration_step=10.0)
+    one_piece = run_scenarios(SCENARIOS, AnalyticValueSet(), max_integration_step=10.0, decision_rule="value")
     np.testing.assert_array_equal(one_piece.values_integrated, batch.values_integrated)
     np.testing.assert_array_equal(one_piece.values, batch.values)
     with pytest.raises(ValueError, match="max_integration_step"):
-        run_scenarios(SCENARIOS[:1], AnalyticValueSet(), max_integration_step=0.0)
+        run_scenarios(SCENARIOS[:1], AnalyticValueSet(), max_integration_step=0.0, decision_rule="value")

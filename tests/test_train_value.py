@@ -227,7 +227,14 @@ def test_cli_train_and_report(tiny_data, tmp_path, capsys) -> None:
     visited |= {"x0_value_rel_mae", "n_states", "n_x0", "n_q_triples"}
     visited |= {"visited_q_agreement_by_set", "n_q_triples_by_set"}  # the shipped sets, pooled
     test_keys = {"value_rel_mae", "costate_rel_err", "gradient_rel_err", "gradient_costate_gap"}
-    assert set(report["a_a"]) == test_keys | visited
+    assert set(report["a_a"]) == test_keys | visited | {"costate_nets"}
+    # the co-state networks' test error, by hand: Σ|λ̂ᵢ[vᵢ] − λᵢ[vᵢ]| / Σ|λᵢ[vᵢ]| of the shipped a_a network
+    from agents.costate_net import load_costate_models
+
+    lam_hat = load_costate_models(["a_a"]).costates(test.x[None], test.t[None])[0]
+    lam = np.stack([test.costate[:, 0, 1], test.costate[:, 1, 3]], -1).astype(np.float64)
+    by_hand = np.abs(lam_hat - lam).sum() / np.abs(lam).sum()
+    assert report["a_a"]["costate_nets"]["test_rel_err"] == pytest.approx(by_hand, rel=1e-9)
     # the tiny data set has no value-gradient files
     assert report["a_a"]["gradient_rel_err"] is None and report["a_a"]["gradient_costate_gap"] is None
     # a named visited-state set that does not exist is a clear error, not a silently empty table
@@ -457,7 +464,7 @@ def test_complete_information_rollout_needs_only_the_true_pair_against_hand_comp
 
     x0 = np.array([[20.0, 18.0, 15.0, 18.0], [15.0, 17.0, 19.0, 18.5]])
     scenarios = [Scenario(tuple(x), theta=("a", "na"), empathy=("complete", "complete")) for x in x0]
-    batch = run_scenarios(scenarios, ZeroValues(), observation_dtype=np.float64)
+    batch = run_scenarios(scenarios, ZeroValues(), observation_dtype=np.float64, decision_rule="value")
     states, ret = batch.states, batch.values
     p = DEFAULT_PARAMS
     t = np.arange(p.n_steps + 1) * p.dt
@@ -469,14 +476,20 @@ def test_complete_information_rollout_needs_only_the_true_pair_against_hand_comp
     np.testing.assert_allclose(batch.beliefs, np.broadcast_to(batch.beliefs[:, :1], batch.beliefs.shape))
     # a car that estimates needs all four pairs, and so does a scenario with another true pair
     with pytest.raises(ValueError, match="lacks theta pair"):
-        run_scenarios([Scenario(tuple(x0[0]), theta=("a", "na"), empathy=("e", "complete"))], ZeroValues())
+        run_scenarios(
+            [Scenario(tuple(x0[0]), theta=("a", "na"), empathy=("e", "complete"))], ZeroValues(), decision_rule="value"
+        )
     with pytest.raises(ValueError, match=r"lacks theta pair.*'a_a'"):
-        run_scenarios([Scenario(tuple(x0[0]), theta=("a", "a"), empathy=("complete", "complete"))], ZeroValues())
+        run_scenarios(
+            [Scenario(tuple(x0[0]), theta=("a", "a"), empathy=("complete", "complete"))],
+            ZeroValues(),
+            decision_rule="value",
+        )
 
 
 def test_closed_loop_report_on_tiny_data(tiny_data, trained, tmp_path, capsys) -> None:
     trained.model.save(tmp_path / "a_a.pt")
-    report = closed_loop_report(tiny_data, tmp_path, ("a_a",))["a_a"]
+    report = closed_loop_report(tiny_data, tmp_path, ("a_a",), decision_rule="value")["a_a"]
     test = load_split(tiny_data, "a_a", "test")
     assert report.n_cases == len(test.case_ids) == 2
     for k, case in enumerate(report.cases):
@@ -488,11 +501,12 @@ def test_closed_loop_report_on_tiny_data(tiny_data, trained, tmp_path, capsys) -
     assert report.both <= min(report.same_first, report.within_tolerance)
     # these trajectories stop at 0.5 s: no replay of the equilibrium over the horizon
     assert math.isnan(report.replay_within_tolerance) and math.isnan(report.cases[0].replay_social_value)
-    assert main(["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--theta", "a,a", "--json"]) == 0
+    cl = ["closed-loop", "--decision-rule", "value", "--data", str(tiny_data), "--models", str(tmp_path)]
+    assert main([*cl, "--theta", "a,a", "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)["a_a"]  # strict JSON: NaN is null
     assert printed["n_cases"] == 2 and printed["replay_within_tolerance"] is None
     assert set(printed) == set(report.to_dict()) and set(printed["cases"][0]) == set(report.to_dict()["cases"][0])
-    args = ["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--theta", "a_a", "--dt", "0.1"]
+    args = [*cl, "--theta", "a_a", "--dt", "0.1"]
     assert main(args) == 0
     assert "every 0.1 s" in capsys.readouterr().out
     assert main([*args[:-1], "0.07"]) == 2

@@ -62,7 +62,7 @@ def test_sampling_is_deterministic_per_seed_and_off_the_training_grid():
     assert np.all((a.k >= 1) & (a.k * P.dt <= 1.5 + 1e-9))
     assert np.all(a.x[:, [0, 2]] <= P.zone_exit)
     scenarios, _ = build_scenarios(TINY_EVAL)
-    batch = run_scenarios(scenarios)
+    batch = run_scenarios(scenarios, decision_rule="value")
     for x, k, u in zip(a.x, a.k, a.prev_u, strict=True):
         hit = np.all(batch.states[:, k] == x, axis=1) & np.all(batch.actions[:, k - 1] == u, axis=1)
         assert hit.any()

@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("training.dataset.generate", "generate the Nash data set (certified equilibria) of the θ pairs"),
     "gradients": ("training.dataset.gradients", "value-gradient targets (∇ₓV, not the co-states) of the equilibria"),
     "train": ("training.value_nets.fit", "train the value network of a θ pair on the Nash data set"),
+    "train-costate": ("training.value_nets.costate", 'train the co-state networks (the "costate" decision rule)'),
     "value-report": ("training.value_nets.accuracy", "accuracy of the value networks on the test split"),
     "closed-loop": (
         "training.value_nets.closed_loop",

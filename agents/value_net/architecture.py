@@ -29,6 +29,7 @@ __all__ = [
     "NumpyOps",
     "TorchOps",
     "ValueNetwork",
+    "input_features",
     "model_buffers",
     "stacked_forward",
 ]
@@ -323,6 +324,33 @@ class NumpyOps:
         return np.einsum("pen,penk->pnk", gates, out)
 
 
+def input_features(x, t, buf, ops):
+    """The MLP input z of P stacked models: x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 11).
+
+    The state and time normalised by the buffers ``x_mean``, ``x_scale``, ``t_mean``, ``t_scale``; the zone
+    sigmoids σ(γ(dᵢ − zone_entry(θᵢ))) and σ(γ(dᵢ − zone_exit)) of both cars; the gap d1 − d2 and the gap of
+    constant-speed times to the zone exit (speeds floored at 1 m/s). Every buffer has a leading P axis.
+    """
+    d1, d2 = x[..., 0], x[..., 2]
+    parts = [
+        (x - buf["x_mean"][:, None, :]) / buf["x_scale"][:, None, :],
+        ((t - buf["t_mean"]) / buf["t_scale"])[..., None],
+    ]
+    gam = buf["gamma"]
+    exit_ = buf["zone_exit"]
+    entry = buf["zone_entry"]  # (P, 2)
+    zone = [
+        ops.sigmoid(gam * (d1 - entry[:, 0:1])),
+        ops.sigmoid(gam * (d1 - exit_)),
+        ops.sigmoid(gam * (d2 - entry[:, 1:2])),
+        ops.sigmoid(gam * (d2 - exit_)),
+    ]
+    parts.append(ops.stack(zone, -1))
+    v1, v2 = ops.at_least(x[..., 1], 1.0), ops.at_least(x[..., 3], 1.0)  # a stopped car: finite, large time
+    parts.append(ops.stack([d1 - d2, (exit_ - d1) / v1 - (exit_ - d2) / v2], -1))
+    return ops.concat(parts)
+
+
 def stacked_forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: GameParams, heads: bool = False):
     """Values of P stacked models, written once for torch (``ops=TorchOps``) and numpy (``NumpyOps``).
 
@@ -340,24 +368,8 @@ def stacked_forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: G
     xin, tin = x, t
     if mirror:  # the swapped states too: a mirror model's branch 2 is its branch 1 there (rows n: of the MLP)
         xin, tin = ops.concat_rows([x, x[..., list(SWAP)]]), ops.concat_rows([t, t])
-    d1, d2 = xin[..., 0], xin[..., 2]
-    parts = [
-        (xin - buf["x_mean"][:, None, :]) / buf["x_scale"][:, None, :],
-        ((tin - buf["t_mean"]) / buf["t_scale"])[..., None],
-    ]
-    gam = buf["gamma"]
     exit_ = buf["zone_exit"]
-    entry = buf["zone_entry"]  # (P, 2)
-    zone = [
-        ops.sigmoid(gam * (d1 - entry[:, 0:1])),
-        ops.sigmoid(gam * (d1 - exit_)),
-        ops.sigmoid(gam * (d2 - entry[:, 1:2])),
-        ops.sigmoid(gam * (d2 - exit_)),
-    ]
-    parts.append(ops.stack(zone, -1))
-    v1, v2 = ops.at_least(xin[..., 1], 1.0), ops.at_least(xin[..., 3], 1.0)  # a stopped car: finite, large time
-    parts.append(ops.stack([d1 - d2, (exit_ - d1) / v1 - (exit_ - d2) / v2], -1))
-    h = ops.experts_in(ops.concat(parts), e)
+    h = ops.experts_in(input_features(xin, tin, buf, ops), e)
     n_layers = len(weights)
     for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
         h = ops.affine(h, w, b)

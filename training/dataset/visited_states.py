@@ -159,7 +159,9 @@ def query_states(
 
     vs = default_value_set() if value_set is None else value_set
     scenarios, labels = build_scenarios(config.evaluation)
-    batch = run_scenarios(scenarios, vs, grid=config.evaluation.action_grid, epsilon=config.evaluation.epsilon)
+    batch = run_scenarios(
+        scenarios, vs, grid=config.evaluation.action_grid, epsilon=config.evaluation.epsilon, decision_rule="value"
+    )
     k_max = min(round(config.t_max / params.dt + 1e-9), params.n_steps - 1)
     ks = np.arange(1, k_max + 1)
     x = batch.states[:, ks]  # (S, K, 4)

@@ -18,17 +18,28 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.decision import DECISION_RULES, DEFAULT_DECISION_RULE, check_decision_rule
 from agents.hypotheses import EMPATHY_PAIRS, PRIOR_NAMES, empathy_pair
 from agents.q_values import check_grid
 from agents.rollout import Scenario
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, parse_theta_pair
 
-__all__ = ["PRESETS", "REWARD_MODES", "WRONG", "EvalConfig", "add_run_flags", "build_scenarios", "grid"]
+__all__ = [
+    "PRESETS",
+    "REWARD_MODES",
+    "WRONG",
+    "EvalConfig",
+    "add_run_flags",
+    "build_scenarios",
+    "grid",
+    "rule_runs",
+]
 
 REWARD_MODES = ("integrated", "sampled")
 """Reward modes of every social value, the study's headline first: "sampled" pays dt·f(x_k, u_k) per step (the
@@ -74,6 +85,11 @@ class EvalConfig:
     """Shipped value-network seeds (:func:`agents.value_net.seed_model_dir`; 0 = the default set)."""
     models: str | None = None
     """Directory of value networks ``<pair>.pt`` used instead of the shipped set (needs a single seed, its label)."""
+    decision_rule: str = DEFAULT_DECISION_RULE
+    """How the cars act (:mod:`agents.decision`): ``"costate"`` (clip(λ̂[v]/2) of the co-state networks, continuous
+    actions) or ``"value"`` (the paper's argmax over ``action_grid`` of dt·f + V̂(x⁺))."""
+    costate_models: str | None = None
+    """Directory of co-state networks ``<pair>.pt`` used instead of the shipped set (needs a single seed)."""
     d_values: tuple[float, ...] = (15.0, 16.0, 17.0, 18.0, 19.0, 20.0)
     """Initial positions [m] of both cars; x0 runs over d_values² × speeds."""
     speeds: tuple[float, ...] = (DEFAULT_PARAMS.v0,)
@@ -120,6 +136,9 @@ class EvalConfig:
         seeds = _unique("seeds", self.seeds)
         if not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) and s >= 0 for s in seeds):
             raise ValueError(f"seeds must be non-negative integers (got {list(seeds)!r})")
+        check_decision_rule(self.decision_rule)
+        if self.costate_models is not None and len(seeds) != 1:
+            raise ValueError(f"costate_models (a network directory) needs a single seed (got seeds {list(seeds)!r})")
         if self.models is not None and len(seeds) != 1:
             raise ValueError(f"models (a network directory) needs a single seed (got seeds {list(seeds)!r})")
         d_values = _unique("d_values", _numbers("d_values", self.d_values))
@@ -263,10 +282,28 @@ def build_scenarios(
     return scenarios, labels
 
 
+def rule_runs(choice: str, out: str | Path) -> list[tuple[str, Path]]:
+    """(decision rule, output directory) of each run of a ``--decision-rule`` choice (a rule or ``both``): the
+    default rule's run fills ``out``; with both rules the other one goes to ``<out>/<rule>``."""
+    if choice == "both":
+        rules = (DEFAULT_DECISION_RULE, *[r for r in DECISION_RULES if r != DEFAULT_DECISION_RULE])
+        return [(r, Path(out) if r == DEFAULT_DECISION_RULE else Path(out) / r) for r in rules]
+    return [(check_decision_rule(choice), Path(out))]
+
+
 def add_run_flags(
     parser: Any, default_out: str, kind: str, quick_help: str, progress_help: str = "no progress bar"
 ) -> None:
-    """The flags ``evaluate`` and ``study`` share: ``--out``, ``--force``, ``--quick``, ``--no-progress``."""
+    """The flags ``evaluate`` and ``study`` share: ``--out``, ``--force``, ``--quick``, ``--no-progress``,
+    ``--decision-rule``."""
+    parser.add_argument(
+        "--decision-rule",
+        choices=(*DECISION_RULES, "both"),
+        default="both",
+        help=f"how the cars act: costate (clip(λ̂[v]/2) of the co-state networks, the equilibrium's own control), "
+        f"value (the paper's argmax over the grid of dt·f + V̂(x⁺)), or both: the {DEFAULT_DECISION_RULE} run in "
+        "--out, the other in <out>/value (default: both)",
+    )
     parser.add_argument("--out", default=default_out, help=f"output directory (default: {default_out})")
     parser.add_argument(
         "--force", action="store_true", help=f"write into a non-empty directory no {kind} wrote (nothing removed)"

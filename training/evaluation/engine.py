@@ -31,14 +31,14 @@ from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
 from training.evaluation.config import REWARD_MODES, WRONG, EvalConfig, build_scenarios, grid
 from training.pool import run_pool
 
-__all__ = ["Outcomes", "load_networks", "run", "run_task", "tasks"]
+__all__ = ["Outcomes", "load_costate_networks", "load_networks", "rule_networks", "run", "run_task", "tasks"]
 
 SECONDS_PER_STEP = {"rollout": 3.4e-5, "closed_loop": 4e-3}
 """Measured cost [s] of one scenario-step of a rollout (shared states deduplicated) and of one step of a
 closed-loop θ pair (36 x0 × 151 actions), to start the longest tasks first."""
 
-_NETWORKS: dict[tuple[int, str | None], Any] = {}
-"""Value networks a process has loaded, by (seed, directory)."""
+_NETWORKS: dict[tuple[int, str | None, str], Any] = {}
+"""Networks a process has loaded, by (seed, directory, decision rule)."""
 
 
 def load_networks(seed: int = 0, models: str | Path | None = None) -> Any:
@@ -65,10 +65,32 @@ def load_networks(seed: int = 0, models: str | Path | None = None) -> Any:
         raise ValueError(f"{where}: the value networks do not load ({first_line})") from err
 
 
-def _networks(seed: int, models: str | None) -> Any:
-    if (seed, models) not in _NETWORKS:
-        _NETWORKS[(seed, models)] = load_networks(seed, models)
-    return _NETWORKS[(seed, models)]
+def load_costate_networks(seed: int = 0, models: str | Path | None = None) -> Any:
+    """The co-state networks of every θ pair: from directory ``models``, else the shipped set of ``seed``; a
+    directory that lacks one or does not load is a ValueError naming it (the ``--costate-models`` flag)."""
+    from agents.costate_net import load_costate_models
+
+    try:
+        return load_costate_models(seed=seed) if models is None else load_costate_models(directory=models)
+    except (OSError, ValueError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
+        where = f"seed {seed}" if models is None else f"--costate-models {models}"
+        first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"{where}: the co-state networks do not load ({first_line})") from err
+
+
+def _networks(seed: int, models: str | None, rule: str = "value") -> Any:
+    key = (seed, models, rule)
+    if key not in _NETWORKS:
+        load = load_networks if rule == "value" else load_costate_networks
+        _NETWORKS[key] = load(seed, models)
+    return _NETWORKS[key]
+
+
+def rule_networks(config: EvalConfig, seed: int) -> Any:
+    """The networks the run's decision rule acts with for network seed ``seed`` (values or co-states)."""
+    if config.decision_rule == "value":
+        return _networks(seed, config.models)
+    return _networks(seed, config.costate_models, "costate")
 
 
 def _rollout(task: dict[str, Any]) -> dict[str, Any]:
@@ -77,13 +99,20 @@ def _rollout(task: dict[str, Any]) -> dict[str, Any]:
 
     config: EvalConfig = task["config"]
     scenarios, _ = build_scenarios(config, task["settings"], task["dt"])
-    value_set = task.get("value_set")
-    if value_set is None:
-        value_set = _networks(task["seed"], config.models)
-    params = replace(getattr(value_set, "params", None) or DEFAULT_PARAMS, dt=task["dt"])  # the networks' game
+    nets = task.get("networks")
+    if nets is None:
+        nets = rule_networks(config, task["seed"])
+    params = replace(getattr(nets, "params", None) or DEFAULT_PARAMS, dt=task["dt"])  # the networks' game
+    key = "value_set" if config.decision_rule == "value" else "costate_set"
     t0 = time.perf_counter()
     batch = run_scenarios(
-        scenarios, value_set, config.action_grid, config.epsilon, params, progress=task.get("bar", False)
+        scenarios,
+        grid=config.action_grid,
+        epsilon=config.epsilon,
+        params=params,
+        progress=task.get("bar", False),
+        decision_rule=config.decision_rule,
+        **{key: nets},
     )
     first = first_to_zone(np.arange(params.n_steps + 1) * params.dt, batch.states, params)
     n = len(config.x0(task["dt"]))
@@ -112,13 +141,17 @@ def _rollout(task: dict[str, Any]) -> dict[str, Any]:
 
 def _closed_loop(task: dict[str, Any]) -> dict[str, Any]:
     """The closed-loop check of one seed, ΔT and θ pair under both reward modes (rows of ``closed_loop``)."""
+    from agents.costate_net import costate_model_dir
     from agents.value_net import seed_model_dir
     from training.value_nets.closed_loop import closed_loop_reports
 
     config: EvalConfig = task["config"]
     t0 = time.perf_counter()
+    value_rule = config.decision_rule == "value"
     reports = closed_loop_reports(
-        models=seed_model_dir(task["seed"]),
+        models=seed_model_dir(task["seed"]) if value_rule else None,
+        costate_models=None if value_rule else costate_model_dir(task["seed"]),
+        decision_rule=config.decision_rule,
         thetas=(task["theta"],),
         params=replace(DEFAULT_PARAMS, dt=task["dt"]),
         grid=grid(DEFAULT_PARAMS.u_min, DEFAULT_PARAMS.u_max, config.closed_loop_grid_step),
@@ -187,24 +220,25 @@ class Outcomes:
 
 def run(
     config: EvalConfig,
-    value_set: Any = None,
+    networks: Any = None,
     keep_batch: bool = False,
     bar: bool = False,
     on_result: Callable[[dict[str, Any]], None] | None = None,
 ) -> Outcomes:
     """Run every task of ``config`` (``config.workers`` processes) and gather the outcomes in task order.
 
-    ``value_set``: the networks of every rollout instead of the seeds' (in this process only, ``workers=1``).
+    ``networks``: the value set (rule "value") or co-state set ("costate") of every rollout instead of the seeds'
+    (in this process only, ``workers=1``).
     ``keep_batch``: one batch per (seed, ΔT), kept in ``Outcomes.batches``. ``bar``: a progress bar over the
     steps of an in-process batch. ``on_result(outcome)`` is called as each task finishes.
     """
-    if value_set is not None and config.workers != 1:
-        raise ValueError("a value_set object runs in this process only: give workers=1")
+    if networks is not None and config.workers != 1:
+        raise ValueError("a networks object runs in this process only: give workers=1")
     todo = tasks(config, keep_batch)
     for t in todo:
         t["bar"] = bar and config.workers == 1
-        if value_set is not None and t["kind"] == "rollout":
-            t["value_set"] = value_set
+        if networks is not None and t["kind"] == "rollout":
+            t["networks"] = networks
     results: list[dict[str, Any] | None] = [None] * len(todo)
 
     def record(index: int, outcome: dict[str, Any]) -> None:

@@ -45,7 +45,7 @@ from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, THETA_P
 from training.errors import CLIError
 from training.evaluation import engine
 from training.evaluation.analysis import summarise
-from training.evaluation.config import EvalConfig, add_run_flags, build_scenarios
+from training.evaluation.config import EvalConfig, add_run_flags, build_scenarios, rule_runs
 from training.evaluation.stats import paired_comparison
 from training.evaluation.store import EPISODE_FILES, EVALUATE, EvalResult, OutputDir
 
@@ -99,13 +99,15 @@ def evaluate(
     value_set: Any = None,
     progress: bool = True,
     force: bool = False,
+    costate_set: Any = None,
 ) -> EvalResult:
     """Run the sweep of ``config``; write the outputs into ``out`` unless it is None.
 
-    ``config`` has one network set and one initial speed (episodes are rows per (d1, d2)). ``value_set``
-    defaults to the networks of ``config``. ``out`` is checked before any work (a file, or a non-empty
-    directory no evaluation wrote without ``force``, is refused; an unwritable one too) and locked for the
-    run; the files of the previous run there that this run did not write are removed (``result.removed``).
+    ``config`` has one network set and one initial speed (episodes are rows per (d1, d2)). ``value_set`` (rule
+    "value") or ``costate_set`` (rule "costate") defaults to the networks of ``config``. ``out`` is checked before
+    any work (a file, or a non-empty directory no evaluation wrote without ``force``, is refused; an unwritable one
+    too) and locked for the run; the files of the previous run there that this run did not write are removed
+    (``result.removed``).
     """
     if len(config.seeds) != 1 or len(config.speeds) != 1 or config.h3_dts or config.closed_loop_dts:
         raise ValueError(
@@ -115,11 +117,14 @@ def evaluate(
         )
     t0 = time.perf_counter()
     directory = OutputDir(out, EVALUATE, force) if out is not None else None
-    if value_set is None:
-        value_set = load_models(config)
+    nets = value_set if config.decision_rule == "value" else costate_set
+    if nets is None:
+        nets = engine.rule_networks(config, config.seeds[0])
+    if config.decision_rule == "value":
+        value_set = nets
     t_load = time.perf_counter()
     with directory or contextlib.nullcontext():
-        outcomes = engine.run(replace(config, workers=1), value_set=value_set, keep_batch=True, bar=progress)
+        outcomes = engine.run(replace(config, workers=1), networks=nets, keep_batch=True, bar=progress)
         batch = outcomes.batches[(config.seeds[0], config.dt)]
         rows = episode_rows(batch, build_scenarios(config)[1])
         result = EvalResult(config, batch, rows, summarise(rows, config))
@@ -195,7 +200,7 @@ def _prior_name(value: str) -> str:
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
     """The :class:`EvalConfig` of the command line's flags; bad values are a one-line CLIError naming the flag."""
-    kwargs: dict[str, Any] = {"models": args.models, "plots": not args.no_plots}
+    kwargs: dict[str, Any] = {"models": args.models, "costate_models": args.costate_models, "plots": not args.no_plots}
     if args.seed is not None:
         if args.models is not None:
             raise CLIError("--seed and --models both name the value networks; give one of them")
@@ -230,11 +235,26 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from training.evaluation.report import evaluation_summary
 
-    result = evaluate(config_from_args(args), out=args.out, progress=not args.no_progress, force=args.force)
-    print("\n".join(evaluation_summary(result)))
-    print(f"wrote {args.out}/ ({', '.join(result.files)})")
-    if result.removed:
-        print(f"removed the previous run's {', '.join(result.removed)}")
+    config = config_from_args(args)
+    runs = rule_runs(args.decision_rule, args.out)
+    for rule, _ in runs:  # every run's networks load before any sweep starts
+        try:
+            engine.rule_networks(replace(config, decision_rule=rule), config.seeds[0])
+        except ValueError as err:
+            raise CLIError(str(err)) from None
+    for rule, out in runs:
+        try:
+            result = evaluate(
+                replace(config, decision_rule=rule), out=out, progress=not args.no_progress, force=args.force
+            )
+        except ValueError as err:
+            raise CLIError(str(err)) from None
+        if len(runs) > 1:
+            print(f"=== decision rule {rule!r} ===")
+        print("\n".join(evaluation_summary(result)))
+        print(f"wrote {out}/ ({', '.join(result.files)})")
+        if result.removed:
+            print(f"removed the previous run's {', '.join(result.removed)}")
     return 0
 
 
@@ -272,6 +292,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--epsilon", metavar="EPS", help="belief mixing weight in [0, 1] (default 0.05)")
     p.add_argument("--models", help="directory of value networks <pair>.pt (default: the shipped ones)")
+    p.add_argument("--costate-models", help="directory of co-state networks <pair>.pt (default: the shipped ones)")
     p.add_argument(
         "--seed", type=int, default=None, help="the shipped network set of this training seed (0: the default set)"
     )

@@ -50,6 +50,13 @@ _MODE_NOTE = {
 }
 
 
+_RULE_WORDS = {
+    "costate": "the equilibrium's own control clip(λ̂[v]/2) of the co-state networks, continuous actions",
+    "value": "the paper's argmax over the grid of dt·f + V̂(x⁺) of the value networks",
+}
+"""How the report names each decision rule."""
+
+
 def verdict(holds: bool | None) -> str:
     """The one wording of a verdict: "holds", "does NOT hold", or "not tested" (None)."""
     return "not tested" if holds is None else ("holds" if holds else "does NOT hold")
@@ -123,6 +130,7 @@ def evaluation_report(result: EvalResult, figures: dict[str, Path]) -> str:
         "",
         f"{len(result.rows)} episodes: x0 on {{{grid}}}² m at v0 = {cfg.v0:g} m/s; "
         f"priors {', '.join(cfg.priors)}; true θ* {', '.join(cfg.thetas)}; empathy settings {', '.join(cfg.empathy)}; "
+        f"decision rule {cfg.decision_rule} ({_RULE_WORDS[cfg.decision_rule]}); "
         f"action grid {list(cfg.action_grid)} m/s²; ε = {cfg.epsilon}. "
         f"Sweep {seconds.get('sweep', float('nan')):.1f} s.",
         "",
@@ -184,7 +192,8 @@ def evaluation_summary(result: EvalResult) -> list[str]:
     s = result.seconds
     family = result.summary["family"]
     lines = [
-        f"{len(result.rows)} episodes: sweep {s['sweep']:.1f} s (models {s['load_models']:.1f} s)",
+        f"{len(result.rows)} episodes, decision rule {result.config.decision_rule}: sweep {s['sweep']:.1f} s "
+        f"(models {s['load_models']:.1f} s)",
         f"verdicts: mean difference with its 95 % CI and Holm-adjusted p over the {family['tests']} tests of H1/H2 "
         f"(α = {family['alpha']:g}); wins/losses/ties are counts",
     ]
@@ -274,7 +283,8 @@ def study_report(result: dict[str, Any], config: EvalConfig, timing: dict[str, f
         f"Written by {which}; every number is in `study.json`, the exact run in `config.json`.",
         "",
         f"- x0: d1, d2 ∈ {{{config.d_values[0]:g}, …, {config.d_values[-1]:g}}} ({len(config.d_values)} values), both "
-        f"cars at {', '.join(f'{v:g}' for v in config.speeds)} m/s: {n_x0} x0 per setting; network seeds "
+        f"cars at {', '.join(f'{v:g}' for v in config.speeds)} m/s: {n_x0} x0 per setting; decision rule "
+        f"{config.decision_rule} ({_RULE_WORDS[config.decision_rule]}); network seeds "
         f"{', '.join(map(str, config.seeds))}; λ = {config.lam}, ε = {config.epsilon}, grid {config.action_grid}.",
         f"- H1/H2 at ΔT = {config.dt:g} s for θ* × prior ∈ {config.settings()}, (e,e) and (ne,ne); H3 at ΔT ∈ "
         f"{result['h3_dts']} s in the two wrong-belief settings (same x0, same seeds).",

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +36,7 @@ from intersection_env.params import DEFAULT_PARAMS
 from training.errors import CLIError
 from training.evaluation import engine
 from training.evaluation.analysis import analyse
-from training.evaluation.config import EvalConfig, add_run_flags
+from training.evaluation.config import EvalConfig, add_run_flags, rule_runs
 from training.evaluation.store import STUDY, OutputDir, network_hashes, versions
 from training.io import strict_json
 
@@ -107,16 +108,26 @@ def _cmd_study(args: argparse.Namespace) -> int:
         config = EvalConfig.preset("quick" if args.quick else "dense", **kwargs)
     except ValueError as err:
         raise CLIError(f"study: {err}") from None
+    from agents.costate_net import costate_model_dir
     from agents.value_net import seed_model_dir
 
+    runs = rule_runs(args.decision_rule, args.out)
     for s in config.seeds:
+        for rule, _ in runs:
+            try:
+                (seed_model_dir if rule == "value" else costate_model_dir)(s)
+            except (ValueError, FileNotFoundError) as err:
+                raise CLIError(f"--seeds: {err}") from None
+    for rule, out in runs:
+        rule_config = replace(config, decision_rule=rule)
         try:
-            seed_model_dir(s)
-        except (ValueError, FileNotFoundError) as err:
-            raise CLIError(f"--seeds: {err}") from None
-    result, timing = study(config, args.out, args.force, progress=not args.no_progress)
-    print(study_summary(result, config))
-    print(f"study took {timing['total']:.1f} s (engine {timing['engine_wall']:.1f} s); wrote {args.out}/")
+            result, timing = study(rule_config, out, args.force, progress=not args.no_progress)
+        except ValueError as err:
+            raise CLIError(str(err)) from None
+        if len(runs) > 1:
+            print(f"=== decision rule {rule!r} ===")
+        print(study_summary(result, rule_config))
+        print(f"study took {timing['total']:.1f} s (engine {timing['engine_wall']:.1f} s); wrote {out}/")
     return 0
 
 

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.decision import DECISION_RULES, check_decision_rule
 from intersection_env.params import AGENTS, DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair
 from training.cli import add_config_arguments, add_theta_argument, config_from_args, option, parse_thetas
 from training.errors import CLIError
@@ -82,6 +83,12 @@ class YardstickOptions:
         choices=BR_ROWS,
     )
     baselines: bool = option(True, "rows of the game-theoretic agents (complete information, e-e, ne-ne)")
+    decision_rules: tuple[str, ...] = option(
+        DECISION_RULES[::-1],
+        "decision rules of the game-theoretic rows: costate (clip(λ̂[v]/2), continuous) and/or value (the paper's "
+        "argmax Q on its grid); the cross-play opponents use the first",
+        choices=DECISION_RULES,
+    )
     cross_play: bool = option(True, "rows of each learned policy against an empathetic / non-empathetic car")
 
 
@@ -267,6 +274,7 @@ def marl_report(
     best_response: str = "learned",
     baselines: bool = True,
     cross_play: bool = True,
+    decision_rules: Sequence[str] = DECISION_RULES[::-1],
 ) -> dict[str, ThetaReport]:
     """The yardstick (module docstring) for the policies saved in ``runs`` (default: the shipped ones).
 
@@ -274,7 +282,12 @@ def marl_report(
     ``"none"``, ``"learned"`` (the replayed equilibrium and each learned policy on both cars) or ``"all"``.
     ``runs`` given: every run must have been trained for one of ``thetas`` (``ValueError`` naming the run and
     its θ otherwise: a run asked for is never left out silently); the shipped ones are picked by ``thetas``.
+    ``decision_rules``: the rules of the game-theoretic rows (each row's label names it); the cross-play opponents
+    act by the first.
     """
+    rules = tuple(check_decision_rule(r) for r in decision_rules)
+    if not rules:
+        raise ValueError(f"decision_rules must name at least one of {', '.join(DECISION_RULES)}")
     if best_response not in BR_ROWS:
         raise ValueError(f"unknown best_response {best_response!r}; accepted: {', '.join(BR_ROWS)}")
     br_main, br_all = best_response != "none", best_response == "all"
@@ -312,13 +325,14 @@ def marl_report(
             }
             names_ = tuple(theta.split("_"))
             scen = [Scenario(tuple(x), theta=names_, empathy=emp) for emp in pairs.values() for x in ref["x0"]]
-            batch = run_scenarios(scen, params=params)
             k = len(ref["x0"])
-            for j, label in enumerate(pairs):
-                sl = slice(j * k, (j + 1) * k)
-                rep.rows.append(
-                    row_metrics(label, ref, batch.values[sl], batch.states[sl], batch.actions[sl], th, params, br_all)
-                )
+            for rule in rules:
+                batch = run_scenarios(scen, params=params, decision_rule=rule)
+                for j, label in enumerate(pairs):
+                    sl = slice(j * k, (j + 1) * k)
+                    values, states, actions = batch.values[sl], batch.states[sl], batch.actions[sl]
+                    tag = f"{label} [{rule}]"
+                    rep.rows.append(row_metrics(tag, ref, values, states, actions, th, params, br_all))
         for label, policy in policies:
             if policy.config.theta != theta:
                 continue
@@ -332,7 +346,9 @@ def marl_report(
                 for kind in ("e", "ne"):
                     for seat in (0, 1):
                         learned = policy.for_agent(AGENTS[seat])
-                        other = make_opponent(kind, AGENTS[1 - seat], own[1 - seat], own[seat], params=params)
+                        other = make_opponent(
+                            kind, AGENTS[1 - seat], own[1 - seat], own[seat], params=params, decision_rule=rules[0]
+                        )
                         pols = [learned, other] if seat == 0 else [other, learned]
                         tag = f"{label} vs {kind}" if seat == 0 else f"{kind} vs {label}"
                         res = _play(pols, ref["x0"], th, params)

@@ -167,6 +167,9 @@ class ValueReportConfig(ModelSources):
         metavar="DIR",
         shown="the shipped data/visited, data/visited_costate_nets and data/visited_gradient_nets",
     )
+    costate_models: str | None = option(
+        None, "co-state network directory (the second table)", shown="the shipped agents/costate_models"
+    )
 
 
 SHIPPED_VISITED = ("visited", "visited_costate_nets", "visited_gradient_nets")
@@ -274,13 +277,19 @@ def _by_set(m: dict[str, Any]) -> str:
 def _cmd_value_report(args: argparse.Namespace) -> int:
     thetas = parse_thetas(args.theta)
     config = config_from_args(ValueReportConfig, args)
+    from training.value_nets.costate import costate_report
+
     try:
         report = value_report(config.data, config.models, thetas, visited=config.visited)
+        dirs = default_visited_dirs() if config.visited is None else [Path(v) for v in config.visited]
+        costates = costate_report(config.data, config.costate_models, thetas, dirs)
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from None
     if args.json:
         keys = ("value_rel_mae", "costate_rel_err", "gradient_rel_err", "gradient_costate_gap")
         table = {k: {m: getattr(r, m) for m in keys} | (r.visited or {}) for k, r in report.items()}
+        for k, row in costates.items():
+            table[k]["costate_nets"] = row
         print(strict_json(table))
         return 0
     print(
@@ -343,7 +352,39 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
             "targets: visited value <= 5 %, Q agreement >= 95 % (triples whose exact best and second Q differ > 0.1),"
         )
         print("random x0 <= 3 %; Q regret: exact Q lost by the network's choice on those triples")
+    _print_costates(costates)
     return 0
+
+
+def _print_costates(costates: dict[str, dict[str, Any]]) -> None:
+    """The co-state networks' table of ``value-report``."""
+    from training.value_nets.costate import CONTROL_TOLERANCE, COSTATE_TARGETS
+
+    print()
+    print(
+        "Co-state networks (the costate rule's λ̂1[v1], λ̂2[v2]): relative error Σ|λ̂ − λ| / Σ|λ| and the share of "
+        f"(state, car) pairs whose action clip(λ̂/2) is within {CONTROL_TOLERANCE:g} m/s² of the equilibrium's"
+    )
+    print(
+        f"{'theta':7s} {'test points':>11s} {'rel err':>8s} {'(no ties)':>9s} {'action ok':>9s} | {'visited':>7s} "
+        f"{'rel err':>8s} {'action ok':>9s} {'action MAE':>10s}  target"
+    )
+    for theta, r in costates.items():
+        vis = (
+            f"{r['visited_n']:7d} {100 * r['visited_rel_err']:7.2f}% {100 * r['visited_control_share']:8.1f}% "
+            f"{r['visited_control_mae']:10.3f}"
+            if "visited_n" in r
+            else f"{'-':>7s}"
+        )
+        print(
+            f"{theta:7s} {r['test_n']:11d} {100 * r['test_rel_err']:7.2f}% {100 * r['test_excl_ties_rel_err']:8.2f}% "
+            f"{100 * r['test_control_share']:8.1f}% | {vis}  {'met   ' if r['meets_targets'] else 'MISSED'}"
+        )
+    print(
+        f"targets: test <= {100 * COSTATE_TARGETS['test_rel_err']:.0f} %, visited (pooled) <= "
+        f"{100 * COSTATE_TARGETS['visited_rel_err']:.0f} %, action within {CONTROL_TOLERANCE:g} m/s² at >= "
+        f"{100 * COSTATE_TARGETS['visited_control_share']:.0f} % of visited (state, car) pairs"
+    )
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from agents.decision import DECISION_RULES, DEFAULT_DECISION_RULE
 from agents.q_values import DEFAULT_GRID
 from intersection_env.game import REWARD_MODES, first_to_zone, symmetric_tie
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
@@ -57,6 +58,13 @@ class ClosedLoopConfig(ModelSources):
         "env's separates the networks' error from the env's discretisation",
         type=positive_float,
     )
+    decision_rule: str = option(
+        DEFAULT_DECISION_RULE,
+        "how the cars act: costate, clip(λ̂[v]/2) of the co-state networks (continuous actions); value, argmax over "
+        "the grid of dt·f + V̂(x⁺) (the paper's)",
+        choices=DECISION_RULES,
+    )
+    costate_models: str | None = option(None, "co-state network directory", shown="the shipped agents/costate_models")
     reward: str = option(
         "sampled",
         "how the closed loop and the replay are paid: sampled, the env's (the running reward at each step's "
@@ -162,6 +170,8 @@ def closed_loop_report(
     tolerance: float = 0.05,
     grid: tuple[float, ...] = DEFAULT_GRID,
     reward_mode: str = "sampled",
+    decision_rule: str = DEFAULT_DECISION_RULE,
+    costate_models: str | Path | None = None,
 ) -> dict[str, ClosedLoopReport]:
     """Closed-loop argmax-Q play vs the BVP equilibria of the test split (the paper's Fig. 4e,f).
 
@@ -179,7 +189,9 @@ def closed_loop_report(
     floor: the env sums the collision term at the step starts only, and its sigmoid edges (~6 ms) are
     far shorter than 0.05 s, so even the exact equilibrium is paid a few per cent more or less.
     """
-    return closed_loop_reports(data, models, thetas, params, tolerance, grid, (reward_mode,))[reward_mode]
+    return closed_loop_reports(
+        data, models, thetas, params, tolerance, grid, (reward_mode,), decision_rule, costate_models
+    )[reward_mode]
 
 
 def closed_loop_reports(
@@ -190,9 +202,15 @@ def closed_loop_reports(
     tolerance: float = 0.05,
     grid: tuple[float, ...] = DEFAULT_GRID,
     reward_modes: tuple[str, ...] = ("sampled", "integrated"),
+    decision_rule: str = DEFAULT_DECISION_RULE,
+    costate_models: str | Path | None = None,
 ) -> dict[str, dict[str, ClosedLoopReport]]:
     """:func:`closed_loop_report` under each of ``reward_modes`` from one closed-loop run per θ pair:
-    {reward mode: {θ pair: report}} (the engine pays every episode both ways)."""
+    {reward mode: {θ pair: report}} (the engine pays every episode both ways). ``decision_rule`` "value" plays
+    argmax Q on ``grid`` with the value networks of ``models``; "costate" plays clip(λ̂[v]/2) (continuous) with the
+    co-state networks of ``costate_models`` (default the shipped ones)."""
+    from agents.costate_net import load_costate_models
+    from agents.decision import check_decision_rule
     from agents.value_net import load_value_models
     from intersection_env.game import check_reward_mode
     from training.dataset.format import load_manifest, load_split
@@ -204,7 +222,11 @@ def closed_loop_reports(
 
     thetas = theta_names(thetas)
     manifest = load_manifest(data, params)
-    value_set = load_value_models(thetas, models, params)
+    check_decision_rule(decision_rule)
+    if decision_rule == "value":
+        sets = {"value_set": load_value_models(thetas, models, params)}
+    else:
+        sets = {"costate_set": load_costate_models(thetas, costate_models, params)}
     times = np.arange(params.n_steps + 1) * params.dt
     out: dict[str, dict[str, ClosedLoopReport]] = {mode: {} for mode in reward_modes}
     for theta in thetas:
@@ -216,7 +238,9 @@ def closed_loop_reports(
         th1, th2 = theta.split("_")
         scenarios = [Scenario(tuple(x0), theta=(th1, th2), empathy=("complete", "complete")) for x0 in test.x0]
         # the cars see exact states: this checks the networks, not the env's float32 observations
-        batch = run_scenarios(scenarios, value_set, grid, params=params, observation_dtype=np.float64)
+        batch = run_scenarios(
+            scenarios, grid=grid, params=params, observation_dtype=np.float64, decision_rule=decision_rule, **sets
+        )
         cl_first = first_to_zone(times, batch.states, params)
         # symmetric ties: both mirror equilibria are equally valid, see value_report
         tie = symmetric_tie(test.x0, th)
@@ -293,6 +317,8 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
             tolerance=config.tolerance,
             grid=config.grid,
             reward_mode=config.reward,
+            decision_rule=config.decision_rule,
+            costate_models=config.costate_models,
         )
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from None
@@ -305,9 +331,10 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
     if len(values) > 8:
         grid = f"{len(values)} values {min(values):g}…{max(values):g}"
     dt = config.dt
+    how = f"argmax Q on the grid {grid}" if config.decision_rule == "value" else "clip(λ̂[v]/2) of the co-state nets"
     print(
-        f"Closed loop (both cars argmax Q every {dt:g} s, true θ, grid {grid}, {config.reward} rewards) vs BVP "
-        f"equilibria, test split of {config.data}"
+        f"Closed loop (both cars {how} every {dt:g} s, true θ, {config.reward} rewards; rule "
+        f"{config.decision_rule}) vs BVP equilibria, test split of {config.data}"
     )
     print(
         f"{'theta':7s} {'cases':>5s} {'same first':>10s} {f'|gap|<={tol:g}%':>11s} {'both':>6s} "

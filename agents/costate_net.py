@@ -1,0 +1,341 @@
+"""Co-state networks λ̂ᵢ[vᵢ](x, t; θ): each car's own-speed co-state of the open-loop equilibrium, per θ pair.
+
+The equilibrium's control is the Hamiltonian maximiser against the other car's plan, uᵢ = clip(λᵢ[vᵢ]/2, u_min,
+u_max), so these two entries are all the ``"costate"`` decision rule and its likelihood read. Architecture, with
+the value networks' input features z(x, t) (:func:`agents.value_net.input_features`)::
+
+    λ̂ᵢ = λ_free,i + (1 − p1)(1 − p2) · sᵢ · [w · r_i^(1) + (1 − w) · r_i^(2)],    w = σ(ℓ)
+
+- λ_free,i is the co-state of the car alone (:func:`intersection_env.game.free_costate_core`), exact once either
+  car has passed the zone (pᵢ = σ(γ(dᵢ − zone_exit)), the collision term is then zero for the rest of the game);
+- r^(b) are the two equilibrium branches' residuals (b = 1: car 1 reaches the zone first, b = 2: car 2 first) and
+  ℓ the logit of "branch 1 is the game's selection": one tanh MLP fc11-(fc{hidden}-tanh)×depth-fc5 on z;
+- sᵢ is each car's residual scale (a buffer fitted to the training data).
+
+The forward pass is written once (:func:`costate_forward`) for torch (training) and numpy (float64 inference of
+:class:`CostateModelSet`, all θ pairs in one call). Files ``<theta>.pt`` hold plain tensors and a JSON metadata
+string, read with ``torch.load(weights_only=True)``; the shipped sets are ``agents/costate_models`` (seed 0) and
+``agents/costate_models/seed<k>``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+import pickle
+from collections.abc import Iterable, Sequence
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike, NDArray
+from torch import nn
+
+from agents.atomic import atomic_write
+from agents.value_net.architecture import NumpyOps, TorchOps, input_features
+from intersection_env.game import free_costate_core
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
+
+__all__ = [
+    "COSTATE_FORMAT",
+    "COSTATE_MODEL_DIR",
+    "CostateModelSet",
+    "CostateNetwork",
+    "costate_forward",
+    "costate_model_dir",
+    "load_costate_models",
+]
+
+COSTATE_FORMAT = ("intersection-costate-net", 1)
+"""(format name, version) of a co-state network file."""
+COSTATE_MODEL_DIR = Path(str(resources.files("agents") / "costate_models")).resolve()
+"""Directory of the shipped co-state networks of seed 0 (``agents/costate_models``)."""
+
+_MAX_WIDTH = 1024
+"""Largest hidden width / depth a file may declare (sizes read from files are bounded)."""
+_MAX_DEPTH = 16
+
+
+def costate_forward(weights, biases, buf, x, t, ops, params: GameParams, heads: bool = False):
+    """Own-speed co-states (λ̂1[v1], λ̂2[v2]) of P stacked networks: x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2).
+
+    ``weights[l]`` (P, fan_in, fan_out), ``biases[l]`` (P, 1, fan_out); every buffer has a leading P axis. With
+    ``heads``: both branches' co-states (P, N, branch, 2) and the branch-1 logit (P, N) instead.
+    """
+    h = input_features(x, t, buf, ops)
+    n_layers = len(weights)
+    for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
+        h = h @ w + b
+        if k < n_layers - 1:
+            h = ops.tanh(h)
+    exit_ = buf["zone_exit"]
+    gate = (1.0 - ops.sigmoid(buf["kappa"] * (x[..., 0] - exit_))) * (
+        1.0 - ops.sigmoid(buf["kappa"] * (x[..., 2] - exit_))
+    )
+    tau = params.horizon - t
+    free = ops.stack(
+        [free_costate_core(x[..., 1], tau, params, ops.clip), free_costate_core(x[..., 3], tau, params, ops.clip)], -1
+    )  # (P, N, 2)
+    scale = buf["lam_scale"][:, None, :]  # (P, 1, 2)
+    logit = h[..., 4]
+    if heads:
+        r = ops.stack([h[..., 0:2], h[..., 2:4]], -2)  # (P, N, branch, 2)
+        return free[..., None, :] + (gate[..., None] * scale)[..., None, :] * r, logit
+    w = ops.sigmoid(logit)[..., None]
+    return free + gate[..., None] * scale * (w * h[..., 0:2] + (1.0 - w) * h[..., 2:4])
+
+
+def _buffers(theta: tuple[float, float], params: GameParams, norm: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """The constant tensors of one network (no leading axis), float32."""
+
+    def f32(v: Any) -> torch.Tensor:
+        return torch.tensor(np.atleast_1d(np.asarray(v, dtype=np.float64)), dtype=torch.float32)
+
+    return {
+        "x_mean": f32(norm["x_mean"]),
+        "x_scale": f32(norm["x_scale"]),
+        "t_mean": f32(norm["t_mean"]),
+        "t_scale": f32(norm["t_scale"]),
+        "lam_scale": f32(norm["lam_scale"]),
+        "gamma": f32(params.sigmoid_sharpness),
+        "kappa": f32(params.sigmoid_sharpness),
+        "zone_exit": f32(params.zone_exit),
+        "zone_entry": f32([params.zone_entry(theta[0]), params.zone_entry(theta[1])]),
+    }
+
+
+DEFAULT_NORM: dict[str, Any] = {
+    "x_mean": [25.0, 18.0, 25.0, 18.0],
+    "x_scale": [10.0, 5.0, 10.0, 5.0],
+    "t_mean": 1.5,
+    "t_scale": 1.0,
+    "lam_scale": [1.0, 1.0],
+}
+"""Normalisation of an untrained network (training fits its own: :mod:`training.value_nets.costate`)."""
+
+
+class CostateNetwork(nn.Module):
+    """Torch module of one θ pair's co-state network: ``forward(x (N, 4), t (N,)) -> (N, 2)`` = (λ̂1[v1], λ̂2[v2]).
+
+    Parameters
+    ----------
+    theta : (θ1, θ2)
+        Aggressiveness of both cars (the zone features).
+    params : GameParams
+        Game constants (zones, γ, the free co-state).
+    hidden, depth : int
+        Width and number of the hidden tanh layers.
+    norm : dict, optional
+        ``x_mean`` (4,), ``x_scale`` (4,), ``t_mean``, ``t_scale``, ``lam_scale`` (2,); default :data:`DEFAULT_NORM`.
+    generator : torch.Generator, optional
+        Source of the initial weights (Glorot-uniform, zero biases).
+    """
+
+    n_inputs = 11
+    n_outputs = 5
+
+    def __init__(
+        self,
+        theta: tuple[float, float],
+        params: GameParams = DEFAULT_PARAMS,
+        hidden: int = 64,
+        depth: int = 3,
+        norm: dict[str, Any] | None = None,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        if not (0 < int(hidden) <= _MAX_WIDTH and 0 < int(depth) <= _MAX_DEPTH):
+            raise ValueError(f"hidden must be in 1..{_MAX_WIDTH} and depth in 1..{_MAX_DEPTH} (got {hidden}, {depth})")
+        self.theta = (float(theta[0]), float(theta[1]))
+        self.params = params
+        self.hidden, self.depth = int(hidden), int(depth)
+        self.norm = {**DEFAULT_NORM, **(norm or {})}
+        for name, value in _buffers(self.theta, params, self.norm).items():
+            self.register_buffer(name, value)
+        sizes = [self.n_inputs] + [self.hidden] * self.depth + [self.n_outputs]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in itertools.pairwise(sizes):
+            bound = float(np.sqrt(6.0 / (fan_in + fan_out)))
+            self.weights.append(nn.Parameter((torch.rand(fan_in, fan_out, generator=generator) * 2.0 - 1.0) * bound))
+            self.biases.append(nn.Parameter(torch.zeros(1, fan_out)))
+
+    def _run(self, x: torch.Tensor, t: torch.Tensor, heads: bool = False):
+        buf = {k: v[None] for k, v in self.named_buffers()}
+        out = costate_forward(
+            [w[None] for w in self.weights],
+            [b[None] for b in self.biases],
+            buf,
+            x[None],
+            t[None],
+            TorchOps,
+            self.params,
+            heads,
+        )
+        return (out[0][0], out[1][0]) if heads else out[0]
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """(λ̂1[v1], λ̂2[v2]), shape (N, 2), at states x (N, 4) [m, m/s] and times t (N,) [s]."""
+        return self._run(x, t)
+
+    def branch_costates(self, x: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both branches' co-states (N, branch, 2) and the logit (N,) of branch 1 ("car 1 first") being selected."""
+        return self._run(x, t, heads=True)
+
+    def save(self, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> Path:
+        """Write ``path`` (plain tensors + JSON metadata) atomically; returns it."""
+        path = Path(path)
+        state = {k: v.detach().cpu().clone() for k, v in self.state_dict().items()}
+        meta = {
+            **(metadata or {}),
+            "format": COSTATE_FORMAT[0],
+            "format_version": COSTATE_FORMAT[1],
+            "theta": list(self.theta),
+            "game_params": self.params.to_dict(),
+            "hidden": self.hidden,
+            "depth": self.depth,
+            "normalisation": self.norm,
+            "weights_sha256": _digest(state),
+        }
+        blob = {
+            "format": COSTATE_FORMAT[0],
+            "format_version": COSTATE_FORMAT[1],
+            "metadata": json.dumps(meta),
+            "state": state,
+        }
+        atomic_write(path, lambda fh: torch.save(blob, fh))
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, params: GameParams | None = DEFAULT_PARAMS) -> tuple[CostateNetwork, dict]:
+        """(network, metadata) of a file written by :meth:`save`; ``ValueError`` for a damaged or foreign file or
+        one trained under game constants other than ``params`` (``None``: accept any), ``FileNotFoundError``."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no co-state network at {path}")
+        try:
+            blob = torch.load(path, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as exc:
+            raise ValueError(f"{path} is not a co-state network file of this project (not loaded)") from exc
+        except Exception as exc:  # torch raises several types for damaged archives
+            raise ValueError(f"co-state network file {path} is corrupted or not a model file") from exc
+        if not isinstance(blob, dict) or (blob.get("format"), blob.get("format_version")) != COSTATE_FORMAT:
+            raise ValueError(f"{path} is not a {COSTATE_FORMAT[0]} file of version {COSTATE_FORMAT[1]}")
+        try:
+            meta = json.loads(blob["metadata"])
+            state = blob["state"]
+            stored = GameParams.from_dict(meta["game_params"])
+            net = cls(tuple(meta["theta"]), stored, int(meta["hidden"]), int(meta["depth"]), meta["normalisation"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"co-state network file {path} is corrupted: metadata unreadable ({exc!r})") from None
+        if not isinstance(state, dict) or _digest(state) != meta.get("weights_sha256"):
+            raise ValueError(f"co-state network file {path} is corrupted: weights do not match their SHA-256")
+        if params is not None and params.game_mismatch(stored):
+            raise ValueError(
+                f"co-state network {path} was trained under other game constants {params.game_mismatch(stored)} "
+                "(ours, file's); retrain it with `python -m training train-costate`"
+            )
+        try:
+            net.load_state_dict(state, strict=True)
+        except RuntimeError as exc:
+            raise ValueError(f"co-state network file {path} is corrupted: tensors do not fit its architecture") from exc
+        return net.eval(), meta
+
+
+def _digest(state: dict[str, torch.Tensor]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(state):
+        h.update(k.encode())
+        h.update(state[k].detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+class CostateModelSet:
+    """Co-state networks of several θ pairs evaluated in one batched float64 numpy call (the agents' ``CostateSet``).
+
+    Parameters
+    ----------
+    networks : sequence of (θ-pair name, CostateNetwork)
+        One per θ pair, in the order of axis 0 of :meth:`costates`; all of one width and depth.
+    """
+
+    def __init__(self, networks: Sequence[tuple[str, CostateNetwork]], metadata: Sequence[dict] | None = None) -> None:
+        networks = list(networks)
+        if not networks:
+            raise ValueError("CostateModelSet needs at least one network")
+        names = [n for n, _ in networks]
+        if len(set(names)) != len(names):
+            raise ValueError(f"duplicate theta pairs in CostateModelSet: {names}")
+        first = networks[0][1]
+        for name, net in networks:
+            if tuple(net.theta) != theta_pair(name):
+                raise ValueError(f"network of {name} was built for θ = {net.theta}")
+            if (net.hidden, net.depth) != (first.hidden, first.depth) or net.params.game_mismatch(first.params):
+                raise ValueError("networks of one CostateModelSet must share width, depth and game constants")
+        self.theta_pairs: tuple[str, ...] = tuple(names)
+        self.params: GameParams = first.params
+        self.metadata = list(metadata or [{} for _ in names])
+        with torch.no_grad():
+            nets = [n for _, n in networks]
+            self.weights = [np.stack([n.weights[k].double().numpy() for n in nets]) for k in range(len(first.weights))]
+            self.biases = [np.stack([n.biases[k].double().numpy() for n in nets]) for k in range(len(first.biases))]
+            self.buffers = {
+                k: np.stack([dict(n.named_buffers())[k].double().numpy() for n in nets])
+                for k, _ in first.named_buffers()
+            }
+
+    def __len__(self) -> int:
+        return len(self.theta_pairs)
+
+    def costates(self, x: ArrayLike, t: ArrayLike) -> NDArray[np.float64]:
+        """(λ̂1[v1], λ̂2[v2]) under every θ pair: x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2)."""
+        x = np.asarray(x, dtype=np.float64)
+        t = np.asarray(t, dtype=np.float64)
+        p = len(self.theta_pairs)
+        if x.ndim != 3 or x.shape[0] != p or x.shape[2] != 4:
+            raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {self.theta_pairs}; got {x.shape}")
+        if t.shape != x.shape[:2]:
+            raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
+        return costate_forward(self.weights, self.biases, self.buffers, x, t, NumpyOps, self.params)
+
+
+def costate_model_dir(seed: int = 0) -> Path:
+    """Directory of the shipped co-state networks of training seed ``seed`` (seed 0: ``agents/costate_models``)."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer (got {seed!r})")
+    directory = COSTATE_MODEL_DIR if seed == 0 else COSTATE_MODEL_DIR / f"seed{int(seed)}"
+    if not directory.is_dir():
+        raise FileNotFoundError(f"no shipped co-state networks of seed {seed}: {directory} does not exist")
+    return directory
+
+
+def load_costate_models(
+    names: Iterable[str] = THETA_PAIRS,
+    directory: str | os.PathLike | None = None,
+    params: GameParams | None = DEFAULT_PARAMS,
+    seed: int | None = None,
+) -> CostateModelSet:
+    """The co-state networks of θ pairs ``names`` (default all four) from ``directory`` or the shipped set of
+    ``seed`` (default seed 0); not both."""
+    if seed is not None and directory is not None:
+        raise ValueError("give either directory or seed to load_costate_models, not both")
+    root = Path(directory) if directory is not None else costate_model_dir(seed or 0)
+    nets, metas = [], []
+    for name in names:
+        name = parse_theta_pair(name)[0]
+        path = root / f"{name}.pt"
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"no co-state network for theta pair {name!r}: {path} does not exist "
+                f"(train it with `python -m training train-costate --theta {name} --out {root}`)"
+            )
+        net, meta = CostateNetwork.load(path, params)
+        if tuple(net.theta) != theta_pair(name):
+            raise ValueError(f"{path} holds the network of θ = {net.theta}, not {name}")
+        nets.append((name, net))
+        metas.append(meta)
+    return CostateModelSet(nets, metas)
