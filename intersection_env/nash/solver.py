@@ -415,6 +415,7 @@ def solve_nash(
     params: GameParams = DEFAULT_PARAMS,
     settings: SolverSettings | None = None,
     first: int | None = None,
+    warm_start: tuple[ArrayLike, ArrayLike] | None = None,
 ) -> NashResult:
     """Certified complete-information open-loop Nash equilibrium from ``x0``.
 
@@ -430,6 +431,11 @@ def solve_nash(
         Only equilibria in which car ``first`` reaches the physical zone start first
         (:func:`~intersection_env.game.first_to_zone`); None: any order (the game's selection,
         the largest certified V1 + V2).
+    warm_start : (mesh (m,), BVP state (8, m)), optional
+        An initial guess tried before ``settings.guesses`` (named ``"warm_start"``), e.g. a previous
+        solution shifted in time: mesh increasing from 0 to ``params.horizon`` [s], rows as in
+        :mod:`.bvp` (x, λ1[d1], λ1[v1], λ2[d2], λ2[v2]). If it converges to a certified equilibrium of
+        the order asked for, that is returned and the named guesses are not tried.
 
     Returns
     -------
@@ -446,12 +452,16 @@ def solve_nash(
         raise ValueError(f"theta must be two positive numbers (θ1, θ2); got {theta!r}")
     if first not in (None, 1, 2):
         raise ValueError(f"first must be 1, 2 or None (any order); got {first!r}")
+    warm = None if warm_start is None else _check_warm_start(warm_start, params)
     prob = NashBVP(x0, theta, params)
 
     distinct: list[_Candidate] = []
     candidates: list[dict[str, Any]] = []
-    for name in settings.guesses:
-        mesh, y = initial_guess(name, x0, theta, params, settings)
+    chosen: _Candidate | None = None
+    cert: CertificateResult | None = None
+    names = ("warm_start", *settings.guesses) if warm is not None else settings.guesses
+    for name in names:
+        mesh, y = warm if name == "warm_start" else initial_guess(name, x0, theta, params, settings)
         res, stages = _solve_guess(prob, mesh, y, settings)
         if res is None:
             candidates.append({"guess": name, "converged": False, "stages": stages})
@@ -474,11 +484,20 @@ def solve_nash(
         else:
             distinct.append(cand)
         candidates.append(entry)
+        if name == "warm_start" and cand in distinct:  # a certified warm start ends the search
+            c = certify(cand.control, x0, theta, cand.values, params, settings.certificate)
+            entry.update(
+                certified=c.certified, gains=[float(g) for g in c.gains], tolerance=[float(g) for g in c.tolerance]
+            )
+            if c.certified:
+                chosen, cert = cand, c
+                break
 
     by_guess = {c["guess"]: c for c in candidates}
-    chosen: _Candidate | None = None
-    cert: CertificateResult | None = None
-    for cand in sorted(distinct, key=lambda c: -float(c.values.sum())):
+    ranked = [] if chosen is not None else sorted(distinct, key=lambda c: -float(c.values.sum()))
+    for cand in ranked:
+        if by_guess[cand.guess]["certified"] is not None:  # the warm start, already refused
+            continue
         c = certify(cand.control, x0, theta, cand.values, params, settings.certificate)
         entry = by_guess[cand.guess]
         entry.update(
@@ -547,6 +566,23 @@ def solve_nash(
         result = swap_cars(result)
         result.message += "; symmetric instance: returned as the mirror image with car 1 first"
     return result
+
+
+def _check_warm_start(warm_start: tuple[ArrayLike, ArrayLike], params: GameParams) -> tuple[NDArray, NDArray]:
+    """(mesh (m,), y (8, m)) of a warm start as float arrays, or a ValueError saying what is accepted."""
+    try:
+        mesh, y = (np.asarray(a, dtype=np.float64) for a in warm_start)
+    except (TypeError, ValueError):
+        raise ValueError("warm_start must be a pair (mesh (m,), BVP state (8, m)) of float arrays") from None
+    ok = mesh.ndim == 1 and mesh.size >= 2 and y.shape == (N_BVP, mesh.size) and np.isfinite(y).all()
+    if not ok or np.any(np.diff(mesh) <= 0) or abs(mesh[0]) > 1e-9 or abs(mesh[-1] - params.horizon) > 1e-9:
+        raise ValueError(
+            f"warm_start must be (mesh (m,) strictly increasing from 0 to T = {params.horizon:g} s, finite BVP state "
+            f"({N_BVP}, m)); got mesh shape {mesh.shape} and state shape {y.shape}"
+        )
+    mesh = mesh.copy()
+    mesh[0], mesh[-1] = 0.0, params.horizon  # exactly the interval of the game
+    return mesh, y
 
 
 def _swap_dense(d: dict[str, NDArray[np.float64]]) -> dict[str, NDArray[np.float64]]:
