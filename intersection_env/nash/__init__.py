@@ -3,13 +3,15 @@
 - :mod:`.bvp`: the Pontryagin boundary-value problem with analytic Jacobians;
 - :mod:`.certificate`: best responses by direct transcription (the certificate);
 - :mod:`.solver`: :func:`solve_nash`, guesses, staged meshes, selection, :class:`NashResult`;
-- :mod:`.gradient`: :func:`value_gradient`, ∇ₓV of an equilibrium (not its co-state: the other car reacts).
+- :mod:`.gradient`: :func:`value_gradient`, ∇ₓV of an equilibrium (not its co-state: the other car reacts);
+- :mod:`.receding`: :func:`receding_nash_rollout`, the exact reference car (the equilibrium re-solved every step).
 """
 
 from ..game import first_to_zone  # re-exported: "who goes first" has its home in intersection_env.game
 from .bvp import NashBVP, full_solution
 from .certificate import CertificateResult, CertificateSettings, best_response, certify, grid_objective
 from .gradient import value_gradient
+from .receding import RecedingNashPolicy, RecedingPlanner, RecedingResult, receding_nash_rollout
 from .solver import (
     GUESSES,
     SYMMETRIC_TIES,
@@ -28,6 +30,9 @@ __all__ = [
     "CertificateSettings",
     "NashBVP",
     "NashResult",
+    "RecedingNashPolicy",
+    "RecedingPlanner",
+    "RecedingResult",
     "SolverSettings",
     "best_response",
     "certify",
@@ -35,6 +40,7 @@ __all__ = [
     "full_solution",
     "grid_objective",
     "initial_guess",
+    "receding_nash_rollout",
     "replay_return",
     "solve_nash",
     "swap_cars",
