@@ -488,15 +488,39 @@ def test_closed_loop_report_on_tiny_data(tiny_data, trained, tmp_path, capsys) -
     assert report.both <= min(report.same_first, report.within_tolerance)
     # these trajectories stop at 0.5 s: no replay of the equilibrium over the horizon
     assert math.isnan(report.replay_within_tolerance) and math.isnan(report.cases[0].replay_social_value)
-    assert main(["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--theta", "a,a", "--json"]) == 0
+    args = ["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--theta", "a,a", "--reference", "0"]
+    assert main([*args, "--json"]) == 0
     printed = json.loads(capsys.readouterr().out)["a_a"]  # strict JSON: NaN is null
     assert printed["n_cases"] == 2 and printed["replay_within_tolerance"] is None
     assert set(printed) == set(report.to_dict()) and set(printed["cases"][0]) == set(report.to_dict()["cases"][0])
-    args = ["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--theta", "a_a", "--dt", "0.1"]
+    args = ["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--reference", "0", "--theta", "a_a"]
+    args += ["--dt", "0.1"]
     assert main(args) == 0
     assert "every 0.1 s" in capsys.readouterr().out
     assert main([*args[:-1], "0.07"]) == 2
     assert "whole multiple of dt" in capsys.readouterr().err
+
+
+def test_closed_loop_reference_is_the_receding_nash_rollout_of_the_sampled_x0(tiny_data, trained, tmp_path, capsys):
+    """--reference N: the receding-horizon Nash reference on N evenly spaced test x0, its numbers those of
+    receding_nash_rollout on that x0 (a second call), printed beside the closed loop's on the same x0."""
+    from intersection_env.nash import receding_nash_rollout
+
+    trained.model.save(tmp_path / "a_a.pt")
+    args = ["closed-loop", "--data", str(tiny_data), "--models", str(tmp_path), "--theta", "a_a", "--dt", "0.5"]
+    assert main([*args, "--reference", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)["a_a"]
+    ref, case = out["reference"], out["cases"][0]
+    assert ref["cases"] == [case["case"]] and ref["n_fallbacks"] == 0
+    r = receding_nash_rollout(case["x0"], "a_a", replace(DEFAULT_PARAMS, dt=0.5))
+    assert ref["social_values"] == pytest.approx([r.social_value], rel=1e-9)
+    gap = (r.social_value - case["bvp_social_value"]) / abs(case["bvp_social_value"])
+    assert ref["rel_gaps"] == pytest.approx([gap]) and ref["median_abs_gap"] == pytest.approx(abs(gap))
+    assert ref["within_tolerance"] == float(abs(gap) <= 0.05) and ref["same_first"] == float(r.first == 1)
+    assert ref["rule_median_abs_gap"] == pytest.approx(abs(case["rel_gap"]))
+    assert ref["rule_same_first"] == float(case["closed_loop_first"] == case["bvp_first"])
+    assert main([*args, "--reference", "-1"]) == 2
+    assert capsys.readouterr().err.startswith("error: --reference: must be a whole number >= 0")
 
 
 def test_closed_loop_replay_reference_on_the_shipped_data() -> None:

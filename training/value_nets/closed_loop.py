@@ -39,8 +39,10 @@ __all__ = [
     "ClosedLoopCase",
     "ClosedLoopConfig",
     "ClosedLoopReport",
+    "ReferenceSummary",
     "closed_loop_report",
     "closed_loop_reports",
+    "reference_summaries",
     "register",
 ]
 
@@ -63,10 +65,17 @@ class ClosedLoopConfig(ModelSources):
         "start), or integrated (over each step)",
         choices=REWARD_MODES,
     )
+    reference: int = option(
+        4,
+        "test x0 per θ pair (evenly spaced over the split) also played by the receding-horizon Nash reference, the "
+        "certified equilibrium re-solved every step (about 15 s per x0 at 0.05 s); 0: none",
+    )
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.tolerance) and self.tolerance >= 0):
             raise ValueError(f"tolerance must be a finite number >= 0 (got {self.tolerance})")
+        if not (isinstance(self.reference, int) and self.reference >= 0):
+            raise ValueError(f"reference must be a whole number >= 0 (got {self.reference!r})")
         try:
             replace(DEFAULT_PARAMS, dt=self.dt)  # GameParams is the one judge of a decision step
         except ValueError as err:
@@ -281,6 +290,67 @@ def _closed_loop_summary(
     )
 
 
+@dataclass(frozen=True)
+class ReferenceSummary:
+    """The receding-horizon Nash reference on a sample of one θ pair's test x0, beside the closed loop on the same x0.
+
+    Gaps are relative to the BVP value, paid like the closed loop (same step, same reward mode); shares are fractions.
+    """
+
+    cases: list[str]
+    within_tolerance: float
+    same_first: float
+    median_abs_gap: float
+    rule_within_tolerance: float
+    """The closed loop's share within the tolerance on the same x0."""
+    rule_same_first: float
+    rule_median_abs_gap: float
+    n_fallbacks: int
+    """Steps, over the sample, that applied a previous solution's control (a solve failed)."""
+    seconds: float
+    social_values: list[float] = field(default_factory=list)
+    rel_gaps: list[float] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (the ``reference`` entry of a θ pair in ``--json``)."""
+        return asdict(self)
+
+
+def reference_summaries(
+    report: dict[str, ClosedLoopReport],
+    n: int,
+    params: GameParams = DEFAULT_PARAMS,
+    tolerance: float = 0.05,
+    reward_mode: str = "sampled",
+) -> dict[str, ReferenceSummary]:
+    """The receding-horizon Nash reference (:func:`~intersection_env.nash.receding_nash_rollout`) on ``n`` evenly
+    spaced cases of each θ pair's closed-loop ``report``, paid under ``reward_mode`` at ``params.dt``."""
+    from intersection_env.nash import receding_nash_rollout
+
+    out: dict[str, ReferenceSummary] = {}
+    for theta, rep in report.items() if n > 0 else ():
+        idx = np.unique(np.linspace(0, len(rep.cases) - 1, min(n, len(rep.cases))).round().astype(int))
+        cases = [rep.cases[i] for i in idx]
+        runs = [receding_nash_rollout(c.x0, theta, params) for c in cases]
+        social = np.array([r.social_value if reward_mode == "sampled" else r.social_value_integrated for r in runs])
+        bvp = np.array([c.bvp_social_value for c in cases])
+        gap, rule_gap = (social - bvp) / np.abs(bvp), np.array([c.rel_gap for c in cases])
+        out[theta] = ReferenceSummary(
+            cases=[c.case for c in cases],
+            within_tolerance=float((np.abs(gap) <= tolerance).mean()),
+            same_first=float(np.mean([r.first == c.bvp_first for r, c in zip(runs, cases, strict=True)])),
+            median_abs_gap=float(np.median(np.abs(gap))),
+            rule_within_tolerance=float((np.abs(rule_gap) <= tolerance).mean()),
+            rule_same_first=float(np.mean([c.closed_loop_first == c.bvp_first for c in cases])),
+            rule_median_abs_gap=float(np.median(np.abs(rule_gap))),
+            n_fallbacks=sum(r.n_fallbacks for r in runs),
+            seconds=float(sum(r.seconds.sum() for r in runs)),
+            social_values=[float(v) for v in social],
+            rel_gaps=[float(g) for g in gap],
+        )
+    return out
+
+
 def _cmd_closed_loop(args: argparse.Namespace) -> int:
     thetas = parse_thetas(args.theta)
     config = config_from_args(ClosedLoopConfig, args)
@@ -296,8 +366,11 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
         )
     except (ValueError, FileNotFoundError) as exc:
         raise CLIError(str(exc)) from None
+    ref = reference_summaries(report, config.reference, config.params, config.tolerance, config.reward)
     if args.json:
-        print(strict_json({k: r.to_dict() for k, r in report.items()}))
+        print(
+            strict_json({k: r.to_dict() | ({"reference": ref[k].to_dict()} if ref else {}) for k, r in report.items()})
+        )
         return 0
     tol = 100 * config.tolerance
     values = config.grid
@@ -327,6 +400,19 @@ def _cmd_closed_loop(args: argparse.Namespace) -> int:
         f"within {tol:g}% of the BVP value is what the step alone does to the exact equilibrium "
         "(left-point sums of the collision term, whose edges last ~6 ms)"
     )
+    if ref:
+        n = max(len(r.cases) for r in ref.values())
+        print(
+            f"receding Nash reference (equilibrium re-solved every {dt:g} s, first control held) on {n} test x0 per "
+            f"θ pair | argmax Q on the same x0\n{'theta':7s} {'same first':>10s} {f'|gap|<={tol:g}%':>11s} "
+            f"{'median':>7s} {'fallbacks':>9s} | {'same first':>10s} {f'|gap|<={tol:g}%':>11s} {'median':>7s}"
+        )
+        for theta, r in ref.items():
+            print(
+                f"{theta:7s} {100 * r.same_first:9.1f}% {100 * r.within_tolerance:10.1f}% "
+                f"{100 * r.median_abs_gap:6.2f}% {r.n_fallbacks:9d} | {100 * r.rule_same_first:9.1f}% "
+                f"{100 * r.rule_within_tolerance:10.1f}% {100 * r.rule_median_abs_gap:6.2f}%"
+            )
     return 0
 
 
