@@ -292,8 +292,36 @@ def test_marl_report_flags_reach_the_report_with_its_own_defaults(monkeypatch, c
     argv = ["--theta", "a_a", "1,5", "--theta", "na,a", "a_a", "--runs", "r1", "r2", "--data", "d"]
     assert main(["marl-report", *argv, "--best-response", "all", "--no-baselines"]) == 0
     want = dict(runs=("r1", "r2"), thetas=("a_a", "a_na", "na_a"), data="d", best_response="all", baselines=False)
-    assert calls[-1] == {**want, "cross_play": True}
+    assert calls[-1] == {**want, "cross_play": True, "reference": defaults["reference"]}
     assert main(["marl-report", "--no-cross-play"]) == 0 and calls[-1]["cross_play"] is False
     assert main(["marl-report", "--theta", "a_a", "2,3"]) == 2 and len(calls) == 3
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: --theta: theta pair must be"), err
+
+
+def test_receding_nash_row_is_the_receding_rollout_on_the_sampled_x0(capsys):
+    """reference=1: one more row, with the baselines, on the first x0 without ties; its numbers are those of
+    receding_nash_rollout there (a second call) against the replayed equilibrium of that x0 alone. A coarse step
+    (0.5 s) keeps it short; --reference below 0 is one error line naming the flag."""
+    from intersection_env.nash import receding_nash_rollout
+    from training.__main__ import main
+
+    params = GameParams(dt=0.5)
+    report = marl_report([], ["a_na"], params=params, best_response="none", cross_play=False, reference=1)["a_na"]
+    names = [r.name for r in report.rows]
+    assert names == [
+        "equilibrium (replayed)",
+        "complete-information",
+        "empathetic (e-e)",
+        "non-empathetic (ne-ne)",
+        "receding Nash (1 x0)",
+    ]
+    row = report.rows[-1]
+    ref = equilibrium_reference("a_na", params=params)
+    r = receding_nash_rollout(ref["x0"][0], (1.0, 5.0), params)
+    eq = ref["returns"][0].sum()
+    assert row.n == 1 and row.social_value == pytest.approx(r.returns.sum(), rel=1e-9)
+    assert row.social_gap == pytest.approx((eq - r.returns.sum()) / abs(eq), rel=1e-9)
+    assert row.same_first == float(r.first == ref["first"][0]) and row.br_gain is None
+    assert main(["marl-report", "--reference", "-1"]) == 2
+    assert capsys.readouterr().err.startswith("error: --reference: must be a whole number >= 0")

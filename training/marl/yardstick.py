@@ -11,6 +11,9 @@ certified equilibria of data/nash) without the symmetric ties (θ1 = θ2 and d1 
   agents of :mod:`agents.policies` (complete-information, empathetic and non-empathetic pairs, by the
   batched engine :mod:`agents.rollout`), each learned policy on both cars, and cross play: the
   learned policy in one seat against an empathetic / non-empathetic car in the other, both ways.
+  With the game-theoretic agents, "receding Nash": the exact reference car, the certified equilibrium
+  re-solved from the current state every step (:func:`intersection_env.nash.receding_nash_rollout`),
+  on a few evenly spaced x0 (its gaps are against the replay on those x0).
 
 Columns (all over the x0 without ties):
 
@@ -83,6 +86,19 @@ class YardstickOptions:
     )
     baselines: bool = option(True, "rows of the game-theoretic agents (complete information, e-e, ne-ne)")
     cross_play: bool = option(True, "rows of each learned policy against an empathetic / non-empathetic car")
+    reference: int = option(
+        4,
+        "x0 (evenly spaced, ties left out) of the receding Nash row, shown with the game-theoretic agents: the "
+        "certified equilibrium re-solved every step (about 15 s per x0); 0: no row",
+    )
+
+    def __post_init__(self) -> None:
+        _check_reference(self.reference)
+
+
+def _check_reference(n: Any) -> None:
+    if not (isinstance(n, int) and not isinstance(n, bool) and n >= 0):
+        raise ValueError(f"reference must be a whole number >= 0 (x0 of the receding Nash row); got {n!r}")
 
 
 @dataclass(frozen=True)
@@ -234,6 +250,18 @@ def row_metrics(
     )
 
 
+def _receding_row(ref: dict, n: int, theta: tuple[float, float], params: GameParams, br: bool) -> ReportRow:
+    """The "receding Nash" row on ``n`` evenly spaced x0 of ``ref`` without ties (its gaps against those x0)."""
+    from intersection_env.nash import receding_nash_rollout
+
+    keep = np.flatnonzero(~ref["tie"])
+    idx = keep[np.unique(np.linspace(0, len(keep) - 1, min(n, len(keep))).round().astype(int))]
+    sub = {key: np.asarray(v)[idx] for key, v in ref.items()}
+    runs = [receding_nash_rollout(x, theta, params) for x in sub["x0"]]
+    returns, states, actions = (np.stack([getattr(r, a) for r in runs]) for a in ("returns", "states", "actions"))
+    return row_metrics(f"receding Nash ({len(idx)} x0)", sub, returns, states, actions, theta, params, br)
+
+
 def _play(car_policies: Sequence[Any], x0: NDArray, theta: tuple[float, float], params: GameParams) -> dict:
     """Episodes of two policy objects (car 1, car 2) in the PettingZoo env from each x0: returns, states, actions."""
     import intersection_env
@@ -267,6 +295,7 @@ def marl_report(
     best_response: str = "learned",
     baselines: bool = True,
     cross_play: bool = True,
+    reference: int = 4,
 ) -> dict[str, ThetaReport]:
     """The yardstick (module docstring) for the policies saved in ``runs`` (default: the shipped ones).
 
@@ -274,7 +303,9 @@ def marl_report(
     ``"none"``, ``"learned"`` (the replayed equilibrium and each learned policy on both cars) or ``"all"``.
     ``runs`` given: every run must have been trained for one of ``thetas`` (``ValueError`` naming the run and
     its θ otherwise: a run asked for is never left out silently); the shipped ones are picked by ``thetas``.
+    ``reference``: x0 of the "receding Nash" row (with the baselines; 0: none).
     """
+    _check_reference(reference)
     if best_response not in BR_ROWS:
         raise ValueError(f"unknown best_response {best_response!r}; accepted: {', '.join(BR_ROWS)}")
     br_main, br_all = best_response != "none", best_response == "all"
@@ -319,6 +350,8 @@ def marl_report(
                 rep.rows.append(
                     row_metrics(label, ref, batch.values[sl], batch.states[sl], batch.actions[sl], th, params, br_all)
                 )
+            if reference and keep.any():
+                rep.rows.append(_receding_row(ref, reference, th, params, br_all))
         for label, policy in policies:
             if policy.config.theta != theta:
                 continue
