@@ -16,8 +16,9 @@ Choices (and why):
   still before the zone start R/2 − W/2, so the selection cannot flip mid-episode. Once a car has reached it the
   order is decided and the solves are free (the first-car rule would then call a tie for car 1).
 - **Failures.** A step whose solve is not certified applies the last certified solution's control at t_k
-  (``fallback``); if the very first solve is not certified its best candidate is used and the step counts as
-  a fallback; with no candidate at all there is nothing to play and a RuntimeError says so.
+  (``fallback``); if the very first solve is not certified its best candidate is played (and counts as a
+  fallback, and is what later failures fall back on); with no candidate at all there is nothing to play and a
+  RuntimeError says so.
 
 :class:`RecedingNashPolicy` is the same rule as a PettingZoo policy object: one car, driven from the env's
 7-float observation (own d, own v, other d, other v, t, own and other previous acceleration; car 2 sees itself
