@@ -31,7 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "value-report": ("training.value_nets.accuracy", "accuracy of the value networks on the test split"),
     "closed-loop": (
         "training.value_nets.closed_loop",
-        "closed-loop check of the value networks against the equilibria",
+        "complete-information play (either decision rule) against the equilibria",
     ),
     "aggregate": (
         "training.dataset.aggregate",
