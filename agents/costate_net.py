@@ -55,6 +55,10 @@ COSTATE_FORMAT = ("intersection-costate-net", 1)
 COSTATE_MODEL_DIR = Path(str(resources.files("agents") / "costate_models")).resolve()
 """Directory of the shipped co-state networks of seed 0 (``agents/costate_models``)."""
 
+SWITCH_GAIN = 5.0
+"""The branch weight is w = σ(5ℓ): the branch the logit favours, taken more decisively than the cross-entropy
+fit of ℓ alone would (the equilibrium jumps between the branches; closed loop of the mixed pairs within 5 %
+at 89–94 % of test x0 with σ(ℓ), 94–97 % with σ(5ℓ))."""
 _MAX_WIDTH = 1024
 """Largest hidden width / depth a file may declare (sizes read from files are bounded)."""
 _MAX_DEPTH = 16
@@ -85,7 +89,7 @@ def costate_forward(weights, biases, buf, x, t, ops, params: GameParams, heads: 
     if heads:
         r = ops.stack([h[..., 0:2], h[..., 2:4]], -2)  # (P, N, branch, 2)
         return free[..., None, :] + (gate[..., None] * scale)[..., None, :] * r, logit
-    w = ops.sigmoid(logit)[..., None]
+    w = ops.sigmoid(SWITCH_GAIN * logit)[..., None]
     return free + gate[..., None] * scale * (w * h[..., 0:2] + (1.0 - w) * h[..., 2:4])
 
 

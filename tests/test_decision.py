@@ -213,3 +213,27 @@ def test_train_costate_writes_a_loadable_reproducible_network_and_refuses_to_ove
     assert main([*args, "--out", str(tmp_path / "a")]) == 2
     assert "--force" in capsys.readouterr().err
     assert main([*args, "--out", str(tmp_path / "a"), "--skip-existing"]) == 0
+
+
+def test_the_shipped_costate_networks_are_the_default_run_of_their_seed():
+    """`train-costate --seed K` with no other flag is the run that made seed K's shipped files (its saved config,
+    field by field), and the set loads as the policies' default."""
+    from dataclasses import asdict
+
+    from agents.costate_net import costate_model_dir
+    from agents.policies import default_costate_set
+    from training.value_nets.costate import CostateTrainConfig
+
+    for seed in (0, 1, 2):
+        try:
+            cs = load_costate_models(seed=seed)
+        except FileNotFoundError:
+            pytest.skip(f"co-state networks of seed {seed} not shipped yet")
+        for name, meta in zip(cs.theta_pairs, cs.metadata, strict=True):
+            saved = dict(meta["train_config"])
+            want = asdict(CostateTrainConfig(theta=name, seed=seed))
+            for key in ("data", "out"):  # where it read and wrote, not how it trained
+                saved.pop(key), want.pop(key)
+            assert saved == want, (seed, name)
+        assert costate_model_dir(seed).is_dir()
+    assert default_costate_set().theta_pairs == THETA_PAIRS

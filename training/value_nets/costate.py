@@ -158,8 +158,12 @@ def _loss(net: CostateNetwork, b: dict, branch_weight: float) -> torch.Tensor:
 
 
 def _blended_error(net: CostateNetwork, b: dict) -> float:
+    """Validation error of the heads blended by σ(ℓ), the logit as fitted (what selects the kept state)."""
     with torch.no_grad():
-        return relative_error(net(b["x"], b["t"]).numpy(), b["y"].numpy(), b["w"].numpy())
+        heads, logit = net.branch_costates(b["x"], b["t"])
+        w = torch.sigmoid(logit)[:, None]
+        pred = w * heads[:, 0] + (1.0 - w) * heads[:, 1]
+        return relative_error(pred.numpy(), b["y"].numpy(), b["w"].numpy())
 
 
 def train_costate_network(
