@@ -14,8 +14,11 @@ seed:
    pairs, paired over x0;
 3. **Policies**: each car's share of steps with the correct estimate of the other's θ (= the correct policy),
    split by leader / trailer (:func:`intersection_env.game.first_to_zone`), per setting;
-4. **Closed loop** (:func:`training.value_nets.closed_loop.closed_loop_reports`): complete information, argmax Q
-   on a 0.1 m/s² grid, at 0.01 s and at 0.05 s, both reward modes.
+4. **Closed loop** (:func:`training.value_nets.closed_loop.closed_loop_reports`): complete information, the run's
+   decision rule (argmax Q on a 0.1 m/s² grid for ``value``), at 0.01 s and at 0.05 s, both reward modes.
+
+With ``--decision-rule both`` (the default) the study runs twice: the co-state rule into ``--out``, the paper's
+argmax-Q rule into ``<out>/value``.
 
 Items 1-2 are one family of tests under the harness's one verdict rule (:mod:`training.evaluation.analysis`).
 The directory (``report.md``, ``study.json``, the pictures, ``config.json`` last) is written by the harness's

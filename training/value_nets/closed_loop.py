@@ -1,8 +1,9 @@
-"""The closed-loop check of the value networks: ``python -m training closed-loop``.
+"""The closed-loop check of the networks: ``python -m training closed-loop``.
 
-Both cars act by argmax Q with the true θ pair from every test x0; the closed-loop social value and the first car
+Both cars act with the true θ pair from every test x0, by a decision rule (``"costate"``: clip(λ̂[v]/2) of the
+co-state networks; ``"value"``: argmax Q of the value networks); the closed-loop social value and the first car
 through the crossing are compared with the BVP equilibrium of the data set; one :class:`ClosedLoopReport` per θ
-pair.
+pair. Beside it, on a sample of x0, the exact reference: the equilibrium re-solved at every step.
 
 Importing this module does not import torch (the networks are loaded inside the functions).
 """
