@@ -283,43 +283,26 @@ def run_scenarios(
             )
         seen_x, seen_u = observed(x), observed(prev_u)
         if rule == "costate":
-            lam = _costate_step(cs, seen_x, k * dt, dedupe, order, present, update_beliefs)  # (S, 4, 2)
-            own = np.stack([lam[np.arange(n), planning[:, k, i], i] for i in (0, 1)], -1)  # (S, 2)
+            table = _costate_step(cs, seen_x, k * dt, dedupe, order, present, update_beliefs)  # (S, 4, 2)
+            own = np.stack([table[np.arange(n), planning[:, k, i], i] for i in (0, 1)], -1)  # (S, 2)
             if continuous:
                 u = costate_control(own, params).astype(np.float32).astype(np.float64)  # as the env receives it
                 idx = nearest_grid_index(u, grid)
             else:
                 idx = np.argmax(hamiltonian_grid(own, grid, dt), axis=-1)
                 u = grid[idx]
-            action_index[:, k], actions[:, k] = idx, u
-            last = k == n_steps - 1
-            outcome = game.step(x, u, theta_star, params, last)
-            rewards[:, k] = outcome.reward
-            rewards_integrated[:, k] = _integrated_step_reward(x, u, theta_star, params, last, sub_params, n_sub)
-            x = outcome.next_state
-            if update_beliefs:
-                if continuous:  # the agents see the applied actions as the env's float32 observations carry them
-                    ll = costate_log_likelihood(lam, observed(u), dt, params.u_min, params.u_max)
-                else:
-                    ll = action_log_likelihood(hamiltonian_grid(lam, grid, dt), idx)
-                log_p = bayes_update(log_p, log_p0, ll, epsilon)
-            prev_u = u
-            continue
-        if dedupe:
-            # Q depends on (x, t, u†) only, and sweeps hold many scenarios in the same state (same x0 with
-            # other priors / empathy, or trajectories that have not yet diverged): evaluate each once
-            rows, inverse = np.unique(np.concatenate([seen_x, seen_u], axis=1), axis=0, return_inverse=True)
-            q_rows = action_values(vs, rows[:, :4], np.full(len(rows), k * dt), rows[:, 4:], grid, params)
-            q_raw = q_rows[inverse.reshape(-1)]
         else:
-            q_raw = action_values(vs, seen_x, np.full(n, k * dt), seen_u, grid, params)
-        if update_beliefs:
-            q = q_raw[:, order]
-        else:  # θ pairs nobody plans with are absent: NaN, never read
-            q = np.full((n, len(THETA_PAIRS), *q_raw.shape[2:]), np.nan)
-            q[:, present] = q_raw[:, order[present]]
-        idx = greedy_action_index(q, planning[:, k])
-        u = grid[idx]
+            if dedupe:
+                # Q depends on (x, t, u†) only, and sweeps hold many scenarios in the same state (same x0 with
+                # other priors / empathy, or trajectories that have not yet diverged): evaluate each once
+                rows, inverse = np.unique(np.concatenate([seen_x, seen_u], axis=1), axis=0, return_inverse=True)
+                q_rows = action_values(vs, rows[:, :4], np.full(len(rows), k * dt), rows[:, 4:], grid, params)
+                q_raw = q_rows[inverse.reshape(-1)]
+            else:
+                q_raw = action_values(vs, seen_x, np.full(n, k * dt), seen_u, grid, params)
+            table = _pair_order_table(q_raw, order, present, update_beliefs)  # (S, 4, 2, A)
+            idx = greedy_action_index(table, planning[:, k])
+            u = grid[idx]
         action_index[:, k], actions[:, k] = idx, u
         last = k == n_steps - 1
         outcome = game.step(x, u, theta_star, params, last)
@@ -327,7 +310,14 @@ def run_scenarios(
         rewards_integrated[:, k] = _integrated_step_reward(x, u, theta_star, params, last, sub_params, n_sub)
         x = outcome.next_state
         if update_beliefs:
-            log_p = update_log_belief(log_p, log_p0, q, idx, epsilon)
+            if rule == "value":
+                log_p = update_log_belief(log_p, log_p0, table, idx, epsilon)
+            else:
+                if continuous:  # the agents see the applied actions as the env's float32 observations carry them
+                    ll = costate_log_likelihood(table, observed(u), dt, params.u_min, params.u_max)
+                else:
+                    ll = action_log_likelihood(hamiltonian_grid(table, grid, dt), idx)
+                log_p = bayes_update(log_p, log_p0, ll, epsilon)
         prev_u = u
     states[:, n_steps] = x
     beliefs[:, n_steps] = np.exp(log_p)
@@ -362,15 +352,23 @@ def _costate_step(
     present: NDArray[np.bool_],
     update_beliefs: bool,
 ) -> NDArray[np.float64]:
-    """λ̂ᵢ[vᵢ] (S, 4, 2) of every scenario's observed state at time t [s], θ pairs in ``THETA_PAIRS`` order (NaN for
-    pairs the set lacks, never read); each distinct state evaluated once with ``dedupe``."""
+    """λ̂ᵢ[vᵢ] (S, 4, 2) of every scenario's observed state at time t [s] (:func:`_pair_order_table`); each distinct
+    state evaluated once with ``dedupe``."""
     if dedupe:
         rows, inverse = np.unique(seen_x, axis=0, return_inverse=True)
         raw = costate_table(cs, rows, t)[inverse.reshape(-1)]
     else:
         raw = costate_table(cs, seen_x, t)
-    if update_beliefs:
+    return _pair_order_table(raw, order, present, update_beliefs)
+
+
+def _pair_order_table(
+    raw: NDArray[np.float64], order: NDArray[np.intp], present: NDArray[np.bool_], complete: bool
+) -> NDArray[np.float64]:
+    """A table (S, P, ...) in the set's θ-pair order as (S, 4, ...) in ``THETA_PAIRS`` order; with only some pairs
+    in the set (``complete`` false), the others NaN (no car plans with them, and they are never read)."""
+    if complete:
         return raw[:, order]
-    lam = np.full((len(seen_x), len(THETA_PAIRS), 2), np.nan)
-    lam[:, present] = raw[:, order[present]]
-    return lam
+    out = np.full((raw.shape[0], len(THETA_PAIRS), *raw.shape[2:]), np.nan)
+    out[:, present] = raw[:, order[present]]
+    return out
