@@ -20,11 +20,9 @@ string, read with ``torch.load(weights_only=True)``; the shipped sets are ``agen
 
 from __future__ import annotations
 
-import hashlib
 import itertools
 import json
 import os
-import pickle
 from collections.abc import Iterable, Sequence
 from importlib import resources
 from pathlib import Path
@@ -37,6 +35,7 @@ from torch import nn
 
 from agents.atomic import atomic_write
 from agents.value_net.architecture import NumpyOps, TorchOps, input_features
+from agents.value_net.io import read_model_file, shipped_seed_dir, weights_digest
 from intersection_env.game import free_costate_core
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
 
@@ -203,7 +202,7 @@ class CostateNetwork(nn.Module):
             "hidden": self.hidden,
             "depth": self.depth,
             "normalisation": self.norm,
-            "weights_sha256": _digest(state),
+            "weights_sha256": weights_digest(state),
         }
         blob = {
             "format": COSTATE_FORMAT[0],
@@ -219,16 +218,7 @@ class CostateNetwork(nn.Module):
         """(network, metadata) of a file written by :meth:`save`; ``ValueError`` for a damaged or foreign file or
         one trained under game constants other than ``params`` (``None``: accept any), ``FileNotFoundError``."""
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no co-state network at {path}")
-        try:
-            blob = torch.load(path, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as exc:
-            raise ValueError(f"{path} is not a co-state network file of this project (not loaded)") from exc
-        except Exception as exc:  # torch raises several types for damaged archives
-            raise ValueError(f"co-state network file {path} is corrupted or not a model file") from exc
-        if not isinstance(blob, dict) or (blob.get("format"), blob.get("format_version")) != COSTATE_FORMAT:
-            raise ValueError(f"{path} is not a {COSTATE_FORMAT[0]} file of version {COSTATE_FORMAT[1]}")
+        blob = read_model_file(path, "co-state network", *COSTATE_FORMAT)
         try:
             meta = json.loads(blob["metadata"])
             state = blob["state"]
@@ -236,7 +226,7 @@ class CostateNetwork(nn.Module):
             net = cls(tuple(meta["theta"]), stored, int(meta["hidden"]), int(meta["depth"]), meta["normalisation"])
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"co-state network file {path} is corrupted: metadata unreadable ({exc!r})") from None
-        if not isinstance(state, dict) or _digest(state) != meta.get("weights_sha256"):
+        if not isinstance(state, dict) or weights_digest(state) != meta.get("weights_sha256"):
             raise ValueError(f"co-state network file {path} is corrupted: weights do not match their SHA-256")
         if params is not None and params.game_mismatch(stored):
             raise ValueError(
@@ -248,14 +238,6 @@ class CostateNetwork(nn.Module):
         except RuntimeError as exc:
             raise ValueError(f"co-state network file {path} is corrupted: tensors do not fit its architecture") from exc
         return net.eval(), meta
-
-
-def _digest(state: dict[str, torch.Tensor]) -> str:
-    h = hashlib.sha256()
-    for k in sorted(state):
-        h.update(k.encode())
-        h.update(state[k].detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
 
 
 class CostateModelSet:
@@ -309,12 +291,7 @@ class CostateModelSet:
 
 def costate_model_dir(seed: int = 0) -> Path:
     """Directory of the shipped co-state networks of training seed ``seed`` (seed 0: ``agents/costate_models``)."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer (got {seed!r})")
-    directory = COSTATE_MODEL_DIR if seed == 0 else COSTATE_MODEL_DIR / f"seed{int(seed)}"
-    if not directory.is_dir():
-        raise FileNotFoundError(f"no shipped co-state networks of seed {seed}: {directory} does not exist")
-    return directory
+    return shipped_seed_dir(COSTATE_MODEL_DIR, seed, "co-state networks")
 
 
 def load_costate_models(

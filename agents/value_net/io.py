@@ -34,7 +34,9 @@ __all__ = [
     "ValueModel",
     "load_value_model",
     "model_path",
+    "read_model_file",
     "seed_model_dir",
+    "shipped_seed_dir",
     "swap_twin",
     "weights_digest",
 ]
@@ -61,6 +63,31 @@ def model_path(theta: Any, directory: str | os.PathLike | None = None) -> Path:
     """
     name = parse_theta_pair(theta)[0]
     return Path(MODEL_DIR if directory is None else directory) / f"{name}.pt"
+
+
+def read_model_file(path: Path, what: str, format_name: str, format_version: int) -> dict[str, Any]:
+    """The dict a model file of this project holds, read with ``torch.load(weights_only=True)``: a file that would
+    run code, a damaged archive, another format or another version is a ``ValueError`` naming ``path`` and
+    ``what`` (e.g. "value network"), a missing file a ``FileNotFoundError``."""
+    if not path.is_file():
+        raise FileNotFoundError(f"no {what} at {path}")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # torch's message advises weights_only=False, i.e. running arbitrary code from the file: never pass it on
+        raise ValueError(
+            f"{path} is not a valid model file of this project (damaged, or it holds objects other than tensors "
+            "and plain data; not loaded)"
+        ) from exc
+    except Exception as exc:  # torch raises several types for damaged archives
+        raise ValueError(f"{what} file {path} is corrupted or not a model file of this project") from exc
+    if not isinstance(blob, dict) or blob.get("format") != format_name:
+        raise ValueError(f"{path} is not a {format_name} file")
+    if blob.get("format_version") != format_version:
+        raise ValueError(
+            f"{path} has format version {blob.get('format_version')!r}; this code reads version {format_version}"
+        )
+    return blob
 
 
 def _check_sidecar(path: Path, meta: dict[str, Any]) -> None:
@@ -174,24 +201,7 @@ class ValueModel:
         (pass ``None`` to accept any).
         """
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no value network at {path}")
-        try:
-            blob = torch.load(path, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as exc:
-            # torch's message advises weights_only=False, i.e. running arbitrary code from the file: never pass it on
-            raise ValueError(
-                f"{path} is not a valid model file of this project (damaged, or it holds objects other than tensors "
-                "and plain data; not loaded)"
-            ) from exc
-        except Exception as exc:  # torch raises several types for damaged archives
-            raise ValueError(f"value network file {path} is corrupted or not a model file of this project") from exc
-        if not isinstance(blob, dict) or blob.get("format") != FORMAT_NAME:
-            raise ValueError(f"{path} is not a {FORMAT_NAME} file")
-        if blob.get("format_version") != FORMAT_VERSION:
-            raise ValueError(
-                f"{path} has format version {blob.get('format_version')!r}; this code reads version {FORMAT_VERSION}"
-            )
+        blob = read_model_file(path, "value network", FORMAT_NAME, FORMAT_VERSION)
         try:
             meta = json.loads(blob["metadata"])
             state = blob["state"]
@@ -275,13 +285,19 @@ def load_value_model(
 def seed_model_dir(seed: int) -> Path:
     """Directory of the shipped network set of training seed ``seed``: ``agents/models`` for the default set
     (seed 0), ``agents/models/seed<k>`` for the others. Raises ``FileNotFoundError`` naming it when absent."""
+    return shipped_seed_dir(MODEL_DIR, seed, "value networks")
+
+
+def shipped_seed_dir(root: Path, seed: int, what: str) -> Path:
+    """``root`` for seed 0, ``root/seed<k>`` for seed k, of a shipped set of ``what``; a seed that is not a
+    non-negative integer is a ``ValueError``, a missing directory a ``FileNotFoundError`` listing the shipped ones."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer (got {seed!r})")
-    directory = MODEL_DIR if seed == 0 else MODEL_DIR / f"seed{int(seed)}"
+    directory = root if seed == 0 else root / f"seed{int(seed)}"
     if not directory.is_dir():
-        shipped = sorted(p.name for p in MODEL_DIR.glob("seed*") if p.is_dir())
+        shipped = sorted(p.name for p in root.glob("seed*") if p.is_dir())
         raise FileNotFoundError(
-            f"no shipped value networks of seed {seed}: {directory} does not exist "
-            f"(shipped: seed 0 in {MODEL_DIR}{''.join(', ' + n for n in shipped)})"
+            f"no shipped {what} of seed {seed}: {directory} does not exist "
+            f"(shipped: seed 0 in {root}{''.join(', ' + n for n in shipped)})"
         )
     return directory
