@@ -160,12 +160,22 @@ def costate_log_likelihood(lam: ArrayLike, u: ArrayLike, dt: float, u_min: float
     lf = lam.reshape(-1, 2, 2, 2)  # (N, θ1, θ2, car)
     n = lf.shape[0]
     uf = np.asarray(u, dtype=np.float64).reshape(n, 1, 1, 2, 1)
-    sigma = 1.0 / np.sqrt(2.0 * LAMBDA_GRID * dt)  # (λ,)
+    sigma, log_sigma = _gaussian_widths(float(dt))
     mean = 0.5 * lf[..., None]  # (N, θ1, θ2, car, 1)
     z = (uf - mean) / sigma
     log_z = log_ndtr_difference((u_min - mean) / sigma, (u_max - mean) / sigma)
-    ll = -0.5 * z * z - np.log(sigma) - 0.5 * np.log(2.0 * np.pi) - log_z  # (N, θ1, θ2, car, λ)
+    ll = -0.5 * z * z - log_sigma - _HALF_LOG_2PI - log_z  # (N, θ1, θ2, car, λ)
     return joint_cells(ll.transpose(0, 3, 1, 2, 4)).reshape(*lead, 4, 4)
+
+
+_HALF_LOG_2PI = 0.5 * np.log(2.0 * np.pi)
+
+
+@lru_cache(maxsize=16)
+def _gaussian_widths(dt: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """σ = 1/√(2λ·dt) of each rationality λ and log σ, (λ,) each (cached: they run on every update)."""
+    sigma = 1.0 / np.sqrt(2.0 * LAMBDA_GRID * dt)
+    return sigma, np.log(sigma)
 
 
 def log_ndtr_difference(lo: NDArray[np.float64], hi: NDArray[np.float64]) -> NDArray[np.float64]:

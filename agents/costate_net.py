@@ -12,8 +12,9 @@ the value networks' input features z(x, t) (:func:`agents.value_net.input_featur
   ℓ the logit of "branch 1 is the game's selection": one tanh MLP fc11-(fc{hidden}-tanh)×depth-fc5 on z;
 - sᵢ is each car's residual scale (a buffer fitted to the training data).
 
-The forward pass is written once (:func:`costate_forward`) for torch (training) and numpy (float64 inference of
-:class:`CostateModelSet`, all θ pairs in one call). Files ``<theta>.pt`` hold plain tensors and a JSON metadata
+The forward pass is written once (:func:`costate_forward`) for torch (training) and numpy; float64 inference
+(:class:`CostateModelSet`, all θ pairs in one call) runs a fused transcription of it with a third of the array
+calls, equal to it bit for bit (a test). Files ``<theta>.pt`` hold plain tensors and a JSON metadata
 string, read with ``torch.load(weights_only=True)``; the shipped sets are ``agents/costate_models`` (seed 0) and
 ``agents/costate_models/seed<k>``.
 """
@@ -34,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
 from agents.atomic import atomic_write
-from agents.value_net.architecture import NumpyOps, TorchOps, input_features
+from agents.value_net.architecture import NumpyOps, TorchOps, input_features, tanh64
 from agents.value_net.io import read_model_file, shipped_seed_dir, weights_digest
 from intersection_env.game import free_costate_core
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
@@ -273,6 +274,25 @@ class CostateModelSet:
                 k: np.stack([dict(n.named_buffers())[k].double().numpy() for n in nets])
                 for k, _ in first.named_buffers()
             }
+        self._fused = self._fused_constants()
+
+    def _fused_constants(self) -> dict[str, Any] | None:
+        """The buffers shaped for :meth:`_forward`, or None when κ ≠ γ (the gate then needs its own sigmoids)."""
+        b = self.buffers
+        if not np.array_equal(b["kappa"], b["gamma"]):
+            return None
+        entry, exit_ = b["zone_entry"], b["zone_exit"]
+        return {
+            "x_mean": b["x_mean"][:, None, :],
+            "x_scale": b["x_scale"][:, None, :],
+            "t_mean": b["t_mean"],
+            "t_scale": b["t_scale"],
+            "zone_cols": [0, 0, 2, 2],
+            "thresholds": np.stack([entry[:, 0], exit_[:, 0], entry[:, 1], exit_[:, 0]], -1)[:, None, :],
+            "gamma": b["gamma"][:, :, None],
+            "zone_exit": exit_,
+            "lam_scale": b["lam_scale"][:, None, :],
+        }
 
     def __len__(self) -> int:
         return len(self.theta_pairs)
@@ -286,7 +306,48 @@ class CostateModelSet:
             raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {self.theta_pairs}; got {x.shape}")
         if t.shape != x.shape[:2]:
             raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
-        return costate_forward(self.weights, self.biases, self.buffers, x, t, NumpyOps, self.params)
+        return self._forward(x, t)
+
+    def _forward(self, x: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.float64]:
+        """:func:`costate_forward` on numpy, fused: the same floating-point operations on every element (equal to
+        it bit for bit, tests/test_decision.py), in about a third of the array calls, which is what a decision of
+        one state costs: the four zone sigmoids in one call, the gate from the zone-exit sigmoids it shares
+        (κ = γ), the features written into one array."""
+        c = self._fused
+        if c is None:
+            return costate_forward(self.weights, self.biases, self.buffers, x, t, NumpyOps, self.params)
+        p, n = t.shape
+        z = np.empty((p, n, 11))
+        np.subtract(x, c["x_mean"], out=z[..., 0:4])
+        z[..., 0:4] /= c["x_scale"]
+        np.subtract(t, c["t_mean"], out=z[..., 4])
+        z[..., 4] /= c["t_scale"]
+        zone = z[..., 5:9]
+        np.subtract(x[..., c["zone_cols"]], c["thresholds"], out=zone)
+        zone *= c["gamma"]
+        zone *= 0.5  # the sigmoid 0.5(1 + tanh(z/2)) of NumpyOps, in place
+        zone[:] = tanh64(zone)  # (a contiguous copy: torch's kernel on a strided view is another code path)
+        zone += 1.0
+        zone *= 0.5
+        d1, d2 = x[..., 0], x[..., 2]
+        np.subtract(d1, d2, out=z[..., 9])
+        exit_ = c["zone_exit"]
+        v1, v2 = np.maximum(x[..., 1], 1.0), np.maximum(x[..., 3], 1.0)
+        np.subtract((exit_ - d1) / v1, (exit_ - d2) / v2, out=z[..., 10])
+        h = z
+        last = len(self.weights) - 1
+        for k, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            h = h @ w
+            h += b
+            if k < last:
+                tanh64(h, out=h)
+        gate = (1.0 - zone[..., 1]) * (1.0 - zone[..., 3])
+        tau = self.params.horizon - t
+        free = np.empty((p, n, 2))
+        free[..., 0] = free_costate_core(x[..., 1], tau, self.params, np.clip)
+        free[..., 1] = free_costate_core(x[..., 3], tau, self.params, np.clip)
+        w = NumpyOps.sigmoid(SWITCH_GAIN * h[..., 4])[..., None]
+        return free + gate[..., None] * c["lam_scale"] * (w * h[..., 0:2] + (1.0 - w) * h[..., 2:4])
 
 
 def costate_model_dir(seed: int = 0) -> Path:

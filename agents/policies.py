@@ -121,12 +121,14 @@ def costate_table(costate_set: CostateSet, x: NDArray[np.float64], t: float | ND
     """λ̂ᵢ[vᵢ] of both cars under every θ pair of ``costate_set`` at states x (N, 4) [m, m/s] and times t [s]:
     (N, P, 2), θ pairs in the set's order (one call)."""
     n, p = x.shape[0], len(costate_set.theta_pairs)
-    xs = np.ascontiguousarray(np.broadcast_to(x, (p, n, 4)))
-    ts = np.ascontiguousarray(np.broadcast_to(np.asarray(t, dtype=np.float64), (p, n)))
+    m = max(n, 2)  # one state twice: BLAS multiplies a single row with another kernel, whose last bits differ
+    xs, ts = np.empty((p, m, 4)), np.empty((p, m))
+    xs[:] = x
+    ts[:] = t
     lam = np.asarray(costate_set.costates(xs, ts), dtype=np.float64)
-    if lam.shape != (p, n, 2):
-        raise ValueError(f"costate_set.costates returned shape {lam.shape}; expected {(p, n, 2)} (P, N, 2)")
-    return lam.transpose(1, 0, 2)
+    if lam.shape != (p, m, 2):
+        raise ValueError(f"costate_set.costates returned shape {lam.shape}; expected {(p, m, 2)} (P, N, 2)")
+    return lam[:, :n].transpose(1, 0, 2)
 
 
 def planning_estimate(

@@ -428,7 +428,7 @@ def test_mirror_net_is_exactly_swap_symmetric_and_takes_branch_1_at_symmetric_st
     np.testing.assert_allclose(ValueModelSet([model]).values(tie[None], t[None])[0], tie_heads[:, 0].numpy(), rtol=1e-9)
 
 
-def test_mirror_needs_a_symmetric_theta_pair_and_mixes_with_other_models_in_a_set() -> None:
+def test_mirror_needs_a_symmetric_theta_pair_and_mixes_with_other_models_in_a_set(monkeypatch) -> None:
     with pytest.raises(ValueError, match="θ1 = θ2"):
         ValueNetwork(theta_pair("a_na"), DEFAULT_PARAMS, ARCH_PRESETS["branched_mirror"], NORM)
     # mirror models (a_a, na_na) and plain branched ones (a_na, na_a) in one set: each gives what it gives alone
@@ -440,6 +440,15 @@ def test_mirror_needs_a_symmetric_theta_pair_and_mixes_with_other_models_in_a_se
     vs = ValueModelSet(models).values(np.stack([x] * 4), np.stack([t] * 4))
     for p, m in enumerate(models):
         np.testing.assert_allclose(vs[p], ValueModelSet([m]).values(x[None], t[None])[0], rtol=1e-12, atol=1e-9)
+    # a few states (a decision): both kinds in one stack, the same values bit for bit as two stacks
+    import agents.value_net.value_set as value_set_module
+
+    mixed = ValueModelSet(models)
+    few_x, few_t = x[:10].copy(), t[:10]
+    few_x[3] = [30.0, 17.0, 30.0, 17.0]  # a symmetric state: the mirror models' tie rule
+    few = mixed.values(np.stack([few_x] * 4), np.stack([few_t] * 4))
+    monkeypatch.setattr(value_set_module, "MERGED_ROWS", 0)
+    np.testing.assert_array_equal(few, mixed.values(np.stack([few_x] * 4), np.stack([few_t] * 4)))
     with pytest.raises(ValueError, match="share an architecture"):
         ValueModelSet([models[0], _model_hidden("a_na", 8)])
 
@@ -606,3 +615,26 @@ def test_the_library_never_imports_the_pipelines() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, cwd=ROOT).stdout
     assert out.strip() == "[]"
+
+
+def test_tanh64_is_accurate_and_each_result_independent_of_its_batch_and_threads() -> None:
+    import torch
+
+    from agents.value_net.architecture import tanh64
+
+    rng = np.random.default_rng(11)
+    a = np.concatenate([rng.normal(0, 3, 5000), [0.0, -0.0, 1e-300, 40.0, -40.0, 800.0, -800.0]])
+    full = tanh64(a)
+    np.testing.assert_allclose(full, np.tanh(a), rtol=4e-16, atol=0)  # within about 2 ulp of numpy's
+    assert np.all(np.abs(full) <= 1.0)
+    for start, size in ((0, 1), (3, 2), (7, 5), (1, 17), (100, 64), (4999, 8)):
+        np.testing.assert_array_equal(tanh64(a[start : start + size]), full[start : start + size])
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        np.testing.assert_array_equal(tanh64(a), full)
+    finally:
+        torch.set_num_threads(threads)
+    buf = a[:4998].reshape(-1, 7)[:, :3]  # a strided view is refused as a destination, not computed another way
+    with pytest.raises(ValueError, match="C-contiguous"):
+        tanh64(buf, out=buf)

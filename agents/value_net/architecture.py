@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
 from intersection_env.game import SWAP, free_value_core
@@ -259,13 +259,36 @@ class TorchOps:
         return (gates[..., None] * out).sum(dim=1)
 
 
+def tanh64(a: ArrayLike, out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """tanh of a float64 array, by torch's vectorised kernel: into ``out`` (a C-contiguous float64 array; it may
+    be ``a`` itself), else into a new array.
+
+    The networks' numpy inference spends most of its time here: numpy's float64 tanh took 47–55 ns per element
+    on the project's machines, torch's 16 ns on one thread (within 1 ulp), and in place it costs no more than
+    numpy's for a handful of elements. Each element's result is the same whatever the array's size or offset
+    and torch's thread count (tests/test_value_net.py), so a state's values do not depend on its batch.
+    """
+    if out is None:
+        out = np.array(a, dtype=np.float64, order="C")
+    elif out is not a:
+        np.copyto(out, a)
+    if not (out.flags.c_contiguous and out.flags.writeable and out.dtype == np.float64):
+        raise ValueError("tanh64 writes into a writeable C-contiguous float64 array")
+    torch.tanh_(torch.from_numpy(out))
+    return out
+
+
 class NumpyOps:
     """The array operations of :func:`stacked_forward` on numpy arrays (run in float64)."""
 
     @staticmethod
     def sigmoid(z):
         # 0.5(1 + tanh(z/2)) is the logistic function without overflow for any z
-        return 0.5 * (1.0 + np.tanh(0.5 * z))
+        y = np.multiply(z, 0.5, dtype=np.float64, order="C")
+        tanh64(y, out=y)
+        y += 1.0
+        y *= 0.5
+        return y
 
     @staticmethod
     def stack(arrays, axis):
@@ -293,7 +316,7 @@ class NumpyOps:
 
     @staticmethod
     def tanh(a):
-        return np.tanh(a)
+        return tanh64(a)
 
     @staticmethod
     def softplus(a):
@@ -351,7 +374,9 @@ def input_features(x, t, buf, ops):
     return ops.concat(parts)
 
 
-def stacked_forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: GameParams, heads: bool = False):
+def stacked_forward(
+    weights, biases, buf, x, t, arch: ArchConfig, ops, params: GameParams, heads: bool = False, mirror_mask=None
+):
     """Values of P stacked models, written once for torch (``ops=TorchOps``) and numpy (``NumpyOps``).
 
     x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2). With ``heads`` the values of both branches
@@ -359,7 +384,9 @@ def stacked_forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: G
     (P, E, fan_in, fan_out), ``biases[l]`` (P, E, 1, fan_out); every buffer (:func:`model_buffers`) has a
     leading P axis. ``params`` (shared by the P models) gives V_free as Python floats, so that its numpy
     values are :func:`intersection_env.game.free_value` to the last bit. ``arch.swapped`` is the caller's
-    to apply (swap the states in and the outputs back).
+    to apply (swap the states in and the outputs back). ``mirror_mask`` (P,) bool, with ``arch.mirror``: only
+    those models are mirror models; the others read both branches from their own outputs at the N states (one
+    stack for both kinds: each model's values are those of its own stack, bit for bit).
     """
     p = t.shape[0]
     e = arch.n_experts
@@ -388,13 +415,19 @@ def stacked_forward(weights, biases, buf, x, t, arch: ArchConfig, ops, params: G
     scale, shift = buf["v_scale"][:, None, None, None, :], buf["v_shift"][:, None, None, None, :]
     penalty = scale * ops.softplus(shift + out)
     if mirror:  # branch 2 at x = branch 1 at swap(x), cars swapped (the rows n: of the MLP)
-        penalty = ops.stack([penalty[:, :, :n, 0, :], ops.flip_last(penalty[:, :, n:, 0, :])], -2)
+        mirrored = ops.stack([penalty[:, :, :n, 0, :], ops.flip_last(penalty[:, :, n:, 0, :])], -2)
+        if mirror_mask is None:
+            penalty = mirrored
+        else:
+            penalty = ops.where(mirror_mask[:, None, None, None, None], mirrored, penalty[:, :, :n])
     social = ops.sum(penalty, -1)  # (P, E, N, branch)
     if heads:
         return v_free[:, :, None, :] - ops.sum(gates[..., None, None] * penalty, 1), ops.sum(social, 1)
     w = ops.sigmoid((social[..., 1] - social[..., 0]) / arch.branch_width)[..., None]
     if mirror:  # an exactly symmetric state takes branch 1, the data set's convention
         tie = (x[..., 0] == x[..., 2]) & (x[..., 1] == x[..., 3])
+        if mirror_mask is not None:
+            tie = tie & mirror_mask[:, None]
         w = ops.where(tie[:, None, :, None], 1.0, w)
     penalty = w * penalty[..., 0, :] + (1.0 - w) * penalty[..., 1, :]
     return v_free - ops.gated_sum(gates, penalty)

@@ -16,7 +16,13 @@ from agents.value_net.io import ValueModel, load_value_model, seed_model_dir
 from intersection_env.game import SWAP
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams
 
-__all__ = ["ModelStack", "ValueModelSet", "load_value_models"]
+__all__ = ["MERGED_ROWS", "ModelStack", "ValueModelSet", "load_value_models"]
+
+MERGED_ROWS = 64
+"""From 2 to this many states per θ pair, mirror and plain models run as one stack (the plain ones also at the
+swapped states, unread): one forward pass instead of two, which is what a decision costs (call overhead, not
+arithmetic); one state alone would take another BLAS kernel. Each model's values are those of its own stack,
+bit for bit."""
 
 
 class ModelStack(NamedTuple):
@@ -89,6 +95,17 @@ class ValueModelSet:
             stacks.append(ModelStack(np.array(idx), replace(self.arch, mirror=flag), w, b, buf))
         self.stacks: tuple[ModelStack, ...] = tuple(stacks)
         """The models stacked by kind, numpy float64 (what :meth:`values` evaluates)."""
+        self._merged: tuple[ModelStack, NDArray[np.bool_]] | None = None
+        if len(stacks) > 1:  # every model in one stack, the mirror ones marked: one forward pass for few states
+            order = np.argsort(np.concatenate([st.index for st in stacks]))
+            merged = ModelStack(
+                np.arange(len(models)),
+                replace(self.arch, mirror=True),
+                [np.concatenate([st.weights[k] for st in stacks])[order] for k in range(len(stacks[0].weights))],
+                [np.concatenate([st.biases[k] for st in stacks])[order] for k in range(len(stacks[0].biases))],
+                {k: np.concatenate([st.buffers[k] for st in stacks])[order] for k in stacks[0].buffers},
+            )
+            self._merged = (merged, np.array([m.arch.mirror for m in models]))
 
     def __getitem__(self, name: str) -> ValueModel:
         """The single model of θ pair ``name``."""
@@ -131,6 +148,9 @@ class ValueModelSet:
         if len(self.stacks) == 1:
             s = self.stacks[0]
             out = stacked_forward(s.weights, s.biases, s.buffers, x, t, s.arch, NumpyOps, self.params)
+        elif self._merged is not None and 2 <= x.shape[1] <= MERGED_ROWS:
+            s, mask = self._merged
+            out = stacked_forward(s.weights, s.biases, s.buffers, x, t, s.arch, NumpyOps, self.params, mirror_mask=mask)
         else:
             out = np.empty((*x.shape[:2], 2))
             for s in self.stacks:

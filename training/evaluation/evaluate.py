@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import replace
@@ -49,7 +50,8 @@ from training.evaluation import engine
 from training.evaluation.analysis import summarise
 from training.evaluation.config import EvalConfig, add_run_flags, build_scenarios, rule_runs
 from training.evaluation.stats import paired_comparison
-from training.evaluation.store import EPISODE_FILES, EVALUATE, EvalResult, OutputDir
+from training.evaluation.store import EPISODE_FILES, EVALUATE, EvalResult, OutputDir, previous_run_files
+from training.pool import run_pool
 
 __all__ = [
     "EvalConfig",
@@ -235,29 +237,46 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from training.evaluation.report import evaluation_summary
-
     config = config_from_args(args)
     runs = rule_runs(args.decision_rule, args.out)
-    for rule, _ in runs:  # every run's networks load before any sweep starts
+    tasks = [
+        (replace(config, decision_rule=rule), out, args.force, not args.no_progress and k == 0)
+        for k, (rule, out) in enumerate(runs)
+    ]
+    for task in tasks:  # every output directory and every run's networks are checked before any work
         try:
-            engine.rule_networks(replace(config, decision_rule=rule), config.seeds[0])
-        except ValueError as err:
+            previous_run_files(task[1], args.force, EVALUATE)
+            engine.rule_networks(task[0], config.seeds[0])
+        except (OSError, ValueError) as err:
             raise CLIError(str(err)) from None
-    for rule, out in runs:
-        try:
-            result = evaluate(
-                replace(config, decision_rule=rule), out=out, progress=not args.no_progress, force=args.force
-            )
-        except ValueError as err:
-            raise CLIError(str(err)) from None
+    if len(runs) > 1:
+        # both rules at once, one process each; the outer directory is claimed first so that the nested one
+        # (<out>/value) cannot make it look like a directory no evaluation wrote
+        with OutputDir(runs[0][1], EVALUATE, args.force) as outer:
+            outer.begin([], {"decision_rule": runs[0][0]})
+    lines: dict[int, list[str]] = {}
+    try:
+        workers = min(len(tasks), os.cpu_count() or 1)
+        run_pool(_rule_task, list(enumerate(tasks)), workers, lines.__setitem__, torch_threads=True)
+    except ValueError as err:
+        raise CLIError(str(err)) from None
+    for k in sorted(lines):
         if len(runs) > 1:
-            print(f"=== decision rule {rule!r} ===")
-        print("\n".join(evaluation_summary(result)))
-        print(f"wrote {out}/ ({', '.join(result.files)})")
-        if result.removed:
-            print(f"removed the previous run's {', '.join(result.removed)}")
+            print(f"=== decision rule {runs[k][0]!r} ===")
+        print("\n".join(lines[k]))
     return 0
+
+
+def _rule_task(task: tuple[int, tuple[EvalConfig, Path, bool, bool]]) -> tuple[int, list[str]]:
+    """(index, printed lines) of one decision rule's evaluation (module level: the pool's workers import it)."""
+    from training.evaluation.report import evaluation_summary
+
+    k, (config, out, force, progress) = task
+    result = evaluate(config, out=out, progress=progress, force=force)
+    lines = [*evaluation_summary(result), f"wrote {out}/ ({', '.join(result.files)})"]
+    if result.removed:
+        lines.append(f"removed the previous run's {', '.join(result.removed)}")
+    return k, lines
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

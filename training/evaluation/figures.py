@@ -12,6 +12,8 @@ Figures are built with ``matplotlib.figure.Figure`` (no pyplot state, no backend
 
 from __future__ import annotations
 
+import io
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +58,10 @@ FIGURES: tuple[str, ...] = (
 """Names of the pictures :func:`evaluation_figures` may draw (each into ``<name>.png``)."""
 FIGURE_FILES: tuple[str, ...] = tuple(f"{name}.png" for name in FIGURES)
 _LIMITS = (14.0, 70.0)
+_TICKS = (20.0, 40.0, 60.0)
+_RIGHT, _WRONG = "#440154", "#fde725"  # viridis' ends: a right estimate purple, a wrong one yellow
+_TITLE_Y = 1.0
+"""Titles sit just above the axes: a fixed position spares matplotlib measuring the axes for each title."""
 
 
 def save_figure(fig: Figure, path: Path, dpi: int) -> Path:
@@ -81,37 +87,62 @@ def _lines(ax: Axes, xy: NDArray, colour: NDArray, cmap: str, norm: Any, lw: flo
     return lc
 
 
-def _figure(nrows: int, ncols: int, figsize: tuple[float, float], **kwargs: Any) -> tuple[Figure, Any]:
-    kwargs.pop("constrained_layout", None)
-    fig = Figure(figsize=figsize, layout="constrained")
-    return fig, fig.subplots(nrows, ncols, **kwargs)
+def _figure(
+    nrows: int, ncols: int, figsize: tuple[float, float], top: float = 0.55, share: bool = False, **kwargs: Any
+) -> tuple[Figure, Any]:
+    """A figure of nrows × ncols axes with a fixed layout: margins in inches (``top`` above the first row, for
+    two-line titles), a colorbar taking its room from the axes (``fig.colorbar(ax=axes)``). Constrained layout
+    measured every tick label and took half the harness's drawing time. ``share``: one x and y range for all,
+    tick labels on the outer axes only."""
+    w, h = figsize
+    fig = Figure(figsize=figsize)
+    fig.subplots_adjust(left=0.7 / w, right=1.0 - 0.3 / w, bottom=0.55 / h, top=1.0 - top / h, wspace=0.3, hspace=0.45)
+    axes = fig.subplots(nrows, ncols, sharex=share, sharey=share, **kwargs)
+    return fig, axes
+
+
+def _outer_labels(axes: Any) -> None:
+    """Axis and tick labels on the left column and the bottom row only (axes that share their ranges)."""
+    for ax in np.ravel(axes):
+        ax.label_outer()
 
 
 def _square(ax: Axes, title: str) -> None:
     ax.set_xlim(*_LIMITS)
     ax.set_ylim(*_LIMITS)
+    ax.set_xticks(_TICKS)  # few ticks: each one is several artists to lay out and draw
+    ax.set_yticks(_TICKS)
     ax.set_aspect("equal")
     ax.set_xlabel("$d_1$ [m]")
     ax.set_ylabel("$d_2$ [m]")
-    ax.set_title(title, fontsize=9)
+    ax.set_title(title, fontsize=9, y=_TITLE_Y)
 
 
 def plot_collision_term(path: Path, params: GameParams = DEFAULT_PARAMS) -> Path:
-    """[3a] the collision term C(d1, d2) for (a, a) and (na, na)."""
+    """[3a] the collision term C(d1, d2) for (a, a) and (na, na) (drawn once per process and constants: it depends
+    on nothing else, and ``evaluate`` writes it for both rules)."""
+    png = _collision_term_png(params)
+    atomic_write(path, lambda fh: fh.write(png))
+    return Path(path)
+
+
+@lru_cache(maxsize=4)
+def _collision_term_png(params: GameParams) -> bytes:
     d = np.linspace(25, 45, 401)
     g1, g2 = np.meshgrid(d, d, indexing="xy")
-    fig, axes = _figure(1, 2, figsize=(9, 4), constrained_layout=True)
+    fig, axes = _figure(1, 2, figsize=(9, 4))
     for ax, name in zip(axes, ("a_a", "na_na"), strict=True):
         x = np.stack([g1, np.full_like(g1, 18.0), g2, np.full_like(g1, 18.0)], axis=-1)
         c = collision_term(x, theta_pair(name), params)
-        im = ax.pcolormesh(d, d, c, shading="auto", cmap="magma")
-        ax.set_aspect("equal")
-        ax.set_title(f"collision term C, θ = ({name.replace('_', ', ')})", fontsize=9)
+        half = 0.5 * (d[1] - d[0])
+        im = ax.imshow(c, origin="lower", cmap="magma", extent=(d[0] - half, d[-1] + half, d[0] - half, d[-1] + half))
+        ax.set_title(f"collision term C, θ = ({name.replace('_', ', ')})", fontsize=9, y=_TITLE_Y)
         ax.set_xlabel("$d_1$ [m]")
         ax.set_ylabel("$d_2$ [m]")
     fig.colorbar(im, ax=axes, shrink=0.8)
-    save_figure(fig, path, 110)
-    return path
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    return buf.getvalue()
 
 
 def _dataset(data_dir: Path | None, theta: str, params: GameParams) -> Any:
@@ -130,7 +161,7 @@ def plot_value_over_time(path: Path, value_set: Any, data_dir: Path | None, para
     data = _dataset(data_dir, "na_na", params)
     if data is None:
         return None
-    fig, axes = _figure(1, 2, figsize=(10, 3.6), constrained_layout=True)
+    fig, axes = _figure(1, 2, figsize=(10, 3.6))
     picks = [0, len(data.case_ids) // 2 + 1]
     for ax, case in zip(axes, picks, strict=True):
         sel = data.case == case
@@ -146,7 +177,7 @@ def plot_value_over_time(path: Path, value_set: Any, data_dir: Path | None, para
             ax.plot(t, v[:, i], color=colour, label=f"car {i + 1} BVP")
             ax.plot(t[inside], vhat[:, i], color=colour, ls="--", label=f"car {i + 1} network")
         x0 = data.x0[case]
-        ax.set_title(f"(na, na), x0 = ({x0[0]:.0f}, {x0[2]:.0f}) m", fontsize=9)
+        ax.set_title(f"(na, na), x0 = ({x0[0]:.0f}, {x0[2]:.0f}) m", fontsize=9, y=_TITLE_Y)
         ax.set_xlabel("t [s]")
         ax.set_ylabel("value-to-go V")
         ax.legend(fontsize=7)
@@ -164,9 +195,7 @@ def plot_equilibria(path: Path, result: EvalResult, data_dir: Path | None) -> Pa
     thetas = [t for t in result.config.thetas if t in ("a_a", "na_na")] or list(result.config.thetas)
     have_complete = "complete" in result.config.empathy
     rows = [r for r in ("bvp", "network") if r == "bvp" or have_complete]
-    fig, axes = _figure(
-        len(rows), len(thetas), figsize=(4.2 * len(thetas), 4.0 * len(rows)), squeeze=False, constrained_layout=True
-    )
+    fig, axes = _figure(len(rows), len(thetas), figsize=(4.2 * len(thetas), 4.0 * len(rows)), squeeze=False, share=True)
     drew = False
     norm = Normalize(-2500.0, 0.0)
     for j, theta in enumerate(thetas):
@@ -203,6 +232,7 @@ def plot_equilibria(path: Path, result: EvalResult, data_dir: Path | None) -> Pa
             drew = True
     if not drew:
         return None
+    _outer_labels(axes)
     fig.colorbar(lc, ax=axes, shrink=0.7, label="$V_1$ at t = 0")
     save_figure(fig, path, 110)
     return path
@@ -233,7 +263,7 @@ def plot_interactions(path: Path, result: EvalResult, empathies: tuple[str, ...]
         len(groups),
         figsize=(3.6 * len(groups), 3.6 * len(empathies)),
         squeeze=False,
-        constrained_layout=True,
+        share=True,
     )
     norm = Normalize(-4000.0, 0.0)
     for j, (theta, prior) in enumerate(groups):
@@ -247,6 +277,7 @@ def plot_interactions(path: Path, result: EvalResult, empathies: tuple[str, ...]
                 ax.plot(batch.states[hit, -1, 0], batch.states[hit, -1, 2], "rx", ms=4)
             n_col = len(hit)
             _square(ax, f"{emp}: θ*=({theta.replace('_', ',')}), prior {prior}\n{n_col}/{len(sel)} collisions")
+    _outer_labels(axes)
     fig.colorbar(lc, ax=axes, shrink=0.7, label="social value $v_1+v_2$")
     save_figure(fig, path, 100)
     return path
@@ -259,7 +290,7 @@ def plot_correct_policy(path: Path, result: EvalResult, empathy: str) -> Path | 
         return None
     groups = _groups(result)
     batch = result.batch
-    fig, axes = _figure(2, len(groups), figsize=(3.6 * len(groups), 7.2), squeeze=False, constrained_layout=True)
+    fig, axes = _figure(2, len(groups), figsize=(3.6 * len(groups), 7.2), squeeze=False, share=True)
     for j, (theta, prior) in enumerate(groups):
         sel = _select(result, theta, prior, empathy)
         true_other = np.array([[1 if theta.split("_")[1] == "na" else 0, 1 if theta.split("_")[0] == "na" else 0]])
@@ -268,12 +299,14 @@ def plot_correct_policy(path: Path, result: EvalResult, empathy: str) -> Path | 
             pts = batch.states[sel, :-1][:, :, [0, 2]].reshape(-1, 2)
             ok = (batch.other_theta[sel, :, i] == true_other[0, i]).reshape(-1)
             _zones(ax, batch.params, theta_pair(theta))
-            ax.scatter(pts[:, 0], pts[:, 1], c=np.where(ok, 1.0, 0.0), cmap="viridis_r", vmin=0, vmax=1, s=2)
+            for sel_ok, colour in ((~ok, _WRONG), (ok, _RIGHT)):  # markers of a line: half a scatter's drawing time
+                ax.plot(pts[sel_ok, 0], pts[sel_ok, 1], ls="", marker="o", ms=1.4, mew=0, color=colour)
             _square(
                 ax,
                 f"{empathy}, car {i + 1}: θ*=({theta.replace('_', ',')}), prior {prior}\n"
                 f"correct {ok.mean():.0%} of steps",
             )
+    _outer_labels(axes)
     save_figure(fig, path, 100)
     return path
 
@@ -285,7 +318,7 @@ def plot_social_value_heatmap(path: Path, result: EvalResult, a: str = "e_e", b:
         return None
     groups = _groups(result)
     d = np.array(result.config.d_values)
-    fig, axes = _figure(1, len(groups), figsize=(3.8 * len(groups), 3.6), squeeze=False, constrained_layout=True)
+    fig, axes = _figure(1, len(groups), figsize=(3.8 * len(groups), 3.6), squeeze=False, share=True)
     diffs = []
     for theta, prior in groups:
         grid = np.full((d.size, d.size), np.nan)
@@ -313,9 +346,10 @@ def plot_social_value_heatmap(path: Path, result: EvalResult, a: str = "e_e", b:
             extent=(d[0] - 0.5, d[-1] + 0.5, d[0] - 0.5, d[-1] + 0.5) if d.size > 1 else None,
         )
         belief = "wrong" if theta.split("_") != [prior, prior] else "right"
-        ax.set_title(f"θ*=({theta.replace('_', ',')}), prior {prior} ({belief})", fontsize=9)
+        ax.set_title(f"θ*=({theta.replace('_', ',')}), prior {prior} ({belief})", fontsize=9, y=_TITLE_Y)
         ax.set_xlabel("$d_1(0)$ [m]")
         ax.set_ylabel("$d_2(0)$ [m]")
+    _outer_labels(axes)
     fig.colorbar(im, ax=axes, shrink=0.8, label=f"social value {a} − {b}")
     save_figure(fig, path, 110)
     return path
@@ -327,7 +361,7 @@ def plot_belief_over_time(path: Path, result: EvalResult) -> Path | None:
     groups = _groups(result)
     batch = result.batch
     t = np.arange(batch.beliefs.shape[1]) * batch.params.dt
-    fig, axes = _figure(1, len(groups), figsize=(3.8 * len(groups), 3.2), squeeze=False, constrained_layout=True)
+    fig, axes = _figure(1, len(groups), figsize=(3.8 * len(groups), 3.2), squeeze=False, share=True)
     for ax, (theta, prior) in zip(axes[0], groups, strict=True):
         th1, th2 = theta.split("_")
         rows1 = [0, 1] if th1 == "a" else [2, 3]
@@ -343,8 +377,9 @@ def plot_belief_over_time(path: Path, result: EvalResult) -> Path | None:
             ax.plot(t, p2, "tab:orange", ls=style, label=f"{emp}: Pr(θ2 true)")
         ax.set_ylim(0, 1)
         ax.set_xlabel("t [s]")
-        ax.set_title(f"θ*=({theta.replace('_', ',')}), prior {prior}", fontsize=9)
+        ax.set_title(f"θ*=({theta.replace('_', ',')}), prior {prior}", fontsize=9, y=_TITLE_Y)
     axes[0, 0].set_ylabel("mean belief in the truth")
+    _outer_labels(axes)
     axes[0, -1].legend(fontsize=6)
     save_figure(fig, path, 110)
     return path
@@ -420,7 +455,7 @@ def forest_plot(result: dict[str, Any], config: Any) -> Figure:
         ax.axvline(0, color="grey", lw=0.8)
         ax.set_yticks([-k for k in range(len(labels))], labels, fontsize=7)
         ax.set_xlabel("mean (e,e) − (ne,ne) social value, 95 % CI")
-        ax.set_title(_MODE_LABEL[mode], fontsize=9)
+        ax.set_title(_MODE_LABEL[mode], fontsize=9, y=_TITLE_Y)
         ax.set_xscale("symlog", linthresh=10)
     fig.tight_layout()
     return fig
@@ -445,7 +480,7 @@ def where_map(result: dict[str, Any], config: Any) -> Figure:
         cons = np.asarray(result["maps"][key]["consistent"])
         i, j = np.nonzero(cons)
         ax.plot(d[i], d[j], "k.", ms=2)
-        ax.set_title(f"θ*={theta}, p0={prior}, {mode}", fontsize=8)
+        ax.set_title(f"θ*={theta}, p0={prior}, {mode}", fontsize=8, y=_TITLE_Y)
         ax.set_xlabel("d1 [m]")
         ax.set_ylabel("d2 [m]")
         fig.colorbar(im, ax=ax, shrink=0.8)
@@ -493,7 +528,7 @@ def h3_plot(result: dict[str, Any], config: Any) -> Figure:
         ax.axhline(0, color="grey", lw=0.8)
         ax.set_xlabel("decision / belief-update interval ΔT [s]")
         ax.set_ylabel("Δv̄_ΔT = mean (e,e) − (ne,ne)")
-        ax.set_title(f"θ*={theta}, prior {prior}", fontsize=9)
+        ax.set_title(f"θ*={theta}, prior {prior}", fontsize=9, y=_TITLE_Y)
         ax.legend(fontsize=5)
     fig.tight_layout()
     return fig
@@ -512,7 +547,7 @@ def policy_plot(result: dict[str, Any], config: Any) -> Figure:
     ax.set_ylim(0, 1.05)
     ax.legend(fontsize=7)
     where = "pooled over seeds" if config.headline_seed == "pooled" else f"seed {config.headline_seed}"
-    ax.set_title(f"correct policy by who passes first ({where}, {config.dt:g} s)", fontsize=9)
+    ax.set_title(f"correct policy by who passes first ({where}, {config.dt:g} s)", fontsize=9, y=_TITLE_Y)
     fig.tight_layout()
     return fig
 
