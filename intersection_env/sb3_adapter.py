@@ -13,7 +13,8 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
-from .vector import INFO_KEYS, VectorIntersectionEnv, _game_seeds
+from .streams import game_seeds
+from .vector import INFO_KEYS, VectorIntersectionEnv
 
 __all__ = ["SB3VecEnv"]
 
@@ -61,7 +62,7 @@ class SB3VecEnv(VecEnv):
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1, np.uint32)[0])
         seed = self.vec._check_seed(seed)
-        seeds = np.repeat(_game_seeds(seed, self.vec.num_envs), 2).tolist()
+        seeds = np.repeat(game_seeds(seed, self.vec.num_envs), 2).tolist()
         self._seeds = [seed] * self.num_envs
         return seeds
 

@@ -370,15 +370,21 @@ def test_the_summary_lines_say_holds_only_when_the_rule_does():
 
 
 # ----------------------------------------------------------------------------- the one output writer
-def test_a_second_writer_is_refused_and_a_failed_first_run_leaves_nothing(tmp_path):
+def test_a_second_writer_is_refused_and_a_failed_first_run_leaves_nothing(tmp_path, capsys):
     from lock_holder import held_by_another_process
 
+    from training.__main__ import main
     from training.io import DirectoryBusy
 
     out = tmp_path / "run"
     # another process holds the lock (the process holding a lock may take it again: aggregate does)
     with held_by_another_process(out) as pid, pytest.raises(DirectoryBusy, match=f"PID {pid}"):
         evaluate(EvalConfig(**SMALL), out=out, value_set=_NoSweep(), progress=False)
+    assert issubclass(DirectoryBusy, OSError)  # the command line's one-line error, not a traceback
+    with held_by_another_process(out) as pid:
+        assert main(["evaluate", "--quick", "--no-plots", "--no-progress", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: output directory {out} is being written by"), err
     assert not any(out.iterdir())  # the refused run wrote nothing; the holder's lock file went with it
     out.rmdir()
     with pytest.raises(AssertionError, match="the sweep started"):

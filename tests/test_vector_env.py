@@ -9,7 +9,7 @@ import weakref
 import numpy as np
 import pytest
 
-from intersection_env import parallel_env, vector
+from intersection_env import parallel_env, streams, vector
 from intersection_env.params import AGENTS, DEFAULT_ACTION_GRID
 from intersection_env.vector import INFO_KEYS, MAX_NUM_ENVS, VectorIntersectionEnv, _hypot, game_seed
 
@@ -301,29 +301,29 @@ def test_array_streams_are_numpys_generators_bit_for_bit():
     """The games' generators as arrays (SeedSequence and PCG64 over games) give numpy's own numbers."""
     idx = np.array([0, 1, 2, 3, 1000, 2**20 + 7, MAX_NUM_ENVS - 1])
     for seed in (0, 1, 7, 2**32 - 1, 2**32, 2**64 + 5, 2**128 - 1, 2**128 + 7, 3**200):
-        seeds = vector._game_seeds(seed, int(idx.max()) + 1)[idx]
+        seeds = streams.game_seeds(seed, int(idx.max()) + 1)[idx]
         assert seeds.tolist() == [game_seed(seed, int(i)) for i in idx], seed
     params = vector.GameParams(d0_low=3.25, d0_high=41.0, v0=12.5)  # another draw range
     for seed in (0, 11, 2**64 + 5):
-        array, numpy = vector._ArrayStreams(seed, 20), vector._GeneratorStreams(seed, 20)
+        array, numpy = streams.ArrayStreams(seed, 20), streams.GeneratorStreams(seed, 20)
         for episode in range(70):
             games = None if episode % 3 else np.array([19, 0, 7])  # all games, or a few of them
             a, b = array.initial_states(games, params), numpy.initial_states(games, params)
             assert _same_bits(a, b), (seed, episode)
-    assert vector._array_streams_exact()
+    assert streams.array_streams_exact()
 
 
 def test_one_generator_per_game_where_the_array_streams_would_differ(monkeypatch):
     """Where the check against numpy fails, the env falls back to numpy generators: the same games."""
-    monkeypatch.setattr(vector, "_ARRAY_STREAMS_EXACT", [False])
+    monkeypatch.setattr(streams, "_ARRAY_STREAMS_EXACT", [False])
     vec = VectorIntersectionEnv(3, seed=7)
     first = vec.reset()[0]
-    assert isinstance(vec._streams, vector._GeneratorStreams)
+    assert isinstance(vec._streams, streams.GeneratorStreams)
     for _ in range(60):
         obs, *_ = vec.step(np.zeros((3, 2)))
-    monkeypatch.setattr(vector, "_ARRAY_STREAMS_EXACT", [True])
+    monkeypatch.setattr(streams, "_ARRAY_STREAMS_EXACT", [True])
     twin = VectorIntersectionEnv(3, seed=7)
-    assert isinstance(twin.reset()[0], np.ndarray) and isinstance(twin._streams, vector._ArrayStreams)
+    assert isinstance(twin.reset()[0], np.ndarray) and isinstance(twin._streams, streams.ArrayStreams)
     assert _same_bits(first, VectorIntersectionEnv(3).reset(seed=7)[0])
     for _ in range(60):
         twin_obs, *_ = twin.step(np.zeros((3, 2)))

@@ -48,8 +48,8 @@ LOCK_NAME = ".lock"
 """The writer lock's file in an output directory (held with ``fcntl.flock``; removed when released)."""
 
 
-class DirectoryBusy(RuntimeError):
-    """Another process holds the output directory's write lock."""
+class DirectoryBusy(OSError):
+    """Another process holds the output directory's write lock (an ``OSError``: commands report it in one line)."""
 
 
 _HELD: dict[str, int] = {}

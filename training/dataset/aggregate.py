@@ -55,7 +55,7 @@ from training.dataset.format import (
     split_cases,
 )
 from training.errors import CLIError
-from training.io import DirectoryBusy, atomic_write_json, claim_output_dir, write_lock
+from training.io import atomic_write_json, claim_output_dir, write_lock
 from training.pool import BACKENDS, run_pool
 
 __all__ = [
@@ -455,10 +455,7 @@ def _cmd_aggregate(args: argparse.Namespace) -> int:
     if args.value_gradient:
         train["value_gradient"] = True
     config = config_from_args(AggregateConfig, args, train=train)
-    try:
-        run_aggregate(config, progress=not args.no_progress, force=args.force)
-    except DirectoryBusy as err:
-        raise CLIError(str(err)) from None
+    run_aggregate(config, progress=not args.no_progress, force=args.force)
     return 0
 
 

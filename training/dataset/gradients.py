@@ -30,8 +30,7 @@ from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, the
 from training.cli import add_config_arguments, add_theta_argument, config_from_args, option, parse_thetas, positive_int
 from training.dataset.format import WORKING_DATA_DIR, TrajectoryData, load_manifest, read_case
 from training.dataset.starts import start_step
-from training.errors import CLIError
-from training.io import DirectoryBusy, atomic_savez, write_lock
+from training.io import atomic_savez, write_lock
 from training.pool import run_pool
 
 __all__ = [
@@ -214,10 +213,7 @@ class GradientsConfig:
 def _cmd_gradients(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     config = config_from_args(GradientsConfig, args, thetas=parse_thetas(args.theta))
-    try:
-        counts = build_gradients(args.data, config.thetas, config.splits, config.workers, progress=not args.no_progress)
-    except DirectoryBusy as err:
-        raise CLIError(str(err)) from None
+    counts = build_gradients(args.data, config.thetas, config.splits, config.workers, progress=not args.no_progress)
     print(
         f"value gradients: {counts['done']} computed ({counts['failed']} kept their co-states), "
         f"{counts['kept']} already there, {time.perf_counter() - start:.0f} s"

@@ -58,8 +58,7 @@ from training.dataset.visited_store import (
     value_set_record,
     write_sets,
 )
-from training.errors import CLIError
-from training.io import DirectoryBusy, atomic_write_json, claim_output_dir, jsonable, write_lock
+from training.io import atomic_write_json, claim_output_dir, jsonable, write_lock
 from training.pool import run_pool
 
 __all__ = [
@@ -231,10 +230,7 @@ def build_visited(
 # ----------------------------------------------------------------------------------- CLI
 def _cmd_visited(args: argparse.Namespace) -> int:
     config = config_from_args(VisitedConfig, args)
-    try:
-        manifest = build_visited(args.out, config, args.workers, progress=not args.no_progress, force=args.force)
-    except DirectoryBusy as err:
-        raise CLIError(str(err)) from None
+    manifest = build_visited(args.out, config, args.workers, progress=not args.no_progress, force=args.force)
     c = manifest["counts"]
     times = manifest["times"]
     print(

@@ -55,8 +55,7 @@ from agents.marl_policy import MARLPolicy, PolicyConfig, PolicyNet, check_hidden
 from intersection_env.params import ACTION_TYPES, DEFAULT_PARAMS, GameParams, parse_theta_pair
 from intersection_env.rewards import physical_collision
 from training.cli import add_config_arguments, add_theta_argument, config_from_args, option, parse_thetas
-from training.errors import CLIError
-from training.io import DirectoryBusy, strict_json, write_lock
+from training.io import strict_json, write_lock
 from training.marl.run_dir import (
     CHECKPOINT,
     claim_run_dir,
@@ -568,10 +567,7 @@ def _cmd(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)  # every flag checked before anything is touched
     out = Path(args.out) if args.out else default_run_dir(settings.algo, settings.theta)
     torch.set_num_threads(1)  # tiny networks: one thread is much faster on a shared machine
-    try:
-        policy = train(settings, out, force=args.force, resume=args.resume, progress=not args.quiet)
-    except (FileExistsError, FileNotFoundError, NotADirectoryError, DirectoryBusy) as err:
-        raise CLIError(str(err)) from None
+    policy = train(settings, out, force=args.force, resume=args.resume, progress=not args.quiet)  # errors: main
     seconds = policy.config.training.get("cpu_seconds", float("nan"))
     print(
         f"saved {policy!r} to {out} ({settings.iterations * settings.num_envs * 60:,} game steps, {seconds:.0f} s CPU)"
