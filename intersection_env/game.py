@@ -37,6 +37,7 @@ from .rewards import _collision_core, _sigmoid_float, _zone_constants, _zone_par
 from .rewards import terminal_reward as _terminal_reward
 
 __all__ = [
+    "OBS_INDEX",
     "REWARD_MODES",
     "SWAP",
     "Episode",
@@ -449,9 +450,9 @@ def observation_scalar(
     )
 
 
-_OBS_INDEX = np.array([D1, V1, D2, V2, 4, 5, 6, *SWAP, 4, 6, 5])
+OBS_INDEX = np.array([D1, V1, D2, V2, 4, 5, 6, *SWAP, 4, 6, 5])
 """Entries of the global state (d1, v1, d2, v2, t, u1†, u2†) in car 1's then car 2's observation."""
-_OBS_INDEX.setflags(write=False)
+OBS_INDEX.setflags(write=False)
 
 
 def observation_from_state(g: ArrayLike) -> NDArray[np.float32]:
@@ -462,7 +463,7 @@ def observation_from_state(g: ArrayLike) -> NDArray[np.float32]:
     g = np.asarray(g)
     if g.ndim == 0 or g.shape[-1] != 7:
         raise ValueError(f"global state must have shape (..., 7) as (d1, v1, d2, v2, t, u1, u2); got shape {g.shape}")
-    return g.astype(np.float32)[..., _OBS_INDEX].reshape(*g.shape[:-1], 2, 7)
+    return g.astype(np.float32)[..., OBS_INDEX].reshape(*g.shape[:-1], 2, 7)
 
 
 def observation(x: ArrayLike, t: ArrayLike, u_prev: ArrayLike) -> NDArray[np.float32]:

@@ -29,6 +29,7 @@ from .dynamics import _as_action, _as_state, state_view
 from .params import DEFAULT_PARAMS, GameParams
 
 __all__ = [
+    "both_in_physical_zone",
     "car_distance",
     "car_distance_scalar",
     "car_terminal_reward",
@@ -36,6 +37,7 @@ __all__ = [
     "collision_hessian",
     "collision_term",
     "collision_term_scalar",
+    "crossing_gap",
     "effort_reward",
     "physical_collision",
     "physical_collision_scalar",
@@ -104,7 +106,7 @@ def car_terminal_reward(d, v, params: GameParams = DEFAULT_PARAMS):
     return params.progress_weight * d - dv * dv  # dv·dv, not dv**2: for floats ** is libm pow, a different rounding
 
 
-def _gap(d, params: GameParams, maximum: Callable):
+def crossing_gap(d, params: GameParams, maximum: Callable):
     """Distance [m] from a car's body to the crossing square along its road; 0 while it overlaps the square."""
     half_w = params.car_width / 2.0
     front = d - params.crossing
@@ -112,7 +114,8 @@ def _gap(d, params: GameParams, maximum: Callable):
     return maximum(0.0, maximum(rear - half_w, -half_w - front))
 
 
-def _both_inside(d1, d2, params: GameParams):
+def both_in_physical_zone(d1, d2, params: GameParams):
+    """Whether both cars' positions [m] lie in the physical collision box (floats or arrays)."""
     lo, hi = params.physical_zone
     return (d1 >= lo) & (d1 <= hi) & (d2 >= lo) & (d2 <= hi)
 
@@ -141,12 +144,12 @@ def terminal_reward_scalar(
 
 def car_distance_scalar(d1: float, d2: float, params: GameParams = DEFAULT_PARAMS) -> float:
     """:func:`car_distance` of one state given as Python floats [m]."""
-    return math.hypot(_gap(d1, params, max), _gap(d2, params, max))
+    return math.hypot(crossing_gap(d1, params, max), crossing_gap(d2, params, max))
 
 
 def physical_collision_scalar(d1: float, d2: float, params: GameParams = DEFAULT_PARAMS) -> bool:
     """:func:`physical_collision` of one state given as Python floats."""
-    return bool(_both_inside(d1, d2, params))
+    return bool(both_in_physical_zone(d1, d2, params))
 
 
 def zone_factor(
@@ -261,7 +264,7 @@ def car_distance(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[n
         d1, _, d2, _ = x.tolist()
         return np.float64(car_distance_scalar(d1, d2, params))
     d1, _, d2, _ = state_view(x)
-    return np.hypot(_gap(d1, params, np.maximum), _gap(d2, params, np.maximum))
+    return np.hypot(crossing_gap(d1, params, np.maximum), crossing_gap(d2, params, np.maximum))
 
 
 def physical_collision(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.bool_]:
@@ -271,4 +274,4 @@ def physical_collision(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDA
         d1, _, d2, _ = x.tolist()
         return np.bool_(physical_collision_scalar(d1, d2, params))
     d1, _, d2, _ = state_view(x)
-    return _both_inside(d1, d2, params)
+    return both_in_physical_zone(d1, d2, params)

@@ -28,9 +28,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .environment import IntersectionParallelEnv, check_theta
-from .game import _OBS_INDEX, check_reward_mode, step_rows
+from .game import OBS_INDEX, check_reward_mode, step_rows
 from .params import ACTION_TYPES, AGENTS, DEFAULT_PARAMS, GameParams
-from .rewards import _both_inside, _gap
+from .rewards import both_in_physical_zone, crossing_gap
 from .streams import ArrayStreams, GeneratorStreams, game_seed, game_streams
 
 __all__ = ["AUTORESET_MODE", "INFO_KEYS", "MAX_NUM_ENVS", "VectorIntersectionEnv", "game_seed"]
@@ -462,7 +462,7 @@ class VectorIntersectionEnv:
         """Start the next episode of the distinct ``games``; their observations (M, 2, 7)."""
         self._start_episodes(games)
         self._k[games] = 0
-        return self._g[:, games].T.astype(np.float32)[..., _OBS_INDEX].reshape(games.size, 2, 7)
+        return self._g[:, games].T.astype(np.float32)[..., OBS_INDEX].reshape(games.size, 2, 7)
 
     # --------------------------------------------------------------- helpers
     def _contact_into(
@@ -474,8 +474,10 @@ class VectorIntersectionEnv:
     ) -> None:
         """The contact infos of positions d1, d2 (M,) written into ``collision`` and ``distance`` (M,)."""
         p = self.params
-        collision[...] = _both_inside(d1, d2, p)
-        _hypot(_gap(d1, p, np.maximum), _gap(d2, p, np.maximum), out=distance, scratch=self._hypot_scratch)
+        collision[...] = both_in_physical_zone(d1, d2, p)
+        _hypot(
+            crossing_gap(d1, p, np.maximum), crossing_gap(d2, p, np.maximum), out=distance, scratch=self._hypot_scratch
+        )
 
     def _start_episodes(self, games: NDArray[np.int64] | None) -> None:
         """Put ``games`` (distinct indices; None: all) at the start of their next episode: the constructor's x0,
@@ -495,7 +497,7 @@ class VectorIntersectionEnv:
         """(N, 2, 7) float32: ``game.observation_from_state`` of every game's global state (a recycled ``name``)."""
         np.copyto(self._g32, self._g, casting="same_kind")  # each entry rounded to float32 once
         rows = self._out.array(name, (14, self.num_envs), np.float32)  # (component, game): the old layout
-        np.take(self._g32, _OBS_INDEX, axis=0, out=rows, mode="clip")  # valid indices: "clip" writes directly
+        np.take(self._g32, OBS_INDEX, axis=0, out=rows, mode="clip")  # valid indices: "clip" writes directly
         return rows.T.reshape(self.num_envs, 2, 7)
 
     def _parse_actions(self, actions: Any) -> NDArray[np.float64]:
