@@ -10,7 +10,7 @@ Usage::
 The other car is :class:`agents.EmpatheticPolicy` with the shipped value networks: it starts from
 the common prior ``--prior``, updates its belief about both cars' (θ, λ) from the actions it sees
 (the learner's included) and plays argmax Q of the Nash values under its estimate.
-:func:`agents.single_agent.make_single_car_env` builds the :class:`intersection_env.SingleCarEnv`
+:func:`agents.opponents.make_single_car_env` builds the :class:`intersection_env.SingleCarEnv`
 so that the env's true θ are the two cars' and the opponent plans with its own.
 
 The learner's deterministic policy is evaluated on the 36 initial states of the paper's grid
@@ -40,7 +40,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from agents.single_agent import OPPONENT_KINDS, make_opponent, make_single_car_env  # noqa: E402
+from agents.opponents import OPPONENT_KINDS, make_opponent, make_single_car_env  # noqa: E402
 
 GRID = [(d1, d2) for d1 in range(15, 21) for d2 in range(15, 21)]
 """The paper's test grid of initial positions [m] (both speeds 18 m/s)."""

@@ -6,7 +6,7 @@ actions passed to :meth:`SingleCarEnv.step`, while the other car (the *opponent*
 any policy: an object with ``act(obs) -> action`` (and optionally ``reset()``), such as the
 empathetic / non-empathetic / complete-information policies of :mod:`agents.policies`, or a
 plain callable ``f(obs) -> action``. Ready-made opponents from :mod:`agents` are built by
-:func:`agents.single_agent.make_single_car_env`; this module imports nothing from ``agents``.
+:func:`agents.opponents.make_single_car_env`; this module imports nothing from ``agents``.
 """
 
 from __future__ import annotations

@@ -16,8 +16,8 @@ from extras import require
 from gymnasium.utils.env_checker import check_env
 
 import intersection_env
+from agents.opponents import make_opponent, make_single_car_env
 from agents.policies import EmpatheticPolicy
-from agents.single_agent import make_opponent, make_single_car_env
 from intersection_env import DEFAULT_PARAMS
 from intersection_env.single_agent import SingleCarEnv
 

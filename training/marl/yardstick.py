@@ -371,7 +371,7 @@ def marl_report(
             ev = evaluate_policy(policy, ref["x0"], params)
             rep.rows.append(row_metrics(label, ref, ev["returns"], ev["states"], ev["actions"], th, params, br_main))
             if cross_play:
-                from agents.single_agent import make_opponent
+                from agents.opponents import make_opponent
 
                 th1, th2 = theta.split("_")
                 own = (th1, th2)

@@ -1,11 +1,11 @@
-"""Single-agent training against game-theoretic opponents: ready-made :class:`SingleCarEnv` instances.
+"""The game-theoretic opponents of single-agent training: ready-made :class:`SingleCarEnv` instances.
 
 :class:`intersection_env.single_agent.SingleCarEnv` accepts any opponent; this module builds the
 opponents of :mod:`agents.policies` consistently with the env, so that the opponent's own θ is the
 true θ the env rewards it with, its action grid is the env's, and a complete-information opponent
 knows the learner's true θ::
 
-    from agents.single_agent import make_single_car_env
+    from agents.opponents import make_single_car_env
     env = make_single_car_env("empathetic", learner="car_1", learner_theta="a", opponent_theta="na")
     obs, info = env.reset(seed=0)
 """
