@@ -41,14 +41,16 @@ def main(argv: list[str] | None = None) -> int:
     try:
         import torch
 
-        from training.marl.train import TrainSettings, train
+        from training.marl.train import MARLTrainConfig, train
         from training.marl.yardstick import format_report, marl_report
     except ImportError as err:
         print(f'this example needs the MARL extras ({err}): pip install -e ".[marl]"')
         return 1
 
     torch.set_num_threads(1)  # tiny networks: more threads only add synchronisation on small CPUs
-    settings = TrainSettings(theta=args.theta, algo=args.algo, steps=args.steps, seed=args.seed, num_envs=args.num_envs)
+    settings = MARLTrainConfig(
+        theta=args.theta, algo=args.algo, steps=args.steps, seed=args.seed, num_envs=args.num_envs
+    )
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(args.out) if args.out else Path(tmp) / "run"
         print(f"{settings.algo} on {settings.theta}: {settings.iterations} iterations of {settings.num_envs} games")

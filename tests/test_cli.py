@@ -206,7 +206,7 @@ def test_argument_errors_are_one_error_line(argv, start, capsys):
 
 @pytest.mark.parametrize(
     ("command", "settings"),
-    [("marl", "training.marl.train:TrainSettings"), ("marl-report", "training.marl.yardstick:YardstickOptions")],
+    [("marl", "training.marl.train:MARLTrainConfig"), ("marl-report", "training.marl.yardstick:YardstickOptions")],
 )
 def test_marl_help_shows_every_setting_with_its_dataclass_default(command, settings, capsys, monkeypatch):
     import dataclasses

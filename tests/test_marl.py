@@ -444,10 +444,10 @@ def test_marl_policy_drives_single_car_view_like_the_plain_loop(action_type):
 
 
 def _tiny_settings(**kw):
-    from training.marl.train import TrainSettings
+    from training.marl.train import MARLTrainConfig
 
     base = dict(theta="a_na", steps=2 * 20 * N_STEPS, num_envs=20, epochs=1, minibatch=600, eval_every=1)
-    return TrainSettings(**{**base, **kw})
+    return MARLTrainConfig(**{**base, **kw})
 
 
 @pytest.mark.parametrize("algo", ["ippo", "mappo"])
@@ -506,9 +506,9 @@ CLI_ARGS = ["--theta", "a_na", "--steps", str(3 * 20 * N_STEPS), "--num-envs", "
 
 
 def _cli_settings():
-    from training.marl.train import TrainSettings
+    from training.marl.train import MARLTrainConfig
 
-    return TrainSettings(theta="a_na", steps=3 * 20 * N_STEPS, num_envs=20)
+    return MARLTrainConfig(theta="a_na", steps=3 * 20 * N_STEPS, num_envs=20)
 
 
 @pytest.fixture(scope="module")
@@ -775,13 +775,13 @@ def _marl_settings(argv):
 
 def test_marl_defaults_are_the_recipe_of_the_shipped_policies():
     """No flag but θ and the algorithm: the settings each shipped policy recorded in its policy.json (they were
-    trained with the defaults), and those records still make TrainSettings (the field names are unchanged)."""
+    trained with the defaults), and those records still make MARLTrainConfig (the field names are unchanged)."""
     import json
     from dataclasses import asdict
 
     from agents.marl_policy import shipped_policy_dirs
     from training.marl.run_dir import PRUNED_SETTINGS
-    from training.marl.train import TrainSettings
+    from training.marl.train import MARLTrainConfig
 
     dirs = shipped_policy_dirs()
     assert len(dirs) == 5
@@ -791,13 +791,13 @@ def test_marl_defaults_are_the_recipe_of_the_shipped_policies():
         assert {k: recorded[k] for k in PRUNED_SETTINGS} == PRUNED_SETTINGS
         settings = _marl_settings(["--theta", recorded["theta"], "--algo", recorded["algo"]])
         assert asdict(settings) == {**kept, "hidden": tuple(kept["hidden"])}, d
-        assert TrainSettings(**kept) == settings
+        assert MARLTrainConfig(**kept) == settings
 
 
 def test_every_marl_setting_is_a_flag_and_reaches_the_settings():
     from dataclasses import fields
 
-    from training.marl.train import TrainSettings
+    from training.marl.train import MARLTrainConfig
 
     argv = "--theta 1,5 --algo mappo --steps 1200 --seed 3 --num-envs 20 --action-type discrete --lr 5e-4"
     argv += " --epochs 2 --minibatch 600 --clip-epsilon 0.1 --entropy-coef 0 --gamma 0.99 --lmbda 0.9"
@@ -805,10 +805,10 @@ def test_every_marl_setting_is_a_flag_and_reaches_the_settings():
     want = dict(theta="a_na", algo="mappo", steps=1200, seed=3, num_envs=20, action_type="discrete", lr=5e-4)
     want |= dict(epochs=2, minibatch=600, clip_epsilon=0.1, entropy_coef=0.0, gamma=0.99, lmbda=0.9)
     want |= dict(max_grad_norm=1.0, hidden=(32, 16, 8), init_std=0.5, reward_scale=10.0, eval_every=3, select=False)
-    default = TrainSettings()
-    assert set(want) == {f.name for f in fields(TrainSettings)}
+    default = MARLTrainConfig()
+    assert set(want) == {f.name for f in fields(MARLTrainConfig)}
     assert all(getattr(default, k) != v for k, v in want.items())  # every flag has to act
-    assert _marl_settings(argv.split()) == TrainSettings(**want)
+    assert _marl_settings(argv.split()) == MARLTrainConfig(**want)
 
 
 def test_marl_training_resumes_to_the_uninterrupted_run(tmp_path, cli_runs):

@@ -73,7 +73,7 @@ __all__ = [
     "MAX_SEED",
     "MAX_STEPS",
     "REWARD_SCALE",
-    "TrainSettings",
+    "MARLTrainConfig",
     "check_whole",
     "default_run_dir",
     "register",
@@ -117,7 +117,7 @@ _RUN_FIELDS = ("algo", "steps", "seed", "num_envs", "action_type")
 
 
 @dataclass(frozen=True)
-class TrainSettings:
+class MARLTrainConfig:
     """Settings of one training run (recorded in ``policy.json`` and the checkpoint).
 
     Each field but ``theta`` is a flag of ``python -m training marl`` (:func:`training.cli.option`: the help text
@@ -213,7 +213,7 @@ class _LocScale(nn.Module):
         return loc, self.net.log_std.exp().expand_as(loc)
 
 
-def _build(settings: TrainSettings, config: PolicyConfig) -> tuple[PolicyNet, Any, Any, Any]:
+def _build(settings: MARLTrainConfig, config: PolicyConfig) -> tuple[PolicyNet, Any, Any, Any]:
     """(actor net, TorchRL actor, TorchRL critic, ClipPPOLoss)."""
     from tensordict.nn import InteractionType, TensorDictModule
     from torchrl.modules import MultiAgentMLP, ProbabilisticActor
@@ -288,7 +288,7 @@ def _features(obs: np.ndarray, theta: tuple[float, float]) -> torch.Tensor:
 
 
 def _collect(
-    env: Any, actor: Any, settings: TrainSettings, seed: int, theta: tuple[float, float], config_scale: float
+    env: Any, actor: Any, settings: MARLTrainConfig, seed: int, theta: tuple[float, float], config_scale: float
 ) -> tuple[Any, dict]:
     """One episode of every game: a TensorDict [num_envs, 60] and the episodes' true returns / collisions."""
     from tensordict import TensorDict
@@ -382,7 +382,7 @@ def _normalise_advantage(adv: torch.Tensor) -> torch.Tensor:
 
 
 def train(
-    settings: TrainSettings,
+    settings: MARLTrainConfig,
     out: str | Path,
     force: bool = False,
     resume: bool = False,
@@ -422,7 +422,7 @@ def train(
 
 
 def _train_locked(
-    settings: TrainSettings,
+    settings: MARLTrainConfig,
     out: Path,
     resume: bool,
     progress: bool,
@@ -554,13 +554,13 @@ def _train_locked(
 
 
 # ------------------------------------------------------------------------ command line
-def settings_from_args(args: argparse.Namespace) -> TrainSettings:
-    """The :class:`TrainSettings` of parsed ``marl`` flags (the dataclass defaults for the flags not given).
+def settings_from_args(args: argparse.Namespace) -> MARLTrainConfig:
+    """The :class:`MARLTrainConfig` of parsed ``marl`` flags (the dataclass defaults for the flags not given).
 
     Raises :class:`~training.errors.CLIError` naming the flag of a value out of its range.
     """
-    theta = parse_thetas(args.theta, default=(TrainSettings.theta,))[0]
-    return config_from_args(TrainSettings, args, theta=theta)
+    theta = parse_thetas(args.theta, default=(MARLTrainConfig.theta,))[0]
+    return config_from_args(MARLTrainConfig, args, theta=theta)
 
 
 def _cmd(args: argparse.Namespace) -> int:
@@ -576,20 +576,20 @@ def _cmd(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``marl``: its settings' flags generated from :class:`TrainSettings`, then the run-time flags."""
+    """Add ``marl``: its settings' flags generated from :class:`MARLTrainConfig`, then the run-time flags."""
     p = subparsers.add_parser(
         "marl",
         help="train a shared driving policy by multi-agent PPO (IPPO / MAPPO)",
         description="Train one policy shared by both cars by multi-agent PPO on the vector env and save it, "
         "with its learning curve and a checkpoint, into a run directory.",
     )
-    add_theta_argument(p, many=False, default=TrainSettings.theta)
-    ppo = [f.name for f in fields(TrainSettings) if f.name not in _RUN_FIELDS]
-    add_config_arguments(p, TrainSettings, skip=ppo)
+    add_theta_argument(p, many=False, default=MARLTrainConfig.theta)
+    ppo = [f.name for f in fields(MARLTrainConfig) if f.name not in _RUN_FIELDS]
+    add_config_arguments(p, MARLTrainConfig, skip=ppo)
     p.add_argument("--out", default=None, metavar="DIR", help="run directory (default: runs/marl/<algo>_<theta>)")
     p.add_argument("--force", action="store_true", help="overwrite an existing run directory")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     group = p.add_argument_group("PPO", "the recipe of the shipped policies by default")
-    add_config_arguments(group, TrainSettings, skip=_RUN_FIELDS)
+    add_config_arguments(group, MARLTrainConfig, skip=_RUN_FIELDS)
     p.set_defaults(func=_cmd)
