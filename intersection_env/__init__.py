@@ -6,8 +6,9 @@ Importing the package registers the environment in PettingZoo's registries (1.27
 
 import pettingzoo as _pettingzoo
 
-from .dynamics import make_state, state_view, step
+from .dynamics import make_state, state_view
 from .environment import ENV_ID, IntersectionParallelEnv, env, parallel_env, raw_env
+from .game import transition
 from .params import DEFAULT_PARAMS, LAMBDA_VALUES, THETA_PAIRS, THETA_VALUES, GameParams, theta_pair, theta_pair_name
 from .rewards import (
     car_distance,
@@ -43,11 +44,11 @@ __all__ = [
     "raw_env",
     "running_reward",
     "state_view",
-    "step",
     "terminal_reward",
     "terminal_reward_gradient",
     "theta_pair",
     "theta_pair_name",
+    "transition",
 ]
 
 if hasattr(_pettingzoo, "register"):  # the registry exists from PettingZoo 1.27 on

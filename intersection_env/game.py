@@ -3,7 +3,7 @@
 The core, in the style of Gymnasium's ``FuncEnv`` (pure, batched functions, with a fast scalar path
 for the env): :func:`initial_state`, :func:`transition`, :func:`step` (transition and the step's
 reward: THE episode rule r_k = dt·f(x_k, u_k) for k = 0..K−1, plus c(x_K) on the last step),
-:func:`running_reward`, :func:`terminal_reward`, :func:`observation` and :func:`episode_return`
+:func:`step_reward` (its reward alone), :func:`terminal_reward`, :func:`observation` and :func:`episode_return`
 of a control sequence. The env, the rollout engine, the agents' action values and the
 equilibrium replay all call it. Three paths run the same formula code: Python floats
 (:func:`step_scalar`, the PettingZoo env), broadcast arrays (:func:`step`) and 1-D arrays of N games
@@ -51,7 +51,6 @@ __all__ = [
     "observation",
     "observation_from_state",
     "observation_scalar",
-    "running_reward",
     "step",
     "step_reward",
     "step_rows",
@@ -396,13 +395,6 @@ def step_reward(
 ) -> NDArray[np.float64]:
     """r_k of both cars, shape (..., 2): the running reward of the step plus c(x_{k+1}) if ``last`` (:func:`step`)."""
     return step(x, u, theta, params, last, reward_mode).reward
-
-
-def running_reward(
-    x: ArrayLike, u: ArrayLike, theta: ArrayLike, params: GameParams = DEFAULT_PARAMS, reward_mode: str = "sampled"
-) -> NDArray[np.float64]:
-    """The running reward of one step of both cars, shape (..., 2) [reward] (no terminal term)."""
-    return step(x, u, theta, params, False, reward_mode).reward
 
 
 def terminal_reward(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
