@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import stats
 
-from training.evaluation.config import REWARD_MODES, WRONG, EvalConfig
+from training.evaluation.config import REPORT_MODES, WRONG, EvalConfig
 from training.evaluation.stats import CLAIMS, TestFamily, firm_gain, firm_loss, holds, paired_comparison
 
 __all__ = ["CLAIM", "COLUMNS", "STATEMENTS", "analyse", "hypothesis_family", "summarise"]
@@ -75,7 +75,7 @@ def hypothesis_family(data: dict, config: EvalConfig) -> dict[str, Any]:
         if not _has(data, config, config.dt, theta, prior):
             continue
         hyp = "H1" if _belief(theta, prior) == "wrong" else "H2"
-        for mode in REWARD_MODES:
+        for mode in REPORT_MODES:
             for seed in config.seed_keys():
                 a = _values(data, config, seed, config.dt, theta, prior, "e_e", mode)
                 b = _values(data, config, seed, config.dt, theta, prior, "ne_ne", mode)
@@ -95,7 +95,7 @@ def hypothesis_family(data: dict, config: EvalConfig) -> dict[str, Any]:
             _has(data, config, dt, theta, prior) for dt in dts
         ):
             continue
-        for mode in REWARD_MODES:
+        for mode in REPORT_MODES:
             for seed in config.seed_keys():
                 diff = {}
                 for dt in dts:
@@ -146,7 +146,7 @@ def _verdicts(config: EvalConfig, h12: list, trend: list) -> dict[str, Any]:
         }
     rows = {}
     for theta, prior in WRONG:
-        for mode in REWARD_MODES:
+        for mode in REPORT_MODES:
             for seed in config.seed_keys():
                 cs = [
                     c
@@ -243,7 +243,7 @@ def _maps(data: dict, config: EvalConfig) -> dict[str, Any]:
     for theta, prior in WRONG:
         if (theta, prior) not in config.hypothesis_settings():
             continue
-        for mode in REWARD_MODES:
+        for mode in REPORT_MODES:
             per_seed = []
             for s in config.seeds:
                 d = _values(data, config, s, config.dt, theta, prior, "e_e", mode) - _values(

@@ -28,11 +28,12 @@ from agents.decision import DECISION_RULES, DEFAULT_DECISION_RULE, check_decisio
 from agents.hypotheses import EMPATHY_PAIRS, PRIOR_NAMES, empathy_pair
 from agents.q_values import check_grid
 from agents.rollout import Scenario
+from intersection_env.game import REWARD_MODES
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, parse_theta_pair
 
 __all__ = [
     "PRESETS",
-    "REWARD_MODES",
+    "REPORT_MODES",
     "WRONG",
     "EvalConfig",
     "add_run_flags",
@@ -41,9 +42,10 @@ __all__ = [
     "rule_runs",
 ]
 
-REWARD_MODES = ("integrated", "sampled")
-"""Reward modes of every social value, the study's headline first: "sampled" pays dt·f(x_k, u_k) per step (the
-paper's simulation), "integrated" ∫ f over each step (the game's value, comparable across ΔT)."""
+REPORT_MODES: tuple[str, ...] = ("integrated", *(m for m in REWARD_MODES if m != "integrated"))
+"""The game's reward modes (:data:`intersection_env.game.REWARD_MODES`) in the order the harness reports every
+social value, the study's headline first: "integrated" ∫ f over each step (the game's value, comparable across
+ΔT), "sampled" dt·f(x_k, u_k) per step (the paper's simulation)."""
 
 WRONG = (("a_a", "na"), ("na_na", "a"))
 """The wrong-belief settings (θ*, common prior) of H1 and H3."""

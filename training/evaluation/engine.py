@@ -28,7 +28,7 @@ import numpy as np
 
 from intersection_env.game import first_to_zone
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS
-from training.evaluation.config import REWARD_MODES, WRONG, EvalConfig, build_scenarios, grid
+from training.evaluation.config import REPORT_MODES, WRONG, EvalConfig, build_scenarios, grid
 from training.pool import run_pool
 
 __all__ = ["Outcomes", "load_costate_networks", "load_networks", "rule_networks", "run", "run_task", "tasks"]
@@ -155,7 +155,7 @@ def _closed_loop(task: dict[str, Any]) -> dict[str, Any]:
         thetas=(task["theta"],),
         params=replace(DEFAULT_PARAMS, dt=task["dt"]),
         grid=grid(DEFAULT_PARAMS.u_min, DEFAULT_PARAMS.u_max, config.closed_loop_grid_step),
-        reward_modes=REWARD_MODES,
+        reward_modes=REPORT_MODES,
     )
     rows = []
     for mode, per_theta in reports.items():
