@@ -14,12 +14,12 @@ from intersection_env import (
     collision_term,
     physical_collision,
     running_reward,
-    step,
     terminal_reward,
     terminal_reward_gradient,
     theta_pair,
     theta_pair_name,
 )
+from intersection_env.dynamics import step
 from intersection_env.rewards import sigmoid, zone_factor
 
 P = DEFAULT_PARAMS
