@@ -12,9 +12,9 @@ the value networks' input features z(x, t) (:func:`agents.value_net.input_featur
   ℓ the logit of "branch 1 is the game's selection": one tanh MLP fc11-(fc{hidden}-tanh)×depth-fc5 on z;
 - sᵢ is each car's residual scale (a buffer fitted to the training data).
 
-The forward pass is written once (:func:`costate_forward`) for torch (training) and numpy; float64 inference
-(:class:`CostateModelSet`, all θ pairs in one call) runs a fused transcription of it with a third of the array
-calls, equal to it bit for bit (a test). Files ``<theta>.pt`` hold plain tensors and a JSON metadata
+The forward pass is written once (:func:`costate_forward`) for torch (training) and numpy (:class:`CostateNumpyOps`);
+float64 inference (:class:`CostateModelSet`, all θ pairs in one call) runs a fused transcription of it with a third
+of the array calls, equal to it bit for bit (a test). Files ``<theta>.pt`` hold plain tensors and a JSON metadata
 string, read with ``torch.load(weights_only=True)``; the shipped sets are ``agents/costate_models`` (seed 0) and
 ``agents/costate_models/seed<k>``.
 """
@@ -35,7 +35,7 @@ from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
 from agents.atomic import atomic_write
-from agents.value_net.architecture import NumpyOps, TorchOps, input_features, tanh64
+from agents.value_net.architecture import NumpyOps, TorchOps, input_features
 from agents.value_net.io import read_model_file, shipped_seed_dir, weights_digest
 from intersection_env.game import free_costate_core
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
@@ -45,6 +45,7 @@ __all__ = [
     "COSTATE_MODEL_DIR",
     "CostateModelSet",
     "CostateNetwork",
+    "CostateNumpyOps",
     "costate_forward",
     "costate_model_dir",
     "load_costate_models",
@@ -62,6 +63,19 @@ at 89–94 % of test x0 with σ(ℓ), 94–97 % with σ(5ℓ))."""
 _MAX_WIDTH = 1024
 """Largest hidden width / depth a file may declare (sizes read from files are bounded)."""
 _MAX_DEPTH = 16
+
+
+class CostateNumpyOps(NumpyOps):
+    """:class:`~agents.value_net.architecture.NumpyOps` with numpy's own tanh: a decision's arrays are a few hundred
+    numbers, where numpy's call costs less than torch's (the value networks' many rows take torch's)."""
+
+    @staticmethod
+    def tanh(a):
+        return np.tanh(a)
+
+    @staticmethod
+    def sigmoid(z):
+        return 0.5 * (1.0 + np.tanh(0.5 * z))
 
 
 def costate_forward(weights, biases, buf, x, t, ops, params: GameParams, heads: bool = False):
@@ -315,7 +329,7 @@ class CostateModelSet:
         (κ = γ), the features written into one array."""
         c = self._fused
         if c is None:
-            return costate_forward(self.weights, self.biases, self.buffers, x, t, NumpyOps, self.params)
+            return costate_forward(self.weights, self.biases, self.buffers, x, t, CostateNumpyOps, self.params)
         p, n = t.shape
         z = np.empty((p, n, 11))
         np.subtract(x, c["x_mean"], out=z[..., 0:4])
@@ -326,7 +340,7 @@ class CostateModelSet:
         np.subtract(x[..., c["zone_cols"]], c["thresholds"], out=zone)
         zone *= c["gamma"]
         zone *= 0.5  # the sigmoid 0.5(1 + tanh(z/2)) of NumpyOps, in place
-        zone[:] = tanh64(zone)  # (a contiguous copy: torch's kernel on a strided view is another code path)
+        np.tanh(zone, out=zone)
         zone += 1.0
         zone *= 0.5
         d1, d2 = x[..., 0], x[..., 2]
@@ -340,13 +354,13 @@ class CostateModelSet:
             h = h @ w
             h += b
             if k < last:
-                tanh64(h, out=h)
+                np.tanh(h, out=h)
         gate = (1.0 - zone[..., 1]) * (1.0 - zone[..., 3])
         tau = self.params.horizon - t
         free = np.empty((p, n, 2))
         free[..., 0] = free_costate_core(x[..., 1], tau, self.params, np.clip)
         free[..., 1] = free_costate_core(x[..., 3], tau, self.params, np.clip)
-        w = NumpyOps.sigmoid(SWITCH_GAIN * h[..., 4])[..., None]
+        w = CostateNumpyOps.sigmoid(SWITCH_GAIN * h[..., 4])[..., None]
         return free + gate[..., None] * c["lam_scale"] * (w * h[..., 0:2] + (1.0 - w) * h[..., 2:4])
 
 

@@ -7,13 +7,12 @@ from analytic_values import AnalyticCostateSet
 from scipy.integrate import quad
 
 from agents.belief import action_log_likelihood, costate_log_likelihood, log_ndtr_difference
-from agents.costate_net import CostateModelSet, CostateNetwork, costate_forward, load_costate_models
+from agents.costate_net import CostateModelSet, CostateNetwork, CostateNumpyOps, costate_forward, load_costate_models
 from agents.decision import check_decision_rule, costate_control, hamiltonian_grid
 from agents.hypotheses import LAMBDA_GRID
 from agents.policies import CompleteInformationPolicy, EmpatheticPolicy, costate_table
 from agents.q_values import DEFAULT_GRID
 from agents.rollout import Scenario, run_scenarios
-from agents.value_net.architecture import NumpyOps
 from intersection_env import environment as env_module
 from intersection_env.game import free_costate_core, free_value
 from intersection_env.params import AGENTS, DEFAULT_PARAMS, THETA_PAIRS, THETA_VALUES, GameParams, theta_pair
@@ -151,7 +150,7 @@ def test_fused_numpy_forward_is_the_shared_forward_bit_for_bit_and_one_state_is_
     x[0, 1] = 0.2  # a stopped car: the time-gap feature's floor
     t = rng.uniform(0, 3, 40)
     xs, ts = np.broadcast_to(x, (4, 40, 4)), np.broadcast_to(t, (4, 40))
-    ref = costate_forward(cs.weights, cs.biases, cs.buffers, xs, ts, NumpyOps, cs.params)
+    ref = costate_forward(cs.weights, cs.biases, cs.buffers, xs, ts, CostateNumpyOps, cs.params)
     np.testing.assert_array_equal(cs.costates(xs, ts), ref)
     rows = np.stack([costate_table(cs, x[i : i + 1], t[i])[0] for i in range(40)])
     np.testing.assert_array_equal(rows, costate_table(cs, x, t))

@@ -629,6 +629,7 @@ def test_tanh64_is_accurate_and_each_result_independent_of_its_batch_and_threads
     assert np.all(np.abs(full) <= 1.0)
     for start, size in ((0, 1), (3, 2), (7, 5), (1, 17), (100, 64), (4999, 8)):
         np.testing.assert_array_equal(tanh64(a[start : start + size]), full[start : start + size])
+    np.testing.assert_array_equal(tanh64(np.tile(a, 4))[: a.size], full)  # one call on all threads, not chunks
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(1)

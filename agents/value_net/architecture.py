@@ -274,8 +274,20 @@ def tanh64(a: ArrayLike, out: NDArray[np.float64] | None = None) -> NDArray[np.f
         np.copyto(out, a)
     if not (out.flags.c_contiguous and out.flags.writeable and out.dtype == np.float64):
         raise ValueError("tanh64 writes into a writeable C-contiguous float64 array")
-    torch.tanh_(torch.from_numpy(out))
+    flat = out.reshape(-1)
+    if _TANH_CHUNK < flat.size <= _TANH_SERIAL_LIMIT:  # torch would share these among its threads, left spinning
+        for start in range(0, flat.size, _TANH_CHUNK):
+            torch.from_numpy(flat[start : start + _TANH_CHUNK]).tanh_()
+    else:
+        torch.from_numpy(flat).tanh_()
     return out
+
+
+_TANH_CHUNK = 1024
+"""Elements per call that torch's tanh computes on the calling thread (from ~1,100 it used every thread)."""
+_TANH_SERIAL_LIMIT = 8192
+"""Up to this many elements (a decision's arrays) :func:`tanh64` runs in chunks on the calling thread: shared out,
+a few µs of work per thread left the threads spinning, twice the decision's CPU time."""
 
 
 class NumpyOps:
