@@ -2,7 +2,7 @@
 
 ``python -m training evaluate [--out DIR] [--quick] [--decision-rule costate|value|both]`` runs the harness's
 ``paper`` preset under each decision rule (``both``, the default: the co-state rule into ``--out``, the paper's
-argmax-Q rule into ``<out>/value``); each run is the ``paper`` preset
+argmax-Q rule into ``<out>/value``, one worker process each); each run is the ``paper`` preset
 (:data:`training.evaluation.config.PRESETS`; ``--quick``: ``paper_small``): every scenario s = (x0, p0, θ*,
 empathy pair) of the interaction space — x0 on {15, …, 20}² m at 18 m/s, both priors, θ* a_a and na_na,
 every empathy setting — in one batch of the engine (:mod:`training.evaluation.engine`), and writes one
