@@ -41,14 +41,16 @@ class StateView(NamedTuple):
     v2: NDArray[np.float64]
 
 
-def _as_state(x: ArrayLike) -> NDArray[np.float64]:
+def as_state(x: ArrayLike) -> NDArray[np.float64]:
+    """``x`` as a float64 joint state (..., 4), or a ``ValueError`` naming the shape expected."""
     x = np.asarray(x, dtype=np.float64)
     if x.ndim == 0 or x.shape[-1] != 4:
         raise ValueError(f"joint state must have shape (..., 4) as (d1, v1, d2, v2); got shape {x.shape}")
     return x
 
 
-def _as_action(u: ArrayLike) -> NDArray[np.float64]:
+def as_action(u: ArrayLike) -> NDArray[np.float64]:
+    """``u`` as float64 joint accelerations (..., 2), or a ``ValueError`` naming the shape expected."""
     u = np.asarray(u, dtype=np.float64)
     if u.ndim == 0 or u.shape[-1] != 2:
         raise ValueError(f"joint action must have shape (..., 2) as (u1, u2); got shape {u.shape}")
@@ -57,7 +59,7 @@ def _as_action(u: ArrayLike) -> NDArray[np.float64]:
 
 def state_view(x: ArrayLike) -> StateView:
     """Split ``x`` of shape (..., 4) into named views ``(d1, v1, d2, v2)`` of shape (...)."""
-    x = _as_state(x)
+    x = as_state(x)
     return StateView(x[..., D1], x[..., V1], x[..., D2], x[..., V2])
 
 
@@ -96,8 +98,8 @@ def step(x: ArrayLike, u: ArrayLike, dt: float) -> NDArray[np.float64]:
     array (..., 4)
         ``d' = d + v·dt + u·dt²/2``, ``v' = v + u·dt``.
     """
-    x = _as_state(x)
-    u = _as_action(u)
+    x = as_state(x)
+    u = as_action(u)
     if x.ndim == 1 and u.ndim == 1:  # one joint state: Python floats avoid ~10 numpy calls on 2-vectors
         d1, v1, d2, v2 = x.tolist()
         u1, u2 = u.tolist()

@@ -30,10 +30,10 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .dynamics import D1, D2, V1, V2, _as_state, car_step, make_state
+from .dynamics import D1, D2, V1, V2, as_state, car_step, make_state
 from .dynamics import step as _dynamics_step
 from .params import DEFAULT_PARAMS, GameParams
-from .rewards import _collision_core, _sigmoid_float, _zone_constants, _zone_parts, car_terminal_reward, sigmoid
+from .rewards import car_terminal_reward, collision_core, sigmoid, sigmoid_float, zone_constants, zone_parts
 from .rewards import terminal_reward as _terminal_reward
 
 __all__ = [
@@ -194,11 +194,11 @@ _NEGLIGIBLE = 1e-30
 def _collision_bound(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, sig: Callable):
     """An upper bound of C² over the step (the product of both cars' outer sigmoids, see below)."""
     dt = params.dt
-    consts = _zone_constants(params)
+    consts = zone_constants(params)
     bound = 1.0
     for d, v, u, th in ((d1, v1, u1, th1), (d2, v2, u2, th2)):
         r = abs(v) * dt + abs(u) * (0.5 * dt * dt)
-        bound = bound * _zone_parts(d + r, th, consts, sig)[0] * _zone_parts(d - r, th, consts, sig)[1]
+        bound = bound * zone_parts(d + r, th, consts, sig)[0] * zone_parts(d - r, th, consts, sig)[1]
     return bound
 
 
@@ -213,7 +213,7 @@ def _collision_quadrature(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams):
 
     th1 = np.asarray(th1, dtype=np.float64)[..., None]
     th2 = np.asarray(th2, dtype=np.float64)[..., None]
-    c = _collision_core(path(d1, v1, u1), path(d2, v2, u2), th1, th2, params)
+    c = collision_core(path(d1, v1, u1), path(d2, v2, u2), th1, th2, params)
     return -params.collision_weight * dt * (c @ _GL_WEIGHT)
 
 
@@ -227,10 +227,10 @@ def _integrated_collision(d1, v1, d2, v2, u1, u2, th1, th2, params: GameParams, 
     product of both cars' four sigmoids bounds C² (Python floats skip the quadrature; arrays get 0 there).
     """
     bound = _collision_bound(d1, v1, d2, v2, u1, u2, th1, th2, params, sig)
-    if sig is _sigmoid_float and bound < _NEGLIGIBLE:
+    if sig is sigmoid_float and bound < _NEGLIGIBLE:
         return 0.0
     integral = _collision_quadrature(d1, v1, d2, v2, u1, u2, th1, th2, params)
-    if sig is _sigmoid_float:
+    if sig is sigmoid_float:
         return float(integral)
     return np.where(bound < _NEGLIGIBLE, 0.0, integral)
 
@@ -264,7 +264,7 @@ def _step_core(
     """
     dt = params.dt
     if reward_mode == "sampled":  # −dt·b·C(x_k): the collision term at the step's start, held over the step
-        collision = dt * (-params.collision_weight * _collision_core(d1, d2, th1, th2, params, sig))
+        collision = dt * (-params.collision_weight * collision_core(d1, d2, th1, th2, params, sig))
     elif rows:
         collision = _integrated_collision_rows(d1, v1, d2, v2, u1, u2, th1, th2, params)
     else:
@@ -308,7 +308,7 @@ def step_scalar(
     """
     d1, v1, d2, v2 = x
     th1, th2 = theta
-    return _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params, bool(last), reward_mode, _sigmoid_float)
+    return _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params, bool(last), reward_mode, sigmoid_float)
 
 
 def step_rows(
@@ -365,7 +365,7 @@ def step(
         Arrays of the broadcast shape; ``reward = effort + collision + terminal``.
     """
     check_reward_mode(reward_mode)
-    x = _as_state(x)
+    x = as_state(x)
     u = np.asarray(u, dtype=np.float64)
     if u.ndim == 0 or u.shape[-1] != 2:
         raise ValueError(f"joint action must have shape (..., 2) as (u1, u2); got shape {u.shape}")
@@ -414,7 +414,7 @@ def episode_return(
     x0 (..., 4); u (..., K, 2) accelerations held over each step of params.dt; theta (..., 2).
     Returns :class:`Episode` with returns (..., 2), rewards (..., K, 2), states (..., K+1, 4).
     """
-    x = _as_state(x0)
+    x = as_state(x0)
     u = np.asarray(u, dtype=np.float64)
     if u.ndim < 2 or u.shape[-1] != 2 or u.shape[-2] == 0:
         raise ValueError(f"control sequence must have shape (..., K, 2) with K >= 1; got shape {u.shape}")
@@ -464,7 +464,7 @@ def observation(x: ArrayLike, t: ArrayLike, u_prev: ArrayLike) -> NDArray[np.flo
     x (..., 4) [m, m/s], t (...) [s], u_prev (..., 2) previous applied accelerations [m/s²]; row 1 is
     car 2's view (:func:`swap_state` of the state, the accelerations swapped).
     """
-    x = _as_state(x)
+    x = as_state(x)
     u_prev = np.asarray(u_prev, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
     shape = np.broadcast_shapes(x.shape[:-1], t.shape, u_prev.shape[:-1])

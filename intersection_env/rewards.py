@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import expit
 
-from .dynamics import _as_action, _as_state, state_view
+from .dynamics import as_action, as_state, state_view
 from .params import DEFAULT_PARAMS, GameParams
 
 __all__ = [
@@ -57,7 +57,7 @@ def sigmoid(z: ArrayLike) -> NDArray[np.float64]:
     return expit(np.asarray(z, dtype=np.float64))
 
 
-def _sigmoid_float(z: float) -> float:
+def sigmoid_float(z: float) -> float:
     """:func:`sigmoid` of a Python float: the same formula 1/(1 + e^−z) as ``expit``, without numpy overhead."""
     try:
         return 1.0 / (1.0 + math.exp(-z))
@@ -76,22 +76,22 @@ def _as_theta(theta: ArrayLike) -> NDArray[np.float64]:
 # environment's fast path: a step costs a few µs instead of tens) or on arrays (the batched API).
 
 
-def _zone_constants(params: GameParams) -> tuple[float, float, float, float]:
+def zone_constants(params: GameParams) -> tuple[float, float, float, float]:
     """(γ, R/2, W/2, R/2 + W/2 + L) read once: GameParams' derived values are properties."""
     return params.sigmoid_sharpness, params.crossing, params.car_width / 2.0, params.zone_exit
 
 
-def _zone_parts(d, theta, consts: tuple[float, float, float, float], sig: Callable = sigmoid):
+def zone_parts(d, theta, consts: tuple[float, float, float, float], sig: Callable = sigmoid):
     """The two sigmoids of g(d; θ) = σ(γ(d − R/2 + θW/2))·σ(−γ(d − R/2 − W/2 − L))."""
     gam, crossing, half_w, zone_exit = consts
     return sig(gam * (d - crossing + theta * half_w)), sig(-gam * (d - zone_exit))
 
 
-def _collision_core(d1, d2, theta1, theta2, params: GameParams, sig: Callable = sigmoid):
+def collision_core(d1, d2, theta1, theta2, params: GameParams, sig: Callable = sigmoid):
     """C = g(d1; θ1)·g(d2; θ2)."""
-    consts = _zone_constants(params)
-    s1_in, s1_out = _zone_parts(d1, theta1, consts, sig)
-    s2_in, s2_out = _zone_parts(d2, theta2, consts, sig)
+    consts = zone_constants(params)
+    s1_in, s1_out = zone_parts(d1, theta1, consts, sig)
+    s2_in, s2_out = zone_parts(d2, theta2, consts, sig)
     return (s1_in * s1_out) * (s2_in * s2_out)
 
 
@@ -124,14 +124,14 @@ def collision_term_scalar(
     d1: float, d2: float, theta1: float, theta2: float, params: GameParams = DEFAULT_PARAMS
 ) -> float:
     """:func:`collision_term` of one state given as Python floats (positions [m], θ > 0)."""
-    return _collision_core(d1, d2, theta1, theta2, params, _sigmoid_float)
+    return collision_core(d1, d2, theta1, theta2, params, sigmoid_float)
 
 
 def running_reward_terms_scalar(
     d1: float, d2: float, u1: float, u2: float, theta1: float, theta2: float, params: GameParams = DEFAULT_PARAMS
 ) -> tuple[float, float, float]:
     """:func:`running_reward_terms` of one state as Python floats: (effort1, effort2, collision) per second."""
-    collision = -params.collision_weight * _collision_core(d1, d2, theta1, theta2, params, _sigmoid_float)
+    collision = -params.collision_weight * collision_core(d1, d2, theta1, theta2, params, sigmoid_float)
     return _effort(u1), _effort(u2), collision
 
 
@@ -170,7 +170,7 @@ def zone_factor(
     """
     d = np.asarray(d, dtype=np.float64)
     theta = np.asarray(theta, dtype=np.float64)
-    s_in, s_out = _zone_parts(d, theta, _zone_constants(params))
+    s_in, s_out = zone_parts(d, theta, zone_constants(params))
     gam = params.sigmoid_sharpness
     g = s_in * s_out
     diff = s_out - s_in
@@ -181,13 +181,13 @@ def zone_factor(
 
 def collision_term(x: ArrayLike, theta: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
     """C(x; θ) ∈ [0, 1], shape (...): both cars inside their own danger zones."""
-    x = _as_state(x)
+    x = as_state(x)
     theta = _as_theta(theta)
     if x.ndim == 1 and theta.ndim == 1:  # one state: the float kernel is several times faster
         d1, _, d2, _ = x.tolist()
         return np.float64(collision_term_scalar(d1, d2, *theta.tolist(), params))
     d1, _, d2, _ = state_view(x)
-    return _collision_core(d1, d2, theta[..., 0], theta[..., 1], params)
+    return collision_core(d1, d2, theta[..., 0], theta[..., 1], params)
 
 
 def collision_gradient(x: ArrayLike, theta: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.float64]:
@@ -216,7 +216,7 @@ def collision_hessian(x: ArrayLike, theta: ArrayLike, params: GameParams = DEFAU
 
 def effort_reward(u: ArrayLike) -> NDArray[np.float64]:
     """Effort term −uᵢ² of each car, shape (..., 2) [reward/s]."""
-    return _effort(_as_action(u))
+    return _effort(as_action(u))
 
 
 def running_reward_terms(
@@ -259,7 +259,7 @@ def car_distance(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[n
     [−W/2, W/2]² at the origin; a car with front at d occupies [d − R/2 − L, d − R/2]
     along its road and [−W/2, W/2] across it.
     """
-    x = _as_state(x)
+    x = as_state(x)
     if x.ndim == 1:
         d1, _, d2, _ = x.tolist()
         return np.float64(car_distance_scalar(d1, d2, params))
@@ -269,7 +269,7 @@ def car_distance(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[n
 
 def physical_collision(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.bool_]:
     """True where both fronts are inside [R/2 − W/2, R/2 + W/2 + L] at once, shape (...)."""
-    x = _as_state(x)
+    x = as_state(x)
     if x.ndim == 1:
         d1, _, d2, _ = x.tolist()
         return np.bool_(physical_collision_scalar(d1, d2, params))

@@ -24,7 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..params import DEFAULT_PARAMS, GameParams
 from .bvp import N_BVP, NashBVP, full_solution
-from .solver import SolverSettings, _bvp_stage, _dense_mesh, _solve_guess, _zone_events
+from .solver import SolverSettings, bvp_stage, dense_mesh, solve_guess, zone_events
 
 __all__ = ["DEFAULT_DELTA", "value_gradient"]
 
@@ -40,7 +40,7 @@ def _bvp_guess(
     """Mesh (m,) and BVP state (8, m) interpolated from a trajectory, with dense nodes at the zone crossings."""
     own = np.stack([costate[:, 0, 0], costate[:, 0, 1], costate[:, 1, 2], costate[:, 1, 3]], axis=-1)
     rows = np.concatenate([x, own], axis=-1)  # (m, 8) in BVP order
-    mesh = np.union1d(t, _dense_mesh(_zone_events(t, x, theta, params), settings, params))
+    mesh = np.union1d(t, dense_mesh(zone_events(t, x, theta, params), settings, params))
     mesh = mesh[np.concatenate([[True], np.diff(mesh) > 1e-9])]
     y = np.stack([np.interp(mesh, t, rows[:, r]) for r in range(N_BVP)])
     return mesh, y
@@ -106,7 +106,7 @@ def value_gradient(
     fine = np.linspace(0.0, params.horizon, settings.n_fine)
 
     mesh, y = _bvp_guess(t, x, costate, theta, settings, params)
-    base, _ = _solve_guess(NashBVP(x0, theta, params), mesh, y, settings)
+    base, _ = solve_guess(NashBVP(x0, theta, params), mesh, y, settings)
     if base is None:
         return nan
 
@@ -117,7 +117,7 @@ def value_gradient(
 
     def solve(start: NDArray) -> tuple[NDArray, NDArray] | None:
         prob = NashBVP(start, theta, params)
-        res = _bvp_stage(prob, base.x, base.y, settings, _MAX_NODES)  # warm start: a Newton step or two
+        res = bvp_stage(prob, base.x, base.y, settings, _MAX_NODES)  # warm start: a Newton step or two
         return sample(prob, res) if res.status == 0 else None
 
     centre = sample(NashBVP(x0, theta, params), base)

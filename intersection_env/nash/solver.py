@@ -288,7 +288,8 @@ def _bvp_state(x: NDArray, u: NDArray, params: GameParams) -> NDArray:
     return y
 
 
-def _dense_mesh(events: Sequence[float], settings: SolverSettings, params: GameParams) -> NDArray:
+def dense_mesh(events: Sequence[float], settings: SolverSettings, params: GameParams) -> NDArray:
+    """The initial mesh on [0, T]: the settings' base nodes, refined around the zone-crossing ``events`` [s]."""
     T = params.horizon
     parts = [np.linspace(0.0, T, settings.base_nodes)]
     k = round(settings.dense_halfwidth / settings.dense_spacing)
@@ -325,15 +326,15 @@ def initial_guess(
             return np.broadcast_to(ua, (t.shape[0], 2)).copy()
 
         events = []
-    mesh = _dense_mesh(events, settings, params)
+    mesh = dense_mesh(events, settings, params)
     x, u = _rollout(x0, control, mesh)
-    events = events + _zone_events(mesh, x, theta, params)
-    mesh = _dense_mesh(events, settings, params)
+    events = events + zone_events(mesh, x, theta, params)
+    mesh = dense_mesh(events, settings, params)
     x, u = _rollout(x0, control, mesh)
     return mesh, _bvp_state(x, u, params)
 
 
-def _zone_events(t: NDArray, x: NDArray, theta: tuple[float, float], params: GameParams) -> list[float]:
+def zone_events(t: NDArray, x: NDArray, theta: tuple[float, float], params: GameParams) -> list[float]:
     """Times where a car's front crosses an edge of its danger zone (linear interpolation)."""
     out = []
     for i, d in enumerate((x[:, D1], x[:, D2])):
@@ -346,7 +347,7 @@ def _zone_events(t: NDArray, x: NDArray, theta: tuple[float, float], params: Gam
 
 
 # --------------------------------------------------------------------------- solve
-def _bvp_stage(prob: NashBVP, mesh: NDArray, y: NDArray, settings: SolverSettings, max_nodes: int):
+def bvp_stage(prob: NashBVP, mesh: NDArray, y: NDArray, settings: SolverSettings, max_nodes: int):
     """One ``solve_bvp`` run of ``prob`` from (mesh, y) with the settings' tolerances and analytic Jacobians."""
     return solve_bvp(
         prob.fun,
@@ -361,19 +362,19 @@ def _bvp_stage(prob: NashBVP, mesh: NDArray, y: NDArray, settings: SolverSetting
     )
 
 
-def _solve_guess(prob: NashBVP, mesh: NDArray, y: NDArray, settings: SolverSettings):
+def solve_guess(prob: NashBVP, mesh: NDArray, y: NDArray, settings: SolverSettings):
     """Staged solve_bvp from one guess; returns the converged scipy result or None, and stages used."""
     params = prob.params
     for stage in range(settings.max_stages):
-        res = _bvp_stage(prob, mesh, y, settings, settings.stage_nodes)
+        res = bvp_stage(prob, mesh, y, settings, settings.stage_nodes)
         if res.status == 0:
             return res, stage + 1
         if res.status == 2:  # singular Jacobian: this guess is hopeless
             return None, stage + 1
         fine = np.linspace(0.0, params.horizon, 3001)
         yf = res.sol(fine)
-        events = _zone_events(fine, yf[0:4].T, prob.theta, params)
-        mesh = _dense_mesh(events, settings, params)
+        events = zone_events(fine, yf[0:4].T, prob.theta, params)
+        mesh = dense_mesh(events, settings, params)
         y = res.sol(mesh)
     return None, settings.max_stages
 
@@ -461,7 +462,7 @@ def solve_nash(
     names = ("warm_start", *settings.guesses) if warm is not None else settings.guesses
     for name in names:
         mesh, y = warm if name == "warm_start" else initial_guess(name, x0, theta, params, settings)
-        res, stages = _solve_guess(prob, mesh, y, settings)
+        res, stages = solve_guess(prob, mesh, y, settings)
         if res is None:
             candidates.append({"guess": name, "converged": False, "stages": stages})
             continue
