@@ -263,10 +263,11 @@ def tanh64(a: ArrayLike, out: NDArray[np.float64] | None = None) -> NDArray[np.f
     """tanh of a float64 array, by torch's vectorised kernel: into ``out`` (a C-contiguous float64 array; it may
     be ``a`` itself), else into a new array.
 
-    The networks' numpy inference spends most of its time here: numpy's float64 tanh took 47–55 ns per element
-    on the project's machines, torch's 16 ns on one thread (within 1 ulp), and in place it costs no more than
-    numpy's for a handful of elements. Each element's result is the same whatever the array's size or offset
-    and torch's thread count (tests/test_value_net.py), so a state's values do not depend on its batch.
+    The value networks' numpy inference spends most of its time here: numpy's float64 tanh took 47–55 ns per
+    element on the project's machines, torch's 16 ns on one thread (within 1 ulp); below ~500 elements torch's
+    call overhead makes it the slower one (10 against 6 µs for 128). Each element's result is the same whatever
+    the array's size or offset and torch's thread count (tests/test_value_net.py), so a state's values do not
+    depend on its batch.
     """
     if out is None:
         out = np.array(a, dtype=np.float64, order="C")

@@ -88,15 +88,15 @@ def _lines(ax: Axes, xy: NDArray, colour: NDArray, cmap: str, norm: Any, lw: flo
 
 
 def _figure(
-    nrows: int, ncols: int, figsize: tuple[float, float], top: float = 0.55, share: bool = False, **kwargs: Any
+    nrows: int, ncols: int, figsize: tuple[float, float], share: bool = False, **kwargs: Any
 ) -> tuple[Figure, Any]:
-    """A figure of nrows × ncols axes with a fixed layout: margins in inches (``top`` above the first row, for
+    """A figure of nrows × ncols axes with a fixed layout: margins in inches (0.55 above the first row, for
     two-line titles), a colorbar taking its room from the axes (``fig.colorbar(ax=axes)``). Constrained layout
     measured every tick label and took half the harness's drawing time. ``share``: one x and y range for all,
     tick labels on the outer axes only."""
     w, h = figsize
     fig = Figure(figsize=figsize)
-    fig.subplots_adjust(left=0.7 / w, right=1.0 - 0.3 / w, bottom=0.55 / h, top=1.0 - top / h, wspace=0.3, hspace=0.45)
+    fig.subplots_adjust(left=0.7 / w, right=1.0 - 0.3 / w, bottom=0.55 / h, top=1.0 - 0.55 / h, wspace=0.3, hspace=0.45)
     axes = fig.subplots(nrows, ncols, sharex=share, sharey=share, **kwargs)
     return fig, axes
 
