@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
-from .streams import game_seeds
+from .streams import check_seed, game_seeds
 from .vector import INFO_KEYS, VectorIntersectionEnv
 
 __all__ = ["SB3VecEnv"]
@@ -61,7 +61,7 @@ class SB3VecEnv(VecEnv):
         """
         if seed is None:
             seed = int(np.random.SeedSequence().generate_state(1, np.uint32)[0])
-        seed = self.vec._check_seed(seed)
+        seed = check_seed(seed)
         seeds = np.repeat(game_seeds(seed, self.vec.num_envs), 2).tolist()
         self._seeds = [seed] * self.num_envs
         return seeds

@@ -9,6 +9,9 @@ generators once per process (:func:`array_streams_exact`), and where the two wou
 
 from __future__ import annotations
 
+import numbers
+from typing import Any
+
 import numpy as np
 from gymnasium.utils import seeding
 from numpy.typing import NDArray
@@ -16,7 +19,22 @@ from numpy.typing import NDArray
 from .game import initial_state
 from .params import DEFAULT_PARAMS, GameParams
 
-__all__ = ["ArrayStreams", "GeneratorStreams", "array_streams_exact", "game_seed", "game_seeds", "game_streams"]
+__all__ = [
+    "ArrayStreams",
+    "GeneratorStreams",
+    "array_streams_exact",
+    "check_seed",
+    "game_seed",
+    "game_seeds",
+    "game_streams",
+]
+
+
+def check_seed(seed: Any) -> int | None:
+    """A reset seed as an int (None stays None); anything else than None or an integer >= 0 is a ValueError."""
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0):
+        raise ValueError(f"seed must be None or a non-negative integer; got {seed!r}")
+    return None if seed is None else int(seed)
 
 
 def game_seed(seed: int, index: int) -> int:

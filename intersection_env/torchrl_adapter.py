@@ -14,6 +14,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from .streams import check_seed
 from .vector import VectorIntersectionEnv
 
 __all__ = ["TorchRLIntersectionEnv"]
@@ -77,7 +78,7 @@ class TorchRLIntersectionEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         """Seed the next reset (game i from ``game_seed(seed, i)``); a bad seed is a ValueError and changes nothing."""
-        seed = self.vec._check_seed(seed)
+        seed = check_seed(seed)
         self._pending_seed = seed
         self._obs = None  # the next reset starts every game from the seed
 

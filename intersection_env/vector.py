@@ -31,7 +31,7 @@ from .environment import IntersectionParallelEnv, check_theta
 from .game import OBS_INDEX, check_reward_mode, step_rows
 from .params import ACTION_TYPES, AGENTS, DEFAULT_PARAMS, GameParams
 from .rewards import both_in_physical_zone, crossing_gap
-from .streams import ArrayStreams, GeneratorStreams, game_seed, game_streams
+from .streams import ArrayStreams, GeneratorStreams, check_seed, game_seed, game_streams
 
 __all__ = ["AUTORESET_MODE", "INFO_KEYS", "MAX_NUM_ENVS", "VectorIntersectionEnv", "game_seed"]
 
@@ -273,7 +273,7 @@ class VectorIntersectionEnv:
         self.state_space = template.state_space
         self._x0_bounds = (template.initial_position_bound, template.initial_speed_bound)
         self._x0 = None if x0 is None else self._check_x0(x0, "x0")
-        self._seed = self._check_seed(seed)
+        self._seed = check_seed(seed)
         self._n_steps = params.n_steps
         self._streams: ArrayStreams | GeneratorStreams | None = None  # the games' generators
         # (7, N) global states (d1, v1, d2, v2, t, u1_prev, u2_prev), updated in place by every step
@@ -337,7 +337,7 @@ class VectorIntersectionEnv:
         ``x0`` (4,) or (N, 4): this episode's initial states (later episodes use the constructor's x0 or draws).
         Returns observations (N, 2, 7) float32 and infos (:data:`INFO_KEYS`, at the initial state).
         """
-        seed = self._check_seed(seed)
+        seed = check_seed(seed)
         x0 = None if x0 is None else self._check_x0(x0, "x0")
         # --- validated: from here on nothing can fail
         if seed is not None:
@@ -554,12 +554,6 @@ class VectorIntersectionEnv:
             raise ValueError(f"{what} must be {accepted}; got entries out of bounds")
         arr.setflags(write=False)
         return arr
-
-    @staticmethod
-    def _check_seed(seed: Any) -> int | None:
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0):
-            raise ValueError(f"seed must be None or a non-negative integer; got {seed!r}")
-        return None if seed is None else int(seed)
 
     def _require_reset(self) -> NDArray[np.float64]:
         if self._g is None:

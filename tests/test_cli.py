@@ -231,3 +231,31 @@ def test_marl_help_shows_every_setting_with_its_dataclass_default(command, setti
         assert flag in text and f"{' '.join(field.metadata['cli_help'].split())} (default: {default})" in text, flag
         shown += 1
     assert shown == len(dataclasses.fields(cls)) - (command == "marl")
+
+
+def test_evaluate_and_study_flags_are_the_eval_config_fields(capsys, monkeypatch):
+    """The harness's flags are generated from EvalConfig: each named field is a flag whose help is the field's,
+    a repeated flag adds to a tuple field, and the parsed flags build the preset with those fields replaced."""
+    import argparse
+    import dataclasses
+
+    from training.cli import flag_name
+    from training.evaluation import evaluate, study
+    from training.evaluation.config import EvalConfig
+
+    monkeypatch.setenv("COLUMNS", "1000")
+    fields = {f.name: f for f in dataclasses.fields(EvalConfig)}
+    for command, names in (("evaluate", evaluate._FLAGS), ("study", study._FLAGS)):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        for name in names:
+            help_text = " ".join(fields[name].metadata["cli_help"].split())
+            assert f"{flag_name(fields[name])}" in text and help_text in text, (command, name)
+    sub = argparse.ArgumentParser().add_subparsers()
+    evaluate.register(sub)
+    study.register(sub)
+    args = sub.choices["evaluate"].parse_args(["--theta", "a_a", "--theta", "1,5", "--epsilon", "0.1", "--no-plots"])
+    assert evaluate.config_from_args(args) == EvalConfig(thetas=("a_a", "a_na"), epsilon=0.1, plots=False)
+    args = sub.choices["study"].parse_args(["--quick", "--seeds", "1", "--workers", "1"])
+    assert study.config_from_args(args) == EvalConfig.preset("quick", seeds=(1,), workers=1)

@@ -114,25 +114,31 @@ def add_config_arguments(
     parser: argparse.ArgumentParser | argparse._ArgumentGroup,
     cls: type,
     skip: Iterable[str] = (),
+    only: Iterable[str] | None = None,
+    shown: dict[str, str] | None = None,
 ) -> None:
     """Add one flag per :func:`option` field of dataclass ``cls`` (fields without help text are not flags).
 
-    The parsed value is ``None`` when the flag is not given, so :func:`config_from_args` leaves the dataclass's
-    own default (or a preset's) in place. ``bool`` fields become ``--x`` / ``--no-x``; ``tuple[T, ...]`` fields
-    take one or more words; ``dict`` fields one or more words, each a (key, value) pair; ``T | None`` fields take
-    one word.
+    ``skip`` leaves fields out, ``only`` keeps just the fields it names; ``shown`` {field: text} overrides the
+    default the help states (a command whose preset fills the field in). The parsed value is ``None`` when the
+    flag is not given, so :func:`config_from_args` leaves the dataclass's own default (or a preset's) in place.
+    ``bool`` fields become ``--x`` / ``--no-x``; ``tuple[T, ...]`` fields take one or more words (a repeated flag
+    adds to them); ``dict`` fields one or more words, each a (key, value) pair; ``T | None`` fields take one word.
     """
-    skip = set(skip)
+    skip, keep, shown_by = set(skip), None if only is None else set(only), shown or {}
     for field in dataclasses.fields(cls):
-        if field.name in skip or not field.metadata.get(_HELP):
+        if field.name in skip or not field.metadata.get(_HELP) or (keep is not None and field.name not in keep):
             continue
         tp, _ = _strip_optional(_annotation(cls, field))
         default = field.default if field.default is not dataclasses.MISSING else None
         if field.default_factory is not dataclasses.MISSING:
             default = field.default_factory()
-        shown = field.metadata.get(_SHOWN) or _default_text(default)
-        text = f"{field.metadata[_HELP]} (default: {shown})"
-        kwargs: dict[str, Any] = {"dest": field.name, "default": None, "help": text}
+        text = shown_by.get(field.name) or field.metadata.get(_SHOWN) or _default_text(default)
+        kwargs: dict[str, Any] = {
+            "dest": field.name,
+            "default": None,
+            "help": f"{field.metadata[_HELP]} (default: {text})",
+        }
         if field.metadata.get(_METAVAR):
             kwargs["metavar"] = field.metadata[_METAVAR]
         if field.metadata.get(_CHOICES) is not None:
@@ -144,7 +150,10 @@ def add_config_arguments(
         if typing.get_origin(tp) is tuple:
             args = typing.get_args(tp)
             kwargs["type"] = word or _word_parser(args[0])
-            kwargs["nargs"] = "+" if len(args) == 2 and args[1] is Ellipsis else len(args)
+            many = len(args) == 2 and args[1] is Ellipsis
+            kwargs["nargs"] = "+" if many else len(args)
+            if many:
+                kwargs["action"] = "extend"
         elif typing.get_origin(tp) is dict or tp is dict:
             if word is None:
                 raise TypeError(f"{field.name}: a dict field needs option(type=...) giving a (key, value) pair")

@@ -30,6 +30,7 @@ from agents.q_values import check_grid
 from agents.rollout import Scenario
 from intersection_env.game import REWARD_MODES
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, parse_theta_pair
+from training.cli import THETA_HELP, option, positive_int
 
 __all__ = [
     "PRESETS",
@@ -72,6 +73,17 @@ def _named(field_name: str, parse: Any, value: Any) -> str:
         raise ValueError(f"{field_name}: {err}") from None
 
 
+def _seed_word(text: str) -> int:
+    """A command-line word as a network seed (an integer >= 0)."""
+    value = int(text)
+    if value < 0:
+        raise ValueError(f"not >= 0: {text}")
+    return value
+
+
+_seed_word.__name__ = "seed (whole number >= 0)"
+
+
 def _numbers(name: str, values: Iterable[Any]) -> tuple[float, ...]:
     out = tuple(float(v) for v in values)
     if not all(math.isfinite(v) for v in out):
@@ -83,31 +95,47 @@ def _numbers(name: str, values: Iterable[Any]) -> tuple[float, ...]:
 class EvalConfig:
     """One run of the harness (written to ``config.json``); the defaults are the paper's evaluation."""
 
-    seeds: tuple[int, ...] = (0,)
+    seeds: tuple[int, ...] = option((0,), "shipped network seeds (0: the default set)", type=_seed_word, metavar="K")
     """Shipped value-network seeds (:func:`agents.value_net.seed_model_dir`; 0 = the default set)."""
-    models: str | None = None
+    models: str | None = option(None, "directory of value networks <pair>.pt", shown="the shipped ones")
     """Directory of value networks ``<pair>.pt`` used instead of the shipped set (needs a single seed, its label)."""
     decision_rule: str = DEFAULT_DECISION_RULE
     """How the cars act (:mod:`agents.decision`): ``"costate"`` (clip(λ̂[v]/2) of the co-state networks, continuous
     actions) or ``"value"`` (the paper's argmax over ``action_grid`` of dt·f + V̂(x⁺))."""
-    costate_models: str | None = None
+    costate_models: str | None = option(None, "directory of co-state networks <pair>.pt", shown="the shipped ones")
     """Directory of co-state networks ``<pair>.pt`` used instead of the shipped set (needs a single seed)."""
-    d_values: tuple[float, ...] = (15.0, 16.0, 17.0, 18.0, 19.0, 20.0)
+    d_values: tuple[float, ...] = option(
+        (15.0, 16.0, 17.0, 18.0, 19.0, 20.0), "initial positions [m] of both cars", metavar="D", shown="15 16 ... 20"
+    )
     """Initial positions [m] of both cars; x0 runs over d_values² × speeds."""
     speeds: tuple[float, ...] = (DEFAULT_PARAMS.v0,)
     """Initial speeds [m/s], the same for both cars."""
-    thetas: tuple[str, ...] = ("a_a", "na_na")
+    thetas: tuple[str, ...] = option(
+        ("a_a", "na_na"), f"true θ* pairs, car 1 first: {THETA_HELP}", type=str, flag="--theta", metavar="T"
+    )
     """True θ* pairs (car 1 first), any spelling :func:`intersection_env.params.parse_theta_pair` accepts;
     stored as names. H1 / H2 speak of the same-type pairs a_a and na_na."""
-    priors: tuple[str, ...] = PRIOR_NAMES
+    priors: tuple[str, ...] = option(
+        PRIOR_NAMES, f"common priors from {', '.join(PRIOR_NAMES)}", flag="--prior", metavar="PRIOR"
+    )
     """Common priors p0 (names of :data:`agents.hypotheses.PRIOR_NAMES`)."""
-    empathy: tuple[str, ...] = tuple(EMPATHY_PAIRS)
+    empathy: tuple[str, ...] = option(
+        tuple(EMPATHY_PAIRS),
+        f"empathy settings from {', '.join(EMPATHY_PAIRS)} or mode pairs such as e,ne",
+        metavar="SETTING",
+        shown="all",
+    )
     """Empathy settings (names of :data:`agents.hypotheses.EMPATHY_PAIRS`); H1 / H2 need ``e_e`` and ``ne_ne``."""
     lam: tuple[str, str] = ("ln", "ln")
     """True rationality λ* of the two cars."""
-    epsilon: float = 0.05
+    epsilon: float = option(0.05, "belief mixing weight in [0, 1]", metavar="EPS")
     """Mixing weight ε of the belief update."""
-    action_grid: tuple[float, ...] = DEFAULT_ACTION_GRID
+    action_grid: tuple[float, ...] = option(
+        DEFAULT_ACTION_GRID,
+        f"acceleration grid [m/s²] in [{DEFAULT_PARAMS.u_min:g}, {DEFAULT_PARAMS.u_max:g}]",
+        flag="--grid",
+        metavar="U",
+    )
     """Acceleration grid U_d of both cars [m/s²]."""
     tie_tolerance: float = 1e-6
     """Two social values closer than this (absolute) are a tie."""
@@ -129,9 +157,9 @@ class EvalConfig:
     """Step [m/s²] of the closed loop's grid over [u_min, u_max]."""
     closed_loop_seeds: tuple[int, ...] = (0,)
     """Network seeds of the closed loop (default the shipped default set, the one ``closed-loop`` checks)."""
-    workers: int = 1
+    workers: int = option(1, "rollout worker processes (1: in this process)", type=positive_int, metavar="N")
     """Worker processes of the engine (1: in this process)."""
-    plots: bool = True
+    plots: bool = option(True, "write the pictures and report.md")
     """Write the pictures and report.md (``evaluate``; the study always draws its pictures)."""
 
     def __post_init__(self) -> None:
@@ -149,11 +177,15 @@ class EvalConfig:
         priors = _unique("priors", self.priors)
         if any(p not in PRIOR_NAMES for p in priors):
             raise ValueError(f"priors must be names from {PRIOR_NAMES} (got {list(priors)!r})")
-        empathy = _unique("empathy", (_named("empathy", empathy_pair, e) for e in self.empathy))
+        modes = (tuple(e.split(",")) if isinstance(e, str) and "," in e else e for e in self.empathy)
+        empathy = _unique("empathy", (_named("empathy", empathy_pair, e) for e in modes))
         bad = [e for e in empathy if e not in EMPATHY_PAIRS]
         if bad:
             raise ValueError(f"empathy must be settings from {list(EMPATHY_PAIRS)} (got {bad!r})")
-        action_grid = tuple(float(u) for u in check_grid(self.action_grid, DEFAULT_PARAMS))
+        try:
+            action_grid = tuple(float(u) for u in check_grid(self.action_grid, DEFAULT_PARAMS))
+        except ValueError as err:
+            raise ValueError(f"action_grid: {err}") from None
         if not (isinstance(self.epsilon, (int, float)) and 0.0 <= self.epsilon <= 1.0):
             raise ValueError(f"epsilon must be in [0, 1] (got {self.epsilon})")
         h3_dts = tuple(float(d) for d in self.h3_dts)

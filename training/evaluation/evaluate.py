@@ -31,20 +31,17 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import math
 import os
 import time
-from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from agents.hypotheses import EMPATHY_PAIRS, PRIOR_NAMES, empathy_pair
 from agents.rollout import RolloutBatch
 from intersection_env.game import first_to_zone
-from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, THETA_PAIRS, parse_theta_pair
+from training import cli
 from training.errors import CLIError
 from training.evaluation import engine
 from training.evaluation.analysis import summarise
@@ -161,50 +158,13 @@ def _write(result: EvalResult, directory: OutputDir, value_set: Any, t0: float) 
 
 
 # ----------------------------------------------------------------------------- the command line
-def _numbers(flag: str, values: Sequence[str]) -> tuple[float, ...]:
-    out = []
-    for v in values:
-        try:
-            x = float(v)
-        except ValueError:
-            raise CLIError(f"{flag} {v!r}: not a number") from None
-        if not math.isfinite(x):
-            raise CLIError(f"{flag} {v!r}: must be a finite number")
-        out.append(x)
-    return tuple(out)
-
-
-def _names(flag: str, values: Sequence[str], parse: Any) -> tuple[str, ...]:
-    out = []
-    for v in values:
-        try:
-            out.append(parse(v))
-        except ValueError as err:
-            raise CLIError(f"{flag} {v!r}: {err}") from None
-    return tuple(out)
-
-
-def _theta_name(value: str) -> str:
-    return parse_theta_pair(value)[0]
-
-
-def _empathy_name(value: str) -> str:
-    parts = value.split(",")
-    name = empathy_pair(tuple(p.strip() for p in parts) if len(parts) == 2 else value)[0]
-    if name not in EMPATHY_PAIRS:
-        raise ValueError(f"empathy must be one of {list(EMPATHY_PAIRS)}; got {value!r}")
-    return name
-
-
-def _prior_name(value: str) -> str:
-    if value not in PRIOR_NAMES:
-        raise ValueError(f"accepted priors: {', '.join(PRIOR_NAMES)}")
-    return value
+_FLAGS = ("thetas", "priors", "empathy", "d_values", "action_grid", "epsilon", "models", "costate_models", "plots")
+"""The :class:`EvalConfig` fields that are ``evaluate``'s flags (generated from the fields, :mod:`training.cli`)."""
 
 
 def config_from_args(args: argparse.Namespace) -> EvalConfig:
     """The :class:`EvalConfig` of the command line's flags; bad values are a one-line CLIError naming the flag."""
-    kwargs: dict[str, Any] = {"models": args.models, "costate_models": args.costate_models, "plots": not args.no_plots}
+    extra: dict[str, Any] = {}
     if args.seed is not None:
         if args.models is not None:
             raise CLIError("--seed and --models both name the value networks; give one of them")
@@ -214,26 +174,9 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
             seed_model_dir(args.seed)
         except (ValueError, FileNotFoundError) as err:
             raise CLIError(f"--seed: {err}") from None
-        kwargs["seeds"] = (args.seed,)
-    if args.thetas:
-        kwargs["thetas"] = _names("--theta", args.thetas, _theta_name)
-    if args.priors:
-        kwargs["priors"] = _names("--prior", args.priors, _prior_name)
-    if args.empathy:
-        kwargs["empathy"] = _names("--empathy", args.empathy, _empathy_name)
-    if args.d_values:
-        kwargs["d_values"] = _numbers("--d-values", args.d_values)
-    if args.grid:
-        kwargs["action_grid"] = _numbers("--grid", args.grid)
-    if args.epsilon is not None:
-        kwargs["epsilon"] = _numbers("--epsilon", [args.epsilon])[0]
-    flags = {"thetas": "--theta", "priors": "--prior", "empathy": "--empathy", "d_values": "--d-values"}
-    flags.update({"action_grid": "--grid", "action grid": "--grid", "epsilon": "--epsilon"})
-    try:
-        return EvalConfig.preset("paper_small" if args.quick else "paper", **kwargs)
-    except ValueError as err:
-        flag = next((f for key, f in flags.items() if str(err).startswith(key)), "evaluate")
-        raise CLIError(f"{flag}: {err}") from None
+        extra["seeds"] = (args.seed,)
+    base = EvalConfig.preset("paper_small" if args.quick else "paper")
+    return cli.config_from_args(EvalConfig, args, base=base, **extra)
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -287,35 +230,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__.split("\n\n")[0],
     )
     add_run_flags(p, "results", "evaluation", "a small interaction space (smoke test, a few seconds)")
-    p.add_argument(
-        "--theta",
-        dest="thetas",
-        nargs="+",
-        metavar="THETA",
-        help=f"true θ* pairs: names ({', '.join(THETA_PAIRS)}) or numbers such as 1,5 (default a_a na_na)",
+    cli.add_config_arguments(
+        p,
+        EvalConfig,
+        only=_FLAGS,
+        shown={"empathy": "all; --quick: e_e ne_ne complete", "d_values": "15 16 ... 20; --quick: 15 17.5 20"},
     )
     p.add_argument(
-        "--prior", dest="priors", nargs="+", metavar="PRIOR", help=f"common priors from {', '.join(PRIOR_NAMES)}"
+        "--seed",
+        type=int,
+        default=None,
+        metavar="K",
+        help="the shipped network set of this training seed (default: 0, the default set)",
     )
-    p.add_argument(
-        "--empathy",
-        nargs="+",
-        metavar="SETTING",
-        help=f"empathy settings from {', '.join(EMPATHY_PAIRS)} or mode pairs such as e,ne (default all)",
-    )
-    p.add_argument("--d-values", nargs="+", metavar="D", help="initial positions [m] (default 15 16 ... 20)")
-    p.add_argument(
-        "--grid",
-        nargs="+",
-        metavar="U",
-        help=f"acceleration grid [m/s²] in [{DEFAULT_PARAMS.u_min:g}, {DEFAULT_PARAMS.u_max:g}] "
-        f"(default {' '.join(f'{u:g}' for u in DEFAULT_ACTION_GRID)})",
-    )
-    p.add_argument("--epsilon", metavar="EPS", help="belief mixing weight in [0, 1] (default 0.05)")
-    p.add_argument("--models", help="directory of value networks <pair>.pt (default: the shipped ones)")
-    p.add_argument("--costate-models", help="directory of co-state networks <pair>.pt (default: the shipped ones)")
-    p.add_argument(
-        "--seed", type=int, default=None, help="the shipped network set of this training seed (0: the default set)"
-    )
-    p.add_argument("--no-plots", action="store_true", help="skip pictures and report.md")
     p.set_defaults(func=_cmd_evaluate)

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from intersection_env.params import DEFAULT_PARAMS
+from training import cli
 from training.errors import CLIError
 from training.evaluation import engine
 from training.evaluation.analysis import analyse
@@ -99,18 +100,19 @@ def write_study(
     return directory.finish({**meta, "seconds": {**timing, "total": time.perf_counter() - t0}})
 
 
+_FLAGS = ("workers", "seeds")
+"""The :class:`EvalConfig` fields that are ``study``'s flags (generated from the fields, :mod:`training.cli`)."""
+
+
+def config_from_args(args: argparse.Namespace) -> EvalConfig:
+    """The study's :class:`EvalConfig`: the ``dense`` preset (``--quick``: ``quick``) with the flags given."""
+    return cli.config_from_args(EvalConfig, args, base=EvalConfig.preset("quick" if args.quick else "dense"))
+
+
 def _cmd_study(args: argparse.Namespace) -> int:
     from training.evaluation.report import study_summary
 
-    kwargs: dict[str, Any] = {}
-    if args.workers is not None:
-        kwargs["workers"] = args.workers
-    if args.seeds:
-        kwargs["seeds"] = tuple(args.seeds)
-    try:
-        config = EvalConfig.preset("quick" if args.quick else "dense", **kwargs)
-    except ValueError as err:
-        raise CLIError(f"study: {err}") from None
+    config = config_from_args(args)
     from agents.costate_net import costate_model_dir
     from agents.value_net import seed_model_dir
 
@@ -142,6 +144,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__.split("\n\n")[0],
     )
     add_run_flags(p, "results/study", "study", "a small study (smoke test, < 30 s)", "no per-run timing lines")
-    p.add_argument("--workers", type=int, help="rollout worker processes (default 2; 1: in this process)")
-    p.add_argument("--seeds", type=int, nargs="+", help="shipped network seeds (default 0 1 2; --quick: 0 1)")
+    shown = {"workers": "2", "seeds": "0 1 2; --quick: 0 1"}
+    cli.add_config_arguments(p, EvalConfig, only=_FLAGS, shown=shown)
     p.set_defaults(func=_cmd_study)
