@@ -25,7 +25,8 @@ class TorchRLIntersectionEnv(EnvBase):
 
     Keys (the layout of TorchRL's PettingZoo wrapper): ("car", "observation") [N, 2, 7] float32;
     ("car", "action") [N, 2, 1] float32 accelerations [m/s²] (floating dtypes such as bfloat16 are
-    converted exactly) or [N, 2] int64 indices into ``action_grid``; ("car", "reward") [N, 2, 1];
+    converted exactly) or [N, 2] int64 indices into ``action_grid``; ("car", "reward") [N, 2, 1] float64 (the
+    game's rewards as computed, not rounded on their way to a learner's returns);
     ("car", "done" / "terminated" / "truncated") [N, 2, 1] and the root ones [N, 1]; "state" [N, 7],
     the global state (d1, v1, d2, v2, t, u1†, u2†) = car_1's observation, for centralised critics.
 
@@ -58,7 +59,9 @@ class TorchRLIntersectionEnv(EnvBase):
             car=Composite(action=action, shape=(n, 2), device=device), shape=(n,), device=device
         )
         self.reward_spec = Composite(
-            car=Composite(reward=Unbounded(shape=(n, 2, 1), device=device), shape=(n, 2), device=device),
+            car=Composite(
+                reward=Unbounded(shape=(n, 2, 1), dtype=torch.float64, device=device), shape=(n, 2), device=device
+            ),
             shape=(n,),
             device=device,
         )
@@ -94,7 +97,7 @@ class TorchRLIntersectionEnv(EnvBase):
         for key, value in t.items():
             car[key] = value.unsqueeze(1).expand(n, 2, 1).clone()
         if rewards is not None:
-            car["reward"] = torch.as_tensor(rewards, dtype=torch.float32).view(n, 2, 1)
+            car["reward"] = torch.as_tensor(rewards, dtype=torch.float64).view(n, 2, 1)
         return TensorDict(
             {**t, "car": TensorDict(car, batch_size=(n, 2)), "state": torch.as_tensor(obs[:, 0])},
             batch_size=(n,),

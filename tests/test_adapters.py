@@ -125,7 +125,7 @@ def test_torchrl_env_passes_check_env_specs_and_matches_the_vector_env(action_ty
         nxt = td["next"][:, k]
         np.testing.assert_array_equal(nxt["car", "observation"].numpy(), last)
         np.testing.assert_array_equal(nxt["state"].numpy(), last[:, 0])  # the global state, car_1's view
-        np.testing.assert_array_equal(nxt["car", "reward"].numpy()[..., 0], rewards.astype(np.float32))
+        np.testing.assert_array_equal(nxt["car", "reward"].numpy()[..., 0], rewards)  # float64, as computed
         np.testing.assert_array_equal(nxt["done"].numpy()[:, 0], terminated)
         np.testing.assert_array_equal(nxt["car", "terminated"].numpy()[..., 0], np.repeat(terminated[:, None], 2, 1))
         assert not nxt["truncated"].any()

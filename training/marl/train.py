@@ -10,7 +10,8 @@ observation and the two θ, known to both). The critic is the difference between
 
 PPO through TorchRL: ``ProbabilisticActor`` (Gaussian on the acceleration, or categorical over the
 grid), ``ClipPPOLoss`` and its GAE value estimator, on TensorDicts of batch size [games, 60 steps]
-with the group ``"car"`` (2 agents) collected from :class:`intersection_env.vector.VectorIntersectionEnv`.
+with the group ``"car"`` (2 agents) collected by TorchRL's ``rollout`` from the package's own TorchRL env
+(:class:`intersection_env.torchrl_adapter.TorchRLIntersectionEnv` of the vector env).
 Every game is reset together at each iteration (seed derived from ``--seed`` and the iteration), so
 one iteration is one whole episode per game and no rollout is cut at an episode boundary.
 
@@ -231,7 +232,7 @@ def _build(settings: MARLTrainConfig, config: PolicyConfig) -> tuple[PolicyNet, 
         actor = ProbabilisticActor(
             body,
             in_keys={"loc": ("car", "loc"), "scale": ("car", "scale")},
-            out_keys=[("car", "action")],
+            out_keys=[POLICY_ACTION],
             distribution_class=IndependentNormal,
             return_log_prob=True,
             log_prob_key=("car", "action_log_prob"),
@@ -242,7 +243,7 @@ def _build(settings: MARLTrainConfig, config: PolicyConfig) -> tuple[PolicyNet, 
         actor = ProbabilisticActor(
             body,
             in_keys={"logits": ("car", "logits")},
-            out_keys=[("car", "action")],
+            out_keys=[POLICY_ACTION],
             distribution_class=torch.distributions.Categorical,
             return_log_prob=True,
             log_prob_key=("car", "action_log_prob"),
@@ -270,7 +271,7 @@ def _build(settings: MARLTrainConfig, config: PolicyConfig) -> tuple[PolicyNet, 
     )
     loss.set_keys(
         reward=("car", "reward"),
-        action=("car", "action"),
+        action=POLICY_ACTION,
         sample_log_prob=("car", "action_log_prob"),
         value=("car", "state_value"),
         done=("car", "done"),
@@ -281,55 +282,70 @@ def _build(settings: MARLTrainConfig, config: PolicyConfig) -> tuple[PolicyNet, 
 
 
 # ------------------------------------------------------------------------ rollouts
+POLICY_ACTION = ("car", "policy_action")
+"""The actor's sample: the network's normalised action a [N, 2, 1] (continuous) or grid index [N, 2]; the env's
+("car", "action") is u = action_scale · a, or the index."""
+_KEPT = [("car", "features"), POLICY_ACTION, ("car", "action_log_prob"), ("next", "car", "features")]
+_KEPT += [("next", "car", k) for k in ("reward", "done", "terminated")]
+
+
 def _features(obs: np.ndarray, theta: tuple[float, float]) -> torch.Tensor:
     """Features (..., 2, 10) of both cars' observations (..., 2, 7) (row 0 car 1: own θ1, other θ2)."""
     th = np.asarray(theta, dtype=np.float32)
     return features(obs, th, th[::-1])
 
 
-def _collect(
-    env: Any, actor: Any, settings: MARLTrainConfig, seed: int, theta: tuple[float, float], config_scale: float
-) -> tuple[Any, dict]:
-    """One episode of every game: a TensorDict [num_envs, 60] and the episodes' true returns / collisions."""
-    from tensordict import TensorDict
+class _Features(nn.Module):
+    """("car", "observation") [N, 2, 7] -> ("car", "features") [N, 2, 10] of a θ pair known to both cars."""
 
-    n, k_steps = settings.num_envs, env.params.n_steps
-    obs, _ = env.reset(seed=seed)
-    feats, acts, logps, rews, next_feats = [], [], [], [], []
-    returns = np.zeros((n, 2))
-    collided = np.zeros(n, dtype=bool)
-    for k in range(k_steps):
-        f = _features(obs, theta)
-        with torch.no_grad():
-            td = actor(TensorDict({("car", "features"): f}, batch_size=[n]))
-        action = td["car", "action"]
-        a_np = action.numpy()
-        env_action = (a_np[..., 0] * config_scale).astype(np.float64) if settings.action_type == "continuous" else a_np
-        obs_next, reward, _, _, infos = env.step(env_action)
-        seen = infos["final_observation"] if k == k_steps - 1 else obs_next
-        collided |= physical_collision(seen[:, 0, :4].astype(np.float64), env.params)
-        returns += reward
-        feats.append(f)
-        acts.append(action)
-        logps.append(td["car", "action_log_prob"])
-        rews.append(torch.as_tensor(reward / settings.reward_scale, dtype=torch.float32))
-        next_feats.append(_features(seen, theta))
-        obs = obs_next
-    done = torch.zeros(n, k_steps, 2, 1, dtype=torch.bool)
-    done[:, -1] = True
-    data = TensorDict(
-        {
-            ("car", "features"): torch.stack(feats, 1),
-            ("car", "action"): torch.stack(acts, 1),
-            ("car", "action_log_prob"): torch.stack(logps, 1),
-            ("next", "car", "features"): torch.stack(next_feats, 1),
-            ("next", "car", "reward"): torch.stack(rews, 1)[..., None],
-            ("next", "car", "done"): done,
-            ("next", "car", "terminated"): done.clone(),
-        },
-        batch_size=[n, k_steps],
+    def __init__(self, theta: tuple[float, float]) -> None:
+        super().__init__()
+        self.theta = theta
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return _features(obs.numpy(), self.theta)
+
+
+class _EnvAction(nn.Module):
+    """The actor's sample -> the env's action: accelerations action_scale · a [m/s²] (float32), or the index."""
+
+    def __init__(self, scale: float | None) -> None:
+        super().__init__()
+        self.scale = scale
+
+    def forward(self, a: torch.Tensor) -> torch.Tensor:
+        return a if self.scale is None else a * self.scale
+
+
+def rollout_policy(actor: Any, theta: tuple[float, float], action_scale: float | None) -> Any:
+    """The TorchRL policy that drives :class:`~intersection_env.torchrl_adapter.TorchRLIntersectionEnv`:
+    observation -> features -> the actor's sample and log-probability -> the env's ("car", "action")."""
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    return TensorDictSequential(
+        TensorDictModule(_Features(theta), in_keys=[("car", "observation")], out_keys=[("car", "features")]),
+        actor,
+        TensorDictModule(_EnvAction(action_scale), in_keys=[POLICY_ACTION], out_keys=[("car", "action")]),
     )
-    return data, {"returns": returns, "collided": collided}
+
+
+def _collect(env: Any, policy: Any, settings: MARLTrainConfig, seed: int, theta: tuple[float, float]) -> tuple:
+    """One episode of every game of the TorchRL env ``env`` under ``policy`` (:func:`rollout_policy`): the
+    TensorDict [num_envs, 60] the loss reads (rewards scaled by ``reward_scale``) and the episodes' true returns
+    (num_envs, 2) and physical collisions (num_envs,)."""
+    k_steps = env.vec.params.n_steps
+    env.set_seed(seed)
+    with torch.no_grad():
+        data = env.rollout(k_steps, policy=policy, auto_reset=True, break_when_any_done=False)
+    data["next", "car", "features"] = _features(data["next", "car", "observation"].numpy(), theta)
+    reward = data["next", "car", "reward"]  # [N, 60, 2, 1] float64, as the game computed them
+    returns = np.zeros((reward.shape[0], 2))
+    for k in range(k_steps):  # summed step by step (the order of an episode)
+        returns += reward[:, k, :, 0].numpy()
+    seen = data["next", "car", "observation"][:, :, 0, :4].numpy().astype(np.float64)  # the last one: the episode's
+    collided = physical_collision(seen, env.vec.params).any(axis=1)
+    data["next", "car", "reward"] = (reward / settings.reward_scale).float()
+    return data.select(*_KEPT), {"returns": returns, "collided": collided}
 
 
 def evaluate_policy(policy: MARLPolicy, x0: np.ndarray, params: GameParams = DEFAULT_PARAMS) -> dict[str, np.ndarray]:
@@ -430,6 +446,7 @@ def _train_locked(
     stop_after: int | None,
 ) -> MARLPolicy:
     from intersection_env.game import symmetric_tie
+    from intersection_env.torchrl_adapter import TorchRLIntersectionEnv
     from intersection_env.vector import VectorIntersectionEnv
     from training.dataset.starts import initial_states
 
@@ -462,9 +479,11 @@ def _train_locked(
         except (RuntimeError, ValueError, TypeError, KeyError, IndexError, AttributeError) as err:
             raise state_error(ckpt_path, err) from None
         history, start_it, seconds, best = ckpt["history"], ckpt["iteration"], float(ckpt["seconds"]), ckpt["best"]
-    env = VectorIntersectionEnv(
-        settings.num_envs, theta=settings.theta, action_type=settings.action_type, params=params
+    env = TorchRLIntersectionEnv(
+        VectorIntersectionEnv(settings.num_envs, theta=settings.theta, action_type=settings.action_type, params=params)
     )
+    scale = config.action_scale if settings.action_type == "continuous" else None
+    driver = rollout_policy(actor, theta, scale)
     policy = MARLPolicy(net, config)
     test_x0 = initial_states("test", params)
     test_x0 = test_x0[~symmetric_tie(test_x0, theta)]  # a shared deterministic policy cannot break a tie
@@ -483,7 +502,7 @@ def _train_locked(
         for group in optim.param_groups:
             group["lr"] = settings.lr * (1.0 - it / settings.iterations)
         net.train()
-        data, stats = _collect(env, actor, settings, settings.seed * 1_000_003 + it, theta, config.action_scale)
+        data, stats = _collect(env, driver, settings, settings.seed * 1_000_003 + it, theta)
         with torch.no_grad():
             loss.value_estimator(
                 data, params=loss.critic_network_params, target_params=loss.target_critic_network_params
