@@ -292,10 +292,7 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
             table[k]["costate_nets"] = row
         print(strict_json(table))
         return 0
-    print(
-        f"Value-network accuracy on the test split of {config.data} (docs/value_networks.md; pooled over both cars "
-        "and all points)"
-    )
+    print(f"Value-network accuracy on the test split of {config.data} (pooled over both cars and all points)")
     print(
         f"{'theta':7s} {'cases':>5s} {'points':>7s} {'value rel MAE':>14s} {'co-state rel err':>17s} "
         f"{'∇V rel err':>11s} {'(∇V vs λ)':>10s}  target   "
@@ -327,9 +324,7 @@ def _cmd_value_report(args: argparse.Namespace) -> int:
         print()
         sets = next((m.get("n_q_triples_by_set") for m in (r.visited for r in report.values()) if m), None)
         pooled = f", pooled: {', '.join(sets)}" if sets else ""
-        print(
-            f"Where the agents look (visited-state test set{pooled}; docs/value_networks.md): certified equilibria at"
-        )
+        print(f"Where the agents look (visited-state test set{pooled}): certified equilibria at")
         print("states of evaluation rollouts (t in (0, 1.5] s) and at fresh random x0 (t = 0)")
         print(
             f"{'theta':7s} {'states':>6s} {'value rel MAE':>14s} {'co-state rel err':>17s} {'V > V_free':>10s} "
