@@ -40,6 +40,7 @@ __all__ = [
     "config_from_args",
     "finite_float",
     "flag_name",
+    "non_negative_int",
     "option",
     "parse_thetas",
     "positive_float",
@@ -213,15 +214,21 @@ def positive_float(text: str) -> float:
 positive_float.__name__ = "number > 0"
 
 
-def positive_int(text: str) -> int:
-    """A command-line word as an integer >= 1."""
-    value = int(text)
-    if value < 1:
-        raise ValueError(f"not >= 1: {text}")
-    return value
+def _int_at_least(low: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < low:
+            raise ValueError(f"not >= {low}: {text}")
+        return value
+
+    parse.__name__ = f"whole number >= {low}"  # argparse names the type in its error
+    return parse
 
 
-positive_int.__name__ = "whole number >= 1"
+positive_int = _int_at_least(1)
+positive_int.__doc__ = "A command-line word as an integer >= 1."
+non_negative_int = _int_at_least(0)
+non_negative_int.__doc__ = "A command-line word as an integer >= 0 (a seed)."
 
 
 def add_theta_argument(

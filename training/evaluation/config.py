@@ -30,7 +30,7 @@ from agents.q_values import check_grid
 from agents.rollout import Scenario
 from intersection_env.game import REWARD_MODES
 from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, parse_theta_pair
-from training.cli import THETA_HELP, option, positive_int
+from training.cli import THETA_HELP, non_negative_int, option, positive_int
 
 __all__ = [
     "PRESETS",
@@ -73,17 +73,6 @@ def _named(field_name: str, parse: Any, value: Any) -> str:
         raise ValueError(f"{field_name}: {err}") from None
 
 
-def _seed_word(text: str) -> int:
-    """A command-line word as a network seed (an integer >= 0)."""
-    value = int(text)
-    if value < 0:
-        raise ValueError(f"not >= 0: {text}")
-    return value
-
-
-_seed_word.__name__ = "seed (whole number >= 0)"
-
-
 def _numbers(name: str, values: Iterable[Any]) -> tuple[float, ...]:
     out = tuple(float(v) for v in values)
     if not all(math.isfinite(v) for v in out):
@@ -95,7 +84,9 @@ def _numbers(name: str, values: Iterable[Any]) -> tuple[float, ...]:
 class EvalConfig:
     """One run of the harness (written to ``config.json``); the defaults are the paper's evaluation."""
 
-    seeds: tuple[int, ...] = option((0,), "shipped network seeds (0: the default set)", type=_seed_word, metavar="K")
+    seeds: tuple[int, ...] = option(
+        (0,), "shipped network seeds (0: the default set)", type=non_negative_int, metavar="K"
+    )
     """Shipped value-network seeds (:func:`agents.value_net.seed_model_dir`; 0 = the default set)."""
     models: str | None = option(None, "directory of value networks <pair>.pt", shown="the shipped ones")
     """Directory of value networks ``<pair>.pt`` used instead of the shipped set (needs a single seed, its label)."""
