@@ -164,10 +164,17 @@ def action_values(
     last = t + dt >= horizon - _TIME_TOL
     n_last = int(last.sum())
     flags = True if n_last == n else (False if n_last == 0 else last[:, None, None, None])
-    r = game.step_reward(
-        x[:, None, None, None, :], u[:, None], theta[:, None, None, :], params, flags
-    )  # (N, P, 2, A, 2): the step's reward, the terminal reward included on the last step
-    run = r.diagonal(axis1=2, axis2=4).transpose(0, 1, 3, 2)  # (N, P, 2, A): car i's own reward
+    # the step's reward (the terminal reward included on the last step) on axes (N, P, car varied, A); car i's own
+    r1, r2 = game.step_parts(
+        *(x[:, None, None, None, i] for i in range(4)),
+        u[:, None, ..., 0],
+        u[:, None, ..., 1],
+        theta[None, :, None, None, 0],
+        theta[None, :, None, None, 1],
+        params,
+        flags,
+    ).reward
+    run = np.stack([r1[:, :, 0], r2[:, :, 1]], axis=2)  # (N, P, 2, A): car i's own reward
 
     if n_last == n:
         cont = np.zeros((n, 1, 2, n_act))

@@ -52,6 +52,7 @@ __all__ = [
     "observation_from_state",
     "observation_scalar",
     "step",
+    "step_parts",
     "step_reward",
     "step_rows",
     "step_scalar",
@@ -333,6 +334,29 @@ def step_rows(
     """
     th1, th2 = theta
     return _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params, last, reward_mode, sigmoid, rows=True)
+
+
+def step_parts(
+    d1: ArrayLike,
+    v1: ArrayLike,
+    d2: ArrayLike,
+    v2: ArrayLike,
+    u1: ArrayLike,
+    u2: ArrayLike,
+    th1: ArrayLike,
+    th2: ArrayLike,
+    params: GameParams = DEFAULT_PARAMS,
+    last: bool | NDArray[np.bool_] = False,
+    reward_mode: str = "sampled",
+) -> StepOutcome:
+    """:func:`step` on its components, broadcast together and nothing stacked: positions [m], speeds [m/s],
+    accelerations [m/s²] and θ of each car as arrays of any broadcastable shapes (float64).
+
+    Fields are per-car tuples of arrays (``next_state`` = (d1, v1, d2, v2), ``reward`` = (car 1, car 2), …), the
+    same numbers bit for bit as :func:`step`'s stacked ones; for callers that need a few components of many
+    candidate steps (a decision's Q). ``last`` a bool or bools that broadcast; ``reward_mode`` is not checked.
+    """
+    return _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params, last, reward_mode, sigmoid)
 
 
 def step(

@@ -201,3 +201,35 @@ def test_integrated_collision_far_from_a_zone_is_zero_on_both_paths():
     near = game.step_scalar((30.0, 18.0, 34.0, 18.0), 0.0, 0.0, theta, P, False, "integrated").collision
     assert near == pytest.approx(quad_collision((30.0, 18.0, 34.0, 18.0), (0.0, 0.0), theta), rel=1e-6)
     assert near < 0.0
+
+
+@pytest.mark.parametrize("reward_mode", ["sampled", "integrated"])
+def test_step_parts_are_step_on_components_bit_for_bit(reward_mode):
+    """step_parts broadcasts the components instead of stacking them: every field equals step's, bit for bit,
+    for shapes that broadcast (a decision's candidates: states × θ pairs × cars × actions) and per-row last flags."""
+    from intersection_env.game import step, step_parts
+
+    rng = np.random.default_rng(7)
+    x = np.column_stack([rng.uniform(10, 25, 3), rng.uniform(5, 20, 3), rng.uniform(10, 25, 3), rng.uniform(5, 20, 3)])
+    u = rng.uniform(-5, 10, (3, 1, 2, 5, 2))
+    theta = np.array([[1.0, 1.0], [1.0, 5.0], [5.0, 1.0], [5.0, 5.0]])
+    last = rng.random((3, 1, 1, 1)) < 0.5
+    ref = step(x[:, None, None, None, :], u, theta[:, None, None, :], P, last, reward_mode)
+    out = step_parts(
+        *(x[:, None, None, None, i] for i in range(4)),
+        u[..., 0],
+        u[..., 1],
+        theta[None, :, None, None, 0],
+        theta[None, :, None, None, 1],
+        P,
+        last,
+        reward_mode,
+    )
+    shape = ref.reward.shape[:-1]
+    for i in range(2):
+        assert np.array_equal(np.broadcast_to(out.reward[i], shape), ref.reward[..., i])
+        assert np.array_equal(np.broadcast_to(out.effort[i], shape), ref.effort[..., i])
+        assert np.array_equal(np.broadcast_to(out.terminal[i], shape), ref.terminal[..., i])
+    assert np.array_equal(np.broadcast_to(out.collision, shape), ref.collision)
+    for k in range(4):
+        assert np.array_equal(np.broadcast_to(out.next_state[k], ref.next_state.shape[:-1]), ref.next_state[..., k])
