@@ -168,7 +168,7 @@ class EvalConfig:
         priors = _unique("priors", self.priors)
         if any(p not in PRIOR_NAMES for p in priors):
             raise ValueError(f"priors must be names from {PRIOR_NAMES} (got {list(priors)!r})")
-        modes = (tuple(e.split(",")) if isinstance(e, str) and "," in e else e for e in self.empathy)
+        modes = (tuple(m.strip() for m in e.split(",")) if isinstance(e, str) and "," in e else e for e in self.empathy)
         empathy = _unique("empathy", (_named("empathy", empathy_pair, e) for e in modes))
         bad = [e for e in empathy if e not in EMPATHY_PAIRS]
         if bad:
