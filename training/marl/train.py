@@ -232,7 +232,7 @@ def _build(settings: MARLTrainConfig, config: PolicyConfig) -> tuple[PolicyNet, 
         actor = ProbabilisticActor(
             body,
             in_keys={"loc": ("car", "loc"), "scale": ("car", "scale")},
-            out_keys=[POLICY_ACTION],
+            out_keys=[_POLICY_ACTION],
             distribution_class=IndependentNormal,
             return_log_prob=True,
             log_prob_key=("car", "action_log_prob"),
@@ -243,7 +243,7 @@ def _build(settings: MARLTrainConfig, config: PolicyConfig) -> tuple[PolicyNet, 
         actor = ProbabilisticActor(
             body,
             in_keys={"logits": ("car", "logits")},
-            out_keys=[POLICY_ACTION],
+            out_keys=[_POLICY_ACTION],
             distribution_class=torch.distributions.Categorical,
             return_log_prob=True,
             log_prob_key=("car", "action_log_prob"),
@@ -271,7 +271,7 @@ def _build(settings: MARLTrainConfig, config: PolicyConfig) -> tuple[PolicyNet, 
     )
     loss.set_keys(
         reward=("car", "reward"),
-        action=POLICY_ACTION,
+        action=_POLICY_ACTION,
         sample_log_prob=("car", "action_log_prob"),
         value=("car", "state_value"),
         done=("car", "done"),
@@ -282,10 +282,10 @@ def _build(settings: MARLTrainConfig, config: PolicyConfig) -> tuple[PolicyNet, 
 
 
 # ------------------------------------------------------------------------ rollouts
-POLICY_ACTION = ("car", "policy_action")
+_POLICY_ACTION = ("car", "policy_action")
 """The actor's sample: the network's normalised action a [N, 2, 1] (continuous) or grid index [N, 2]; the env's
 ("car", "action") is u = action_scale · a, or the index."""
-_KEPT = [("car", "features"), POLICY_ACTION, ("car", "action_log_prob"), ("next", "car", "features")]
+_KEPT = [("car", "features"), _POLICY_ACTION, ("car", "action_log_prob"), ("next", "car", "features")]
 _KEPT += [("next", "car", k) for k in ("reward", "done", "terminated")]
 
 
@@ -317,7 +317,7 @@ class _EnvAction(nn.Module):
         return a if self.scale is None else a * self.scale
 
 
-def rollout_policy(actor: Any, theta: tuple[float, float], action_scale: float | None) -> Any:
+def _rollout_policy(actor: Any, theta: tuple[float, float], action_scale: float | None) -> Any:
     """The TorchRL policy that drives :class:`~intersection_env.torchrl_adapter.TorchRLIntersectionEnv`:
     observation -> features -> the actor's sample and log-probability -> the env's ("car", "action")."""
     from tensordict.nn import TensorDictModule, TensorDictSequential
@@ -325,12 +325,12 @@ def rollout_policy(actor: Any, theta: tuple[float, float], action_scale: float |
     return TensorDictSequential(
         TensorDictModule(_Features(theta), in_keys=[("car", "observation")], out_keys=[("car", "features")]),
         actor,
-        TensorDictModule(_EnvAction(action_scale), in_keys=[POLICY_ACTION], out_keys=[("car", "action")]),
+        TensorDictModule(_EnvAction(action_scale), in_keys=[_POLICY_ACTION], out_keys=[("car", "action")]),
     )
 
 
 def _collect(env: Any, policy: Any, settings: MARLTrainConfig, seed: int, theta: tuple[float, float]) -> tuple:
-    """One episode of every game of the TorchRL env ``env`` under ``policy`` (:func:`rollout_policy`): the
+    """One episode of every game of the TorchRL env ``env`` under ``policy`` (:func:`_rollout_policy`): the
     TensorDict [num_envs, 60] the loss reads (rewards scaled by ``reward_scale``) and the episodes' true returns
     (num_envs, 2) and physical collisions (num_envs,)."""
     k_steps = env.vec.params.n_steps
@@ -483,7 +483,7 @@ def _train_locked(
         VectorIntersectionEnv(settings.num_envs, theta=settings.theta, action_type=settings.action_type, params=params)
     )
     scale = config.action_scale if settings.action_type == "continuous" else None
-    driver = rollout_policy(actor, theta, scale)
+    driver = _rollout_policy(actor, theta, scale)
     policy = MARLPolicy(net, config)
     test_x0 = initial_states("test", params)
     test_x0 = test_x0[~symmetric_tie(test_x0, theta)]  # a shared deterministic policy cannot break a tie
