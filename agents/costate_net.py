@@ -38,7 +38,7 @@ from agents.atomic import atomic_write
 from agents.value_net.architecture import NumpyOps, TorchOps, input_features
 from agents.value_net.io import read_model_file, shipped_seed_dir, weights_digest
 from intersection_env.game import free_costate_core
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, paper_theta_pair, theta_pair
 
 __all__ = [
     "COSTATE_FORMAT",
@@ -382,7 +382,7 @@ def load_costate_models(
     root = Path(directory) if directory is not None else costate_model_dir(seed or 0)
     nets, metas = [], []
     for name in names:
-        name = parse_theta_pair(name)[0]
+        name = paper_theta_pair(name)[0]
         path = root / f"{name}.pt"
         if not path.is_file():
             raise FileNotFoundError(

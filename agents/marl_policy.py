@@ -42,7 +42,7 @@ from intersection_env.params import (
     DEFAULT_ACTION_GRID,
     DEFAULT_PARAMS,
     GameParams,
-    parse_theta_pair,
+    paper_theta_pair,
 )
 
 __all__ = [
@@ -159,7 +159,7 @@ class PolicyConfig:
     """How the policy was trained (command-line settings, steps, seconds); informative only."""
 
     def __post_init__(self) -> None:
-        name, _ = parse_theta_pair(self.theta)
+        name, _ = paper_theta_pair(self.theta)
         object.__setattr__(self, "theta", name)
         if self.action_type not in ACTION_TYPES:
             raise ValueError(f"unknown action_type {self.action_type!r}; accepted: {', '.join(ACTION_TYPES)}")
@@ -233,7 +233,7 @@ class MARLPolicy:
         self.net, self.config, self.agent = net.eval(), config, agent
         self.index = AGENTS.index(agent)
         self.params = config.game_params
-        self.theta = parse_theta_pair(config.theta)[1]
+        self.theta = paper_theta_pair(config.theta)[1]
         self.grid = np.asarray(config.action_grid, dtype=np.float64)
         self.action_type = config.action_type
 

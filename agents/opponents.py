@@ -16,7 +16,7 @@ from typing import Any
 
 from numpy.typing import ArrayLike
 
-from intersection_env.params import AGENTS, GameParams, parse_theta_pair
+from intersection_env.params import AGENTS, GameParams, paper_theta_pair
 from intersection_env.single_agent import SingleCarEnv
 
 from .decision import DEFAULT_DECISION_RULE, CostateSet
@@ -144,7 +144,7 @@ def make_single_car_env(
         raise ValueError(f"unknown learner {learner!r}; accepted: {', '.join(AGENTS)}")
     other = AGENTS[1 - AGENTS.index(learner)]
     by_car = {learner: learner_theta, other: opponent_theta}
-    _, theta = parse_theta_pair((by_car[AGENTS[0]], by_car[AGENTS[1]]))  # (θ1, θ2) in car order
+    _, theta = paper_theta_pair((by_car[AGENTS[0]], by_car[AGENTS[1]]))  # (θ1, θ2) in car order
     grid = DEFAULT_GRID if action_grid is None else action_grid
     if isinstance(opponent, str):
         opponent = make_opponent(

@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from intersection_env.params import ACTION_TYPES, AGENTS, THETA_PAIRS, GameParams, parse_theta_pair
+from intersection_env.params import ACTION_TYPES, AGENTS, THETA_PAIRS, GameParams, paper_theta_pair
 
 from .belief import (
     DEFAULT_EPSILON,
@@ -485,7 +485,7 @@ class CompleteInformationPolicy(GamePolicy):
 def theta_name(value: str | float, what: str = "theta") -> str:
     """One car's θ as its name (``"a"``/``"na"``) from a name or a θ value (1, 5), via the one θ parser."""
     try:
-        name, _ = parse_theta_pair((value, value))
+        name, _ = paper_theta_pair((value, value))
     except ValueError:
         raise ValueError(
             f"unknown {what} {value!r}; accepted: {', '.join(THETA_NAMES)} or the θ values 1 (a), 5 (na)"

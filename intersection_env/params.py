@@ -18,11 +18,16 @@ __all__ = [
     "DECISION_FIELDS",
     "DEFAULT_ACTION_GRID",
     "DEFAULT_PARAMS",
+    "HELD_OUT_THETA_PAIRS",
     "LAMBDA_VALUES",
+    "THETA_LATTICE",
     "THETA_PAIRS",
+    "THETA_RANGE",
+    "THETA_RESOLUTION",
     "THETA_VALUES",
     "GameParams",
     "mirror_theta_pair",
+    "paper_theta_pair",
     "parse_theta_pair",
     "theta_pair",
     "theta_pair_name",
@@ -173,24 +178,68 @@ LAMBDA_VALUES: dict[str, float] = {"n": 0.1, "ln": 0.5}
 """Rationality λ by name: noisy (n) = 0.1, less noisy (ln) = 0.5."""
 
 THETA_PAIRS: tuple[str, ...] = ("a_a", "a_na", "na_a", "na_na")
-"""Names of the θ pairs, car 1 first."""
+"""Names of the paper's θ pairs, car 1 first (the pairs with per-pair networks)."""
+
+THETA_RANGE: tuple[float, float] = (1.0, 5.0)
+"""Accepted θ values of a named pair [-]: the interval the paper's two types span, in steps of
+:data:`THETA_RESOLUTION`."""
+
+THETA_RESOLUTION: float = 0.001
+"""θ values are multiples of this, so that a pair's name ("2.5_3") gives back its values exactly."""
 
 
-def theta_pair(name: str) -> tuple[float, float]:
-    """(θ1, θ2) of a θ-pair name such as ``"a_na"`` (car 1 aggressive, car 2 not)."""
-    if name not in THETA_PAIRS:
-        raise ValueError(f"unknown theta pair {name!r}; accepted: {', '.join(THETA_PAIRS)}")
-    first, second = name.split("_")
-    return (THETA_VALUES[first], THETA_VALUES[second])
+def _check_theta_value(theta: Any, spelling: Any) -> float:
+    try:
+        value = float(theta)
+    except (TypeError, ValueError):
+        raise ValueError(f"θ must be a number; got {theta!r} in {spelling!r}") from None
+    low, high = THETA_RANGE
+    steps = value / THETA_RESOLUTION
+    if not (math.isfinite(value) and low <= value <= high and abs(steps - round(steps)) < 1e-6):
+        raise ValueError(
+            f"θ must be in [{low:g}, {high:g}] in steps of {THETA_RESOLUTION:g}; got {theta!r} in {spelling!r}"
+        )
+    return round(round(steps) * THETA_RESOLUTION, 9)
 
 
 def theta_pair_name(theta1: float, theta2: float) -> str:
-    """Inverse of :func:`theta_pair` for the paper's θ values (1 and 5)."""
+    """The name of the θ pair (θ1, θ2): ``"a_na"`` when both values have names (:data:`THETA_VALUES`), else the
+    numbers, shortest form, such as ``"2_3"`` or ``"1.5_3.5"``; ``ValueError`` outside :data:`THETA_RANGE`."""
+    pair = (theta1, theta2)
+    t1, t2 = (_check_theta_value(t, pair) for t in pair)
     names = {v: k for k, v in THETA_VALUES.items()}
-    try:
-        return f"{names[float(theta1)]}_{names[float(theta2)]}"
-    except KeyError:
-        raise ValueError(f"theta pair ({theta1}, {theta2}) has no name; named values are {THETA_VALUES}") from None
+    if t1 in names and t2 in names:
+        return f"{names[t1]}_{names[t2]}"
+    return f"{t1:g}_{t2:g}"
+
+
+def theta_pair(name: str) -> tuple[float, float]:
+    """(θ1, θ2) of a θ-pair name: ``"a_na"`` (car 1 aggressive, car 2 not) or numbers such as ``"2_3"``.
+
+    Only the canonical name of a pair (:func:`theta_pair_name`) is accepted: names are keys of files.
+    """
+    parts = name.split("_") if isinstance(name, str) else []
+    if len(parts) == 2:
+        try:
+            values = tuple(THETA_VALUES[p] if p in THETA_VALUES else float(p) for p in parts)
+            if theta_pair_name(*values) == name:
+                return values  # type: ignore[return-value]
+            canonical = theta_pair_name(*values)
+        except ValueError:
+            canonical = None
+        if canonical is not None:
+            raise ValueError(f"theta pair {name!r} is spelled {canonical!r}")
+    raise ValueError(
+        f"unknown theta pair {name!r}; accepted: {', '.join(THETA_PAIRS)} or two θ in "
+        f"[{THETA_RANGE[0]:g}, {THETA_RANGE[1]:g}] such as '2_3' or '1.5_3.5'"
+    )
+
+
+THETA_LATTICE: tuple[str, ...] = tuple(theta_pair_name(a, b) for a in range(1, 6) for b in range(1, 6))
+"""The 25 θ pairs of {1, …, 5}², car 1's θ major ("a_a", "a_2", …, "na_na")."""
+
+HELD_OUT_THETA_PAIRS: tuple[str, ...] = ("1.5_3.5", "2.5_2.5", "4.5_1.5")
+"""θ pairs off the lattice whose certified equilibria test the θ-conditioned networks."""
 
 
 def mirror_theta_pair(name: str) -> str:
@@ -210,21 +259,21 @@ DEFAULT_ACTION_GRID: tuple[float, ...] = (-5.0, 0.0, 3.0, 7.0, 10.0)
 
 
 def parse_theta_pair(value: Any) -> tuple[str, tuple[float, float]]:
-    """Any spelling of a named θ pair as (name, (θ1, θ2)): the one θ parser of every public entry point.
+    """Any spelling of a θ pair as (name, (θ1, θ2)): the one θ parser of every public entry point.
 
-    Accepted: a pair name ``"a_na"``; two names ``("a", "na")`` or ``"a,na"``; two numbers
-    ``(1, 5)`` or ``"1,5"`` (θ values that have names: 1 = a, 5 = na). Anything else is a
-    ValueError that says what is accepted.
+    Accepted: a pair name (``"a_na"``, ``"2_3"``); two names or numbers ``("a", "na")``, ``"a,na"``, ``(1, 5)``,
+    ``"1.5,3.5"``, ``"2_3.0"``, each θ in :data:`THETA_RANGE` (1 = a, 5 = na). Anything else is a ValueError
+    that says what is accepted.
     """
     accepted = (
         f"a pair name ({', '.join(THETA_PAIRS)}), two names such as ('a', 'na') or 'a,na', "
-        f"or two numbers from {sorted(THETA_VALUES.values())} such as (1, 5)"
+        f"or two θ in [{THETA_RANGE[0]:g}, {THETA_RANGE[1]:g}] such as (1, 5), '2,3' or '1.5_3.5'"
     )
     if isinstance(value, str):
         text = value.strip()
         if text in THETA_PAIRS:
             return text, theta_pair(text)
-        parts = [p.strip() for p in text.replace(" ", ",").split(",") if p.strip()]
+        parts = [p.strip() for p in text.replace(" ", ",").replace("_", ",").split(",") if p.strip()]
     elif isinstance(value, (tuple, list)) or hasattr(value, "tolist"):
         parts = list(value.tolist() if hasattr(value, "tolist") else value)
     else:
@@ -236,12 +285,28 @@ def parse_theta_pair(value: Any) -> tuple[str, tuple[float, float]]:
         if isinstance(part, str) and part in THETA_VALUES:
             numbers.append(THETA_VALUES[part])
             continue
+        if isinstance(part, bool):
+            raise ValueError(f"theta pair must be {accepted}; got {value!r}")
         try:
             numbers.append(float(part))
         except (TypeError, ValueError):
             raise ValueError(f"theta pair must be {accepted}; got {value!r}") from None
     try:
         name = theta_pair_name(*numbers)
-    except ValueError:
-        raise ValueError(f"theta pair must be {accepted}; got {value!r}") from None
+    except ValueError as err:
+        raise ValueError(f"theta pair must be {accepted}; got {value!r} ({err})") from None
     return name, theta_pair(name)
+
+
+def paper_theta_pair(value: Any) -> tuple[str, tuple[float, float]]:
+    """:func:`parse_theta_pair` limited to the paper's pairs (:data:`THETA_PAIRS`): what takes per-pair networks.
+
+    A pair of other types is a ValueError that names the four.
+    """
+    name, pair = parse_theta_pair(value)
+    if name not in THETA_PAIRS:
+        raise ValueError(
+            f"theta pair {name!r} is not one of the paper's pairs ({', '.join(THETA_PAIRS)}), the only ones with "
+            "per-pair networks"
+        )
+    return name, pair

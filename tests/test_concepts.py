@@ -1,11 +1,24 @@
 """The concepts with one home: swapping the cars, symmetric ties, who goes first, θ and empathy parsing."""
 
+import math
+
 import numpy as np
 import pytest
 
 from agents.hypotheses import EMPATHY_PAIRS, empathy_pair
 from intersection_env.game import first_to_zone, swap_state, symmetric_tie
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, mirror_theta_pair, parse_theta_pair, theta_pair
+from intersection_env.params import (
+    DEFAULT_PARAMS,
+    HELD_OUT_THETA_PAIRS,
+    THETA_LATTICE,
+    THETA_PAIRS,
+    mirror_theta_pair,
+    paper_theta_pair,
+    parse_theta_pair,
+    theta_pair,
+    theta_pair_name,
+)
+from training.cli import THETA_SETS
 
 
 def test_swap_state_is_the_named_permutation_and_its_own_inverse():
@@ -65,7 +78,9 @@ def test_parse_theta_pair_accepts_names_and_numbers(spelling):
     assert parse_theta_pair(spelling) == ("a_na", (1.0, 5.0))
 
 
-@pytest.mark.parametrize("bad", ["a_b", (1, 2), (1,), "x", 3, None, (1, 5, 5)])
+@pytest.mark.parametrize(
+    "bad", ["a_b", (0, 2), (1, 6), (1,), "x", 3, None, (1, 5, 5), (1.0004, 2), (True, 2), (math.nan, 2), "2_inf"]
+)
 def test_parse_theta_pair_refuses_with_what_is_accepted(bad):
     with pytest.raises(ValueError, match="pair name"):
         parse_theta_pair(bad)
@@ -74,6 +89,48 @@ def test_parse_theta_pair_refuses_with_what_is_accepted(bad):
 def test_every_named_pair_round_trips():
     for name in THETA_PAIRS:
         assert parse_theta_pair(theta_pair(name)) == (name, theta_pair(name))
+
+
+@pytest.mark.parametrize(
+    "spelling, name, pair",
+    [
+        ((2, 3), "2_3", (2.0, 3.0)),
+        ("2,3", "2_3", (2.0, 3.0)),
+        ("2_3.0", "2_3", (2.0, 3.0)),
+        ("a,3", "1_3", (1.0, 3.0)),  # one named value is not a named pair: the numbers
+        ((1.5, 3.5), "1.5_3.5", (1.5, 3.5)),
+        ((4.125, 1), "4.125_1", (4.125, 1.0)),
+        ("1_5", "a_na", (1.0, 5.0)),  # both named: the name
+        (np.array([5.0, 5.0]), "na_na", (5.0, 5.0)),
+    ],
+)
+def test_any_theta_pair_in_the_range_has_one_name_that_gives_its_values_back(spelling, name, pair):
+    assert parse_theta_pair(spelling) == (name, pair)
+    assert theta_pair(name) == pair
+    assert theta_pair_name(*pair) == name
+    assert mirror_theta_pair(name) == theta_pair_name(pair[1], pair[0])
+
+
+def test_only_the_canonical_name_is_a_name():
+    with pytest.raises(ValueError, match="spelled '2_3'"):
+        theta_pair("2.0_3")
+    with pytest.raises(ValueError, match="spelled 'a_na'"):
+        theta_pair("1_5")
+
+
+def test_the_lattice_and_the_held_out_pairs():
+    values = [theta_pair(n) for n in THETA_LATTICE]
+    assert values == [(float(a), float(b)) for a in range(1, 6) for b in range(1, 6)]
+    assert set(THETA_PAIRS) <= set(THETA_LATTICE)
+    assert not set(HELD_OUT_THETA_PAIRS) & set(THETA_LATTICE)
+    lattice = THETA_SETS["lattice"]
+    assert len(lattice) == 15 and {*lattice, *(mirror_theta_pair(n) for n in lattice)} == set(THETA_LATTICE)
+
+
+def test_the_paper_pairs_parser_names_the_four():
+    assert paper_theta_pair((1, 5)) == ("a_na", (1.0, 5.0))
+    with pytest.raises(ValueError, match="not one of the paper's pairs"):
+        paper_theta_pair("2,3")
 
 
 def test_empathy_pair_names_and_modes():

@@ -297,7 +297,7 @@ def test_marl_report_flags_reach_the_report_with_its_own_defaults(monkeypatch, c
     assert main(["marl-report", "--no-cross-play"]) == 0 and calls[-1]["cross_play"] is False
     assert main(["marl-report", "--theta", "a_a", "2,3"]) == 2 and len(calls) == 3
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: --theta: theta pair must be"), err
+    assert len(err) == 1 and err[0].startswith("error: --theta: theta pair '2_3' is not one of the paper's pairs"), err
 
 
 def test_receding_nash_row_is_the_receding_rollout_on_the_sampled_x0(capsys):

@@ -104,9 +104,9 @@ def test_theta_takes_every_spelling_and_repeats(data_set, capsys):
     path = gradient_path(data_set, CASES[0])
     path.unlink()
     args = ["gradients", "--data", str(data_set), "--workers", "1", "--no-progress"]
-    assert main([*args, "--theta", "1,1", "--theta", "na_na", "2,3"]) == 2  # one bad word: nothing done
+    assert main([*args, "--theta", "1,1", "--theta", "na_na", "0,3"]) == 2  # one bad word: nothing done
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error: --theta: theta pair must be") and "'2,3'" in err[0], err
+    assert len(err) == 1 and err[0].startswith("error: --theta: theta pair must be") and "'0,3'" in err[0], err
     assert not path.exists()
     assert main([*args, "--theta", "1,1", "--theta", "na_na"]) == 0
     assert "1 computed (0 kept their co-states), 1 already there" in capsys.readouterr().out

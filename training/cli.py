@@ -30,11 +30,19 @@ import typing
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
-from intersection_env.params import THETA_PAIRS, parse_theta_pair
+from intersection_env.params import (
+    HELD_OUT_THETA_PAIRS,
+    THETA_LATTICE,
+    THETA_PAIRS,
+    paper_theta_pair,
+    parse_theta_pair,
+    theta_pair,
+)
 from training.errors import CLIError
 
 __all__ = [
     "THETA_HELP",
+    "THETA_SETS",
     "add_config_arguments",
     "add_theta_argument",
     "config_from_args",
@@ -231,6 +239,14 @@ non_negative_int = _int_at_least(0)
 non_negative_int.__doc__ = "A command-line word as an integer >= 0 (a seed)."
 
 
+THETA_SETS: dict[str, tuple[str, ...]] = {
+    "lattice": tuple(n for n in THETA_LATTICE if theta_pair(n)[0] <= theta_pair(n)[1]),
+    "held-out": HELD_OUT_THETA_PAIRS,
+}
+"""Words the data-set commands take for sets of θ pairs (``--theta lattice``): the lattice up to the swap of the
+cars, and the held-out pairs."""
+
+
 def add_theta_argument(
     parser: argparse.ArgumentParser | argparse._ArgumentGroup,
     many: bool = True,
@@ -254,18 +270,27 @@ def add_theta_argument(
         parser.add_argument("--theta", **kwargs)
 
 
-def parse_thetas(values: Sequence[str] | str | None, default: Sequence[str] | None = None) -> tuple[str, ...]:
-    """The θ-pair names of ``--theta`` words, in order, each once; ``default`` (every pair) when none are given.
+def parse_thetas(
+    values: Sequence[str] | str | None, default: Sequence[str] | None = None, any_pair: bool = False
+) -> tuple[str, ...]:
+    """The θ-pair names of ``--theta`` words, in order, each once; ``default`` (the paper's four) when none are given.
 
-    Raises :class:`~training.errors.CLIError` ``--theta: ...`` naming what is accepted.
+    ``any_pair``: any θ pair in the accepted range (the data-set commands), and the words of :data:`THETA_SETS`
+    (``lattice``: the 15 pairs θ1 <= θ2 of {1, …, 5}², the others being their mirror images; ``held-out``: the
+    pairs off the lattice); else the paper's four only (what has per-pair networks). Raises
+    :class:`~training.errors.CLIError` ``--theta: ...`` naming what is accepted.
     """
+    parse = parse_theta_pair if any_pair else paper_theta_pair
     if values is None:
         return tuple(default if default is not None else THETA_PAIRS)
     words = [values] if isinstance(values, str) else list(values)
     names = []
     for word in words:
+        if any_pair and word in THETA_SETS:
+            names.extend(THETA_SETS[word])
+            continue
         try:
-            names.append(parse_theta_pair(word)[0])
+            names.append(parse(word)[0])
         except ValueError as err:
             raise CLIError(f"--theta: {err}") from None
     return tuple(dict.fromkeys(names))

@@ -25,7 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from agents.atomic import atomic_write
 from agents.value_net.architecture import ArchConfig, Normalisation, ValueNetwork
-from intersection_env.params import DEFAULT_PARAMS, GameParams, mirror_theta_pair, parse_theta_pair, theta_pair
+from intersection_env.params import DEFAULT_PARAMS, GameParams, mirror_theta_pair, paper_theta_pair, theta_pair
 
 __all__ = [
     "FORMAT_NAME",
@@ -61,7 +61,7 @@ def model_path(theta: Any, directory: str | os.PathLike | None = None) -> Path:
 
     ``theta``: any spelling :func:`~intersection_env.params.parse_theta_pair` accepts ("a_na", ("a", "na"), (1, 5)).
     """
-    name = parse_theta_pair(theta)[0]
+    name = paper_theta_pair(theta)[0]
     return Path(MODEL_DIR if directory is None else directory) / f"{name}.pt"
 
 
@@ -269,7 +269,7 @@ def load_value_model(
     params : GameParams or None
         Refuse a model trained under other constants (``None``: accept any).
     """
-    theta = parse_theta_pair(theta)[0]
+    theta = paper_theta_pair(theta)[0]
     path = model_path(theta, directory)
     if not path.is_file():
         raise FileNotFoundError(

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams
+from intersection_env.params import DEFAULT_PARAMS, GameParams, theta_pair
 from training.io import atomic_write, jsonable, npz_bytes
 
 __all__ = [
@@ -136,11 +136,11 @@ def check_split_name(split: str) -> str:
     return split
 
 
-def check_theta(theta: str) -> int:
-    """Index of the θ pair name ``theta`` in ``THETA_PAIRS``; ``ValueError`` naming the accepted names."""
-    if theta not in THETA_PAIRS:
-        raise ValueError(f"unknown theta pair {theta!r}; accepted: {', '.join(THETA_PAIRS)}")
-    return THETA_PAIRS.index(theta)
+def check_theta(theta: str) -> str:
+    """``theta`` if it is a θ pair's name (:func:`~intersection_env.params.theta_pair`: ``"a_na"``, ``"2_3"``),
+    else ``ValueError`` naming what is accepted."""
+    theta_pair(theta)
+    return theta
 
 
 def manifest_format(path: str | os.PathLike) -> Any:
@@ -170,7 +170,15 @@ def is_nash_data_dir(directory: str | os.PathLike) -> bool:
     names = {p.name for p in directory.iterdir() if not p.name.startswith(".")}
     if names != {"starts"} or not (directory / "starts").is_dir():
         return False
-    return all(p.is_dir() and p.name in THETA_PAIRS for p in (directory / "starts").iterdir())
+    return all(p.is_dir() and _is_theta_name(p.name) for p in (directory / "starts").iterdir())
+
+
+def _is_theta_name(name: str) -> bool:
+    try:
+        theta_pair(name)
+    except ValueError:
+        return False
+    return True
 
 
 def case_id(theta: str, split: str, index: int) -> str:

@@ -459,7 +459,7 @@ class GenerateConfig:
 
 
 def _cmd_solve(args: argparse.Namespace) -> int:
-    (name,) = parse_thetas(args.theta)
+    (name,) = parse_thetas(args.theta, any_pair=True)
     try:
         result = solve_nash(np.asarray(args.x0, dtype=np.float64), theta_pair(name))
     except ValueError as err:
@@ -490,7 +490,7 @@ def _cmd_solve(args: argparse.Namespace) -> int:
 
 def _cmd_generate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
-    config = config_from_args(GenerateConfig, args, thetas=parse_thetas(args.theta))
+    config = config_from_args(GenerateConfig, args, thetas=parse_thetas(args.theta, any_pair=True))
     try:
         settings = config.solver_settings()
         manifest = run_generate(
@@ -567,7 +567,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help=f"data directory (default {WORKING_DATA_DIR} under the working directory; the shipped data set is "
         "never written by default)",
     )
-    add_theta_argument(g)
+    add_theta_argument(
+        g,
+        help="θ pairs, car 1 first (any two θ in [1, 5], such as 2,3), or the sets lattice (the 15 pairs θ1 <= θ2 "
+        "of {1, …, 5}²) and held-out",
+    )
     add_config_arguments(g, GenerateConfig)
     g.add_argument(
         "--force",

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from intersection_env.game import symmetric_tie
-from intersection_env.params import DEFAULT_PARAMS, GameParams, theta_pair
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, theta_pair
 from training.dataset.format import (
     BUILTIN_SPLITS,
     SPLITS,
@@ -44,6 +44,7 @@ __all__ = [
     "split_starts_ordered",
     "start_step",
     "stored_start_sets",
+    "theta_stream_key",
     "wide_starts",
     "write_starts",
 ]
@@ -74,7 +75,7 @@ def initial_states(split: str, params: GameParams = DEFAULT_PARAMS) -> NDArray[n
 
 
 WIDE_SEED = 3131
-"""Seed of the wide split (one stream per θ pair: ``SeedSequence(WIDE_SEED, spawn_key=(θ index,))``).
+"""Seed of the wide split (one stream per θ pair: ``SeedSequence(WIDE_SEED, spawn_key=theta_stream_key(θ))``).
 
 Differs from the visited-state test set's seed (1212, ``training.dataset.visited_states.DEFAULT_SEED``) and from
 training's seed 0, so the wide split shares no random stream with either."""
@@ -93,6 +94,15 @@ rollouts reach at t <= 1.5 s before either car has left the zone (measured: v in
 d_i in [15 + 14.8 t, 20 + 22.0 t] ∩ [15, zone exit], |d1 − d2| <= 8.2 m)."""
 
 
+def theta_stream_key(theta: str) -> tuple[int, ...]:
+    """Spawn key of θ pair ``theta``'s random streams: (its index in ``THETA_PAIRS``,) for the paper's pairs,
+    (4, 1000·θ1, 1000·θ2) for every other pair (distinct from each other and from the paper's)."""
+    if theta in THETA_PAIRS:
+        return (THETA_PAIRS.index(theta),)
+    theta1, theta2 = theta_pair(check_theta(theta))
+    return (len(THETA_PAIRS), round(theta1 * 1000), round(theta2 * 1000))
+
+
 def wide_starts(
     theta: str, params: GameParams = DEFAULT_PARAMS, n: int = WIDE_COUNT, seed: int = WIDE_SEED
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -103,7 +113,7 @@ def wide_starts(
     |d1 − d2| > max_separation are rejected. Each θ pair has its own stream.
     """
     box = WIDE_BOX
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(check_theta(theta),)))
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=theta_stream_key(theta)))
     k_max = round(box["t0_max"] / params.dt + 1e-9)
     xs, ts = [], []
     while sum(len(t) for t in ts) < n:

@@ -29,7 +29,7 @@ from agents.hypotheses import EMPATHY_PAIRS, PRIOR_NAMES, empathy_pair
 from agents.q_values import check_grid
 from agents.rollout import Scenario
 from intersection_env.game import REWARD_MODES
-from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, parse_theta_pair
+from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, paper_theta_pair
 from training.cli import THETA_HELP, non_negative_int, option, positive_int
 
 __all__ = [
@@ -164,7 +164,7 @@ class EvalConfig:
             raise ValueError(f"models (a network directory) needs a single seed (got seeds {list(seeds)!r})")
         d_values = _unique("d_values", _numbers("d_values", self.d_values))
         speeds = _unique("speeds", _numbers("speeds", self.speeds))
-        thetas = _unique("thetas", (_named("thetas", parse_theta_pair, t) for t in self.thetas))
+        thetas = _unique("thetas", (_named("thetas", paper_theta_pair, t) for t in self.thetas))
         priors = _unique("priors", self.priors)
         if any(p not in PRIOR_NAMES for p in priors):
             raise ValueError(f"priors must be names from {PRIOR_NAMES} (got {list(priors)!r})")

@@ -53,7 +53,7 @@ import torch
 from torch import nn
 
 from agents.marl_policy import MARLPolicy, PolicyConfig, PolicyNet, check_hidden, features
-from intersection_env.params import ACTION_TYPES, DEFAULT_PARAMS, GameParams, parse_theta_pair
+from intersection_env.params import ACTION_TYPES, DEFAULT_PARAMS, GameParams, paper_theta_pair
 from intersection_env.rewards import physical_collision
 from training.cli import add_config_arguments, add_theta_argument, config_from_args, option, parse_thetas
 from training.io import strict_json, write_lock
@@ -168,7 +168,7 @@ class MARLTrainConfig:
     )
 
     def __post_init__(self) -> None:
-        name, _ = parse_theta_pair(self.theta)
+        name, _ = paper_theta_pair(self.theta)
         object.__setattr__(self, "theta", name)
         object.__setattr__(self, "hidden", check_hidden(self.hidden))
         if self.algo not in ALGOS:
@@ -451,7 +451,7 @@ def _train_locked(
     from training.dataset.starts import initial_states
 
     ckpt_path = out / CHECKPOINT
-    theta = parse_theta_pair(settings.theta)[1]
+    theta = paper_theta_pair(settings.theta)[1]
     config = PolicyConfig(
         theta=settings.theta,
         action_type="continuous" if settings.action_type == "continuous" else "discrete",

@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.decision import DECISION_RULES, check_decision_rule
-from intersection_env.params import AGENTS, DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair
+from intersection_env.params import AGENTS, DEFAULT_PARAMS, THETA_PAIRS, GameParams, paper_theta_pair
 from training.cli import add_config_arguments, add_theta_argument, config_from_args, option, parse_thetas
 from training.errors import CLIError
 from training.io import strict_json
@@ -156,7 +156,7 @@ def equilibrium_reference(theta: str, data: str | Path | None = None, params: Ga
     from training.dataset.format import default_data_dir, load_manifest, load_split
 
     data = default_data_dir() if data is None else Path(data)
-    name, th = parse_theta_pair(theta)
+    name, th = paper_theta_pair(theta)
     manifest = load_manifest(data, params)
     test = load_split(data, name, "test", params)
     k = len(test.case_ids)
@@ -326,7 +326,7 @@ def marl_report(
 
     run_dirs = shipped_policy_dirs() if runs is None else [Path(r) for r in runs]
     policies = [(d.name, MARLPolicy.load(d, params=params)) for d in run_dirs]
-    names = [parse_theta_pair(t)[0] for t in thetas]
+    names = [paper_theta_pair(t)[0] for t in thetas]
     if runs is not None:
         for d, (_, policy) in zip(run_dirs, policies, strict=True):
             if policy.config.theta not in names:
@@ -336,7 +336,7 @@ def marl_report(
                 )
     out: dict[str, ThetaReport] = {}
     for theta in names:
-        th = parse_theta_pair(theta)[1]
+        th = paper_theta_pair(theta)[1]
         ref = equilibrium_reference(theta, data, params)
         keep = ~ref["tie"]
         rep = ThetaReport(theta, len(keep), int(ref["tie"].sum()), float(ref["returns"][keep].sum(-1).mean()))

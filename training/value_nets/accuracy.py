@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from intersection_env.game import symmetric_tie
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, paper_theta_pair, theta_pair
 from training.cli import add_config_arguments, add_theta_argument, config_from_args, option, parse_thetas
 from training.dataset.format import default_data_dir, shipped_data_root
 from training.errors import CLIError
@@ -72,7 +72,7 @@ def theta_names(values: Iterable[Any] | None) -> tuple[str, ...]:
     """
     if values is None:
         return THETA_PAIRS
-    return tuple(dict.fromkeys(parse_theta_pair(v)[0] for v in values))
+    return tuple(dict.fromkeys(paper_theta_pair(v)[0] for v in values))
 
 
 def accuracy(

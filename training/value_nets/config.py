@@ -15,7 +15,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from agents.value_net import ARCH_PRESETS, ArchConfig
-from intersection_env.params import THETA_PAIRS, parse_theta_pair, theta_pair
+from intersection_env.params import THETA_PAIRS, paper_theta_pair, theta_pair
 from training.cli import option, positive_float, positive_int
 from training.dataset.format import default_data_dir
 
@@ -264,7 +264,7 @@ class TrainConfig:
     those points add cost to every step but nothing to the gradient (about two thirds of each trajectory)."""
 
     def __post_init__(self) -> None:
-        self.theta = parse_theta_pair(self.theta)[0]
+        self.theta = paper_theta_pair(self.theta)[0]
         if self.recipe not in RECIPES:
             raise ValueError(f"unknown recipe {self.recipe!r}; accepted: {', '.join(RECIPES)}")
         for name, value in RECIPES[self.recipe].for_theta(self.theta).items():

@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 
 from agents.costate_net import CostateNetwork
 from intersection_env.game import free_costate_core
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, parse_theta_pair, theta_pair
+from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, paper_theta_pair, theta_pair
 from training.cli import (
     add_config_arguments,
     add_theta_argument,
@@ -76,7 +76,7 @@ class CostateTrainConfig:
     threads: int = option(1, "torch CPU threads", type=positive_int)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "theta", parse_theta_pair(self.theta)[0])
+        object.__setattr__(self, "theta", paper_theta_pair(self.theta)[0])
         if not (math.isfinite(self.branch_weight) and self.branch_weight >= 0):
             raise ValueError(f"branch_weight must be a finite number >= 0 (got {self.branch_weight})")
 
