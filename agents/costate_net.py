@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
 from collections.abc import Iterable, Sequence
 from importlib import resources
@@ -38,16 +39,27 @@ from agents.atomic import atomic_write
 from agents.value_net.architecture import NumpyOps, TorchOps, input_features
 from agents.value_net.io import read_model_file, shipped_seed_dir, weights_digest
 from intersection_env.game import free_costate_core
-from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, paper_theta_pair, theta_pair
+from intersection_env.params import (
+    DEFAULT_PARAMS,
+    THETA_PAIRS,
+    THETA_RANGE,
+    GameParams,
+    paper_theta_pair,
+    parse_theta_pair,
+    theta_pair,
+)
 
 __all__ = [
+    "CONDITIONED_FILE",
     "COSTATE_FORMAT",
     "COSTATE_MODEL_DIR",
+    "ConditionedCostateSet",
     "CostateModelSet",
     "CostateNetwork",
     "CostateNumpyOps",
     "costate_forward",
     "costate_model_dir",
+    "load_conditioned_costate_model",
     "load_costate_models",
 ]
 
@@ -60,6 +72,9 @@ SWITCH_GAIN = 5.0
 """The branch weight is w = σ(5ℓ): the branch the logit favours, taken more decisively than the cross-entropy
 fit of ℓ alone would (the equilibrium jumps between the branches; closed loop of the mixed pairs within 5 %
 at 89–94 % of test x0 with σ(ℓ), 94–97 % with σ(5ℓ))."""
+THETA_CENTRE = 0.5 * (THETA_RANGE[0] + THETA_RANGE[1])
+THETA_HALF = 0.5 * (THETA_RANGE[1] - THETA_RANGE[0])
+"""A θ-conditioned network's θ inputs are (θ − THETA_CENTRE)/THETA_HALF, in [−1, 1] over the accepted range."""
 _MAX_WIDTH = 1024
 """Largest hidden width / depth a file may declare (sizes read from files are bounded)."""
 _MAX_DEPTH = 16
@@ -78,13 +93,19 @@ class CostateNumpyOps(NumpyOps):
         return 0.5 * (1.0 + np.tanh(0.5 * z))
 
 
-def costate_forward(weights, biases, buf, x, t, ops, params: GameParams, heads: bool = False):
+def costate_forward(weights, biases, buf, x, t, ops, params: GameParams, heads: bool = False, theta=None):
     """Own-speed co-states (λ̂1[v1], λ̂2[v2]) of P stacked networks: x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2).
 
     ``weights[l]`` (P, fan_in, fan_out), ``biases[l]`` (P, 1, fan_out); every buffer has a leading P axis. With
-    ``heads``: both branches' co-states (P, N, branch, 2) and the branch-1 logit (P, N) instead.
+    ``heads``: both branches' co-states (P, N, branch, 2) and the branch-1 logit (P, N) instead. ``theta``
+    (P, N, 2), for θ-conditioned networks: each point's (θ1, θ2), which set its zone entries and are two more
+    inputs, (θ − 3)/2.
     """
-    h = input_features(x, t, buf, ops)
+    if theta is None:
+        h = input_features(x, t, buf, ops)
+    else:
+        entry = params.crossing - theta * (0.5 * params.car_width)  # GameParams.zone_entry per point
+        h = ops.concat([input_features(x, t, {**buf, "zone_entry": entry}, ops), (theta - THETA_CENTRE) / THETA_HALF])
     n_layers = len(weights)
     for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
         h = h @ w + b
@@ -137,12 +158,13 @@ DEFAULT_NORM: dict[str, Any] = {
 
 
 class CostateNetwork(nn.Module):
-    """Torch module of one θ pair's co-state network: ``forward(x (N, 4), t (N,)) -> (N, 2)`` = (λ̂1[v1], λ̂2[v2]).
+    """Torch module of one θ pair's co-state network: ``forward(x (N, 4), t (N,)) -> (N, 2)`` = (λ̂1[v1], λ̂2[v2]);
+    with ``theta=None`` the θ-conditioned network of every pair: ``forward(x, t, theta (N, 2))``.
 
     Parameters
     ----------
-    theta : (θ1, θ2)
-        Aggressiveness of both cars (the zone features).
+    theta : (θ1, θ2) or None
+        Aggressiveness of both cars (the zone features); None: θ is an input per point.
     params : GameParams
         Game constants (zones, γ, the free co-state).
     hidden, depth : int
@@ -153,12 +175,11 @@ class CostateNetwork(nn.Module):
         Source of the initial weights (Glorot-uniform, zero biases).
     """
 
-    n_inputs = 11
     n_outputs = 5
 
     def __init__(
         self,
-        theta: tuple[float, float],
+        theta: tuple[float, float] | None,
         params: GameParams = DEFAULT_PARAMS,
         hidden: int = 64,
         depth: int = 3,
@@ -168,11 +189,13 @@ class CostateNetwork(nn.Module):
         super().__init__()
         if not (0 < int(hidden) <= _MAX_WIDTH and 0 < int(depth) <= _MAX_DEPTH):
             raise ValueError(f"hidden must be in 1..{_MAX_WIDTH} and depth in 1..{_MAX_DEPTH} (got {hidden}, {depth})")
-        self.theta = (float(theta[0]), float(theta[1]))
+        self.conditioned = theta is None
+        self.theta = None if theta is None else (float(theta[0]), float(theta[1]))
+        self.n_inputs = 13 if self.conditioned else 11
         self.params = params
         self.hidden, self.depth = int(hidden), int(depth)
         self.norm = {**DEFAULT_NORM, **(norm or {})}
-        for name, value in _buffers(self.theta, params, self.norm).items():
+        for name, value in _buffers(self.theta or (math.nan, math.nan), params, self.norm).items():
             self.register_buffer(name, value)
         sizes = [self.n_inputs] + [self.hidden] * self.depth + [self.n_outputs]
         self.weights = nn.ParameterList()
@@ -182,7 +205,13 @@ class CostateNetwork(nn.Module):
             self.weights.append(nn.Parameter((torch.rand(fan_in, fan_out, generator=generator) * 2.0 - 1.0) * bound))
             self.biases.append(nn.Parameter(torch.zeros(1, fan_out)))
 
-    def _run(self, x: torch.Tensor, t: torch.Tensor, heads: bool = False):
+    def _run(self, x: torch.Tensor, t: torch.Tensor, heads: bool = False, theta: torch.Tensor | None = None):
+        if self.conditioned != (theta is not None):
+            raise ValueError(
+                "a θ-conditioned co-state network needs theta (N, 2)"
+                if self.conditioned
+                else f"this co-state network is the one of θ = {self.theta}; it takes no theta"
+            )
         buf = {k: v[None] for k, v in self.named_buffers()}
         out = costate_forward(
             [w[None] for w in self.weights],
@@ -193,16 +222,20 @@ class CostateNetwork(nn.Module):
             TorchOps,
             self.params,
             heads,
+            None if theta is None else theta.to(x.dtype)[None],
         )
         return (out[0][0], out[1][0]) if heads else out[0]
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """(λ̂1[v1], λ̂2[v2]), shape (N, 2), at states x (N, 4) [m, m/s] and times t (N,) [s]."""
-        return self._run(x, t)
+    def forward(self, x: torch.Tensor, t: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
+        """(λ̂1[v1], λ̂2[v2]), shape (N, 2), at states x (N, 4) [m, m/s] and times t (N,) [s] (and θ (N, 2) of a
+        conditioned network)."""
+        return self._run(x, t, theta=theta)
 
-    def branch_costates(self, x: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def branch_costates(
+        self, x: torch.Tensor, t: torch.Tensor, theta: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Both branches' co-states (N, branch, 2) and the logit (N,) of branch 1 ("car 1 first") being selected."""
-        return self._run(x, t, heads=True)
+        return self._run(x, t, heads=True, theta=theta)
 
     def save(self, path: str | os.PathLike, metadata: dict[str, Any] | None = None) -> Path:
         """Write ``path`` (plain tensors + JSON metadata) atomically; returns it."""
@@ -212,7 +245,7 @@ class CostateNetwork(nn.Module):
             **(metadata or {}),
             "format": COSTATE_FORMAT[0],
             "format_version": COSTATE_FORMAT[1],
-            "theta": list(self.theta),
+            "theta": None if self.theta is None else list(self.theta),
             "game_params": self.params.to_dict(),
             "hidden": self.hidden,
             "depth": self.depth,
@@ -238,7 +271,8 @@ class CostateNetwork(nn.Module):
             meta = json.loads(blob["metadata"])
             state = blob["state"]
             stored = GameParams.from_dict(meta["game_params"])
-            net = cls(tuple(meta["theta"]), stored, int(meta["hidden"]), int(meta["depth"]), meta["normalisation"])
+            theta = None if meta["theta"] is None else tuple(meta["theta"])
+            net = cls(theta, stored, int(meta["hidden"]), int(meta["depth"]), meta["normalisation"])
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"co-state network file {path} is corrupted: metadata unreadable ({exc!r})") from None
         if not isinstance(state, dict) or weights_digest(state) != meta.get("weights_sha256"):
@@ -273,6 +307,8 @@ class CostateModelSet:
             raise ValueError(f"duplicate theta pairs in CostateModelSet: {names}")
         first = networks[0][1]
         for name, net in networks:
+            if net.conditioned:
+                raise ValueError("a θ-conditioned network goes in a ConditionedCostateSet, not a CostateModelSet")
             if tuple(net.theta) != theta_pair(name):
                 raise ValueError(f"network of {name} was built for θ = {net.theta}")
             if (net.hidden, net.depth) != (first.hidden, first.depth) or net.params.game_mismatch(first.params):
@@ -390,8 +426,100 @@ def load_costate_models(
                 f"(train it with `python -m training train-costate --theta {name} --out {root}`)"
             )
         net, meta = CostateNetwork.load(path, params)
-        if tuple(net.theta) != theta_pair(name):
+        if net.theta is None or tuple(net.theta) != theta_pair(name):
             raise ValueError(f"{path} holds the network of θ = {net.theta}, not {name}")
         nets.append((name, net))
         metas.append(meta)
     return CostateModelSet(nets, metas)
+
+
+CONDITIONED_FILE = "conditioned.pt"
+"""File name of a θ-conditioned co-state network in a network directory (beside the per-pair ``<theta>.pt``)."""
+
+
+class ConditionedCostateSet:
+    """The θ-conditioned co-state network as the agents' ``CostateSet`` of any θ pairs, float64 numpy.
+
+    Parameters
+    ----------
+    network : CostateNetwork
+        A θ-conditioned network (``theta=None``).
+    theta_pairs : sequence of θ pairs
+        Any spellings :func:`~intersection_env.params.parse_theta_pair` accepts; the order of axis 0 of
+        :meth:`costates` (default the paper's four).
+    """
+
+    def __init__(
+        self, network: CostateNetwork, theta_pairs: Iterable[Any] = THETA_PAIRS, metadata: dict | None = None
+    ) -> None:
+        if not network.conditioned:
+            raise ValueError(
+                f"ConditionedCostateSet needs a θ-conditioned network (got the one of θ = {network.theta})"
+            )
+        parsed = [parse_theta_pair(p) for p in theta_pairs]
+        names = [n for n, _ in parsed]
+        if not names or len(set(names)) != len(names):
+            raise ValueError(f"theta_pairs must be distinct and at least one (got {names})")
+        self.network = network
+        self.theta_pairs: tuple[str, ...] = tuple(names)
+        self.thetas = np.array([p for _, p in parsed], dtype=np.float64)  # (P, 2)
+        self.params: GameParams = network.params
+        self.metadata = dict(metadata or {})
+        with torch.no_grad():
+            self.weights = [w.double().numpy()[None] for w in network.weights]
+            self.biases = [b.double().numpy()[None] for b in network.biases]
+            self.buffers = {k: v.double().numpy()[None] for k, v in network.named_buffers()}
+
+    def __len__(self) -> int:
+        return len(self.theta_pairs)
+
+    def with_pairs(self, theta_pairs: Iterable[Any]) -> ConditionedCostateSet:
+        """The same network for other θ pairs."""
+        return ConditionedCostateSet(self.network, theta_pairs, self.metadata)
+
+    def costates(self, x: ArrayLike, t: ArrayLike) -> NDArray[np.float64]:
+        """(λ̂1[v1], λ̂2[v2]) under every θ pair: x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2)."""
+        x = np.asarray(x, dtype=np.float64)
+        t = np.asarray(t, dtype=np.float64)
+        p = len(self.theta_pairs)
+        if x.ndim != 3 or x.shape[0] != p or x.shape[2] != 4:
+            raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {self.theta_pairs}; got {x.shape}")
+        if t.shape != x.shape[:2]:
+            raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
+        n = x.shape[1]
+        theta = np.broadcast_to(self.thetas[:, None, :], (p, n, 2)).reshape(1, p * n, 2)
+        out = costate_forward(
+            self.weights,
+            self.biases,
+            self.buffers,
+            x.reshape(1, p * n, 4),
+            t.reshape(1, p * n),
+            CostateNumpyOps,
+            self.params,
+            theta=theta,
+        )
+        return out.reshape(p, n, 2)
+
+
+def load_conditioned_costate_model(
+    path: str | os.PathLike | None = None,
+    theta_pairs: Iterable[Any] = THETA_PAIRS,
+    params: GameParams | None = DEFAULT_PARAMS,
+    seed: int | None = None,
+) -> ConditionedCostateSet:
+    """The θ-conditioned co-state network at ``path`` (a file, or a directory holding :data:`CONDITIONED_FILE`) or
+    the shipped one of ``seed`` (default seed 0; not both), as a set of ``theta_pairs``."""
+    if seed is not None and path is not None:
+        raise ValueError("give either path or seed to load_conditioned_costate_model, not both")
+    target = Path(path) if path is not None else costate_model_dir(seed or 0)
+    if target.is_dir():
+        target = target / CONDITIONED_FILE
+    if not target.is_file():
+        raise FileNotFoundError(
+            f"no θ-conditioned co-state network: {target} does not exist (train it with "
+            f"`python -m training train-conditioned --out {target.parent}`)"
+        )
+    net, meta = CostateNetwork.load(target, params)
+    if not net.conditioned:
+        raise ValueError(f"{target} holds the co-state network of θ = {net.theta}, not a θ-conditioned one")
+    return ConditionedCostateSet(net, theta_pairs, meta)

@@ -259,3 +259,14 @@ def test_evaluate_and_study_flags_are_the_eval_config_fields(capsys, monkeypatch
     assert evaluate.config_from_args(args) == EvalConfig(thetas=("a_a", "a_na"), epsilon=0.1, plots=False)
     args = sub.choices["study"].parse_args(["--quick", "--seeds", "1", "--workers", "1"])
     assert study.config_from_args(args) == EvalConfig.preset("quick", seeds=(1,), workers=1)
+
+
+def test_every_command_prints_its_help(capsys):
+    """argparse formats help text with %: a help line with a bare % breaks --help (train-costate's did)."""
+    from training.__main__ import COMMANDS, command_parser
+
+    for command in COMMANDS:
+        with pytest.raises(SystemExit) as exit_:
+            command_parser(command).parse_args([command, "--help"])
+        assert exit_.value.code == 0, command
+        assert "usage:" in capsys.readouterr().out, command

@@ -354,3 +354,15 @@ def test_load_splits_concatenates_with_renumbered_cases_and_start_times(tmp_path
         load_splits(tmp_path, "a_a", ["test", "wide"])
     with pytest.raises(ValueError, match="bad split name"):
         load_splits(tmp_path, "a_a", ["test", "../x"])
+
+
+def test_every_theta_pair_has_its_own_wide_stream():
+    from intersection_env.params import HELD_OUT_THETA_PAIRS, THETA_LATTICE, THETA_PAIRS
+    from training.dataset.starts import theta_stream_key
+
+    names = [*THETA_LATTICE, *HELD_OUT_THETA_PAIRS]
+    keys = [theta_stream_key(n) for n in names]
+    assert len(set(keys)) == len(keys)
+    assert [theta_stream_key(n) for n in THETA_PAIRS] == [(0,), (1,), (2,), (3,)]  # the shipped wide splits' streams
+    first = [wide_starts(n, n=5)[0][0, 0] for n in ("2_3", "3_2", "1.5_3.5")]
+    assert len(set(first)) == 3

@@ -28,6 +28,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "gradients": ("training.dataset.gradients", "value-gradient targets (∇ₓV, not the co-states) of the equilibria"),
     "train": ("training.value_nets.fit", "train the value network of a θ pair on the Nash data set"),
     "train-costate": ("training.value_nets.costate", 'train the co-state networks (the "costate" decision rule)'),
+    "train-conditioned": (
+        "training.value_nets.conditioned",
+        "train the θ-conditioned co-state network (every θ pair) on the lattice data set",
+    ),
+    "conditioned-report": (
+        "training.value_nets.conditioned",
+        "accuracy of the θ-conditioned co-state network per θ pair, held-out pairs, against the per-pair networks",
+    ),
     "value-report": ("training.value_nets.accuracy", "accuracy of the value networks on the test split"),
     "closed-loop": (
         "training.value_nets.closed_loop",

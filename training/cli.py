@@ -146,7 +146,7 @@ def add_config_arguments(
         kwargs: dict[str, Any] = {
             "dest": field.name,
             "default": None,
-            "help": f"{field.metadata[_HELP]} (default: {text})",
+            "help": f"{field.metadata[_HELP]} (default: {text})".replace("%", "%%"),  # argparse formats help with %
         }
         if field.metadata.get(_METAVAR):
             kwargs["metavar"] = field.metadata[_METAVAR]

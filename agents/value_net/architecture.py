@@ -365,7 +365,8 @@ def input_features(x, t, buf, ops):
 
     The state and time normalised by the buffers ``x_mean``, ``x_scale``, ``t_mean``, ``t_scale``; the zone
     sigmoids σ(γ(dᵢ − zone_entry(θᵢ))) and σ(γ(dᵢ − zone_exit)) of both cars; the gap d1 − d2 and the gap of
-    constant-speed times to the zone exit (speeds floored at 1 m/s). Every buffer has a leading P axis.
+    constant-speed times to the zone exit (speeds floored at 1 m/s). Every buffer has a leading P axis;
+    ``zone_entry`` may also be per point, (P, N, 2).
     """
     d1, d2 = x[..., 0], x[..., 2]
     parts = [
@@ -374,11 +375,12 @@ def input_features(x, t, buf, ops):
     ]
     gam = buf["gamma"]
     exit_ = buf["zone_exit"]
-    entry = buf["zone_entry"]  # (P, 2)
+    entry = buf["zone_entry"]  # (P, 2), or (P, N, 2): each point's own zone entries (θ per point)
+    e1, e2 = (entry[:, 0:1], entry[:, 1:2]) if entry.ndim == 2 else (entry[..., 0], entry[..., 1])
     zone = [
-        ops.sigmoid(gam * (d1 - entry[:, 0:1])),
+        ops.sigmoid(gam * (d1 - e1)),
         ops.sigmoid(gam * (d1 - exit_)),
-        ops.sigmoid(gam * (d2 - entry[:, 1:2])),
+        ops.sigmoid(gam * (d2 - e2)),
         ops.sigmoid(gam * (d2 - exit_)),
     ]
     parts.append(ops.stack(zone, -1))

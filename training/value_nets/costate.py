@@ -48,6 +48,7 @@ __all__ = [
     "own_costates",
     "relative_error",
     "train_costate_network",
+    "visited_costates",
 ]
 
 DEFAULT_COSTATE_OUT = "runs/costate_nets"
@@ -145,7 +146,7 @@ def _normalisation(train: dict, params: GameParams) -> dict[str, Any]:
 
 
 def _loss(net: CostateNetwork, b: dict, branch_weight: float) -> torch.Tensor:
-    heads, logit = net.branch_costates(b["x"], b["t"])
+    heads, logit = net.branch_costates(b["x"], b["t"], b.get("theta"))
     own = heads[torch.arange(b["t"].shape[0]), b["branch"]]
     err = torch.nn.functional.smooth_l1_loss(own / net.lam_scale, b["y"] / net.lam_scale, reduction="none", beta=0.01)
     fit = (err.sum(-1) * b["w"]).mean()
@@ -160,7 +161,7 @@ def _loss(net: CostateNetwork, b: dict, branch_weight: float) -> torch.Tensor:
 def _blended_error(net: CostateNetwork, b: dict) -> float:
     """Validation error of the heads blended by σ(ℓ), the logit as fitted (what selects the kept state)."""
     with torch.no_grad():
-        heads, logit = net.branch_costates(b["x"], b["t"])
+        heads, logit = net.branch_costates(b["x"], b["t"], b.get("theta"))
         w = torch.sigmoid(logit)[:, None]
         pred = w * heads[:, 0] + (1.0 - w) * heads[:, 1]
         return relative_error(pred.numpy(), b["y"].numpy(), b["w"].numpy())
@@ -244,6 +245,21 @@ def costate_accuracy(
     }
 
 
+def visited_costates(visited: list[Path], theta: str) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The certified states of θ pair ``theta`` in the visited-state sets ``visited`` pooled: x (M, 4), t (M,) and
+    their co-states (M, 2, 4); None when no set has the pair."""
+    xs, ts, lams = [], [], []
+    for d in visited:
+        f = Path(d) / f"{theta}.npz"
+        if f.is_file():
+            with np.load(f) as z:
+                ok = z["certified"].astype(bool)
+                xs.append(z["x"][ok])
+                ts.append(z["t"][ok])
+                lams.append(z["costate"][ok])
+    return (np.concatenate(xs), np.concatenate(ts), np.concatenate(lams)) if xs else None
+
+
 def costate_report(
     data: str | Path | None = None,
     costate_models: str | Path | None = None,
@@ -267,17 +283,9 @@ def costate_report(
         keep = ~symmetric_tie(test.x0, theta_pair(theta))[test.case]
         sub = costate_accuracy(cs, theta, test.x[keep], test.t[keep], test.costate[keep], params)
         row.update({f"test_excl_ties_{k}": v for k, v in sub.items()})
-        xs, ts, lams = [], [], []
-        for d in visited or []:
-            f = Path(d) / f"{theta}.npz"
-            if f.is_file():
-                with np.load(f) as z:
-                    ok = z["certified"].astype(bool)
-                    xs.append(z["x"][ok])
-                    ts.append(z["t"][ok])
-                    lams.append(z["costate"][ok])
-        if xs:
-            acc = costate_accuracy(cs, theta, np.concatenate(xs), np.concatenate(ts), np.concatenate(lams), params)
+        points = visited_costates(visited or [], theta)
+        if points is not None:
+            acc = costate_accuracy(cs, theta, *points, params)
             row.update({f"visited_{k}": v for k, v in acc.items()})
         row["meets_targets"] = bool(
             row["test_rel_err"] <= COSTATE_TARGETS["test_rel_err"]

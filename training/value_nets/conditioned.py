@@ -1,0 +1,330 @@
+"""The θ-conditioned co-state network, one for every θ pair: ``python -m training train-conditioned``.
+
+Points: every θ pair stored in a lattice data set (``generate --theta lattice``: the pairs θ1 <= θ2, the others
+being their mirror images), its splits but the test split, each case's points at a time stride; per pair a
+seeded share of the cases is kept for validation, and the training cases' mirror images (cars swapped, θ
+swapped: :func:`training.value_nets.points.mirror`) stand for the pair (θ2, θ1). Targets, loss and kept state
+are those of the per-pair co-state networks (:mod:`training.value_nets.costate`), with θ as two more inputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm.auto import tqdm
+
+from agents.costate_net import CONDITIONED_FILE, CostateNetwork
+from intersection_env.params import DEFAULT_PARAMS, GameParams, theta_pair
+from training.cli import add_config_arguments, config_from_args, option, positive_float, positive_int
+from training.dataset.format import load_manifest, load_splits, shipped_data_root
+from training.errors import CLIError
+from training.io import atomic_write_json, write_lock
+from training.value_nets.costate import _blended_error, _loss, _normalisation, own_costates
+from training.value_nets.points import case_branches, mirror, split_cases, subset_points
+
+__all__ = [
+    "DEFAULT_LATTICE_DIR",
+    "ConditionedTrainConfig",
+    "lattice_pairs",
+    "lattice_points",
+    "train_conditioned_network",
+]
+
+DEFAULT_LATTICE_DIR = shipped_data_root() / "lattice"
+"""The lattice data set of the repository (``data/lattice``): the 15 pairs θ1 <= θ2 of {1, …, 5}² and the
+held-out pairs' test split."""
+
+
+@dataclass(frozen=True)
+class ConditionedTrainConfig:
+    """One θ-conditioned co-state network training run (saved in the model's metadata)."""
+
+    data: str = option(str(DEFAULT_LATTICE_DIR), "lattice data-set directory", shown="the repository's data/lattice")
+    out: str = option("runs/conditioned", f"directory to write {CONDITIONED_FILE} to (never the installed package)")
+    splits: tuple[str, ...] = option(("train", "wide", "train_other"), "splits fitted (never test)", type=str)
+    seed: int = option(0, "seed of the weights, the validation cases and the minibatch order")
+    hidden: int = option(128, "hidden width", type=positive_int)
+    depth: int = option(3, "hidden tanh layers", type=positive_int)
+    steps: int = option(30000, "Adam steps (minibatches)", type=positive_int)
+    batch_size: int = option(4096, "points per minibatch", type=positive_int)
+    lr: float = option(3e-3, "Adam learning rate at the start (cosine schedule to 1 %)", type=positive_float)
+    branch_weight: float = option(0.1, "weight of the branch logit's cross-entropy against the co-state error")
+    time_stride: int = option(3, "every this many points of a case", type=positive_int)
+    val_fraction: float = option(0.1, "share of each pair's cases kept for validation and the kept state")
+    val_every: int = option(250, "validate every this many steps", type=positive_int)
+    max_minutes: float = option(30.0, "wall-clock budget [min]", type=positive_float)
+    threads: int = option(2, "torch CPU threads", type=positive_int)
+
+    def __post_init__(self) -> None:
+        if "test" in self.splits or not self.splits:
+            raise ValueError(f"splits must be at least one split and not test (got {list(self.splits)})")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction must be in [0, 1) (got {self.val_fraction})")
+        if not (math.isfinite(self.branch_weight) and self.branch_weight >= 0):
+            raise ValueError(f"branch_weight must be a finite number >= 0 (got {self.branch_weight})")
+
+
+def lattice_pairs(data: str | Path, split: str = "test", params: GameParams = DEFAULT_PARAMS) -> list[str]:
+    """θ pairs with certified cases of ``split`` in the data set at ``data``, sorted by (θ1, θ2)."""
+    cases = load_manifest(data, params)["cases"].values()
+    names = {e["theta"] for e in cases if e.get("certified") and e.get("split") == split}
+    return sorted(names, key=theta_pair)
+
+
+def _with_theta(batch: dict[str, torch.Tensor], theta: tuple[float, float]) -> dict[str, torch.Tensor]:
+    n = batch["t"].shape[0]
+    return {
+        "x": batch["x"],
+        "t": batch["t"],
+        "theta": torch.tensor(theta, dtype=torch.float32).expand(n, 2).clone(),
+        "y": own_costates(batch["costate"]),
+        "branch": batch["branch"],
+        "selected": batch["selected"].float(),
+        "w": torch.ones(n),
+    }
+
+
+def lattice_points(
+    config: ConditionedTrainConfig, params: GameParams = DEFAULT_PARAMS
+) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor] | None, dict[str, Any]]:
+    """(training points, validation points, counts) of ``config`` (see the module docstring). Each set maps ``x``
+    (N, 4), ``t`` (N,), ``theta`` (N, 2), ``y`` (N, 2) = λ1[v1], λ2[v2], ``branch``, ``selected``, ``w``."""
+    pairs = sorted(
+        {e["theta"] for e in load_manifest(config.data, params)["cases"].values() if e["split"] in config.splits},
+        key=theta_pair,
+    )
+    if not pairs:
+        raise ValueError(f"data set at {config.data} has no cases of splits {list(config.splits)}")
+    train, val = [], []
+    counts: dict[str, Any] = {"pairs": len(pairs), "train_cases": 0, "val_cases": 0, "mirror_cases": 0}
+    for k, theta in enumerate(pairs):
+        manifest_splits = {
+            e["split"] for e in load_manifest(config.data, params)["cases"].values() if e["theta"] == theta
+        }
+        data = load_splits(config.data, theta, [s for s in config.splits if s in manifest_splits], params)
+        fit, held = split_cases(len(data.case_ids), config.val_fraction, config.seed * 1000 + k)
+        th = theta_pair(theta)
+        branches = case_branches(data, params)
+        train.append(_with_theta(subset_points(data, fit, config.time_stride, None, branches), th))
+        if len(held):
+            val.append(_with_theta(subset_points(data, held, config.time_stride, None, branches), th))
+        image = mirror(data)
+        image_branches = case_branches(image, params)
+        train.append(_with_theta(subset_points(image, fit, config.time_stride, None, image_branches), th[::-1]))
+        if len(held):
+            val.append(_with_theta(subset_points(image, held, config.time_stride, None, image_branches), th[::-1]))
+        counts["train_cases"] += len(fit)
+        counts["val_cases"] += len(held)
+        counts["mirror_cases"] += len(fit)
+
+    def cat(parts: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor] | None:
+        return {key: torch.cat([p[key] for p in parts]) for key in parts[0]} if parts else None
+
+    counts["theta_pairs"] = pairs
+    return cat(train), cat(val), counts  # type: ignore[return-value]
+
+
+def train_conditioned_network(
+    config: ConditionedTrainConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True
+) -> tuple[CostateNetwork, dict[str, Any]]:
+    """Train the θ-conditioned co-state network; returns it and its metrics (errors, steps, seconds)."""
+    torch.set_num_threads(config.threads)
+    start = time.perf_counter()
+    train, val, counts = lattice_points(config, params)
+    gen = torch.Generator().manual_seed(config.seed)
+    net = CostateNetwork(None, params, config.hidden, config.depth, _normalisation(train, params), gen)
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.steps, eta_min=0.01 * config.lr)
+    n = train["t"].shape[0]
+    best, best_state, steps = math.inf, None, 0
+    deadline = start + 60.0 * config.max_minutes
+    bar = tqdm(range(config.steps), desc="train-conditioned", disable=not progress, unit="step")
+    for step in bar:
+        idx = torch.randint(n, (min(config.batch_size, n),), generator=gen)
+        loss = _loss(net, {k: v[idx] for k, v in train.items()}, config.branch_weight)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        steps = step + 1
+        if steps % config.val_every == 0 or steps == config.steps:
+            err = _blended_error(net, val if val is not None else train)
+            if err < best:
+                best, best_state = err, {k: v.detach().clone() for k, v in net.state_dict().items()}
+            bar.set_postfix(val=f"{100 * err:.2f}%", best=f"{100 * best:.2f}%")
+        if time.perf_counter() > deadline:
+            break
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    net.eval()
+    metrics = {
+        **counts,
+        "steps": steps,
+        "train_seconds": time.perf_counter() - start,
+        "train_rel_err": _blended_error(net, train),
+        "val_rel_err": _blended_error(net, val) if val is not None else math.nan,
+        "n_train_points": int(n),
+    }
+    return net, metrics
+
+
+def _cmd_train_conditioned(args: argparse.Namespace) -> int:
+    config = config_from_args(ConditionedTrainConfig, args)
+    out = Path(config.out)
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"--out {out} is a file; give a directory for {CONDITIONED_FILE}")
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / CONDITIONED_FILE
+    with write_lock(out, "train-conditioned"):
+        if path.exists() and not args.force:
+            raise CLIError(f"{path} already holds a network; pass --force to replace it")
+        try:
+            net, metrics = train_conditioned_network(config, progress=not args.no_progress)
+        except (ValueError, FileNotFoundError) as exc:
+            raise CLIError(str(exc)) from None
+        meta = {"train_config": asdict(config), "metrics": metrics}
+        net.save(path, meta)
+        atomic_write_json(path.with_suffix(".json"), meta, sort_keys=True)
+    print(
+        f"{metrics['pairs']} stored pairs (and their mirror images), {metrics['n_train_points']} points: "
+        f"{metrics['train_seconds']:.0f} s, {metrics['steps']} steps, validation co-state rel err "
+        f"{100 * metrics['val_rel_err']:.2f} % (train {100 * metrics['train_rel_err']:.2f} %) -> {path}"
+    )
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``train-conditioned``: the :class:`ConditionedTrainConfig` flags and the run's switches."""
+    p = subparsers.add_parser(
+        "train-conditioned", help="train the θ-conditioned co-state network on a lattice data set"
+    )
+    add_config_arguments(p, ConditionedTrainConfig)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--force", action="store_true", help=f"replace the {CONDITIONED_FILE} that exists in --out")
+    p.set_defaults(func=_cmd_train_conditioned)
+    register_report(subparsers)
+
+
+CONDITIONED_TARGETS = {"held_out_rel_err": 0.05, "paper_ratio": 1.5}
+"""Targets of the θ-conditioned network: co-state relative error on the held-out pairs' test x0, and at most this
+many times the per-pair networks' error on the paper's four pairs."""
+
+
+def _pair_test_data(data: str | Path, theta: str, params: GameParams):
+    """The test split of ``theta`` from ``data``, or its mirror pair's mirrored (the lattice stores θ1 <= θ2)."""
+    from intersection_env.params import mirror_theta_pair
+
+    try:
+        return load_splits(data, theta, ["test"], params)
+    except ValueError:
+        return mirror(load_splits(data, mirror_theta_pair(theta), ["test"], params))
+
+
+def conditioned_report(
+    model: str | Path | None = None,
+    lattice: str | Path | None = None,
+    nash: str | Path | None = None,
+    per_pair: str | Path | None = None,
+    visited: list[Path] | None = None,
+    params: GameParams = DEFAULT_PARAMS,
+) -> dict[str, Any]:
+    """Accuracy of the θ-conditioned co-state network (``model``: a file or directory; default the shipped one).
+
+    ``lattice`` (default :data:`DEFAULT_LATTICE_DIR`): per θ pair of the lattice (both orders) and the held-out
+    pairs, the test split's co-state relative error with and without symmetric-tie x0 and the share of (state,
+    car) pairs whose action is within :data:`~training.value_nets.costate.CONTROL_TOLERANCE`. ``nash`` (default the
+    shipped data set) and ``per_pair`` (default the shipped per-pair networks): on the paper's four pairs, both
+    networks' test errors and, with ``visited`` (default the shipped visited-state sets), pooled visited errors.
+    Returns ``{"lattice": {pair: row}, "held_out": {pair: row}, "paper": {pair: row}}``.
+    """
+    from agents.costate_net import load_conditioned_costate_model, load_costate_models
+    from intersection_env.game import symmetric_tie
+    from intersection_env.params import HELD_OUT_THETA_PAIRS, THETA_LATTICE, THETA_PAIRS, mirror_theta_pair
+    from training.dataset.format import default_data_dir
+    from training.value_nets.accuracy import default_visited_dirs
+    from training.value_nets.costate import costate_accuracy, visited_costates
+
+    lattice = DEFAULT_LATTICE_DIR if lattice is None else Path(lattice)
+    nash = default_data_dir() if nash is None else Path(nash)
+    visited = default_visited_dirs() if visited is None else visited
+    cs = load_conditioned_costate_model(model, THETA_PAIRS, params)
+    out: dict[str, Any] = {"lattice": {}, "held_out": {}, "paper": {}}
+
+    def test_row(set_, theta: str, test) -> dict[str, Any]:
+        row = {f"test_{k}": v for k, v in costate_accuracy(set_, theta, test.x, test.t, test.costate, params).items()}
+        keep = ~symmetric_tie(test.x0, theta_pair(theta))[test.case]
+        sub = costate_accuracy(set_, theta, test.x[keep], test.t[keep], test.costate[keep], params)
+        return row | {f"test_excl_ties_{k}": v for k, v in sub.items()}
+
+    stored = set(lattice_pairs(lattice, "test", params))
+    for group, names in (("lattice", THETA_LATTICE), ("held_out", HELD_OUT_THETA_PAIRS)):
+        for theta in names:
+            if theta not in stored and mirror_theta_pair(theta) not in stored:
+                continue
+            out[group][theta] = test_row(cs.with_pairs([theta]), theta, _pair_test_data(lattice, theta, params))
+            out[group][theta]["stored"] = theta in stored
+    per = load_costate_models(THETA_PAIRS, per_pair, params)
+    for theta in THETA_PAIRS:
+        test = load_splits(nash, theta, ["test"], params)
+        row = {"conditioned": test_row(cs.with_pairs([theta]), theta, test), "per_pair": test_row(per, theta, test)}
+        points = visited_costates(visited, theta)
+        if points is not None:
+            for key, set_ in (("conditioned", cs.with_pairs([theta])), ("per_pair", per)):
+                acc = costate_accuracy(set_, theta, *points, params)
+                row[key].update({f"visited_{k}": v for k, v in acc.items()})
+        row["test_ratio"] = row["conditioned"]["test_rel_err"] / row["per_pair"]["test_rel_err"]
+        out["paper"][theta] = row
+    return out
+
+
+def _cmd_conditioned_report(args: argparse.Namespace) -> int:
+    from training.io import strict_json
+
+    try:
+        report = conditioned_report(args.model, args.lattice, args.data, args.costate_models)
+    except (ValueError, FileNotFoundError) as exc:
+        raise CLIError(str(exc)) from None
+    if args.json:
+        print(strict_json(report))
+        return 0
+    print("θ-conditioned co-state network: test split of each θ pair (relative error of λ̂ᵢ[vᵢ], share of actions")
+    print("within 0.25 m/s² of the certified equilibrium's); pairs θ1 > θ2 are their mirror pairs' data, cars swapped")
+    print(f"{'theta':9s} {'points':>7s} {'rel err':>8s} {'no ties':>8s} {'actions':>8s}")
+    for group in ("lattice", "held_out"):
+        if group == "held_out":
+            print(f"held out (target rel err <= {100 * CONDITIONED_TARGETS['held_out_rel_err']:.0f} %):")
+        for theta, r in report[group].items():
+            errors = f"{100 * r['test_rel_err']:7.2f}% {100 * r['test_excl_ties_rel_err']:7.2f}%"
+            print(f"{theta:9s} {r['test_n']:7d} {errors} {100 * r['test_control_share']:7.1f}%")
+    print()
+    print(
+        "The paper's four pairs: conditioned against per-pair networks, test split and visited-state sets pooled "
+        f"(target: conditioned test error <= {CONDITIONED_TARGETS['paper_ratio']:g}x per-pair)"
+    )
+    print(f"{'theta':7s} {'test cond':>10s} {'per-pair':>9s} {'ratio':>6s} {'visited cond':>13s} {'per-pair':>9s}")
+    for theta, r in report["paper"].items():
+        c, p = r["conditioned"], r["per_pair"]
+        vis = (
+            f"{100 * c['visited_rel_err']:12.2f}% {100 * p['visited_rel_err']:8.2f}%" if "visited_rel_err" in c else ""
+        )
+        print(
+            f"{theta:7s} {100 * c['test_rel_err']:9.2f}% {100 * p['test_rel_err']:8.2f}% {r['test_ratio']:6.2f} {vis}"
+        )
+    return 0
+
+
+def register_report(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``conditioned-report``."""
+    p = subparsers.add_parser("conditioned-report", help="accuracy of the θ-conditioned co-state network")
+    p.add_argument("--model", default=None, help="network file or directory (default: the shipped one)")
+    p.add_argument("--lattice", default=None, help="lattice data set (default: the repository's data/lattice)")
+    p.add_argument("--data", default=None, help="Nash data set of the paper's pairs (default: the shipped data/nash)")
+    p.add_argument("--costate-models", default=None, help="per-pair co-state networks (default: the shipped ones)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=_cmd_conditioned_report)
