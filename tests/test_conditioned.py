@@ -11,6 +11,7 @@ from agents.costate_net import (
     load_conditioned_costate_model,
 )
 from intersection_env.game import swap_state
+from intersection_env.params import DEFAULT_PARAMS as P
 from intersection_env.params import theta_pair
 from training.dataset.format import default_data_dir, load_splits
 
@@ -131,3 +132,20 @@ def test_train_conditioned_is_reproducible_and_its_report_runs(tmp_path, capsys)
     report = json.loads(capsys.readouterr().out)
     assert list(report["held_out"]) == ["1.5_3.5"] and report["held_out"]["1.5_3.5"]["test_n"] > 0
     assert set(report["paper"]) == {"a_a", "a_na", "na_a", "na_na"}
+
+
+def test_costate_play_is_the_rollout_engine_with_complete_information():
+    """A second implementation of complete-information "costate" play (a plain loop over the game's step) against
+    the rollout engine's, on the shipped per-pair networks."""
+    from agents.costate_net import load_costate_models
+    from agents.rollout import Scenario, run_scenarios
+    from training.value_nets.conditioned import costate_play
+
+    cs = load_costate_models()
+    x0 = load_splits(default_data_dir(), "a_na", ["test"]).x0[::7]
+    states, returns = costate_play(cs, x0, "a_na")
+    scenarios = [Scenario(tuple(x), theta=("a", "na"), empathy=("complete", "complete")) for x in x0]
+    batch = run_scenarios(scenarios, params=P, observation_dtype=np.float64, decision_rule="costate", costate_set=cs)
+    np.testing.assert_allclose(states, batch.states, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(returns["sampled"], batch.values, rtol=1e-8, atol=1e-6)
+    np.testing.assert_allclose(returns["integrated"], batch.values_integrated, rtol=1e-8, atol=1e-6)

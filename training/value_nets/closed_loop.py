@@ -46,6 +46,7 @@ __all__ = [
     "closed_loop_reports",
     "reference_summaries",
     "register",
+    "summarise_play",
 ]
 
 
@@ -237,29 +238,45 @@ def closed_loop_reports(
         sets = {"value_set": load_value_models(thetas, models, params)}
     else:
         sets = {"costate_set": load_costate_models(thetas, costate_models, params)}
-    times = np.arange(params.n_steps + 1) * params.dt
     out: dict[str, dict[str, ClosedLoopReport]] = {mode: {} for mode in reward_modes}
     for theta in thetas:
         test = load_split(data, theta, "test", params)
-        first0 = test.case == np.arange(len(test.case_ids))[:, None]
-        bvp_social = np.array([test.value[m][np.argmin(test.t[m])].sum() for m in first0], dtype=np.float64)
-        th = theta_pair(theta)
-        bvp_first = np.array([int(manifest["cases"][cid]["first"]) for cid in test.case_ids])
         th1, th2 = theta.split("_")
         scenarios = [Scenario(tuple(x0), theta=(th1, th2), empathy=("complete", "complete")) for x0 in test.x0]
         # the cars see exact states: this checks the networks, not the env's float32 observations
         batch = run_scenarios(
             scenarios, grid=grid, params=params, observation_dtype=np.float64, decision_rule=decision_rule, **sets
         )
-        cl_first = first_to_zone(times, batch.states, params)
-        # symmetric ties: both mirror equilibria are equally valid, see value_report
-        tie = symmetric_tie(test.x0, th)
-        for mode in reward_modes:
-            ret = batch.values if mode == "sampled" else batch.values_integrated
-            replay_social = np.array([_replay_social(test, k, th, params, mode) for k in range(len(test.case_ids))])
-            out[mode][theta] = _closed_loop_summary(
-                test, bvp_social, bvp_first, ret, replay_social, cl_first, tie, tolerance
-            )
+        returns = {"sampled": batch.values, "integrated": batch.values_integrated}
+        for mode, report in summarise_play(test, manifest, theta, batch.states, returns, params, tolerance).items():
+            if mode in reward_modes:
+                out[mode][theta] = report
+    return out
+
+
+def summarise_play(
+    test: Any,
+    manifest: dict[str, Any],
+    theta: str,
+    states: NDArray,
+    returns: dict[str, NDArray],
+    params: GameParams,
+    tolerance: float,
+) -> dict[str, ClosedLoopReport]:
+    """{reward mode: report} of closed-loop play from the test split ``test`` of θ pair ``theta`` (its cases in
+    ``manifest``): ``states`` (S, K+1, 4) on the decision grid, ``returns`` {mode: (S, 2)}."""
+    first0 = test.case == np.arange(len(test.case_ids))[:, None]
+    bvp_social = np.array([test.value[m][np.argmin(test.t[m])].sum() for m in first0], dtype=np.float64)
+    th = theta_pair(theta)
+    bvp_first = np.array([int(manifest["cases"][cid]["first"]) for cid in test.case_ids])
+    times = np.arange(states.shape[1]) * params.dt
+    cl_first = first_to_zone(times, states, params)
+    # symmetric ties: both mirror equilibria are equally valid, see value_report
+    tie = symmetric_tie(test.x0, th)
+    out = {}
+    for mode, ret in returns.items():
+        replay_social = np.array([_replay_social(test, k, th, params, mode) for k in range(len(test.case_ids))])
+        out[mode] = _closed_loop_summary(test, bvp_social, bvp_first, ret, replay_social, cl_first, tie, tolerance)
     return out
 
 

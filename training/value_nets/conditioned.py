@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from tqdm.auto import tqdm
 
@@ -211,9 +212,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     register_report(subparsers)
 
 
-CONDITIONED_TARGETS = {"held_out_rel_err": 0.05, "paper_ratio": 1.5}
-"""Targets of the θ-conditioned network: co-state relative error on the held-out pairs' test x0, and at most this
-many times the per-pair networks' error on the paper's four pairs."""
+CONDITIONED_TARGETS = {"held_out_rel_err": 0.05, "held_out_closed_loop": 0.90, "paper_ratio": 1.5}
+"""Targets of the θ-conditioned network: on the held-out pairs' test x0 the co-state relative error and the share
+of x0 (without symmetric ties) whose complete-information ``"costate"`` play has the equilibrium's first car and
+social value within :data:`CLOSED_LOOP_TOLERANCE`; on the paper's four pairs at most this many times the per-pair
+networks' test error."""
+CLOSED_LOOP_TOLERANCE = 0.05
+"""Relative social-value tolerance of the closed loop."""
 
 
 def _pair_test_data(data: str | Path, theta: str, params: GameParams):
@@ -248,6 +253,7 @@ def conditioned_report(
     from intersection_env.params import HELD_OUT_THETA_PAIRS, THETA_LATTICE, THETA_PAIRS, mirror_theta_pair
     from training.dataset.format import default_data_dir
     from training.value_nets.accuracy import default_visited_dirs
+    from training.value_nets.closed_loop import summarise_play
     from training.value_nets.costate import costate_accuracy, visited_costates
 
     lattice = DEFAULT_LATTICE_DIR if lattice is None else Path(lattice)
@@ -263,12 +269,18 @@ def conditioned_report(
         return row | {f"test_excl_ties_{k}": v for k, v in sub.items()}
 
     stored = set(lattice_pairs(lattice, "test", params))
+    manifest = load_manifest(lattice, params)
     for group, names in (("lattice", THETA_LATTICE), ("held_out", HELD_OUT_THETA_PAIRS)):
         for theta in names:
             if theta not in stored and mirror_theta_pair(theta) not in stored:
                 continue
-            out[group][theta] = test_row(cs.with_pairs([theta]), theta, _pair_test_data(lattice, theta, params))
-            out[group][theta]["stored"] = theta in stored
+            test = _pair_test_data(lattice, theta, params)
+            out[group][theta] = test_row(cs.with_pairs([theta]), theta, test) | {"stored": theta in stored}
+            if theta in stored:  # the closed loop needs the manifest's first car of each case
+                states, returns = costate_play(cs.with_pairs([theta]), test.x0, theta, params)
+                play = summarise_play(test, manifest, theta, states, returns, params, CLOSED_LOOP_TOLERANCE)
+                for mode, report in play.items():
+                    out[group][theta][f"closed_loop_{mode}"] = report.both_excl_ties
     per = load_costate_models(THETA_PAIRS, per_pair, params)
     for theta in THETA_PAIRS:
         test = load_splits(nash, theta, ["test"], params)
@@ -295,13 +307,23 @@ def _cmd_conditioned_report(args: argparse.Namespace) -> int:
         return 0
     print("θ-conditioned co-state network: test split of each θ pair (relative error of λ̂ᵢ[vᵢ], share of actions")
     print("within 0.25 m/s² of the certified equilibrium's); pairs θ1 > θ2 are their mirror pairs' data, cars swapped")
-    print(f"{'theta':9s} {'points':>7s} {'rel err':>8s} {'no ties':>8s} {'actions':>8s}")
+    print("closed loop: complete-information play, same first car and social value within 5 % of the equilibrium,")
+    print("share of test x0 without symmetric ties, rewards sampled / integrated over each 0.05 s step")
+    print(f"{'theta':9s} {'points':>7s} {'rel err':>8s} {'no ties':>8s} {'actions':>8s} {'closed loop':>16s}")
     for group in ("lattice", "held_out"):
         if group == "held_out":
-            print(f"held out (target rel err <= {100 * CONDITIONED_TARGETS['held_out_rel_err']:.0f} %):")
+            print(
+                f"held out (targets: rel err <= {100 * CONDITIONED_TARGETS['held_out_rel_err']:.0f} %, closed loop >= "
+                f"{100 * CONDITIONED_TARGETS['held_out_closed_loop']:.0f} %):"
+            )
         for theta, r in report[group].items():
             errors = f"{100 * r['test_rel_err']:7.2f}% {100 * r['test_excl_ties_rel_err']:7.2f}%"
-            print(f"{theta:9s} {r['test_n']:7d} {errors} {100 * r['test_control_share']:7.1f}%")
+            loop = (
+                f"{100 * r['closed_loop_sampled']:6.1f}% / {100 * r['closed_loop_integrated']:5.1f}%"
+                if "closed_loop_sampled" in r
+                else ""
+            )
+            print(f"{theta:9s} {r['test_n']:7d} {errors} {100 * r['test_control_share']:7.1f}% {loop:>16s}")
     print()
     print(
         "The paper's four pairs: conditioned against per-pair networks, test split and visited-state sets pooled "
@@ -328,3 +350,32 @@ def register_report(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--costate-models", default=None, help="per-pair co-state networks (default: the shipped ones)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=_cmd_conditioned_report)
+
+
+def costate_play(
+    costate_set: Any, x0: Any, theta: str, params: GameParams = DEFAULT_PARAMS
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Complete-information play of the ``"costate"`` rule from starts x0 (S, 4): both cars apply
+    uᵢ = clip(λ̂ᵢ[vᵢ]/2) of θ pair ``theta`` of ``costate_set`` at every step of ``params.dt``, seeing exact states.
+
+    Returns the states (S, K+1, 4) and the returns {"sampled": (S, 2), "integrated": (S, 2)} the game pays.
+    """
+    from agents.decision import costate_control
+    from intersection_env.game import step
+
+    k = costate_set.theta_pairs.index(theta)
+    th = np.asarray(theta_pair(theta))
+    x = np.array(x0, dtype=np.float64)
+    p = len(costate_set.theta_pairs)
+    states = [x]
+    returns = {"sampled": np.zeros((len(x), 2)), "integrated": np.zeros((len(x), 2))}
+    for step_k in range(params.n_steps):
+        t = np.full((p, len(x)), step_k * params.dt)
+        u = costate_control(costate_set.costates(np.broadcast_to(x, (p, *x.shape)), t)[k], params)
+        last = step_k == params.n_steps - 1
+        for mode in returns:
+            outcome = step(x, u, th, params, last, mode)
+            returns[mode] += outcome.reward
+        x = outcome.next_state
+        states.append(x)
+    return np.stack(states, 1), returns
