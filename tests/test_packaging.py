@@ -50,6 +50,8 @@ def test_the_wheel_carries_every_shipped_file(package, source, tracked):
         str(Path(p).relative_to(source)) for p in _tracked(tracked) if Path(p).name not in (".gitignore", "__init__.py")
     }
     assert shipped, f"nothing committed under {tracked}"
+    # the lattice's training splits are train-conditioned's input, not what a command reads by default
+    shipped = {p for p in shipped if not (p.startswith("lattice/") and "/test_" not in p and p.endswith(".npz"))}
     globs = _package_data()[package]
     carried = {p for pattern in globs for p in glob.glob(pattern, root_dir=ROOT / source)}
     assert sorted(shipped - carried) == [], f"committed under {tracked} but not in the wheel: fix package-data"
