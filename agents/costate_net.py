@@ -36,7 +36,7 @@ from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
 from agents.atomic import atomic_write
-from agents.value_net.architecture import NumpyOps, TorchOps, input_features
+from agents.value_net.architecture import NumpyOps, TorchOps, input_features, stacked_inputs
 from agents.value_net.io import read_model_file, shipped_seed_dir, weights_digest
 from intersection_env.game import free_costate_core
 from intersection_env.params import (
@@ -349,13 +349,7 @@ class CostateModelSet:
 
     def costates(self, x: ArrayLike, t: ArrayLike) -> NDArray[np.float64]:
         """(λ̂1[v1], λ̂2[v2]) under every θ pair: x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2)."""
-        x = np.asarray(x, dtype=np.float64)
-        t = np.asarray(t, dtype=np.float64)
-        p = len(self.theta_pairs)
-        if x.ndim != 3 or x.shape[0] != p or x.shape[2] != 4:
-            raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {self.theta_pairs}; got {x.shape}")
-        if t.shape != x.shape[:2]:
-            raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
+        x, t = stacked_inputs(x, t, self.theta_pairs)
         return self._forward(x, t)
 
     def _forward(self, x: NDArray[np.float64], t: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -479,14 +473,8 @@ class ConditionedCostateSet:
 
     def costates(self, x: ArrayLike, t: ArrayLike) -> NDArray[np.float64]:
         """(λ̂1[v1], λ̂2[v2]) under every θ pair: x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2)."""
-        x = np.asarray(x, dtype=np.float64)
-        t = np.asarray(t, dtype=np.float64)
-        p = len(self.theta_pairs)
-        if x.ndim != 3 or x.shape[0] != p or x.shape[2] != 4:
-            raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {self.theta_pairs}; got {x.shape}")
-        if t.shape != x.shape[:2]:
-            raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
-        n = x.shape[1]
+        x, t = stacked_inputs(x, t, self.theta_pairs)
+        p, n = t.shape
         theta = np.broadcast_to(self.thetas[:, None, :], (p, n, 2)).reshape(1, p * n, 2)
         out = costate_forward(
             self.weights,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
@@ -32,6 +33,7 @@ __all__ = [
     "input_features",
     "model_buffers",
     "stacked_forward",
+    "stacked_inputs",
 ]
 
 FIXED_ARCH: dict[str, Any] = {
@@ -358,6 +360,19 @@ class NumpyOps:
     @staticmethod
     def gated_sum(gates, out):
         return np.einsum("pen,penk->pnk", gates, out)
+
+
+def stacked_inputs(x: Any, t: Any, theta_pairs: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """x (P, N, 4) [m, m/s] and t (P, N) [s] as float64 arrays, one row per θ pair of ``theta_pairs`` (the inputs
+    of a set of networks); ``ValueError`` naming the shapes otherwise."""
+    x = np.asarray(x, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)
+    p = len(theta_pairs)
+    if x.ndim != 3 or x.shape[0] != p or x.shape[2] != 4:
+        raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {tuple(theta_pairs)}; got {x.shape}")
+    if t.shape != x.shape[:2]:
+        raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
+    return x, t
 
 
 def input_features(x, t, buf, ops):

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
 
-from agents.value_net.architecture import ArchConfig, NumpyOps, stacked_forward
+from agents.value_net.architecture import ArchConfig, NumpyOps, stacked_forward, stacked_inputs
 from agents.value_net.io import ValueModel, load_value_model, seed_model_dir
 from intersection_env.game import SWAP
 from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams
@@ -135,13 +135,7 @@ class ValueModelSet:
         array (P, N, 2)
             (V̂1, V̂2) of θ pair p at (x[p, n], t[p, n]).
         """
-        x = np.asarray(x, dtype=np.float64)
-        t = np.asarray(t, dtype=np.float64)
-        p = len(self.theta_pairs)
-        if x.ndim != 3 or x.shape[0] != p or x.shape[2] != 4:
-            raise ValueError(f"x must have shape (P={p}, N, 4) following theta_pairs {self.theta_pairs}; got {x.shape}")
-        if t.shape != x.shape[:2]:
-            raise ValueError(f"t must have shape {x.shape[:2]} (P, N); got {t.shape}")
+        x, t = stacked_inputs(x, t, self.theta_pairs)
         swapped = self._swapped.any()
         if swapped:
             x = np.where(self._swapped[:, None, None], x[..., list(SWAP)], x)

@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
 from agents.costate_net import CONDITIONED_FILE, CostateNetwork
 from intersection_env.params import DEFAULT_PARAMS, GameParams, theta_pair
@@ -26,7 +25,7 @@ from training.cli import add_config_arguments, config_from_args, option, positiv
 from training.dataset.format import load_manifest, load_splits, shipped_data_root
 from training.errors import CLIError
 from training.io import atomic_write_json, write_lock
-from training.value_nets.costate import _blended_error, _loss, _normalisation, own_costates
+from training.value_nets.costate import _normalisation, fit_costate_network, own_costates
 from training.value_nets.points import case_branches, mirror, split_cases, subset_points
 
 __all__ = [
@@ -140,39 +139,7 @@ def train_conditioned_network(
     train, val, counts = lattice_points(config, params)
     gen = torch.Generator().manual_seed(config.seed)
     net = CostateNetwork(None, params, config.hidden, config.depth, _normalisation(train, params), gen)
-    opt = torch.optim.Adam(net.parameters(), lr=config.lr)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.steps, eta_min=0.01 * config.lr)
-    n = train["t"].shape[0]
-    best, best_state, steps = math.inf, None, 0
-    deadline = start + 60.0 * config.max_minutes
-    bar = tqdm(range(config.steps), desc="train-conditioned", disable=not progress, unit="step")
-    for step in bar:
-        idx = torch.randint(n, (min(config.batch_size, n),), generator=gen)
-        loss = _loss(net, {k: v[idx] for k, v in train.items()}, config.branch_weight)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-        steps = step + 1
-        if steps % config.val_every == 0 or steps == config.steps:
-            err = _blended_error(net, val if val is not None else train)
-            if err < best:
-                best, best_state = err, {k: v.detach().clone() for k, v in net.state_dict().items()}
-            bar.set_postfix(val=f"{100 * err:.2f}%", best=f"{100 * best:.2f}%")
-        if time.perf_counter() > deadline:
-            break
-    if best_state is not None:
-        net.load_state_dict(best_state)
-    net.eval()
-    metrics = {
-        **counts,
-        "steps": steps,
-        "train_seconds": time.perf_counter() - start,
-        "train_rel_err": _blended_error(net, train),
-        "val_rel_err": _blended_error(net, val) if val is not None else math.nan,
-        "n_train_points": int(n),
-    }
-    return net, metrics
+    return net, {**counts, **fit_costate_network(net, train, val, gen, config, start, "train-conditioned", progress)}
 
 
 def _cmd_train_conditioned(args: argparse.Namespace) -> int:

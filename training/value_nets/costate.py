@@ -45,6 +45,7 @@ __all__ = [
     "CostateTrainConfig",
     "costate_accuracy",
     "costate_report",
+    "fit_costate_network",
     "own_costates",
     "relative_error",
     "train_costate_network",
@@ -178,12 +179,32 @@ def train_costate_network(
     net = CostateNetwork(
         theta_pair(config.theta), params, config.hidden, config.depth, _normalisation(train, params), gen
     )
+    return net, {
+        **counts,
+        **fit_costate_network(net, train, val, gen, config, start, f"train-costate {config.theta}", progress),
+    }
+
+
+def fit_costate_network(
+    net: CostateNetwork,
+    train: dict[str, torch.Tensor],
+    val: dict[str, torch.Tensor] | None,
+    gen: torch.Generator,
+    config: Any,
+    start: float,
+    desc: str,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Fit ``net`` (per-pair or θ-conditioned) to the points ``train`` with Adam on minibatches drawn from ``gen``
+    and a cosine schedule, keeping the state with the best validation error; ``config`` gives ``steps``,
+    ``batch_size``, ``lr``, ``branch_weight``, ``val_every`` and ``max_minutes`` (counted from ``start``, a
+    ``time.perf_counter()``). Returns the run's metrics (steps, seconds, errors, points)."""
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.steps, eta_min=0.01 * config.lr)
     n = train["t"].shape[0]
     best, best_state, steps = math.inf, None, 0
     deadline = start + 60.0 * config.max_minutes
-    bar = tqdm(range(config.steps), desc=f"train-costate {config.theta}", disable=not progress, unit="step")
+    bar = tqdm(range(config.steps), desc=desc, disable=not progress, unit="step")
     for step in bar:
         idx = torch.randint(n, (min(config.batch_size, n),), generator=gen)
         loss = _loss(net, {k: v[idx] for k, v in train.items()}, config.branch_weight)
@@ -202,15 +223,13 @@ def train_costate_network(
     if best_state is not None:
         net.load_state_dict(best_state)
     net.eval()
-    metrics = {
-        **counts,
+    return {
         "steps": steps,
         "train_seconds": time.perf_counter() - start,
         "train_rel_err": _blended_error(net, train),
         "val_rel_err": _blended_error(net, val) if val is not None else math.nan,
         "n_train_points": int(n),
     }
-    return net, metrics
 
 
 CONTROL_TOLERANCE = 0.25
