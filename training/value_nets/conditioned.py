@@ -47,7 +47,7 @@ class ConditionedTrainConfig:
 
     data: str = option(str(DEFAULT_LATTICE_DIR), "lattice data-set directory", shown="the repository's data/lattice")
     out: str = option("runs/conditioned", f"directory to write {CONDITIONED_FILE} to (never the installed package)")
-    splits: tuple[str, ...] = option(("train", "wide", "train_other"), "splits fitted (never test)", type=str)
+    splits: tuple[str, ...] = option(("train", "train_other"), "splits fitted (never test)", type=str)
     seed: int = option(0, "seed of the weights, the validation cases and the minibatch order")
     hidden: int = option(128, "hidden width", type=positive_int)
     depth: int = option(3, "hidden tanh layers", type=positive_int)
