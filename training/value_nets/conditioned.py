@@ -95,19 +95,18 @@ def lattice_points(
 ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor] | None, dict[str, Any]]:
     """(training points, validation points, counts) of ``config`` (see the module docstring). Each set maps ``x``
     (N, 4), ``t`` (N,), ``theta`` (N, 2), ``y`` (N, 2) = λ1[v1], λ2[v2], ``branch``, ``selected``, ``w``."""
-    pairs = sorted(
-        {e["theta"] for e in load_manifest(config.data, params)["cases"].values() if e["split"] in config.splits},
-        key=theta_pair,
-    )
+    cases = load_manifest(config.data, params)["cases"].values()
+    stored: dict[str, set[str]] = {}  # θ pair -> its splits among config.splits
+    for e in cases:
+        if e["split"] in config.splits:
+            stored.setdefault(e["theta"], set()).add(e["split"])
+    pairs = sorted(stored, key=theta_pair)
     if not pairs:
         raise ValueError(f"data set at {config.data} has no cases of splits {list(config.splits)}")
     train, val = [], []
     counts: dict[str, Any] = {"pairs": len(pairs), "train_cases": 0, "val_cases": 0, "mirror_cases": 0}
     for k, theta in enumerate(pairs):
-        manifest_splits = {
-            e["split"] for e in load_manifest(config.data, params)["cases"].values() if e["theta"] == theta
-        }
-        data = load_splits(config.data, theta, [s for s in config.splits if s in manifest_splits], params)
+        data = load_splits(config.data, theta, [s for s in config.splits if s in stored[theta]], params)
         fit, held = split_cases(len(data.case_ids), config.val_fraction, config.seed * 1000 + k)
         th = theta_pair(theta)
         branches = case_branches(data, params)
