@@ -368,9 +368,10 @@ def test_theta_arguments_accept_names_and_numbers(tmp_path, capsys):
     assert main(["generate", "--out", str(out), "--theta", "na,a", *args]) == 0
     assert list(load_manifest(out)["cases"]) == ["na_a/test_000"]
     capsys.readouterr()
-    assert main(["generate", "--out", str(out), "--theta", "2,5", *args]) == 2
+    # any pair in [1, 5]² is accepted (tests/test_conditioned.py solves 1.5,3.5); one outside is refused
+    assert main(["generate", "--out", str(out), "--theta", "2,7", *args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "theta pair must be" in err[0] and "a_na" in err[0], err
+    assert len(err) == 1 and "theta pair must be" in err[0] and "a_na" in err[0] and "[1, 5]" in err[0], err
     assert main(["solve", "--theta", "x", "--x0", "20", "18", "15", "18"]) == 2
     assert "theta pair must be" in capsys.readouterr().err
 
@@ -534,7 +535,7 @@ def test_generate_refuses_fewer_than_one_worker_before_writing(tmp_path, capsys,
         (["--guesses", "paper_1", "nope"], "--guesses"),
         (["--other-order", "test", "--switch-radius", "-1"], "--switch-radius"),
         (["--other-order", "test", "--switch-radius", "nan"], "--switch-radius"),
-        (["--theta", "a_a", "--theta", "2,3"], "--theta"),
+        (["--theta", "a_a", "--theta", "2,7"], "--theta"),
         (["--limit", "0"], "--limit"),
         (["--backend", "dask"], "--backend"),
     ],
