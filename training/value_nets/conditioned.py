@@ -20,7 +20,15 @@ import numpy as np
 import torch
 
 from agents.costate_net import CONDITIONED_FILE, CostateNetwork
-from intersection_env.params import DEFAULT_PARAMS, GameParams, theta_pair
+from intersection_env.params import (
+    DEFAULT_PARAMS,
+    HELD_OUT_THETA_PAIRS,
+    THETA_LATTICE,
+    THETA_PAIRS,
+    GameParams,
+    mirror_theta_pair,
+    theta_pair,
+)
 from training.cli import add_config_arguments, config_from_args, option, positive_float, positive_int
 from training.dataset.format import load_manifest, load_splits, shipped_data_root
 from training.errors import CLIError
@@ -72,8 +80,11 @@ class ConditionedTrainConfig:
 
 def lattice_pairs(data: str | Path, split: str = "test", params: GameParams = DEFAULT_PARAMS) -> list[str]:
     """θ pairs with certified cases of ``split`` in the data set at ``data``, sorted by (θ1, θ2)."""
-    cases = load_manifest(data, params)["cases"].values()
-    names = {e["theta"] for e in cases if e.get("certified") and e.get("split") == split}
+    return _certified_pairs(load_manifest(data, params), split)
+
+
+def _certified_pairs(manifest: dict[str, Any], split: str) -> list[str]:
+    names = {e["theta"] for e in manifest["cases"].values() if e.get("certified") and e.get("split") == split}
     return sorted(names, key=theta_pair)
 
 
@@ -189,8 +200,6 @@ CLOSED_LOOP_TOLERANCE = 0.05
 
 def _pair_test_data(data: str | Path, theta: str, params: GameParams):
     """The test split of ``theta`` from ``data``, or its mirror pair's mirrored (the lattice stores θ1 <= θ2)."""
-    from intersection_env.params import mirror_theta_pair
-
     try:
         return load_splits(data, theta, ["test"], params)
     except ValueError:
@@ -216,7 +225,6 @@ def conditioned_report(
     """
     from agents.costate_net import load_conditioned_costate_model, load_costate_models
     from intersection_env.game import symmetric_tie
-    from intersection_env.params import HELD_OUT_THETA_PAIRS, THETA_LATTICE, THETA_PAIRS, mirror_theta_pair
     from training.dataset.format import default_data_dir
     from training.value_nets.accuracy import default_visited_dirs
     from training.value_nets.closed_loop import summarise_play
@@ -234,8 +242,8 @@ def conditioned_report(
         sub = costate_accuracy(set_, theta, test.x[keep], test.t[keep], test.costate[keep], params)
         return row | {f"test_excl_ties_{k}": v for k, v in sub.items()}
 
-    stored = set(lattice_pairs(lattice, "test", params))
     manifest = load_manifest(lattice, params)
+    stored = set(_certified_pairs(manifest, "test"))
     for group, names in (("lattice", THETA_LATTICE), ("held_out", HELD_OUT_THETA_PAIRS)):
         for theta in names:
             if theta not in stored and mirror_theta_pair(theta) not in stored:
