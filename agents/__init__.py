@@ -8,7 +8,17 @@ from .belief import (
     nonempathetic_estimate,
     update_log_belief,
 )
-from .hypotheses import BETA_NAMES, BETAS, PRIOR_NAMES, beta_index, check_prior, prior
+from .hypotheses import (
+    BETA_NAMES,
+    BETAS,
+    PAPER_HYPOTHESES,
+    PRIOR_NAMES,
+    HypothesisSet,
+    beta_index,
+    check_prior,
+    hypothesis_set,
+    prior,
+)
 from .policies import (
     CompleteInformationPolicy,
     EmpatheticPolicy,
@@ -36,11 +46,13 @@ __all__ = [
     "BETAS",
     "BETA_NAMES",
     "DEFAULT_GRID",
+    "PAPER_HYPOTHESES",
     "PRIOR_NAMES",
     "Belief",
     "CompleteInformationPolicy",
     "EmpatheticPolicy",
     "GamePolicy",
+    "HypothesisSet",
     "NonEmpatheticPolicy",
     "ValueModel",
     "ValueModelSet",
@@ -50,6 +62,7 @@ __all__ = [
     "check_prior",
     "default_value_set",
     "empathetic_estimate",
+    "hypothesis_set",
     "load_value_model",
     "load_value_models",
     "log_prior",

@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from intersection_env.params import ACTION_TYPES, AGENTS, THETA_PAIRS, GameParams, paper_theta_pair
+from intersection_env.params import ACTION_TYPES, AGENTS, THETA_PAIRS, GameParams
 
 from .belief import (
     DEFAULT_EPSILON,
@@ -65,7 +65,7 @@ from .belief import (
     nonempathetic_estimate,
 )
 from .decision import DEFAULT_DECISION_RULE, CostateSet, check_decision_rule, costate_control, hamiltonian_grid
-from .hypotheses import BETAS, EMPATHY_MODES, THETA_NAMES, beta_index, pair_index
+from .hypotheses import EMPATHY_MODES, PAPER_HYPOTHESES, HypothesisSet, hypothesis_set
 from .protocols import ValueSet
 from .q_values import DEFAULT_GRID, action_values, check_grid, pair_order, resolve_params
 
@@ -100,21 +100,24 @@ def default_value_set() -> ValueSet:
     return _default_value_set
 
 
-_default_costate_set: CostateSet | None = None
+_default_costate_sets: dict[tuple[str, ...] | None, CostateSet] = {}
 
 
-def default_costate_set() -> CostateSet:
-    """The shipped co-state networks (``agents.costate_net.load_costate_models()``), loaded once on first use."""
-    global _default_costate_set
-    if _default_costate_set is None:
-        try:
-            from .costate_net import load_costate_models  # lazy: torch and the weights only when needed
+def default_costate_set(theta_pairs: tuple[str, ...] | None = None) -> CostateSet:
+    """The shipped co-state networks, loaded once on first use: the per-pair networks of the paper's four pairs
+    (``agents.costate_net.load_costate_models()``) when ``theta_pairs`` is among them (default), else the θ-conditioned
+    network as a set of ``theta_pairs`` (``load_conditioned_costate_model``)."""
+    key = None if theta_pairs is None or set(theta_pairs) <= set(THETA_PAIRS) else tuple(theta_pairs)
+    if key not in _default_costate_sets:
+        try:  # lazy: torch and the weights only when needed
+            from .costate_net import load_conditioned_costate_model, load_costate_models
         except ImportError as err:
             raise ValueError(
                 f"no costate_set given and the shipped co-state networks are not available ({err}); pass costate_set="
             ) from err
-        _default_costate_set = load_costate_models()
-    return _default_costate_set
+        found = load_costate_models() if key is None else load_conditioned_costate_model(theta_pairs=key)
+        _default_costate_sets[key] = found
+    return _default_costate_sets[key]
 
 
 def costate_table(costate_set: CostateSet, x: NDArray[np.float64], t: float | NDArray[np.float64]) -> NDArray:
@@ -137,12 +140,13 @@ def planning_estimate(
     mode: ArrayLike,
     own_beta: ArrayLike,
     other_theta: ArrayLike,
+    hypotheses: HypothesisSet = PAPER_HYPOTHESES,
 ) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
     """Car ``agent``'s estimate of the other's θ and the θ pair it plans with (batched).
 
     Parameters
     ----------
-    log_p : array (..., 4, 4)
+    log_p : array (..., B, B)
         Current log common belief.
     agent : {0, 1}
         The planning car.
@@ -152,32 +156,35 @@ def planning_estimate(
         The car's true β index (its θ is planned with; its λ conditions the non-empathetic estimate).
     other_theta : int array (...)
         The other car's true θ index (used by the complete-information mode only).
+    hypotheses : HypothesisSet
+        The types of the belief's cells (default the paper's).
 
     Returns
     -------
     other_estimate : int array (...)
-        θ index (0 = a, 1 = na) the car attributes to the other car.
+        θ index (paper's set: 0 = a, 1 = na) the car attributes to the other car.
     pair : int array (...)
-        Index into ``THETA_PAIRS`` of (own true θ, estimated θ of the other) in car order.
+        Index into ``hypotheses.theta_pairs`` of (own true θ, estimated θ of the other) in car order.
     """
     mode = np.asarray(mode, dtype=np.intp)
     own_beta = np.asarray(own_beta, dtype=np.intp)
     lead = np.shape(log_p)[:-2]
+    n_beta, n_lam = hypotheses.n_beta, hypotheses.n_lambda
     if mode.ndim == 0:  # one mode for the whole batch (a policy object): compute only that estimate
         if mode == 0:
             k = joint_argmax(log_p)
-            est = (k % 4 if agent == 0 else k // 4) // 2
+            est = (k % n_beta if agent == 0 else k // n_beta) // n_lam
         elif mode == 1:
-            est = nonempathetic_estimate(log_p, agent, own_beta) // 2
+            est = nonempathetic_estimate(log_p, agent, own_beta) // n_lam
         else:
             est = np.broadcast_to(np.asarray(other_theta, dtype=np.intp), lead)
     else:
         k = joint_argmax(log_p)
-        emp = (k % 4 if agent == 0 else k // 4) // 2
-        non = nonempathetic_estimate(log_p, agent, own_beta) // 2
+        emp = (k % n_beta if agent == 0 else k // n_beta) // n_lam
+        non = nonempathetic_estimate(log_p, agent, own_beta) // n_lam
         est = np.where(mode == 0, emp, np.where(mode == 1, non, np.asarray(other_theta, dtype=np.intp)))
-    own_theta = own_beta // 2
-    pair = pair_index(own_theta, est) if agent == 0 else pair_index(est, own_theta)
+    own_theta = own_beta // n_lam
+    pair = hypotheses.pair_index(own_theta, est) if agent == 0 else hypotheses.pair_index(est, own_theta)
     return est, pair
 
 
@@ -188,7 +195,7 @@ class StepRecord:
     k: int
     """Step index (t = k·dt)."""
     other_theta: str
-    """θ name the car attributed to the other car."""
+    """θ name the car attributed to the other car (a name of the hypothesis set's ``theta_names``)."""
     planning: str
     """θ pair (car 1 first) the car planned with."""
     action: float
@@ -203,21 +210,25 @@ class GamePolicy:
     agent : {"car_1", "car_2"}
         Which car this policy drives.
     theta : {"a", "na"} or {1, 5}
-        The car's own true aggressiveness, by name or θ value.
+        The car's own true aggressiveness, by name or θ value (any θ of ``hypotheses``).
     lam : {"n", "ln"}
         The car's own true rationality (default ``"ln"``); it selects the row/column the
         non-empathetic estimate conditions on.
-    prior : {"na", "a"} or array (4, 4)
-        Common prior p0(β1, β2) (validated).
+    prior : {"na", "a"}, another prior name of the set, or array (B, B)
+        Common prior p0(β1, β2) (validated; :meth:`agents.hypotheses.HypothesisSet.prior`).
+    hypotheses : HypothesisSet or str, optional
+        The types the belief ranges over (:func:`agents.hypotheses.hypothesis_set`); default the paper's
+        {a, na} × {n, ln}. A set beyond the paper's four θ pairs takes the θ-conditioned co-state network by default.
     value_set : ValueSet, optional
-        Value approximator for all four θ pairs (``"value"`` rule); default the shipped networks, loaded on first use.
+        Value approximator for all θ pairs of the set (``"value"`` rule); default the shipped networks, loaded on
+        first use.
     decision_rule : {"costate", "value"}
         How the car acts on the θ pair it plans with (:mod:`agents.decision`): ``"costate"`` (default), the
         Hamiltonian maximiser clip(λ̂[v]/2) of the co-state networks, whose complete-information play is the
         equilibrium; ``"value"``, the paper's argmax over the grid of dt·f + V̂(x⁺). The belief's likelihood is the
         Boltzmann model of what the rule maximises.
     costate_set : CostateSet, optional
-        Co-state approximator for all four θ pairs (``"costate"`` rule); default the shipped co-state networks.
+        Co-state approximator for all θ pairs of the set (``"costate"`` rule); default the shipped co-state networks.
     action_grid : sequence of float
         Candidate accelerations [m/s²] inside [u_min, u_max], distinct; the env's discrete grid
         must be the same when ``action_type="discrete"``.
@@ -245,16 +256,18 @@ class GamePolicy:
         params: GameParams | None = None,
         decision_rule: str = DEFAULT_DECISION_RULE,
         costate_set: CostateSet | None = None,
+        hypotheses: HypothesisSet | str | None = None,
     ) -> None:
         if agent not in AGENTS:
             raise ValueError(f"unknown agent {agent!r}; accepted: {', '.join(AGENTS)}")
         if action_type not in ACTION_TYPES:
             raise ValueError(f"unknown action_type {action_type!r}; accepted: {', '.join(ACTION_TYPES)}")
-        theta = theta_name(theta)
+        self.hypotheses = hyp = hypothesis_set(hypotheses)
+        theta = theta_name(theta, hypotheses=hyp)
         self.agent = agent
         self.index = AGENTS.index(agent)
-        self.own_beta = beta_index(theta, lam)
-        self.theta, self.lam = theta, lam
+        self.own_beta = hyp.beta_index(theta, lam)
+        self.theta, self.lam = theta, hyp.lambda_names[hyp.lambda_index(lam)]
         self._busy = threading.Lock()  # held during act()/reset(): concurrent use is refused, never interleaved
         self.decision_rule = check_decision_rule(decision_rule)
         if self.decision_rule == "value":
@@ -262,14 +275,14 @@ class GamePolicy:
             self.costate_set = None
             source: Any = self.value_set
         else:
-            self.costate_set = default_costate_set() if costate_set is None else costate_set
+            self.costate_set = default_costate_set(hyp.theta_pairs) if costate_set is None else costate_set
             self.value_set = value_set
             source = self.costate_set
         self.params = resolve_params(source, params)
         self.grid = check_grid(action_grid, self.params)
         self.action_type = action_type
-        self._order = pair_order(source)
-        self._belief = Belief(prior, epsilon)
+        self._order = pair_order(source, pairs=hyp.theta_pairs)
+        self._belief = Belief(prior, epsilon, hyp)
         self._mode_code = EMPATHY_MODES.index(self.mode)
         self._other_theta = 0  # overridden by the complete-information policy
         self.reset()
@@ -320,12 +333,12 @@ class GamePolicy:
 
     @property
     def belief(self) -> NDArray[np.float64]:
-        """Current common belief p(β1, β2), shape (4, 4) (rows car 1, columns car 2)."""
+        """Current common belief p(β1, β2), shape (B, B) (rows car 1, columns car 2)."""
         return self._belief.p
 
     @property
     def log_belief(self) -> NDArray[np.float64]:
-        """Current log common belief, shape (4, 4)."""
+        """Current log common belief, shape (B, B)."""
         return self._belief.log_p.copy()
 
     @property
@@ -335,8 +348,8 @@ class GamePolicy:
 
     @property
     def last_q(self) -> NDArray[np.float64] | None:
-        """The latest step's table the likelihood reads, θ pairs in ``THETA_PAIRS`` order: Q (4, 2, A) under
-        ``"value"``, λ̂ᵢ[vᵢ] (4, 2) under ``"costate"``."""
+        """The latest step's table the likelihood reads, θ pairs in the hypothesis set's order (``THETA_PAIRS``
+        for the paper's): Q (T², 2, A) under ``"value"``, λ̂ᵢ[vᵢ] (T², 2) under ``"costate"``."""
         return None if self._q is None else self._q.copy()
 
     # ------------------------------------------------------------------- act
@@ -413,7 +426,9 @@ class GamePolicy:
                 )
             # the same batched update the engine runs, on a batch of one
             log_p = bayes_update(belief.log_p[None], belief.log_p0, self._likelihood(prev_u), belief.epsilon)[0]
-        est, pair = planning_estimate(log_p[None], self.index, self._mode_code, self.own_beta, self._other_theta)
+        est, pair = planning_estimate(
+            log_p[None], self.index, self._mode_code, self.own_beta, self._other_theta, self.hypotheses
+        )
         pair_i = int(pair[0])
         t = k * self.params.dt
         if self.decision_rule == "value":
@@ -422,7 +437,7 @@ class GamePolicy:
             a = int(np.argmax(q[pair_i, self.index]))
             u = float(self.grid[a])
         else:
-            q = costate_table(self.costate_set, x[None], t)[0][self._order]  # (4, 2)
+            q = costate_table(self.costate_set, x[None], t)[0][self._order]  # (T², 2)
             lam = q[pair_i, self.index]
             if self.action_type == "discrete":
                 a = int(np.argmax(hamiltonian_grid(lam, self.grid, self.params.dt)))
@@ -434,21 +449,22 @@ class GamePolicy:
             self._clear()
         belief.log_p = log_p if k else belief.log_p0.copy()
         self._q, self._k, self._t_obs = q, k, t_obs
-        self.log.append(StepRecord(k, THETA_NAMES[int(est[0])], THETA_PAIRS[pair_i], u))
+        self.log.append(StepRecord(k, self.hypotheses.theta_names[int(est[0])], self.hypotheses.theta_pairs[pair_i], u))
         if self.action_type == "discrete":
             return a
         return np.array([u], dtype=np.float32)
 
     def _likelihood(self, prev_u: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Joint log-likelihood (1, 4, 4) of the observed previous actions under the kept table (see the rule)."""
+        """Joint log-likelihood (1, B, B) of the observed previous actions under the kept table (see the rule)."""
+        lambdas = self.hypotheses.lambda_grid
         if self.decision_rule == "costate" and self.action_type == "continuous":
             p = self.params
-            return costate_log_likelihood(self._q[None], prev_u[None], p.dt, p.u_min, p.u_max)
+            return costate_log_likelihood(self._q[None], prev_u[None], p.dt, p.u_min, p.u_max, lambdas)
         table = self._q if self.decision_rule == "value" else hamiltonian_grid(self._q, self.grid, self.params.dt)
-        return action_log_likelihood(table[None], nearest_grid_index(prev_u, self.grid)[None])
+        return action_log_likelihood(table[None], nearest_grid_index(prev_u, self.grid)[None], lambdas)
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(agent={self.agent!r}, beta={BETAS[self.own_beta]})"
+        return f"{type(self).__name__}(agent={self.agent!r}, beta={(self.theta, self.lam)})"
 
 
 class EmpatheticPolicy(GamePolicy):
@@ -469,7 +485,7 @@ class CompleteInformationPolicy(GamePolicy):
     Parameters
     ----------
     other_theta : {"a", "na"} or {1, 5}
-        The other car's true aggressiveness (keyword-only), by name or θ value.
+        The other car's true aggressiveness (keyword-only), by name or θ value (any θ of the hypothesis set).
     **kwargs
         As :class:`GamePolicy`.
     """
@@ -477,20 +493,21 @@ class CompleteInformationPolicy(GamePolicy):
     mode = "complete"
 
     def __init__(self, agent: str, theta: str | float, *, other_theta: str | float, **kwargs: Any) -> None:
-        other_theta = theta_name(other_theta, "other_theta")
+        hyp = hypothesis_set(kwargs.get("hypotheses"))
+        other_theta = theta_name(other_theta, "other_theta", hyp)
         super().__init__(agent, theta, **kwargs)
-        self._other_theta = THETA_NAMES.index(other_theta)
+        self._other_theta = hyp.theta_index(other_theta)
 
 
-def theta_name(value: str | float, what: str = "theta") -> str:
-    """One car's θ as its name (``"a"``/``"na"``) from a name or a θ value (1, 5), via the one θ parser."""
+def theta_name(value: str | float, what: str = "theta", hypotheses: HypothesisSet = PAPER_HYPOTHESES) -> str:
+    """One car's θ as its name in ``hypotheses`` (paper's: ``"a"``/``"na"``) from a name or a θ value (1, 5)."""
     try:
-        name, _ = paper_theta_pair((value, value))
+        return hypotheses.theta_names[hypotheses.theta_index(value)]
     except ValueError:
+        values = ", ".join(f"{v:g} ({n})" for v, n in zip(hypotheses.thetas, hypotheses.theta_names, strict=True))
         raise ValueError(
-            f"unknown {what} {value!r}; accepted: {', '.join(THETA_NAMES)} or the θ values 1 (a), 5 (na)"
+            f"unknown {what} {value!r}; accepted: {', '.join(hypotheses.theta_names)} or the θ values {values}"
         ) from None
-    return name.split("_")[0]
 
 
 def _near(t: float, t_k: float, dt: float) -> bool:

@@ -72,20 +72,24 @@ def check_grid(grid: ArrayLike, params: GameParams) -> NDArray[np.float64]:
     return arr
 
 
-def pair_order(value_set: ValueSet, needed: Iterable[str] = THETA_PAIRS) -> NDArray[np.intp]:
-    """Indices ``o`` such that ``Q[:, o]`` has its θ-pair axis in ``THETA_PAIRS`` order.
+def pair_order(
+    value_set: ValueSet, needed: Iterable[str] | None = None, pairs: tuple[str, ...] = THETA_PAIRS
+) -> NDArray[np.intp]:
+    """Indices ``o`` such that ``Q[:, o]`` has its θ-pair axis in the order of ``pairs`` (default ``THETA_PAIRS``; a
+    hypothesis set's ``theta_pairs``).
 
     A pair the value set lacks gets index −1; that is allowed only for pairs outside ``needed``
-    (default all four: beliefs need all of them), otherwise a ValueError names the missing pairs.
+    (default all of ``pairs``: beliefs need all of them), otherwise a ValueError names the missing pairs.
     """
     names = tuple(value_set.theta_pairs)
-    missing = [p for p in needed if p not in names]
+    missing = [p for p in (pairs if needed is None else needed) if p not in names]
     if missing:
+        shown = ", ".join(missing[:8]) + (", …" if len(missing) > 8 else "")
         raise ValueError(
-            f"value set lacks theta pair(s) {missing}; beliefs need all of {THETA_PAIRS}, "
-            "complete-information play only the true pairs"
+            f"value set lacks theta pair(s) {shown}; beliefs need all {len(pairs)} pairs of the hypothesis set, "
+            "complete-information play only the true pairs (the θ-conditioned co-state network has every pair)"
         )
-    return np.array([names.index(p) if p in names else -1 for p in THETA_PAIRS], dtype=np.intp)
+    return np.array([names.index(p) if p in names else -1 for p in pairs], dtype=np.intp)
 
 
 def candidate_actions(prev_u: ArrayLike, grid: ArrayLike) -> NDArray[np.float64]:

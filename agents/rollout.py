@@ -46,21 +46,30 @@ from agents.belief import (
     update_log_belief,
 )
 from agents.decision import DEFAULT_DECISION_RULE, CostateSet, check_decision_rule, costate_control, hamiltonian_grid
-from agents.hypotheses import EMPATHY_MODES, LAMBDA_NAMES, THETA_NAMES, beta_index
+from agents.hypotheses import EMPATHY_MODES, PAPER_HYPOTHESES, HypothesisSet, hypothesis_set
 from agents.policies import costate_table, default_costate_set, default_value_set, planning_estimate
 from agents.protocols import ValueSet
 from agents.q_values import DEFAULT_GRID, action_values, check_grid, greedy_action_index, pair_order, resolve_params
 from intersection_env import game
-from intersection_env.params import ACTION_TYPES, DEFAULT_PARAMS, THETA_PAIRS, THETA_VALUES, GameParams
+from intersection_env.params import ACTION_TYPES, DEFAULT_PARAMS, GameParams
 from intersection_env.rewards import car_distance, physical_collision
 
 __all__ = ["RolloutBatch", "Scenario", "run_scenarios"]
 
 
-def _pair(value: Any, accepted: tuple[str, ...], what: str) -> tuple[str, str]:
-    if isinstance(value, str) or len(value) != 2 or any(v not in accepted for v in value):
-        raise ValueError(f"Scenario.{what} must be a pair (car 1, car 2) from {accepted} (got {value!r})")
-    return (str(value[0]), str(value[1]))
+def _pair(value: Any, accepted: tuple[str, ...], what: str, index: Any = None) -> tuple[str, str]:
+    """A pair of names from ``accepted``; with ``index`` (name or value -> position), any spelling it takes."""
+    error = ValueError(f"Scenario.{what} must be a pair (car 1, car 2) from {accepted} (got {value!r})")
+    if isinstance(value, str) or len(value) != 2:
+        raise error
+    if index is None:
+        if any(v not in accepted for v in value):
+            raise error
+        return (str(value[0]), str(value[1]))
+    try:
+        return (accepted[index(value[0])], accepted[index(value[1])])
+    except ValueError:
+        raise error from None
 
 
 @dataclass
@@ -70,13 +79,16 @@ class Scenario:
     x0: tuple[float, float, float, float]
     """Initial joint state (d1, v1, d2, v2) [m, m/s]."""
     prior: str | NDArray[np.float64] = "na"
-    """Common prior p0: ``"na"``, ``"a"`` or a valid 4x4 table."""
+    """Common prior p0: ``"na"``, ``"a"``, another prior name of the hypothesis set or a valid (B, B) table."""
     theta: tuple[str, str] = ("na", "na")
-    """True θ names (car 1, car 2), each ``"a"`` or ``"na"``."""
+    """True θ names (car 1, car 2), each ``"a"`` or ``"na"`` (a θ of the hypothesis set, by name or value)."""
     lam: tuple[str, str] = ("ln", "ln")
-    """True λ names (car 1, car 2), each ``"n"`` or ``"ln"``."""
+    """True λ names (car 1, car 2), each ``"n"`` or ``"ln"`` (a λ of the hypothesis set)."""
     empathy: tuple[str, str] = ("e", "e")
     """Estimation mode per car: ``"e"``, ``"ne"`` or ``"complete"``."""
+    hypotheses: HypothesisSet = PAPER_HYPOTHESES
+    """The types the belief ranges over (a :class:`agents.hypotheses.HypothesisSet` or its text); default the
+    paper's."""
     log_p0: NDArray[np.float64] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -84,10 +96,11 @@ class Scenario:
         if x0.shape != (4,) or not np.all(np.isfinite(x0)):
             raise ValueError(f"Scenario.x0 must be 4 finite numbers (d1, v1, d2, v2) (got {self.x0!r})")
         self.x0 = tuple(float(v) for v in x0)
-        self.theta = _pair(self.theta, THETA_NAMES, "theta")
-        self.lam = _pair(self.lam, LAMBDA_NAMES, "lam")
+        hyp = self.hypotheses = hypothesis_set(self.hypotheses)
+        self.theta = _pair(self.theta, hyp.theta_names, "theta", hyp.theta_index)
+        self.lam = _pair(self.lam, hyp.lambda_names, "lam", hyp.lambda_index)
         self.empathy = _pair(self.empathy, EMPATHY_MODES, "empathy")
-        self.log_p0 = log_prior(self.prior)  # validates the prior
+        self.log_p0 = log_prior(self.prior, hyp)  # validates the prior
 
     @property
     def prior_name(self) -> str:
@@ -110,11 +123,11 @@ class RolloutBatch:
     action_index: NDArray[np.intp]
     """(S, K, 2) grid indices of the actions (continuous actions: of the nearest grid action)."""
     beliefs: NDArray[np.float64]
-    """(S, K+1, 4, 4) common belief p_0..p_K (p_k is the one used at step k)."""
+    """(S, K+1, B, B) common belief p_0..p_K (p_k is the one used at step k)."""
     other_theta: NDArray[np.intp]
-    """(S, K, 2) θ index (0 = a, 1 = na) car i attributed to the other car at step k."""
+    """(S, K, 2) θ index (paper's set: 0 = a, 1 = na) car i attributed to the other car at step k."""
     planning: NDArray[np.intp]
-    """(S, K, 2) index into ``THETA_PAIRS`` of the θ pair car i planned with."""
+    """(S, K, 2) index into ``hypotheses.theta_pairs`` (``THETA_PAIRS``) of the θ pair car i planned with."""
     rewards: NDArray[np.float64]
     """(S, K, 2) rewards under the true θ*, reward mode "sampled" (terminal reward included in the last step)."""
     values: NDArray[np.float64]
@@ -129,6 +142,8 @@ class RolloutBatch:
     """(S, 2) fraction of steps at which car i's estimate of the other's θ is the other's true θ."""
     decision_rule: str = "value"
     """How the cars acted (:mod:`agents.decision`)."""
+    hypotheses: HypothesisSet = PAPER_HYPOTHESES
+    """The types the beliefs ranged over."""
 
     @property
     def social_value(self) -> NDArray[np.float64]:
@@ -182,7 +197,8 @@ def run_scenarios(
     scenarios : list of Scenario
         The S interactions.
     value_set : ValueSet, optional
-        Values for all four θ pairs (``"value"`` rule); default the shipped networks. When every scenario is
+        Values for all θ pairs of the scenarios' hypothesis set (``"value"`` rule; the paper's four by default);
+        default the shipped networks. When every scenario is
         complete-information for both cars, the scenarios' true θ pairs suffice (the belief is
         then not updated: ``beliefs`` stay p0); likewise for ``costate_set``.
     grid : array (A,)
@@ -208,7 +224,8 @@ def run_scenarios(
     decision_rule : {"costate", "value"}
         How the cars act on the θ pair they plan with, as the policy objects' ``decision_rule``.
     costate_set : CostateSet, optional
-        Co-states for all four θ pairs (``"costate"`` rule); default the shipped co-state networks.
+        Co-states for all θ pairs of the hypothesis set (``"costate"`` rule); default the shipped co-state networks
+        (the θ-conditioned one for a set beyond the paper's four pairs).
     action_type : {"continuous", "discrete"}
         Under ``"costate"``: play clip(λ̂[v]/2) itself (continuous; the likelihood is the truncated Gaussian) or the
         grid's Hamiltonian maximiser (discrete). The ``"value"`` rule plays grid actions either way.
@@ -220,6 +237,10 @@ def run_scenarios(
     scenarios = list(scenarios)
     if not scenarios or not all(isinstance(s, Scenario) for s in scenarios):
         raise ValueError("scenarios must be a non-empty list of Scenario")
+    hyp = scenarios[0].hypotheses
+    if any(s.hypotheses != hyp for s in scenarios):
+        raise ValueError("all scenarios of one run must share one hypothesis set (their belief tables differ in shape)")
+    lambdas = hyp.lambda_grid
     rule = check_decision_rule(decision_rule)
     if action_type not in ACTION_TYPES:
         raise ValueError(f"unknown action_type {action_type!r}; accepted: {', '.join(ACTION_TYPES)}")
@@ -228,14 +249,15 @@ def run_scenarios(
         vs = default_value_set() if value_set is None else value_set
         source: Any = vs
     else:
-        cs = default_costate_set() if costate_set is None else costate_set
+        cs = default_costate_set(hyp.theta_pairs) if costate_set is None else costate_set
         source = cs
     params = resolve_params(source, params)
     grid = check_grid(grid, params)
-    # beliefs need Q under all four θ pairs; if no car estimates, the true pairs are enough (beliefs stay p0)
+    # beliefs need Q under all θ pairs of the set; if no car estimates, the true pairs are enough (beliefs stay p0)
     complete_only = all(s.empathy == ("complete", "complete") for s in scenarios)
-    needed = sorted({f"{s.theta[0]}_{s.theta[1]}" for s in scenarios})
-    order = pair_order(source, needed if complete_only else THETA_PAIRS)
+    truth = {int(hyp.pair_index(*(hyp.theta_index(th) for th in s.theta))) for s in scenarios}
+    needed = [hyp.theta_pairs[k] for k in sorted(truth)]
+    order = pair_order(source, needed if complete_only else None, hyp.theta_pairs)
     present = order >= 0
     update_beliefs = bool(present.all())
     seen = np.dtype(observation_dtype)
@@ -253,15 +275,15 @@ def run_scenarios(
 
     x = np.array([s.x0 for s in scenarios])
     log_p0 = np.stack([s.log_p0 for s in scenarios])
-    own_beta = np.array([[beta_index(s.theta[i], s.lam[i]) for i in (0, 1)] for s in scenarios])
-    true_theta = own_beta // 2
+    own_beta = np.array([[hyp.beta_index(s.theta[i], s.lam[i]) for i in (0, 1)] for s in scenarios])
+    true_theta = own_beta // hyp.n_lambda
     mode = np.array([[EMPATHY_MODES.index(e) for e in s.empathy] for s in scenarios])
-    theta_star = np.array([[THETA_VALUES[th] for th in s.theta] for s in scenarios])
+    theta_star = hyp.theta_grid[true_theta]
 
     states = np.empty((n, n_steps + 1, 4))
     actions = np.empty((n, n_steps, 2))
     action_index = np.empty((n, n_steps, 2), dtype=np.intp)
-    beliefs = np.empty((n, n_steps + 1, 4, 4))
+    beliefs = np.empty((n, n_steps + 1, hyp.n_beta, hyp.n_beta))
     other_theta = np.empty((n, n_steps, 2), dtype=np.intp)
     planning = np.empty((n, n_steps, 2), dtype=np.intp)
     rewards = np.empty((n, n_steps, 2))
@@ -279,11 +301,11 @@ def run_scenarios(
         beliefs[:, k] = np.exp(log_p)
         for i in (0, 1):
             other_theta[:, k, i], planning[:, k, i] = planning_estimate(
-                log_p, i, mode[:, i], own_beta[:, i], true_theta[:, 1 - i]
+                log_p, i, mode[:, i], own_beta[:, i], true_theta[:, 1 - i], hyp
             )
         seen_x, seen_u = observed(x), observed(prev_u)
         if rule == "costate":
-            table = _costate_step(cs, seen_x, k * dt, dedupe, order, present, update_beliefs)  # (S, 4, 2)
+            table = _costate_step(cs, seen_x, k * dt, dedupe, order, present, update_beliefs)  # (S, T², 2)
             own = np.stack([table[np.arange(n), planning[:, k, i], i] for i in (0, 1)], -1)  # (S, 2)
             if continuous:
                 u = costate_control(own, params).astype(np.float32).astype(np.float64)  # as the env receives it
@@ -300,7 +322,7 @@ def run_scenarios(
                 q_raw = q_rows[inverse.reshape(-1)]
             else:
                 q_raw = action_values(vs, seen_x, np.full(n, k * dt), seen_u, grid, params)
-            table = _pair_order_table(q_raw, order, present, update_beliefs)  # (S, 4, 2, A)
+            table = _pair_order_table(q_raw, order, present, update_beliefs)  # (S, T², 2, A)
             idx = greedy_action_index(table, planning[:, k])
             u = grid[idx]
         action_index[:, k], actions[:, k] = idx, u
@@ -311,12 +333,12 @@ def run_scenarios(
         x = outcome.next_state
         if update_beliefs:
             if rule == "value":
-                log_p = update_log_belief(log_p, log_p0, table, idx, epsilon)
+                log_p = update_log_belief(log_p, log_p0, table, idx, epsilon, lambdas)
             else:
                 if continuous:  # the agents see the applied actions as the env's float32 observations carry them
-                    ll = costate_log_likelihood(table, observed(u), dt, params.u_min, params.u_max)
+                    ll = costate_log_likelihood(table, observed(u), dt, params.u_min, params.u_max, lambdas)
                 else:
-                    ll = action_log_likelihood(hamiltonian_grid(table, grid, dt), idx)
+                    ll = action_log_likelihood(hamiltonian_grid(table, grid, dt), idx, lambdas)
                 log_p = bayes_update(log_p, log_p0, ll, epsilon)
         prev_u = u
     states[:, n_steps] = x
@@ -340,6 +362,7 @@ def run_scenarios(
         min_distance=car_distance(states, params).min(axis=1),
         correct=correct,
         decision_rule=rule,
+        hypotheses=hyp,
     )
 
 
@@ -352,7 +375,7 @@ def _costate_step(
     present: NDArray[np.bool_],
     update_beliefs: bool,
 ) -> NDArray[np.float64]:
-    """λ̂ᵢ[vᵢ] (S, 4, 2) of every scenario's observed state at time t [s] (:func:`_pair_order_table`); each distinct
+    """λ̂ᵢ[vᵢ] (S, T², 2) of every scenario's observed state at time t [s] (:func:`_pair_order_table`); each distinct
     state evaluated once with ``dedupe``."""
     if dedupe:
         rows, inverse = np.unique(seen_x, axis=0, return_inverse=True)
@@ -365,10 +388,10 @@ def _costate_step(
 def _pair_order_table(
     raw: NDArray[np.float64], order: NDArray[np.intp], present: NDArray[np.bool_], complete: bool
 ) -> NDArray[np.float64]:
-    """A table (S, P, ...) in the set's θ-pair order as (S, 4, ...) in ``THETA_PAIRS`` order; with only some pairs
-    in the set (``complete`` false), the others NaN (no car plans with them, and they are never read)."""
+    """A table (S, P, ...) in the set's θ-pair order as (S, T², ...) in the hypothesis set's order; with only some
+    pairs in the set (``complete`` false), the others NaN (no car plans with them, and they are never read)."""
     if complete:
         return raw[:, order]
-    out = np.full((raw.shape[0], len(THETA_PAIRS), *raw.shape[2:]), np.nan)
+    out = np.full((raw.shape[0], len(order), *raw.shape[2:]), np.nan)
     out[:, present] = raw[:, order[present]]
     return out
