@@ -3,10 +3,12 @@
 Usage::
 
     python benchmarks/policy_step.py [--rule both|value|costate] [--values auto|shipped|analytic|untrained]
-                                     [--episodes 20] [--sweep]
+                                     [--episodes 20] [--sweep] [--hypotheses paper|lattice|θ,θ,…]
 
 Targets: a ``"costate"`` decision (the co-state networks' clip(λ̂[v]/2) and the truncated-Gaussian likelihood)
-≤ 0.3 ms median, a ``"value"`` decision (Q of every grid action under every θ pair) ≤ 1 ms.
+≤ 0.3 ms median, a ``"value"`` decision (Q of every grid action under every θ pair) ≤ 1 ms; with
+``--hypotheses lattice`` (10 types per car: θ ∈ {1, …, 5} × {n, ln}, the θ-conditioned co-state network over the
+25 θ pairs, a 10×10 belief) a ``"costate"`` decision ≤ 1 ms.
 
 ``--values auto`` (default) uses the shipped value networks when they are in ``agents/models``
 and the closed-form test double of ``tests/analytic_values.py`` otherwise; ``untrained``
@@ -32,8 +34,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from agents.hypotheses import PAPER_HYPOTHESES, hypothesis_set  # noqa: E402
 from agents.policies import EmpatheticPolicy, NonEmpatheticPolicy  # noqa: E402
-from intersection_env.params import AGENTS  # noqa: E402
+from intersection_env.params import AGENTS, THETA_PAIRS  # noqa: E402
 
 
 def value_set(kind: str, arch: str = "branched"):
@@ -62,8 +65,14 @@ def value_set(kind: str, arch: str = "branched"):
     return AnalyticValueSet(), "analytic test double (tests/analytic_values.py)"
 
 
-def costate_set(kind: str):
-    """(co-state set, label): the shipped co-state networks, or seeded untrained ones of the same size."""
+def costate_set(kind: str, hypotheses=None):
+    """(co-state set, label): the shipped co-state networks, or seeded untrained ones of the same size; for a
+    hypothesis set beyond the paper's, the shipped θ-conditioned network over its pairs."""
+    if hypotheses is not None and hypotheses.theta_pairs != THETA_PAIRS:
+        from agents.costate_net import load_conditioned_costate_model
+
+        pairs = hypotheses.theta_pairs
+        return load_conditioned_costate_model(theta_pairs=pairs), f"conditioned network, {len(pairs)} pairs"
     if kind != "untrained":
         try:
             from agents.costate_net import load_costate_models
@@ -75,13 +84,13 @@ def costate_set(kind: str):
     import torch
 
     from agents.costate_net import CostateModelSet, CostateNetwork
-    from intersection_env.params import THETA_PAIRS, theta_pair
+    from intersection_env.params import theta_pair
 
     g = torch.Generator().manual_seed(0)
     return CostateModelSet([(p, CostateNetwork(theta_pair(p), generator=g)) for p in THETA_PAIRS]), "untrained"
 
 
-def time_policy(vs, episodes: int, rule: str = "value") -> tuple[list[float], float]:
+def time_policy(vs, episodes: int, rule: str = "value", hypotheses=None) -> tuple[list[float], float]:
     """(wall seconds of each act() call, CPU seconds per call) over ``episodes`` env episodes, E and NE car.
 
     CPU time (``time.process_time``) is reported beside wall time because these machines are shared: it
@@ -91,6 +100,7 @@ def time_policy(vs, episodes: int, rule: str = "value") -> tuple[list[float], fl
 
     env = parallel_env()
     nets = {"value_set": vs} if rule == "value" else {"costate_set": vs}
+    nets["hypotheses"] = hypotheses
     policies = {
         AGENTS[0]: EmpatheticPolicy(AGENTS[0], "a", prior="na", decision_rule=rule, **nets),
         AGENTS[1]: NonEmpatheticPolicy(AGENTS[1], "a", prior="na", decision_rule=rule, **nets),
@@ -135,14 +145,21 @@ def main() -> int:
     parser.add_argument("--arch", default="branched", help="architecture preset for --values untrained")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--sweep", action="store_true", help="also time the batched engine on 720 episodes")
+    parser.add_argument("--hypotheses", default="paper", help="the belief's type set: paper, lattice or θ,θ,…[/λ,…]")
     args = parser.parse_args()
+    hyp = hypothesis_set(args.hypotheses)
     rules = ("costate", "value") if args.rule == "both" else (args.rule,)
+    if hyp != PAPER_HYPOTHESES:
+        if args.rule == "value" or args.sweep:
+            parser.error("--hypotheses beyond the paper's set times the costate rule's act() only (--rule costate)")
+        rules = ("costate",)
+    print(f"hypotheses: {hyp.n_beta} per car ({', '.join(hyp.beta_names)})")
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"{'rule':<8} {'measure':<38} {'value':>10}")
     for rule in rules:
-        nets, label = value_set(args.values, args.arch) if rule == "value" else costate_set(args.values)
-        time_policy(nets, 1, rule)  # warm-up (imports, allocations)
-        wall, cpu = time_policy(nets, args.episodes, rule)
+        nets, label = value_set(args.values, args.arch) if rule == "value" else costate_set(args.values, hyp)
+        time_policy(nets, 1, rule, hyp)  # warm-up (imports, allocations)
+        wall, cpu = time_policy(nets, args.episodes, rule, hyp)
         times = np.array(wall) * 1e3
         rows = [
             ("networks", label),
@@ -151,7 +168,7 @@ def main() -> int:
             ("decision time, mean [ms]", f"{times.mean():.3f}"),
             ("decision time, 99th percentile [ms]", f"{np.percentile(times, 99):.3f}"),
             ("decision CPU time, mean [ms]", f"{cpu * 1e3:.3f}"),
-            ("target, median [ms]", f"{0.3 if rule == 'costate' else 1.0:.3f}"),
+            ("target, median [ms]", f"{0.3 if rule == 'costate' and hyp == PAPER_HYPOTHESES else 1.0:.3f}"),
         ]
         if args.sweep:
             c0 = time.process_time()

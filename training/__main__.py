@@ -53,6 +53,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "training.evaluation.study",
         "H1/H2/H3, policy claims and closed loop over a dense space, per seed, with intervals",
     ),
+    "empathy-map": (
+        "training.evaluation.empathy_map",
+        "(e,e) − (ne,ne) social value over (true θ*, believed θ̄) of drivers of any type, with intervals",
+    ),
     "evaluate": (
         "training.evaluation.evaluate",
         "the paper's evaluation: sweep the interaction space, test H1/H2, write tables, report and pictures",
