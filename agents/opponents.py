@@ -16,10 +16,13 @@ from typing import Any
 
 from numpy.typing import ArrayLike
 
-from intersection_env.params import AGENTS, GameParams, paper_theta_pair
+from intersection_env import theta_draw
+from intersection_env.params import AGENTS, GameParams, parse_theta_pair
 from intersection_env.single_agent import SingleCarEnv
+from intersection_env.theta_draw import ThetaDistribution
 
 from .decision import DEFAULT_DECISION_RULE, CostateSet
+from .hypotheses import HypothesisSet, hypothesis_set
 from .policies import CompleteInformationPolicy, EmpatheticPolicy, GamePolicy, NonEmpatheticPolicy, theta_name
 from .protocols import ValueSet
 from .q_values import DEFAULT_GRID
@@ -63,6 +66,7 @@ def make_opponent(
     params: GameParams | None = None,
     decision_rule: str = DEFAULT_DECISION_RULE,
     costate_set: CostateSet | None = None,
+    hypotheses: HypothesisSet | str | None = None,
 ) -> GamePolicy:
     """A game-theoretic policy for car ``agent``.
 
@@ -75,11 +79,12 @@ def make_opponent(
     theta, other_theta : {"a", "na"} or {1, 5}
         Its own true aggressiveness and the other car's, by name or θ value; only the
         complete-information policy is told ``other_theta``, the others estimate it.
-    lam, prior, value_set, action_type, action_grid, params, decision_rule, costate_set
+    lam, prior, value_set, action_type, action_grid, params, decision_rule, costate_set, hypotheses
         As :class:`agents.policies.GamePolicy` (the default rule: the co-state networks' clip(λ̂[v]/2)).
     """
     kind = _kind(kind)
-    other_theta = theta_name(other_theta, "other_theta")
+    hyp = hypothesis_set(hypotheses)
+    other_theta = theta_name(other_theta, "other_theta", hyp)
     kwargs: dict[str, Any] = dict(
         lam=lam,
         prior=prior,
@@ -89,6 +94,7 @@ def make_opponent(
         params=params,
         decision_rule=decision_rule,
         costate_set=costate_set,
+        hypotheses=hyp,
     )
     if kind == "complete_information":
         return CompleteInformationPolicy(agent, theta, other_theta=other_theta, **kwargs)
@@ -99,8 +105,8 @@ def make_single_car_env(
     opponent: str | Any = "empathetic",
     *,
     learner: str = "car_1",
-    learner_theta: str | float = "na",
-    opponent_theta: str | float = "na",
+    learner_theta: str | float | None = None,
+    opponent_theta: str | float | None = None,
     opponent_lam: str = "ln",
     prior: str | ArrayLike = "na",
     value_set: ValueSet | None = None,
@@ -110,6 +116,8 @@ def make_single_car_env(
     render_mode: str | None = None,
     decision_rule: str = DEFAULT_DECISION_RULE,
     costate_set: CostateSet | None = None,
+    theta_distribution: ThetaDistribution | str | None = None,
+    hypotheses: HypothesisSet | str | None = None,
 ) -> SingleCarEnv:
     """A :class:`SingleCarEnv` in which ``learner`` is trained against a game-theoretic opponent.
 
@@ -120,9 +128,10 @@ def make_single_car_env(
         :class:`SingleCarEnv` unchanged (an object with ``act(obs)`` or a callable).
     learner : {"car_1", "car_2"}
         The learned car.
-    learner_theta, opponent_theta : {"a", "na"} or {1, 5}
+    learner_theta, opponent_theta : {"a", "na"} or {1, 5}, optional
         True aggressiveness of the two cars, by name or θ value: the env rewards both with these
-        (θ = 1 for "a", 5 for "na"), and a built opponent plans with its own.
+        (θ = 1 for "a", 5 for "na"), and a built opponent plans with its own. Default "na" (with a
+        ``theta_distribution``: its first pair, until the first reset draws).
     opponent_lam, prior, value_set
         The built opponent's true rationality, common prior p0 and value networks
         (default the shipped ones).
@@ -137,14 +146,35 @@ def make_single_car_env(
         Passed to the env.
     decision_rule, costate_set
         The built opponent's decision rule and co-state networks (:class:`agents.policies.GamePolicy`).
+    theta_distribution : ThetaDistribution, name or sequence of θ pairs, optional
+        Draw both cars' true θ per episode (:class:`SingleCarEnv`); a built opponent is re-typed at every reset and
+        believes over ``hypotheses``, default the distribution's types × {n, ln} (so a finite distribution is
+        needed; "lattice": the θ-conditioned co-state network). ``learner_theta`` / ``opponent_theta`` are then the
+        types until the first reset.
+    hypotheses : HypothesisSet or str, optional
+        The built opponent's type set (default the paper's, or the distribution's types).
     """
-    learner_theta = theta_name(learner_theta, "learner_theta")
-    opponent_theta = theta_name(opponent_theta, "opponent_theta")
+    dist = theta_draw.theta_distribution(theta_distribution)
+    if dist is not None and hypotheses is None and isinstance(opponent, str):
+        if dist.pairs is None:
+            raise ValueError(
+                "a game-theoretic opponent needs a finite theta_distribution (its types are the opponent's "
+                "hypotheses), such as 'lattice'; or pass hypotheses= holding every type it draws"
+            )
+        hypotheses = HypothesisSet(dist.types)
+    hyp = hypothesis_set(hypotheses)
+    first = ("na", "na") if dist is None or dist.pairs is None else tuple(float(v) for v in dist.values[0])
+    if learner_theta is None:
+        learner_theta = first[0] if learner == "car_1" else first[1]
+    if opponent_theta is None:
+        opponent_theta = first[1] if learner == "car_1" else first[0]
+    learner_theta = theta_name(learner_theta, "learner_theta", hyp)
+    opponent_theta = theta_name(opponent_theta, "opponent_theta", hyp)
     if learner not in AGENTS:
         raise ValueError(f"unknown learner {learner!r}; accepted: {', '.join(AGENTS)}")
     other = AGENTS[1 - AGENTS.index(learner)]
-    by_car = {learner: learner_theta, other: opponent_theta}
-    _, theta = paper_theta_pair((by_car[AGENTS[0]], by_car[AGENTS[1]]))  # (θ1, θ2) in car order
+    by_car = {learner: hyp.thetas[hyp.theta_index(learner_theta)], other: hyp.thetas[hyp.theta_index(opponent_theta)]}
+    _, theta = parse_theta_pair((by_car[AGENTS[0]], by_car[AGENTS[1]]))  # (θ1, θ2) in car order
     grid = DEFAULT_GRID if action_grid is None else action_grid
     if isinstance(opponent, str):
         opponent = make_opponent(
@@ -160,6 +190,7 @@ def make_single_car_env(
             params=params,
             decision_rule=decision_rule,
             costate_set=costate_set,
+            hypotheses=hyp,
         )
     env_kwargs: dict[str, Any] = dict(
         theta=theta,
@@ -172,4 +203,4 @@ def make_single_car_env(
         params = opponent.params  # the game the opponent's values were computed for
     if params is not None:
         env_kwargs["params"] = params
-    return SingleCarEnv(opponent, learner=learner, **env_kwargs)
+    return SingleCarEnv(opponent, learner=learner, theta_distribution=dist, **env_kwargs)

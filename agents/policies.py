@@ -352,6 +352,24 @@ class GamePolicy:
         for the paper's): Q (T², 2, A) under ``"value"``, λ̂ᵢ[vᵢ] (T², 2) under ``"costate"``."""
         return None if self._q is None else self._q.copy()
 
+    def retype(self, theta: str | float, other_theta: str | float | None = None) -> None:
+        """Make this car of type ``theta`` (a θ of the hypothesis set, by name or value) from a new episode on, keeping
+        its λ; a complete-information policy is also told the other's ``other_theta``, the others ignore it.
+
+        What :class:`intersection_env.single_agent.SingleCarEnv` calls when it draws the types per episode."""
+        hyp = self.hypotheses
+        name = theta_name(theta, hypotheses=hyp)
+        other = (
+            None
+            if other_theta is None or self.mode != "complete"
+            else hyp.theta_index(theta_name(other_theta, "other_theta", hyp))
+        )
+        with self._exclusive():
+            self.theta, self.own_beta = name, hyp.beta_index(name, self.lam)
+            if other is not None:
+                self._other_theta = other
+            self._clear()
+
     # ------------------------------------------------------------------- act
     def _parse(self, observation: ArrayLike) -> tuple[NDArray[np.float64], int, NDArray[np.float64], float]:
         """(x (4,), step k, previous actions (2,) in car order, observed t) of an observation, or an error."""

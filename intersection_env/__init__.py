@@ -21,6 +21,7 @@ from .rewards import (
     terminal_reward_gradient,
 )
 from .single_agent import SingleCarEnv
+from .theta_draw import ThetaDistribution, theta_distribution
 from .vector import VectorIntersectionEnv
 
 __all__ = [
@@ -32,6 +33,7 @@ __all__ = [
     "GameParams",
     "IntersectionParallelEnv",
     "SingleCarEnv",
+    "ThetaDistribution",
     "VectorIntersectionEnv",
     "car_distance",
     "collision_gradient",
@@ -46,6 +48,7 @@ __all__ = [
     "state_view",
     "terminal_reward",
     "terminal_reward_gradient",
+    "theta_distribution",
     "theta_pair",
     "theta_pair_name",
     "transition",

@@ -85,6 +85,11 @@ class SingleCarEnv(gymnasium.Env):
         Which car is learned (``"car_1"`` drives along d1).
     render_mode : {None, "rgb_array", "human"}
         Passed to the parallel env.
+    theta_distribution : ThetaDistribution, name or sequence of θ pairs, optional
+        Domain randomisation: every :meth:`reset` without an ``options["theta"]`` draws both cars' true θ from
+        it (:func:`intersection_env.theta_draw.theta_distribution`; "lattice", "uniform", …) with this env's
+        generator, so ``reset(seed=...)`` fixes them; the opponent's ``retype(own θ, learner's θ)`` is called
+        when it has one (the game-theoretic policies do), and ``info["theta"]`` is (θ1, θ2).
     **env_kwargs
         Passed to :func:`intersection_env.parallel_env` (e.g. ``theta``, ``action_type``).
         Instead, a ready parallel env may be given as ``env=``.
@@ -105,8 +110,11 @@ class SingleCarEnv(gymnasium.Env):
         *,
         render_mode: str | None = None,
         env: Any = None,
+        theta_distribution: Any = None,
         **env_kwargs: Any,
     ) -> None:
+        self.theta_distribution = _theta_distribution(theta_distribution)
+        """Per-episode draw of the true θ pair, or None (the env's fixed θ)."""
         if hasattr(opponent, "act") and callable(opponent.act):
             self._opponent_act: Callable[[NDArray[np.float32]], Any] = opponent.act
         elif callable(opponent):
@@ -166,6 +174,14 @@ class SingleCarEnv(gymnasium.Env):
             The learner's reset info (a fresh dict).
         """
         super().reset(seed=seed)
+        drawn = None
+        if self.theta_distribution is not None and not (options and "theta" in options):
+            drawn = tuple(float(v) for v in self.theta_distribution.sample(self.np_random))
+            options = {**(options or {}), "theta": drawn}
+            retype = getattr(self.opponent, "retype", None)
+            if callable(retype):
+                mine, theirs = (drawn[1], drawn[0]) if self.learner == "car_1" else drawn
+                retype(mine, theirs)
         observations, infos = self.base_env.reset(seed=seed, options=options)
         if self._opponent_reset is not None:
             if self._opponent_reset_takes_seed:
@@ -173,7 +189,10 @@ class SingleCarEnv(gymnasium.Env):
             else:
                 self._opponent_reset()
         self._opponent_obs = observations[self.other]
-        return observations[self.learner], dict(infos.get(self.learner, {}))
+        info = dict(infos.get(self.learner, {}))
+        if drawn is not None:
+            info["theta"] = drawn
+        return observations[self.learner], info
 
     def step(self, action: Any) -> tuple[NDArray[np.float32], float, bool, bool, dict[str, Any]]:
         """Advance both cars by one step: the learner with ``action``, the opponent with its policy.
@@ -219,6 +238,12 @@ class SingleCarEnv(gymnasium.Env):
     def close(self) -> None:
         """Close the parallel env."""
         self.base_env.close()
+
+
+def _theta_distribution(spec: Any) -> Any:
+    from .theta_draw import theta_distribution  # the module imports params only; here to keep the import light
+
+    return theta_distribution(spec)
 
 
 def _accepts_seed(fn: Callable[..., Any]) -> bool:

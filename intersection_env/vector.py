@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from . import theta_draw
 from .environment import IntersectionParallelEnv, check_theta
 from .game import OBS_INDEX, check_reward_mode, step_rows
 from .params import ACTION_TYPES, AGENTS, DEFAULT_PARAMS, GameParams
@@ -199,6 +200,11 @@ class _Recycled:
         return slots[-1]
 
 
+def _theta_generator(seed: int) -> np.random.Generator:
+    """The generator of the per-episode θ draws of games seeded with ``seed`` (a stream of its own)."""
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(seed), 0x7468657461])))
+
+
 class VectorIntersectionEnv:
     """``num_envs`` games of the PettingZoo env stepped together, with same-step auto-reset.
 
@@ -222,6 +228,11 @@ class VectorIntersectionEnv:
         Seed of the first ``reset()`` that is given none (see :func:`game_seed`).
     action_grid : sequence of accelerations, optional
         Discrete actions' accelerations (default the env's grid); only with ``action_type="discrete"``.
+    theta_distribution : ThetaDistribution, name or sequence of θ pairs, optional
+        Domain randomisation: every episode of every game draws its true (θ1, θ2) from it
+        (:func:`intersection_env.theta_draw.theta_distribution`) with a generator seeded with the games'
+        seed, so ``reset(seed=...)`` fixes them; ``episode_theta`` holds each game's current pair. Without it
+        every game has ``theta``.
 
     Attributes: ``num_envs``, ``num_agents`` (2), ``agents`` (:data:`AGENTS`), ``observation_dim`` (7),
     ``action_grid`` ((A,) float64, None for continuous actions), ``params``, ``theta`` ((2,) float64) and
@@ -244,6 +255,7 @@ class VectorIntersectionEnv:
         x0: ArrayLike | None = None,
         seed: int | None = None,
         action_grid: ArrayLike | None = None,
+        theta_distribution: Any = None,
     ) -> None:
         if (
             isinstance(num_envs, bool)
@@ -274,6 +286,9 @@ class VectorIntersectionEnv:
         self._x0_bounds = (template.initial_position_bound, template.initial_speed_bound)
         self._x0 = None if x0 is None else self._check_x0(x0, "x0")
         self._seed = check_seed(seed)
+        self.theta_distribution = theta_draw.theta_distribution(theta_distribution)
+        self._theta_rng: np.random.Generator | None = None
+        self._theta_rows: NDArray[np.float64] | None = None  # (N, 2) per-game θ of this episode (distribution)
         self._n_steps = params.n_steps
         self._streams: ArrayStreams | GeneratorStreams | None = None  # the games' generators
         # (7, N) global states (d1, v1, d2, v2, t, u1_prev, u2_prev), updated in place by every step
@@ -297,6 +312,16 @@ class VectorIntersectionEnv:
         array = np.array(pair)
         array.setflags(write=False)
         self._theta, self._theta_array = pair, array
+        if getattr(self, "theta_distribution", None) is not None:  # a fixed θ replaces the per-episode draw
+            self.theta_distribution, self._theta_rows = None, None
+
+    @property
+    def episode_theta(self) -> NDArray[np.float64]:
+        """(N, 2) float64 true (θ1, θ2) of each game's current episode (a copy): the draws of ``theta_distribution``,
+        else ``theta`` in every row."""
+        if self._theta_rows is None:
+            return np.tile(self._theta_array, (self.num_envs, 1))
+        return self._theta_rows.copy()
 
     @property
     def reward_mode(self) -> str:
@@ -342,9 +367,11 @@ class VectorIntersectionEnv:
         # --- validated: from here on nothing can fail
         if seed is not None:
             self._streams = game_streams(seed, self.num_envs)
+            self._theta_rng = _theta_generator(seed)
         elif self._streams is None:
             fresh = self._seed if self._seed is not None else int(np.random.SeedSequence().entropy)
             self._streams = game_streams(fresh, self.num_envs)
+            self._theta_rng = _theta_generator(fresh)
         n = self.num_envs
         if self._g is None:
             self._g, self._g32 = np.empty((7, n)), np.empty((7, n), dtype=np.float32)
@@ -353,6 +380,7 @@ class VectorIntersectionEnv:
         else:
             self._g[:4] = np.broadcast_to(x0, (n, 4)).T
             self._g[4:] = 0.0
+            self._draw_theta(None)
         self._k[:] = 0
         infos = {
             "applied_action": np.zeros((n, 2)),
@@ -391,7 +419,9 @@ class VectorIntersectionEnv:
         last = bool(ended[0]) if ended.all() or not ended.any() else ended
         rewards, effort, terminal = (out.array(name, (n, 2)) for name in ("rewards", "effort", "terminal"))
         collision, contact, distance = (out.array(name, (n,)) for name in ("collision", "contact", "distance"))
+        per_game = self._theta_rows
         for rows in self._chunks:  # the core on slices of the games: small temporaries that stay in cache
+            theta = self._theta if per_game is None else (per_game[rows, 0], per_game[rows, 1])
             (nd1, nv1, nd2, nv2), (e1, e2), coll, (t1, t2), (r1, r2) = step_rows(
                 g[0, rows],
                 g[1, rows],
@@ -399,7 +429,7 @@ class VectorIntersectionEnv:
                 g[3, rows],
                 u[rows, 0],
                 u[rows, 1],
-                self._theta,
+                theta,
                 p,
                 last if last is True or last is False else last[rows],
                 self.reward_mode,
@@ -492,6 +522,19 @@ class VectorIntersectionEnv:
             g[:4], g[4:] = states, 0.0
         else:
             g[:4, games], g[4:, games] = states, 0.0
+        self._draw_theta(games)
+
+    def _draw_theta(self, games: NDArray[np.int64] | None) -> None:
+        """Draw the next episode's θ of ``games`` (None: all) from the distribution, if there is one."""
+        dist = self.theta_distribution
+        if dist is None:
+            return
+        if self._theta_rows is None:
+            self._theta_rows = np.empty((self.num_envs, 2))
+        if games is None:
+            self._theta_rows[:] = dist.sample(self._theta_rng, self.num_envs)
+        else:
+            self._theta_rows[games] = dist.sample(self._theta_rng, len(games))
 
     def _observe(self, name: str) -> NDArray[np.float32]:
         """(N, 2, 7) float32: ``game.observation_from_state`` of every game's global state (a recycled ``name``)."""
