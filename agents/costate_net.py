@@ -431,6 +431,10 @@ CONDITIONED_FILE = "conditioned.pt"
 """File name of a θ-conditioned co-state network in a network directory (beside the per-pair ``<theta>.pt``)."""
 
 
+_BLOCK = 16  # rows per matmul of a small batch: 16 x 128 x 128 is the largest product OpenBLAS keeps on one thread
+_SMALL_ROWS = 1024  # above this, one matmul of all rows (its threads pay off)
+
+
 class ConditionedCostateSet:
     """The θ-conditioned co-state network as the agents' ``CostateSet`` of any θ pairs, float64 numpy.
 
@@ -459,10 +463,13 @@ class ConditionedCostateSet:
         self.thetas = np.array([p for _, p in parsed], dtype=np.float64)  # (P, 2)
         self.params: GameParams = network.params
         self.metadata = dict(metadata or {})
-        with torch.no_grad():
-            self.weights = [w.double().numpy()[None] for w in network.weights]
-            self.biases = [b.double().numpy()[None] for b in network.biases]
-            self.buffers = {k: v.double().numpy()[None] for k, v in network.named_buffers()}
+        with torch.no_grad():  # float32, as trained: numpy's float32 tanh and matmul are 2-4x its float64 ones
+            self.weights = [w.float().numpy()[None] for w in network.weights]
+            self.biases = [b.float().numpy()[None] for b in network.biases]
+            self.buffers = {k: v.float().numpy()[None] for k, v in network.named_buffers()}
+
+    pools_pairs = True
+    """Every θ pair's rows share one matmul: one state is not sent twice (:func:`~agents.policies.costate_table`)."""
 
     def __len__(self) -> int:
         return len(self.theta_pairs)
@@ -475,18 +482,27 @@ class ConditionedCostateSet:
         """(λ̂1[v1], λ̂2[v2]) under every θ pair: x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2)."""
         x, t = stacked_inputs(x, t, self.theta_pairs)
         p, n = t.shape
-        theta = np.broadcast_to(self.thetas[:, None, :], (p, n, 2)).reshape(1, p * n, 2)
+        rows = p * n
+        theta = np.broadcast_to(self.thetas[:, None, :], (p, n, 2)).reshape(rows, 2).astype(np.float32)
+        x, t = x.reshape(rows, 4).astype(np.float32), t.reshape(rows).astype(np.float32)
+        # a decision's few rows as blocks of _BLOCK (one matmul each): OpenBLAS multiplies a block that small on one
+        # thread, where a single matmul of them all would wake its threads (milliseconds on a busy machine)
+        blocks = 1 if rows > _SMALL_ROWS else -(-rows // _BLOCK)
+        size = -(-rows // blocks)
+        pad = blocks * size - rows
+        if pad:
+            x, t, theta = (np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]) for a in (x, t, theta))
         out = costate_forward(
             self.weights,
             self.biases,
             self.buffers,
-            x.reshape(1, p * n, 4),
-            t.reshape(1, p * n),
+            x.reshape(blocks, size, 4),
+            t.reshape(blocks, size),
             CostateNumpyOps,
             self.params,
-            theta=theta,
+            theta=theta.reshape(blocks, size, 2),
         )
-        return out.reshape(p, n, 2)
+        return out.reshape(blocks * size, 2)[:rows].reshape(p, n, 2).astype(np.float64)
 
 
 def load_conditioned_costate_model(

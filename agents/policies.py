@@ -124,7 +124,9 @@ def costate_table(costate_set: CostateSet, x: NDArray[np.float64], t: float | ND
     """λ̂ᵢ[vᵢ] of both cars under every θ pair of ``costate_set`` at states x (N, 4) [m, m/s] and times t [s]:
     (N, P, 2), θ pairs in the set's order (one call)."""
     n, p = x.shape[0], len(costate_set.theta_pairs)
-    m = max(n, 2)  # one state twice: BLAS multiplies a single row with another kernel, whose last bits differ
+    # one state twice: BLAS multiplies a single row with another kernel, whose last bits differ (not for a set whose
+    # pairs share one matmul)
+    m = n if getattr(costate_set, "pools_pairs", False) else max(n, 2)
     xs, ts = np.empty((p, m, 4)), np.empty((p, m))
     xs[:] = x
     ts[:] = t

@@ -67,7 +67,7 @@ def test_the_set_is_the_torch_network_per_pair_in_the_order_given_and_round_trip
         with torch.no_grad():
             th = torch.tensor(theta_pair(name), dtype=torch.float64).expand(20, 2)
             ref = net(torch.as_tensor(x), torch.as_tensor(t), th).numpy()
-        np.testing.assert_allclose(out[k], ref, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(out[k], ref, rtol=1e-5, atol=1e-5)  # the set evaluates in float32, as trained
     net.float().save(tmp_path / "conditioned.pt", {"note": "test"})
     again = load_conditioned_costate_model(tmp_path, ["2,3"])
     assert again.theta_pairs == ("2_3",) and again.metadata["note"] == "test"
