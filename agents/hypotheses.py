@@ -19,6 +19,7 @@ rationalities per car, B = T·L hypotheses ``b = θ_index·L + λ_index``, a joi
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -242,30 +243,11 @@ class HypothesisSet:
 
     def theta_index(self, theta: str | float) -> int:
         """Index of one car's θ given by name (``"a"``, ``"3"``) or value (1, 3.0); ValueError if not in the set."""
-        if isinstance(theta, str) and theta in self.theta_names:
-            return self.theta_names.index(theta)
-        try:
-            value = _theta_value(THETA_VALUES.get(theta, theta) if isinstance(theta, str) else theta)
-        except (TypeError, ValueError):
-            value = None
-        if value not in self.thetas:
-            raise ValueError(
-                f"unknown theta {theta!r}; accepted: {', '.join(self.theta_names)} "
-                f"(θ values {', '.join(f'{v:g}' for v in self.thetas)})"
-            )
-        return self.thetas.index(value)
+        return _index(theta, "theta", self.theta_names, self.thetas, lambda v: _theta_value(THETA_VALUES.get(v, v)))
 
     def lambda_index(self, lam: str | float) -> int:
         """Index of a rationality given by name (``"n"``, ``"ln"``) or value; ValueError if not in the set."""
-        if isinstance(lam, str) and lam in self.lambda_names:
-            return self.lambda_names.index(lam)
-        try:
-            value = float(LAMBDA_VALUES.get(lam, lam) if isinstance(lam, str) else lam)
-        except (TypeError, ValueError):
-            value = None
-        if value not in self.lambdas:
-            raise ValueError(f"unknown lambda {lam!r}; accepted: {', '.join(self.lambda_names)}")
-        return self.lambdas.index(value)
+        return _index(lam, "lambda", self.lambda_names, self.lambdas, lambda v: float(LAMBDA_VALUES.get(v, v)))
 
     def beta_index(self, theta: str | float, lam: str | float = "ln") -> int:
         """Index b of one car's hypothesis (θ, λ)."""
@@ -303,6 +285,20 @@ class HypothesisSet:
             shown = ", ".join(self.prior_names()[:6]) + (", …" if len(self.prior_names()) > 6 else "")
             raise ValueError(f"unknown prior {spec!r}; accepted: {shown} or a {b}x{b} non-negative table")
         return check_prior(spec, b)
+
+
+def _index(value: Any, what: str, names: tuple[str, ...], values: tuple[float, ...], parse: Any) -> int:
+    """Position of ``value`` (a name of ``names`` or a number ``parse`` reads) in ``values``, or a ValueError."""
+    if isinstance(value, str) and value in names:
+        return names.index(value)
+    try:
+        number = parse(value)
+    except (TypeError, ValueError):
+        number = None
+    if number not in values:
+        shown = ", ".join(f"{v:g}" for v in values)
+        raise ValueError(f"unknown {what} {value!r}; accepted: {', '.join(names)} (values {shown})")
+    return values.index(number)
 
 
 def _peaked(n: int, at: int) -> NDArray[np.float64]:
