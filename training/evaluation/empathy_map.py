@@ -49,7 +49,9 @@ class MapConfig:
 
     types: tuple[float, ...] = cli.option((1.0, 2.0, 3.0, 4.0, 5.0), "θ values of the true and believed types")
     d_values: tuple[float, ...] = cli.option(
-        (15.0, 16.0, 17.0, 18.0, 19.0, 20.0), "initial positions [m]; the x0 grid is their square"
+        tuple(15.0 + 0.5 * k for k in range(11)),
+        "initial positions [m]; the x0 grid is their square",
+        shown="15 15.5 … 20",
     )
     speed: float = cli.option(18.0, "initial speed of both cars [m/s]")
     network_seed: int = cli.option(0, "training seed of the shipped θ-conditioned co-state network")
