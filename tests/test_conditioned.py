@@ -149,3 +149,16 @@ def test_costate_play_is_the_rollout_engine_with_complete_information():
     np.testing.assert_allclose(states, batch.states, rtol=0, atol=1e-6)
     np.testing.assert_allclose(returns["sampled"], batch.values, rtol=1e-8, atol=1e-6)
     np.testing.assert_allclose(returns["integrated"], batch.values_integrated, rtol=1e-8, atol=1e-6)
+
+
+def test_three_shipped_seeds_of_the_conditioned_network_load_and_differ():
+    """Seeds 0, 1, 2 ship (agents/costate_models[/seedK]/conditioned.pt); each is its own training run."""
+    x = np.array([[[17.0, 18.0, 18.0, 18.0]]])
+    t = np.zeros((1, 1))
+    outs = []
+    for seed in (0, 1, 2):
+        cs = load_conditioned_costate_model(theta_pairs=["2_3"], seed=seed)
+        assert cs.metadata["train_config"]["seed"] == seed
+        outs.append(cs.costates(x, t)[0, 0])
+    assert not np.allclose(outs[0], outs[1]) and not np.allclose(outs[1], outs[2])
+    np.testing.assert_allclose(outs[0], outs[1], rtol=0.5)  # the same function, learned three times

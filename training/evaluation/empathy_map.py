@@ -59,8 +59,7 @@ class MapConfig:
     n_boot: int = cli.option(2000, "bootstrap resamples per cell")
 
     def __post_init__(self) -> None:
-        HypothesisSet(self.types)  # validates the types
-        object.__setattr__(self, "types", HypothesisSet(self.types).thetas)
+        object.__setattr__(self, "types", HypothesisSet(self.types).thetas)  # validated, sorted
         d = np.asarray(self.d_values, dtype=np.float64)
         if d.ndim != 1 or d.size == 0 or not np.isfinite(d).all():
             raise ValueError(f"d_values must be one or more finite positions [m] (got {self.d_values!r})")
