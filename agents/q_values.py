@@ -84,7 +84,7 @@ def pair_order(
     names = tuple(value_set.theta_pairs)
     missing = [p for p in (pairs if needed is None else needed) if p not in names]
     if missing:
-        shown = ", ".join(missing[:8]) + (", …" if len(missing) > 8 else "")
+        shown = ", ".join(repr(p) for p in missing[:8]) + (", …" if len(missing) > 8 else "")
         raise ValueError(
             f"value set lacks theta pair(s) {shown}; beliefs need all {len(pairs)} pairs of the hypothesis set, "
             "complete-information play only the true pairs (the θ-conditioned co-state network has every pair)"
