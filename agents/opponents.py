@@ -155,13 +155,14 @@ def make_single_car_env(
         The built opponent's type set (default the paper's, or the distribution's types).
     """
     dist = theta_draw.theta_distribution(theta_distribution)
-    if dist is not None and hypotheses is None and isinstance(opponent, str):
-        if dist.pairs is None:
+    if dist is not None and hypotheses is None:
+        if dist.pairs is not None:  # the types it draws (the built opponent's hypotheses)
+            hypotheses = HypothesisSet(dist.types)
+        elif isinstance(opponent, str):
             raise ValueError(
                 "a game-theoretic opponent needs a finite theta_distribution (its types are the opponent's "
                 "hypotheses), such as 'lattice'; or pass hypotheses= holding every type it draws"
             )
-        hypotheses = HypothesisSet(dist.types)
     hyp = hypothesis_set(hypotheses)
     first = ("na", "na") if dist is None or dist.pairs is None else tuple(float(v) for v in dist.values[0])
     if learner_theta is None:

@@ -99,3 +99,9 @@ def test_a_continuous_distribution_needs_hypotheses_for_a_game_opponent():
     with pytest.raises(ValueError, match="finite theta_distribution"):
         make_single_car_env("empathetic", theta_distribution="uniform")
     assert THETA_DISTRIBUTIONS["paper"].types == (1.0, 5.0)
+    # any opponent object takes any distribution: its first pair need not have the paper's names
+    env = make_single_car_env(lambda obs: np.array([0.0], np.float32), theta_distribution=["2_3", "4_1"])
+    _, info = env.reset(seed=3)
+    assert info["theta"] in ((2.0, 3.0), (4.0, 1.0)) and env.base_env.theta == info["theta"]
+    env = make_single_car_env(lambda obs: np.array([0.0], np.float32), theta_distribution="uniform")
+    assert 1.0 <= env.reset(seed=0)[1]["theta"][0] <= 5.0
