@@ -19,6 +19,7 @@ import gymnasium
 import numpy as np
 from numpy.typing import NDArray
 
+from . import theta_draw
 from .environment import parallel_env
 
 __all__ = ["SingleCarEnv"]
@@ -113,7 +114,7 @@ class SingleCarEnv(gymnasium.Env):
         theta_distribution: Any = None,
         **env_kwargs: Any,
     ) -> None:
-        self.theta_distribution = _theta_distribution(theta_distribution)
+        self.theta_distribution = theta_draw.theta_distribution(theta_distribution)
         """Per-episode draw of the true θ pair, or None (the env's fixed θ)."""
         if hasattr(opponent, "act") and callable(opponent.act):
             self._opponent_act: Callable[[NDArray[np.float32]], Any] = opponent.act
@@ -238,12 +239,6 @@ class SingleCarEnv(gymnasium.Env):
     def close(self) -> None:
         """Close the parallel env."""
         self.base_env.close()
-
-
-def _theta_distribution(spec: Any) -> Any:
-    from .theta_draw import theta_distribution  # the module imports params only; here to keep the import light
-
-    return theta_distribution(spec)
 
 
 def _accepts_seed(fn: Callable[..., Any]) -> bool:
