@@ -36,13 +36,12 @@ from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
 from agents.atomic import atomic_write
-from agents.value_net.architecture import NumpyOps, TorchOps, input_features, stacked_inputs
+from agents.value_net.architecture import NumpyOps, TorchOps, conditioned_features, input_features, stacked_inputs
 from agents.value_net.io import read_model_file, shipped_seed_dir, weights_digest
 from intersection_env.game import free_costate_core
 from intersection_env.params import (
     DEFAULT_PARAMS,
     THETA_PAIRS,
-    THETA_RANGE,
     GameParams,
     paper_theta_pair,
     parse_theta_pair,
@@ -72,9 +71,6 @@ SWITCH_GAIN = 5.0
 """The branch weight is w = σ(5ℓ): the branch the logit favours, taken more decisively than the cross-entropy
 fit of ℓ alone would (the equilibrium jumps between the branches; closed loop of the mixed pairs within 5 %
 at 89–94 % of test x0 with σ(ℓ), 94–97 % with σ(5ℓ))."""
-THETA_CENTRE = 0.5 * (THETA_RANGE[0] + THETA_RANGE[1])
-THETA_HALF = 0.5 * (THETA_RANGE[1] - THETA_RANGE[0])
-"""A θ-conditioned network's θ inputs are (θ − THETA_CENTRE)/THETA_HALF, in [−1, 1] over the accepted range."""
 _MAX_WIDTH = 1024
 """Largest hidden width / depth a file may declare (sizes read from files are bounded)."""
 _MAX_DEPTH = 16
@@ -101,11 +97,7 @@ def costate_forward(weights, biases, buf, x, t, ops, params: GameParams, heads: 
     (P, N, 2), for θ-conditioned networks: each point's (θ1, θ2), which set its zone entries and are two more
     inputs, (θ − 3)/2.
     """
-    if theta is None:
-        h = input_features(x, t, buf, ops)
-    else:
-        entry = params.crossing - theta * (0.5 * params.car_width)  # GameParams.zone_entry per point
-        h = ops.concat([input_features(x, t, {**buf, "zone_entry": entry}, ops), (theta - THETA_CENTRE) / THETA_HALF])
+    h = input_features(x, t, buf, ops) if theta is None else conditioned_features(x, t, buf, ops, theta, params)
     n_layers = len(weights)
     for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
         h = h @ w + b

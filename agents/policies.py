@@ -83,21 +83,24 @@ __all__ = [
 _F32_REL = 2.0**-21
 """Relative tolerance of an observation's t against k·dt: 8 float32 ulps (float32 rounds t by ≤ 2^-24·t)."""
 
-_default_value_set: ValueSet | None = None
+_default_value_sets: dict[tuple[str, ...] | None, ValueSet] = {}
 
 
-def default_value_set() -> ValueSet:
-    """The shipped value networks (``agents.value_net.load_value_models()``), loaded once on first use."""
-    global _default_value_set
-    if _default_value_set is None:
-        try:
-            from .value_net import load_value_models  # lazy: torch and the weights only when needed
+def default_value_set(theta_pairs: tuple[str, ...] | None = None) -> ValueSet:
+    """The shipped value networks, loaded once on first use: the per-pair networks of the paper's four pairs
+    (``agents.value_net.load_value_models()``) when ``theta_pairs`` is among them (default), else the θ-conditioned
+    network as a set of ``theta_pairs`` (``agents.value_net.load_conditioned_value_model``)."""
+    key = None if theta_pairs is None or set(theta_pairs) <= set(THETA_PAIRS) else tuple(theta_pairs)
+    if key not in _default_value_sets:
+        try:  # lazy: torch and the weights only when needed
+            from .value_net import load_conditioned_value_model, load_value_models
         except ImportError as err:
             raise ValueError(
                 f"no value_set given and the shipped value models are not available ({err}); pass value_set="
             ) from err
-        _default_value_set = load_value_models()
-    return _default_value_set
+        found = load_value_models() if key is None else load_conditioned_value_model(theta_pairs=key)
+        _default_value_sets[key] = found
+    return _default_value_sets[key]
 
 
 _default_costate_sets: dict[tuple[str, ...] | None, CostateSet] = {}
@@ -273,7 +276,7 @@ class GamePolicy:
         self._busy = threading.Lock()  # held during act()/reset(): concurrent use is refused, never interleaved
         self.decision_rule = check_decision_rule(decision_rule)
         if self.decision_rule == "value":
-            self.value_set = default_value_set() if value_set is None else value_set
+            self.value_set = default_value_set(hyp.theta_pairs) if value_set is None else value_set
             self.costate_set = None
             source: Any = self.value_set
         else:

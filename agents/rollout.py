@@ -246,7 +246,7 @@ def run_scenarios(
         raise ValueError(f"unknown action_type {action_type!r}; accepted: {', '.join(ACTION_TYPES)}")
     continuous = rule == "costate" and action_type == "continuous"
     if rule == "value":
-        vs = default_value_set() if value_set is None else value_set
+        vs = default_value_set(hyp.theta_pairs) if value_set is None else value_set
         source: Any = vs
     else:
         cs = default_costate_set(hyp.theta_pairs) if costate_set is None else costate_set

@@ -32,9 +32,13 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "training.value_nets.conditioned",
         "train the θ-conditioned co-state network (every θ pair) on the lattice data set",
     ),
+    "train-conditioned-value": (
+        "training.value_nets.conditioned_value",
+        "train the θ-conditioned value network (every θ pair) on the lattice data set",
+    ),
     "conditioned-report": (
         "training.value_nets.conditioned",
-        "accuracy of the θ-conditioned co-state network per θ pair, held-out pairs, against the per-pair networks",
+        "accuracy of the θ-conditioned co-state (or --kind value) network per θ pair, against the per-pair ones",
     ),
     "value-report": ("training.value_nets.accuracy", "accuracy of the value networks on the test split"),
     "closed-loop": (

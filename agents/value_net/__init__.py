@@ -23,7 +23,8 @@ equilibrium branch (b = 1: car 1 reaches the zone first, b = 2: car 2 first)::
   read with the cars swapped.
 
 Files and the numpy-callable model of one θ pair: :mod:`agents.value_net.io`; all θ pairs in one batched call:
-:mod:`agents.value_net.value_set`.
+:mod:`agents.value_net.value_set`; one network for every θ pair, θ as two more inputs:
+:mod:`agents.value_net.conditioned`.
 """
 
 from agents.value_net.architecture import (
@@ -37,6 +38,13 @@ from agents.value_net.architecture import (
     ValueNetwork,
     model_buffers,
     stacked_forward,
+)
+from agents.value_net.conditioned import (
+    CONDITIONED_VALUE_FILE,
+    ConditionedValueSet,
+    load_conditioned_value_model,
+    load_conditioned_value_network,
+    save_conditioned_value_network,
 )
 from agents.value_net.io import (
     FORMAT_NAME,
@@ -53,12 +61,14 @@ from agents.value_net.value_set import ModelStack, ValueModelSet, load_value_mod
 
 __all__ = [
     "ARCH_PRESETS",
+    "CONDITIONED_VALUE_FILE",
     "FIXED_ARCH",
     "FORMAT_NAME",
     "FORMAT_VERSION",
     "MODEL_DIR",
     "SOFTPLUS_FLOOR",
     "ArchConfig",
+    "ConditionedValueSet",
     "ModelStack",
     "Normalisation",
     "NumpyOps",
@@ -66,10 +76,13 @@ __all__ = [
     "ValueModel",
     "ValueModelSet",
     "ValueNetwork",
+    "load_conditioned_value_model",
+    "load_conditioned_value_network",
     "load_value_model",
     "load_value_models",
     "model_buffers",
     "model_path",
+    "save_conditioned_value_network",
     "seed_model_dir",
     "stacked_forward",
     "swap_twin",

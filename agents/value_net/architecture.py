@@ -19,17 +19,20 @@ from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
 from intersection_env.game import SWAP, free_value_core
-from intersection_env.params import DEFAULT_PARAMS, GameParams
+from intersection_env.params import DEFAULT_PARAMS, THETA_RANGE, GameParams
 
 __all__ = [
     "ARCH_PRESETS",
     "FIXED_ARCH",
     "SOFTPLUS_FLOOR",
+    "THETA_CENTRE",
+    "THETA_HALF",
     "ArchConfig",
     "Normalisation",
     "NumpyOps",
     "TorchOps",
     "ValueNetwork",
+    "conditioned_features",
     "input_features",
     "model_buffers",
     "stacked_forward",
@@ -404,8 +407,30 @@ def input_features(x, t, buf, ops):
     return ops.concat(parts)
 
 
+THETA_CENTRE = 0.5 * (THETA_RANGE[0] + THETA_RANGE[1])
+THETA_HALF = 0.5 * (THETA_RANGE[1] - THETA_RANGE[0])
+"""A θ-conditioned network's θ inputs are (θ − THETA_CENTRE)/THETA_HALF, in [−1, 1] over the accepted range."""
+
+
+def conditioned_features(x, t, buf, ops, theta, params: GameParams):
+    """The MLP input of θ-conditioned networks: :func:`input_features` with each point's zone entries, then its
+    (θ − 3)/2; x (P, N, 4), t (P, N), theta (P, N, 2) -> (P, N, 13)."""
+    entry = params.crossing - theta * (0.5 * params.car_width)  # GameParams.zone_entry per point
+    return ops.concat([input_features(x, t, {**buf, "zone_entry": entry}, ops), (theta - THETA_CENTRE) / THETA_HALF])
+
+
 def stacked_forward(
-    weights, biases, buf, x, t, arch: ArchConfig, ops, params: GameParams, heads: bool = False, mirror_mask=None
+    weights,
+    biases,
+    buf,
+    x,
+    t,
+    arch: ArchConfig,
+    ops,
+    params: GameParams,
+    heads: bool = False,
+    mirror_mask=None,
+    theta=None,
 ):
     """Values of P stacked models, written once for torch (``ops=TorchOps``) and numpy (``NumpyOps``).
 
@@ -416,17 +441,21 @@ def stacked_forward(
     values are :func:`intersection_env.game.free_value` to the last bit. ``arch.swapped`` is the caller's
     to apply (swap the states in and the outputs back). ``mirror_mask`` (P,) bool, with ``arch.mirror``: only
     those models are mirror models; the others read both branches from their own outputs at the N states (one
-    stack for both kinds: each model's values are those of its own stack, bit for bit).
+    stack for both kinds: each model's values are those of its own stack, bit for bit). ``theta`` (P, N, 2), for
+    θ-conditioned networks: each point's (θ1, θ2) (:func:`conditioned_features`).
     """
     p = t.shape[0]
     e = arch.n_experts
     n = x.shape[1]
     mirror = arch.mirror
-    xin, tin = x, t
+    xin, tin, thin = x, t, theta
     if mirror:  # the swapped states too: a mirror model's branch 2 is its branch 1 there (rows n: of the MLP)
         xin, tin = ops.concat_rows([x, x[..., list(SWAP)]]), ops.concat_rows([t, t])
+        if theta is not None:
+            thin = ops.concat_rows([theta, ops.flip_last(theta)])
     exit_ = buf["zone_exit"]
-    h = ops.experts_in(input_features(xin, tin, buf, ops), e)
+    z = input_features(xin, tin, buf, ops) if theta is None else conditioned_features(xin, tin, buf, ops, thin, params)
+    h = ops.experts_in(z, e)
     n_layers = len(weights)
     for k, (w, b) in enumerate(zip(weights, biases, strict=True)):
         h = ops.affine(h, w, b)
@@ -487,12 +516,13 @@ def model_buffers(theta: tuple[float, float], params: GameParams, norm: Normalis
 
 
 class ValueNetwork(nn.Module):
-    """Torch module of one θ pair's value network: ``forward(x (N, 4), t (N,)) -> (N, 2)``.
+    """Torch module of one θ pair's value network: ``forward(x (N, 4), t (N,)) -> (N, 2)``; with ``theta=None`` the
+    θ-conditioned network of every pair, ``forward(x, t, theta (N, 2))`` (θ as two more inputs and per-point zones).
 
     Parameters
     ----------
-    theta : (θ1, θ2)
-        Aggressiveness of both cars (for the physical zone features).
+    theta : (θ1, θ2) or None
+        Aggressiveness of both cars (for the physical zone features); None: θ is an input per point.
     params : GameParams
         Game constants (zone positions, γ, the free value).
     arch : ArchConfig
@@ -513,20 +543,24 @@ class ValueNetwork(nn.Module):
     ) -> None:
         super().__init__()
         self.arch = arch
-        self.theta = (float(theta[0]), float(theta[1]))
+        self.conditioned = theta is None
+        self.theta = None if theta is None else (float(theta[0]), float(theta[1]))
         self.params = params
         self.norm = norm or Normalisation()
         if not min(self.norm.v_scale) > 0:
             raise ValueError(f"a value network needs v_scale > 0 (got {self.norm.v_scale})")
-        if arch.mirror and self.theta[0] != self.theta[1]:
+        if self.conditioned and (arch.mirror or arch.swapped):
+            raise ValueError("a θ-conditioned value network has neither ArchConfig.mirror nor swapped (θ is an input)")
+        if self.theta is not None and arch.mirror and self.theta[0] != self.theta[1]:
             raise ValueError(f"ArchConfig.mirror needs a θ pair with θ1 = θ2 (a swap-symmetric game); got {self.theta}")
-        if arch.swapped and self.theta[0] == self.theta[1]:
+        if self.theta is not None and arch.swapped and self.theta[0] == self.theta[1]:
             raise ValueError(f"ArchConfig.swapped needs a θ pair with θ1 ≠ θ2 (another pair's twin); got {self.theta}")
         # a swapped network computes in its twin's coordinates: the zone buffers are those of (θ2, θ1)
-        own = self.theta[::-1] if arch.swapped else self.theta
+        own = (math.nan, math.nan) if self.theta is None else self.theta[::-1] if arch.swapped else self.theta
         for name, value in model_buffers(own, params, self.norm).items():
             self.register_buffer(name, value)
-        sizes = [arch.n_inputs] + [arch.hidden] * arch.depth + [arch.n_outputs]
+        self.n_inputs = arch.n_inputs + (2 if self.conditioned else 0)
+        sizes = [self.n_inputs] + [arch.hidden] * arch.depth + [arch.n_outputs]
         e = arch.n_experts
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -540,47 +574,64 @@ class ValueNetwork(nn.Module):
         """The constant tensors (normalisation, zone positions, gate sharpness)."""
         return dict(self.named_buffers())
 
-    def _run(self, x: torch.Tensor, t: torch.Tensor, heads: bool = False):
+    def _run(self, x: torch.Tensor, t: torch.Tensor, heads: bool = False, theta: torch.Tensor | None = None):
         """:func:`stacked_forward` of this one network (a P = 1 stack), without the leading axis."""
+        if self.conditioned != (theta is not None):
+            raise ValueError(
+                "a θ-conditioned value network needs theta (N, 2)"
+                if self.conditioned
+                else f"this value network is the one of θ = {self.theta}; it takes no theta"
+            )
         buf = {k: v[None] for k, v in self.named_buffers()}
         ws = [w[None] for w in self.weights]
         bs = [b[None] for b in self.biases]
         if self.arch.swapped:  # the twin's network at the swapped state, its cars (and branches) swapped back
             x = x[..., list(SWAP)]
-        out = stacked_forward(ws, bs, buf, x[None], t[None], self.arch, TorchOps, self.params, heads=heads)
+        th = None if theta is None else theta.to(x.dtype)[None]
+        out = stacked_forward(ws, bs, buf, x[None], t[None], self.arch, TorchOps, self.params, heads=heads, theta=th)
         if not self.arch.swapped:
             return tuple(o[0] for o in out) if heads else out[0]
         if heads:
             return out[0][0].flip(-1).flip(-2), out[1][0].flip(-1)
         return out[0].flip(-1)
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """Values (V̂1, V̂2) of shape (N, 2) at states x (N, 4) [m, m/s] and times t (N,) [s]."""
-        return self._run(x, t)
+    def forward(self, x: torch.Tensor, t: torch.Tensor, theta: torch.Tensor | None = None) -> torch.Tensor:
+        """Values (V̂1, V̂2) of shape (N, 2) at states x (N, 4) [m, m/s] and times t (N,) [s] (and θ (N, 2) of a
+        conditioned network)."""
+        return self._run(x, t, theta=theta)
 
-    def branch_values(self, x: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def branch_values(
+        self, x: torch.Tensor, t: torch.Tensor, theta: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Both branches: values (N, branch, 2) and social penalties (N, branch) at x (N, 4), t (N,).
 
         Branch 0 is "car 1 reaches the zone first", branch 1 "car 2 first"; :meth:`forward` takes the one with
         the smaller social penalty (softly, ``arch.branch_width``).
         """
-        return self._run(x, t, heads=True)
+        return self._run(x, t, heads=True, theta=theta)
 
-    def value_and_costate(self, x: torch.Tensor, t: torch.Tensor, create_graph: bool = False):
+    def value_and_costate(
+        self, x: torch.Tensor, t: torch.Tensor, create_graph: bool = False, theta: torch.Tensor | None = None
+    ):
         """Values (N, 2) and co-states ∇ₓV̂ᵢ (N, 2, 4) by autograd (``create_graph`` for training)."""
         with torch.enable_grad():
             x = x.detach().requires_grad_(True)
-            v = self.forward(x, t)
+            v = self.forward(x, t, theta)
             return v, _costates(v, x, create_graph)
 
     def branch_value_and_costate(
-        self, x: torch.Tensor, t: torch.Tensor, branch: torch.Tensor, create_graph: bool = False
+        self,
+        x: torch.Tensor,
+        t: torch.Tensor,
+        branch: torch.Tensor,
+        create_graph: bool = False,
+        theta: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Values (N, 2) and co-states (N, 2, 4) of the head ``branch`` (N,) int (0 / 1) of each point, and both
         heads' social penalties (N, branch) (:meth:`branch_values`; ``create_graph`` for training)."""
         with torch.enable_grad():
             x = x.detach().requires_grad_(True)
-            heads, social = self.branch_values(x, t)
+            heads, social = self.branch_values(x, t, theta)
             v = heads[torch.arange(branch.shape[0]), branch]
             return v, _costates(v, x, create_graph), social
 

@@ -53,12 +53,14 @@ __all__ = [
     "WORKING_DATA_DIR",
     "TrajectoryData",
     "case_id",
+    "certified_pairs",
     "check_split_name",
     "check_theta",
     "default_data_dir",
     "file_sha256",
     "is_nash_data_dir",
     "is_split_name",
+    "lattice_data_dir",
     "load_manifest",
     "load_split",
     "load_splits",
@@ -114,6 +116,18 @@ def default_data_dir() -> Path:
     """The shipped Nash data set's directory (``nash`` in :func:`shipped_data_root`, ``data/nash`` in the
     repository): what the commands read by default."""
     return shipped_data_root() / "nash"
+
+
+def lattice_data_dir() -> Path:
+    """The repository's lattice data set (``lattice`` in :func:`shipped_data_root`): the 15 θ pairs θ1 <= θ2 of
+    {1, …, 5}² and the held-out pairs' test split."""
+    return shipped_data_root() / "lattice"
+
+
+def certified_pairs(manifest: dict[str, Any], split: str) -> list[str]:
+    """θ pairs with certified cases of ``split`` in a loaded ``manifest``, sorted by (θ1, θ2)."""
+    names = {e["theta"] for e in manifest["cases"].values() if e.get("certified") and e.get("split") == split}
+    return sorted(names, key=theta_pair)
 
 
 def file_sha256(path: str | os.PathLike) -> str:

@@ -212,7 +212,7 @@ class GradientsConfig:
 
 def _cmd_gradients(args: argparse.Namespace) -> int:
     start = time.perf_counter()
-    config = config_from_args(GradientsConfig, args, thetas=parse_thetas(args.theta))
+    config = config_from_args(GradientsConfig, args, thetas=parse_thetas(args.theta, any_pair=True))
     counts = build_gradients(args.data, config.thetas, config.splits, config.workers, progress=not args.no_progress)
     print(
         f"value gradients: {counts['done']} computed ({counts['failed']} kept their co-states), "

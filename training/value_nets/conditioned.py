@@ -30,7 +30,7 @@ from intersection_env.params import (
     theta_pair,
 )
 from training.cli import add_config_arguments, config_from_args, option, positive_float, positive_int
-from training.dataset.format import load_manifest, load_splits, shipped_data_root
+from training.dataset.format import certified_pairs, lattice_data_dir, load_manifest, load_splits
 from training.errors import CLIError
 from training.io import atomic_write_json, write_lock
 from training.value_nets.costate import _normalisation, fit_costate_network, own_costates
@@ -44,7 +44,7 @@ __all__ = [
     "train_conditioned_network",
 ]
 
-DEFAULT_LATTICE_DIR = shipped_data_root() / "lattice"
+DEFAULT_LATTICE_DIR = lattice_data_dir()
 """The lattice data set of the repository (``data/lattice``): the 15 pairs θ1 <= θ2 of {1, …, 5}² and the
 held-out pairs' test split."""
 
@@ -80,12 +80,7 @@ class ConditionedTrainConfig:
 
 def lattice_pairs(data: str | Path, split: str = "test", params: GameParams = DEFAULT_PARAMS) -> list[str]:
     """θ pairs with certified cases of ``split`` in the data set at ``data``, sorted by (θ1, θ2)."""
-    return _certified_pairs(load_manifest(data, params), split)
-
-
-def _certified_pairs(manifest: dict[str, Any], split: str) -> list[str]:
-    names = {e["theta"] for e in manifest["cases"].values() if e.get("certified") and e.get("split") == split}
-    return sorted(names, key=theta_pair)
+    return certified_pairs(load_manifest(data, params), split)
 
 
 def _with_theta(batch: dict[str, torch.Tensor], theta: tuple[float, float]) -> dict[str, torch.Tensor]:
@@ -243,7 +238,7 @@ def conditioned_report(
         return row | {f"test_excl_ties_{k}": v for k, v in sub.items()}
 
     manifest = load_manifest(lattice, params)
-    stored = set(_certified_pairs(manifest, "test"))
+    stored = set(certified_pairs(manifest, "test"))
     for group, names in (("lattice", THETA_LATTICE), ("held_out", HELD_OUT_THETA_PAIRS)):
         for theta in names:
             if theta not in stored and mirror_theta_pair(theta) not in stored:
@@ -272,6 +267,15 @@ def conditioned_report(
 def _cmd_conditioned_report(args: argparse.Namespace) -> int:
     from training.io import strict_json
 
+    if args.kind == "value":
+        from training.value_nets.conditioned_value import conditioned_value_report, print_value_report
+
+        try:
+            report = conditioned_value_report(args.model, args.lattice, args.data, args.value_models)
+        except (ValueError, FileNotFoundError) as exc:
+            raise CLIError(str(exc)) from None
+        print(strict_json(report)) if args.json else print_value_report(report)
+        return 0
     try:
         report = conditioned_report(args.model, args.lattice, args.data, args.costate_models)
     except (ValueError, FileNotFoundError) as exc:
@@ -317,11 +321,17 @@ def _cmd_conditioned_report(args: argparse.Namespace) -> int:
 
 def register_report(subparsers: argparse._SubParsersAction) -> None:
     """Add ``conditioned-report``."""
-    p = subparsers.add_parser("conditioned-report", help="accuracy of the θ-conditioned co-state network")
+    p = subparsers.add_parser(
+        "conditioned-report", help="accuracy of the θ-conditioned co-state (or --kind value) network"
+    )
+    p.add_argument(
+        "--kind", choices=("costate", "value"), default="costate", help="which network (default: the co-state one)"
+    )
     p.add_argument("--model", default=None, help="network file or directory (default: the shipped one)")
     p.add_argument("--lattice", default=None, help="lattice data set (default: the repository's data/lattice)")
     p.add_argument("--data", default=None, help="Nash data set of the paper's pairs (default: the shipped data/nash)")
     p.add_argument("--costate-models", default=None, help="per-pair co-state networks (default: the shipped ones)")
+    p.add_argument("--value-models", default=None, help="per-pair value networks, --kind value (default: shipped)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=_cmd_conditioned_report)
 

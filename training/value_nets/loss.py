@@ -34,9 +34,10 @@ def costate_weights(own: float) -> torch.Tensor:
 def branch_fit(net: ValueNetwork, batch: dict[str, torch.Tensor], create_graph: bool):
     """Values (N, 2) and co-states (N, 2, 4) of each point's own branch (``batch["branch"]``), and the squared hinge
     (N,) that makes that branch the one the network selects: relu(S_own − S_other + margin)², S the social penalty
-    (0 at points of equilibria the game does not select, ``batch["selected"]``)."""
+    (0 at points of equilibria the game does not select, ``batch["selected"]``); a θ-conditioned network reads each
+    point's ``batch["theta"]`` (N, 2)."""
     idx = batch["branch"]
-    v, lam, social = net.branch_value_and_costate(batch["x"], batch["t"], idx, create_graph)
+    v, lam, social = net.branch_value_and_costate(batch["x"], batch["t"], idx, create_graph, batch.get("theta"))
     rows = torch.arange(idx.shape[0])
     hinge = torch.relu(social[rows, idx] - social[rows, 1 - idx] + BRANCH_MARGIN * net.arch.branch_width) ** 2
     if "selected" in batch:
