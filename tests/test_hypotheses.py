@@ -154,3 +154,23 @@ def test_policy_objects_with_five_types_equal_the_engine():
 def test_log_prior_of_a_set_is_the_log_of_its_prior():
     with np.errstate(divide="ignore"):
         np.testing.assert_array_equal(log_prior("3_1", THREE), np.log(THREE.prior("3_1")))
+
+
+def test_the_evaluation_takes_a_hypothesis_set_and_plans_with_the_conditioned_network_beyond_the_paper_pairs():
+    from agents.costate_net import ConditionedCostateSet, CostateModelSet
+    from training.evaluation import engine
+    from training.evaluation.config import EvalConfig, build_scenarios
+
+    lattice = hypothesis_set("lattice")
+    config = EvalConfig.preset("paper_small", hypotheses="lattice", decision_rule="costate")
+    scenarios, labels = build_scenarios(config)
+    assert {s.hypotheses for s in scenarios} == {lattice} and scenarios[0].theta == ("a", "a")
+    nets = engine.rule_networks(config, 0)
+    assert isinstance(nets, ConditionedCostateSet) and nets.theta_pairs == lattice.theta_pairs
+    paper = EvalConfig.preset("paper_small", decision_rule="costate")
+    assert isinstance(engine.rule_networks(paper, 0), CostateModelSet)
+    assert {s.hypotheses for s in build_scenarios(paper)[0]} == {PAPER_HYPOTHESES}
+    with pytest.raises(ValueError, match="not types of the hypothesis set"):
+        EvalConfig.preset("paper_small", hypotheses="2,3")
+    with pytest.raises(ValueError, match="hypotheses"):
+        EvalConfig.preset("paper_small", hypotheses="1,1")

@@ -25,11 +25,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.decision import DECISION_RULES, DEFAULT_DECISION_RULE, check_decision_rule
-from agents.hypotheses import EMPATHY_PAIRS, PRIOR_NAMES, empathy_pair
+from agents.hypotheses import EMPATHY_PAIRS, PRIOR_NAMES, empathy_pair, hypothesis_set
 from agents.q_values import check_grid
 from agents.rollout import Scenario
 from intersection_env.game import REWARD_MODES
-from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, paper_theta_pair
+from intersection_env.params import DEFAULT_ACTION_GRID, DEFAULT_PARAMS, paper_theta_pair, theta_pair
 from training.cli import THETA_HELP, non_negative_int, option, positive_int
 
 __all__ = [
@@ -117,6 +117,13 @@ class EvalConfig:
         shown="all",
     )
     """Empathy settings (names of :data:`agents.hypotheses.EMPATHY_PAIRS`); H1 / H2 need ``e_e`` and ``ne_ne``."""
+    hypotheses: str = option(
+        "paper",
+        "the belief's type set: paper, lattice (θ ∈ {1, …, 5} × {n, ln}) or θ,θ,…[/λ,…]; beyond the paper's four "
+        "θ pairs the cars plan with the θ-conditioned networks",
+        metavar="SET",
+    )
+    """The types each car's belief ranges over (:func:`agents.hypotheses.hypothesis_set`); the true θ* must be in it."""
     lam: tuple[str, str] = ("ln", "ln")
     """True rationality λ* of the two cars."""
     epsilon: float = option(0.05, "belief mixing weight in [0, 1]", metavar="EPS")
@@ -168,6 +175,13 @@ class EvalConfig:
         priors = _unique("priors", self.priors)
         if any(p not in PRIOR_NAMES for p in priors):
             raise ValueError(f"priors must be names from {PRIOR_NAMES} (got {list(priors)!r})")
+        try:
+            hyp = hypothesis_set(self.hypotheses)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"hypotheses: {err}") from None
+        outside = [t for t in thetas if not set(theta_pair(t)) <= set(hyp.thetas)]
+        if outside:
+            raise ValueError(f"thetas {outside} are not types of the hypothesis set {self.hypotheses!r} ({hyp.thetas})")
         modes = (tuple(m.strip() for m in e.split(",")) if isinstance(e, str) and "," in e else e for e in self.empathy)
         empathy = _unique("empathy", (_named("empathy", empathy_pair, e) for e in modes))
         bad = [e for e in empathy if e not in EMPATHY_PAIRS]
@@ -298,11 +312,12 @@ def build_scenarios(
     dict (d1, d2, prior, theta, empathy) for each, in the same order: setting, empathy, then x0 (:meth:`x0`)."""
     scenarios, labels = [], []
     x0 = config.x0(dt)
+    hyp = hypothesis_set(config.hypotheses)
     for theta, prior in config.settings() if settings is None else settings:
         th = tuple(theta.split("_"))
         for emp in config.empathy:
             for d1, d2, v in x0:
-                scenarios.append(Scenario((d1, v, d2, v), prior, th, config.lam, EMPATHY_PAIRS[emp]))
+                scenarios.append(Scenario((d1, v, d2, v), prior, th, config.lam, EMPATHY_PAIRS[emp], hypotheses=hyp))
                 labels.append({"d1": float(d1), "d2": float(d2), "prior": prior, "theta": theta, "empathy": emp})
     return scenarios, labels
 

@@ -37,8 +37,8 @@ SECONDS_PER_STEP = {"rollout": 3.4e-5, "closed_loop": 4e-3}
 """Measured cost [s] of one scenario-step of a rollout (shared states deduplicated) and of one step of a
 closed-loop θ pair (36 x0 × 151 actions), to start the longest tasks first."""
 
-_NETWORKS: dict[tuple[int, str | None, str], Any] = {}
-"""Networks a process has loaded, by (seed, directory, decision rule)."""
+_NETWORKS: dict[tuple[int, str | None, str, tuple[str, ...] | None], Any] = {}
+"""Networks a process has loaded, by (seed, directory, decision rule, θ pairs of a conditioned set)."""
 
 
 def load_networks(seed: int = 0, models: str | Path | None = None) -> Any:
@@ -78,19 +78,42 @@ def load_costate_networks(seed: int = 0, models: str | Path | None = None) -> An
         raise ValueError(f"{where}: the co-state networks do not load ({first_line})") from err
 
 
-def _networks(seed: int, models: str | None, rule: str = "value") -> Any:
-    key = (seed, models, rule)
+def load_conditioned_networks(seed: int, models: str | Path | None, rule: str, theta_pairs: tuple[str, ...]) -> Any:
+    """The θ-conditioned network of ``rule`` ("value" or "costate") as a set of ``theta_pairs``: from ``models`` (a
+    directory holding ``conditioned.pt`` or the file), else the shipped one of ``seed``; a ValueError names it."""
+    from agents.costate_net import load_conditioned_costate_model
+    from agents.value_net import load_conditioned_value_model
+
+    load = load_conditioned_value_model if rule == "value" else load_conditioned_costate_model
+    try:
+        return load(models, theta_pairs, seed=None if models is not None else seed)
+    except (OSError, ValueError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
+        flag = "--models" if rule == "value" else "--costate-models"
+        where = f"seed {seed}" if models is None else f"{flag} {models}"
+        first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise ValueError(f"{where}: the θ-conditioned {rule} network does not load ({first_line})") from err
+
+
+def _networks(seed: int, models: str | None, rule: str = "value", pairs: tuple[str, ...] | None = None) -> Any:
+    key = (seed, models, rule, pairs)
     if key not in _NETWORKS:
-        load = load_networks if rule == "value" else load_costate_networks
-        _NETWORKS[key] = load(seed, models)
+        if pairs is not None:
+            _NETWORKS[key] = load_conditioned_networks(seed, models, rule, pairs)
+        else:
+            _NETWORKS[key] = (load_networks if rule == "value" else load_costate_networks)(seed, models)
     return _NETWORKS[key]
 
 
 def rule_networks(config: EvalConfig, seed: int) -> Any:
-    """The networks the run's decision rule acts with for network seed ``seed`` (values or co-states)."""
+    """The networks the run's decision rule acts with for network seed ``seed`` (values or co-states): the
+    per-pair ones, or with a hypothesis set beyond the paper's four θ pairs the θ-conditioned one of its pairs."""
+    from agents.hypotheses import hypothesis_set
+
+    pairs = hypothesis_set(config.hypotheses).theta_pairs
+    beyond = None if set(pairs) <= set(THETA_PAIRS) else pairs
     if config.decision_rule == "value":
-        return _networks(seed, config.models)
-    return _networks(seed, config.costate_models, "costate")
+        return _networks(seed, config.models, "value", beyond)
+    return _networks(seed, config.costate_models, "costate", beyond)
 
 
 def _rollout(task: dict[str, Any]) -> dict[str, Any]:

@@ -158,7 +158,18 @@ def _write(result: EvalResult, directory: OutputDir, value_set: Any, t0: float) 
 
 
 # ----------------------------------------------------------------------------- the command line
-_FLAGS = ("thetas", "priors", "empathy", "d_values", "action_grid", "epsilon", "models", "costate_models", "plots")
+_FLAGS = (
+    "thetas",
+    "priors",
+    "empathy",
+    "hypotheses",
+    "d_values",
+    "action_grid",
+    "epsilon",
+    "models",
+    "costate_models",
+    "plots",
+)
 """The :class:`EvalConfig` fields that are ``evaluate``'s flags (generated from the fields, :mod:`training.cli`)."""
 
 

@@ -100,7 +100,7 @@ def write_study(
     return directory.finish({**meta, "seconds": {**timing, "total": time.perf_counter() - t0}})
 
 
-_FLAGS = ("workers", "seeds")
+_FLAGS = ("workers", "seeds", "hypotheses")
 """The :class:`EvalConfig` fields that are ``study``'s flags (generated from the fields, :mod:`training.cli`)."""
 
 
