@@ -163,7 +163,7 @@ def test_the_evaluation_takes_a_hypothesis_set_and_plans_with_the_conditioned_ne
 
     lattice = hypothesis_set("lattice")
     config = EvalConfig.preset("paper_small", hypotheses="lattice", decision_rule="costate")
-    scenarios, labels = build_scenarios(config)
+    scenarios, _ = build_scenarios(config)
     assert {s.hypotheses for s in scenarios} == {lattice} and scenarios[0].theta == ("a", "a")
     nets = engine.rule_networks(config, 0)
     assert isinstance(nets, ConditionedCostateSet) and nets.theta_pairs == lattice.theta_pairs
