@@ -36,7 +36,14 @@ from numpy.typing import ArrayLike, NDArray
 from torch import nn
 
 from agents.atomic import atomic_write
-from agents.value_net.architecture import NumpyOps, TorchOps, conditioned_features, input_features, stacked_inputs
+from agents.value_net.architecture import (
+    NumpyOps,
+    TorchOps,
+    conditioned_features,
+    input_features,
+    stacked_inputs,
+)
+from agents.value_net.conditioned import conditioned_pairs
 from agents.value_net.io import read_model_file, shipped_seed_dir, weights_digest
 from intersection_env.game import free_costate_core
 from intersection_env.params import (
@@ -44,7 +51,6 @@ from intersection_env.params import (
     THETA_PAIRS,
     GameParams,
     paper_theta_pair,
-    parse_theta_pair,
     theta_pair,
 )
 
@@ -446,13 +452,8 @@ class ConditionedCostateSet:
             raise ValueError(
                 f"ConditionedCostateSet needs a θ-conditioned network (got the one of θ = {network.theta})"
             )
-        parsed = [parse_theta_pair(p) for p in theta_pairs]
-        names = [n for n, _ in parsed]
-        if not names or len(set(names)) != len(names):
-            raise ValueError(f"theta_pairs must be distinct and at least one (got {names})")
+        self.theta_pairs, self.thetas = conditioned_pairs(theta_pairs)  # names, (P, 2)
         self.network = network
-        self.theta_pairs: tuple[str, ...] = tuple(names)
-        self.thetas = np.array([p for _, p in parsed], dtype=np.float64)  # (P, 2)
         self.params: GameParams = network.params
         self.metadata = dict(metadata or {})
         with torch.no_grad():  # float32, as trained: numpy's float32 tanh and matmul are 2-4x its float64 ones

@@ -8,7 +8,7 @@ Usage::
 Targets: a ``"costate"`` decision (the co-state networks' clip(λ̂[v]/2) and the truncated-Gaussian likelihood)
 ≤ 0.3 ms median, a ``"value"`` decision (Q of every grid action under every θ pair) ≤ 1 ms; with
 ``--hypotheses lattice`` (10 types per car: θ ∈ {1, …, 5} × {n, ln}, the θ-conditioned co-state network over the
-25 θ pairs, a 10×10 belief) a ``"costate"`` decision ≤ 1 ms.
+25 θ pairs, a 10×10 belief) a decision ≤ 1 ms (``"value"``: the θ-conditioned value network).
 
 ``--values auto`` (default) uses the shipped value networks when they are in ``agents/models``
 and the closed-form test double of ``tests/analytic_values.py`` otherwise; ``untrained``
@@ -39,13 +39,19 @@ from agents.policies import EmpatheticPolicy, NonEmpatheticPolicy  # noqa: E402
 from intersection_env.params import AGENTS, THETA_PAIRS  # noqa: E402
 
 
-def value_set(kind: str, arch: str = "branched"):
-    """(value set, label) for ``kind`` in auto | shipped | analytic | untrained."""
+def value_set(kind: str, arch: str = "branched", hypotheses=None):
+    """(value set, label) for ``kind`` in auto | shipped | analytic | untrained; for a hypothesis set beyond the
+    paper's, the shipped θ-conditioned value network over its pairs."""
+    if hypotheses is not None and hypotheses.theta_pairs != THETA_PAIRS:
+        from agents.value_net import load_conditioned_value_model
+
+        pairs = hypotheses.theta_pairs
+        return load_conditioned_value_model(theta_pairs=pairs), f"conditioned network, {len(pairs)} pairs"
     if kind == "untrained":
         import torch
 
         from agents.value_net import ARCH_PRESETS, ValueModel, ValueModelSet, ValueNetwork
-        from intersection_env.params import THETA_PAIRS, theta_pair
+        from intersection_env.params import theta_pair
 
         g = torch.Generator().manual_seed(0)
         nets = [ValueNetwork(theta_pair(p), arch=ARCH_PRESETS[arch], generator=g) for p in THETA_PAIRS]
@@ -149,15 +155,13 @@ def main() -> int:
     args = parser.parse_args()
     hyp = hypothesis_set(args.hypotheses)
     rules = ("costate", "value") if args.rule == "both" else (args.rule,)
-    if hyp != PAPER_HYPOTHESES:
-        if args.rule == "value" or args.sweep:
-            parser.error("--hypotheses beyond the paper's set times the costate rule's act() only (--rule costate)")
-        rules = ("costate",)
+    if hyp != PAPER_HYPOTHESES and args.sweep:
+        parser.error("--hypotheses beyond the paper's set times act() only (no --sweep)")
     print(f"hypotheses: {hyp.n_beta} per car ({', '.join(hyp.beta_names)})")
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     print(f"{'rule':<8} {'measure':<38} {'value':>10}")
     for rule in rules:
-        nets, label = value_set(args.values, args.arch) if rule == "value" else costate_set(args.values, hyp)
+        nets, label = value_set(args.values, args.arch, hyp) if rule == "value" else costate_set(args.values, hyp)
         time_policy(nets, 1, rule, hyp)  # warm-up (imports, allocations)
         wall, cpu = time_policy(nets, args.episodes, rule, hyp)
         times = np.array(wall) * 1e3

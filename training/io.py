@@ -41,6 +41,7 @@ __all__ = [
     "jsonable",
     "npz_bytes",
     "strict_json",
+    "train_into",
     "write_lock",
 ]
 
@@ -197,3 +198,25 @@ def claim_output_dir(
         f"{flag} {out} is a non-empty directory that does not hold {kind}; "
         "choose another directory or pass --force to write into it"
     )
+
+
+def train_into(out: str, file_name: str, command: str, force: bool, train: Callable[[], tuple[Any, dict]], save):
+    """The run of a ``train-conditioned*`` command: ``out`` must be a directory (made if missing), held with its
+    lock while ``train()`` -> (network, metrics) runs and ``save(network, path, meta)`` writes ``out/file_name``;
+    an existing file is replaced only with ``force``. Returns (path, metrics); errors are a CLIError."""
+    from training.errors import CLIError
+
+    directory = Path(out)
+    if directory.exists() and not directory.is_dir():
+        raise CLIError(f"--out {directory} is a file; give a directory for {file_name}")
+    directory.mkdir(parents=True, exist_ok=True)
+    path = directory / file_name
+    with write_lock(directory, command):
+        if path.exists() and not force:
+            raise CLIError(f"{path} already holds a network; pass --force to replace it")
+        try:
+            net, metrics = train()
+        except (ValueError, FileNotFoundError) as exc:
+            raise CLIError(str(exc)) from None
+        save(net, path, metrics)
+    return path, metrics

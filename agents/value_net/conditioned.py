@@ -41,6 +41,7 @@ from intersection_env.params import DEFAULT_PARAMS, THETA_PAIRS, GameParams, par
 __all__ = [
     "CONDITIONED_VALUE_FILE",
     "ConditionedValueSet",
+    "conditioned_pairs",
     "load_conditioned_value_model",
     "load_conditioned_value_network",
     "save_conditioned_value_network",
@@ -48,6 +49,16 @@ __all__ = [
 
 CONDITIONED_VALUE_FILE = "conditioned.pt"
 """File name of a θ-conditioned value network in a model directory (beside the per-pair ``<theta>.pt``)."""
+
+
+def conditioned_pairs(theta_pairs: Any) -> tuple[tuple[str, ...], NDArray[np.float64]]:
+    """(names, θ values (P, 2)) of the θ pairs a conditioned network is asked for (any spellings
+    :func:`~intersection_env.params.parse_theta_pair` accepts); ``ValueError`` unless distinct and at least one."""
+    parsed = [parse_theta_pair(p) for p in theta_pairs]
+    names = tuple(n for n, _ in parsed)
+    if not names or len(set(names)) != len(names):
+        raise ValueError(f"theta_pairs must be distinct and at least one (got {list(names)})")
+    return names, np.array([p for _, p in parsed], dtype=np.float64)
 
 
 def save_conditioned_value_network(
@@ -129,13 +140,8 @@ class ConditionedValueSet:
     ) -> None:
         if not network.conditioned:
             raise ValueError(f"ConditionedValueSet needs a θ-conditioned network (got the one of θ = {network.theta})")
-        parsed = [parse_theta_pair(p) for p in theta_pairs]
-        names = [n for n, _ in parsed]
-        if not names or len(set(names)) != len(names):
-            raise ValueError(f"theta_pairs must be distinct and at least one (got {names})")
+        self.theta_pairs, self.thetas = conditioned_pairs(theta_pairs)  # names, (P, 2)
         self.network = network
-        self.theta_pairs: tuple[str, ...] = tuple(names)
-        self.thetas = np.array([p for _, p in parsed], dtype=np.float64)  # (P, 2)
         self.params: GameParams = network.params
         self.arch = network.arch
         self.metadata = dict(metadata or {})

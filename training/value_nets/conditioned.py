@@ -32,7 +32,7 @@ from intersection_env.params import (
 from training.cli import add_config_arguments, config_from_args, option, positive_float, positive_int
 from training.dataset.format import certified_pairs, lattice_data_dir, load_manifest, load_splits
 from training.errors import CLIError
-from training.io import atomic_write_json, write_lock
+from training.io import atomic_write_json, train_into
 from training.value_nets.costate import _normalisation, fit_costate_network, own_costates
 from training.value_nets.points import case_branches, mirror, split_cases, subset_points
 
@@ -149,21 +149,20 @@ def train_conditioned_network(
 
 def _cmd_train_conditioned(args: argparse.Namespace) -> int:
     config = config_from_args(ConditionedTrainConfig, args)
-    out = Path(config.out)
-    if out.exists() and not out.is_dir():
-        raise CLIError(f"--out {out} is a file; give a directory for {CONDITIONED_FILE}")
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / CONDITIONED_FILE
-    with write_lock(out, "train-conditioned"):
-        if path.exists() and not args.force:
-            raise CLIError(f"{path} already holds a network; pass --force to replace it")
-        try:
-            net, metrics = train_conditioned_network(config, progress=not args.no_progress)
-        except (ValueError, FileNotFoundError) as exc:
-            raise CLIError(str(exc)) from None
+
+    def save(net: CostateNetwork, path: Path, metrics: dict) -> None:
         meta = {"train_config": asdict(config), "metrics": metrics}
         net.save(path, meta)
         atomic_write_json(path.with_suffix(".json"), meta, sort_keys=True)
+
+    path, metrics = train_into(
+        config.out,
+        CONDITIONED_FILE,
+        "train-conditioned",
+        args.force,
+        lambda: train_conditioned_network(config, progress=not args.no_progress),
+        save,
+    )
     print(
         f"{metrics['pairs']} stored pairs (and their mirror images), {metrics['n_train_points']} points: "
         f"{metrics['train_seconds']:.0f} s, {metrics['steps']} steps, validation co-state rel err "

@@ -42,8 +42,7 @@ from intersection_env.params import (
 )
 from training.cli import add_config_arguments, config_from_args, option, positive_float, positive_int
 from training.dataset.format import certified_pairs, lattice_data_dir, load_manifest, load_splits
-from training.errors import CLIError
-from training.io import write_lock
+from training.io import train_into
 from training.value_nets.accuracy import accuracy
 from training.value_nets.config import _split_weight_word
 from training.value_nets.fit import fit_values
@@ -219,19 +218,16 @@ class _PairModel:
 
 def _cmd_train(args: argparse.Namespace) -> int:
     config = config_from_args(ConditionedValueTrainConfig, args)
-    out = Path(config.out)
-    if out.exists() and not out.is_dir():
-        raise CLIError(f"--out {out} is a file; give a directory for {CONDITIONED_VALUE_FILE}")
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / CONDITIONED_VALUE_FILE
-    with write_lock(out, "train-conditioned-value"):
-        if path.exists() and not args.force:
-            raise CLIError(f"{path} already holds a network; pass --force to replace it")
-        try:
-            net, metrics = train_conditioned_value_network(config, progress=not args.no_progress)
-        except (ValueError, FileNotFoundError) as exc:
-            raise CLIError(str(exc)) from None
-        save_conditioned_value_network(net, path, {"train_config": asdict(config), "metrics": metrics})
+    path, metrics = train_into(
+        config.out,
+        CONDITIONED_VALUE_FILE,
+        "train-conditioned-value",
+        args.force,
+        lambda: train_conditioned_value_network(config, progress=not args.no_progress),
+        lambda net, path, metrics: save_conditioned_value_network(
+            net, path, {"train_config": asdict(config), "metrics": metrics}
+        ),
+    )
     val = metrics.get("val", {})
     print(
         f"{metrics['pairs']} stored pairs (and their mirror images), {metrics['n_fit_points']} points: "
