@@ -130,7 +130,8 @@ def evaluation_report(result: EvalResult, figures: dict[str, Path]) -> str:
         "",
         f"{len(result.rows)} episodes: x0 on {{{grid}}}² m at v0 = {cfg.v0:g} m/s; "
         f"priors {', '.join(cfg.priors)}; true θ* {', '.join(cfg.thetas)}; empathy settings {', '.join(cfg.empathy)}; "
-        f"decision rule {cfg.decision_rule} ({_RULE_WORDS[cfg.decision_rule]}); "
+        + (f"beliefs over the hypothesis set {cfg.hypotheses!r}; " if cfg.hypotheses != "paper" else "")
+        + f"decision rule {cfg.decision_rule} ({_RULE_WORDS[cfg.decision_rule]}); "
         f"action grid {list(cfg.action_grid)} m/s²; ε = {cfg.epsilon}. "
         f"Sweep {seconds.get('sweep', float('nan')):.1f} s.",
         "",
@@ -283,7 +284,9 @@ def study_report(result: dict[str, Any], config: EvalConfig, timing: dict[str, f
         f"Written by {which}; every number is in `study.json`, the exact run in `config.json`.",
         "",
         f"- x0: d1, d2 ∈ {{{config.d_values[0]:g}, …, {config.d_values[-1]:g}}} ({len(config.d_values)} values), both "
-        f"cars at {', '.join(f'{v:g}' for v in config.speeds)} m/s: {n_x0} x0 per setting; decision rule "
+        f"cars at {', '.join(f'{v:g}' for v in config.speeds)} m/s: {n_x0} x0 per setting; "
+        + (f"beliefs over the hypothesis set {config.hypotheses!r}; " if config.hypotheses != "paper" else "")
+        + "decision rule "
         f"{config.decision_rule} ({_RULE_WORDS[config.decision_rule]}); network seeds "
         f"{', '.join(map(str, config.seeds))}; λ = {config.lam}, ε = {config.epsilon}, grid {config.action_grid}.",
         f"- H1/H2 at ΔT = {config.dt:g} s for θ* × prior ∈ {config.settings()}, (e,e) and (ne,ne); H3 at ΔT ∈ "

@@ -72,11 +72,11 @@ class ConditionedValueTrainConfig:
     out: str = option("runs/conditioned_value", f"directory to write {CONDITIONED_VALUE_FILE} to")
     splits: tuple[str, ...] = option(("train", "train_other", "wide"), "splits fitted (never test)", type=str)
     seed: int = option(0, "seed of the weights, the validation cases and the minibatch order")
-    hidden: int = option(128, "hidden width", type=positive_int)
+    hidden: int = option(64, "hidden width", type=positive_int)
     depth: int = option(3, "hidden tanh layers", type=positive_int)
-    epochs: int = option(20000, "Adam steps (minibatches)", type=positive_int)
+    epochs: int = option(16000, "Adam steps (minibatches)", type=positive_int)
     batch_size: int = option(4096, "points per minibatch", type=positive_int)
-    lr: float = option(3e-3, "Adam learning rate at the start", type=positive_float)
+    lr: float = option(5e-3, "Adam learning rate at the start", type=positive_float)
     lr_final_fraction: float = option(0.01, "the cosine schedule ends at the learning rate times this")
     costate_weight: float = option(0.1, "C: weight of the gradient term against the value term")
     own_costate_weight: float = option(5.0, "extra weight of each car's own-speed gradient entry", type=positive_float)
@@ -92,8 +92,8 @@ class ConditionedValueTrainConfig:
     value_gradient: bool = option(True, "fit ∇V̂ to the value gradients (`gradients` makes them), not the co-states")
     val_fraction: float = option(0.1, "share of each pair's cases kept for validation and the kept state")
     val_every: int = option(250, "validate every this many steps", type=positive_int)
-    max_minutes: float = option(30.0, "wall-clock budget [min]", type=positive_float)
-    threads: int = option(2, "torch CPU threads", type=positive_int)
+    max_minutes: float = option(29.0, "wall-clock budget [min]", type=positive_float)
+    threads: int = option(1, "torch CPU threads (the shipped seeds trained two at a time)", type=positive_int)
     lbfgs_steps: int = 0
     """No full-batch L-BFGS after Adam (the lattice's points are too many for it to pay)."""
 
