@@ -158,3 +158,21 @@ def test_train_conditioned_value_is_reproducible_and_its_report_runs(tmp_path, c
     per = report["paper"]["a_na"]
     assert per["value_ratio"] == pytest.approx(per["conditioned"]["value_rel_mae"] / per["per_pair"]["value_rel_mae"])
     assert main(report_args) == 0 and "held out" in capsys.readouterr().out
+
+
+def test_an_exactly_symmetric_state_of_a_symmetric_game_takes_branch_1_and_no_other_state_does():
+    """The data set's convention for the two mirror-image equilibria of a symmetric tie (as the per-pair mirror
+    networks have it): the value there is branch 1's head, whatever the soft switch says."""
+    net = _random(ValueNetwork(None, arch=ArchConfig(hidden=8), generator=torch.Generator().manual_seed(5)), 6)
+    x = torch.tensor(
+        [[17.0, 18.0, 17.0, 18.0], [17.0, 18.0, 17.0, 18.0], [17.0, 18.0, 17.5, 18.0]], dtype=torch.float64
+    )
+    t = torch.zeros(3, dtype=torch.float64)
+    theta = torch.tensor([[2.0, 2.0], [2.0, 3.0], [2.0, 2.0]], dtype=torch.float64)
+    heads, social = net.branch_values(x, t, theta)
+    v = net(x, t, theta).detach()
+    np.testing.assert_allclose(v[0].numpy(), heads[0, 0].detach().numpy(), rtol=1e-12)
+    w = torch.sigmoid((social[:, 1] - social[:, 0]) / net.arch.branch_width)[:, None]
+    soft = (w * heads[:, 0] + (1 - w) * heads[:, 1]).detach()
+    np.testing.assert_allclose(v[1:].numpy(), soft[1:].numpy(), rtol=1e-12)  # θ1 ≠ θ2, or d1 ≠ d2: the soft switch
+    assert not np.allclose(heads[0, 0].detach().numpy(), soft[0].numpy())  # the rule changed something

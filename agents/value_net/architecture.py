@@ -483,10 +483,12 @@ def stacked_forward(
     if heads:
         return v_free[:, :, None, :] - ops.sum(gates[..., None, None] * penalty, 1), ops.sum(social, 1)
     w = ops.sigmoid((social[..., 1] - social[..., 0]) / arch.branch_width)[..., None]
-    if mirror:  # an exactly symmetric state takes branch 1, the data set's convention
+    if mirror or theta is not None:  # an exactly symmetric state (and game) takes branch 1, the data's convention
         tie = (x[..., 0] == x[..., 2]) & (x[..., 1] == x[..., 3])
         if mirror_mask is not None:
             tie = tie & mirror_mask[:, None]
+        if theta is not None:
+            tie = tie & (theta[..., 0] == theta[..., 1])
         w = ops.where(tie[:, None, :, None], 1.0, w)
     penalty = w * penalty[..., 0, :] + (1.0 - w) * penalty[..., 1, :]
     return v_free - ops.gated_sum(gates, penalty)

@@ -280,8 +280,9 @@ def _test_with_gradients(data: str | Path, theta: str, params: GameParams):
 def _row(model: Any, theta: str, test, gradient) -> dict[str, Any]:
     acc = accuracy(model, test.x, test.t, test.value, test.costate, gradient=gradient)
     keep = ~symmetric_tie(test.x0, theta_pair(theta))[test.case]
-    sub = accuracy(model, test.x[keep], test.t[keep], test.value[keep], test.costate[keep])
-    return acc | {"value_rel_mae_excl_ties": sub["value_rel_mae"], "n_cases": len(test.case_ids)}
+    grad = None if gradient is None else gradient[keep]
+    sub = accuracy(model, test.x[keep], test.t[keep], test.value[keep], test.costate[keep], gradient=grad)
+    return acc | {f"{k}_excl_ties": v for k, v in sub.items() if k != "n_points"} | {"n_cases": len(test.case_ids)}
 
 
 def conditioned_value_report(
@@ -328,15 +329,16 @@ def print_value_report(report: dict[str, Any]) -> None:
     """The table of :func:`conditioned_value_report`."""
     print("θ-conditioned value network: test split of each θ pair, relative errors of V̂ (mean |V̂ − V| / mean |V|)")
     print("and of ∇V̂ against the value gradients ∇V (and the co-states λ); pairs θ1 > θ2 are their mirror pairs' data")
-    print(f"{'theta':9s} {'points':>7s} {'value':>7s} {'no ties':>8s} {'∇V':>7s} {'λ':>7s}")
+    print(f"{'theta':9s} {'points':>7s} {'value':>7s} {'no ties':>8s} {'∇V':>7s} {'no ties':>8s} {'λ':>7s}")
     for group in ("lattice", "held_out"):
         if group == "held_out":
             print(f"held out (target: errors <= {100 * CONDITIONED_VALUE_TARGETS['held_out_rel_err']:.0f} %):")
         for theta, r in report[group].items():
-            grad = r.get("gradient_rel_err", math.nan)
+            grad, grad_nt = r.get("gradient_rel_err", math.nan), r.get("gradient_rel_err_excl_ties", math.nan)
             print(
                 f"{theta:9s} {r['n_points']:7d} {100 * r['value_rel_mae']:6.2f}% "
-                f"{100 * r['value_rel_mae_excl_ties']:7.2f}% {100 * grad:6.2f}% {100 * r['costate_rel_err']:6.2f}%"
+                f"{100 * r['value_rel_mae_excl_ties']:7.2f}% {100 * grad:6.2f}% {100 * grad_nt:7.2f}% "
+                f"{100 * r['costate_rel_err']:6.2f}%"
             )
     print()
     ratio = CONDITIONED_VALUE_TARGETS["paper_ratio"]
