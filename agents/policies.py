@@ -44,6 +44,7 @@ interleave two episodes into one belief); give each thread its own policy,
 
 from __future__ import annotations
 
+import importlib
 import threading
 import warnings
 from dataclasses import dataclass
@@ -83,44 +84,45 @@ __all__ = [
 _F32_REL = 2.0**-21
 """Relative tolerance of an observation's t against k·dt: 8 float32 ulps (float32 rounds t by ≤ 2^-24·t)."""
 
-_default_value_sets: dict[tuple[str, ...] | None, ValueSet] = {}
+_SHIPPED_SETS: dict[tuple[str, tuple[str, ...] | None], Any] = {}
+"""The shipped network sets loaded so far, by (rule, θ pairs of a conditioned set or None)."""
+_SHIPPED_LOADERS = {
+    "value": (".value_net", "load_value_models", "load_conditioned_value_model", "value models", "value_set"),
+    "costate": (
+        ".costate_net",
+        "load_costate_models",
+        "load_conditioned_costate_model",
+        "co-state networks",
+        "costate_set",
+    ),
+}
+
+
+def _shipped_set(rule: str, theta_pairs: tuple[str, ...] | None) -> Any:
+    """The shipped networks of ``rule``, loaded once on first use: the per-pair networks of the paper's four pairs
+    when ``theta_pairs`` is among them (default), else the θ-conditioned network as a set of ``theta_pairs``."""
+    key = None if theta_pairs is None or set(theta_pairs) <= set(THETA_PAIRS) else tuple(theta_pairs)
+    if (rule, key) not in _SHIPPED_SETS:
+        module, per_pair, conditioned, what, arg = _SHIPPED_LOADERS[rule]
+        try:  # lazy: torch and the weights only when needed
+            loaders = importlib.import_module(module, __package__)
+        except ImportError as err:
+            raise ValueError(f"no {arg} given and the shipped {what} are not available ({err}); pass {arg}=") from err
+        found = getattr(loaders, per_pair)() if key is None else getattr(loaders, conditioned)(theta_pairs=key)
+        _SHIPPED_SETS[rule, key] = found
+    return _SHIPPED_SETS[rule, key]
 
 
 def default_value_set(theta_pairs: tuple[str, ...] | None = None) -> ValueSet:
-    """The shipped value networks, loaded once on first use: the per-pair networks of the paper's four pairs
-    (``agents.value_net.load_value_models()``) when ``theta_pairs`` is among them (default), else the θ-conditioned
-    network as a set of ``theta_pairs`` (``agents.value_net.load_conditioned_value_model``)."""
-    key = None if theta_pairs is None or set(theta_pairs) <= set(THETA_PAIRS) else tuple(theta_pairs)
-    if key not in _default_value_sets:
-        try:  # lazy: torch and the weights only when needed
-            from .value_net import load_conditioned_value_model, load_value_models
-        except ImportError as err:
-            raise ValueError(
-                f"no value_set given and the shipped value models are not available ({err}); pass value_set="
-            ) from err
-        found = load_value_models() if key is None else load_conditioned_value_model(theta_pairs=key)
-        _default_value_sets[key] = found
-    return _default_value_sets[key]
-
-
-_default_costate_sets: dict[tuple[str, ...] | None, CostateSet] = {}
+    """The shipped value networks (``agents.value_net.load_value_models()``; beyond the paper's pairs the θ-conditioned
+    ``load_conditioned_value_model(theta_pairs=...)``), loaded once on first use."""
+    return _shipped_set("value", theta_pairs)
 
 
 def default_costate_set(theta_pairs: tuple[str, ...] | None = None) -> CostateSet:
-    """The shipped co-state networks, loaded once on first use: the per-pair networks of the paper's four pairs
-    (``agents.costate_net.load_costate_models()``) when ``theta_pairs`` is among them (default), else the θ-conditioned
-    network as a set of ``theta_pairs`` (``load_conditioned_costate_model``)."""
-    key = None if theta_pairs is None or set(theta_pairs) <= set(THETA_PAIRS) else tuple(theta_pairs)
-    if key not in _default_costate_sets:
-        try:  # lazy: torch and the weights only when needed
-            from .costate_net import load_conditioned_costate_model, load_costate_models
-        except ImportError as err:
-            raise ValueError(
-                f"no costate_set given and the shipped co-state networks are not available ({err}); pass costate_set="
-            ) from err
-        found = load_costate_models() if key is None else load_conditioned_costate_model(theta_pairs=key)
-        _default_costate_sets[key] = found
-    return _default_costate_sets[key]
+    """The shipped co-state networks (``agents.costate_net.load_costate_models()``; beyond the paper's pairs the
+    θ-conditioned ``load_conditioned_costate_model(theta_pairs=...)``), loaded once on first use."""
+    return _shipped_set("costate", theta_pairs)
 
 
 def costate_table(costate_set: CostateSet, x: NDArray[np.float64], t: float | NDArray[np.float64]) -> NDArray:
