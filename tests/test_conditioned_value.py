@@ -176,3 +176,49 @@ def test_an_exactly_symmetric_state_of_a_symmetric_game_takes_branch_1_and_no_ot
     soft = (w * heads[:, 0] + (1 - w) * heads[:, 1]).detach()
     np.testing.assert_allclose(v[1:].numpy(), soft[1:].numpy(), rtol=1e-12)  # θ1 ≠ θ2, or d1 ≠ d2: the soft switch
     assert not np.allclose(heads[0, 0].detach().numpy(), soft[0].numpy())  # the rule changed something
+
+
+def test_three_shipped_seeds_of_the_conditioned_value_network_load_and_differ():
+    """Seeds 0, 1, 2 ship (agents/models[/seedK]/conditioned.pt); each is its own training run of one recipe."""
+    x = np.array([[[17.0, 18.0, 18.0, 18.0]]])
+    t = np.zeros((1, 1))
+    outs = []
+    for seed in (0, 1, 2):
+        vs = load_conditioned_value_model(theta_pairs=["2_3"], seed=seed)
+        assert vs.metadata["train_config"]["seed"] == seed
+        outs.append(vs.values(x, t)[0, 0])
+    for key in ("case_balance", "hidden", "epochs", "splits"):
+        assert (
+            len({json.dumps(load_conditioned_value_model(seed=s).metadata["train_config"][key]) for s in (0, 1, 2)})
+            == 1
+        )
+    assert not np.allclose(outs[0], outs[1]) and not np.allclose(outs[1], outs[2])
+    np.testing.assert_allclose(outs[0], outs[1], rtol=0.1)  # the same function, learned three times
+
+
+def test_value_rule_cars_of_ten_types_plan_with_the_conditioned_network_and_equal_the_engine():
+    """Beyond the paper's pairs the value rule's default set is the shipped θ-conditioned network; the env stepped
+    with policy objects is the batched engine, decision for decision."""
+    from agents.hypotheses import hypothesis_set
+    from agents.policies import EmpatheticPolicy, NonEmpatheticPolicy, default_value_set
+    from agents.rollout import Scenario, run_scenarios
+    from intersection_env import environment as env_module
+    from intersection_env.params import AGENTS
+
+    lattice = hypothesis_set("lattice")
+    vs = default_value_set(lattice.theta_pairs)
+    assert isinstance(vs, ConditionedValueSet) and vs.theta_pairs == lattice.theta_pairs
+    s = Scenario((17.0, 18.0, 18.0, 18.0), "2_4", ("a", "3"), empathy=("e", "ne"), hypotheses=lattice)
+    batch = run_scenarios([s], decision_rule="value")
+    kinds = (EmpatheticPolicy, NonEmpatheticPolicy)
+    pol = {
+        a: kinds[i](a, s.theta[i], prior=s.prior, decision_rule="value", hypotheses=lattice)
+        for i, a in enumerate(AGENTS)
+    }
+    env = env_module.parallel_env()
+    obs, _ = env.reset(seed=0, options={"initial_state": s.x0, "theta": (1.0, 3.0)})
+    actions = []
+    while env.agents:
+        obs, _, _, _, info = env.step({a: pol[a].act(obs[a]) for a in env.agents})
+        actions.append([info[a]["applied_action"] for a in AGENTS])
+    np.testing.assert_array_equal(np.array(actions), batch.actions[0])

@@ -47,6 +47,8 @@ __all__ = [
     "save_conditioned_value_network",
 ]
 
+BLOCK_ROWS = 16
+"""Rows per matmul of :meth:`ConditionedValueSet.values`."""
 CONDITIONED_VALUE_FILE = "conditioned.pt"
 """File name of a θ-conditioned value network in a model directory (beside the per-pair ``<theta>.pt``)."""
 
@@ -158,22 +160,33 @@ class ConditionedValueSet:
         return ConditionedValueSet(self.network, theta_pairs, self.metadata)
 
     def values(self, x: ArrayLike, t: ArrayLike) -> NDArray[np.float64]:
-        """(V̂1, V̂2) under every θ pair: x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2), axis 0 the set's pairs."""
+        """(V̂1, V̂2) under every θ pair: x (P, N, 4) [m, m/s], t (P, N) [s] -> (P, N, 2), axis 0 the set's pairs.
+
+        Every θ pair's rows run through the one network in blocks of :data:`BLOCK_ROWS` (the last one padded): each
+        row meets the same matrix kernel whatever the batch, and a decision's few hundred rows stay on the calling
+        thread (one matmul of them all woke BLAS's threads: 16 ms a 10-type decision on 2 busy cores).
+        """
         x, t = stacked_inputs(x, t, self.theta_pairs)
         p, n = t.shape
-        theta = np.broadcast_to(self.thetas[:, None, :], (p, n, 2)).reshape(1, p * n, 2)
+        rows = p * n
+        blocks = -(-rows // BLOCK_ROWS)
+        pad = blocks * BLOCK_ROWS - rows
+        theta = np.broadcast_to(self.thetas[:, None, :], (p, n, 2)).reshape(rows, 2)
+        xs, ts = x.reshape(rows, 4), t.reshape(rows)
+        if pad:
+            xs, ts, theta = (np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]) for a in (xs, ts, theta))
         out = stacked_forward(
             self.weights,
             self.biases,
             self.buffers,
-            x.reshape(1, p * n, 4),
-            t.reshape(1, p * n),
+            xs.reshape(blocks, BLOCK_ROWS, 4),
+            ts.reshape(blocks, BLOCK_ROWS),
             self.arch,
             NumpyOps,
             self.params,
-            theta=theta,
+            theta=theta.reshape(blocks, BLOCK_ROWS, 2),
         )
-        return out.reshape(p, n, 2)
+        return out.reshape(blocks * BLOCK_ROWS, 2)[:rows].reshape(p, n, 2)
 
 
 def load_conditioned_value_model(

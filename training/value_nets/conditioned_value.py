@@ -80,7 +80,7 @@ class ConditionedValueTrainConfig:
     lr_final_fraction: float = option(0.01, "the cosine schedule ends at the learning rate times this")
     costate_weight: float = option(0.1, "C: weight of the gradient term against the value term")
     own_costate_weight: float = option(5.0, "extra weight of each car's own-speed gradient entry", type=positive_float)
-    case_balance: float = option(0.5, "p: weight each case by (m_c + m̃)^−p, m_c its mean ΣV²")
+    case_balance: float = option(0.5, "p: weight each case by (m_c + m̃)^−p, m_c its mean ΣV² (1: by relative error)")
     split_weights: dict[str, float] = option(
         help="extra weight of every point of a split's cases, on top of the case balance (1 for splits not named)",
         default_factory=lambda: {"train": 10.0, "train_other": 10.0},
