@@ -187,7 +187,8 @@ def train_conditioned_value_network(
 
 
 def _accuracy(value_set: ConditionedValueSet, b: dict[str, torch.Tensor]) -> dict[str, float]:
-    """Value and gradient errors of the network on points of several θ pairs (``b["theta"]``), pooled."""
+    """Value and gradient errors of the network on points of several θ pairs (``b["theta"]``): each pair's relative
+    error, averaged with the pairs' point counts as weights."""
     parts = []
     for pair in torch.unique(b["theta"], dim=0):
         sel = (b["theta"] == pair).all(-1)
