@@ -34,7 +34,7 @@ from training.dataset.format import certified_pairs, lattice_data_dir, load_mani
 from training.errors import CLIError
 from training.io import atomic_write_json, train_into
 from training.value_nets.costate import _normalisation, fit_costate_network, own_costates
-from training.value_nets.points import case_branches, mirror, split_cases, subset_points
+from training.value_nets.points import case_branches, mirror, split_cases, stored_test_split, subset_points
 
 __all__ = [
     "DEFAULT_LATTICE_DIR",
@@ -193,11 +193,9 @@ CLOSED_LOOP_TOLERANCE = 0.05
 
 
 def _pair_test_data(data: str | Path, theta: str, params: GameParams):
-    """The test split of ``theta`` from ``data``, or its mirror pair's mirrored (the lattice stores θ1 <= θ2)."""
-    try:
-        return load_splits(data, theta, ["test"], params)
-    except ValueError:
-        return mirror(load_splits(data, mirror_theta_pair(theta), ["test"], params))
+    """The test split of ``theta`` from ``data``, or its mirror pair's mirrored."""
+    test, swapped = stored_test_split(data, theta, params)
+    return mirror(test) if swapped else test
 
 
 def conditioned_report(

@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +41,7 @@ from intersection_env.params import (
     theta_pair,
 )
 from training.cli import add_config_arguments, config_from_args, option, positive_float, positive_int
-from training.dataset.format import certified_pairs, lattice_data_dir, load_manifest, load_splits
+from training.dataset.format import certified_pairs, lattice_data_dir, load_manifest
 from training.io import train_into
 from training.value_nets.accuracy import accuracy
 from training.value_nets.config import _split_weight_word
@@ -52,6 +52,7 @@ from training.value_nets.points import (
     load_training_data,
     mirror,
     split_cases,
+    stored_test_split,
     subset_points,
 )
 
@@ -260,21 +261,15 @@ def _test_with_gradients(data: str | Path, theta: str, params: GameParams):
     """(test split, its value gradients or None) of ``theta`` from ``data``, or of its mirror pair, mirrored."""
     from training.dataset.gradients import load_gradients
 
-    swap = False
-    try:
-        test = load_splits(data, theta, ["test"], params)
-    except ValueError:
-        test, swap = load_splits(data, mirror_theta_pair(theta), ["test"], params), True
+    test, swapped = stored_test_split(data, theta, params)
     try:
         gradient = load_gradients(data, test)
     except ValueError:  # no gradient files for this pair
         gradient = None
-    if swap:
-        test = mirror(test)
+    if swapped:  # mirror() swaps the cars of the gradients as of the co-states
         if gradient is not None:
-            from intersection_env.game import swap_state
-
-            gradient = swap_state(gradient[:, ::-1]).astype(gradient.dtype)
+            gradient = mirror(replace(test, costate=gradient)).costate
+        test = mirror(test)
     return test, gradient
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -22,6 +23,7 @@ __all__ = [
     "load_training_data",
     "mirror",
     "split_cases",
+    "stored_test_split",
     "subset_points",
 ]
 
@@ -251,3 +253,12 @@ def fit_points(
         n_val_cases=len(val_cases),
         n_mirror_cases=n_mirror,
     )
+
+
+def stored_test_split(data: str | Path, theta: str, params: GameParams):
+    """(test split, swapped): that of ``theta`` in ``data``, else its mirror pair's, ``swapped`` True (the lattice
+    stores θ1 <= θ2; :func:`mirror` turns it into ``theta``'s)."""
+    try:
+        return load_splits(data, theta, ["test"], params), False
+    except ValueError:
+        return load_splits(data, mirror_theta_pair(theta), ["test"], params), True
