@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from random_nets import random_biases, random_states
 
 from agents.costate_net import (
     ConditionedCostateSet,
@@ -16,25 +17,11 @@ from intersection_env.params import theta_pair
 from training.dataset.format import default_data_dir, load_splits
 
 
-def _random(net: CostateNetwork, seed: int) -> CostateNetwork:
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for b in net.biases:
-            b.uniform_(-0.5, 0.5, generator=g)
-    return net.double()
-
-
-def _states(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    x = np.c_[rng.uniform(5, 45, n), rng.uniform(5, 30, n), rng.uniform(5, 45, n), rng.uniform(5, 30, n)]
-    return x, rng.uniform(0, 3, n)
-
-
 @pytest.mark.parametrize("theta", [(2.0, 3.0), (1.0, 5.0), (4.5, 1.5)])
 def test_with_its_theta_inputs_switched_off_the_conditioned_network_is_the_per_pair_network(theta):
     """Same weights on the 11 shared inputs and zero weight on θ: the zone entries computed per point from θ must be
     the per-pair network's buffers, so both give the same co-states."""
-    per = _random(CostateNetwork(theta, generator=torch.Generator().manual_seed(3)), 4)
+    per = random_biases(CostateNetwork(theta, generator=torch.Generator().manual_seed(3)), 4)
     cond = CostateNetwork(None).double()
     with torch.no_grad():
         for wc, wp in zip(cond.weights, per.weights, strict=True):
@@ -45,7 +32,7 @@ def test_with_its_theta_inputs_switched_off_the_conditioned_network_is_the_per_p
                 wc.copy_(wp)
         for bc, bp in zip(cond.biases, per.biases, strict=True):
             bc.copy_(bp)
-    x, t = _states(50, 0)
+    x, t = random_states(50, 0)
     xt, tt = torch.as_tensor(x), torch.as_tensor(t)
     with torch.no_grad():
         want = per(xt, tt).numpy()
@@ -58,10 +45,10 @@ def test_with_its_theta_inputs_switched_off_the_conditioned_network_is_the_per_p
 
 
 def test_the_set_is_the_torch_network_per_pair_in_the_order_given_and_round_trips(tmp_path):
-    net = _random(CostateNetwork(None, generator=torch.Generator().manual_seed(1)), 2)
+    net = random_biases(CostateNetwork(None, generator=torch.Generator().manual_seed(1)), 2)
     pairs = ["a_a", "2_3", "4.5_1.5"]
     cs = ConditionedCostateSet(net, pairs)
-    x, t = _states(20, 1)
+    x, t = random_states(20, 1)
     out = cs.costates(np.broadcast_to(x, (3, 20, 4)), np.broadcast_to(t, (3, 20)))
     for k, name in enumerate(pairs):
         with torch.no_grad():

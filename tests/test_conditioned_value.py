@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from random_nets import random_biases, random_states
 
 from agents.value_net import (
     ArchConfig,
@@ -18,26 +19,12 @@ from intersection_env.params import theta_pair
 from training.dataset.format import default_data_dir, load_splits
 
 
-def _random(net: ValueNetwork, seed: int) -> ValueNetwork:
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for b in net.biases:
-            b.uniform_(-0.5, 0.5, generator=g)
-    return net.double()
-
-
-def _states(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    x = np.c_[rng.uniform(5, 45, n), rng.uniform(5, 30, n), rng.uniform(5, 45, n), rng.uniform(5, 30, n)]
-    return x, rng.uniform(0, 3, n)
-
-
 @pytest.mark.parametrize("theta", [(2.0, 3.0), (1.0, 5.0), (4.5, 1.5)])
 def test_with_its_theta_inputs_switched_off_the_conditioned_network_is_the_per_pair_network(theta):
     """Same weights on the 11 shared inputs and zero weight on θ: the per-point zone entries must be the per-pair
     network's buffers, so values and autograd co-states agree."""
     arch = ArchConfig(hidden=16)
-    per = _random(ValueNetwork(theta, arch=arch, generator=torch.Generator().manual_seed(3)), 4)
+    per = random_biases(ValueNetwork(theta, arch=arch, generator=torch.Generator().manual_seed(3)), 4)
     cond = ValueNetwork(None, arch=arch).double()
     with torch.no_grad():
         for wc, wp in zip(cond.weights, per.weights, strict=True):
@@ -48,7 +35,7 @@ def test_with_its_theta_inputs_switched_off_the_conditioned_network_is_the_per_p
                 wc.copy_(wp)
         for bc, bp in zip(cond.biases, per.biases, strict=True):
             bc.copy_(bp)
-    x, t = _states(40, 0)
+    x, t = random_states(40, 0)
     xt, tt = torch.as_tensor(x), torch.as_tensor(t)
     th = torch.tensor(theta, dtype=torch.float64).expand(40, 2)
     v_per, lam_per = per.value_and_costate(xt, tt)
@@ -61,10 +48,10 @@ def test_with_its_theta_inputs_switched_off_the_conditioned_network_is_the_per_p
 
 
 def test_the_set_is_the_network_per_pair_its_gradient_a_finite_difference_and_it_round_trips(tmp_path):
-    net = _random(ValueNetwork(None, arch=ArchConfig(hidden=16), generator=torch.Generator().manual_seed(1)), 2)
+    net = random_biases(ValueNetwork(None, arch=ArchConfig(hidden=16), generator=torch.Generator().manual_seed(1)), 2)
     pairs = ["a_a", "2_3", "4.5_1.5"]
     vs = ConditionedValueSet(net, pairs)
-    x, t = _states(20, 1)
+    x, t = random_states(20, 1)
     out = vs.values(np.broadcast_to(x, (3, 20, 4)), np.broadcast_to(t, (3, 20)))
     for k, name in enumerate(pairs):
         th = torch.tensor(theta_pair(name), dtype=torch.float64).expand(20, 2)
@@ -163,7 +150,7 @@ def test_train_conditioned_value_is_reproducible_and_its_report_runs(tmp_path, c
 def test_an_exactly_symmetric_state_of_a_symmetric_game_takes_branch_1_and_no_other_state_does():
     """The data set's convention for the two mirror-image equilibria of a symmetric tie (as the per-pair mirror
     networks have it): the value there is branch 1's head, whatever the soft switch says."""
-    net = _random(ValueNetwork(None, arch=ArchConfig(hidden=8), generator=torch.Generator().manual_seed(5)), 6)
+    net = random_biases(ValueNetwork(None, arch=ArchConfig(hidden=8), generator=torch.Generator().manual_seed(5)), 6)
     x = torch.tensor(
         [[17.0, 18.0, 17.0, 18.0], [17.0, 18.0, 17.0, 18.0], [17.0, 18.0, 17.5, 18.0]], dtype=torch.float64
     )
