@@ -228,6 +228,20 @@ def test_train_costate_writes_a_loadable_reproducible_network_and_refuses_to_ove
     assert main([*args, "--out", str(tmp_path / "a"), "--skip-existing"]) == 0
 
 
+def test_train_costate_lbfgs_polish_lowers_the_error_of_the_adam_fit(tmp_path):
+    """`--lbfgs-steps N` continues the same seeded Adam run with N full-batch L-BFGS iterations on the same loss:
+    a 30-step Adam fit (far from converged) ends with a lower training error, and the metrics count the iterations."""
+    from training.__main__ import main
+
+    args = ["train-costate", "--theta", "na_na", "--steps", "30", "--hidden", "8", "--no-progress", "--val-every", "10"]
+    assert main([*args, "--out", str(tmp_path / "adam")]) == 0
+    assert main([*args, "--lbfgs-steps", "20", "--out", str(tmp_path / "polished")]) == 0
+    adam = load_costate_models(["na_na"], tmp_path / "adam").metadata[0]["metrics"]
+    polished = load_costate_models(["na_na"], tmp_path / "polished").metadata[0]["metrics"]
+    assert adam["lbfgs_steps"] == 0 and polished["lbfgs_steps"] == 20
+    assert polished["train_rel_err"] < 0.95 * adam["train_rel_err"]
+
+
 def test_the_shipped_costate_networks_are_the_default_run_of_their_seed():
     """`train-costate --seed K` with no other flag is the run that made seed K's shipped files (its saved config,
     field by field), and the set loads as the policies' default."""
@@ -244,6 +258,7 @@ def test_the_shipped_costate_networks_are_the_default_run_of_their_seed():
             pytest.skip(f"co-state networks of seed {seed} not shipped yet")
         for name, meta in zip(cs.theta_pairs, cs.metadata, strict=True):
             saved = dict(meta["train_config"])
+            saved.setdefault("lbfgs_steps", 0)  # files older than the option: Adam alone
             want = asdict(CostateTrainConfig(theta=name, seed=seed))
             for key in ("data", "out"):  # where it read and wrote, not how it trained
                 saved.pop(key), want.pop(key)

@@ -37,6 +37,7 @@ from training.cli import (
 from training.dataset.format import default_data_dir
 from training.errors import CLIError
 from training.io import atomic_write_json, write_lock
+from training.value_nets.fit import polish_lbfgs
 
 __all__ = [
     "CONTROL_TOLERANCE",
@@ -73,12 +74,15 @@ class CostateTrainConfig:
     branch_weight: float = option(0.1, "weight of the branch logit's cross-entropy against the co-state error")
     case_balance: float = option(0.0, "p: weight points by (m_c + m̃)^−p as `train --case-balance` does; 0: uniform")
     train_weight: float = option(1.0, "extra weight of the t = 0 grid's cases (split train)", type=positive_float)
-    val_every: int = option(100, "validate every this many steps", type=positive_int)
+    val_every: int = option(100, "validate every this many steps (and L-BFGS iterations)", type=positive_int)
+    lbfgs_steps: int = option(0, "full-batch L-BFGS iterations after Adam, to polish the fit; 0: none")
     max_minutes: float = option(10.0, "wall-clock budget [min]", type=positive_float)
     threads: int = option(1, "torch CPU threads", type=positive_int)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "theta", paper_theta_pair(self.theta)[0])
+        if not (isinstance(self.lbfgs_steps, int) and self.lbfgs_steps >= 0):
+            raise ValueError(f"lbfgs_steps must be an integer >= 0 (got {self.lbfgs_steps!r})")
         if not (math.isfinite(self.branch_weight) and self.branch_weight >= 0):
             raise ValueError(f"branch_weight must be a finite number >= 0 (got {self.branch_weight})")
 
@@ -198,7 +202,8 @@ def fit_costate_network(
     """Fit ``net`` (per-pair or θ-conditioned) to the points ``train`` with Adam on minibatches drawn from ``gen``
     and a cosine schedule, keeping the state with the best validation error; ``config`` gives ``steps``,
     ``batch_size``, ``lr``, ``branch_weight``, ``val_every`` and ``max_minutes`` (counted from ``start``, a
-    ``time.perf_counter()``). Returns the run's metrics (steps, seconds, errors, points)."""
+    ``time.perf_counter()``), and optionally ``lbfgs_steps``: full-batch L-BFGS on the same loss afterwards
+    (:func:`~training.value_nets.fit.polish_lbfgs`). Returns the run's metrics (steps, seconds, errors, points)."""
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.steps, eta_min=0.01 * config.lr)
     n = train["t"].shape[0]
@@ -222,9 +227,27 @@ def fit_costate_network(
             break
     if best_state is not None:
         net.load_state_dict(best_state)
+    lbfgs, lbfgs_done = getattr(config, "lbfgs_steps", 0), 0
+    if lbfgs and time.perf_counter() < deadline:
+        check = val if val is not None else train
+        (best, best_state, _), lbfgs_done, _ = polish_lbfgs(
+            net,
+            lambda: _loss(net, train, config.branch_weight),
+            lambda: _blended_error(net, check),
+            lbfgs,
+            config.val_every,
+            (best, best_state, steps),
+            deadline,
+            [],
+            f"{desc} L-BFGS",
+            progress,
+        )
+        if best_state is not None:
+            net.load_state_dict(best_state)
     net.eval()
     return {
         "steps": steps,
+        "lbfgs_steps": lbfgs_done,
         "train_seconds": time.perf_counter() - start,
         "train_rel_err": _blended_error(net, train),
         "val_rel_err": _blended_error(net, val) if val is not None else math.nan,
@@ -336,11 +359,12 @@ def _cmd_train_costate(args: argparse.Namespace) -> int:
             except (ValueError, FileNotFoundError) as exc:
                 raise CLIError(str(exc)) from None
             meta = {"theta_pair": theta, "train_config": asdict(config), "metrics": metrics}
+            polish = f" + {metrics['lbfgs_steps']} L-BFGS" if metrics["lbfgs_steps"] else ""
             net.save(path, meta)
             atomic_write_json(path.with_suffix(".json"), meta, sort_keys=True)
             print(
-                f"{theta}: {metrics['train_seconds']:.0f} s, {metrics['steps']} steps, validation co-state rel err "
-                f"{100 * metrics['val_rel_err']:.2f} % (train {100 * metrics['train_rel_err']:.2f} %) -> {path}"
+                f"{theta}: {metrics['train_seconds']:.0f} s, {metrics['steps']} steps{polish}, validation co-state "
+                f"rel err {100 * metrics['val_rel_err']:.2f} % (train {100 * metrics['train_rel_err']:.2f} %) -> {path}"
             )
     return 0
 

@@ -17,6 +17,7 @@ import argparse
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -184,7 +185,19 @@ def fit_values(
         net.load_state_dict(best[1])
     lbfgs_done = 0
     if config.lbfgs_steps and stop_reason != "time budget":
-        best, lbfgs_done, lbfgs_stop = polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress)
+        c, own = config.costate_weight, config.own_costate_weight
+        best, lbfgs_done, lbfgs_stop = polish_lbfgs(
+            net,
+            lambda: objective(net, train, scales, config)[0],
+            None if val is None else lambda: float(supervised_loss(net, val, s_v2, s_l2, c, False, own)[0].detach()),
+            config.lbfgs_steps,
+            config.val_every,
+            best,
+            deadline,
+            history,
+            f"L-BFGS {config.theta}",
+            progress,
+        )
         if lbfgs_stop is not None:
             stop_reason = lbfgs_stop
     if best[1] is not None:
@@ -210,27 +223,37 @@ def finite_grads(net: torch.nn.Module) -> bool:
     return all(bool(torch.isfinite(p.grad).all()) for p in net.parameters() if p.grad is not None)
 
 
-def polish_lbfgs(net, train, val, scales, config, best, deadline, history, progress):
-    """Full-batch L-BFGS after Adam, in chunks of ``val_every`` iterations with a validation check each.
+def polish_lbfgs(
+    net: torch.nn.Module,
+    loss_fn: Callable[[], torch.Tensor],
+    val_fn: Callable[[], float] | None,
+    iterations: int,
+    chunk: int,
+    best: tuple[float, dict | None, int],
+    deadline: float,
+    history: list[dict[str, Any]],
+    desc: str = "L-BFGS",
+    progress: bool = False,
+) -> tuple[tuple[float, dict | None, int], int, str | None]:
+    """Full-batch L-BFGS on ``loss_fn()`` (the training loss of all points, a scalar tensor) after Adam, in chunks of
+    ``chunk`` iterations with a validation check ``val_fn()`` (lower is better; None: the training loss) after each.
 
     A trial point whose loss or gradient is not finite is reported to the line search as
     :data:`LBFGS_OVERFLOW_LOSS` without slope, so the search shrinks the step. A chunk that still ends with
     a non-finite loss or non-finite weights is undone: the net goes back to the best state so far and L-BFGS
-    starts afresh with half the step, at most :data:`LBFGS_RESTARTS` times. ``best`` = (validation loss, state,
-    step) so far; entries are appended to ``history``. Returns ``(best, iterations, reason)``, ``reason`` None
-    when the iterations ran out as configured.
+    starts afresh with half the step, at most :data:`LBFGS_RESTARTS` times. ``best`` = (validation measure, state,
+    step) so far; entries are appended to ``history``. Returns ``(best, iterations done, reason)``, ``reason`` None
+    when the iterations ran out as configured (``deadline``: a ``time.perf_counter()`` [s]).
     """
-    s_v2, s_l2 = scales
-    c = config.costate_weight
 
     def new_optimiser(lr: float) -> torch.optim.LBFGS:
         return torch.optim.LBFGS(
-            net.parameters(), lr=lr, max_iter=config.val_every, history_size=50, line_search_fn="strong_wolfe"
+            net.parameters(), lr=lr, max_iter=chunk, history_size=50, line_search_fn="strong_wolfe"
         )
 
     def closure():
         opt.zero_grad(set_to_none=True)
-        loss = objective(net, train, scales, config)[0]
+        loss = loss_fn()
         if torch.isfinite(loss):
             loss.backward()
             if finite_grads(net):
@@ -243,14 +266,14 @@ def polish_lbfgs(net, train, val, scales, config, best, deadline, history, progr
     lr, restarts, reason = 1.0, 0, None
     opt = new_optimiser(lr)
     done = 0
-    bar = tqdm(total=config.lbfgs_steps, desc=f"L-BFGS {config.theta}", disable=not progress, file=sys.stderr)
-    while done < config.lbfgs_steps:
+    bar = tqdm(total=iterations, desc=desc, disable=not progress, file=sys.stderr)
+    while done < iterations:
         if time.perf_counter() >= deadline:
             reason = f"time budget after {done} L-BFGS iterations"
             break
         loss = float(opt.step(closure).detach())
-        done += config.val_every
-        bar.update(config.val_every)
+        done += chunk
+        bar.update(chunk)
         weights_ok = all(bool(torch.isfinite(p).all()) for p in net.parameters())
         if not (math.isfinite(loss) and weights_ok):
             if best[1] is not None:
@@ -264,10 +287,7 @@ def polish_lbfgs(net, train, val, scales, config, best, deadline, history, progr
             opt = new_optimiser(lr)
             history.append({"step": -done, "loss": None, "val_loss": None, "lbfgs_restart_lr": lr})
             continue
-        if val is not None:
-            vloss = float(supervised_loss(net, val, s_v2, s_l2, c, False, config.own_costate_weight)[0].detach())
-        else:
-            vloss = loss
+        vloss = val_fn() if val_fn is not None else loss
         history.append({"step": -done, "loss": loss, "val_loss": vloss})
         bar.set_postfix(loss=f"{loss:.2e}", val=f"{vloss:.2e}", best=f"{best[0]:.2e}")
         if vloss < best[0]:
