@@ -149,3 +149,26 @@ def test_three_shipped_seeds_of_the_conditioned_network_load_and_differ():
         outs.append(cs.costates(x, t)[0, 0])
     assert not np.allclose(outs[0], outs[1]) and not np.allclose(outs[1], outs[2])
     np.testing.assert_allclose(outs[0], outs[1], rtol=0.5)  # the same function, learned three times
+
+
+@pytest.mark.parametrize("kind", ["costate", "value"])
+def test_the_shipped_conditioned_networks_are_the_default_recipe(kind):
+    """Every shipped seed of both θ-conditioned networks is `train-conditioned[-value] --seed K` with the defaults:
+    the recipe the docs give is the one that made the files (data and output paths aside)."""
+    import json
+    from dataclasses import asdict
+
+    from agents.value_net import load_conditioned_value_model
+    from training.value_nets.conditioned import ConditionedTrainConfig
+    from training.value_nets.conditioned_value import ConditionedValueTrainConfig
+
+    load, config = {
+        "costate": (load_conditioned_costate_model, ConditionedTrainConfig),
+        "value": (load_conditioned_value_model, ConditionedValueTrainConfig),
+    }[kind]
+    for seed in (0, 1, 2):
+        shipped = dict(load(theta_pairs=["2_3"], seed=seed).metadata["train_config"])
+        default = json.loads(json.dumps(asdict(config(seed=seed))))
+        for key in ("data", "out"):
+            shipped.pop(key), default.pop(key)
+        assert shipped == default, f"{kind} seed {seed}"

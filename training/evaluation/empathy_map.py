@@ -202,10 +202,13 @@ def map_figure(result: dict[str, Any], mode: str = "integrated") -> bytes:
     jitter = (np.array([c["true"] for c in result["cells"]]) - np.mean(types)) * 0.04
     bx.errorbar(err + jitter, m, yerr=yerr, fmt="o", ms=4, capsize=2, color="C0", alpha=0.8)
     bx.axhline(0.0, color="k", lw=0.8)
-    rho = result["trend"][mode]["absolute"]
+    signed, size = result["trend"][mode]["signed"], result["trend"][mode]["absolute"]
     bx.set_xlabel("belief error θ̄ − θ*")
     bx.set_ylabel("mean difference (95 % interval)")
-    bx.set_title(f"Spearman ρ against |θ̄ − θ*|: {rho['rho']:.2f} (p = {rho['p']:.2g})")
+    bx.set_title(
+        f"Spearman ρ against θ̄ − θ*: {signed['rho']:.2f} (p = {signed['p']:.2g})\n"
+        f"against |θ̄ − θ*|: {size['rho']:.2f} (p = {size['p']:.2g})"
+    )
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)

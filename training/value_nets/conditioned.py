@@ -55,19 +55,19 @@ class ConditionedTrainConfig:
 
     data: str = option(str(DEFAULT_LATTICE_DIR), "lattice data-set directory", shown="the repository's data/lattice")
     out: str = option("runs/conditioned", f"directory to write {CONDITIONED_FILE} to (never the installed package)")
-    splits: tuple[str, ...] = option(("train", "train_other"), "splits fitted (never test)", type=str)
+    splits: tuple[str, ...] = option(("train", "train_other", "wide"), "splits fitted (never test)", type=str)
     seed: int = option(0, "seed of the weights, the validation cases and the minibatch order")
     hidden: int = option(128, "hidden width", type=positive_int)
     depth: int = option(3, "hidden tanh layers", type=positive_int)
-    steps: int = option(30000, "Adam steps (minibatches)", type=positive_int)
+    steps: int = option(16000, "Adam steps (minibatches)", type=positive_int)
     batch_size: int = option(4096, "points per minibatch", type=positive_int)
     lr: float = option(3e-3, "Adam learning rate at the start (cosine schedule to 1 %)", type=positive_float)
     branch_weight: float = option(0.1, "weight of the branch logit's cross-entropy against the co-state error")
     time_stride: int = option(3, "every this many points of a case", type=positive_int)
     val_fraction: float = option(0.1, "share of each pair's cases kept for validation and the kept state")
     val_every: int = option(250, "validate every this many steps", type=positive_int)
-    max_minutes: float = option(30.0, "wall-clock budget [min]", type=positive_float)
-    threads: int = option(2, "torch CPU threads", type=positive_int)
+    max_minutes: float = option(29.0, "wall-clock budget [min]", type=positive_float)
+    threads: int = option(1, "torch CPU threads (the shipped seeds trained two at a time)", type=positive_int)
 
     def __post_init__(self) -> None:
         if "test" in self.splits or not self.splits:
