@@ -37,7 +37,7 @@ from training.cli import (
 from training.dataset.format import default_data_dir
 from training.errors import CLIError
 from training.io import atomic_write_json, write_lock
-from training.value_nets.fit import polish_lbfgs
+from training.value_nets.lbfgs import polish_lbfgs
 
 __all__ = [
     "CONTROL_TOLERANCE",
@@ -203,7 +203,7 @@ def fit_costate_network(
     and a cosine schedule, keeping the state with the best validation error; ``config`` gives ``steps``,
     ``batch_size``, ``lr``, ``branch_weight``, ``val_every`` and ``max_minutes`` (counted from ``start``, a
     ``time.perf_counter()``), and optionally ``lbfgs_steps``: full-batch L-BFGS on the same loss afterwards
-    (:func:`~training.value_nets.fit.polish_lbfgs`). Returns the run's metrics (steps, seconds, errors, points)."""
+    (:func:`~training.value_nets.lbfgs.polish_lbfgs`). Returns the run's metrics (steps, seconds, errors, points)."""
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, config.steps, eta_min=0.01 * config.lr)
     n = train["t"].shape[0]
