@@ -215,7 +215,18 @@ def test_complete_information_costate_play_is_each_cars_solo_optimum_when_they_d
 def test_train_costate_writes_a_loadable_reproducible_network_and_refuses_to_overwrite(tmp_path, capsys):
     from training.__main__ import main
 
-    args = ["train-costate", "--theta", "na_na", "--steps", "30", "--hidden", "8", "--no-progress"]
+    args = [
+        "train-costate",
+        "--theta",
+        "na_na",
+        "--steps",
+        "30",
+        "--hidden",
+        "8",
+        "--no-progress",
+        "--lbfgs-steps",
+        "0",
+    ]
     assert main([*args, "--out", str(tmp_path / "a")]) == 0
     assert main([*args, "--out", str(tmp_path / "b")]) == 0
     a = load_costate_models(["na_na"], tmp_path / "a")
@@ -234,12 +245,37 @@ def test_train_costate_lbfgs_polish_lowers_the_error_of_the_adam_fit(tmp_path):
     from training.__main__ import main
 
     args = ["train-costate", "--theta", "na_na", "--steps", "30", "--hidden", "8", "--no-progress", "--val-every", "10"]
-    assert main([*args, "--out", str(tmp_path / "adam")]) == 0
+    assert main([*args, "--lbfgs-steps", "0", "--out", str(tmp_path / "adam")]) == 0
     assert main([*args, "--lbfgs-steps", "20", "--out", str(tmp_path / "polished")]) == 0
     adam = load_costate_models(["na_na"], tmp_path / "adam").metadata[0]["metrics"]
     polished = load_costate_models(["na_na"], tmp_path / "polished").metadata[0]["metrics"]
-    assert adam["lbfgs_steps"] == 0 and polished["lbfgs_steps"] == 20
+    assert adam["lbfgs_steps"] == 0 and polished["lbfgs_steps"] == 20 and polished["lbfgs_stop"] is None
     assert polished["train_rel_err"] < 0.95 * adam["train_rel_err"]
+
+
+def test_polishing_an_adam_only_network_gives_the_fresh_run_with_lbfgs(tmp_path, capsys):
+    """`--polish-existing --lbfgs-steps N` on the Adam-only file is the same network, weight for weight, as the fresh
+    run with `--lbfgs-steps N` (the Adam stage is seeded); it refuses a polished file and one trained otherwise."""
+    from training.__main__ import main
+
+    args = ["train-costate", "--theta", "na_na", "--steps", "30", "--hidden", "8", "--no-progress", "--val-every", "10"]
+    assert main([*args, "--lbfgs-steps", "0", "--out", str(tmp_path / "two")]) == 0
+    assert main([*args, "--lbfgs-steps", "20", "--out", str(tmp_path / "one")]) == 0
+    assert main([*args, "--lbfgs-steps", "20", "--out", str(tmp_path / "two"), "--polish-existing"]) == 0
+    one = load_costate_models(["na_na"], tmp_path / "one")
+    two = load_costate_models(["na_na"], tmp_path / "two")
+    for wa, wb in zip(one.weights, two.weights, strict=True):
+        np.testing.assert_array_equal(wa, wb)
+    m1, m2 = one.metadata[0], two.metadata[0]
+    assert m1["train_config"] == {**m2["train_config"], "out": m1["train_config"]["out"]}
+    assert m2["metrics"]["lbfgs_steps"] == 20 and m2["metrics"]["val_rel_err"] == m1["metrics"]["val_rel_err"]
+    capsys.readouterr()
+    assert main([*args, "--lbfgs-steps", "20", "--out", str(tmp_path / "two"), "--polish-existing"]) == 2
+    assert "polished already" in capsys.readouterr().err
+    assert main([*args, "--lbfgs-steps", "0", "--out", str(tmp_path / "three")]) == 0
+    wider = ["--hidden", "9", "--lbfgs-steps", "20", "--polish-existing"]
+    assert main([*args, *wider, "--out", str(tmp_path / "three")]) == 2
+    assert "hidden" in capsys.readouterr().err
 
 
 def test_the_shipped_costate_networks_are_the_default_run_of_their_seed():
@@ -258,10 +294,51 @@ def test_the_shipped_costate_networks_are_the_default_run_of_their_seed():
             pytest.skip(f"co-state networks of seed {seed} not shipped yet")
         for name, meta in zip(cs.theta_pairs, cs.metadata, strict=True):
             saved = dict(meta["train_config"])
-            saved.setdefault("lbfgs_steps", 0)  # files older than the option: Adam alone
             want = asdict(CostateTrainConfig(theta=name, seed=seed))
             for key in ("data", "out"):  # where it read and wrote, not how it trained
                 saved.pop(key), want.pop(key)
             assert saved == want, (seed, name)
         assert costate_model_dir(seed).is_dir()
     assert default_costate_set().theta_pairs == THETA_PAIRS
+
+
+def test_costate_accuracy_is_the_pooled_relative_error_and_the_share_of_close_actions():
+    """Against a hand computation: Σ|λ̂ − λ| / Σ|λ| over both cars, and |clip(λ̂/2) − clip(λ/2)| ≤ 0.25 per car."""
+    from training.value_nets.costate import costate_accuracy
+
+    lam = np.array([[4.0, -2.0], [30.0, 1.0]])  # own-speed co-states of two states
+    pred = np.array([[4.4, -2.0], [10.0, 2.0]])  # car 1 of state 2: both clip to u_max = 10 -> 20 vs 15 m/s²: off
+
+    class Stub:
+        theta_pairs = ("a_a", "na_na")
+
+        def costates(self, x, t):
+            return np.stack([pred, pred * 0])  # (P, N, 2)
+
+    full = np.zeros((2, 2, 4))
+    full[:, 0, 1], full[:, 1, 3] = lam[:, 0], lam[:, 1]
+    acc = costate_accuracy(Stub(), "a_a", np.zeros((2, 4)), np.zeros(2), full, P)
+    assert acc["rel_err"] == pytest.approx((0.4 + 0 + 20 + 1) / (4 + 2 + 30 + 1))
+    # actions: (2, 2.2) ok, (-1, -1) ok, (10, 5) off by 5, (0.5, 1) off by 0.5
+    assert acc["control_share"] == pytest.approx(2 / 4) and acc["n"] == 2
+    assert acc["control_mae"] == pytest.approx((0.2 + 0 + 5 + 0.5) / 4)
+
+
+def test_costate_report_leaves_the_states_of_two_alike_cars_out_of_its_no_ties_columns(tmp_path):
+    """A visited set whose targets are the network's own outputs except at symmetric states (d1 = d2, v1 = v2 under
+    a_a): the error with ties is that of the tie points alone, without them 0 and every action within tolerance."""
+    from training.value_nets.costate import costate_report
+
+    cs = load_costate_models(["a_a"])
+    x = np.array([[17.0, 18.0, 17.0, 18.0], [17.0, 18.0, 16.0, 18.0], [25.0, 17.0, 22.0, 19.0]])
+    t = np.array([0.1, 0.1, 0.5])
+    own = cs.costates(x[None], t[None])[0]
+    target = own.copy()
+    target[0] += 7.0  # the tie state: the other car first, say
+    full = np.zeros((3, 2, 4))
+    full[:, 0, 1], full[:, 1, 3] = target[:, 0], target[:, 1]
+    np.savez(tmp_path / "a_a.npz", x=x, t=t, costate=full, certified=np.ones(3, bool))
+    row = costate_report(thetas=["a_a"], visited=[tmp_path])["a_a"]
+    assert row["visited_n"] == 3 and row["visited_excl_ties_n"] == 2
+    assert row["visited_rel_err"] == pytest.approx(14.0 / np.abs(target).sum(), rel=1e-9)
+    assert row["visited_excl_ties_rel_err"] < 1e-12 and row["visited_excl_ties_control_share"] == 1.0

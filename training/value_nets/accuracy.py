@@ -362,11 +362,12 @@ def _print_costates(costates: dict[str, dict[str, Any]]) -> None:
     )
     print(
         f"{'theta':7s} {'test points':>11s} {'rel err':>8s} {'(no ties)':>9s} {'action ok':>9s} | {'visited':>7s} "
-        f"{'rel err':>8s} {'action ok':>9s} {'action MAE':>10s}  target"
+        f"{'rel err':>8s} {'(no ties)':>9s} {'action ok':>9s} {'(no ties)':>9s} {'action MAE':>10s}  target"
     )
     for theta, r in costates.items():
         vis = (
-            f"{r['visited_n']:7d} {100 * r['visited_rel_err']:7.2f}% {100 * r['visited_control_share']:8.1f}% "
+            f"{r['visited_n']:7d} {100 * r['visited_rel_err']:7.2f}% {100 * r['visited_excl_ties_rel_err']:8.2f}% "
+            f"{100 * r['visited_control_share']:8.1f}% {100 * r['visited_excl_ties_control_share']:8.1f}% "
             f"{r['visited_control_mae']:10.3f}"
             if "visited_n" in r
             else f"{'-':>7s}"
@@ -378,7 +379,7 @@ def _print_costates(costates: dict[str, dict[str, Any]]) -> None:
     print(
         f"targets: test <= {100 * COSTATE_TARGETS['test_rel_err']:.0f} %, visited (pooled) <= "
         f"{100 * COSTATE_TARGETS['visited_rel_err']:.0f} %, action within {CONTROL_TOLERANCE:g} m/s² at >= "
-        f"{100 * COSTATE_TARGETS['visited_control_share']:.0f} % of visited (state, car) pairs"
+        f"{100 * COSTATE_TARGETS['visited_control_share']:.0f} % of visited (state, car) pairs, ties included"
     )
 
 

@@ -48,6 +48,8 @@ __all__ = [
     "costate_report",
     "fit_costate_network",
     "own_costates",
+    "polish_costate_network",
+    "polish_existing_costate_network",
     "relative_error",
     "train_costate_network",
     "visited_costates",
@@ -75,8 +77,8 @@ class CostateTrainConfig:
     case_balance: float = option(0.0, "p: weight points by (m_c + m̃)^−p as `train --case-balance` does; 0: uniform")
     train_weight: float = option(1.0, "extra weight of the t = 0 grid's cases (split train)", type=positive_float)
     val_every: int = option(100, "validate every this many steps (and L-BFGS iterations)", type=positive_int)
-    lbfgs_steps: int = option(0, "full-batch L-BFGS iterations after Adam, to polish the fit; 0: none")
-    max_minutes: float = option(10.0, "wall-clock budget [min]", type=positive_float)
+    lbfgs_steps: int = option(1500, "full-batch L-BFGS iterations after Adam, to polish the fit; 0: none")
+    max_minutes: float = option(20.0, "wall-clock budget [min]", type=positive_float)
     threads: int = option(1, "torch CPU threads", type=positive_int)
 
     def __post_init__(self) -> None:
@@ -227,32 +229,92 @@ def fit_costate_network(
             break
     if best_state is not None:
         net.load_state_dict(best_state)
-    lbfgs, lbfgs_done = getattr(config, "lbfgs_steps", 0), 0
-    if lbfgs and time.perf_counter() < deadline:
-        check = val if val is not None else train
-        (best, best_state, _), lbfgs_done, _ = polish_lbfgs(
-            net,
-            lambda: _loss(net, train, config.branch_weight),
-            lambda: _blended_error(net, check),
-            lbfgs,
-            config.val_every,
-            (best, best_state, steps),
-            deadline,
-            [],
-            f"{desc} L-BFGS",
-            progress,
-        )
-        if best_state is not None:
-            net.load_state_dict(best_state)
+    lbfgs_done, stop = polish_costate_network(
+        net, train, val, config, (best, best_state, steps), deadline, desc, progress
+    )
     net.eval()
     return {
         "steps": steps,
         "lbfgs_steps": lbfgs_done,
+        "lbfgs_stop": stop,
         "train_seconds": time.perf_counter() - start,
         "train_rel_err": _blended_error(net, train),
         "val_rel_err": _blended_error(net, val) if val is not None else math.nan,
         "n_train_points": int(n),
     }
+
+
+def polish_costate_network(
+    net: CostateNetwork,
+    train: dict[str, torch.Tensor],
+    val: dict[str, torch.Tensor] | None,
+    config: Any,
+    best: tuple[float, dict | None, int],
+    deadline: float,
+    desc: str,
+    progress: bool = True,
+) -> tuple[int, str | None]:
+    """Full-batch L-BFGS on ``net``'s training loss for ``config.lbfgs_steps`` iterations (none when absent or 0),
+    keeping the state with the best validation error (``best`` = (error, state, step) so far); ``deadline`` a
+    ``time.perf_counter()`` [s]. Loads the kept state into ``net``; returns (iterations done, why it stopped early
+    or ``None``)."""
+    iterations = getattr(config, "lbfgs_steps", 0)
+    if not iterations:
+        return 0, None
+    if time.perf_counter() >= deadline:
+        return 0, "time budget spent before L-BFGS"
+    check = val if val is not None else train
+    (_, state, _), done, reason = polish_lbfgs(
+        net,
+        lambda: _loss(net, train, config.branch_weight),
+        lambda: _blended_error(net, check),
+        iterations,
+        config.val_every,
+        best,
+        deadline,
+        [],
+        f"{desc} L-BFGS",
+        progress,
+    )
+    if state is not None:
+        net.load_state_dict(state)
+    return done, reason
+
+
+def polish_existing_costate_network(
+    path: Path, config: CostateTrainConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True
+) -> tuple[CostateNetwork, dict[str, Any]]:
+    """The L-BFGS stage of ``config`` run on the Adam-only network saved at ``path``: what a fresh run of
+    ``config`` gives, since the Adam stage is seeded, without repeating it. ``ValueError`` when the file was
+    trained otherwise than ``config`` says (other than in ``lbfgs_steps``, the budget and the paths) or is polished
+    already. Returns the network and the metadata to save (the Adam metrics kept, the L-BFGS ones added)."""
+    torch.set_num_threads(config.threads)
+    net, meta = CostateNetwork.load(path, params)
+    saved, metrics = dict(meta.get("train_config", {})), dict(meta.get("metrics", {}))
+    free = {"lbfgs_steps", "max_minutes", "threads", "out", "data"}
+    wanted = {k: v for k, v in asdict(config).items() if k not in free}
+    differ = sorted(k for k, v in wanted.items() if saved.get(k, v) != v)
+    if differ:
+        raise ValueError(f"{path} was trained with other {', '.join(differ)} than asked; retrain it instead")
+    if metrics.get("lbfgs_steps", 0):
+        raise ValueError(f"{path} is polished already ({metrics['lbfgs_steps']} L-BFGS iterations)")
+    start = time.perf_counter()
+    train, val, _ = _points(config, params)
+    state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+    best = (_blended_error(net, val if val is not None else train), state, int(metrics.get("steps", 0)))
+    deadline = start + 60.0 * config.max_minutes - float(metrics.get("train_seconds", 0.0))
+    net.train()
+    done, stop = polish_costate_network(net, train, val, config, best, deadline, f"polish {config.theta}", progress)
+    net.eval()
+    metrics.update(
+        lbfgs_steps=done,
+        lbfgs_stop=stop,
+        lbfgs_seconds=time.perf_counter() - start,
+        train_seconds=float(metrics.get("train_seconds", 0.0)) + time.perf_counter() - start,
+        train_rel_err=_blended_error(net, train),
+        val_rel_err=_blended_error(net, val) if val is not None else math.nan,
+    )
+    return net, {"theta_pair": config.theta, "train_config": asdict(config), "metrics": metrics}
 
 
 CONTROL_TOLERANCE = 0.25
@@ -310,7 +372,8 @@ def costate_report(
     params: GameParams = DEFAULT_PARAMS,
 ) -> dict[str, dict[str, Any]]:
     """Accuracy of the co-state networks per θ pair: on the test split (``test_*``, and without the symmetric-tie
-    x0, ``test_excl_ties_*``) and on the certified states of the visited-state sets pooled (``visited_*``)."""
+    x0, ``test_excl_ties_*``) and on the certified states of the visited-state sets pooled (``visited_*``, and
+    without the states of two alike cars, ``visited_excl_ties_*``). The targets count every point."""
     from agents.costate_net import load_costate_models
     from intersection_env.game import symmetric_tie
     from training.dataset.format import load_split
@@ -329,6 +392,9 @@ def costate_report(
         if points is not None:
             acc = costate_accuracy(cs, theta, *points, params)
             row.update({f"visited_{k}": v for k, v in acc.items()})
+            keep = ~symmetric_tie(points[0], theta_pair(theta))  # a state whose cars are alike: either may go first
+            acc = costate_accuracy(cs, theta, *(a[keep] for a in points), params)
+            row.update({f"visited_excl_ties_{k}": v for k, v in acc.items()})
         row["meets_targets"] = bool(
             row["test_rel_err"] <= COSTATE_TARGETS["test_rel_err"]
             and row.get("visited_rel_err", math.inf) <= COSTATE_TARGETS["visited_rel_err"]
@@ -348,6 +414,16 @@ def _cmd_train_costate(args: argparse.Namespace) -> int:
     with write_lock(out, "train-costate"):
         for theta in thetas:
             path = out / f"{theta}.pt"
+            if args.polish_existing:
+                config = CostateTrainConfig(**{**asdict(base), "theta": theta})
+                if not config.lbfgs_steps:
+                    raise CLIError("--polish-existing needs --lbfgs-steps N > 0")
+                try:
+                    net, meta = polish_existing_costate_network(path, config, progress=not args.no_progress)
+                except (ValueError, FileNotFoundError) as exc:
+                    raise CLIError(str(exc)) from None
+                _save(net, meta, path)
+                continue
             if path.exists() and args.skip_existing:
                 print(f"{theta}: {path} exists, skipped (--skip-existing)")
                 continue
@@ -358,15 +434,22 @@ def _cmd_train_costate(args: argparse.Namespace) -> int:
                 net, metrics = train_costate_network(config, progress=not args.no_progress)
             except (ValueError, FileNotFoundError) as exc:
                 raise CLIError(str(exc)) from None
-            meta = {"theta_pair": theta, "train_config": asdict(config), "metrics": metrics}
-            polish = f" + {metrics['lbfgs_steps']} L-BFGS" if metrics["lbfgs_steps"] else ""
-            net.save(path, meta)
-            atomic_write_json(path.with_suffix(".json"), meta, sort_keys=True)
-            print(
-                f"{theta}: {metrics['train_seconds']:.0f} s, {metrics['steps']} steps{polish}, validation co-state "
-                f"rel err {100 * metrics['val_rel_err']:.2f} % (train {100 * metrics['train_rel_err']:.2f} %) -> {path}"
-            )
+            _save(net, {"theta_pair": theta, "train_config": asdict(config), "metrics": metrics}, path)
     return 0
+
+
+def _save(net: CostateNetwork, meta: dict[str, Any], path: Path) -> None:
+    metrics = meta["metrics"]
+    polish = f" + {metrics['lbfgs_steps']} L-BFGS" if metrics.get("lbfgs_steps") else ""
+    if metrics.get("lbfgs_stop"):
+        polish += f" (stopped: {metrics['lbfgs_stop']})"
+    net.save(path, meta)
+    atomic_write_json(path.with_suffix(".json"), meta, sort_keys=True)
+    print(
+        f"{meta['theta_pair']}: {metrics['train_seconds']:.0f} s, {metrics['steps']} steps{polish}, "
+        f"validation co-state rel err {100 * metrics['val_rel_err']:.2f} % "
+        f"(train {100 * metrics['train_rel_err']:.2f} %) -> {path}"
+    )
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -378,4 +461,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     existing = p.add_mutually_exclusive_group()
     existing.add_argument("--skip-existing", action="store_true", help="resume: leave θ pairs already in --out")
     existing.add_argument("--force", action="store_true", help="replace networks that already exist in --out")
+    existing.add_argument(
+        "--polish-existing",
+        action="store_true",
+        help="run only the L-BFGS stage (--lbfgs-steps) on the Adam-only networks in --out, replacing them",
+    )
     p.set_defaults(func=_cmd_train_costate)
