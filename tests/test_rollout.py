@@ -154,6 +154,29 @@ def test_one_value_call_per_step():
     assert vs.calls == P.n_steps - 1  # the last step uses the terminal reward, no value call
 
 
+def test_the_engine_runs_numpy_blas_on_one_thread_whatever_the_process_allows():
+    """OpenBLAS rounds some batched products differently on more threads (a knife-edge episode of the paper's
+    evaluation changed with the core count), so a run computes on one BLAS thread and restores the setting."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def blas_threads() -> list[int]:
+        return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
+    seen: list[list[int]] = []
+
+    class Recording(AnalyticValueSet):
+        def values(self, x, t):
+            seen.append(blas_threads())
+            return super().values(x, t)
+
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = blas_threads()
+        vs = Recording()
+        run_scenarios(SCENARIOS[:2], vs, decision_rule="value")
+        assert blas_threads() == before
+    assert seen and all(all(n == 1 for n in threads) for threads in seen)
+
+
 def test_sharing_q_between_scenarios_in_the_same_state_changes_nothing(batch):
     plain = run_scenarios(SCENARIOS, AnalyticValueSet(), dedupe=False, decision_rule="value")
     for name in ("states", "actions", "beliefs", "rewards", "planning", "other_theta", "values", "correct"):

@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Any
 
-__all__ = ["BACKENDS", "check_ray_address", "import_ray", "run_pool", "worker_init"]
+__all__ = ["BACKENDS", "LocalPool", "check_ray_address", "import_ray", "run_pool", "worker_init"]
 
 BACKENDS = ("local", "ray")
 _WATCHDOG_PERIOD = 0.25  # [s] how often a worker checks that its parent is alive
@@ -71,6 +71,8 @@ def run_pool(
     backend: str = "local",
     address: str | None = None,
     torch_threads: bool = False,
+    here: bool = False,
+    pool: LocalPool | None = None,
 ) -> None:
     """``record(*fn(task))`` for every task as results arrive.
 
@@ -78,8 +80,11 @@ def run_pool(
     process dies. ``backend="ray"``: as Ray tasks of one CPU each, on a local instance of ``workers`` CPUs or on the
     cluster at ``address`` (refused after :data:`RAY_CONNECT_TIMEOUT` s when nothing answers there). ``fn`` must be
     importable (a module-level function) and return a tuple; ``record`` runs here. ``torch_threads``: each local
-    worker runs torch on one thread (for tasks that use torch). Interrupted (an exception in
-    ``record``, Ctrl-C): the pending tasks are cancelled and the workers end.
+    worker runs torch on one thread (for tasks that use torch). ``here``: this process, which would only wait, runs
+    the last task itself (on one torch thread with ``torch_threads``) while one worker fewer runs the others: a
+    worker's start-up (importing torch) is saved, for short jobs. Interrupted (an exception in ``fn`` here or in
+    ``record``, Ctrl-C): the pending tasks are cancelled and the workers end. ``pool``: the local workers to use
+    (a :class:`LocalPool` started earlier, which the caller closes) instead of ``workers`` new ones.
     """
     tasks = list(tasks)
     if backend not in BACKENDS:
@@ -87,37 +92,94 @@ def run_pool(
     if backend == "ray":
         _run_ray(fn, tasks, workers, address, record)
         return
-    if workers <= 1:
+    if workers <= 1 and pool is None:
         for task in tasks:
             record(*fn(task))
         return
-    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
-    os.environ.update(dict.fromkeys(_THREAD_VARS, "1"))  # the spawned workers inherit one BLAS thread each
-    import multiprocessing as mp
-
+    mine = None
+    if here and len(tasks) > 1:
+        mine, tasks, workers = tasks[-1], tasks[:-1], workers - 1
+    own = pool is None
+    if pool is None:
+        pool = LocalPool(workers, torch_threads)
     try:
-        with ProcessPoolExecutor(
-            max_workers=workers,
-            mp_context=mp.get_context("spawn"),
-            initializer=worker_init,
-            initargs=(os.getpid(), torch_threads),
-        ) as pool:
-            pending = {pool.submit(fn, task) for task in tasks}
-            try:
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in finished:
-                        record(*fut.result())
-            except BaseException:
-                for fut in pending:
-                    fut.cancel()
-                raise
+        pending = {pool.executor.submit(fn, task) for task in tasks}
+        try:
+            if mine is not None:
+                record(*_run_here(fn, mine, pool.torch_threads))
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    record(*fut.result())
+        except BaseException:
+            for fut in pending:
+                fut.cancel()
+            raise
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        if own:
+            pool.close()
+
+
+class LocalPool:
+    """``workers`` spawned processes with one BLAS / torch thread each that die with this one (:func:`worker_init`),
+    all started at construction: a caller with work of its own before its tasks (checks that import torch, say)
+    lets the workers' start-up overlap it, ``warm`` (a module-level function, run once by each) importing what the
+    tasks need, and then passes the pool to :func:`run_pool`. A context manager; :meth:`close` ends the workers."""
+
+    def __init__(self, workers: int, torch_threads: bool = False, warm: Callable[[], Any] | None = None) -> None:
+        import multiprocessing as mp
+
+        if workers < 1:
+            raise ValueError(f"a LocalPool needs at least one worker (got {workers})")
+        self.torch_threads = torch_threads
+        saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+        os.environ.update(dict.fromkeys(_THREAD_VARS, "1"))  # the spawned workers inherit one BLAS thread each
+        try:
+            self.executor = ProcessPoolExecutor(
+                max_workers=workers,
+                mp_context=mp.get_context("spawn"),
+                initializer=worker_init,
+                initargs=(os.getpid(), torch_threads),
+            )
+            # one job per worker now: the pool spawns a process per job while none is idle, so all start here,
+            # under the environment above
+            self._started = [self.executor.submit(warm or os.getpid) for _ in range(workers)]
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+
+    def close(self, wait_for_workers: bool = True) -> None:
+        """End the workers: after their jobs (``wait_for_workers``), or at once (killed), cancelling what is queued."""
+        if not wait_for_workers:  # the stdlib has no public way to stop a running job: its processes are killed
+            procs = list((getattr(self.executor, "_processes", None) or {}).values())
+            for proc in procs:
+                proc.kill()
+            for proc in procs:
+                proc.join(timeout=10)
+        self.executor.shutdown(wait=wait_for_workers, cancel_futures=True)
+
+    def __enter__(self) -> LocalPool:
+        return self
+
+    def __exit__(self, kind: type | None, *_: Any) -> None:
+        self.close(wait_for_workers=kind is None)
+
+
+def _run_here(fn: Callable[[Any], tuple], task: Any, torch_threads: bool) -> tuple:
+    """``fn(task)`` in this process, with torch on one thread (as in a worker) when ``torch_threads``."""
+    if not torch_threads:
+        return fn(task)
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return fn(task)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _run_ray(fn: Callable[[Any], tuple], tasks: list, workers: int, address: str | None, record) -> None:

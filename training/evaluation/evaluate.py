@@ -48,7 +48,7 @@ from training.evaluation.analysis import summarise
 from training.evaluation.config import EvalConfig, add_run_flags, build_scenarios, rule_runs
 from training.evaluation.stats import paired_comparison
 from training.evaluation.store import EPISODE_FILES, EVALUATE, EvalResult, OutputDir, previous_run_files
-from training.pool import run_pool
+from training.pool import LocalPool, run_pool
 
 __all__ = [
     "EvalConfig",
@@ -197,28 +197,49 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         (replace(config, decision_rule=rule), out, args.force, not args.no_progress and k == 0)
         for k, (rule, out) in enumerate(runs)
     ]
-    for task in tasks:  # every output directory and every run's networks are checked before any work
+    for task in tasks:
         try:
             previous_run_files(task[1], args.force, EVALUATE)
-            engine.rule_networks(task[0], config.seeds[0])
         except (OSError, ValueError) as err:
             raise CLIError(str(err)) from None
-    if len(runs) > 1:
-        # both rules at once, one process each; the outer directory is claimed first so that the nested one
-        # (<out>/value) cannot make it look like a directory no evaluation wrote
-        with OutputDir(runs[0][1], EVALUATE, args.force) as outer:
-            outer.begin([], {"decision_rule": runs[0][0]})
-    lines: dict[int, list[str]] = {}
+    # both rules at once: one in a worker, started now so that its imports overlap the checks below, one here
+    pool = LocalPool(1, torch_threads=True, warm=_warm) if len(tasks) > 1 and (os.cpu_count() or 1) > 1 else None
     try:
-        workers = min(len(tasks), os.cpu_count() or 1)
-        run_pool(_rule_task, list(enumerate(tasks)), workers, lines.__setitem__, torch_threads=True)
-    except ValueError as err:
-        raise CLIError(str(err)) from None
+        for task in tasks:  # every run's networks are checked before any work
+            try:
+                engine.rule_networks(task[0], config.seeds[0])
+            except (OSError, ValueError) as err:
+                raise CLIError(str(err)) from None
+        if len(runs) > 1:
+            # the outer directory is claimed first so that the nested one (<out>/value) cannot make it look like a
+            # directory no evaluation wrote
+            with OutputDir(runs[0][1], EVALUATE, args.force) as outer:
+                outer.begin([], {"decision_rule": runs[0][0]})
+        lines: dict[int, list[str]] = {}
+        try:
+            # the value rule's run is the longer one: it goes to the worker, the co-state run stays here
+            todo = list(enumerate(tasks))[::-1]
+            run_pool(_rule_task, todo, 2 if pool else 1, lines.__setitem__, here=True, pool=pool)
+        except ValueError as err:
+            raise CLIError(str(err)) from None
+    except BaseException:
+        if pool is not None:
+            pool.close(wait_for_workers=False)
+        raise
+    if pool is not None:
+        pool.close()
     for k in sorted(lines):
         if len(runs) > 1:
             print(f"=== decision rule {runs[k][0]!r} ===")
         print("\n".join(lines[k]))
     return 0
+
+
+def _warm() -> None:
+    """A worker's start-up before its task: the modules an evaluation imports (torch by the pool's initializer)."""
+    import matplotlib.pyplot  # noqa: F401
+
+    from training.evaluation import figures  # noqa: F401
 
 
 def _rule_task(task: tuple[int, tuple[EvalConfig, Path, bool, bool]]) -> tuple[int, list[str]]:
