@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from threadpoolctl import threadpool_limits
 
 from agents.belief import (
     DEFAULT_EPSILON,
@@ -176,6 +177,9 @@ def _integrated_step_reward(
     return total
 
 
+# numpy's BLAS (OpenBLAS) splits some of the batched products differently on more threads, and their last bits then
+# depend on the machine's cores: one thread makes a run the same everywhere (a knife-edge episode changed)
+@threadpool_limits.wrap(limits=1, user_api="blas")
 def run_scenarios(
     scenarios: list[Scenario],
     value_set: ValueSet | None = None,
@@ -234,42 +238,6 @@ def run_scenarios(
     -------
     RolloutBatch
     """
-    from threadpoolctl import threadpool_limits
-
-    # numpy's BLAS (OpenBLAS) splits some of the batched products differently on more threads, and their last bits
-    # then depend on the machine's cores: one thread makes a run the same everywhere (a knife-edge episode changed)
-    with threadpool_limits(limits=1, user_api="blas"):
-        return _run_scenarios(
-            scenarios,
-            value_set,
-            grid,
-            epsilon,
-            params,
-            progress,
-            observation_dtype,
-            dedupe,
-            max_integration_step,
-            decision_rule,
-            costate_set,
-            action_type,
-        )
-
-
-def _run_scenarios(
-    scenarios: list[Scenario],
-    value_set: ValueSet | None,
-    grid: ArrayLike,
-    epsilon: float,
-    params: GameParams | None,
-    progress: bool,
-    observation_dtype: type,
-    dedupe: bool,
-    max_integration_step: float,
-    decision_rule: str,
-    costate_set: CostateSet | None,
-    action_type: str,
-) -> RolloutBatch:
-    """:func:`run_scenarios` on numpy's BLAS threads as they are."""
     scenarios = list(scenarios)
     if not scenarios or not all(isinstance(s, Scenario) for s in scenarios):
         raise ValueError("scenarios must be a non-empty list of Scenario")

@@ -203,8 +203,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as err:
             raise CLIError(str(err)) from None
     # both rules at once: one in a worker, started now so that its imports overlap the checks below, one here
-    pool = LocalPool(1, torch_threads=True, warm=_warm) if len(tasks) > 1 and (os.cpu_count() or 1) > 1 else None
-    try:
+    both = len(tasks) > 1 and (os.cpu_count() or 1) > 1
+    with LocalPool(1, torch_threads=True, warm=_warm) if both else contextlib.nullcontext() as pool:
         for task in tasks:  # every run's networks are checked before any work
             try:
                 engine.rule_networks(task[0], config.seeds[0])
@@ -222,12 +222,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             run_pool(_rule_task, todo, 2 if pool else 1, lines.__setitem__, here=True, pool=pool)
         except ValueError as err:
             raise CLIError(str(err)) from None
-    except BaseException:
-        if pool is not None:
-            pool.close(wait_for_workers=False)
-        raise
-    if pool is not None:
-        pool.close()
     for k in sorted(lines):
         if len(runs) > 1:
             print(f"=== decision rule {runs[k][0]!r} ===")

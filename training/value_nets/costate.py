@@ -410,14 +410,14 @@ def _cmd_train_costate(args: argparse.Namespace) -> int:
     out = Path(base.out)
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out {out} is a file; give a directory for the <theta>.pt networks")
+    if args.polish_existing and not base.lbfgs_steps:
+        raise CLIError("--polish-existing needs --lbfgs-steps N > 0")
     out.mkdir(parents=True, exist_ok=True)
     with write_lock(out, "train-costate"):
         for theta in thetas:
             path = out / f"{theta}.pt"
+            config = CostateTrainConfig(**{**asdict(base), "theta": theta})
             if args.polish_existing:
-                config = CostateTrainConfig(**{**asdict(base), "theta": theta})
-                if not config.lbfgs_steps:
-                    raise CLIError("--polish-existing needs --lbfgs-steps N > 0")
                 try:
                     net, meta = polish_existing_costate_network(path, config, progress=not args.no_progress)
                 except (ValueError, FileNotFoundError) as exc:
@@ -429,7 +429,6 @@ def _cmd_train_costate(args: argparse.Namespace) -> int:
                 continue
             if path.exists() and not args.force:
                 raise CLIError(f"{path} already holds a network; pass --force to replace it or --skip-existing")
-            config = CostateTrainConfig(**{**asdict(base), "theta": theta})
             try:
                 net, metrics = train_costate_network(config, progress=not args.no_progress)
             except (ValueError, FileNotFoundError) as exc:
