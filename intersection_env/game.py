@@ -33,7 +33,15 @@ from numpy.typing import ArrayLike, NDArray
 from .dynamics import D1, D2, V1, V2, as_state, car_step, make_state
 from .dynamics import step as _dynamics_step
 from .params import DEFAULT_PARAMS, GameParams
-from .rewards import car_terminal_reward, collision_core, sigmoid, sigmoid_float, zone_constants, zone_parts
+from .rewards import (
+    car_terminal_reward,
+    collision_core,
+    sigmoid,
+    sigmoid_float,
+    sigmoid_rows,
+    zone_constants,
+    zone_parts,
+)
 from .rewards import terminal_reward as _terminal_reward
 
 __all__ = [
@@ -329,11 +337,11 @@ def step_rows(
     The vectorised env's path: no stacking, fields are per-car tuples of (N,) arrays like the scalar
     path's tuples of floats (``next_state`` = (d1, v1, d2, v2), ``effort``/``terminal``/``reward`` =
     (car 1, car 2), ``collision`` (N,)). ``theta`` is 2 Python floats; ``last`` a bool or (N,) bools;
-    ``reward_mode`` must be valid (not checked here). Sigmoids are ``expit``, equal to the scalar
-    kernel's 1/(1 + e^−z) bit for bit; the integrated term sums each row by its own dot product.
+    ``reward_mode`` must be valid (not checked here). Sigmoids are ``expit`` (``rewards.sigmoid_rows``), equal
+    to the scalar kernel's 1/(1 + e^−z) bit for bit; the integrated term sums each row by its own dot product.
     """
     th1, th2 = theta
-    return _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params, last, reward_mode, sigmoid, rows=True)
+    return _step_core(d1, v1, d2, v2, u1, u2, th1, th2, params, last, reward_mode, sigmoid_rows, rows=True)
 
 
 def step_parts(

@@ -29,6 +29,7 @@ from .dynamics import as_action, as_state, state_view
 from .params import DEFAULT_PARAMS, GameParams
 
 __all__ = [
+    "SIGMOID_ONE",
     "both_in_physical_zone",
     "car_distance",
     "car_distance_scalar",
@@ -45,6 +46,7 @@ __all__ = [
     "running_reward_terms",
     "running_reward_terms_scalar",
     "sigmoid",
+    "sigmoid_rows",
     "terminal_reward",
     "terminal_reward_gradient",
     "terminal_reward_scalar",
@@ -55,6 +57,24 @@ __all__ = [
 def sigmoid(z: ArrayLike) -> NDArray[np.float64]:
     """Logistic function 1/(1 + e^−z) without overflow and accurate in both tails (``scipy.special.expit``)."""
     return expit(np.asarray(z, dtype=np.float64))
+
+
+SIGMOID_ONE = 37.0
+"""Above this z, 1/(1 + e^−z) rounds to exactly 1 (e^−37 < 2^−53, half an ulp of 1)."""
+
+
+def sigmoid_rows(z: NDArray[np.float64]) -> NDArray[np.float64]:
+    """:func:`sigmoid` of a 1-D float64 array, bit for bit, computing e^−z only where z ≤ :data:`SIGMOID_ONE`.
+
+    The vectorised env's path: in most states one of each car's two zone sigmoids is exactly 1 for most
+    games (before the zone the exit one, after it the entry one), and libm's exp is its costliest part."""
+    live = ~(z > SIGMOID_ONE)  # NaN stays live (and NaN)
+    if 2 * np.count_nonzero(live) > z.size:  # mostly live: indexing would cost more than it saves
+        return expit(z)
+    out = np.ones(z.shape)
+    idx = np.flatnonzero(live)
+    out[idx] = expit(z[idx])
+    return out
 
 
 def sigmoid_float(z: float) -> float:
@@ -114,6 +134,15 @@ def crossing_gap(d, params: GameParams, maximum: Callable):
     return maximum(0.0, maximum(rear - half_w, -half_w - front))
 
 
+def body_distance(gap1, gap2, sqrt: Callable):
+    """√(gap1² + gap2²) [m]: the distance between the car bodies from their :func:`crossing_gap` s (floats or arrays).
+
+    Each square, the sum and the root are correctly rounded (IEEE 754), so floats (``math.sqrt``) and arrays
+    (``np.sqrt``) give the same bits, which ``math.hypot`` and ``np.hypot`` do not; within 2 ulp of the exact
+    distance (gaps are far from the overflow and underflow ranges)."""
+    return sqrt(gap1 * gap1 + gap2 * gap2)
+
+
 def both_in_physical_zone(d1, d2, params: GameParams):
     """Whether both cars' positions [m] lie in the physical collision box (floats or arrays)."""
     lo, hi = params.physical_zone
@@ -144,7 +173,7 @@ def terminal_reward_scalar(
 
 def car_distance_scalar(d1: float, d2: float, params: GameParams = DEFAULT_PARAMS) -> float:
     """:func:`car_distance` of one state given as Python floats [m]."""
-    return math.hypot(crossing_gap(d1, params, max), crossing_gap(d2, params, max))
+    return body_distance(crossing_gap(d1, params, max), crossing_gap(d2, params, max), math.sqrt)
 
 
 def physical_collision_scalar(d1: float, d2: float, params: GameParams = DEFAULT_PARAMS) -> bool:
@@ -264,7 +293,7 @@ def car_distance(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[n
         d1, _, d2, _ = x.tolist()
         return np.float64(car_distance_scalar(d1, d2, params))
     d1, _, d2, _ = state_view(x)
-    return np.hypot(crossing_gap(d1, params, np.maximum), crossing_gap(d2, params, np.maximum))
+    return body_distance(crossing_gap(d1, params, np.maximum), crossing_gap(d2, params, np.maximum), np.sqrt)
 
 
 def physical_collision(x: ArrayLike, params: GameParams = DEFAULT_PARAMS) -> NDArray[np.bool_]:

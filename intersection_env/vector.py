@@ -19,7 +19,6 @@ process; where they would differ the env uses one numpy generator per game inste
 
 from __future__ import annotations
 
-import math
 import numbers
 import sys
 from typing import Any
@@ -31,7 +30,7 @@ from . import theta_draw
 from .environment import IntersectionParallelEnv, check_theta
 from .game import OBS_INDEX, check_reward_mode, step_rows
 from .params import ACTION_TYPES, AGENTS, DEFAULT_PARAMS, GameParams
-from .rewards import both_in_physical_zone, crossing_gap
+from .rewards import body_distance, both_in_physical_zone, crossing_gap
 from .streams import ArrayStreams, GeneratorStreams, check_seed, game_seed, game_streams
 
 __all__ = ["AUTORESET_MODE", "INFO_KEYS", "MAX_NUM_ENVS", "VectorIntersectionEnv", "game_seed"]
@@ -56,97 +55,6 @@ and page-faulted in afresh at every step."""
 
 MAX_NUM_ENVS = 2**22
 """Largest ``num_envs`` accepted (4,194,304 games)."""
-
-
-_HYPOT_SCRATCH = 13
-"""Float rows :func:`_hypot` works in (besides its output)."""
-
-_HYPOT_LOOP = 128
-"""Up to this many values :func:`_hypot` calls ``math.hypot`` on each (cheaper than its ~50 array operations)."""
-
-
-def _two_square_into(x, p, err, t1, t2) -> None:
-    """p = x² rounded and err its exact rounding error (Dekker's splitting, exact for |x| < 1), into p, err.
-
-    ``t1``, ``t2`` are scratch arrays; all are the shape of x, which is left unchanged.
-    """
-    np.multiply(x, x, out=p)
-    np.multiply(134217729.0, x, out=t1)  # c = (2^27 + 1)·x
-    np.subtract(t1, x, out=t2)
-    np.subtract(t1, t2, out=t2)  # hi = c − (c − x)
-    np.subtract(x, t2, out=t1)  # lo = x − hi
-    np.multiply(t2, t2, out=err)
-    err -= p
-    np.multiply(2.0, t2, out=t2)
-    t2 *= t1
-    err += t2  # (hi·hi − p) + 2·hi·lo
-    t1 *= t1
-    err += t1  # ... + lo·lo
-
-
-def _hypot(
-    a: NDArray[np.float64],
-    b: NDArray[np.float64],
-    out: NDArray[np.float64] | None = None,
-    scratch: NDArray[np.float64] | None = None,
-) -> NDArray[np.float64]:
-    """√(a² + b²) of non-negative finite arrays (M,), rounded as CPython's ``math.hypot`` rounds it.
-
-    The PettingZoo env's distance is ``math.hypot`` of the two gaps (:func:`rewards.car_distance_scalar`);
-    ``np.hypot`` (libm) differs from it in the last bit for about 0.6 % of inputs. These are the steps of
-    CPython's algorithm for two numbers (scale by a power of two, exact squares and sums, one
-    differential correction), so the distance info is bit-identical (tested against ``math.hypot``).
-    Not for subnormal inputs or ratios beyond 1e150 (gaps are neither). ``out`` (M,) receives the
-    result; ``scratch`` (:data:`_HYPOT_SCRATCH`, M) float64 rows to work in (new arrays if None).
-    Up to :data:`_HYPOT_LOOP` values it is ``math.hypot`` of each pair itself.
-    """
-    m = a.shape[0]
-    h = np.empty(m) if out is None else out
-    if m <= _HYPOT_LOOP:
-        h[...] = list(map(math.hypot, a.tolist(), b.tolist()))
-        return h
-    scale, x, sq_a, err_a, sq_b, err_b, s1, s2, f1, f2, t1, t2, mant = (
-        np.empty((_HYPOT_SCRATCH, m)) if scratch is None else scratch[:, :m]
-    )
-    np.maximum(a, b, out=scale)
-    zero = scale == 0.0  # (M,) bool
-    expo = np.frexp(scale, out=(mant, np.empty(m, dtype=np.intc)))[1]
-    np.negative(expo, out=expo)
-    np.ldexp(1.0, expo, out=scale)  # 2^−e with top = m·2^e, m in [0.5, 1)
-    np.multiply(a, scale, out=x)
-    _two_square_into(x, sq_a, err_a, t1, t2)
-    np.multiply(b, scale, out=x)
-    _two_square_into(x, sq_b, err_b, t1, t2)
-    np.add(1.0, sq_a, out=s1)
-    np.add(s1, sq_b, out=s2)
-    np.add(0.0, err_a, out=f1)
-    f1 += err_b  # frac1 = (0 + err_a) + err_b
-    np.subtract(1.0, s1, out=f2)
-    f2 += sq_a
-    np.add(0.0, f2, out=f2)
-    np.subtract(s1, s2, out=x)
-    x += sq_b
-    f2 += x  # frac2 = (0 + ((1 − s1) + sq_a)) + ((s1 − s2) + sq_b)
-    with np.errstate(invalid="ignore", divide="ignore"):  # top = 0: 0/0 below, replaced by 0
-        np.subtract(s2, 1.0, out=h)
-        np.add(f1, f2, out=x)
-        h += x
-        np.sqrt(h, out=h)  # h = √(s2 − 1 + (frac1 + frac2))
-        _two_square_into(h, sq_a, err_a, t1, t2)  # sq_h, err_h
-        np.subtract(s2, sq_a, out=s1)  # s3 = s2 − sq_h
-        np.subtract(s2, s1, out=x)
-        x -= sq_a
-        f2 += x  # frac2 += (s2 − s3) − sq_h
-        f1 -= err_a  # frac1 −= err_h
-        np.subtract(s1, 1.0, out=x)
-        f1 += f2
-        x += f1
-        np.multiply(2.0, h, out=f2)
-        x /= f2
-        h += x  # h += (s3 − 1 + (frac1 + frac2)) / (2h)
-        h /= scale
-    h[zero] = 0.0
-    return h
 
 
 def _refcount(slots: list[NDArray], i: int) -> int:
@@ -296,7 +204,6 @@ class VectorIntersectionEnv:
         self._g32: NDArray[np.float32] | None = None  # (7, N) scratch: _g rounded to float32 (observations)
         self._k = np.zeros(self.num_envs, dtype=np.int64)  # steps taken in each game's episode
         self._out = _Recycled()
-        self._hypot_scratch = np.empty((_HYPOT_SCRATCH, min(_CHUNK, self.num_envs)))
         self._chunks = [slice(a, min(a + _CHUNK, self.num_envs)) for a in range(0, self.num_envs, _CHUNK)]
 
     # ------------------------------------------------------------------ state
@@ -505,9 +412,7 @@ class VectorIntersectionEnv:
         """The contact infos of positions d1, d2 (M,) written into ``collision`` and ``distance`` (M,)."""
         p = self.params
         collision[...] = both_in_physical_zone(d1, d2, p)
-        _hypot(
-            crossing_gap(d1, p, np.maximum), crossing_gap(d2, p, np.maximum), out=distance, scratch=self._hypot_scratch
-        )
+        distance[...] = body_distance(crossing_gap(d1, p, np.maximum), crossing_gap(d2, p, np.maximum), np.sqrt)
 
     def _start_episodes(self, games: NDArray[np.int64] | None) -> None:
         """Put ``games`` (distinct indices; None: all) at the start of their next episode: the constructor's x0,

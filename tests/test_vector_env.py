@@ -8,10 +8,12 @@ import weakref
 
 import numpy as np
 import pytest
+from scipy.special import expit
 
 from intersection_env import parallel_env, streams, vector
 from intersection_env.params import AGENTS, DEFAULT_ACTION_GRID
-from intersection_env.vector import INFO_KEYS, MAX_NUM_ENVS, VectorIntersectionEnv, _hypot, game_seed
+from intersection_env.rewards import SIGMOID_ONE, body_distance, sigmoid_rows
+from intersection_env.vector import INFO_KEYS, MAX_NUM_ENVS, VectorIntersectionEnv, game_seed
 
 SHARED = ("reward_collision", "collision", "distance")  # (N,) infos; the others are (N, 2), one column per car
 
@@ -130,14 +132,28 @@ def test_reset_games_restarts_only_the_named_games_as_their_own_envs_would():
         VectorIntersectionEnv(2).reset_games(np.array([0]))
 
 
-def test_hypot_is_math_hypot_bit_for_bit():
+def test_distance_is_one_formula_on_floats_and_arrays_and_within_two_ulp_of_hypot():
     rng = np.random.default_rng(2)
     a = np.concatenate([np.abs(rng.normal(0.0, 20.0, 20000)), np.zeros(3), [1e-9, 3.0, 4.0]])
     b = np.concatenate([np.abs(rng.normal(0.0, 20.0, 20000)), [0.0, 2.5, 0.0], [7.0, 4.0, 3.0]])
-    expected = np.array([math.hypot(x, y) for x, y in zip(a.tolist(), b.tolist(), strict=True)])
-    assert _same_bits(_hypot(a, b), expected)
-    assert _same_bits(_hypot(a[-7:], b[-7:]), expected[-7:])  # few values: math.hypot itself
-    assert vector._HYPOT_LOOP < a.size  # the array algorithm was the one tested above
+    floats = np.array([body_distance(x, y, math.sqrt) for x, y in zip(a.tolist(), b.tolist(), strict=True)])
+    assert _same_bits(body_distance(a, b, np.sqrt), floats)  # numpy's and Python's IEEE operations agree
+    exact = np.array([math.hypot(x, y) for x, y in zip(a.tolist(), b.tolist(), strict=True)])  # ~correctly rounded
+    assert np.all(np.abs(floats - exact) <= 2 * np.spacing(exact))
+    np.testing.assert_array_equal(floats[-6:], [0.0, 2.5, 0.0, 7.0, 5.0, 5.0])  # one gap 0: the other; 3-4-5
+
+
+def test_sigmoid_rows_is_expit_bit_for_bit_and_skips_only_exact_ones():
+    rng = np.random.default_rng(3)
+    edge = np.nextafter(SIGMOID_ONE, [-np.inf, np.inf])
+    for live_share in (0.0, 0.1, 0.9, 1.0):  # both branches: indexed and whole-array
+        live = rng.uniform(-800.0, SIGMOID_ONE, 5000)
+        z = np.where(rng.random(5000) < live_share, live, rng.uniform(SIGMOID_ONE, 800.0, 5000))
+        z[:4] = [*edge, SIGMOID_ONE, 36.7]
+        assert _same_bits(sigmoid_rows(z), expit(z))
+    assert np.array_equal(expit(np.array([36.74, SIGMOID_ONE])), [1.0, 1.0])  # where the skipping starts: 1 exactly
+    assert expit(36.0) < 1.0
+    assert np.isnan(sigmoid_rows(np.array([np.nan, 50.0, 60.0])))[0]
 
 
 def test_seeding_per_game_and_reproducible():
