@@ -194,7 +194,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     config = config_from_args(args)
     runs = rule_runs(args.decision_rule, args.out)
     tasks = [
-        (replace(config, decision_rule=rule), out, args.force, not args.no_progress and k == 0)
+        (replace(config, decision_rule=rule), out, args.force, not args.no_progress and k == len(runs) - 1)
         for k, (rule, out) in enumerate(runs)
     ]
     for task in tasks:
@@ -217,8 +217,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
                 outer.begin([], {"decision_rule": runs[0][0]})
         lines: dict[int, list[str]] = {}
         try:
-            # the value rule's run is the longer one: it goes to the worker, the co-state run stays here
-            todo = list(enumerate(tasks))[::-1]
+            # the last task runs here (with the progress bar): the value rule's, the longer one, since this process
+            # has its imports done before the worker has; the co-state run goes to the worker
+            todo = list(enumerate(tasks))
             run_pool(_rule_task, todo, 2 if pool else 1, lines.__setitem__, here=True, pool=pool)
         except ValueError as err:
             raise CLIError(str(err)) from None
