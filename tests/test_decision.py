@@ -254,28 +254,39 @@ def test_train_costate_lbfgs_polish_lowers_the_error_of_the_adam_fit(tmp_path):
 
 
 def test_polishing_an_adam_only_network_gives_the_fresh_run_with_lbfgs(tmp_path, capsys):
-    """`--polish-existing --lbfgs-steps N` on the Adam-only file is the same network, weight for weight, as the fresh
-    run with `--lbfgs-steps N` (the Adam stage is seeded); it refuses a polished file and one trained otherwise."""
+    """`--polish-existing` runs the L-BFGS rounds a saved file has not had: on the Adam-only file, or on one polished
+    with fewer rounds, it is the same network, weight for weight, as the fresh run (the Adam stage is seeded and
+    each round starts afresh from the kept state); it refuses a fully polished file and one trained otherwise."""
     from training.__main__ import main
 
     args = ["train-costate", "--theta", "na_na", "--steps", "30", "--hidden", "8", "--no-progress", "--val-every", "10"]
+    lbfgs = ["--lbfgs-steps", "20", "--lbfgs-rounds"]
     assert main([*args, "--lbfgs-steps", "0", "--out", str(tmp_path / "two")]) == 0
-    assert main([*args, "--lbfgs-steps", "20", "--out", str(tmp_path / "one")]) == 0
-    assert main([*args, "--lbfgs-steps", "20", "--out", str(tmp_path / "two"), "--polish-existing"]) == 0
+    assert main([*args, *lbfgs, "2", "--out", str(tmp_path / "one")]) == 0
+    assert main([*args, *lbfgs, "2", "--out", str(tmp_path / "two"), "--polish-existing"]) == 0
+    assert main([*args, *lbfgs, "1", "--out", str(tmp_path / "four")]) == 0
+    one_round = load_costate_models(["na_na"], tmp_path / "four")
+    assert main([*args, *lbfgs, "2", "--out", str(tmp_path / "four"), "--polish-existing"]) == 0
     one = load_costate_models(["na_na"], tmp_path / "one")
-    two = load_costate_models(["na_na"], tmp_path / "two")
-    for wa, wb in zip(one.weights, two.weights, strict=True):
-        np.testing.assert_array_equal(wa, wb)
-    m1, m2 = one.metadata[0], two.metadata[0]
-    assert m1["train_config"] == {**m2["train_config"], "out": m1["train_config"]["out"]}
-    assert m2["metrics"]["lbfgs_steps"] == 20 and m2["metrics"]["val_rel_err"] == m1["metrics"]["val_rel_err"]
+    for other in ("two", "four"):
+        two = load_costate_models(["na_na"], tmp_path / other)
+        for wa, wb in zip(one.weights, two.weights, strict=True):
+            np.testing.assert_array_equal(wa, wb)
+        m1, m2 = one.metadata[0], two.metadata[0]
+        assert m1["train_config"] == {**m2["train_config"], "out": m1["train_config"]["out"]}
+        assert m2["metrics"]["lbfgs_steps"] == 40 and m2["metrics"]["lbfgs_rounds"] == 2
+        assert m2["metrics"]["val_rel_err"] == m1["metrics"]["val_rel_err"]
+    assert not all(np.array_equal(a, b) for a, b in zip(one.weights, one_round.weights, strict=True))  # round 2 moved
     capsys.readouterr()
-    assert main([*args, "--lbfgs-steps", "20", "--out", str(tmp_path / "two"), "--polish-existing"]) == 2
+    assert main([*args, *lbfgs, "2", "--out", str(tmp_path / "two"), "--polish-existing"]) == 2
     assert "polished already" in capsys.readouterr().err
     assert main([*args, "--lbfgs-steps", "0", "--out", str(tmp_path / "three")]) == 0
-    wider = ["--hidden", "9", "--lbfgs-steps", "20", "--polish-existing"]
+    wider = ["--hidden", "9", *lbfgs, "2", "--polish-existing"]
     assert main([*args, *wider, "--out", str(tmp_path / "three")]) == 2
     assert "hidden" in capsys.readouterr().err
+    shorter = ["--lbfgs-steps", "10", "--lbfgs-rounds", "2", "--polish-existing"]  # round 1 had 20 iterations
+    assert main([*args, *shorter, "--out", str(tmp_path / "four")]) == 2
+    assert "lbfgs_steps" in capsys.readouterr().err
 
 
 def test_the_shipped_costate_networks_are_the_default_run_of_their_seed():
@@ -293,7 +304,7 @@ def test_the_shipped_costate_networks_are_the_default_run_of_their_seed():
         except FileNotFoundError:
             pytest.skip(f"co-state networks of seed {seed} not shipped yet")
         for name, meta in zip(cs.theta_pairs, cs.metadata, strict=True):
-            saved = dict(meta["train_config"])
+            saved = {"lbfgs_rounds": 1, **meta["train_config"]}  # files from before the field had one round
             want = asdict(CostateTrainConfig(theta=name, seed=seed))
             for key in ("data", "out"):  # where it read and wrote, not how it trained
                 saved.pop(key), want.pop(key)

@@ -77,7 +77,10 @@ class CostateTrainConfig:
     case_balance: float = option(0.0, "p: weight points by (m_c + m̃)^−p as `train --case-balance` does; 0: uniform")
     train_weight: float = option(1.0, "extra weight of the t = 0 grid's cases (split train)", type=positive_float)
     val_every: int = option(100, "validate every this many steps (and L-BFGS iterations)", type=positive_int)
-    lbfgs_steps: int = option(1500, "full-batch L-BFGS iterations after Adam, to polish the fit; 0: none")
+    lbfgs_steps: int = option(1500, "full-batch L-BFGS iterations after Adam, per round, to polish the fit; 0: none")
+    lbfgs_rounds: int = option(
+        1, "L-BFGS rounds of lbfgs_steps iterations, each a fresh L-BFGS from the best state so far", type=positive_int
+    )
     max_minutes: float = option(20.0, "wall-clock budget [min]", type=positive_float)
     threads: int = option(1, "torch CPU threads", type=positive_int)
 
@@ -229,13 +232,14 @@ def fit_costate_network(
             break
     if best_state is not None:
         net.load_state_dict(best_state)
-    lbfgs_done, stop = polish_costate_network(
+    lbfgs_done, rounds_done, stop = polish_costate_network(
         net, train, val, config, (best, best_state, steps), deadline, desc, progress
     )
     net.eval()
     return {
         "steps": steps,
         "lbfgs_steps": lbfgs_done,
+        "lbfgs_rounds": rounds_done,
         "lbfgs_stop": stop,
         "train_seconds": time.perf_counter() - start,
         "train_rel_err": _blended_error(net, train),
@@ -253,63 +257,83 @@ def polish_costate_network(
     deadline: float,
     desc: str,
     progress: bool = True,
-) -> tuple[int, str | None]:
-    """Full-batch L-BFGS on ``net``'s training loss for ``config.lbfgs_steps`` iterations (none when absent or 0),
-    keeping the state with the best validation error (``best`` = (error, state, step) so far); ``deadline`` a
-    ``time.perf_counter()`` [s]. Loads the kept state into ``net``; returns (iterations done, why it stopped early
-    or ``None``)."""
+    first_round: int = 0,
+) -> tuple[int, int, str | None]:
+    """Full-batch L-BFGS on ``net``'s training loss: rounds ``first_round`` … ``config.lbfgs_rounds`` − 1 (1 when
+    absent) of ``config.lbfgs_steps`` iterations (none when absent or 0), each round a fresh L-BFGS (its curvature
+    history dropped) from the state with the best validation error so far (``best`` = (error, state, step) before
+    the first of them); ``deadline`` a ``time.perf_counter()`` [s]. Loads the kept state into ``net``; returns
+    (iterations done, rounds done in all, why it stopped early or ``None``)."""
     iterations = getattr(config, "lbfgs_steps", 0)
-    if not iterations:
-        return 0, None
-    if time.perf_counter() >= deadline:
-        return 0, "time budget spent before L-BFGS"
+    rounds = getattr(config, "lbfgs_rounds", 1) if iterations else 0
     check = val if val is not None else train
-    (_, state, _), done, reason = polish_lbfgs(
-        net,
-        lambda: _loss(net, train, config.branch_weight),
-        lambda: _blended_error(net, check),
-        iterations,
-        config.val_every,
-        best,
-        deadline,
-        [],
-        f"{desc} L-BFGS",
-        progress,
-    )
-    if state is not None:
-        net.load_state_dict(state)
-    return done, reason
+    total, reason, done_rounds = 0, None, first_round
+    for r in range(first_round, rounds):
+        if r > first_round:  # the next round starts where a polish of the saved file would: the kept state
+            best = (_blended_error(net, check), {k: v.detach().clone() for k, v in net.state_dict().items()}, best[2])
+        if time.perf_counter() >= deadline:
+            reason = f"time budget spent before L-BFGS round {r + 1}"
+            break
+        best, done, reason = polish_lbfgs(
+            net,
+            lambda: _loss(net, train, config.branch_weight),
+            lambda: _blended_error(net, check),
+            iterations,
+            config.val_every,
+            best,
+            deadline,
+            [],
+            f"{desc} L-BFGS {r + 1}/{rounds}",
+            progress,
+        )
+        if best[1] is not None:
+            net.load_state_dict(best[1])
+        total += done
+        if reason is not None:
+            break
+        done_rounds = r + 1
+    return total, done_rounds, reason
 
 
 def polish_existing_costate_network(
     path: Path, config: CostateTrainConfig, params: GameParams = DEFAULT_PARAMS, progress: bool = True
 ) -> tuple[CostateNetwork, dict[str, Any]]:
-    """The L-BFGS stage of ``config`` run on the Adam-only network saved at ``path``: what a fresh run of
-    ``config`` gives, since the Adam stage is seeded, without repeating it. ``ValueError`` when the file was
-    trained otherwise than ``config`` says (other than in ``lbfgs_steps``, the budget and the paths) or is polished
-    already. Returns the network and the metadata to save (the Adam metrics kept, the L-BFGS ones added)."""
+    """The L-BFGS rounds of ``config`` that the network saved at ``path`` has not had (all of them on an Adam-only
+    file): what a fresh run of ``config`` gives, since the Adam stage is seeded and each round starts afresh from
+    the kept state, without repeating what was done. ``ValueError`` when the file was trained otherwise than
+    ``config`` says (other than in ``lbfgs_rounds``, the budget and the paths), when its last round stopped early,
+    or when it has every round already. Returns the network and the metadata to save (its metrics, updated)."""
     torch.set_num_threads(config.threads)
     net, meta = CostateNetwork.load(path, params)
     saved, metrics = dict(meta.get("train_config", {})), dict(meta.get("metrics", {}))
-    free = {"lbfgs_steps", "max_minutes", "threads", "out", "data"}
+    # a file of the one-round recipe has neither key; its rounds were 1 if it was polished at all
+    done_rounds = int(metrics.get("lbfgs_rounds", 1 if metrics.get("lbfgs_steps", 0) else 0))
+    free = {"lbfgs_rounds", "max_minutes", "threads", "out", "data"} | ({"lbfgs_steps"} if not done_rounds else set())
     wanted = {k: v for k, v in asdict(config).items() if k not in free}
     differ = sorted(k for k, v in wanted.items() if saved.get(k, v) != v)
     if differ:
         raise ValueError(f"{path} was trained with other {', '.join(differ)} than asked; retrain it instead")
-    if metrics.get("lbfgs_steps", 0):
-        raise ValueError(f"{path} is polished already ({metrics['lbfgs_steps']} L-BFGS iterations)")
+    if metrics.get("lbfgs_stop"):
+        raise ValueError(f"{path}'s L-BFGS stopped early ({metrics['lbfgs_stop']}); retrain it instead")
+    if done_rounds >= config.lbfgs_rounds:
+        raise ValueError(
+            f"{path} is polished already ({metrics['lbfgs_steps']} L-BFGS iterations in {done_rounds} round(s))"
+        )
     start = time.perf_counter()
     train, val, _ = _points(config, params)
     state = {k: v.detach().clone() for k, v in net.state_dict().items()}
     best = (_blended_error(net, val if val is not None else train), state, int(metrics.get("steps", 0)))
     deadline = start + 60.0 * config.max_minutes - float(metrics.get("train_seconds", 0.0))
     net.train()
-    done, stop = polish_costate_network(net, train, val, config, best, deadline, f"polish {config.theta}", progress)
+    done, rounds, stop = polish_costate_network(
+        net, train, val, config, best, deadline, f"polish {config.theta}", progress, first_round=done_rounds
+    )
     net.eval()
     metrics.update(
-        lbfgs_steps=done,
+        lbfgs_steps=int(metrics.get("lbfgs_steps", 0)) + done,
+        lbfgs_rounds=rounds,
         lbfgs_stop=stop,
-        lbfgs_seconds=time.perf_counter() - start,
+        lbfgs_seconds=float(metrics.get("lbfgs_seconds", 0.0)) + time.perf_counter() - start,
         train_seconds=float(metrics.get("train_seconds", 0.0)) + time.perf_counter() - start,
         train_rel_err=_blended_error(net, train),
         val_rel_err=_blended_error(net, val) if val is not None else math.nan,
