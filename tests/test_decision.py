@@ -280,9 +280,8 @@ def test_polishing_an_adam_only_network_gives_the_fresh_run_with_lbfgs(tmp_path,
     capsys.readouterr()
     assert main([*args, *lbfgs, "2", "--out", str(tmp_path / "two"), "--polish-existing"]) == 2
     assert "polished already" in capsys.readouterr().err
-    assert main([*args, "--lbfgs-steps", "0", "--out", str(tmp_path / "three")]) == 0
-    wider = ["--hidden", "9", *lbfgs, "2", "--polish-existing"]
-    assert main([*args, *wider, "--out", str(tmp_path / "three")]) == 2
+    wider = ["--hidden", "9", *lbfgs, "2", "--polish-existing"]  # checked before what the file has had
+    assert main([*args, *wider, "--out", str(tmp_path / "two")]) == 2
     assert "hidden" in capsys.readouterr().err
     shorter = ["--lbfgs-steps", "10", "--lbfgs-rounds", "2", "--polish-existing"]  # round 1 had 20 iterations
     assert main([*args, *shorter, "--out", str(tmp_path / "four")]) == 2
